@@ -1,0 +1,27 @@
+"""The project's own exceptions.
+
+Every error caused by bad input (a wrong path, a malformed file, a value out of range) is a
+`BodySchemaError`; the command-line interfaces turn it into one line on stderr and exit code 1.
+Anything else escaping is our bug and keeps its traceback.
+"""
+from __future__ import annotations
+
+
+class BodySchemaError(Exception):
+    """Base class of the project's errors: bad input, reported in one line."""
+
+
+class InputFileError(BodySchemaError):
+    """A file is missing, unreadable, or not in the expected format."""
+
+
+class ConfigError(BodySchemaError):
+    """A spec, scenario or parameter file (or option) has a wrong key or value."""
+
+
+class LogFormatError(InputFileError):
+    """A log does not follow the log contract (missing topics, undecodable messages)."""
+
+
+class OutputError(BodySchemaError):
+    """An output cannot be written (exists already without --force, unwritable directory)."""

@@ -1,0 +1,247 @@
+"""Reading and writing babbling logs: MCAP files with ROS 2 (CDR) messages of standard types.
+
+The log contract (documented in the README) lives here, so that the recorder that writes logs and
+the stages that read them agree by construction.
+"""
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import McapError
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.writer import Writer as Ros2Writer
+
+from .errors import LogFormatError, OutputError
+
+# --- the contract -----------------------------------------------------------------------------
+CAMERA_FRAME = "camera_optical"
+
+TOPIC_IMAGE = "/camera/image/compressed"
+TOPIC_CAMERA_INFO = "/camera/camera_info"
+TOPIC_COMMAND = "/arm/joint_command"
+TOPIC_JOINT_STATE = "/arm/joint_state"
+TOPIC_GROUND_TRUTH = "/fiducials/ground_truth"
+TOPIC_OBSERVED = "/fiducials/observed"
+TOPIC_EVENTS = "/scenario/events"
+
+TYPE_COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+TYPE_IMAGE = "sensor_msgs/msg/Image"
+TYPE_CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+TYPE_JOINT_STATE = "sensor_msgs/msg/JointState"
+TYPE_TF = "tf2_msgs/msg/TFMessage"
+TYPE_STRING = "std_msgs/msg/String"
+TYPE_POSE_ARRAY = "geometry_msgs/msg/PoseArray"
+TYPE_POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+
+#: topics that carry ground truth: the learning stages never read them.
+GROUND_TRUTH_TOPICS = (TOPIC_JOINT_STATE, TOPIC_GROUND_TRUTH, TOPIC_EVENTS)
+
+#: MCAP metadata record describing the recording (string values; JSON where structured).
+METADATA_RECORDING = "recording"
+
+#: attachments; those in GROUND_TRUTH_ATTACHMENTS are for evaluation only.
+ATTACHMENT_URDF = "robot.urdf"
+ATTACHMENT_FIDUCIALS = "fiducials.json"
+ATTACHMENT_CAMERA = "camera.json"
+ATTACHMENT_ARM_SPEC = "arm.yaml"
+ATTACHMENT_SCENARIO = "scenario.yaml"
+ATTACHMENT_GROUND_TRUTH = "ground_truth.json"
+GROUND_TRUTH_ATTACHMENTS = (ATTACHMENT_URDF, ATTACHMENT_ARM_SPEC, ATTACHMENT_SCENARIO, ATTACHMENT_GROUND_TRUTH)
+
+
+def stamp_from_ns(t_ns: int) -> dict[str, int]:
+    """``builtin_interfaces/Time`` from integer nanoseconds."""
+    return {"sec": int(t_ns // 1_000_000_000), "nanosec": int(t_ns % 1_000_000_000)}
+
+
+def ns_from_stamp(stamp: Any) -> int:
+    sec = stamp["sec"] if isinstance(stamp, dict) else stamp.sec
+    nsec = stamp["nanosec"] if isinstance(stamp, dict) else stamp.nanosec
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def header(t_ns: int, frame_id: str = "") -> dict[str, Any]:
+    return {"stamp": stamp_from_ns(t_ns), "frame_id": frame_id}
+
+
+@lru_cache(maxsize=None)
+def msgdef(typename: str) -> str:
+    """ROS 2 message definition text (with dependencies) of a standard type, from rosbags."""
+    from rosbags.typesys import Stores, get_typestore
+
+    text, _ = get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(typename, ros_version=2)
+    return text
+
+
+# --- writing ----------------------------------------------------------------------------------
+class LogWriter:
+    """Writes a log in place, chunk by chunk, like ``ros2 bag record``.
+
+    Metadata and attachments go first; every `flush` closes a chunk, so a recording killed
+    mid-way leaves a file that `LogReader` reads up to the last complete chunk.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, force: bool = False) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not force:
+            raise OutputError(f"{self.path} exists; pass --force to overwrite it")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._stream: IO[bytes] = open(self.path, "wb")
+        except OSError as exc:
+            raise OutputError(f"cannot write {self.path}: {exc.strerror or exc}") from None
+        self._ros = Ros2Writer(self._stream, chunk_size=64 * 1024 * 1024, compression=CompressionType.ZSTD)
+        self._mcap: McapWriter = self._ros._writer
+        self._schemas: dict[str, Schema] = {}
+        self._started_messages = False
+        self._closed = False
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        if self._started_messages:
+            raise RuntimeError("metadata must be written before the first message")
+        self._ros.add_metadata(name, {k: str(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
+        if self._started_messages:
+            raise RuntimeError("attachments must be written before the first message")
+        self._ros.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
+
+    def write(self, topic: str, typename: str, message: dict[str, Any], t_ns: int) -> None:
+        schema = self._schemas.get(typename)
+        if schema is None:
+            schema = self._ros.register_msgdef(typename, msgdef(typename))
+            self._schemas[typename] = schema
+        self._started_messages = True
+        self._ros.write_message(topic, schema, message, log_time=int(t_ns), publish_time=int(t_ns))
+
+    def flush(self) -> None:
+        """Close the current chunk and push it to the file."""
+        self._mcap.flush()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._ros.finish()
+            self._stream.close()
+            self._closed = True
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --- reading ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LogMessage:
+    topic: str
+    typename: str
+    log_time_ns: int
+    message: Any
+
+
+@dataclass
+class LogHeader:
+    """What a log says about itself before its first message."""
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+
+    def recording(self) -> dict[str, str]:
+        return self.metadata.get(METADATA_RECORDING, {})
+
+    def json_attachment(self, name: str) -> Any | None:
+        data = self.attachments.get(name)
+        return None if data is None else json.loads(data)
+
+
+class LogReader:
+    """Streams an MCAP log: header (metadata, attachments) and decoded messages.
+
+    Reads files that were cut off (a recording killed mid-way): everything up to the last
+    complete chunk is returned and `truncated` is set.  Memory stays flat: one chunk at a time.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise LogFormatError(f"{self.path}: no such file")
+        with open(self.path, "rb") as f:
+            magic = f.read(8)
+        if magic != b"\x89MCAP0\r\n":
+            raise LogFormatError(f"{self.path} is not an MCAP file (bad magic bytes)")
+        self.truncated = False
+        self._decoders = DecoderFactory()
+
+    def _records(self) -> Iterator[Any]:
+        self.truncated = False
+        with open(self.path, "rb") as f:
+            reader = StreamReader(f, skip_magic=False)
+            try:
+                yield from reader.records
+            except (McapError, EOFError, ValueError, OSError):
+                # a partial record at the end: everything before it was complete
+                self.truncated = True
+
+    def header(self) -> LogHeader:
+        """Metadata and attachments (written before the first message by our recorder)."""
+        out = LogHeader()
+        for record in self._records():
+            if isinstance(record, Metadata):
+                out.metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Attachment):
+                out.attachments[record.name] = bytes(record.data)
+            elif isinstance(record, (Message, Chunk)):
+                break
+        return out
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
+        wanted = None if topics is None else set(topics)
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        decoders: dict[int, Any] = {}
+        for record in self._records():
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None or (wanted is not None and channel.topic not in wanted):
+                    continue
+                schema = schemas[channel.schema_id]
+                decode = decoders.get(channel.id)
+                if decode is None:
+                    decode = self._decoders.decoder_for(channel.message_encoding, schema)
+                    if decode is None:
+                        raise LogFormatError(
+                            f"{self.path}: cannot decode topic {channel.topic} "
+                            f"(encoding {channel.message_encoding!r}, schema {schema.name!r})"
+                        )
+                    decoders[channel.id] = decode
+                yield LogMessage(channel.topic, schema.name, record.log_time, decode(record.data))
+
+    def topics(self) -> dict[str, tuple[str, int]]:
+        """Topic -> (type, message count), by reading the whole file."""
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}
+        counts: dict[str, int] = {}
+        for record in self._records():
+            if isinstance(record, Schema):
+                schemas[record.id] = record.name
+            elif isinstance(record, Channel):
+                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+                counts.setdefault(record.topic, 0)
+            elif isinstance(record, Message) and record.channel_id in channels:
+                counts[channels[record.channel_id][0]] += 1
+        return {topic: (typ, counts[topic]) for topic, typ in channels.values()}

@@ -1,0 +1,123 @@
+"""SE(3) transforms: the one place that converts poses, quaternion orders and ROS messages.
+
+Conventions used everywhere in the project:
+- a transform is a ``(4, 4)`` float64 array, a batch is ``(n, 4, 4)``;
+- names read ``a_from_b``: ``cam_from_part`` maps points in the part's frame to the camera frame;
+- quaternions are ``(x, y, z, w)`` (ROS order, also scipy's and PyBullet's);
+- translations are metres, angles radians.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+# OpenGL cameras look down -Z with +Y up; OpenCV's optical frame looks down +Z with +Y down.
+CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def matrix_from_pose(translation: Any, quat_xyzw: Any) -> np.ndarray:
+    """Transform(s) from translation ``(..., 3)`` and quaternion ``(..., 4)`` (x, y, z, w)."""
+    t = np.asarray(translation, dtype=np.float64)
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    batch = t.ndim > 1
+    t2 = t.reshape(-1, 3)
+    q2 = q.reshape(-1, 4)
+    out = np.zeros((len(t2), 4, 4))
+    out[:, :3, :3] = Rotation.from_quat(q2).as_matrix()
+    out[:, :3, 3] = t2
+    out[:, 3, 3] = 1.0
+    return out if batch else out[0]
+
+
+def pose_from_matrix(transform: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation ``(..., 3)`` and unit quaternion ``(..., 4)`` (x, y, z, w, with w >= 0)."""
+    m = np.asarray(transform, dtype=np.float64)
+    batch = m.ndim == 3
+    m3 = m.reshape(-1, 4, 4)
+    q = Rotation.from_matrix(m3[:, :3, :3]).as_quat()
+    q = np.where(q[:, 3:4] < 0, -q, q)
+    t = m3[:, :3, 3].copy()
+    return (t, q) if batch else (t[0], q[0])
+
+
+def matrix_from_rotvec(rotvec: Any, translation: Any = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """Transform from a rotation vector (axis times angle, radians) and a translation."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+    out[:3, 3] = np.asarray(translation, dtype=np.float64)
+    return out
+
+
+def matrix_from_xyz_rpy(xyz: Any, rpy: Any) -> np.ndarray:
+    """Transform from URDF-style ``xyz`` and ``rpy`` (fixed-axis roll, pitch, yaw; radians).
+
+    Only for reading URDF and spec files, which use this convention; stored data never does.
+    """
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_euler("xyz", np.asarray(rpy, dtype=np.float64)).as_matrix()
+    out[:3, 3] = np.asarray(xyz, dtype=np.float64)
+    return out
+
+
+def xyz_rpy_from_matrix(transform: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """URDF-style ``xyz`` and ``rpy`` of a transform (for writing URDF only)."""
+    return transform[:3, 3].copy(), Rotation.from_matrix(transform[:3, :3]).as_euler("xyz")
+
+
+def invert(transform: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transform(s) ``(4, 4)`` or ``(n, 4, 4)``, exact for proper rotations."""
+    m = np.asarray(transform, dtype=np.float64)
+    rot = m[..., :3, :3]
+    rot_t = np.swapaxes(rot, -1, -2)
+    out = np.zeros_like(m)
+    out[..., :3, :3] = rot_t
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rot_t, m[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rotation_angle(rotation: np.ndarray) -> np.ndarray:
+    """Geodesic angle (radians) of rotation matrices ``(..., 3, 3)``."""
+    r = np.asarray(rotation, dtype=np.float64)
+    cos = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def project_to_rotation(matrix: np.ndarray) -> np.ndarray:
+    """Nearest proper rotation(s) to ``(..., 3, 3)`` matrices in the Frobenius sense (SVD)."""
+    u, _, vt = np.linalg.svd(np.asarray(matrix, dtype=np.float64))
+    det = np.linalg.det(u @ vt)
+    d = np.ones(u.shape[:-1])
+    d[..., -1] = det
+    return (u * d[..., None, :]) @ vt
+
+
+def transform_to_ros(transform: np.ndarray) -> dict[str, dict[str, float]]:
+    """``geometry_msgs/Transform`` as a dict (for the MCAP writers)."""
+    t, q = pose_from_matrix(transform)
+    return {
+        "translation": {"x": float(t[0]), "y": float(t[1]), "z": float(t[2])},
+        "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
+    }
+
+
+def transform_from_ros(msg: Any) -> np.ndarray:
+    """Transform from a decoded ``geometry_msgs/Transform`` (attribute or dict access)."""
+    tr = _field(msg, "translation")
+    rot = _field(msg, "rotation")
+    t = [_field(tr, k) for k in "xyz"]
+    q = [_field(rot, k) for k in "xyzw"]
+    return matrix_from_pose(t, q)
+
+
+def pose_from_ros(msg: Any) -> np.ndarray:
+    """Transform from a decoded ``geometry_msgs/Pose`` (position + orientation)."""
+    pos = _field(msg, "position")
+    rot = _field(msg, "orientation")
+    return matrix_from_pose([_field(pos, k) for k in "xyz"], [_field(rot, k) for k in "xyzw"])
+
+
+def _field(msg: Any, name: str) -> Any:
+    return msg[name] if isinstance(msg, dict) else getattr(msg, name)

@@ -1,0 +1,327 @@
+"""Arms: built-in and user spec files (generating a URDF), or any URDF plus a fiducial placement.
+
+A spec describes a serial arm: a base box, a chain of revolute joints each followed by a link
+(length, direction, cross-section), the fiducials (single ArUco markers or marker cubes) and a
+default camera.  Every generated link is split at its middle by two hidden, never-commanded
+joints (``<link>__bend`` revolute, ``<link>__stretch`` prismatic): deformation faults set them,
+so a bent limb changes the geometry the camera sees.  The distal half is the link ``<link>_tip``.
+"""
+from __future__ import annotations
+
+import enum
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import ConfigError, InputFileError
+from pipeline.transforms import matrix_from_xyz_rpy
+
+from .yamlio import Section, load_yaml
+
+ARUCO_DICTIONARY = "DICT_4X4_50"
+#: quiet zone around each marker, in marker cells (a 4x4 marker is 6 cells with its border)
+QUIET_CELLS = 1.0
+
+
+class FiducialKind(str, enum.Enum):
+    MARKER = "marker"  # one flat marker; the part frame is the marker frame
+    CUBE = "cube"  # markers on the five faces other than -z; the part frame is the cube centre
+
+
+@dataclass(frozen=True)
+class FiducialSpec:
+    part: str
+    link: str
+    kind: FiducialKind
+    marker_size: float  # side of the black square, metres
+    link_from_part: np.ndarray  # (4, 4)
+    ids: tuple[int, ...]
+
+    @property
+    def face_size(self) -> float:
+        """Side of one marker face including its white quiet zone (metres)."""
+        return self.marker_size * (6 + 2 * QUIET_CELLS) / 6
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    width: int = 640
+    height: int = 480
+    fov_deg: float = 50.0  # vertical field of view
+    eye: tuple[float, float, float] = (1.2, -1.0, 0.9)
+    target: tuple[float, float, float] = (0.0, 0.0, 0.4)
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    near: float = 0.05
+    far: float = 6.0
+
+
+@dataclass(frozen=True)
+class ArmModel:
+    """Everything the simulator needs about an arm."""
+
+    name: str
+    urdf_path: Path  # file PyBullet loads (relative meshes resolve beside it)
+    urdf_text: str  # exactly what was simulated
+    commanded_joints: tuple[str, ...]
+    bend_joints: dict[str, str]  # link -> hidden bend joint (generated arms only)
+    stretch_joints: dict[str, str]  # link -> hidden stretch joint (generated arms only)
+    deformable_links: tuple[str, ...]  # links in chain order that a deform fault may name
+    fiducials: tuple[FiducialSpec, ...]
+    camera: CameraSpec
+    source_text: str  # the spec (or placement) file as given
+    source_kind: str  # "spec" or "urdf"
+
+
+def builtin_arm_names() -> list[str]:
+    return sorted(p.name[:-5] for p in (resources.files("recorder") / "builtin_arms").iterdir() if p.name.endswith(".yaml"))
+
+
+def builtin_arm_description(name: str) -> str:
+    data = load_yaml(Path(str(resources.files("recorder") / "builtin_arms" / f"{name}.yaml")))
+    return str(data.get("description", "")).strip().splitlines()[0] if isinstance(data, dict) else ""
+
+
+def load_arm(arm: str, *, fiducials: str | None, workdir: Path) -> ArmModel:
+    """Resolve ``--arm`` (a built-in name, a spec file, or a URDF with ``--fiducials``).
+
+    Generated URDFs are written into `workdir` (a temporary directory owned by the caller).
+    """
+    path = Path(arm)
+    if arm in builtin_arm_names() and not path.exists():
+        path = Path(str(resources.files("recorder") / "builtin_arms" / f"{arm}.yaml"))
+    elif not path.exists():
+        if path.suffix in (".yaml", ".yml", ".urdf"):
+            raise InputFileError(f"arm file {arm} does not exist")
+        raise ConfigError(f"unknown arm {arm!r}; built-in arms: {', '.join(builtin_arm_names())} (or a spec/URDF path)")
+    if path.suffix == ".urdf":
+        if fiducials is None:
+            raise ConfigError(f"arm {arm} is a URDF: pass --fiducials PLACEMENT.yaml to say where the markers sit")
+        return _load_urdf_arm(path, Path(fiducials))
+    if fiducials is not None:
+        raise ConfigError("--fiducials is only for URDF arms; a spec file places its own fiducials")
+    return _load_spec_arm(path, workdir)
+
+
+# --- spec files -------------------------------------------------------------------------------
+_SPEC_KEYS = ("name", "description", "base", "joints", "fiducials", "camera", "module")
+_JOINT_KEYS = ("name", "axis", "limits_deg", "offset", "rpy_deg", "link", "effort")
+_LINK_KEYS = ("name", "length", "direction", "width", "bend_axis", "color")
+_FIDUCIAL_KEYS = ("part", "link", "kind", "marker_size", "xyz", "rpy_deg", "ids")
+_CAMERA_KEYS = ("width", "height", "fov_deg", "eye", "target", "up", "near", "far")
+
+
+def _load_spec_arm(path: Path, workdir: Path) -> ArmModel:
+    raw = load_yaml(path)
+    spec = Section(raw, str(path), _SPEC_KEYS)
+    name = spec.string("name")
+    module = spec.number("module", 0.1, positive=True)
+    base = Section(spec.required("base"), f"{path}.base", ("size", "color"))
+    base_size = base.vector("size", 3)
+    joints = spec.sections("joints", _JOINT_KEYS)
+    if not joints:
+        raise ConfigError(f"{path}.joints: an arm needs at least one joint")
+
+    robot = ET.Element("robot", name=name)
+    _add_link(robot, "base", box=(base_size, (0, 0, base_size[2] / 2)), mass=0.0, color=base.get("color", [0.25, 0.25, 0.3, 1]))
+    parent, parent_end = "base", np.array([0.0, 0.0, base_size[2]])
+    commanded: list[str] = []
+    bends: dict[str, str] = {}
+    stretches: dict[str, str] = {}
+    links: list[str] = []
+    seen = {"base"}
+    for j in joints:
+        jname = j.string("name")
+        axis = np.array(j.vector("axis", 3))
+        if np.linalg.norm(axis) < 1e-9:
+            raise ConfigError(f"{j.where}.axis: must not be zero")
+        lo, hi = j.vector("limits_deg", 2)
+        if not lo < hi:
+            raise ConfigError(f"{j.where}.limits_deg: expected [lower, upper] with lower < upper, got {[lo, hi]}")
+        link = Section(j.required("link"), f"{j.where}.link", _LINK_KEYS)
+        lname = link.string("name")
+        for n in (jname, lname, lname + "_tip"):
+            if n in seen:
+                raise ConfigError(f"{j.where}: name {n!r} is used twice")
+            seen.add(n)
+        length = link.number("length", positive=True)
+        direction = np.array(link.vector("direction", 3, (0, 0, 1)))
+        direction = direction / max(np.linalg.norm(direction), 1e-12)
+        width = link.number("width", module * 0.8, positive=True)
+        bend_axis = np.array(link.vector("bend_axis", 3, _perpendicular(direction)))
+        color = link.get("color", [0.15, 0.3, 0.7, 1])
+        origin = parent_end + np.array(j.vector("offset", 3, (0, 0, 0)))
+        rpy = np.radians(j.vector("rpy_deg", 3, (0, 0, 0)))
+        effort = j.number("effort", 200.0, positive=True)
+
+        half = length / 2
+        seg = _segment_box(direction, half, width)
+        _add_link(robot, lname, box=seg, mass=1.0, color=color)
+        _add_joint(robot, jname, "revolute", parent, lname, origin, rpy, axis,
+                   (np.radians(lo), np.radians(hi)), effort)
+        mid = lname + "__mid"
+        _add_link(robot, mid, box=None, mass=0.05, color=color)
+        _add_joint(robot, lname + "__bend", "revolute", lname, mid, direction * half, (0, 0, 0), bend_axis,
+                   (-np.pi, np.pi), 5000.0)
+        tip = lname + "_tip"
+        _add_link(robot, tip, box=seg, mass=0.8, color=color)
+        _add_joint(robot, lname + "__stretch", "prismatic", mid, tip, (0, 0, 0), (0, 0, 0), direction,
+                   (-0.5, 0.5), 5000.0)
+        commanded.append(jname)
+        bends[lname] = lname + "__bend"
+        stretches[lname] = lname + "__stretch"
+        links.append(lname)
+        parent, parent_end = tip, direction * half
+
+    all_links = seen - {j.string("name") for j in joints}
+    fiducials = _parse_fiducials(spec.sections("fiducials", _FIDUCIAL_KEYS), all_links, where=str(path))
+    camera = _parse_camera(spec.get("camera"), f"{path}.camera")
+    ET.indent(robot)
+    urdf_text = ET.tostring(robot, encoding="unicode") + "\n"
+    urdf_path = workdir / f"{name}.urdf"
+    urdf_path.write_text(urdf_text)
+    return ArmModel(name, urdf_path, urdf_text, tuple(commanded), bends, stretches, tuple(links), fiducials,
+                    camera, path.read_text(), "spec")
+
+
+def _perpendicular(direction: np.ndarray) -> tuple[float, float, float]:
+    trial = np.array([1.0, 0.0, 0.0]) if abs(direction[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    perp = np.cross(direction, trial)
+    perp /= np.linalg.norm(perp)
+    return (float(perp[0]), float(perp[1]), float(perp[2]))
+
+
+def _segment_box(direction: np.ndarray, half: float, width: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    # axis-aligned box along the dominant axis of `direction`
+    size = [width, width, width]
+    k = int(np.argmax(np.abs(direction)))
+    size[k] = max(half - 0.004, 0.01)
+    centre = direction * half / 2
+    return (tuple(size), tuple(float(c) for c in centre))
+
+
+def _fmt(values: object) -> str:
+    return " ".join(f"{float(v):.9g}" for v in values)  # type: ignore[attr-defined]
+
+
+def _add_link(robot: ET.Element, name: str, *, box: tuple | None, mass: float, color: object) -> None:
+    link = ET.SubElement(robot, "link", name=name)
+    inertial = ET.SubElement(link, "inertial")
+    ET.SubElement(inertial, "origin", xyz="0 0 0", rpy="0 0 0")
+    ET.SubElement(inertial, "mass", value=f"{mass:g}")
+    i = max(mass, 0.01) * 0.004
+    ET.SubElement(inertial, "inertia", ixx=f"{i:g}", ixy="0", ixz="0", iyy=f"{i:g}", iyz="0", izz=f"{i:g}")
+    if box is None:
+        return
+    size, centre = box
+    for tag in ("visual", "collision"):
+        el = ET.SubElement(link, tag)
+        ET.SubElement(el, "origin", xyz=_fmt(centre), rpy="0 0 0")
+        geom = ET.SubElement(el, "geometry")
+        ET.SubElement(geom, "box", size=_fmt(size))
+        if tag == "visual":
+            mat = ET.SubElement(el, "material", name=f"{name}_material")
+            ET.SubElement(mat, "color", rgba=_fmt(color))  # type: ignore[arg-type]
+
+
+def _add_joint(robot: ET.Element, name: str, kind: str, parent: str, child: str, xyz: object, rpy: object,
+               axis: object, limits: tuple[float, float], effort: float) -> None:
+    joint = ET.SubElement(robot, "joint", name=name, type=kind)
+    ET.SubElement(joint, "parent", link=parent)
+    ET.SubElement(joint, "child", link=child)
+    ET.SubElement(joint, "origin", xyz=_fmt(xyz), rpy=_fmt(rpy))
+    ET.SubElement(joint, "axis", xyz=_fmt(axis))
+    ET.SubElement(joint, "limit", lower=f"{limits[0]:.9g}", upper=f"{limits[1]:.9g}", effort=f"{effort:g}", velocity="3")
+    ET.SubElement(joint, "dynamics", damping="1.0", friction="0.0")
+
+
+def _parse_fiducials(items: list[Section], links: set[str], where: str) -> tuple[FiducialSpec, ...]:
+    if not items:
+        raise ConfigError(f"{where}.fiducials: at least one fiducial is needed")
+    out: list[FiducialSpec] = []
+    next_id = 0
+    used: set[int] = set()
+    parts: set[str] = set()
+    for f in items:
+        part = f.string("part")
+        if part in parts:
+            raise ConfigError(f"{f.where}.part: part {part!r} is placed twice")
+        parts.add(part)
+        link = f.string("link")
+        if link not in links:
+            raise ConfigError(f"{f.where}.link: no link {link!r} in the arm (links: {', '.join(sorted(links))})")
+        kind_name = f.string("kind", "cube")
+        try:
+            kind = FiducialKind(kind_name)
+        except ValueError:
+            raise ConfigError(f"{f.where}.kind: expected 'marker' or 'cube', got {kind_name!r}") from None
+        size = f.number("marker_size", positive=True)
+        n_markers = 5 if kind is FiducialKind.CUBE else 1
+        if f.has("ids"):
+            ids_raw = f.get("ids")
+            if not isinstance(ids_raw, list) or len(ids_raw) != n_markers or not all(isinstance(i, int) for i in ids_raw):
+                raise ConfigError(f"{f.where}.ids: expected a list of {n_markers} integers")
+            ids = tuple(ids_raw)
+        else:
+            ids = tuple(range(next_id, next_id + n_markers))
+        if used & set(ids) or min(ids) < 0 or max(ids) >= 50:
+            raise ConfigError(f"{f.where}.ids: marker ids must be distinct and in 0..49 ({ARUCO_DICTIONARY})")
+        used |= set(ids)
+        next_id = max(used) + 1
+        link_from_part = matrix_from_xyz_rpy(f.vector("xyz", 3, (0, 0, 0)), np.radians(f.vector("rpy_deg", 3, (0, 0, 0))))
+        out.append(FiducialSpec(part, link, kind, size, link_from_part, ids))
+    return tuple(out)
+
+
+def _parse_camera(raw: object, where: str) -> CameraSpec:
+    if raw is None:
+        return CameraSpec()
+    c = Section(raw, where, _CAMERA_KEYS)
+    d = CameraSpec()
+    cam = CameraSpec(
+        width=c.integer("width", d.width, minimum=16),
+        height=c.integer("height", d.height, minimum=16),
+        fov_deg=c.number("fov_deg", d.fov_deg, positive=True),
+        eye=c.vector("eye", 3, d.eye),  # type: ignore[arg-type]
+        target=c.vector("target", 3, d.target),  # type: ignore[arg-type]
+        up=c.vector("up", 3, d.up),  # type: ignore[arg-type]
+        near=c.number("near", d.near, positive=True),
+        far=c.number("far", d.far, positive=True),
+    )
+    if cam.fov_deg >= 170:
+        raise ConfigError(f"{where}.fov_deg: expected a field of view below 170 degrees, got {cam.fov_deg}")
+    return cam
+
+
+# --- URDF + placement -------------------------------------------------------------------------
+_PLACEMENT_KEYS = ("name", "description", "commanded_joints", "fiducials", "camera")
+
+
+def _load_urdf_arm(urdf: Path, placement_path: Path) -> ArmModel:
+    try:
+        urdf_text = urdf.read_text()
+        root = ET.fromstring(urdf_text)
+    except OSError as exc:
+        raise InputFileError(f"cannot read {urdf}: {exc.strerror or exc}") from None
+    except ET.ParseError as exc:
+        raise InputFileError(f"{urdf} is not a loadable URDF: {exc}") from None
+    if root.tag != "robot":
+        raise InputFileError(f"{urdf} is not a URDF (root element <{root.tag}>, expected <robot>)")
+    links = {el.get("name", "") for el in root.findall("link")}
+    movable = [el.get("name", "") for el in root.findall("joint") if el.get("type") in ("revolute", "prismatic", "continuous")]
+    spec = Section(load_yaml(placement_path), str(placement_path), _PLACEMENT_KEYS)
+    commanded = spec.get("commanded_joints", movable)
+    if not isinstance(commanded, list) or not commanded:
+        raise ConfigError(f"{placement_path}.commanded_joints: expected a non-empty list of joint names")
+    for j in commanded:
+        if j not in movable:
+            raise ConfigError(f"{placement_path}.commanded_joints: no movable joint {j!r} in {urdf} (it has: {', '.join(movable)})")
+    fiducials = _parse_fiducials(spec.sections("fiducials", _FIDUCIAL_KEYS), links, where=str(placement_path))
+    camera = _parse_camera(spec.get("camera"), f"{placement_path}.camera")
+    chain_links = [el.find("child").get("name", "") for el in root.findall("joint")  # type: ignore[union-attr]
+                   if el.get("name") in commanded]
+    name = spec.string("name", root.get("name") or urdf.stem)
+    return ArmModel(name, urdf.resolve(), urdf_text, tuple(commanded), {}, {}, tuple(chain_links), fiducials,
+                    camera, placement_path.read_text(), "urdf")

@@ -1,0 +1,312 @@
+"""Motor babbling: random joint targets, faults on schedule, one log message per topic per step."""
+from __future__ import annotations
+
+import enum
+import json
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline import __version__
+from pipeline import logs as L
+from pipeline.errors import ConfigError
+from pipeline.transforms import matrix_from_rotvec, pose_from_matrix, transform_to_ros
+
+from .arms import ArmModel
+from .fiducials import layout
+from .scenarios import Action, FaultKind, Scenario, ScheduledEvent
+from .sim import CameraModel, Simulation, camera_bump
+
+#: the paper's marker noise (44 mm, 15 degrees) read as the RMS of the 3D error; per axis it is /sqrt(3)
+PAPER_NOISE_3D_MM = 44.0
+PAPER_NOISE_3D_DEG = 15.0
+
+
+class ObserveMode(str, enum.Enum):
+    CAMERA = "camera"  # render frames; extraction detects the markers
+    SYNTHETIC = "synthetic"  # ground truth plus noise and dropout, no rendering (fast mode)
+
+
+@dataclass(frozen=True)
+class RecordSettings:
+    steps: int = 400
+    seed: int = 0
+    observe: ObserveMode = ObserveMode.CAMERA
+    noise_mm: float = 0.0  # synthetic mode: translation noise, sigma per axis
+    noise_deg: float = 0.0  # synthetic mode: rotation noise, sigma per axis (rotation vector)
+    dropout: float = 0.0  # synthetic mode: probability that a part is missing at a step
+    image_format: str = "png"
+    jpeg_quality: int = 90
+    max_tries: int = 300  # candidate commands per step before taking the best one seen
+    chunk_steps: int = 10  # steps per MCAP chunk (what survives a crash)
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ConfigError(f"--steps must be at least 1, got {self.steps}")
+        if self.noise_mm < 0 or self.noise_deg < 0:
+            raise ConfigError("--noise-mm and --noise-deg must not be negative")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"--dropout must be a fraction in [0, 1), got {self.dropout}")
+        if self.image_format not in ("png", "jpeg"):
+            raise ConfigError(f"--image-format must be png or jpeg, got {self.image_format!r}")
+
+
+@dataclass
+class RecordSummary:
+    path: Path
+    steps: int
+    sim_seconds: float
+    in_view_rate: dict[str, float]  # parts whose markers could be seen (geometry, before occlusion)
+    observed_rate: dict[str, float] | None  # synthetic mode: after dropout
+    rejected_commands: int
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+def record(arm: ArmModel, scenario: Scenario, settings: RecordSettings, out: Path, *, force: bool = False,
+           progress: Callable[[int], None] | None = None) -> RecordSummary:
+    """Record one babbling log to `out` (written in place, chunk by chunk)."""
+    render = settings.observe is ObserveMode.CAMERA
+    with tempfile.TemporaryDirectory(prefix="recorder-") as tmp:
+        sim = Simulation(arm, Path(tmp), render=render)
+        try:
+            writer = L.LogWriter(out, force=force)
+            try:
+                return _record(sim, arm, scenario, settings, writer, progress)
+            finally:
+                writer.close()
+        finally:
+            sim.close()
+
+
+def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: RecordSettings, writer: L.LogWriter,
+            progress: Callable[[int], None] | None) -> RecordSummary:
+    rng_cmd = np.random.default_rng([settings.seed, 0])
+    rng_obs = np.random.default_rng([settings.seed, 1])
+    joints = arm.commanded_joints
+    parts = [f.part for f in arm.fiducials]
+    _write_header(writer, sim, arm, scenario, settings)
+
+    blocked_angles: dict[str, float] = {}  # fault id -> angle it blocks at (kept for repeats)
+    base_camera = sim.camera
+    in_view = np.zeros(len(parts))
+    observed = np.zeros(len(parts))
+    rejected = 0
+    events_out: list[dict[str, Any]] = []
+    sigma_t = settings.noise_mm / 1000.0
+    sigma_r = np.radians(settings.noise_deg)
+    for step in range(settings.steps):
+        step_events = [_apply_event(sim, arm, ev, blocked_angles, base_camera) for ev in scenario.at(step)]
+        for e in step_events:
+            e["step"] = step
+        command, visible, tries = _choose_command(sim, rng_cmd, joints, settings.max_tries)
+        rejected += tries - 1
+        sim.drive(sim.actual_targets(command))
+        t_ns = sim.t_ns
+        in_view += np.array(visible, dtype=float)
+        cam_from_parts = sim.cam_from_parts()
+
+        writer.write(L.TOPIC_COMMAND, L.TYPE_JOINT_STATE, _joint_state(t_ns, joints, [command[j] for j in joints]), t_ns)
+        writer.write(L.TOPIC_JOINT_STATE, L.TYPE_JOINT_STATE,
+                     _joint_state(t_ns, joints, sim.joint_positions(joints).tolist()), t_ns)
+        writer.write(L.TOPIC_GROUND_TRUTH, L.TYPE_TF, _tf_message(t_ns, parts, cam_from_parts), t_ns)
+        writer.write(L.TOPIC_CAMERA_INFO, L.TYPE_CAMERA_INFO, camera_info(t_ns, sim.camera), t_ns)
+        if settings.observe is ObserveMode.CAMERA:
+            writer.write(L.TOPIC_IMAGE, L.TYPE_COMPRESSED_IMAGE,
+                         _compressed_image(t_ns, sim.render(), settings.image_format, settings.jpeg_quality), t_ns)
+        else:
+            keep = rng_obs.random(len(parts)) >= settings.dropout
+            noisy = [_noisy(m, rng_obs, sigma_t, sigma_r) for m in cam_from_parts]
+            names = [p for p, k in zip(parts, keep) if k]
+            writer.write(L.TOPIC_OBSERVED, L.TYPE_TF,
+                         _tf_message(t_ns, names, [m for m, k in zip(noisy, keep) if k]), t_ns)
+            observed += keep
+        for e in step_events:
+            writer.write(L.TOPIC_EVENTS, L.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, t_ns)
+            events_out.append(e)
+        if (step + 1) % settings.chunk_steps == 0:
+            writer.flush()
+        if progress is not None:
+            progress(1)
+    n = float(settings.steps)
+    return RecordSummary(
+        path=writer.path, steps=settings.steps, sim_seconds=sim.t_ns / 1e9,
+        in_view_rate={p: float(v / n) for p, v in zip(parts, in_view)},
+        observed_rate=None if settings.observe is ObserveMode.CAMERA else {p: float(v / n) for p, v in zip(parts, observed)},
+        rejected_commands=rejected, events=events_out)
+
+
+def _choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str, ...],
+                    max_tries: int) -> tuple[dict[str, float], list[bool], int]:
+    """Random targets within limits; reject self-collisions and configurations hiding markers.
+
+    After `max_tries` candidates the collision-free one showing the most parts is taken.
+    """
+    lo = np.array([sim.limits[j][0] for j in joints])
+    hi = np.array([sim.limits[j][1] for j in joints])
+    best: tuple[int, dict[str, float], list[bool]] | None = None
+    tries = 0
+    while True:
+        tries += 1
+        values = rng.uniform(lo, hi)
+        command = {j: float(v) for j, v in zip(joints, values)}
+        actual = sim.actual_targets(command)
+        if sim.collides(actual):
+            if tries > 20 * max_tries and best is None:
+                raise ConfigError(f"arm {sim.arm.name}: no collision-free configuration found in {tries} tries; "
+                                  "check the joint limits and link geometry")
+            continue
+        visible = sim.visible_parts(actual)
+        if all(visible):
+            return command, visible, tries
+        if best is None or sum(visible) > best[0]:
+            best = (sum(visible), command, visible)
+        if tries >= max_tries:
+            return best[1], best[2], tries
+
+
+def _apply_event(sim: Simulation, arm: ArmModel, ev: ScheduledEvent, blocked_angles: dict[str, float],
+                 base_camera: CameraModel) -> dict[str, Any]:
+    fault = ev.fault
+    out = fault.describe()
+    out["action"] = ev.action.value
+    out["repeat"] = ev.repeat
+    if fault.kind is FaultKind.BLOCK_JOINT:
+        assert fault.joint is not None
+        if ev.action is Action.FAULT:
+            if fault.fault_id not in blocked_angles:
+                blocked_angles[fault.fault_id] = (np.radians(fault.angle_deg) if fault.angle_deg is not None
+                                                  else float(sim.joint_positions((fault.joint,))[0]))
+            sim.blocked[fault.joint] = blocked_angles[fault.fault_id]
+            out["angle_rad"] = blocked_angles[fault.fault_id]
+        else:
+            sim.blocked.pop(fault.joint, None)
+    elif fault.kind is FaultKind.DEFORM_LINK:
+        assert fault.link is not None
+        on = ev.action is Action.FAULT
+        bend = np.radians(fault.bend_deg) if on else 0.0
+        stretch = fault.stretch_m if on else 0.0
+        if fault.link in arm.bend_joints:
+            sim.set_hidden({arm.bend_joints[fault.link]: bend, arm.stretch_joints[fault.link]: stretch}, snap=True)
+            out["mechanism"] = "hidden-joints"
+        else:  # a URDF arm: the fiducials on that link are re-attached (a displaced tool or marker)
+            for fid in arm.fiducials:
+                if fid.link == fault.link:
+                    if on:
+                        moved = matrix_from_rotvec(np.array([bend, 0.0, 0.0]), (0.0, 0.0, stretch))
+                        sim.fiducial_offsets[fid.part] = moved @ fid.link_from_part
+                    else:
+                        sim.fiducial_offsets.pop(fid.part, None)
+            out["mechanism"] = "fiducials-reattached"
+    else:
+        sim.camera = (base_camera.moved(camera_bump(fault.translation_m, fault.rotation_deg))
+                      if ev.action is Action.FAULT else base_camera)
+        t, q = pose_from_matrix(sim.camera.world_from_cam)
+        out["world_from_camera"] = {"t": t.tolist(), "q": q.tolist()}
+    return out
+
+
+def _noisy(m: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_r: float) -> np.ndarray:
+    if sigma_t == 0 and sigma_r == 0:
+        return m
+    noise = matrix_from_rotvec(rng.normal(0.0, sigma_r, 3) if sigma_r > 0 else np.zeros(3))
+    out = m.copy()
+    out[:3, :3] = noise[:3, :3] @ m[:3, :3]
+    out[:3, 3] = m[:3, 3] + (rng.normal(0.0, sigma_t, 3) if sigma_t > 0 else 0.0)
+    return out
+
+
+# --- messages ---------------------------------------------------------------------------------
+def _joint_state(t_ns: int, names: tuple[str, ...], positions: list[float]) -> dict[str, Any]:
+    return {"header": L.header(t_ns), "name": list(names), "position": [float(p) for p in positions],
+            "velocity": [], "effort": []}
+
+
+def _tf_message(t_ns: int, names: list[str], cam_from_parts: list[np.ndarray]) -> dict[str, Any]:
+    return {"transforms": [{"header": L.header(t_ns, L.CAMERA_FRAME), "child_frame_id": n,
+                            "transform": transform_to_ros(m)} for n, m in zip(names, cam_from_parts)]}
+
+
+def camera_info(t_ns: int, cam: CameraModel) -> dict[str, Any]:
+    k = cam.K
+    p = np.zeros((3, 4))
+    p[:, :3] = k
+    return {"header": L.header(t_ns, L.CAMERA_FRAME), "height": cam.height, "width": cam.width,
+            "distortion_model": "plumb_bob", "d": [0.0] * 5, "k": k.flatten().tolist(),
+            "r": np.eye(3).flatten().tolist(), "p": p.flatten().tolist(), "binning_x": 0, "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}
+
+
+def _compressed_image(t_ns: int, rgb: np.ndarray, fmt: str, quality: int) -> dict[str, Any]:
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if fmt == "png":
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    else:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return {"header": L.header(t_ns, L.CAMERA_FRAME), "format": fmt, "data": buf.tobytes()}
+
+
+# --- header: metadata and attachments --------------------------------------------------------
+def _write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: Scenario,
+                  settings: RecordSettings) -> None:
+    parts = [f.part for f in arm.fiducials]
+    noise = {"mode": settings.observe.value, "translation_sigma_mm_per_axis": settings.noise_mm,
+             "rotation_sigma_deg_per_axis": settings.noise_deg, "dropout": settings.dropout}
+    writer.add_metadata(L.METADATA_RECORDING, {
+        "arm": arm.name, "arm_source": arm.source_kind, "scenario": scenario.name, "seed": str(settings.seed),
+        "steps": str(settings.steps), "observe": settings.observe.value,
+        "noise_mm": str(settings.noise_mm), "noise_deg": str(settings.noise_deg), "dropout": str(settings.dropout),
+        "image_format": settings.image_format if settings.observe is ObserveMode.CAMERA else "",
+        "commanded_joints": json.dumps(list(arm.commanded_joints)), "parts": json.dumps(parts),
+        "recorder_version": __version__, "time_source": "simulation",
+    })
+    cam = sim.camera
+    writer.add_attachment(L.ATTACHMENT_FIDUCIALS, json.dumps(layout(arm.fiducials), indent=1).encode(), "application/json")
+    writer.add_attachment(L.ATTACHMENT_CAMERA, json.dumps({
+        "frame_id": L.CAMERA_FRAME, "width": cam.width, "height": cam.height, "k": cam.K.flatten().tolist(),
+        "distortion_model": "plumb_bob", "d": [0.0] * 5}, indent=1).encode(), "application/json")
+    writer.add_attachment(L.ATTACHMENT_URDF, arm.urdf_text.encode(), "application/xml")
+    writer.add_attachment(L.ATTACHMENT_ARM_SPEC, arm.source_text.encode(), "application/yaml")
+    writer.add_attachment(L.ATTACHMENT_SCENARIO, scenario.source_text.encode(), "application/yaml")
+    t, q = pose_from_matrix(cam.world_from_cam)
+    paths = joints_to_root(arm)
+    writer.add_attachment(L.ATTACHMENT_GROUND_TRUTH, json.dumps({
+        "commanded_joints": list(arm.commanded_joints),
+        "hidden_joints": sim.hidden_joints,
+        "parts": {f.part: {"link": f.link, "joints_to_root": paths[f.link],
+                           "link_from_part": dict(zip("tq", (v.tolist() for v in pose_from_matrix(f.link_from_part))))}
+                  for f in arm.fiducials},
+        "world_from_camera": {"t": t.tolist(), "q": q.tolist()},
+        "noise": noise,
+        "schedule": [{"step": e.step, "action": e.action.value, "repeat": e.repeat, **e.fault.describe()}
+                     for e in scenario.events],
+    }, indent=1).encode(), "application/json")
+    writer.flush()
+
+
+def joints_to_root(arm: ArmModel) -> dict[str, list[str]]:
+    """For every URDF link: the commanded joints on its path from the root link, root first."""
+    root = ET.fromstring(arm.urdf_text)
+    parent_of: dict[str, tuple[str, str]] = {}
+    links = {el.get("name", "") for el in root.findall("link")}
+    for j in root.findall("joint"):
+        child = j.find("child")
+        parent = j.find("parent")
+        if child is not None and parent is not None:
+            parent_of[child.get("link", "")] = (parent.get("link", ""), j.get("name", ""))
+    out: dict[str, list[str]] = {}
+    for link in links:
+        path: list[str] = []
+        node = link
+        while node in parent_of:
+            node, joint = parent_of[node]
+            if joint in arm.commanded_joints:
+                path.append(joint)
+        out[link] = path[::-1]
+    return out

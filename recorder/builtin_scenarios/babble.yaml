@@ -1,0 +1,2 @@
+description: Fault-free motor babbling.
+events: []

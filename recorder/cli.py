@@ -1,0 +1,119 @@
+"""``recorder``: record motor-babbling logs of a simulated arm."""
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import click
+
+from pipeline import __version__
+from pipeline.clitools import run
+from pipeline.errors import ConfigError, OutputError
+
+from .arms import builtin_arm_description, builtin_arm_names, load_arm
+from .babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from .scenarios import builtin_scenario_description, builtin_scenario_names, load_scenario
+
+
+@click.group(help="Record motor-babbling logs (MCAP, ROS 2 messages) of a simulated arm watched by a camera.")
+@click.version_option(__version__, prog_name="recorder")
+def cli() -> None:
+    pass
+
+
+@cli.command("arms", help="List the built-in arms.")
+def arms_command() -> None:
+    for name in builtin_arm_names():
+        click.echo(f"{name:10s} {builtin_arm_description(name)}")
+
+
+@cli.command("scenarios", help="List the built-in fault scenarios.")
+def scenarios_command() -> None:
+    for name in builtin_scenario_names():
+        click.echo(f"{name:18s} {builtin_scenario_description(name)}")
+
+
+@cli.command("record", help="Record a babbling log: random joint targets, faults on schedule, a camera watching.")
+@click.option("--arm", default="sturm6", show_default=True, help="Built-in arm name, arm spec YAML, or URDF path.")
+@click.option("--fiducials", "fiducials", default=None, help="Fiducial placement YAML (required with a URDF arm).")
+@click.option("--scenario", default="babble", show_default=True, help="Built-in scenario name or scenario YAML.")
+@click.option("--steps", default=400, show_default=True, type=int, help="Babbling steps to record.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same log).")
+@click.option("--observe", type=click.Choice([m.value for m in ObserveMode]), default="camera", show_default=True,
+              help="camera: render frames; synthetic: ground-truth poses plus noise (fast mode).")
+@click.option("--noise", "noise_preset", type=click.Choice(["none", "paper"]), default=None,
+              help="Synthetic noise preset; 'paper' is 44 mm / 15 deg RMS in 3D (25.4 mm / 8.66 deg per axis).")
+@click.option("--noise-mm", type=float, default=None, help="Synthetic translation noise, sigma per axis (mm).")
+@click.option("--noise-deg", type=float, default=None, help="Synthetic rotation noise, sigma per axis (degrees).")
+@click.option("--dropout", type=float, default=0.0, show_default=True, help="Synthetic: fraction of part observations dropped.")
+@click.option("--image-format", type=click.Choice(["png", "jpeg"]), default="png", show_default=True)
+@click.option("--width", type=int, default=None, help="Override the camera image width (pixels).")
+@click.option("--height", type=int, default=None, help="Override the camera image height (pixels).")
+@click.option("--camera-eye", type=float, nargs=3, default=None, help="Override the camera position X Y Z (m).")
+@click.option("--camera-target", type=float, nargs=3, default=None, help="Override the point the camera looks at (m).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .mcap file.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--json", "as_json", is_flag=True, help="Print the recording summary as JSON on stdout.")
+def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, seed: int, observe: str,
+                   noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
+                   image_format: str, width: int | None, height: int | None, camera_eye: tuple[float, ...] | None,
+                   camera_target: tuple[float, ...] | None, output: Path, force: bool, as_json: bool) -> None:
+    mode = ObserveMode(observe)
+    if mode is ObserveMode.CAMERA and (noise_preset or noise_mm or noise_deg or dropout):
+        raise ConfigError("--noise, --noise-mm, --noise-deg and --dropout apply to --observe synthetic only "
+                          "(the camera's noise is the perception's own)")
+    mm, deg = 0.0, 0.0
+    if noise_preset == "paper":
+        mm, deg = PAPER_NOISE_3D_MM / 3**0.5, PAPER_NOISE_3D_DEG / 3**0.5
+    mm = noise_mm if noise_mm is not None else mm
+    deg = noise_deg if noise_deg is not None else deg
+    if output.exists() and not force:
+        raise OutputError(f"{output} exists; pass --force to overwrite it")
+    if output.suffix != ".mcap":
+        raise ConfigError(f"output {output} should end in .mcap")
+    settings = RecordSettings(steps=steps, seed=seed, observe=mode, noise_mm=mm, noise_deg=deg, dropout=dropout,
+                              image_format=image_format)
+    with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
+        model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))
+        model = _override_camera(model, width, height, camera_eye, camera_target)
+        scen = load_scenario(scenario, model)
+        with click.progressbar(length=steps, label=f"recording {model.name}/{scen.name}", file=sys.stderr) as bar:
+            summary = record(model, scen, settings, output, force=force, progress=bar.update)
+    rates = summary.observed_rate or summary.in_view_rate
+    label = "observed" if summary.observed_rate else "in view"
+    click.echo(f"wrote {summary.path}: {summary.steps} steps, {summary.sim_seconds:.1f} s simulated, "
+               f"{len(summary.events)} fault events; {label} per part: "
+               + ", ".join(f"{p} {r:.0%}" for p, r in rates.items()), err=True)
+    if as_json:
+        click.echo(json.dumps({"path": str(summary.path), "steps": summary.steps, "sim_seconds": summary.sim_seconds,
+                               "in_view_rate": summary.in_view_rate, "observed_rate": summary.observed_rate,
+                               "rejected_commands": summary.rejected_commands, "events": summary.events}, indent=1))
+
+
+def _override_camera(model, width, height, eye, target):  # type: ignore[no-untyped-def]
+    import dataclasses
+
+    changes = {}
+    if width is not None:
+        changes["width"] = width
+    if height is not None:
+        changes["height"] = height
+    if eye is not None:
+        changes["eye"] = tuple(eye)
+    if target is not None:
+        changes["target"] = tuple(target)
+    if not changes:
+        return model
+    if (width is not None and width < 16) or (height is not None and height < 16):
+        raise ConfigError("--width and --height must be at least 16 pixels")
+    return dataclasses.replace(model, camera=dataclasses.replace(model.camera, **changes))
+
+
+def main() -> None:
+    run(cli, "recorder")
+
+
+if __name__ == "__main__":
+    main()

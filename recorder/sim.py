@@ -1,0 +1,292 @@
+"""The simulated world: a PyBullet arm carrying fiducials, a floor and a fixed pinhole camera.
+
+PyBullet runs headless (DIRECT) and renders with TinyRenderer.  A second, invisible copy of the
+arm (the *checker*, far outside the camera's view) tests candidate configurations for collisions
+and marker visibility without disturbing the simulated arm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from ._pybullet import pb
+
+from pipeline.errors import InputFileError
+from pipeline.transforms import CV_FROM_GL, invert, matrix_from_pose, matrix_from_rotvec, pose_from_matrix
+
+from .arms import ArmModel, CameraSpec, FiducialSpec
+from .fiducials import marker_corners, part_from_markers, visual_mesh
+
+TIME_STEP = 1.0 / 240.0
+CHECKER_OFFSET = np.array([60.0, 0.0, 0.0])
+MAX_SETTLE_STEPS = 1200  # 5 s of simulated time
+SETTLE_VELOCITY = 2e-3  # rad/s (or m/s): below this on every joint, the arm has settled
+FACING_COS = np.cos(np.radians(75.0))  # markers seen more obliquely than this are not observable
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole camera: OpenCV intrinsics and the optical frame's pose in the world."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    near: float
+    far: float
+    world_from_cam: np.ndarray  # (4, 4), camera_optical frame (OpenCV: z forward, y down)
+
+    @classmethod
+    def from_spec(cls, spec: CameraSpec) -> CameraModel:
+        view = np.array(pb.computeViewMatrix(spec.eye, spec.target, spec.up)).reshape(4, 4, order="F")
+        proj = np.array(pb.computeProjectionMatrixFOV(spec.fov_deg, spec.width / spec.height, spec.near, spec.far))
+        proj = proj.reshape(4, 4, order="F")
+        cam_from_world = CV_FROM_GL @ view
+        # TinyRenderer's pixel centres: principal point (W/2, H/2 - 1) reproduces its rasterisation
+        return cls(spec.width, spec.height, proj[0, 0] * spec.width / 2, proj[1, 1] * spec.height / 2,
+                   spec.width / 2, spec.height / 2 - 1, spec.near, spec.far, invert(cam_from_world))
+
+    def moved(self, cam_from_newcam: np.ndarray) -> CameraModel:
+        return CameraModel(self.width, self.height, self.fx, self.fy, self.cx, self.cy, self.near, self.far,
+                           self.world_from_cam @ cam_from_newcam)
+
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802 - the usual name
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    def view_matrix(self) -> list[float]:
+        gl_from_world = CV_FROM_GL @ invert(self.world_from_cam)
+        return gl_from_world.flatten(order="F").tolist()
+
+    def projection_matrix(self) -> list[float]:
+        fov = np.degrees(2 * np.arctan(self.height / (2 * self.fy)))
+        return list(pb.computeProjectionMatrixFOV(fov, self.width / self.height, self.near, self.far))
+
+    def project(self, points_cam: np.ndarray) -> np.ndarray:
+        """Pixel coordinates ``(..., 2)`` of camera-frame points ``(..., 3)``."""
+        z = points_cam[..., 2]
+        return np.stack([self.fx * points_cam[..., 0] / z + self.cx, self.fy * points_cam[..., 1] / z + self.cy], -1)
+
+
+def camera_bump(translation_m: tuple[float, ...], rotation_deg: tuple[float, ...]) -> np.ndarray:
+    """``cam_from_newcam`` for a camera bumped by a translation and rotation vector in its own frame."""
+    return matrix_from_rotvec(np.radians(rotation_deg), translation_m)
+
+
+class Simulation:
+    """One PyBullet world with the arm, its checker twin, the fiducials and the camera."""
+
+    def __init__(self, arm: ArmModel, workdir: Path, *, render: bool) -> None:
+        self.arm = arm
+        self.render_enabled = render
+        self.client = pb.connect(pb.DIRECT)
+        c = self.client
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setTimeStep(TIME_STEP, physicsClientId=c)
+        self._floor = self._make_floor(np.zeros(3))
+        self._checker_floor = self._make_floor(CHECKER_OFFSET)
+        try:
+            self.body = pb.loadURDF(str(arm.urdf_path), useFixedBase=True, physicsClientId=c)
+            self.checker = pb.loadURDF(str(arm.urdf_path), basePosition=CHECKER_OFFSET.tolist(),
+                                       useFixedBase=True, physicsClientId=c)
+        except pb.error:
+            pb.disconnect(c)
+            raise InputFileError(f"PyBullet cannot load the URDF {arm.urdf_path} (check its syntax and mesh paths)") from None
+        self.joint_index: dict[str, int] = {}
+        self.link_index: dict[str, int] = {}
+        self.limits: dict[str, tuple[float, float]] = {}
+        self.effort: dict[str, float] = {}
+        base_name = pb.getBodyInfo(self.body, physicsClientId=c)[0].decode()
+        self.link_index[base_name] = -1
+        for i in range(pb.getNumJoints(self.body, physicsClientId=c)):
+            info = pb.getJointInfo(self.body, i, physicsClientId=c)
+            name, link = info[1].decode(), info[12].decode()
+            self.joint_index[name] = i
+            self.link_index[link] = i
+            self.limits[name] = (float(info[8]), float(info[9]))
+            self.effort[name] = float(info[10]) if info[10] > 0 else 100.0
+        for j in arm.commanded_joints:
+            lo, hi = self.limits[j]
+            if not lo < hi:  # continuous joints: babble over one turn
+                self.limits[j] = (-np.pi, np.pi)
+        # the checker never collides with anything in the dynamics
+        for i in range(-1, pb.getNumJoints(self.checker, physicsClientId=c)):
+            pb.setCollisionFilterGroupMask(self.checker, i, 0, 0, physicsClientId=c)
+        self.hidden_joints = [n for n in self.joint_index if n not in arm.commanded_joints]
+        self.hidden_targets: dict[str, float] = {n: 0.0 for n in self.hidden_joints}
+        self.blocked: dict[str, float] = {}
+        self.fiducial_offsets: dict[str, np.ndarray] = {}  # part -> link_from_part override (URDF arms)
+        self._fiducial_bodies: list[int] = []
+        if render:
+            for fid in arm.fiducials:
+                mesh, texture = visual_mesh(fid, workdir)
+                shape = pb.createVisualShape(pb.GEOM_MESH, physicsClientId=c, **mesh)
+                body = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=shape,
+                                          basePosition=[0, 0, -10], physicsClientId=c)
+                tex = pb.loadTexture(str(texture), physicsClientId=c)
+                pb.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
+                self._fiducial_bodies.append(body)
+        self._markers = [(fid, part_from_markers(fid), marker_corners(fid.marker_size)) for fid in arm.fiducials]
+        self._collision_pairs = self._find_collision_pairs()
+        self.camera = CameraModel.from_spec(arm.camera)
+        self.t_ns = 0
+
+    def close(self) -> None:
+        pb.disconnect(self.client)
+
+    # -- world set-up ---------------------------------------------------------------------------
+    def _make_floor(self, origin: np.ndarray) -> int:
+        c = self.client
+        half = [2.0, 2.0, 0.01]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.78, 0.78, 0.76, 1], physicsClientId=c)
+        return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+                                  basePosition=(origin + [0, 0, -0.01]).tolist(), physicsClientId=c)
+
+    def _find_collision_pairs(self) -> list[tuple[int, int]]:
+        """Link pairs to test for self-collision: those apart at the home configuration."""
+        c = self.client
+        links = list(range(-1, pb.getNumJoints(self.checker, physicsClientId=c)))
+        self._set_checker({j: 0.0 for j in self.arm.commanded_joints})
+        pairs = []
+        for a_i, a in enumerate(links):
+            for b in links[a_i + 1:]:
+                pts = pb.getClosestPoints(self.checker, self.checker, 0.01, linkIndexA=a, linkIndexB=b, physicsClientId=c)
+                if not pts:
+                    pairs.append((a, b))
+        return pairs
+
+    # -- configurations ---------------------------------------------------------------------------
+    def actual_targets(self, command: dict[str, float]) -> dict[str, float]:
+        """Where the joints will go for a command: blocked joints ignore it."""
+        return {j: self.blocked.get(j, a) for j, a in command.items()}
+
+    def _set_checker(self, joints: dict[str, float]) -> None:
+        c = self.client
+        for name, angle in joints.items():
+            pb.resetJointState(self.checker, self.joint_index[name], angle, physicsClientId=c)
+        for name, value in self.hidden_targets.items():
+            pb.resetJointState(self.checker, self.joint_index[name], value, physicsClientId=c)
+
+    def collides(self, joints: dict[str, float]) -> bool:
+        """Self-collision or contact with the floor at a configuration (tested on the checker)."""
+        c = self.client
+        self._set_checker(joints)
+        for i in range(pb.getNumJoints(self.checker, physicsClientId=c)):
+            if pb.getClosestPoints(self.checker, self._checker_floor, 0.0, linkIndexA=i, physicsClientId=c):
+                return True
+        for a, b in self._collision_pairs:
+            if pb.getClosestPoints(self.checker, self.checker, 0.0, linkIndexA=a, linkIndexB=b, physicsClientId=c):
+                return True
+        return False
+
+    def visible_parts(self, joints: dict[str, float]) -> list[bool]:
+        """Per fiducial: could at least one of its markers be seen (in the image, facing the camera)?
+
+        Occlusion by the arm itself is not tested: the renderer decides that.
+        """
+        self._set_checker(joints)
+        world_from_parts = self._world_from_parts(self.checker, offset=CHECKER_OFFSET)
+        cam_from_world = invert(self.camera.world_from_cam)
+        out = []
+        margin = 3.0
+        for (fid, frames, corners), world_from_part in zip(self._markers, world_from_parts):
+            seen = False
+            for part_from_marker in frames:
+                cam_from_marker = cam_from_world @ world_from_part @ part_from_marker
+                pts = corners @ cam_from_marker[:3, :3].T + cam_from_marker[:3, 3]
+                if np.any(pts[:, 2] <= self.camera.near):
+                    continue
+                centre = cam_from_marker[:3, 3]
+                facing = -cam_from_marker[:3, 2] @ centre / np.linalg.norm(centre)
+                if facing < FACING_COS:
+                    continue
+                uv = self.camera.project(pts)
+                if np.all((uv[:, 0] > margin) & (uv[:, 0] < self.camera.width - margin)
+                          & (uv[:, 1] > margin) & (uv[:, 1] < self.camera.height - margin)):
+                    seen = True
+                    break
+            out.append(seen)
+        return out
+
+    # -- the simulated arm ------------------------------------------------------------------------
+    def drive(self, targets: dict[str, float]) -> int:
+        """Position-control the arm to `targets` (and hidden joints to theirs) until settled.
+
+        Returns the simulated time it took, in nanoseconds; the simulation clock advances by it.
+        """
+        c = self.client
+        goal = dict(targets)
+        goal.update(self.hidden_targets)
+        names = list(goal)
+        idx = [self.joint_index[n] for n in names]
+        forces = [self.effort.get(n, 100.0) if n in targets else 1e5 for n in names]
+        pb.setJointMotorControlArray(self.body, idx, pb.POSITION_CONTROL, targetPositions=[goal[n] for n in names],
+                                     forces=forces, positionGains=[0.15] * len(idx), velocityGains=[1.0] * len(idx),
+                                     physicsClientId=c)
+        steps = 0
+        while steps < MAX_SETTLE_STEPS:
+            pb.stepSimulation(physicsClientId=c)
+            steps += 1
+            if steps >= 12 and steps % 4 == 0:
+                states = pb.getJointStates(self.body, idx, physicsClientId=c)
+                if max(abs(s[1]) for s in states) < SETTLE_VELOCITY:
+                    break
+        dt = int(round(steps * TIME_STEP * 1e9))
+        self.t_ns += dt
+        return dt
+
+    def set_hidden(self, values: dict[str, float], *, snap: bool) -> None:
+        """Set hidden (deformation) joints; `snap` moves them at once, as a sudden deformation does."""
+        self.hidden_targets.update(values)
+        if snap:
+            for name, value in values.items():
+                pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=self.client)
+
+    def joint_positions(self, names: tuple[str, ...]) -> np.ndarray:
+        states = pb.getJointStates(self.body, [self.joint_index[n] for n in names], physicsClientId=self.client)
+        return np.array([s[0] for s in states])
+
+    def _world_from_link(self, body: int, link: int) -> np.ndarray:
+        c = self.client
+        if link == -1:
+            pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=c)
+        else:
+            state = pb.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=c)
+            pos, orn = state[4], state[5]
+        return matrix_from_pose(pos, orn)
+
+    def _world_from_parts(self, body: int, offset: np.ndarray | None = None) -> list[np.ndarray]:
+        out = []
+        for fid in self.arm.fiducials:
+            world_from_link = self._world_from_link(body, self.link_index[fid.link])
+            if offset is not None:
+                world_from_link[:3, 3] -= offset
+            out.append(world_from_link @ self.link_from_part(fid))
+        return out
+
+    def link_from_part(self, fid: FiducialSpec) -> np.ndarray:
+        return self.fiducial_offsets.get(fid.part, fid.link_from_part)
+
+    def cam_from_parts(self) -> list[np.ndarray]:
+        """Ground-truth pose of every part in the camera_optical frame."""
+        cam_from_world = invert(self.camera.world_from_cam)
+        return [cam_from_world @ m for m in self._world_from_parts(self.body)]
+
+    def render(self) -> np.ndarray:
+        """``(H, W, 3)`` uint8 RGB frame from the camera."""
+        c = self.client
+        for body, world_from_part in zip(self._fiducial_bodies, self._world_from_parts(self.body)):
+            quat = pose_from_matrix(world_from_part)[1].tolist()
+            pb.resetBasePositionAndOrientation(body, world_from_part[:3, 3].tolist(), quat, physicsClientId=c)
+        cam = self.camera
+        img = pb.getCameraImage(cam.width, cam.height, cam.view_matrix(), cam.projection_matrix(),
+                                renderer=pb.ER_TINY_RENDERER, shadow=0, lightDirection=[0.4, -0.6, 1.0],
+                                lightAmbientCoeff=0.65, lightDiffuseCoeff=0.35, lightSpecularCoeff=0.0,
+                                physicsClientId=c)
+        rgba = np.asarray(img[2], dtype=np.uint8).reshape(cam.height, cam.width, 4)
+        return np.ascontiguousarray(rgba[:, :, :3])
+
