@@ -45,6 +45,7 @@ class RecordSettings:
     jpeg_quality: int = 90
     max_tries: int = 300  # candidate commands per step before taking the best one seen
     chunk_steps: int = 10  # steps per MCAP chunk (what survives a crash)
+    teleport: bool = False  # place joints at their targets, then settle (no simulated path)
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -106,7 +107,7 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
             e["step"] = step
         command, visible, tries = _choose_command(sim, rng_cmd, joints, settings.max_tries)
         rejected += tries - 1
-        sim.drive(sim.actual_targets(command))
+        sim.drive(sim.actual_targets(command), teleport=settings.teleport)
         t_ns = sim.t_ns
         in_view += np.array(visible, dtype=float)
         cam_from_parts = sim.cam_from_parts()
@@ -265,6 +266,7 @@ def _write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario:
         "image_format": settings.image_format if settings.observe is ObserveMode.CAMERA else "",
         "commanded_joints": json.dumps(list(arm.commanded_joints)), "parts": json.dumps(parts),
         "recorder_version": __version__, "time_source": "simulation",
+        "motion": "teleport" if settings.teleport else "drive",
     })
     cam = sim.camera
     writer.add_attachment(L.ATTACHMENT_FIDUCIALS, json.dumps(layout(arm.fiducials), indent=1).encode(), "application/json")

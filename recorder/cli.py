@@ -48,6 +48,8 @@ def scenarios_command() -> None:
 @click.option("--noise-mm", type=float, default=None, help="Synthetic translation noise, sigma per axis (mm).")
 @click.option("--noise-deg", type=float, default=None, help="Synthetic rotation noise, sigma per axis (degrees).")
 @click.option("--dropout", type=float, default=0.0, show_default=True, help="Synthetic: fraction of part observations dropped.")
+@click.option("--motion", type=click.Choice(["drive", "teleport"]), default="drive", show_default=True,
+              help="drive: position control to each target; teleport: place the joints there, then settle (fast).")
 @click.option("--image-format", type=click.Choice(["png", "jpeg"]), default="png", show_default=True)
 @click.option("--width", type=int, default=None, help="Override the camera image width (pixels).")
 @click.option("--height", type=int, default=None, help="Override the camera image height (pixels).")
@@ -58,7 +60,7 @@ def scenarios_command() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the recording summary as JSON on stdout.")
 def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, seed: int, observe: str,
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
-                   image_format: str, width: int | None, height: int | None, camera_eye: tuple[float, ...] | None,
+                   motion: str, image_format: str, width: int | None, height: int | None, camera_eye: tuple[float, ...] | None,
                    camera_target: tuple[float, ...] | None, output: Path, force: bool, as_json: bool) -> None:
     mode = ObserveMode(observe)
     if mode is ObserveMode.CAMERA and (noise_preset or noise_mm or noise_deg or dropout):
@@ -74,7 +76,7 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
     if output.suffix != ".mcap":
         raise ConfigError(f"output {output} should end in .mcap")
     settings = RecordSettings(steps=steps, seed=seed, observe=mode, noise_mm=mm, noise_deg=deg, dropout=dropout,
-                              image_format=image_format)
+                              image_format=image_format, teleport=motion == "teleport")
     with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
         model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))
         model = _override_camera(model, width, height, camera_eye, camera_target)

@@ -1,8 +1,8 @@
 """The simulated world: a PyBullet arm carrying fiducials, a floor and a fixed pinhole camera.
 
-PyBullet runs headless (DIRECT) and renders with TinyRenderer.  A second, invisible copy of the
-arm (the *checker*, far outside the camera's view) tests candidate configurations for collisions
-and marker visibility without disturbing the simulated arm.
+PyBullet runs headless (DIRECT) and renders with TinyRenderer.  A second copy of the arm (the
+*checker*, in a PyBullet world of its own that is never stepped) tests candidate configurations
+for collisions and marker visibility without disturbing the simulated arm.
 """
 from __future__ import annotations
 
@@ -19,7 +19,6 @@ from .arms import ArmModel, CameraSpec, FiducialSpec
 from .fiducials import marker_corners, part_from_markers, visual_mesh
 
 TIME_STEP = 1.0 / 240.0
-CHECKER_OFFSET = np.array([60.0, 0.0, 0.0])
 MAX_SETTLE_STEPS = 1200  # 5 s of simulated time
 SETTLE_VELOCITY = 2e-3  # rad/s (or m/s): below this on every joint, the arm has settled
 FACING_COS = np.cos(np.radians(75.0))  # markers seen more obliquely than this are not observable
@@ -83,17 +82,17 @@ class Simulation:
         self.arm = arm
         self.render_enabled = render
         self.client = pb.connect(pb.DIRECT)
+        self.check_client = pb.connect(pb.DIRECT)
         c = self.client
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         pb.setTimeStep(TIME_STEP, physicsClientId=c)
-        self._floor = self._make_floor(np.zeros(3))
-        self._checker_floor = self._make_floor(CHECKER_OFFSET)
+        self._floor = self._make_floor(c)
+        self._checker_floor = self._make_floor(self.check_client)
         try:
             self.body = pb.loadURDF(str(arm.urdf_path), useFixedBase=True, physicsClientId=c)
-            self.checker = pb.loadURDF(str(arm.urdf_path), basePosition=CHECKER_OFFSET.tolist(),
-                                       useFixedBase=True, physicsClientId=c)
+            self.checker = pb.loadURDF(str(arm.urdf_path), useFixedBase=True, physicsClientId=self.check_client)
         except pb.error:
-            pb.disconnect(c)
+            self.close()
             raise InputFileError(f"PyBullet cannot load the URDF {arm.urdf_path} (check its syntax and mesh paths)") from None
         self.joint_index: dict[str, int] = {}
         self.link_index: dict[str, int] = {}
@@ -112,9 +111,6 @@ class Simulation:
             lo, hi = self.limits[j]
             if not lo < hi:  # continuous joints: babble over one turn
                 self.limits[j] = (-np.pi, np.pi)
-        # the checker never collides with anything in the dynamics
-        for i in range(-1, pb.getNumJoints(self.checker, physicsClientId=c)):
-            pb.setCollisionFilterGroupMask(self.checker, i, 0, 0, physicsClientId=c)
         self.hidden_joints = [n for n in self.joint_index if n not in arm.commanded_joints]
         self.hidden_targets: dict[str, float] = {n: 0.0 for n in self.hidden_joints}
         self.blocked: dict[str, float] = {}
@@ -135,21 +131,25 @@ class Simulation:
         self.t_ns = 0
 
     def close(self) -> None:
-        pb.disconnect(self.client)
+        for client in (self.client, self.check_client):
+            if pb.isConnected(client):
+                pb.disconnect(client)
 
     # -- world set-up ---------------------------------------------------------------------------
-    def _make_floor(self, origin: np.ndarray) -> int:
-        c = self.client
+    @staticmethod
+    def _make_floor(c: int) -> int:
         half = [2.0, 2.0, 0.01]
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.78, 0.78, 0.76, 1], physicsClientId=c)
         return pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
-                                  basePosition=(origin + [0, 0, -0.01]).tolist(), physicsClientId=c)
+                                  basePosition=[0, 0, -0.01], physicsClientId=c)
 
     def _find_collision_pairs(self) -> list[tuple[int, int]]:
         """Link pairs to test for self-collision: those apart at the home configuration."""
-        c = self.client
-        links = list(range(-1, pb.getNumJoints(self.checker, physicsClientId=c)))
+        c = self.check_client
+        links = [i for i in range(-1, pb.getNumJoints(self.checker, physicsClientId=c))
+                 if pb.getCollisionShapeData(self.checker, i, physicsClientId=c)]
+        self._collision_links = [i for i in links if i >= 0]
         self._set_checker({j: 0.0 for j in self.arm.commanded_joints})
         pairs = []
         for a_i, a in enumerate(links):
@@ -165,7 +165,7 @@ class Simulation:
         return {j: self.blocked.get(j, a) for j, a in command.items()}
 
     def _set_checker(self, joints: dict[str, float]) -> None:
-        c = self.client
+        c = self.check_client
         for name, angle in joints.items():
             pb.resetJointState(self.checker, self.joint_index[name], angle, physicsClientId=c)
         for name, value in self.hidden_targets.items():
@@ -173,9 +173,9 @@ class Simulation:
 
     def collides(self, joints: dict[str, float]) -> bool:
         """Self-collision or contact with the floor at a configuration (tested on the checker)."""
-        c = self.client
+        c = self.check_client
         self._set_checker(joints)
-        for i in range(pb.getNumJoints(self.checker, physicsClientId=c)):
+        for i in self._collision_links:
             if pb.getClosestPoints(self.checker, self._checker_floor, 0.0, linkIndexA=i, physicsClientId=c):
                 return True
         for a, b in self._collision_pairs:
@@ -189,7 +189,7 @@ class Simulation:
         Occlusion by the arm itself is not tested: the renderer decides that.
         """
         self._set_checker(joints)
-        world_from_parts = self._world_from_parts(self.checker, offset=CHECKER_OFFSET)
+        world_from_parts = self._world_from_parts(self.checker, self.check_client)
         cam_from_world = invert(self.camera.world_from_cam)
         out = []
         margin = 3.0
@@ -213,19 +213,25 @@ class Simulation:
         return out
 
     # -- the simulated arm ------------------------------------------------------------------------
-    def drive(self, targets: dict[str, float]) -> int:
+    def drive(self, targets: dict[str, float], *, teleport: bool = False) -> int:
         """Position-control the arm to `targets` (and hidden joints to theirs) until settled.
 
+        With `teleport` the joints are first placed at their targets (the path is not simulated)
+        and only the settling under gravity is; much faster, for large experiments.
         Returns the simulated time it took, in nanoseconds; the simulation clock advances by it.
         """
         c = self.client
         goal = dict(targets)
+        if teleport:
+            for name, value in goal.items():
+                pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
         goal.update(self.hidden_targets)
         names = list(goal)
         idx = [self.joint_index[n] for n in names]
-        forces = [self.effort.get(n, 100.0) if n in targets else 1e5 for n in names]
+        # hidden joints are the structure itself and a blocked joint is seized: both hold rigidly
+        forces = [1e5 if n not in targets or n in self.blocked else self.effort.get(n, 100.0) for n in names]
         pb.setJointMotorControlArray(self.body, idx, pb.POSITION_CONTROL, targetPositions=[goal[n] for n in names],
-                                     forces=forces, positionGains=[0.15] * len(idx), velocityGains=[1.0] * len(idx),
+                                     forces=forces, positionGains=[0.2] * len(idx), velocityGains=[1.0] * len(idx),
                                      physicsClientId=c)
         steps = 0
         while steps < MAX_SETTLE_STEPS:
@@ -250,8 +256,8 @@ class Simulation:
         states = pb.getJointStates(self.body, [self.joint_index[n] for n in names], physicsClientId=self.client)
         return np.array([s[0] for s in states])
 
-    def _world_from_link(self, body: int, link: int) -> np.ndarray:
-        c = self.client
+    @staticmethod
+    def _world_from_link(body: int, link: int, c: int) -> np.ndarray:
         if link == -1:
             pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=c)
         else:
@@ -259,27 +265,40 @@ class Simulation:
             pos, orn = state[4], state[5]
         return matrix_from_pose(pos, orn)
 
-    def _world_from_parts(self, body: int, offset: np.ndarray | None = None) -> list[np.ndarray]:
+    def _world_from_parts(self, body: int, client: int) -> list[np.ndarray]:
         out = []
         for fid in self.arm.fiducials:
-            world_from_link = self._world_from_link(body, self.link_index[fid.link])
-            if offset is not None:
-                world_from_link[:3, 3] -= offset
+            world_from_link = self._world_from_link(body, self.link_index[fid.link], client)
             out.append(world_from_link @ self.link_from_part(fid))
         return out
 
     def link_from_part(self, fid: FiducialSpec) -> np.ndarray:
         return self.fiducial_offsets.get(fid.part, fid.link_from_part)
 
+    def healthy_cam_from_parts(self, joints: dict[str, float], camera: CameraModel) -> list[np.ndarray]:
+        """What the parts' poses would be at `joints` with no deformation, seen by `camera`.
+
+        Kinematic (on the checker): the reference against which a fault's effect is measured.
+        """
+        saved = dict(self.hidden_targets)
+        self.hidden_targets = {n: 0.0 for n in saved}
+        try:
+            self._set_checker(joints)
+        finally:
+            self.hidden_targets = saved
+        cam_from_world = invert(camera.world_from_cam)
+        return [cam_from_world @ self._world_from_link(self.checker, self.link_index[f.link], self.check_client)
+                @ f.link_from_part for f in self.arm.fiducials]
+
     def cam_from_parts(self) -> list[np.ndarray]:
         """Ground-truth pose of every part in the camera_optical frame."""
         cam_from_world = invert(self.camera.world_from_cam)
-        return [cam_from_world @ m for m in self._world_from_parts(self.body)]
+        return [cam_from_world @ m for m in self._world_from_parts(self.body, self.client)]
 
     def render(self) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB frame from the camera."""
         c = self.client
-        for body, world_from_part in zip(self._fiducial_bodies, self._world_from_parts(self.body)):
+        for body, world_from_part in zip(self._fiducial_bodies, self._world_from_parts(self.body, self.client)):
             quat = pose_from_matrix(world_from_part)[1].tolist()
             pb.resetBasePositionAndOrientation(body, world_from_part[:3, 3].tolist(), quat, physicsClientId=c)
         cam = self.camera

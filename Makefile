@@ -1,0 +1,33 @@
+# Quick start:  make demo   (set up, record the default log, run what exists of the pipeline)
+#               make test   (set up, run the whole test suite, rendering tests included)
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-quick setup bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test,workflow]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/recorder record --arm sturm6 --scenario blocked-joint --steps 400 --seed 0 --force -o datasets/logs/blocked.mcap
+	$(BIN)/pipeline inspect datasets/logs/blocked.mcap
+	@echo "demo: the log is datasets/logs/blocked.mcap (open it in Foxglove, or: $(BIN)/pipeline inspect datasets/logs/blocked.mcap)"
+
+test: $(STAMP)
+	$(BIN)/pytest -q
+
+test-quick: $(STAMP)
+	$(BIN)/pytest -q -m "not sim and not slow"
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_recorder.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

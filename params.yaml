@@ -1,0 +1,8 @@
+scenarios:
+  - babble
+  - blocked-joint
+  - deformed-limb
+record:
+  arm: sturm6
+  steps: 400
+  seed: 0

@@ -1,0 +1,3 @@
+from __future__ import annotations
+
+from tests.helpers import arm_workdir  # noqa: F401  (fixture)

@@ -1,0 +1,214 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from mcap_ros2.reader import read_ros2_messages
+from rosbags.highlevel import AnyReader
+
+from pipeline import logs as L
+from pipeline.transforms import invert, rotation_angle, transform_from_ros
+from recorder.cli import cli
+from tests.helpers import record_log
+
+TOPICS_SYNTHETIC = {L.TOPIC_COMMAND, L.TOPIC_JOINT_STATE, L.TOPIC_GROUND_TRUTH, L.TOPIC_CAMERA_INFO, L.TOPIC_OBSERVED}
+
+
+@pytest.fixture(scope="module")
+def fast_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("logs") / "fast.mcap"
+    record_log(path, arm="sturm6", steps=25, seed=3, noise_mm=10.0, noise_deg=2.0, dropout=0.2)
+    return path
+
+
+def test_log_reads_with_mcap_ros2(fast_log: Path) -> None:
+    counts: dict[str, int] = {}
+    stamps: dict[int, set[str]] = {}
+    for m in read_ros2_messages(str(fast_log)):
+        counts[m.channel.topic] = counts.get(m.channel.topic, 0) + 1
+        stamps.setdefault(m.log_time_ns, set()).add(m.channel.topic)
+        if hasattr(m.ros_msg, "header"):
+            assert L.ns_from_stamp(m.ros_msg.header.stamp) == m.log_time_ns
+    assert set(counts) == TOPICS_SYNTHETIC
+    assert all(n == 25 for n in counts.values())
+    # one timestamp per step, shared by every topic of that step
+    assert len(stamps) == 25 and all(topics == TOPICS_SYNTHETIC for topics in stamps.values())
+
+
+def test_log_reads_with_rosbags_anyreader(fast_log: Path) -> None:
+    with AnyReader([fast_log]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types[L.TOPIC_COMMAND] == L.TYPE_JOINT_STATE
+        assert types[L.TOPIC_OBSERVED] == L.TYPE_TF
+        n = 0
+        for conn, _t, raw in reader.messages(connections=[c for c in reader.connections if c.topic == L.TOPIC_COMMAND]):
+            msg = reader.deserialize(raw, conn.msgtype)
+            assert list(msg.name) == ["shoulder_yaw", "shoulder_pitch", "elbow_pitch", "wrist_roll", "wrist_pitch",
+                                      "tool_roll"]
+            n += 1
+        assert n == 25
+
+
+def test_log_is_self_describing(fast_log: Path) -> None:
+    header = L.LogReader(fast_log).header()
+    rec = header.recording()
+    assert rec["arm"] == "sturm6" and rec["seed"] == "3" and rec["observe"] == "synthetic"
+    assert set(L.GROUND_TRUTH_ATTACHMENTS) | {L.ATTACHMENT_FIDUCIALS, L.ATTACHMENT_CAMERA} <= set(header.attachments)
+    gt = header.json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+    assert gt["parts"]["tool"]["joints_to_root"] == list(json.loads(rec["commanded_joints"]))
+    assert gt["parts"]["base"]["joints_to_root"] == []
+    layout = header.json_attachment(L.ATTACHMENT_FIDUCIALS)
+    assert "link" not in json.dumps(layout)  # perception needs no knowledge of links
+
+
+def test_noise_and_dropout_as_asked(fast_log: Path) -> None:
+    truth: dict[int, dict[str, np.ndarray]] = {}
+    observed: dict[int, dict[str, np.ndarray]] = {}
+    for m in L.LogReader(fast_log).messages([L.TOPIC_GROUND_TRUTH, L.TOPIC_OBSERVED]):
+        table = truth if m.topic == L.TOPIC_GROUND_TRUTH else observed
+        table[m.log_time_ns] = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+    dt, dr, seen, total = [], [], 0, 0
+    for t_ns, parts in truth.items():
+        total += len(parts)
+        for name, obs in observed[t_ns].items():
+            seen += 1
+            dt.append(obs[:3, 3] - parts[name][:3, 3])
+            dr.append(rotation_angle(obs[:3, :3] @ parts[name][:3, :3].T))
+    assert 0.65 < seen / total < 0.92  # dropout 0.2
+    sigma = np.std(np.array(dt), axis=0)
+    assert np.all((sigma > 0.006) & (sigma < 0.014))  # 10 mm per axis
+    assert 1.5 < np.degrees(np.sqrt(np.mean(np.square(dr)) / 3)) < 2.6  # 2 deg per axis
+
+
+def test_same_seed_same_log(tmp_path: Path) -> None:
+    a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
+    record_log(a, arm="sturm2", steps=8, seed=1, noise_mm=5.0)
+    record_log(b, arm="sturm2", steps=8, seed=1, noise_mm=5.0)
+    record_log(c, arm="sturm2", steps=8, seed=2, noise_mm=5.0)
+    assert a.read_bytes() == b.read_bytes()
+    assert a.read_bytes() != c.read_bytes()
+
+
+def _series(path: Path, topic: str) -> np.ndarray:
+    return np.array([list(m.message.position) for m in L.LogReader(path).messages([topic])])
+
+
+def test_blocked_joint_stops_moving(tmp_path: Path) -> None:
+    path = tmp_path / "blocked.mcap"
+    record_log(path, arm="sturm4", scenario="blocked-joint", steps=125, teleport=True)
+    cmd, measured = _series(path, L.TOPIC_COMMAND), _series(path, L.TOPIC_JOINT_STATE)
+    j = -1  # the end-effector joint is blocked at step 100
+    assert np.max(np.abs(cmd[:100, j] - measured[:100, j])) < 0.05  # healthy: it follows its command
+    assert np.std(cmd[100:, j]) > 0.3  # the robot keeps commanding it ...
+    assert np.ptp(measured[100:, j]) < 5e-3  # ... but it does not move (0.3 deg of sag under load)
+    assert abs(measured[100, j] - measured[99, j]) < 0.05  # blocked where it was
+    events = [json.loads(m.message.data) for m in L.LogReader(path).messages([L.TOPIC_EVENTS])]
+    assert [(e["step"], e["kind"], e["action"]) for e in events] == [(100, "block-joint", "fault")]
+
+
+def test_deformation_moves_the_parts_beyond_it(tmp_path: Path) -> None:
+    path = tmp_path / "bent.mcap"
+    record_log(path, arm="sturm4", scenario="bent-middle-limb", steps=110, teleport=True)
+    rel = []
+    for m in L.LogReader(path).messages([L.TOPIC_GROUND_TRUTH]):
+        poses = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+        rel.append((invert(poses["forearm"]) @ poses["hand"], invert(poses["column"]) @ poses["upper_arm"]))
+    cmd = _series(path, L.TOPIC_COMMAND)
+    # forearm -> hand depends only on wrist_pitch: compare steps with similar wrist commands
+    before = [k for k in range(100)]
+    after = list(range(100, 110))
+    for k in after:
+        nearest = min(before, key=lambda b: abs(cmd[b, 3] - cmd[k, 3]))
+        moved = np.linalg.norm(rel[k][0][:3, 3] - rel[nearest][0][:3, 3])
+        assert moved > 0.05, f"step {k}: the hand did not move relative to the forearm ({moved:.3f} m)"
+
+
+def test_killed_recording_reads_to_last_complete_chunk(tmp_path: Path) -> None:
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "recorder.cli", "record", "--arm", "sturm2", "--steps", "5000",
+                             "--observe", "synthetic", "--motion", "teleport", "-o", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and (not out.exists() or out.stat().st_size < 40_000):
+            time.sleep(0.2)
+        assert out.exists() and out.stat().st_size >= 40_000, "the recording did not progress"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    reader = L.LogReader(out)
+    assert reader.header().recording()["steps"] == "5000"
+    counts: dict[str, int] = {}
+    for m in reader.messages():
+        counts[m.topic] = counts.get(m.topic, 0) + 1
+    assert reader.truncated
+    assert set(counts) == TOPICS_SYNTHETIC
+    n = set(counts.values())
+    assert len(n) == 1, f"chunks hold whole steps, yet topics have different counts: {counts}"
+    assert 10 <= n.pop() < 5000
+
+
+def _run(args: list[str]) -> tuple[int, str]:
+    result = CliRunner().invoke(cli, args, catch_exceptions=True, standalone_mode=False)
+    code = result.exit_code
+    err = result.output
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        from pipeline.errors import BodySchemaError
+
+        assert isinstance(result.exception, BodySchemaError), f"a traceback for bad input: {result.exception!r}"
+        return 1, str(result.exception)
+    return code, err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--arm", "sturm9"], "unknown arm 'sturm9'"),
+        (["--scenario", "melted"], "unknown scenario 'melted'"),
+        (["--dropout", "1.5", "--observe", "synthetic"], "--dropout must be a fraction"),
+        (["--noise", "paper"], "apply to --observe synthetic only"),
+        (["--arm", "missing.yaml"], "arm file missing.yaml does not exist"),
+    ],
+)
+def test_cli_bad_input_one_line(tmp_path: Path, args: list[str], message: str) -> None:
+    code, err = _run(["record", *args, "--steps", "3", "-o", str(tmp_path / "x.mcap")])
+    assert code == 1 and message in err
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_cli_never_overwrites_without_force(tmp_path: Path) -> None:
+    out = tmp_path / "x.mcap"
+    out.write_bytes(b"precious")
+    code, err = _run(["record", "--steps", "2", "--observe", "synthetic", "-o", str(out)])
+    assert code == 1 and "exists; pass --force" in err
+    assert out.read_bytes() == b"precious"
+
+
+def test_cli_unwritable_output_directory(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    code, err = _run(["record", "--steps", "2", "--observe", "synthetic", "-o", str(blocker / "sub" / "x.mcap")])
+    assert code == 1 and "cannot write" in err
+
+
+def test_cli_main_exit_code_and_stderr(tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "recorder.cli", "record", "--arm", "nope", "-o", str(tmp_path / "x.mcap")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("recorder: error: unknown arm 'nope'")
+
+
+def test_cli_lists(tmp_path: Path) -> None:
+    code, out = _run(["arms"])
+    assert code == 0 and "sturm6" in out
+    code, out = _run(["scenarios"])
+    assert code == 0 and "camera-moved" in out
