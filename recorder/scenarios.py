@@ -179,6 +179,9 @@ def _resolve(name: str, options: tuple[str, ...], what: str, where: str) -> str:
     if name == "end-effector":
         return options[-1]
     if name == "middle" and what == "link":
+        if len(options) < 3:
+            raise ConfigError(f"{where}.link: 'middle' needs an arm with at least three links (this one has "
+                              f"{', '.join(options)}); name the link")
         return options[len(options) // 2]
     if name not in options:
         raise ConfigError(f"{where}.{what}: no {what} {name!r} in this arm (it has: {', '.join(options)}; "

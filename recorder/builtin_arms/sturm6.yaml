@@ -34,7 +34,7 @@ fiducials:
   - {part: forearm, link: forearm, kind: cube, marker_size: 0.09, xyz: [0, 0, 0.08]}
   - {part: wrist, link: wrist, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.05]}
   - {part: hand, link: hand, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.05]}
-  - {part: tool, link: tool_tip, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.04]}
+  - {part: tool, link: tool_tip, kind: cube, marker_size: 0.075, xyz: [0.07, 0, 0.04]}
 camera:
   eye: [1.05, -1.0, 0.9]
   target: [0.0, 0.0, 0.42]

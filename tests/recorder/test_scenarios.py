@@ -18,6 +18,10 @@ def test_builtins_listed() -> None:
 @pytest.mark.parametrize("arm", ["sturm2", "sturm4", "sturm6", "sturm7"])
 @pytest.mark.parametrize("name", BUILTINS)
 def test_builtins_resolve_on_every_arm(arm: str, name: str, arm_workdir: Path) -> None:
+    if (name, arm) == ("bent-middle-limb", "sturm2"):
+        with pytest.raises(ConfigError, match="'middle' needs an arm with at least three links"):
+            load_scenario(name, load(arm, arm_workdir))
+        return
     scenario = load_scenario(name, load(arm, arm_workdir))
     assert scenario.name == name
 

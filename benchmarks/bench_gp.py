@@ -1,0 +1,259 @@
+"""Benchmark the batched GP local models against a naive scikit-learn loop.
+
+A synthetic candidate set like the paper's 7-DOF arm: 10 observed parts plus the camera (55
+unordered pairs) and action subsets of sizes 0, 1, 2 of the 7 joints (29 subsets), so 1595 local
+models. Targets are the relative transforms of a random serial 7-joint chain with noise on each
+relative transform (the paper's ``Z ~ N(Delta, sigma^2_sensor-rel)``); each part is missed at a
+step with probability ``--missing``, so a pair's rows are the steps at which both were seen.
+
+Prints the wall time of the naive loop (each model optimises its own hyperparameters), of the
+batched path, their ratio, and agreement: held-out errors at equal fixed hyperparameters, and the
+fraction of candidates with the same validity verdict when each optimises its own.
+
+    python benchmarks/bench_gp.py                       # full naive loop (about 1-2 minutes)
+    python benchmarks/bench_gp.py --naive-subset 200    # naive loop on 200 models, extrapolated
+    python benchmarks/bench_gp.py --samples 400 --naive-subset 40
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+from sklearn.gaussian_process.kernels import ConstantKernel as Constant
+
+from pipeline.gp import GPGrid, HeldOutErrors, evaluate, fit_batch, heldout_errors, vector_from_transform
+from pipeline.transforms import invert
+
+N_JOINTS = 7
+N_PARTS = 10  # observed parts; the camera is part 0 of the pairs
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """The candidate set: one row of models per action subset, one model per pair of parts."""
+
+    subsets: list[tuple[int, ...]]
+    pairs: list[tuple[int, int]]
+    q_train: np.ndarray  # (n, 7) requested joint angles, radians
+    q_test: np.ndarray  # (k, 7)
+    y_train: np.ndarray  # (pairs, n, 12), NaN where a part was not seen
+    y_test: np.ndarray  # (pairs, k, 12)
+    mask_train: np.ndarray  # (pairs, n) bool
+    mask_test: np.ndarray  # (pairs, k) bool
+
+    @property
+    def n_models(self) -> int:
+        return len(self.subsets) * len(self.pairs)
+
+
+def make_candidates(*, samples: int, test_samples: int, noise_t: float, noise_r: float, missing: float,
+                    rng: np.random.Generator) -> Candidates:
+    """Random serial 7-joint chain with 10 parts on its 8 links, seen by a fixed camera."""
+    axes = Rotation.random(N_JOINTS, random_state=rng).apply([0.0, 0.0, 1.0])
+    link_offsets = [_transform(Rotation.random(random_state=rng).as_matrix() if j % 2 else np.eye(3),
+                               rng.uniform(-0.05, 0.05, 3) + [0.0, 0.0, rng.uniform(0.1, 0.3)])
+                    for j in range(N_JOINTS)]
+    part_links = np.concatenate([np.arange(N_JOINTS + 1), rng.integers(1, N_JOINTS + 1, N_PARTS - N_JOINTS - 1)])
+    part_offsets = [_transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-0.08, 0.08, 3))
+                    for _ in range(N_PARTS)]
+    cam_from_world = invert(_transform(Rotation.from_euler("zyx", [np.pi / 2, 0.3, -np.pi / 2]).as_matrix(),
+                                       [1.5, 0.2, 0.8]))
+    limits = rng.uniform(0.8, 2.5, N_JOINTS)
+
+    def observe(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = len(q)
+        world_from_link = np.empty((n, N_JOINTS + 1, 4, 4))
+        world_from_link[:, 0] = np.eye(4)
+        for j in range(N_JOINTS):
+            turn = np.zeros((n, 4, 4))
+            turn[:, :3, :3] = Rotation.from_rotvec(q[:, j, None] * axes[j]).as_matrix()
+            turn[:, 3, 3] = 1.0
+            world_from_link[:, j + 1] = world_from_link[:, j] @ link_offsets[j] @ turn
+        cam_from_part = np.empty((n, N_PARTS + 1, 4, 4))
+        cam_from_part[:, 0] = np.eye(4)
+        for i in range(N_PARTS):
+            cam_from_part[:, i + 1] = cam_from_world @ world_from_link[:, part_links[i]] @ part_offsets[i]
+        seen = np.column_stack([np.ones(n, dtype=bool), rng.random((n, N_PARTS)) >= missing])
+        pairs = list(itertools.combinations(range(N_PARTS + 1), 2))
+        y = np.empty((len(pairs), n, 12))
+        mask = np.empty((len(pairs), n), dtype=bool)
+        for p, (i, j) in enumerate(pairs):
+            i_from_j = invert(cam_from_part[:, i]) @ cam_from_part[:, j]
+            noise = np.zeros((n, 4, 4))
+            noise[:, :3, :3] = Rotation.from_rotvec(rng.normal(0.0, noise_r, (n, 3))).as_matrix()
+            noise[:, :3, 3] = rng.normal(0.0, noise_t, (n, 3))
+            noise[:, 3, 3] = 1.0
+            y[p] = vector_from_transform(i_from_j @ noise)
+            mask[p] = seen[:, i] & seen[:, j]
+            y[p][~mask[p]] = np.nan
+        return y, mask
+
+    q_train = rng.uniform(-limits, limits, (samples, N_JOINTS))
+    q_test = rng.uniform(-limits, limits, (test_samples, N_JOINTS))
+    y_train, mask_train = observe(q_train)
+    y_test, mask_test = observe(q_test)
+    subsets = [s for k in range(3) for s in itertools.combinations(range(N_JOINTS), k)]
+    return Candidates(subsets=subsets, pairs=list(itertools.combinations(range(N_PARTS + 1), 2)),
+                      q_train=q_train, q_test=q_test, y_train=y_train, y_test=y_test,
+                      mask_train=mask_train, mask_test=mask_test)
+
+
+def _transform(rotation: np.ndarray, translation: object) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    out[:3, 3] = np.asarray(translation, dtype=np.float64)
+    return out
+
+
+@dataclass(frozen=True)
+class BatchedResult:
+    errors: HeldOutErrors  # over all models, subset-major (model = subset * pairs + pair)
+    length_scale: np.ndarray
+    noise_ratio: np.ndarray
+    amplitude: np.ndarray
+    seconds: float
+
+
+def run_batched(cands: Candidates, grid: GPGrid) -> BatchedResult:
+    """Fit and evaluate all models with the batched path (one `fit_batch` per action subset)."""
+    start = time.perf_counter()
+    errors, ls, lam, amp = [], [], [], []
+    for subset in cands.subsets:
+        cols = list(subset)
+        fit = fit_batch(cands.q_train[:, cols], cands.y_train, mask=cands.mask_train, grid=grid)
+        errors.append(evaluate(fit, cands.q_test[:, cols], np.nan_to_num(cands.y_test), mask=cands.mask_test))
+        ls.append(fit.length_scale)
+        lam.append(fit.noise_ratio)
+        amp.append(fit.amplitude)
+    seconds = time.perf_counter() - start
+    return BatchedResult(errors=_concat(errors), length_scale=np.concatenate(ls), noise_ratio=np.concatenate(lam),
+                         amplitude=np.concatenate(amp), seconds=seconds)
+
+
+def run_naive(cands: Candidates, models: np.ndarray,
+              kernel_of: Callable[[int], tuple[object, bool]]) -> tuple[HeldOutErrors, float]:
+    """One scikit-learn GaussianProcessRegressor per model (12 outputs sharing one kernel).
+
+    ``kernel_of(model)`` gives the kernel and whether to optimise it. The rigid models (no inputs)
+    are the training mean in both paths."""
+    n_pairs = len(cands.pairs)
+    k = cands.q_test.shape[0]
+    pred = np.zeros((models.size, k, 12))
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for row, model in enumerate(models):
+            subset, pair = cands.subsets[model // n_pairs], model % n_pairs
+            rows = cands.mask_train[pair]
+            y = cands.y_train[pair][rows]
+            mean = y.mean(axis=0)
+            if not subset:
+                pred[row] = mean
+                continue
+            kernel, optimise = kernel_of(int(model))
+            gp = GaussianProcessRegressor(kernel=kernel, alpha=0.0 if not optimise else 1e-10,
+                                          optimizer="fmin_l_bfgs_b" if optimise else None,
+                                          n_restarts_optimizer=0, normalize_y=False)
+            gp.fit(cands.q_train[rows][:, list(subset)], y - mean)
+            pred[row] = mean + gp.predict(cands.q_test[:, list(subset)])
+    seconds = time.perf_counter() - start
+    pairs = models % n_pairs
+    errors = heldout_errors(pred, np.nan_to_num(cands.y_test[pairs]), mask=cands.mask_test[pairs])
+    return errors, seconds
+
+
+def _concat(errors: list[HeldOutErrors]) -> HeldOutErrors:
+    return HeldOutErrors(*(np.concatenate([getattr(e, f) for e in errors])
+                           for f in ("translation", "rotation", "eq6", "n_samples")))
+
+
+def _take(errors: HeldOutErrors, idx: np.ndarray) -> HeldOutErrors:
+    return HeldOutErrors(errors.translation[idx], errors.rotation[idx], errors.eq6[idx], errors.n_samples[idx])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--samples", type=int, default=100, help="training samples (default 100; try 400)")
+    parser.add_argument("--test-samples", type=int, default=15, help="held-out samples (default 15)")
+    parser.add_argument("--noise-t", type=float, default=0.005, help="translation noise std per axis, m")
+    parser.add_argument("--noise-r", type=float, default=0.01, help="rotation noise std per axis, rad")
+    parser.add_argument("--missing", type=float, default=0.1, help="probability a part is not seen at a step")
+    parser.add_argument("--naive-subset", type=int, default=None,
+                        help="time the naive loop on N random models and extrapolate to the whole set")
+    parser.add_argument("--repeat", type=int, default=3, help="batched runs; the best time is reported")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    rng = np.random.default_rng(args.seed)
+    cands = make_candidates(samples=args.samples, test_samples=args.test_samples, noise_t=args.noise_t,
+                            noise_r=args.noise_r, missing=args.missing, rng=rng)
+    total = cands.n_models
+    n_gp = total - len(cands.pairs)
+    grid = GPGrid()
+    theta_t, theta_r = 3 * args.noise_t, 3 * args.noise_r
+    print(f"candidate set: {len(cands.subsets)} action subsets x {len(cands.pairs)} pairs = {total} local models "
+          f"({n_gp} GPs + {len(cands.pairs)} rigid), {args.samples} training / {args.test_samples} held-out "
+          f"samples, {100 * (1 - cands.mask_train.mean()):.1f} % of pair rows missing")
+    print(f"grid: {len(grid.length_scales)} length scales x {len(grid.noise_ratios)} noise ratios; "
+          f"validity: translation < {theta_t:g} m and rotation < {theta_r:g} rad")
+
+    run_batched(cands, grid)  # warm-up (imports, first-call allocations)
+    batched = min((run_batched(cands, grid) for _ in range(max(1, args.repeat))), key=lambda r: r.seconds)
+    print(f"\n(b) batched, per-model hyperparameters from the grid: {batched.seconds:.3f} s "
+          f"({1e3 * batched.seconds / total:.3f} ms per model)")
+
+    if args.naive_subset is None or args.naive_subset >= total:
+        models = np.arange(total)
+        label = "measured"
+    else:
+        models = np.sort(rng.choice(total, size=args.naive_subset, replace=False))
+        label = f"extrapolated from {models.size} random models"
+
+    def optimised(model: int) -> tuple[object, bool]:
+        kernel = (Constant(1.0, (1e-8, 1e4)) * RBF(1.0, (1e-2, 1e3))
+                  + WhiteKernel(1e-3, (1e-10, 1e1)))
+        return kernel, True
+
+    def fixed(model: int) -> tuple[object, bool]:
+        c, lam = batched.amplitude[model], batched.noise_ratio[model]
+        kernel = (Constant(c, "fixed") * RBF(batched.length_scale[model], "fixed")
+                  + WhiteKernel(c * lam, "fixed"))
+        return kernel, False
+
+    naive_errors, naive_s = run_naive(cands, models, optimised)
+    naive_total = naive_s * total / models.size
+    print(f"(a) naive scikit-learn loop, each model optimises its own: {naive_s:.2f} s on {models.size} models; "
+          f"whole set {naive_total:.1f} s ({label})")
+    print(f"    time ratio naive / batched: {naive_total / batched.seconds:.0f}x ({label})")
+
+    fixed_errors, fixed_s = run_naive(cands, models, fixed)
+    ours = _take(batched.errors, models)
+    diff = max(float(np.nanmax(np.abs(getattr(fixed_errors, f) - getattr(ours, f))))
+               for f in ("translation", "rotation", "eq6"))
+    print(f"\nequal fixed hyperparameters (scikit-learn optimizer=None, {fixed_s:.2f} s on {models.size} models): "
+          f"max abs diff of held-out errors {diff:.2e} (translation, rotation, Eq. 6)")
+
+    valid_ours = ours.is_valid(max_translation=theta_t, max_rotation=theta_r)
+    valid_naive = naive_errors.is_valid(max_translation=theta_t, max_rotation=theta_r)
+    same = np.mean(valid_ours == valid_naive)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = np.abs(ours.eq6 - naive_errors.eq6) / naive_errors.eq6
+    print(f"each optimises its own: same validity verdict for {100 * same:.1f} % of {models.size} candidates "
+          f"(valid: batched {valid_ours.sum()}, naive {valid_naive.sum()}); "
+          f"Eq. 6 error relative diff median {100 * np.nanmedian(rel):.2f} %, "
+          f"90th percentile {100 * np.nanpercentile(rel, 90):.2f} %")
+    print(f"held-out errors of valid batched models: translation median {1e3 * np.median(ours.translation[valid_ours]):.2f}"
+          f" mm, rotation median {np.median(ours.rotation[valid_ours]):.4f} rad")
+
+
+if __name__ == "__main__":
+    main()

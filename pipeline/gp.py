@@ -1,0 +1,594 @@
+"""Batched Gaussian-process local models (Sturm, Plagemann, Burgard, section 3.1).
+
+A local model maps the requested angles of an action subset ``A`` (inputs ``(n, |A|)``, radians) to
+the 12-vector of a relative transform between two body parts: the rotation entries row-major, then
+the translation in metres (`vector_from_transform`). Each of the 12 outputs is centred on its
+training mean and gets a zero-mean GP prior; all 12 share one kernel::
+
+    y_o(x) = mean_o + f_o(x) + eps,   f_o ~ GP(0, c R_l),   eps ~ N(0, c lambda)
+    R_l(x, x') = exp(-|x - x'|^2 / (2 l^2))
+
+The length scale ``l`` is isotropic in the units of the inputs (radians), not in standardised
+units: a revolute joint turns a transform sinusoidally in its angle whatever range the babbling
+covered, so radians are the natural scale, and a length scale that does not depend on the rows used
+keeps a model fitted on masked rows identical to one fitted on those rows alone. (Give a prismatic
+joint's input in comparable units.) An irrelevant input needs no per-dimension length scale: that
+is the smaller action subset, which is fitted as a model of its own.
+
+Complexity layer 0 (no inputs) is the rigid model: the prediction is the mean 12-vector, whose
+rotation part projected by SVD is the chordal mean rotation (`transform_from_vector`).
+
+Why it is fast: ``K = c (R_l + lambda I)``, so one eigendecomposition ``R_l = Q diag(s) Q^T`` per
+length scale gives, for every noise ratio ``lambda`` and every output, ``y^T (R_l + lambda I)^-1 y``
+and ``log det`` in O(n); the amplitude ``c`` maximises the likelihood in closed form. All models of
+one action subset share ``R_l`` (it depends on the inputs only, not on the pair of parts), so each
+model picks its own ``(l, lambda)`` by its own marginal likelihood while sharing the O(n^3) work.
+A model whose parts were not both seen at every step uses only its rows ``M``; its exact
+likelihood follows from the shared factorisation by the Schur complement on the few missing rows
+``D`` (``det K_MM = det K det [K^-1]_DD`` and ``K_MM^-1 = [K^-1]_MM - [K^-1]_MD [K^-1]_DD^-1
+[K^-1]_DM``), so models with different row masks still share the eigendecomposition; models whose
+mask drops many rows get one of their own (shared by all models with that mask).
+"""
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from threadpoolctl import ThreadpoolController
+
+from .errors import BodySchemaError, ConfigError
+from .transforms import project_to_rotation
+
+N_OUTPUTS = 12
+"""Components of a transform vector: 9 rotation entries (row-major), then 3 translation (metres)."""
+
+DEFAULT_LENGTH_SCALES: tuple[float, ...] = tuple(float(2.0 ** (k / 2)) for k in range(-4, 9))
+"""Isotropic SE length scales (radians): 0.25 ... 16 in steps of sqrt(2)."""
+
+DEFAULT_NOISE_RATIOS: tuple[float, ...] = tuple(float(10.0 ** (k / 2)) for k in range(-12, 1))
+"""Noise-to-signal variance ratios lambda: 1e-6 ... 1 in steps of sqrt(10)."""
+
+# A model whose mask drops more than this fraction of its cluster's rows gets its own
+# eigendecomposition: the Schur correction costs O(|D|^2 n) per grid point, the eigendecomposition
+# O(n^3) per length scale.
+_MAX_DROPPED_FRACTION = 0.3
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_TINY = 1e-300
+
+
+class InsufficientDataError(BodySchemaError):
+    """A local model has too few training rows (its two parts were seen together too rarely)."""
+
+
+@dataclass(frozen=True)
+class GPGrid:
+    """Hyperparameter grid searched by marginal likelihood; the amplitude is found in closed form.
+
+    ``length_scales`` are isotropic SE length scales in the units of the inputs (radians);
+    ``noise_ratios`` are ``lambda = noise variance / signal amplitude``.
+    """
+
+    length_scales: tuple[float, ...] = DEFAULT_LENGTH_SCALES
+    noise_ratios: tuple[float, ...] = DEFAULT_NOISE_RATIOS
+
+    def __post_init__(self) -> None:
+        for name in ("length_scales", "noise_ratios"):
+            values = tuple(float(v) for v in np.atleast_1d(np.asarray(getattr(self, name), dtype=float)))
+            if not values:
+                raise ConfigError(f"GPGrid.{name} is empty; give at least one positive value")
+            bad = [v for v in values if not (np.isfinite(v) and v > 0.0)]
+            if bad:
+                raise ConfigError(f"GPGrid.{name} must be finite and > 0; got {bad[0]!r}")
+            object.__setattr__(self, name, values)
+
+
+@dataclass(frozen=True)
+class BatchFit:
+    """Local models of one action subset fitted together (``m`` models, ``n`` training steps).
+
+    Arrays over steps cover all ``n`` rows given to `fit_batch`; a model uses the rows of its
+    ``mask`` only (``weights`` are 0 and ``loo_residuals`` NaN elsewhere). For the rigid model
+    (no inputs) ``length_scale`` and ``noise_ratio`` are ``inf`` and ``amplitude`` is 0.
+    """
+
+    inputs: np.ndarray
+    """``(n, d)`` training inputs (radians), shared by all models."""
+    mask: np.ndarray
+    """``(m, n)`` bool, rows used by each model."""
+    target_mean: np.ndarray
+    """``(m, 12)`` training mean of each output (the rigid model's prediction)."""
+    weights: np.ndarray
+    """``(m, n, 12)`` ``(R_l + lambda I)^-1 (y - mean)`` on each model's rows."""
+    length_scale: np.ndarray
+    """``(m,)`` chosen length scale (radians)."""
+    noise_ratio: np.ndarray
+    """``(m,)`` chosen ``lambda``."""
+    amplitude: np.ndarray
+    """``(m,)`` signal variance ``c`` (units of the outputs squared)."""
+    noise_variance: np.ndarray
+    """``(m,)`` observation noise variance ``c * lambda`` (rigid: the residual variance)."""
+    log_marginal_likelihood: np.ndarray
+    """``(m,)`` log marginal likelihood of the 12 centred outputs at the chosen point."""
+    lml_grid: np.ndarray
+    """``(m, n_length_scales, n_noise_ratios)`` log marginal likelihood at every grid point
+    (amplitude maximised); ``(m, 0, 0)`` for the rigid model."""
+    loo_residuals: np.ndarray
+    """``(m, n, 12)`` leave-one-out residuals ``y_i - mean_-i(x_i)`` (hyperparameters and the
+    training mean held fixed; rigid: the mean re-estimated), NaN off the model's rows."""
+    grid: GPGrid = field(default_factory=GPGrid)
+
+    @property
+    def n_models(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.inputs.shape[1])
+
+    @property
+    def is_rigid(self) -> bool:
+        """Complexity layer 0: no action inputs, the prediction is the mean transform."""
+        return self.n_inputs == 0
+
+    @property
+    def n_rows(self) -> np.ndarray:
+        """``(m,)`` number of training rows of each model."""
+        return self.mask.sum(axis=1)
+
+
+@dataclass(frozen=True)
+class HeldOutErrors:
+    """Prediction errors of ``m`` models averaged over their test samples (NaN if none).
+
+    ``translation``: metres, Euclidean norm of the translation difference. ``rotation``: radians,
+    geodesic angle between the SVD-projected predicted rotation and the observed one. ``eq6``: the
+    paper's Eq. 6, ``1/12 * sqrt(sum of the 12 squared component differences)`` of the raw mean.
+    """
+
+    translation: np.ndarray
+    rotation: np.ndarray
+    eq6: np.ndarray
+    n_samples: np.ndarray
+
+    def is_valid(self, *, max_translation: float, max_rotation: float) -> np.ndarray:
+        """``(m,)`` bool: translational error below ``max_translation`` (m) and rotational error
+        below ``max_rotation`` (rad); models without test samples are not valid."""
+        with np.errstate(invalid="ignore"):
+            return (self.translation < max_translation) & (self.rotation < max_rotation)
+
+
+# ---------------------------------------------------------------------------------------------
+# transform vectors
+
+
+def vector_from_transform(transform: np.ndarray) -> np.ndarray:
+    """12-vectors ``(..., 12)`` (rotation row-major, then translation) of transforms ``(..., 4, 4)``."""
+    t = np.asarray(transform, dtype=np.float64)
+    return np.concatenate([t[..., :3, :3].reshape(*t.shape[:-2], 9), t[..., :3, 3]], axis=-1)
+
+
+def transform_from_vector(vector: np.ndarray) -> np.ndarray:
+    """Transforms ``(..., 4, 4)`` from 12-vectors ``(..., 12)``, the rotation part projected to the
+    nearest proper rotation by SVD (for a mean of rotations this is the chordal mean)."""
+    v = np.asarray(vector, dtype=np.float64)
+    out = np.zeros((*v.shape[:-1], 4, 4))
+    out[..., :3, :3] = project_to_rotation(v[..., :9].reshape(*v.shape[:-1], 3, 3))
+    out[..., :3, 3] = v[..., 9:12]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def geodesic_angle(rotation_a: np.ndarray, rotation_b: np.ndarray) -> np.ndarray:
+    """Angle (radians) of ``rotation_a^T rotation_b`` for rotations ``(..., 3, 3)``.
+
+    Uses ``atan2(|sin|, cos)`` rather than ``arccos`` of the trace, which loses half the digits for
+    small angles (held-out errors are small angles)."""
+    rel = np.swapaxes(rotation_a, -1, -2) @ rotation_b
+    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
+    skew = np.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
+                     rel[..., 1, 0] - rel[..., 0, 1]], axis=-1)
+    return np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), cos)
+
+
+# ---------------------------------------------------------------------------------------------
+# fitting
+
+_controller: ThreadpoolController | None = None
+
+
+@contextmanager
+def single_blas_thread() -> Iterator[None]:
+    """Run BLAS/LAPACK on one thread: many small factorisations lose to thread start-up and to
+    numpy's and scipy's OpenBLAS oversubscribing the cores."""
+    global _controller
+    if _controller is None:
+        _controller = ThreadpoolController()
+    with _controller.limit(limits=1, user_api="blas"):
+        yield
+
+
+def fit_batch(X: Any, Y: Any, *, mask: Any = None, grid: GPGrid | None = None) -> BatchFit:
+    """Fit ``m`` local models that share the inputs of one action subset.
+
+    ``X``: ``(n, d)`` requested joint angles (radians) at the training steps, ``d = |A|`` (0 for
+    the rigid model). ``Y``: ``(m, n, 12)`` target transform vectors of ``m`` models (pairs of
+    parts); entries off a model's mask are ignored (may be NaN). ``mask``: ``(m, n)`` bool, the
+    steps at which both parts of the model were observed (default: all). Each model picks its own
+    ``(length scale, noise ratio)`` from ``grid`` by its log marginal likelihood summed over the 12
+    outputs. Raises `InsufficientDataError` if a model has fewer than 2 rows.
+    """
+    grid = GPGrid() if grid is None else grid
+    x = np.asarray(X, dtype=np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2:
+        raise ValueError(f"X must be (n, d) inputs; got shape {x.shape}")
+    y = np.asarray(Y, dtype=np.float64)
+    n = x.shape[0]
+    if y.ndim != 3 or y.shape[1:] != (n, N_OUTPUTS):
+        raise ValueError(f"Y must be (m, {n}, {N_OUTPUTS}) targets for X of {n} rows; got shape {y.shape}")
+    m = y.shape[0]
+    if mask is None:
+        mask_arr = np.ones((m, n), dtype=bool)
+    else:
+        mask_arr = np.asarray(mask, dtype=bool)
+        if mask_arr.shape != (m, n):
+            raise ValueError(f"mask must be ({m}, {n}) for Y of shape {y.shape}; got shape {mask_arr.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("X has non-finite entries; inputs are requested joint angles and always known")
+    if not np.all(np.isfinite(y[mask_arr])):
+        bad = sorted({int(i) for i in np.nonzero(~np.isfinite(y).all(axis=2) & mask_arr)[0]})
+        raise ValueError(f"Y has non-finite entries on the rows of models {bad[:5]}; mask those rows out")
+    n_rows = mask_arr.sum(axis=1)
+    few = np.flatnonzero(n_rows < 2)
+    if few.size:
+        listed = ", ".join(f"model {i} ({n_rows[i]} rows)" for i in few[:5])
+        raise InsufficientDataError(
+            f"{few.size} local model(s) have fewer than 2 training rows: {listed}; "
+            "drop part pairs that are seen together less than twice")
+
+    y0 = np.where(mask_arr[..., None], y, 0.0)
+    target_mean = y0.sum(axis=1) / n_rows[:, None]
+    centred = np.where(mask_arr[..., None], y0 - target_mean[:, None, :], 0.0)
+
+    with single_blas_thread():
+        if x.shape[1] == 0:
+            return _fit_rigid(x, mask_arr, target_mean, centred, grid)
+        return _fit_gp(x, mask_arr, target_mean, centred, grid)
+
+
+def _fit_rigid(x: np.ndarray, mask: np.ndarray, target_mean: np.ndarray, centred: np.ndarray,
+               grid: GPGrid) -> BatchFit:
+    m, n = mask.shape
+    n_rows = mask.sum(axis=1)
+    sigma2 = np.maximum((centred**2).sum(axis=(1, 2)) / (N_OUTPUTS * n_rows), _TINY)
+    lml = -0.5 * N_OUTPUTS * n_rows * (1.0 + _LOG_2PI + np.log(sigma2))
+    # leaving row i out moves the mean: y_i - mean_-i = n / (n - 1) (y_i - mean)
+    loo = np.where(mask[..., None], centred * (n_rows / (n_rows - 1.0))[:, None, None], np.nan)
+    return BatchFit(inputs=x, mask=mask, target_mean=target_mean, weights=np.zeros((m, n, N_OUTPUTS)),
+                    length_scale=np.full(m, np.inf), noise_ratio=np.full(m, np.inf), amplitude=np.zeros(m),
+                    noise_variance=sigma2, log_marginal_likelihood=lml, lml_grid=np.zeros((m, 0, 0)),
+                    loo_residuals=loo, grid=grid)
+
+
+def _fit_gp(x: np.ndarray, mask: np.ndarray, target_mean: np.ndarray, centred: np.ndarray,
+            grid: GPGrid) -> BatchFit:
+    m, n = mask.shape
+    n_ls, n_lam = len(grid.length_scales), len(grid.noise_ratios)
+    weights = np.zeros((m, n, N_OUTPUTS))
+    precision_diag = np.full((m, n), np.nan)
+    lml_grid = np.empty((m, n_ls, n_lam))
+    best = np.empty(m, dtype=np.intp)
+
+    masks, group_of_model = np.unique(mask, axis=0, return_inverse=True)
+    group_of_model = group_of_model.reshape(-1)
+    for rows, groups in _clusters(masks):
+        models = np.flatnonzero(np.isin(group_of_model, groups))
+        local_group = np.searchsorted(groups, group_of_model[models])
+        res = _fit_cluster(x[rows], centred[np.ix_(models, rows)], masks[np.ix_(groups, rows)], local_group,
+                           grid)
+        lml_grid[models] = res.lml_grid
+        best[models] = res.best
+        weights[np.ix_(models, rows)] = res.weights
+        precision_diag[np.ix_(models, rows)] = res.precision_diag
+
+    a_best, j_best = np.unravel_index(best, (n_ls, n_lam))
+    length_scale = np.asarray(grid.length_scales)[a_best]
+    noise_ratio = np.asarray(grid.noise_ratios)[j_best]
+    n_rows = mask.sum(axis=1)
+    quad = np.einsum("mno,mno->m", centred, weights)
+    amplitude = np.maximum(quad, _TINY) / (N_OUTPUTS * n_rows)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        loo = np.where(mask[..., None], weights / precision_diag[..., None], np.nan)
+    return BatchFit(inputs=x, mask=mask, target_mean=target_mean, weights=weights, length_scale=length_scale,
+                    noise_ratio=noise_ratio, amplitude=amplitude, noise_variance=amplitude * noise_ratio,
+                    log_marginal_likelihood=lml_grid.reshape(m, -1)[np.arange(m), best], lml_grid=lml_grid,
+                    loo_residuals=loo, grid=grid)
+
+
+def _clusters(masks: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Split distinct row masks ``(g, n)`` into clusters sharing one eigendecomposition.
+
+    Returns ``(rows, groups)`` pairs: the rows of the cluster and the indices of its masks. Masks
+    that drop few rows of the union join the shared cluster; the others get their own.
+    """
+    counts = masks.sum(axis=1)
+    union = masks.any(axis=0)
+    shared = (union.sum() - counts) <= _MAX_DROPPED_FRACTION * union.sum()
+    out = []
+    if shared.any():
+        rows = np.flatnonzero(masks[shared].any(axis=0))
+        out.append((rows, np.flatnonzero(shared)))
+    out.extend((np.flatnonzero(masks[g]), np.array([g])) for g in np.flatnonzero(~shared))
+    return out
+
+
+@dataclass(frozen=True)
+class _ClusterFit:
+    lml_grid: np.ndarray  # (mc, n_ls, n_lam)
+    best: np.ndarray  # (mc,) flat index into (n_ls, n_lam)
+    weights: np.ndarray  # (mc, nc, 12)
+    precision_diag: np.ndarray  # (mc, nc), NaN off the mask
+
+
+@dataclass(frozen=True)
+class _Dropped:
+    """Padded indices of the rows each mask drops from its cluster (pad entries are ``pad``)."""
+
+    index: np.ndarray  # (g, dmax) int
+    valid: np.ndarray  # (g, dmax) bool
+
+    @classmethod
+    def of(cls, masks: np.ndarray, pad: int, position: np.ndarray | None = None) -> _Dropped:
+        dropped = ~masks
+        dmax = int(dropped.sum(axis=1).max(initial=0))
+        index = np.full((masks.shape[0], dmax), pad, dtype=np.intp)
+        valid = np.zeros((masks.shape[0], dmax), dtype=bool)
+        for g, row in enumerate(dropped):
+            idx = np.flatnonzero(row)
+            index[g, :idx.size] = idx if position is None else position[idx]
+            valid[g, :idx.size] = True
+        return cls(index, valid)
+
+    @property
+    def dmax(self) -> int:
+        return int(self.index.shape[1])
+
+
+def _fit_cluster(x: np.ndarray, centred: np.ndarray, masks: np.ndarray, group: np.ndarray,
+                 grid: GPGrid) -> _ClusterFit:
+    """Models ``centred (mc, nc, 12)`` (0 off their masks) whose masks ``(g, nc)`` drop few rows."""
+    mc, nc, p = centred.shape
+    lam = np.asarray(grid.noise_ratios)
+    n_lam = lam.size
+    n_rows = masks.sum(axis=1)[group].astype(np.float64)
+    sqdist = _sqdist(x, x)
+    y_flat = centred.transpose(1, 0, 2).reshape(nc, mc * p)
+
+    dropped = _Dropped.of(masks, pad=nc)
+    union = np.flatnonzero((~masks).any(axis=0))
+    position = np.full(nc, -1, dtype=np.intp)
+    position[union] = np.arange(union.size)
+    dropped_u = _Dropped.of(masks, pad=union.size, position=position)
+    pad_block = _pad_identity(dropped.valid)  # (g, dmax, dmax)
+    keep_block = dropped.valid[:, :, None] & dropped.valid[:, None, :]
+
+    lml_grid = np.empty((mc, len(grid.length_scales), n_lam))
+    eigen = []
+    for a, length_scale in enumerate(grid.length_scales):
+        corr = np.exp(sqdist * (-0.5 / length_scale**2))
+        s, q = np.linalg.eigh(corr)
+        s = np.maximum(s, 0.0)
+        eigen.append((s, q))
+        inv_shift = 1.0 / (s[:, None] + lam[None, :])  # (nc, n_lam)
+        logdet = np.broadcast_to(np.log(s[:, None] + lam[None, :]).sum(axis=0), (mc, n_lam))
+        z = (q.T @ y_flat).reshape(nc, mc, p)
+        quad = (z**2).sum(axis=2).T @ inv_shift  # (mc, n_lam)
+        if dropped.dmax:
+            # [P(lambda)]_DD for every mask and lambda, from the rows any mask drops
+            q_u = q[union]
+            p_uu = np.zeros((n_lam, union.size + 1, union.size + 1))
+            for j in range(n_lam):
+                p_uu[j, :-1, :-1] = (q_u * inv_shift[:, j]) @ q_u.T
+            idx = dropped_u.index
+            p_dd = p_uu[:, idx[:, :, None], idx[:, None, :]].transpose(1, 0, 2, 3)  # (g, n_lam, d, d)
+            p_dd = p_dd * keep_block[:, None] + pad_block[:, None]
+            chol = np.linalg.cholesky(p_dd)
+            logdet = logdet + 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)[group]
+            # [P(lambda) y]_D for every model and lambda
+            q_d = np.vstack([q, np.zeros((1, nc))])[dropped.index[group]]  # (mc, d, nc)
+            rhs = z.transpose(1, 0, 2)[:, :, None, :] * inv_shift[None, :, :, None]  # (mc, nc, n_lam, p)
+            b = (q_d @ rhs.reshape(mc, nc, n_lam * p)).reshape(mc, dropped.dmax, n_lam, p)
+            v = np.linalg.solve(chol[group], b.transpose(0, 2, 1, 3))  # (mc, n_lam, d, p)
+            quad = quad - (v**2).sum(axis=(2, 3))
+        lml_grid[:, a, :] = _profile_lml(quad, logdet, n_rows, p)
+
+    best = lml_grid.reshape(mc, -1).argmax(axis=1)
+    a_best, j_best = np.unravel_index(best, lml_grid.shape[1:])
+    weights = np.empty((mc, nc, p))
+    precision_diag = np.empty((mc, nc))
+    for a in np.unique(a_best):
+        sel = np.flatnonzero(a_best == a)
+        s, q = eigen[a]
+        w, pd = _weights(s, q, centred[sel], lam[j_best[sel]], dropped, group[sel], pad_block, keep_block)
+        weights[sel] = w
+        precision_diag[sel] = pd
+    off = ~masks[group]
+    weights[off] = 0.0
+    precision_diag[off] = np.nan
+    return _ClusterFit(lml_grid=lml_grid, best=best, weights=weights, precision_diag=precision_diag)
+
+
+def _weights(s: np.ndarray, q: np.ndarray, centred: np.ndarray, lam: np.ndarray, dropped: _Dropped,
+             group: np.ndarray, pad_block: np.ndarray, keep_block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_MM + lambda I)^-1 y`` ``(k, nc, 12)`` and ``diag((R_MM + lambda I)^-1)`` ``(k, nc)`` for
+    ``k`` models sharing one eigendecomposition ``(s, q)``, each with its own ``lambda`` and mask."""
+    k, nc, p = centred.shape
+    inv_shift = 1.0 / (s[:, None] + lam[None, :])  # (nc, k)
+    z = (q.T @ centred.transpose(1, 0, 2).reshape(nc, k * p)).reshape(nc, k, p)
+    py = (q @ (z * inv_shift[:, :, None]).reshape(nc, k * p)).reshape(nc, k, p).transpose(1, 0, 2)
+    diag = ((q**2) @ inv_shift).T  # (k, nc)
+    if dropped.dmax:
+        idx = dropped.index[group]  # (k, d)
+        q_d = np.vstack([q, np.zeros((1, nc))])[idx]  # (k, d, nc)
+        p_d = (q_d * inv_shift.T[:, None, :]) @ q.T  # (k, d, nc): rows D of P
+        p_d_ext = np.concatenate([p_d, np.zeros((k, dropped.dmax, 1))], axis=2)
+        p_dd = np.take_along_axis(p_d_ext, np.broadcast_to(idx[:, None, :], (k, dropped.dmax, dropped.dmax)),
+                                  axis=2)
+        p_dd = p_dd * keep_block[group] + pad_block[group]
+        b = np.take_along_axis(np.concatenate([py, np.zeros((k, 1, p))], axis=1), idx[:, :, None], axis=1)
+        sol = np.linalg.solve(p_dd, np.concatenate([b, p_d], axis=2))  # (k, d, p + nc)
+        py = py - p_d.transpose(0, 2, 1) @ sol[:, :, :p]
+        diag = diag - (p_d * sol[:, :, p:]).sum(axis=1)
+    return py, diag
+
+
+def _pad_identity(valid: np.ndarray) -> np.ndarray:
+    """``(g, d, d)`` identity on the padding entries of ``valid (g, d)``, zero elsewhere."""
+    g, d = valid.shape
+    out = np.zeros((g, d, d))
+    out[:, np.arange(d), np.arange(d)] = ~valid
+    return out
+
+
+def _profile_lml(quad: np.ndarray, logdet: np.ndarray, n_rows: np.ndarray, p: int) -> np.ndarray:
+    """Log marginal likelihood of ``p`` outputs with the amplitude ``c`` at its maximum.
+
+    ``quad = sum_o y_o^T (R + lambda I)^-1 y_o`` and ``logdet = log det (R + lambda I)``, ``(mc, L)``;
+    with ``c* = quad / (p n)``: ``-p n / 2 (1 + log 2 pi c*) - p / 2 logdet``.
+    """
+    total = p * n_rows[:, None]
+    amplitude = np.maximum(quad, _TINY) / total
+    return -0.5 * total * (1.0 + _LOG_2PI + np.log(amplitude)) - 0.5 * p * logdet
+
+
+def _sqdist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared Euclidean distances ``(na, nb)`` between rows of ``a (na, d)`` and ``b (nb, d)``."""
+    return ((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)
+
+
+# ---------------------------------------------------------------------------------------------
+# prediction and evaluation
+
+
+def predict(fit: BatchFit, X_new: Any, *, models: int | Sequence[int] | np.ndarray | None = None,
+            include_noise: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Predictive mean ``(m', k, 12)`` and variance ``(m', k)`` at inputs ``X_new (k, d)``.
+
+    ``models``: indices of the models to predict with (default: all; an int gives ``m' = 1``). The
+    variance is that of the latent function, shared by the 12 outputs; with ``include_noise`` that
+    of a new observation (what scikit-learn returns with a ``WhiteKernel``). The mean is the raw
+    12-vector; `transform_from_vector` makes it a proper transform.
+    """
+    idx, x_new = _prepare(fit, X_new, models)
+    mean = _predict_mean(fit, x_new, idx)
+    k = x_new.shape[0]
+    n_rows = fit.n_rows[idx]
+    if fit.is_rigid:
+        var = fit.noise_variance[idx] * (1.0 / n_rows + float(include_noise))
+        return mean, np.broadcast_to(var[:, None], (idx.size, k)).copy()
+    var = np.empty((idx.size, k))
+    x = fit.inputs
+    n = x.shape[0]
+    chunk = max(1, 4_000_000 // max(n * n, 1))
+    with single_blas_thread():
+        for length_scale in np.unique(fit.length_scale[idx]):
+            sel = np.flatnonzero(fit.length_scale[idx] == length_scale)
+            corr = np.exp(_sqdist(x, x) * (-0.5 / length_scale**2))
+            cross = np.exp(_sqdist(x_new, x) * (-0.5 / length_scale**2))  # (k, n)
+            for start in range(0, sel.size, chunk):
+                part = sel[start:start + chunk]
+                mk = fit.mask[idx[part]]  # (c, n)
+                lam = fit.noise_ratio[idx[part]]
+                # rows off the mask become decoupled unit rows: the solve then uses R_MM only
+                a = corr[None] * (mk[:, :, None] & mk[:, None, :])
+                a[:, np.arange(n), np.arange(n)] += np.where(mk, lam[:, None], 1.0)
+                rhs = cross.T[None] * mk[:, :, None]  # (c, n, k)
+                explained = (rhs * np.linalg.solve(a, rhs)).sum(axis=1)  # (c, k)
+                latent = np.maximum(1.0 - explained, 0.0)
+                if include_noise:
+                    latent = latent + lam[:, None]
+                var[part] = fit.amplitude[idx[part], None] * latent
+    return mean, var
+
+
+def _prepare(fit: BatchFit, X_new: Any, models: int | Sequence[int] | np.ndarray | None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    if models is None:
+        idx = np.arange(fit.n_models)
+    else:
+        idx = np.atleast_1d(np.asarray(models, dtype=np.intp))
+        if idx.ndim != 1 or np.any((idx < -fit.n_models) | (idx >= fit.n_models)):
+            raise ValueError(f"models must be indices into {fit.n_models} models; got {models!r}")
+        idx = idx % fit.n_models
+    x_new = np.asarray(X_new, dtype=np.float64)
+    if x_new.ndim == 1 and fit.n_inputs <= 1:
+        x_new = x_new.reshape(-1, fit.n_inputs)
+    if x_new.ndim != 2 or x_new.shape[1] != fit.n_inputs:
+        raise ValueError(f"X_new must be (k, {fit.n_inputs}) inputs; got shape {x_new.shape}")
+    return idx, x_new
+
+
+def _predict_mean(fit: BatchFit, x_new: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    k = x_new.shape[0]
+    mean = np.broadcast_to(fit.target_mean[idx][:, None, :], (idx.size, k, N_OUTPUTS)).copy()
+    if fit.is_rigid:
+        return mean
+    n = fit.inputs.shape[0]
+    with single_blas_thread():
+        for length_scale in np.unique(fit.length_scale[idx]):
+            sel = np.flatnonzero(fit.length_scale[idx] == length_scale)
+            cross = np.exp(_sqdist(x_new, fit.inputs) * (-0.5 / length_scale**2))  # (k, n)
+            w = fit.weights[idx[sel]].transpose(1, 0, 2).reshape(n, sel.size * N_OUTPUTS)
+            mean[sel] += (cross @ w).reshape(k, sel.size, N_OUTPUTS).transpose(1, 0, 2)
+    return mean
+
+
+def heldout_errors(predicted: Any, observed: Any, *, mask: Any = None) -> HeldOutErrors:
+    """Errors of predicted 12-vectors ``(m, k, 12)`` against observed ones ``(m, k, 12)``.
+
+    ``mask``: ``(m, k)`` bool, the test samples observed for each model (default: all).
+    """
+    pred = np.asarray(predicted, dtype=np.float64)
+    obs = np.asarray(observed, dtype=np.float64)
+    if pred.shape != obs.shape or pred.ndim != 3 or pred.shape[2] != N_OUTPUTS:
+        raise ValueError(f"predicted and observed must both be (m, k, {N_OUTPUTS}); got {pred.shape}, {obs.shape}")
+    m, k, _ = pred.shape
+    mk = np.ones((m, k), dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if mk.shape != (m, k):
+        raise ValueError(f"mask must be ({m}, {k}); got shape {mk.shape}")
+    obs = np.where(mk[..., None], obs, pred)  # unobserved samples contribute nothing
+    diff = pred - obs
+    trans = np.linalg.norm(diff[..., 9:12], axis=-1)
+    rot = geodesic_angle(project_to_rotation(pred[..., :9].reshape(m, k, 3, 3)), obs[..., :9].reshape(m, k, 3, 3))
+    eq6 = np.sqrt((diff**2).sum(axis=-1)) / N_OUTPUTS
+    count = mk.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        def average(values: np.ndarray) -> np.ndarray:
+            return np.where(count > 0, np.where(mk, values, 0.0).sum(axis=1) / count, np.nan)
+
+        return HeldOutErrors(translation=average(trans), rotation=average(rot), eq6=average(eq6), n_samples=count)
+
+
+def evaluate(fit: BatchFit, X_test: Any, Y_test: Any, *, mask: Any = None) -> HeldOutErrors:
+    """Held-out errors of all models of ``fit`` on test inputs ``(k, d)`` and targets ``(m, k, 12)``;
+    ``mask (m, k)``: test samples at which each model's two parts were observed (default: all)."""
+    idx, x_test = _prepare(fit, X_test, None)
+    y_test = np.asarray(Y_test, dtype=np.float64)
+    if y_test.shape != (fit.n_models, x_test.shape[0], N_OUTPUTS):
+        raise ValueError(f"Y_test must be ({fit.n_models}, {x_test.shape[0]}, {N_OUTPUTS}); got {y_test.shape}")
+    return heldout_errors(_predict_mean(fit, x_test, idx), y_test, mask=mask)
+
+
+def loo_errors(fit: BatchFit, Y: Any) -> HeldOutErrors:
+    """Leave-one-out errors on the training rows, from the closed-form residuals (no refits).
+
+    ``Y``: the ``(m, n, 12)`` training targets given to `fit_batch`."""
+    y = np.asarray(Y, dtype=np.float64)
+    if y.shape != fit.loo_residuals.shape:
+        raise ValueError(f"Y must be the training targets of shape {fit.loo_residuals.shape}; got {y.shape}")
+    pred = np.where(fit.mask[..., None], y - fit.loo_residuals, 0.0)
+    return heldout_errors(pred, np.where(fit.mask[..., None], y, 0.0), mask=fit.mask)
