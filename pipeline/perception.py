@@ -232,6 +232,10 @@ class PerceptionParams:
     #: single marker: the two IPPE flips are "close" when their error ratio exceeds this; both are
     #: then refined with Levenberg-Marquardt and the lower error wins
     flip_refine_ratio: float = 0.5
+    #: single cube face: prefer the flip that the cube's other faces in the image support by this much
+    #: (0 switches the check off); faces more oblique than the angle are not looked at
+    face_evidence_margin: float = 0.2
+    face_evidence_max_angle_deg: float = 80.0
     #: several markers of one part that split into equally large disagreeing groups: drop the part
     reject_conflicts: bool = True
 
@@ -431,6 +435,9 @@ def refine_corners_on_edges(gray: np.ndarray, quads: np.ndarray, *, samples: int
 
 
 # --- pose -------------------------------------------------------------------------------------
+_SQRT2 = float(np.sqrt(2.0))
+
+
 def _undistort(points: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
     if dist is None or not np.any(dist):
         return points
@@ -438,16 +445,24 @@ def _undistort(points: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np
 
 
 def _project(cam_from_obj: np.ndarray, obj: np.ndarray, K: np.ndarray) -> np.ndarray:
-    p = obj @ cam_from_obj[:3, :3].T + cam_from_obj[:3, 3]
-    z = np.where(p[:, 2:3] > 1e-9, p[:, 2:3], np.nan)  # behind the camera: an infinite error
-    return (p[:, :2] / z) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]]) + \
-        (p[:, 1:2] / z) * np.array([K[0, 1], 0.0])
+    """Pixels ``(..., n, 2)`` of points ``(n, 3)`` under transform(s) ``(..., 4, 4)``; NaN behind the camera."""
+    M = K @ cam_from_obj[..., :3, :]  # (..., 3, 4)
+    p = obj @ np.swapaxes(M[..., :3], -1, -2) + M[..., None, :, 3]
+    z = p[..., 2:3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(z > 1e-9, p[..., :2] / z, np.nan)
 
 
 def _marker_rms(cam_from_part: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Per-marker RMS reprojection error (px) for ``(4m, 3)`` / ``(4m, 2)`` stacked corners."""
-    sq = ((_project(cam_from_part, obj, K) - img) ** 2).sum(-1).reshape(-1, 4).mean(-1)
+    """Per-marker RMS reprojection error (px), ``(..., m)``, for ``(4m, 3)`` / ``(4m, 2)`` stacked corners."""
+    sq = ((_project(cam_from_part, obj, K) - img) ** 2).sum(-1)
+    sq = sq.reshape(sq.shape[:-1] + (-1, 4)).mean(-1)
     return np.sqrt(np.where(np.isfinite(sq), sq, np.inf))
+
+
+def _rms(cam_from_part: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray) -> float:
+    sq = float(((_project(cam_from_part, obj, K) - img) ** 2).sum(-1).mean())
+    return float(np.sqrt(sq)) if np.isfinite(sq) else float("inf")
 
 
 def _matrix(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
@@ -464,90 +479,149 @@ def _refine_lm(cam_from_part: np.ndarray, obj: np.ndarray, img: np.ndarray, K: n
     return _matrix(rvec, tvec)
 
 
-def _ippe_square(size: float, img: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
-    """Both IPPE solutions ``cam_from_marker`` with their RMS error (px), best first."""
-    obj = square_corners(size)
-    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img.reshape(4, 1, 2), K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+def _ippe_part_poses(spec: MarkerSpec, corners: np.ndarray, K: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """Both IPPE solutions of one marker as ``cam_from_part``, with their RMS error (px), best first."""
+    n, rvecs, tvecs, errors = cv2.solvePnPGeneric(square_corners(spec.size), corners.reshape(4, 1, 2), K, None,
+                                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    marker_from_part = invert(spec.part_from_marker)
     sols = []
-    for r, t in zip(rvecs[:n], tvecs[:n]):
-        T = _matrix(r, t)
-        if T[2, 3] <= 0:
+    for r, t, e in zip(rvecs[:n], tvecs[:n], np.asarray(errors).ravel()[:n]):
+        if float(np.ravel(t)[2]) <= 0:
             continue
-        sols.append((T, float(_marker_rms(T, obj, img, K)[0])))
+        # OpenCV's error is sqrt(sum of squared residuals / 2N); ours is per corner, sqrt(.. / N)
+        sols.append((_matrix(r, t) @ marker_from_part, float(e) * _SQRT2))
     sols.sort(key=lambda s: s[1])
     return sols
 
 
-def _faces_camera(cam_from_part: np.ndarray, markers: Sequence[MarkerSpec]) -> np.ndarray:
-    """Whether each marker's face points towards the camera under `cam_from_part`."""
-    out = np.empty(len(markers), dtype=bool)
-    for i, spec in enumerate(markers):
+def _facing(cam_from_part: np.ndarray, specs: Sequence[MarkerSpec]) -> np.ndarray:
+    """Cosine ``(..., m)`` between each marker's normal and its direction to the camera (> 0: facing it)."""
+    normals = np.array([s.part_from_marker[:3, 2] for s in specs])
+    centres = np.array([s.part_from_marker[:3, 3] for s in specs])
+    R = cam_from_part[..., :3, :3]
+    n_cam = normals @ np.swapaxes(R, -1, -2)
+    c_cam = centres @ np.swapaxes(R, -1, -2) + cam_from_part[..., None, :3, 3]
+    return -(n_cam * c_cam).sum(-1) / np.linalg.norm(c_cam, axis=-1)
+
+
+@lru_cache(maxsize=1024)
+def _marker_template(dictionary: str, marker_id: int, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell centres ``(64, 3)`` (marker frame, m) and expected intensities ``(64,)`` (0 black, 1 white)
+    of a marker with a one-cell white quiet zone: 6x6 cells of marker plus the ring around it."""
+    bits = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)),
+                                         marker_id, 6)
+    cells = np.pad(bits, 1, constant_values=255).astype(np.float64) / 255.0  # (8, 8), row 0 at the top
+    cell = size / 6.0
+    rows, cols = np.mgrid[0:8, 0:8]
+    points = np.stack([(cols - 3.5) * cell, (3.5 - rows) * cell, np.zeros_like(cols, dtype=float)], -1)
+    return points.reshape(-1, 3), cells.reshape(-1)
+
+
+def _face_evidence(gray: np.ndarray, cam_from_part: np.ndarray, dictionary: str, specs: Sequence[MarkerSpec],
+                   K: np.ndarray, dist: np.ndarray | None, min_cos: float) -> float:
+    """How well the image shows the (undetected) markers `specs` where `cam_from_part` puts them.
+
+    Sum over the markers facing the camera (cosine > `min_cos`) and inside the image of the cosine
+    times the correlation between the image sampled at the marker's projected cell centres and the
+    marker's known black/white pattern: near 0 where nothing (or an occluder) is, up to the cosine
+    where the marker is.  Resolves the flip of a single detected cube face, whose two IPPE
+    solutions put the neighbouring faces on opposite sides.
+    """
+    h, w = gray.shape
+    cos = _facing(cam_from_part, specs)
+    total = 0.0
+    for spec, c in zip(specs, cos):
+        if c <= min_cos:
+            continue
+        points, expected = _marker_template(dictionary, spec.marker_id, spec.size)
         cam_from_marker = cam_from_part @ spec.part_from_marker
-        out[i] = float(cam_from_marker[:3, 2] @ cam_from_marker[:3, 3]) < 0.0
-    return out
+        if dist is None or not np.any(dist):
+            uv = _project(cam_from_marker, points, K)
+        else:
+            rvec = cv2.Rodrigues(cam_from_marker[:3, :3])[0]
+            uv = cv2.projectPoints(points, rvec, cam_from_marker[:3, 3], K, dist)[0].reshape(-1, 2)
+        if not (np.isfinite(uv).all() and (uv >= 0).all() and (uv[:, 0] <= w - 1).all() and (uv[:, 1] <= h - 1).all()):
+            continue
+        uv32 = uv.astype(np.float32).reshape(1, -1, 2)
+        seen = cv2.remap(gray, uv32[..., 0], uv32[..., 1], cv2.INTER_LINEAR).ravel().astype(np.float64)
+        sd = seen.std()
+        if sd < 1e-6:
+            continue
+        corr = float(np.mean((seen - seen.mean()) * (expected - expected.mean())) / (sd * expected.std()))
+        total += float(c) * corr
+    return total
 
 
-def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, K: np.ndarray,
+@dataclass(frozen=True)
+class _Frame:
+    """What the pose stage knows about the frame (for the face evidence)."""
+
+    K: np.ndarray
+    dist: np.ndarray | None
+    gray: np.ndarray | None
+    dictionary: str
+
+
+def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, frame: _Frame,
                  params: PerceptionParams) -> PartObservation | None:
-    sols = _ippe_square(spec.size, det.corners, K)
+    K = frame.K
+    sols = _ippe_part_poses(spec, det.corners, K)
     if not sols:
         return None
-    ratio = 0.0
     if len(sols) == 2:
-        ratio = sols[0][1] / max(sols[1][1], 1e-12)
-        if ratio > params.flip_refine_ratio:
+        obj = spec.corners_in_part
+        if sols[0][1] > params.flip_refine_ratio * sols[1][1]:
             # close call: polish both flips (each is a local minimum) and compare again
-            obj = square_corners(spec.size)
-            polished = []
-            for T, _ in sols:
-                T2 = _refine_lm(T, obj, det.corners, K)
-                polished.append((T2, float(_marker_rms(T2, obj, det.corners, K)[0])))
-            polished.sort(key=lambda s: s[1])
-            sols = polished
-            ratio = sols[0][1] / max(sols[1][1], 1e-12)
-    cam_from_marker, rms = sols[0]
+            polished = [_refine_lm(T, obj, det.corners, K) for T, _ in sols]
+            sols = sorted(((T, _rms(T, obj, det.corners, K)) for T in polished), key=lambda s: s[1])
+        others = [m for m in part.markers if m.marker_id != spec.marker_id]
+        if frame.gray is not None and others and params.face_evidence_margin > 0:
+            min_cos = float(np.cos(np.radians(params.face_evidence_max_angle_deg)))
+            evidence = [_face_evidence(frame.gray, T, frame.dictionary, others, K, frame.dist, min_cos)
+                        for T, _ in sols]
+            if evidence[1] > evidence[0] + params.face_evidence_margin:
+                sols = [sols[1], sols[0]]
+    (cam_from_part, rms), other_rms = sols[0], (sols[1][1] if len(sols) == 2 else float("inf"))
     if not rms <= params.max_rms_px:
         return None
-    cam_from_part = cam_from_marker @ invert(spec.part_from_marker)
-    return PartObservation(part.name, cam_from_part, 1, 4, rms, PoseMethod.SINGLE_MARKER, (det.marker_id,),
-                           min(ratio, 1.0))
+    ratio = rms / other_rms if other_rms > 0 else 1.0
+    return PartObservation(part.name, cam_from_part, 1, 4, rms, PoseMethod.SINGLE_MARKER, (det.marker_id,), ratio)
 
 
-def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequence[MarkerSpec], K: np.ndarray,
+def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequence[MarkerSpec], frame: _Frame,
                   params: PerceptionParams) -> PartObservation | None:
+    K = frame.K
     obj = np.concatenate([s.corners_in_part for s in specs])
     img = np.concatenate([d.corners for d in dets])
-    # hypotheses: both IPPE flips of every marker, as part poses, with their support
-    hyps: list[tuple[int, float, np.ndarray, np.ndarray]] = []
-    for det, spec in zip(dets, specs):
-        for cam_from_marker, _ in _ippe_square(spec.size, det.corners, K):
-            cam_from_part = cam_from_marker @ invert(spec.part_from_marker)
-            rms = _marker_rms(cam_from_part, obj, img, K)
-            support = (rms < params.support_rms_px) & _faces_camera(cam_from_part, specs)
-            if support.any():
-                hyps.append((int(support.sum()), float(rms[support].mean()), support, cam_from_part))
-    hyps.sort(key=lambda h: (-h[0], h[1]))
+    # hypotheses: both IPPE flips of every marker, as part poses, scored by the markers they explain
+    poses = [T for det, spec in zip(dets, specs) for T, _ in _ippe_part_poses(spec, det.corners, K)]
+    if not poses:
+        return None
+    stack = np.array(poses)
+    support = (_marker_rms(stack, obj, img, K) < params.support_rms_px) & (_facing(stack, specs) > 0)
+    n_support = support.sum(-1)
+    order = np.argsort(-n_support, kind="stable")
     results: list[tuple[np.ndarray, np.ndarray, float]] = []  # (inliers, cam_from_part, rms)
-    for _, _, support, cam_from_part in hyps:
+    for h in order:
+        if n_support[h] == 0:
+            break
         # a hypothesis supported only by markers an evaluated one already explains cannot beat it
-        if any(not np.any(support & ~done) for done, _, _ in results):
+        if any(not np.any(support[h] & ~done) for done, _, _ in results):
             continue
-        inliers = support
-        T = cam_from_part
+        inliers = support[h]
+        T = stack[h]
         for _ in range(3):
             sel = np.repeat(inliers, 4)
             T = _refine_lm(T, obj[sel], img[sel], K)
-            rms = _marker_rms(T, obj, img, K)
-            new = (rms < params.max_marker_rms_px) & _faces_camera(T, specs)
+            new = (_marker_rms(T, obj, img, K) < params.max_marker_rms_px) & (_facing(T, specs) > 0)
             if not new.any() or np.array_equal(new, inliers):
                 break
             inliers = new
-        inliers = inliers & (rms < params.max_marker_rms_px)
+        inliers = inliers & (_marker_rms(T, obj, img, K) < params.max_marker_rms_px)
         if not inliers.any():
             continue
         sel = np.repeat(inliers, 4)
-        err = float(np.sqrt(((_project(T, obj[sel], K) - img[sel]) ** 2).sum(-1).mean()))
-        results.append((inliers, T, err))
+        results.append((inliers, T, _rms(T, obj[sel], img[sel], K)))
     if not results:
         return None
     results.sort(key=lambda r: (-int(r[0].sum()), r[2]))
@@ -555,28 +629,30 @@ def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequen
     if params.reject_conflicts and any(int(o.sum()) == int(inliers.sum()) and not np.any(o & inliers)
                                        for o, _, _ in results[1:]):
         return None  # e.g. two markers of one part that disagree: we cannot tell which one is misread
+    used = np.flatnonzero(inliers)
+    if len(used) == 1:
+        # one marker left: pose it as such (flip resolution, flip ratio)
+        return _pose_single(part, dets[used[0]], specs[used[0]], frame, params)
     if not err <= params.max_rms_px:
         return None
-    used = [d.marker_id for d, ok in zip(dets, inliers) if ok]
-    if len(used) == 1:
-        # one marker left: report it as such, with its flip ratio
-        j = int(np.flatnonzero(inliers)[0])
-        return _pose_single(part, dets[j], specs[j], K, params)
-    return PartObservation(part.name, T, len(used), 4 * len(used), err, PoseMethod.CLUSTER, tuple(used))
+    return PartObservation(part.name, T, len(used), 4 * len(used), err, PoseMethod.CLUSTER,
+                           tuple(dets[j].marker_id for j in used))
 
 
 def estimate_part_poses(detections: Sequence[MarkerDetection], K: np.ndarray, dist: np.ndarray | None,
-                        layout: FiducialLayout, params: PerceptionParams | None = None
-                        ) -> list[PartObservation]:
+                        layout: FiducialLayout, params: PerceptionParams | None = None,
+                        gray: np.ndarray | None = None) -> list[PartObservation]:
     """One pose per part with usable markers, in the order of ``layout.parts``.
 
     `K` ``(3, 3)`` intrinsics and `dist` OpenCV distortion coefficients (or None) of the image the
-    corners came from.  Parts without markers, or whose best pose exceeds ``params.max_rms_px``, or
-    whose markers disagree with no majority, are absent.
+    corners came from; `gray`, that image, lets a single detected cube face's flip be checked against
+    the cube's other faces (see `_face_evidence`).  Parts without markers, whose best pose exceeds
+    ``params.max_rms_px``, or whose markers disagree with no majority, are absent.
     """
     params = params or PerceptionParams()
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     dist_arr = None if dist is None else np.asarray(dist, dtype=np.float64).ravel()
+    frame = _Frame(K, dist_arr, gray, layout.dictionary)
     by_part: dict[int, list[tuple[MarkerDetection, MarkerSpec]]] = {}
     for det in detections:
         where = layout.index.get(det.marker_id)
@@ -590,9 +666,9 @@ def estimate_part_poses(detections: Sequence[MarkerDetection], K: np.ndarray, di
         part = layout.parts[p]
         pairs = by_part[p]
         if len(pairs) == 1:
-            obs = _pose_single(part, pairs[0][0], pairs[0][1], K, params)
+            obs = _pose_single(part, pairs[0][0], pairs[0][1], frame, params)
         else:
-            obs = _pose_cluster(part, [d for d, _ in pairs], [s for _, s in pairs], K, params)
+            obs = _pose_cluster(part, [d for d, _ in pairs], [s for _, s in pairs], frame, params)
         if obs is not None:
             out.append(obs)
     return out
@@ -602,4 +678,4 @@ def detect_parts(gray: np.ndarray, K: np.ndarray, dist: np.ndarray | None, layou
                  params: PerceptionParams | None = None) -> list[PartObservation]:
     """6D poses of the body parts seen in a ``(h, w)`` uint8 grey frame (see the module docstring)."""
     params = params or PerceptionParams()
-    return estimate_part_poses(detect_markers(gray, layout, params), K, dist, layout, params)
+    return estimate_part_poses(detect_markers(gray, layout, params), K, dist, layout, params, gray)

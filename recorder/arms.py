@@ -102,7 +102,20 @@ def load_arm(arm: str, *, fiducials: str | None, workdir: Path) -> ArmModel:
         return _load_urdf_arm(path, Path(fiducials))
     if fiducials is not None:
         raise ConfigError("--fiducials is only for URDF arms; a spec file places its own fiducials")
+    raw = load_yaml(path)
+    if isinstance(raw, dict) and "urdf" in raw:  # a placement that names its URDF
+        return _load_urdf_arm(_resolve_urdf(str(raw["urdf"]), path), path)
     return _load_spec_arm(path, workdir)
+
+
+def _resolve_urdf(ref: str, placement: Path) -> Path:
+    """``pybullet_data:REL`` (a model shipped with PyBullet) or a path relative to the placement."""
+    if ref.startswith("pybullet_data:"):
+        import pybullet_data
+
+        return Path(pybullet_data.getDataPath()) / ref.split(":", 1)[1]
+    p = Path(ref)
+    return p if p.is_absolute() else placement.parent / p
 
 
 # --- spec files -------------------------------------------------------------------------------
@@ -296,10 +309,12 @@ def _parse_camera(raw: object, where: str) -> CameraSpec:
 
 
 # --- URDF + placement -------------------------------------------------------------------------
-_PLACEMENT_KEYS = ("name", "description", "commanded_joints", "fiducials", "camera")
+_PLACEMENT_KEYS = ("name", "description", "urdf", "commanded_joints", "fiducials", "camera")
 
 
 def _load_urdf_arm(urdf: Path, placement_path: Path) -> ArmModel:
+    if not urdf.is_file():
+        raise InputFileError(f"URDF {urdf} does not exist")
     try:
         urdf_text = urdf.read_text()
         root = ET.fromstring(urdf_text)
