@@ -1,0 +1,55 @@
+"""Recorder throughput and dataset visibility.
+
+Prints rendered steps per second, the fast (synthetic) mode's steps per second with and without
+simulated motion, and the per-part marker visibility of the rendered log (plain OpenCV ArUco
+detection, the paper's Table 1 reports 86.8-91.9 %).
+
+    python benchmarks/bench_recorder.py [--arm sturm6] [--steps 100]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+from recorder.arms import load_arm
+from recorder.babble import ObserveMode, RecordSettings, record
+from recorder.scenarios import load_scenario
+from recorder.visibility import marker_visibility
+
+
+def timed(arm_name: str, out: Path, **kw: object) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        arm = load_arm(arm_name, fiducials=None, workdir=Path(tmp))
+        scenario = load_scenario("babble", arm)
+        settings = RecordSettings(**kw)  # type: ignore[arg-type]
+        t0 = time.perf_counter()
+        record(arm, scenario, settings, out, force=True)
+        return settings.steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--arm", default="sturm6")
+    ap.add_argument("--steps", type=int, default=100)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        rendered = timed(args.arm, d / "r.mcap", steps=args.steps, observe=ObserveMode.CAMERA)
+        fast_drive = timed(args.arm, d / "s.mcap", steps=args.steps, observe=ObserveMode.SYNTHETIC)
+        fast_teleport = timed(args.arm, d / "t.mcap", steps=args.steps, observe=ObserveMode.SYNTHETIC, teleport=True)
+        vis = marker_visibility(d / "r.mcap")
+        size_kb = (d / "r.mcap").stat().st_size / 1024 / args.steps
+    print(f"arm {args.arm}, {args.steps} steps per run, one process")
+    print(f"  rendered (camera, PNG, driven)       {rendered:7.1f} steps/s   {size_kb:.1f} kB/step")
+    print(f"  fast mode (synthetic, driven)        {fast_drive:7.1f} steps/s   ({fast_drive / rendered:.1f}x rendered)")
+    print(f"  fast mode (synthetic, --motion teleport) {fast_teleport:5.1f} steps/s   ({fast_teleport / rendered:.1f}x rendered)")
+    print(f"  marker visibility (OpenCV ArUco defaults, {vis.frames} frames): mean {vis.mean_rate:.1%}"
+          "   [paper, Table 1: 91.9 % / 79.0 %]")
+    for part, rate in vis.rate.items():
+        print(f"    {part:12s} {rate:6.1%}")
+
+
+if __name__ == "__main__":
+    main()
