@@ -75,7 +75,7 @@ def naive_parts(gray: np.ndarray, K: np.ndarray, dist: np.ndarray, layout: Fiduc
         part = layout.part_of(det.marker_id)
         assert spec is not None and part is not None
         ok, rvec, tvec = cv2.solvePnP(square_corners(spec.size), det.corners, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        if not ok:
+        if not ok or not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
             continue
         cam_from_marker = np.eye(4)
         cam_from_marker[:3, :3] = cv2.Rodrigues(rvec)[0]

@@ -227,14 +227,19 @@ class PerceptionParams:
     max_rms_px: float = 2.0
     #: a marker whose corners' RMS error under its cluster's pose exceeds this is an outlier
     max_marker_rms_px: float = 2.0
+    #: a corner whose error under its cluster's pose exceeds this is left out (p99 of good ones: 1.2 px)
+    max_corner_px: float = 1.5
     #: hypothesis stage: markers within this RMS (px) of an unrefined single-marker pose count as support
     support_rms_px: float = 6.0
     #: single marker: the two IPPE flips are "close" when their error ratio exceeds this; both are
     #: then refined with Levenberg-Marquardt and the lower error wins
     flip_refine_ratio: float = 0.5
+    #: single marker whose flip the other faces did not decide: dropped when the chosen flip's error
+    #: is more than this fraction of the other's (1 keeps every pose)
+    max_flip_ratio: float = 0.6
     #: single cube face: prefer the flip that the cube's other faces in the image support by this much
     #: (0 switches the check off); faces more oblique than the angle are not looked at
-    face_evidence_margin: float = 0.2
+    face_evidence_margin: float = 0.3
     face_evidence_max_angle_deg: float = 80.0
     #: several markers of one part that split into equally large disagreeing groups: drop the part
     reject_conflicts: bool = True
@@ -258,7 +263,7 @@ class PerceptionParams:
         for name in ("edge_samples", "edge_passes"):
             if getattr(self, name) < (3 if name == "edge_samples" else 0):
                 raise ConfigError(f"perception.{name} is too small: {getattr(self, name)}")
-        for name in ("max_rms_px", "max_marker_rms_px", "support_rms_px", "edge_band_cells",
+        for name in ("max_rms_px", "max_marker_rms_px", "max_corner_px", "support_rms_px", "edge_band_cells",
                      "min_marker_perimeter_rate"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"perception.{name} must be positive, got {getattr(self, name)}")
@@ -287,7 +292,10 @@ class MarkerDetection:
 
 
 class PoseMethod(str, Enum):
+    """How a part's pose was found."""
+
     SINGLE_MARKER = "single-marker"  # IPPE on one square, flip chosen by reprojection error
+    SINGLE_MARKER_FACES = "single-marker-faces"  # IPPE on one square, flip chosen by the part's other faces
     CLUSTER = "cluster"  # several markers of one rigid part in one Levenberg-Marquardt PnP
 
 
@@ -486,8 +494,8 @@ def _ippe_part_poses(spec: MarkerSpec, corners: np.ndarray, K: np.ndarray) -> li
     marker_from_part = invert(spec.part_from_marker)
     sols = []
     for r, t, e in zip(rvecs[:n], tvecs[:n], np.asarray(errors).ravel()[:n]):
-        if float(np.ravel(t)[2]) <= 0:
-            continue
+        if not (np.isfinite(r).all() and np.isfinite(t).all() and float(np.ravel(t)[2]) > 0):
+            continue  # a degenerate quad
         # OpenCV's error is sqrt(sum of squared residuals / 2N); ours is per corner, sqrt(.. / N)
         sols.append((_matrix(r, t) @ marker_from_part, float(e) * _SQRT2))
     sols.sort(key=lambda s: s[1])
@@ -568,6 +576,7 @@ def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, frame: 
     sols = _ippe_part_poses(spec, det.corners, K)
     if not sols:
         return None
+    method = PoseMethod.SINGLE_MARKER
     if len(sols) == 2:
         obj = spec.corners_in_part
         if sols[0][1] > params.flip_refine_ratio * sols[1][1]:
@@ -579,13 +588,51 @@ def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, frame: 
             min_cos = float(np.cos(np.radians(params.face_evidence_max_angle_deg)))
             evidence = [_face_evidence(frame.gray, T, frame.dictionary, others, K, frame.dist, min_cos)
                         for T, _ in sols]
-            if evidence[1] > evidence[0] + params.face_evidence_margin:
-                sols = [sols[1], sols[0]]
+            if abs(evidence[1] - evidence[0]) > params.face_evidence_margin:
+                method = PoseMethod.SINGLE_MARKER_FACES
+                if evidence[1] > evidence[0]:
+                    sols = [sols[1], sols[0]]
     (cam_from_part, rms), other_rms = sols[0], (sols[1][1] if len(sols) == 2 else float("inf"))
     if not rms <= params.max_rms_px:
         return None
     ratio = rms / other_rms if other_rms > 0 else 1.0
-    return PartObservation(part.name, cam_from_part, 1, 4, rms, PoseMethod.SINGLE_MARKER, (det.marker_id,), ratio)
+    if method is PoseMethod.SINGLE_MARKER and ratio > params.max_flip_ratio:
+        return None  # the flip is a coin toss: a pose off by twice the marker's tilt is worse than none
+    return PartObservation(part.name, cam_from_part, 1, 4, rms, method, (det.marker_id,), ratio)
+
+
+def _fit_cluster(T: np.ndarray, inliers: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray,
+                 specs: Sequence[MarkerSpec], params: PerceptionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt from `T` on the `inliers` markers, re-deciding inliers until stable.
+
+    Returns the pose, the inlier markers ``(m,)`` and the corners used ``(4m,)``: a corner whose
+    residual exceeds ``max_corner_px`` is left out (one at a time, worst first), and a marker that
+    loses two corners is an outlier.
+    """
+    corners = np.repeat(inliers, 4)
+    for _ in range(4):
+        T = _refine_lm(T, obj[corners], img[corners], K)
+        rms = _marker_rms(T, obj, img, K)
+        new = (rms < params.max_marker_rms_px) & (_facing(T, specs) > 0)
+        if not new.any():
+            return T, new, np.repeat(new, 4)
+        if not np.array_equal(new, inliers):
+            inliers = new
+            corners = np.repeat(inliers, 4)
+            continue
+        resid = np.linalg.norm(_project(T, obj, K) - img, axis=-1)
+        resid = np.where(corners & np.isfinite(resid), resid, 0.0)
+        worst = int(np.argmax(resid))
+        if resid[worst] <= params.max_corner_px:
+            break
+        corners = corners.copy()
+        corners[worst] = False
+        lost = (~corners).reshape(-1, 4).sum(-1)
+        inliers = inliers & (lost < 2)
+        corners &= np.repeat(inliers, 4)
+        if not inliers.any():
+            break
+    return T, inliers, corners
 
 
 def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequence[MarkerSpec], frame: _Frame,
@@ -600,34 +647,22 @@ def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequen
     stack = np.array(poses)
     support = (_marker_rms(stack, obj, img, K) < params.support_rms_px) & (_facing(stack, specs) > 0)
     n_support = support.sum(-1)
-    order = np.argsort(-n_support, kind="stable")
-    results: list[tuple[np.ndarray, np.ndarray, float]] = []  # (inliers, cam_from_part, rms)
-    for h in order:
+    results: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = []  # inliers, pose, corners, rms
+    for h in np.argsort(-n_support, kind="stable"):
         if n_support[h] == 0:
             break
         # a hypothesis supported only by markers an evaluated one already explains cannot beat it
-        if any(not np.any(support[h] & ~done) for done, _, _ in results):
+        if any(not np.any(support[h] & ~r[0]) for r in results):
             continue
-        inliers = support[h]
-        T = stack[h]
-        for _ in range(3):
-            sel = np.repeat(inliers, 4)
-            T = _refine_lm(T, obj[sel], img[sel], K)
-            new = (_marker_rms(T, obj, img, K) < params.max_marker_rms_px) & (_facing(T, specs) > 0)
-            if not new.any() or np.array_equal(new, inliers):
-                break
-            inliers = new
-        inliers = inliers & (_marker_rms(T, obj, img, K) < params.max_marker_rms_px)
-        if not inliers.any():
-            continue
-        sel = np.repeat(inliers, 4)
-        results.append((inliers, T, _rms(T, obj[sel], img[sel], K)))
+        T, inliers, corners = _fit_cluster(stack[h], support[h], obj, img, K, specs, params)
+        if inliers.any():
+            results.append((inliers, T, corners, _rms(T, obj[corners], img[corners], K)))
     if not results:
         return None
-    results.sort(key=lambda r: (-int(r[0].sum()), r[2]))
-    inliers, T, err = results[0]
-    if params.reject_conflicts and any(int(o.sum()) == int(inliers.sum()) and not np.any(o & inliers)
-                                       for o, _, _ in results[1:]):
+    results.sort(key=lambda r: (-int(r[0].sum()), r[3]))
+    inliers, T, corners, err = results[0]
+    if params.reject_conflicts and any(int(r[0].sum()) == int(inliers.sum()) and not np.any(r[0] & inliers)
+                                       for r in results[1:]):
         return None  # e.g. two markers of one part that disagree: we cannot tell which one is misread
     used = np.flatnonzero(inliers)
     if len(used) == 1:
@@ -635,7 +670,7 @@ def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequen
         return _pose_single(part, dets[used[0]], specs[used[0]], frame, params)
     if not err <= params.max_rms_px:
         return None
-    return PartObservation(part.name, T, len(used), 4 * len(used), err, PoseMethod.CLUSTER,
+    return PartObservation(part.name, T, len(used), int(corners.sum()), err, PoseMethod.CLUSTER,
                            tuple(dets[j].marker_id for j in used))
 
 
