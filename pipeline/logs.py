@@ -9,7 +9,7 @@ import json
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import IO, Any
 
@@ -74,7 +74,7 @@ def header(t_ns: int, frame_id: str = "") -> dict[str, Any]:
     return {"stamp": stamp_from_ns(t_ns), "frame_id": frame_id}
 
 
-@lru_cache(maxsize=None)
+@cache
 def msgdef(typename: str) -> str:
     """ROS 2 message definition text (with dependencies) of a standard type, from rosbags."""
     from rosbags.typesys import Stores, get_typestore

@@ -78,6 +78,10 @@ class MarkerSpec:
     size: float  # side of the black square, m
     part_from_marker: np.ndarray = field(repr=False)
     corners_in_part: np.ndarray = field(repr=False)
+    marker_from_part: np.ndarray = field(repr=False, init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "marker_from_part", invert(self.part_from_marker))
 
 
 @dataclass(frozen=True)
@@ -491,7 +495,7 @@ def _ippe_part_poses(spec: MarkerSpec, corners: np.ndarray, K: np.ndarray) -> li
     """Both IPPE solutions of one marker as ``cam_from_part``, with their RMS error (px), best first."""
     n, rvecs, tvecs, errors = cv2.solvePnPGeneric(square_corners(spec.size), corners.reshape(4, 1, 2), K, None,
                                                   flags=cv2.SOLVEPNP_IPPE_SQUARE)
-    marker_from_part = invert(spec.part_from_marker)
+    marker_from_part = spec.marker_from_part
     sols = []
     for r, t, e in zip(rvecs[:n], tvecs[:n], np.asarray(errors).ravel()[:n]):
         if not (np.isfinite(r).all() and np.isfinite(t).all() and float(np.ravel(t)[2]) > 0):

@@ -10,11 +10,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from ._pybullet import pb
 
 from pipeline.errors import InputFileError
 from pipeline.transforms import CV_FROM_GL, invert, matrix_from_pose, matrix_from_rotvec, pose_from_matrix
 
+from ._pybullet import pb
 from .arms import ArmModel, CameraSpec, FiducialSpec
 from .fiducials import marker_corners, part_from_markers, visual_mesh
 
@@ -193,7 +193,7 @@ class Simulation:
         cam_from_world = invert(self.camera.world_from_cam)
         out = []
         margin = 3.0
-        for (fid, frames, corners), world_from_part in zip(self._markers, world_from_parts):
+        for (_fid, frames, corners), world_from_part in zip(self._markers, world_from_parts):
             seen = False
             for part_from_marker in frames:
                 cam_from_marker = cam_from_world @ world_from_part @ part_from_marker
