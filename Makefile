@@ -21,6 +21,7 @@ demo: $(STAMP)
 	@echo "demo: the log is datasets/logs/blocked.mcap (open it in Foxglove, or: $(BIN)/pipeline inspect datasets/logs/blocked.mcap)"
 
 test: $(STAMP)
+	$(BIN)/ruff check pipeline recorder tests benchmarks
 	$(BIN)/pytest -q
 
 test-quick: $(STAMP)

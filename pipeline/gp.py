@@ -54,7 +54,12 @@ DEFAULT_NOISE_RATIOS: tuple[float, ...] = tuple(float(10.0 ** (k / 2)) for k in 
 # A model whose mask drops more than this fraction of its cluster's rows gets its own
 # eigendecomposition: the Schur correction costs O(|D|^2 n) per grid point, the eigendecomposition
 # O(n^3) per length scale.
-_MAX_DROPPED_FRACTION = 0.3
+_MAX_DROPPED_FRACTION = 0.5
+# Eigenvalues of R below this fraction of the largest are at the round-off level of the
+# eigendecomposition; they count as zero (their eigenvectors drop out of the per-model algebra).
+_EIGEN_FLOOR = 1e-14
+# Stacked small factorisations per numpy call: larger stacks fall out of cache.
+_MAX_FACTORS_PER_CALL = 400
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _TINY = 1e-300
 
@@ -335,79 +340,114 @@ class _ClusterFit:
 
 
 @dataclass(frozen=True)
-class _Dropped:
-    """Padded indices of the rows each mask drops from its cluster (pad entries are ``pad``)."""
+class _Bucket:
+    """Models of a cluster with similar numbers of dropped rows, padded to ``dmax`` dropped rows.
 
-    index: np.ndarray  # (g, dmax) int
-    valid: np.ndarray  # (g, dmax) bool
+    ``rows``: dropped rows, padded with the cluster size (a zero row of the eigenvectors).
+    ``flat``: flat indices into the ``(u + dmax_all)^2`` matrix over the dropped-row union, padded
+    to distinct diagonal entries of its identity tail so that padding factors as identity."""
 
-    @classmethod
-    def of(cls, masks: np.ndarray, pad: int, position: np.ndarray | None = None) -> _Dropped:
-        dropped = ~masks
-        dmax = int(dropped.sum(axis=1).max(initial=0))
-        index = np.full((masks.shape[0], dmax), pad, dtype=np.intp)
-        valid = np.zeros((masks.shape[0], dmax), dtype=bool)
-        for g, row in enumerate(dropped):
-            idx = np.flatnonzero(row)
-            index[g, :idx.size] = idx if position is None else position[idx]
-            valid[g, :idx.size] = True
-        return cls(index, valid)
+    models: np.ndarray  # (mb,)
+    rows: np.ndarray  # (mb, dmax)
+    flat: np.ndarray  # (mb, dmax * dmax)
+    n_dropped: np.ndarray  # (mb,)
 
     @property
     def dmax(self) -> int:
-        return int(self.index.shape[1])
+        return int(self.rows.shape[1])
+
+
+def _buckets(masks: np.ndarray, group: np.ndarray, union: np.ndarray, pad_total: int,
+             max_models: int) -> list[_Bucket]:
+    n = masks.shape[1]
+    position = np.full(n, -1, dtype=np.intp)
+    position[union] = np.arange(union.size)
+    size = union.size + pad_total
+    dropped = ~masks[group]
+    n_dropped = dropped.sum(axis=1)
+    order = np.argsort(n_dropped, kind="stable")
+    order = order[n_dropped[order] > 0]
+    out = []
+    for start in range(0, order.size, max_models):
+        models = order[start:start + max_models]
+        dmax = int(n_dropped[models].max())
+        rows = np.full((models.size, dmax), n, dtype=np.intp)
+        upos = np.broadcast_to(union.size + np.arange(dmax), (models.size, dmax)).copy()
+        for i, model in enumerate(models):
+            idx = np.flatnonzero(dropped[model])
+            rows[i, :idx.size] = idx
+            upos[i, :idx.size] = position[idx]
+        flat = (upos[:, :, None] * size + upos[:, None, :]).reshape(models.size, -1)
+        out.append(_Bucket(models=models, rows=rows, flat=flat, n_dropped=n_dropped[models]))
+    return out
 
 
 def _fit_cluster(x: np.ndarray, centred: np.ndarray, masks: np.ndarray, group: np.ndarray,
                  grid: GPGrid) -> _ClusterFit:
-    """Models ``centred (mc, nc, 12)`` (0 off their masks) whose masks ``(g, nc)`` drop few rows."""
+    """Models ``centred (mc, nc, 12)`` (0 off their masks ``masks[group]``, ``masks (g, nc)``).
+
+    Per length scale, with ``R = Q diag(s) Q^T`` and ``e_j = s_j / (s_j + lambda)``:
+    ``lambda y^T (R + lambda I)^-1 y = |y|^2 - sum_j e_j z_j^2`` (``z = Q^T y``) and
+    ``log det (R + lambda I) = sum_j log(s_j + lambda)``. For a model that drops rows ``D`` (``y_D =
+    0``), ``lambda [(R + lambda I)^-1]_DD = G = I - Q_D diag(e) Q_D^T`` and ``lambda [(R + lambda
+    I)^-1 y]_D = -H``, ``H = Q_D diag(e) z``; the Schur complement gives ``log det (R_MM + lambda I)
+    = log det (R + lambda I) + log det G - |D| log lambda`` and ``lambda y_M^T (R_MM + lambda I)^-1
+    y_M = |y|^2 - sum_j e_j z_j^2 - |chol(G)^-1 H|^2``. Eigenvalues below the round-off level of
+    the eigendecomposition count as zero, which drops their columns (``e_j = 0``).
+    """
     mc, nc, p = centred.shape
     lam = np.asarray(grid.noise_ratios)
     n_lam = lam.size
+    log_lam = np.log(lam)
     n_rows = masks.sum(axis=1)[group].astype(np.float64)
     sqdist = _sqdist(x, x)
     y_flat = centred.transpose(1, 0, 2).reshape(nc, mc * p)
+    yy = (centred**2).sum(axis=(1, 2))
 
-    dropped = _Dropped.of(masks, pad=nc)
     union = np.flatnonzero((~masks).any(axis=0))
-    position = np.full(nc, -1, dtype=np.intp)
-    position[union] = np.arange(union.size)
-    dropped_u = _Dropped.of(masks, pad=union.size, position=position)
-    pad_block = _pad_identity(dropped.valid)  # (g, dmax, dmax)
-    keep_block = dropped.valid[:, :, None] & dropped.valid[:, None, :]
+    pad_total = int((~masks).sum(axis=1).max(initial=0))
+    buckets = _buckets(masks, group, union, pad_total, max_models=max(8, _MAX_FACTORS_PER_CALL // n_lam))
+    size = union.size + pad_total
 
     lml_grid = np.empty((mc, len(grid.length_scales), n_lam))
     eigen = []
     for a, length_scale in enumerate(grid.length_scales):
-        corr = np.exp(sqdist * (-0.5 / length_scale**2))
-        s, q = np.linalg.eigh(corr)
+        s, q = np.linalg.eigh(np.exp(sqdist * (-0.5 / length_scale**2)))
         s = np.maximum(s, 0.0)
         eigen.append((s, q))
-        inv_shift = 1.0 / (s[:, None] + lam[None, :])  # (nc, n_lam)
-        logdet = np.broadcast_to(np.log(s[:, None] + lam[None, :]).sum(axis=0), (mc, n_lam))
-        z = (q.T @ y_flat).reshape(nc, mc, p)
-        quad = (z**2).sum(axis=2).T @ inv_shift  # (mc, n_lam)
-        if dropped.dmax:
-            # [P(lambda)]_DD for every mask and lambda, from the rows any mask drops
-            q_u = q[union]
-            p_uu = np.zeros((n_lam, union.size + 1, union.size + 1))
+        keep = s > _EIGEN_FLOOR * max(s[-1], 1.0)
+        s_r, q_r = s[keep], q[:, keep]
+        r = s_r.size
+        e = s_r[:, None] / (s_r[:, None] + lam[None, :])  # (r, n_lam)
+        z = (q_r.T @ y_flat).reshape(r, mc, p)
+        lam_quad = yy[:, None] - (z**2).sum(axis=2).T @ e  # (mc, n_lam): lambda * quadratic form
+        logdet = np.log(s_r[:, None] + lam[None, :]).sum(axis=0) + (nc - r) * log_lam
+        logdet = np.repeat(logdet[None, :], mc, axis=0)
+        if buckets:
+            q_u = q_r[union]
+            g_ext = np.zeros((n_lam, size, size))
             for j in range(n_lam):
-                p_uu[j, :-1, :-1] = (q_u * inv_shift[:, j]) @ q_u.T
-            idx = dropped_u.index
-            p_dd = p_uu[:, idx[:, :, None], idx[:, None, :]].transpose(1, 0, 2, 3)  # (g, n_lam, d, d)
-            p_dd = p_dd * keep_block[:, None] + pad_block[:, None]
-            chol = np.linalg.cholesky(p_dd)
-            logdet = logdet + 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)[group]
-            # [P(lambda) y]_D for every model and lambda
-            q_d = np.vstack([q, np.zeros((1, nc))])[dropped.index[group]]  # (mc, d, nc)
-            rhs = z.transpose(1, 0, 2)[:, :, None, :] * inv_shift[None, :, :, None]  # (mc, nc, n_lam, p)
-            b = (q_d @ rhs.reshape(mc, nc, n_lam * p)).reshape(mc, dropped.dmax, n_lam, p)
-            v = np.linalg.solve(chol[group], b.transpose(0, 2, 1, 3))  # (mc, n_lam, d, p)
-            quad = quad - (v**2).sum(axis=(2, 3))
-        lml_grid[:, a, :] = _profile_lml(quad, logdet, n_rows, p)
+                g_ext[j, :union.size, :union.size] = -(q_u * e[:, j]) @ q_u.T
+            g_ext[:, np.arange(size), np.arange(size)] += 1.0
+            g_flat = g_ext.reshape(n_lam, size * size)
+            q_ext = np.vstack([q_r, np.zeros((1, r))])
+            for b in buckets:
+                mb, dm = b.models.size, b.dmax
+                g_dd = np.take(g_flat, b.flat, axis=1).reshape(n_lam, mb, dm, dm).transpose(1, 0, 2, 3)
+                chol = np.linalg.cholesky(g_dd)  # (mb, n_lam, dm, dm)
+                logdet[b.models] += (2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
+                                     - b.n_dropped[:, None] * log_lam[None, :])
+                zb = z[:, b.models, :].transpose(1, 0, 2)  # (mb, r, p)
+                h = q_ext[b.rows] @ (zb[:, :, None, :] * e[None, :, :, None]).reshape(mb, r, n_lam * p)
+                h = h.reshape(mb, dm, n_lam, p).transpose(0, 2, 1, 3)  # (mb, n_lam, dm, p)
+                lam_quad[b.models] -= (_forward_substitution(chol, h) ** 2).sum(axis=(2, 3))
+        lml_grid[:, a, :] = _profile_lml(lam_quad / lam[None, :], logdet, n_rows, p)
 
     best = lml_grid.reshape(mc, -1).argmax(axis=1)
     a_best, j_best = np.unravel_index(best, lml_grid.shape[1:])
+    dropped = _Dropped.of(masks, pad=nc)
+    pad_block = _pad_identity(dropped.valid)
+    keep_block = dropped.valid[:, :, None] & dropped.valid[:, None, :]
     weights = np.empty((mc, nc, p))
     precision_diag = np.empty((mc, nc))
     for a in np.unique(a_best):
@@ -420,6 +460,45 @@ def _fit_cluster(x: np.ndarray, centred: np.ndarray, masks: np.ndarray, group: n
     weights[off] = 0.0
     precision_diag[off] = np.nan
     return _ClusterFit(lml_grid=lml_grid, best=best, weights=weights, precision_diag=precision_diag)
+
+
+def _forward_substitution(lower: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``lower^-1 rhs`` for stacks of lower-triangular ``(..., d, d)`` and ``(..., d, p)``.
+
+    A loop over the ``d`` rows vectorised over the stack: numpy has no batched triangular solve,
+    and its general batched solve costs several times a Cholesky factorisation."""
+    out = np.empty_like(rhs)
+    d = lower.shape[-1]
+    for i in range(d):
+        acc = rhs[..., i, :]
+        if i:
+            acc = acc - (lower[..., i:i + 1, :i] @ out[..., :i, :])[..., 0, :]
+        out[..., i, :] = acc / lower[..., i, i, None]
+    return out
+
+
+@dataclass(frozen=True)
+class _Dropped:
+    """Padded indices of the rows each mask drops from its cluster (pad entries are ``pad``)."""
+
+    index: np.ndarray  # (g, dmax) int
+    valid: np.ndarray  # (g, dmax) bool
+
+    @classmethod
+    def of(cls, masks: np.ndarray, pad: int) -> _Dropped:
+        dropped = ~masks
+        dmax = int(dropped.sum(axis=1).max(initial=0))
+        index = np.full((masks.shape[0], dmax), pad, dtype=np.intp)
+        valid = np.zeros((masks.shape[0], dmax), dtype=bool)
+        for g, row in enumerate(dropped):
+            idx = np.flatnonzero(row)
+            index[g, :idx.size] = idx
+            valid[g, :idx.size] = True
+        return cls(index, valid)
+
+    @property
+    def dmax(self) -> int:
+        return int(self.index.shape[1])
 
 
 def _weights(s: np.ndarray, q: np.ndarray, centred: np.ndarray, lam: np.ndarray, dropped: _Dropped,

@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 
 from .errors import ConfigError
-from .transforms import invert, matrix_from_pose
+from .transforms import invert, matrix_from_pose, rotation_angle
 
 #: the only marker frame convention we read (see the module docstring of recorder.fiducials)
 MARKER_FRAME = "opencv-aruco"
@@ -241,6 +241,8 @@ class PerceptionParams:
     #: single marker whose flip the other faces did not decide: dropped when the chosen flip's error
     #: is more than this fraction of the other's (1 keeps every pose)
     max_flip_ratio: float = 0.6
+    #: ...unless the two flips are within this angle of each other (a marker seen nearly head-on)
+    flip_tolerance_deg: float = 10.0
     #: single cube face: prefer the flip that the cube's other faces in the image support by this much
     #: (0 switches the check off); faces more oblique than the angle are not looked at
     face_evidence_margin: float = 0.3
@@ -502,6 +504,14 @@ def _ippe_part_poses(spec: MarkerSpec, corners: np.ndarray, K: np.ndarray) -> li
             continue  # a degenerate quad
         # OpenCV's error is sqrt(sum of squared residuals / 2N); ours is per corner, sqrt(.. / N)
         sols.append((_matrix(r, t) @ marker_from_part, float(e) * _SQRT2))
+    if not sols:
+        # IPPE's homography decomposition breaks down for an exactly head-on square (NaN); SQPnP does
+        # not, and head-on there is no flip to choose
+        obj = square_corners(spec.size)
+        ok, r, t = cv2.solvePnP(obj, corners.reshape(4, 1, 2), K, None, flags=cv2.SOLVEPNP_SQPNP)
+        if ok and np.isfinite(r).all() and np.isfinite(t).all() and float(np.ravel(t)[2]) > 0:
+            cam_from_marker = _matrix(r, t)
+            sols.append((cam_from_marker @ marker_from_part, _rms(cam_from_marker, obj, corners, K)))
     sols.sort(key=lambda s: s[1])
     return sols
 
@@ -600,8 +610,10 @@ def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, frame: 
     if not rms <= params.max_rms_px:
         return None
     ratio = rms / other_rms if other_rms > 0 else 1.0
-    if method is PoseMethod.SINGLE_MARKER and ratio > params.max_flip_ratio:
-        return None  # the flip is a coin toss: a pose off by twice the marker's tilt is worse than none
+    if method is PoseMethod.SINGLE_MARKER and ratio > params.max_flip_ratio and len(sols) == 2:
+        apart = float(np.degrees(rotation_angle(sols[0][0][:3, :3].T @ sols[1][0][:3, :3])))
+        if apart > params.flip_tolerance_deg:
+            return None  # a coin toss between poses this far apart: no pose is better than a wrong one
     return PartObservation(part.name, cam_from_part, 1, 4, rms, method, (det.marker_id,), ratio)
 
 
