@@ -9,6 +9,7 @@ import click
 from . import __version__
 from . import logs as L
 from .clitools import run
+from .errors import ConfigError
 
 
 @click.group(help="Learn a robot's body schema from logs of its own motor babbling.")
@@ -38,6 +39,46 @@ def inspect_command(log: Path, as_json: bool) -> None:
         click.echo(f"  {t:28s} {typ:34s} {n:6d}")
     if reader.truncated:
         click.echo("  (the file is truncated: read up to its last complete chunk)")
+
+
+@cli.command("extract", help="Extract self-observations (part poses) and actions from a log into Parquet tables.")
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output directory (default: datasets/extracted/<log name>).")
+@click.option("--image-topic", default=L.TOPIC_IMAGE, show_default=True)
+@click.option("--camera-info-topic", default=L.TOPIC_CAMERA_INFO, show_default=True)
+@click.option("--command-topic", default=L.TOPIC_COMMAND, show_default=True)
+@click.option("--observed-topic", default=L.TOPIC_OBSERVED, show_default=True,
+              help="Pre-computed part poses (tf2_msgs/TFMessage); used instead of images when present.")
+@click.option("--settle-ms", default=0.0, show_default=True, type=float,
+              help="Pair each frame with the latest command sent at least this long before it.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
+def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
+                    observed_topic: str, settle_ms: float, as_json: bool) -> None:
+    import sys
+
+    from .extract import ExtractParams, extract, write_outputs
+
+    if settle_ms < 0:
+        raise ConfigError(f"--settle-ms must not be negative, got {settle_ms}")
+    out_dir = out_dir or Path("datasets/extracted") / log.stem
+    params = ExtractParams(image_topic, camera_info_topic, command_topic, observed_topic, settle_ms)
+    with click.progressbar(length=0, label=f"extracting {log.name}", file=sys.stderr) as bar:
+        result = extract(log, params, progress=bar.update)
+    write_outputs(result, out_dir)
+    s = result.summary
+    if s["truncated"]:
+        click.echo(f"pipeline: warning: {log} is truncated; kept its {s['steps']} complete steps", err=True)
+    rates = ", ".join(f"{p} {r:.0%}" for p, r in s["detection_rate"].items())
+    click.echo(f"wrote {out_dir}/observations.parquet ({result.observations.num_rows} rows), actions.parquet "
+               f"({s['steps']} steps, {len(s['joints'])} joints), summary.json; detection per part: {rates}", err=True)
+    if "error_vs_ground_truth" in s:
+        e = s["error_vs_ground_truth"]
+        click.echo(f"  against ground truth: translation median {e['translation_mm']['median']:.1f} mm "
+                   f"(p95 {e['translation_mm']['p95']:.1f}), rotation median {e['rotation_deg']['median']:.2f} deg "
+                   f"(p95 {e['rotation_deg']['p95']:.2f})", err=True)
+    if as_json:
+        click.echo(json.dumps(s, indent=1))
 
 
 def main() -> None:
