@@ -81,6 +81,23 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
         click.echo(json.dumps(s, indent=1))
 
 
+@cli.command("import-measurements",
+             help="Import real measurements (industrial_calibration YAML: joints + camera-to-target pose) as extract tables.")
+@click.argument("measurements", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--part", default="target", show_default=True, help="Name of the observed body part.")
+@click.option("--joint-names", default=None, help="Comma-separated joint names (default joint_1, joint_2, ...).")
+def import_measurements_command(measurements: Path, out_dir: Path, part: str, joint_names: str | None) -> None:
+    from .extract import write_outputs
+    from .importers import import_measurements
+
+    names = [n.strip() for n in joint_names.split(",")] if joint_names else None
+    result = import_measurements(measurements, part=part, joint_names=names)
+    write_outputs(result, out_dir)
+    click.echo(f"wrote {out_dir}: {result.summary['steps']} steps of {len(result.summary['joints'])} joints "
+               f"observing '{part}'", err=True)
+
+
 def main() -> None:
     run(cli, "pipeline")
 

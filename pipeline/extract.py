@@ -22,7 +22,7 @@ from . import __version__
 from . import logs as L
 from . import tables as T
 from .errors import InputFileError, LogFormatError
-from .transforms import pose_from_matrix, transform_from_ros
+from .transforms import pose_from_matrix, pose_from_ros, transform_from_ros
 
 
 @dataclass(frozen=True)
@@ -75,7 +75,7 @@ def _grouped(messages: Iterator[L.LogMessage]) -> Iterator[list[L.LogMessage]]:
 
 def extract(log: Path, params: ExtractParams = ExtractParams(),
             progress: Callable[[int], None] | None = None) -> ExtractResult:
-    reader = L.LogReader(log)
+    reader = L.open_log(log)
     header = reader.header()
     topics = reader.topics()
     if params.command_topic not in topics:
@@ -146,7 +146,7 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                     continue
                 poses = [(o.part, o.cam_from_part, o.n_markers, o.reprojection_px) for o in found]
             else:
-                poses = [(t.child_frame_id, transform_from_ros(t.transform), 0, math.nan) for t in m.message.transforms]
+                poses = _given_poses(m)
             step = counts.steps
             counts.steps += 1
             action_rows.append((step, m.log_time_ns, commands[0][1]))
@@ -199,6 +199,20 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                              "p95": float(np.degrees(np.percentile(e[:, 1], 95)))},
         }
     return ExtractResult(observations, actions, summary)
+
+
+def _given_poses(m: L.LogMessage) -> list[tuple[str, np.ndarray, int, float]]:
+    """Part poses a log carries already: TFMessage (parts named by child frame), PoseArray
+    (``<topic>/<index>``) or PoseStamped (the topic's last name)."""
+    if m.typename.endswith("TFMessage"):
+        return [(t.child_frame_id, transform_from_ros(t.transform), 0, math.nan) for t in m.message.transforms]
+    if m.typename.endswith("PoseArray"):
+        return [(f"{m.topic.rstrip('/').split('/')[-1]}/{i}", pose_from_ros(p), 0, math.nan)
+                for i, p in enumerate(m.message.poses)]
+    if m.typename.endswith("PoseStamped"):
+        return [(m.topic.rstrip("/").split("/")[-1], pose_from_ros(m.message.pose), 0, math.nan)]
+    raise LogFormatError(f"topic {m.topic} has type {m.typename}; expected tf2_msgs/TFMessage, "
+                         "geometry_msgs/PoseArray or geometry_msgs/PoseStamped")
 
 
 def _part_order(header: L.LogHeader, seen: dict[str, int]) -> list[str]:

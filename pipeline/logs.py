@@ -245,3 +245,58 @@ class LogReader:
             elif isinstance(record, Message) and record.channel_id in channels:
                 counts[channels[record.channel_id][0]] += 1
         return {topic: (typ, counts[topic]) for topic, typ in channels.values()}
+
+
+class BagReader:
+    """ROS 1 ``.bag`` files and ROS 2 bag directories, through rosbags' AnyReader.
+
+    Same interface as `LogReader`; bags carry no attachments or recording metadata.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.truncated = False
+
+    def _open(self) -> Any:
+        from rosbags.highlevel import AnyReader
+
+        try:
+            return AnyReader([self.path])
+        except Exception as exc:  # rosbags raises its own error types per format
+            raise LogFormatError(f"{self.path}: cannot open as a bag: {exc}") from None
+
+    def header(self) -> LogHeader:
+        return LogHeader()
+
+    def topics(self) -> dict[str, tuple[str, int]]:
+        with self._open() as reader:
+            out: dict[str, tuple[str, int]] = {}
+            for c in reader.connections:
+                typ, n = out.get(c.topic, (c.msgtype, 0))
+                out[c.topic] = (typ, n + c.msgcount)
+            return out
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
+        wanted = None if topics is None else set(topics)
+        with self._open() as reader:
+            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                yield LogMessage(conn.topic, conn.msgtype, int(t_ns), reader.deserialize(raw, conn.msgtype))
+
+
+def open_log(path: str | os.PathLike[str]) -> LogReader | BagReader:
+    """An MCAP file, a ROS 1 ``.bag`` or a ROS 2 bag directory, by content rather than name."""
+    p = Path(path)
+    if p.is_dir():
+        if not (p / "metadata.yaml").is_file():
+            raise LogFormatError(f"{p} is a directory but not a ROS 2 bag (no metadata.yaml)")
+        return BagReader(p)
+    if not p.is_file():
+        raise LogFormatError(f"{p}: no such file")
+    with open(p, "rb") as f:
+        head = f.read(13)
+    if head.startswith(b"\x89MCAP0\r\n"):
+        return LogReader(p)
+    if head.startswith(b"#ROSBAG V2.0"):
+        return BagReader(p)
+    raise LogFormatError(f"{p} is neither an MCAP file nor a ROS bag (unrecognised first bytes)")
