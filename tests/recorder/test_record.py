@@ -212,3 +212,26 @@ def test_cli_lists(tmp_path: Path) -> None:
     assert code == 0 and "sturm6" in out
     code, out = _run(["scenarios"])
     assert code == 0 and "camera-moved" in out
+
+
+def test_repeated_block_uses_the_same_angle(tmp_path: Path) -> None:
+    path = tmp_path / "repeat.mcap"
+    record_log(path, arm="sturm2", scenario="blocked-joint", steps=310, teleport=True)
+    measured = _series(path, L.TOPIC_JOINT_STATE)[:, -1]
+    first, repaired, again = measured[100:200], measured[200:300], measured[300:]
+    assert np.ptp(first) < 5e-3 and np.ptp(again) < 5e-3
+    assert abs(np.mean(again) - np.mean(first)) < 5e-3  # blocked again at the same angle
+    assert np.std(repaired) > 0.3  # and free in between
+    events = [json.loads(m.message.data) for m in L.LogReader(path).messages([L.TOPIC_EVENTS])]
+    assert [(e["step"], e["action"], e["repeat"]) for e in events] == [
+        (100, "fault", False), (200, "repair", False), (300, "fault", True)]
+    assert events[0]["angle_rad"] == events[2]["angle_rad"]
+
+
+def test_real_robot_model_from_pybullet_data(tmp_path: Path) -> None:
+    path = tmp_path / "kuka.mcap"
+    summary = record_log(path, arm="kuka_iiwa", scenario="blocked-joint", steps=8, teleport=True)
+    header = L.LogReader(path).header()
+    assert header.recording()["arm_source"] == "urdf"
+    assert "lbr_iiwa_joint_7" in header.attachments[L.ATTACHMENT_URDF].decode()
+    assert summary.steps == 8 and len(summary.in_view_rate) == 5
