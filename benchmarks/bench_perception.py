@@ -48,6 +48,13 @@ class Frame:
     truth: dict[str, np.ndarray]  # part -> cam_from_part
 
 
+def gray_from_png(data: bytes) -> np.ndarray:
+    gray = decode_gray(data)
+    if gray is None:
+        raise SystemExit("a frame of the log is not a decodable image")
+    return gray
+
+
 def load_frames(path: Path) -> tuple[FiducialLayout, list[Frame]]:
     reader = L.LogReader(path)
     layout = layout_from_json(reader.header().json_attachment(L.ATTACHMENT_FIDUCIALS))
@@ -104,6 +111,7 @@ class Result:
     t_err_mm: np.ndarray
     r_err_deg: np.ndarray
     depth_err_mm: np.ndarray
+    methods: np.ndarray  # PoseMethod value per observation
 
 
 def run(name: str, method: Method, layout: FiducialLayout, frames: list[Frame], repeats: int) -> Result:
@@ -111,10 +119,10 @@ def run(name: str, method: Method, layout: FiducialLayout, frames: list[Frame], 
     best = np.inf
     for _ in range(repeats):
         start = time.perf_counter()
-        out = [method(decode_gray(f.png), f.K, f.dist, layout) for f in frames]
+        out = [method(gray_from_png(f.png), f.K, f.dist, layout) for f in frames]
         best = min(best, time.perf_counter() - start)
     seen = {p: 0 for p in layout.part_names}
-    t_err, r_err, z_err = [], [], []
+    t_err, r_err, z_err, methods = [], [], [], []
     for frame, observations in zip(frames, out):
         for obs in observations:
             seen[obs.part] += 1
@@ -122,8 +130,9 @@ def run(name: str, method: Method, layout: FiducialLayout, frames: list[Frame], 
             t_err.append(np.linalg.norm(obs.cam_from_part[:3, 3] - truth[:3, 3]) * 1e3)
             r_err.append(np.degrees(rotation_angle(truth[:3, :3].T @ obs.cam_from_part[:3, :3])))
             z_err.append((obs.cam_from_part[2, 3] - truth[2, 3]) * 1e3)
+            methods.append(obs.method.value)
     return Result(name, len(frames) / best, best / len(frames) * 1e3, {p: n / len(frames) for p, n in seen.items()},
-                  np.array(t_err), np.array(r_err), np.array(z_err))
+                  np.array(t_err), np.array(r_err), np.array(z_err), np.array(methods))
 
 
 def record_default(path: Path, arm: str, steps: int, seed: int) -> None:
@@ -156,12 +165,12 @@ def main() -> None:
             record_default(path, args.arm, args.steps, args.seed)
             print(f"recorded {args.steps} steps of {args.arm} (seed {args.seed}) in {time.perf_counter() - start:.0f} s")
         layout, frames = load_frames(path)
-        gray = [decode_gray(f.png) for f in frames]
+        gray = [gray_from_png(f.png) for f in frames]
         print(f"{path.name}: {len(frames)} frames {gray[0].shape[1]}x{gray[0].shape[0]}, {len(layout.parts)} parts, "
               f"{sum(len(p.markers) for p in layout.parts)} markers; {args.threads} thread(s)")
         start = time.perf_counter()
         for f in frames:
-            decode_gray(f.png)
+            gray_from_png(f.png)
         decode_ms = (time.perf_counter() - start) / len(frames) * 1e3
         print(f"PNG decoding alone: {decode_ms:.2f} ms/frame")
 
@@ -191,8 +200,17 @@ def main() -> None:
     print(f"{'method':31s} " + " ".join(f"{n[:9]:>9s}" for n in names))
     for r in results:
         print(f"{r.name:31s} " + " ".join(f"{r.rate[n]:9.1%}" for n in names))
-    base = results[-1]
     ref = results[0]
+    print()
+    print(f"{ref.name}, by how the pose was found")
+    for method in PoseMethod:
+        sel = ref.methods == method.value
+        if sel.any():
+            print(f"  {method.value:20s} {sel.mean():6.1%} of poses: translation median {np.median(ref.t_err_mm[sel]):5.2f} "
+                  f"p95 {np.percentile(ref.t_err_mm[sel], 95):5.1f} mm, rotation median "
+                  f"{np.median(ref.r_err_deg[sel]):4.2f} p95 {np.percentile(ref.r_err_deg[sel], 95):5.2f} deg, "
+                  f">20 deg {np.mean(ref.r_err_deg[sel] > 20):5.1%}")
+    base = results[-1]
     print()
     print(f"ours vs naive: translation median {np.median(base.t_err_mm) / np.median(ref.t_err_mm):.1f}x smaller, "
           f"rotation median {np.median(base.r_err_deg) / np.median(ref.r_err_deg):.1f}x smaller, "

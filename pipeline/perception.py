@@ -7,31 +7,38 @@ The flow for one frame (all pure functions, no file I/O):
    own edge-line fit, see `refine_corners_on_edges`) and a measured per-method pixel offset is
    removed, so that they are unbiased projections of the true corners.
 2. `estimate_part_poses`: all corners of one part's markers go into one PnP problem.  A part seen
-   through one marker is posed with IPPE (planar square) and its two-fold flip ambiguity resolved by
-   reprojection error; a part seen through several markers is initialised from every single-marker
-   IPPE solution (both flips), refined with Levenberg-Marquardt on the markers that agree with it,
-   and the hypothesis explaining the most markers wins, so a misread marker is an outlier that
-   cannot corrupt the pose.
+   through several markers is initialised from the single-marker IPPE solutions (both flips, biggest
+   marker first), refined with Levenberg-Marquardt on the markers that agree with it, and the
+   hypothesis explaining the most markers wins: a misread marker, a marker decoded in the wrong
+   orientation or a single bad corner is an outlier that cannot corrupt the pose.  A part seen
+   through one marker is posed with IPPE (planar square); its two-fold flip ambiguity is resolved by
+   the cube's other faces in the image where they are visible (`_face_evidence`), else by
+   reprojection error, and a coin toss between two far-apart flips is dropped rather than guessed.
 
-Measured on rendered ``sturm6`` frames (markers of 75-90 mm, 20-35 px wide at about 1 m; see
-``benchmarks/bench_perception.py``), per-corner error against the exact projection of the ground
-truth corners:
+Measured on rendered ``sturm6`` frames (two 200-frame logs, seeds 0 and 1; markers of 75-90 mm,
+20-35 px wide at 1.2-1.7 m; ``benchmarks/bench_perception.py``), per-corner error against the exact
+projection of the ground-truth corners:
 
-==============  =========  ========  =======================  ==========================
-refinement      median px  p95 px    mean shift (u, v) px     mean radial px (+ = out)
-==============  =========  ========  =======================  ==========================
-NONE            0.81       1.68      (-0.03, -0.03)           -0.73
-SUBPIX          0.57       1.34      (-0.06, -0.06)           -0.28
-CONTOUR         0.68       1.16      (+0.00, +0.02)           -0.69
-APRILTAG        0.63       1.05      (+0.44, +0.45)           -0.01
-EDGES (ours)    0.13       0.52      (-0.00, +0.02)           +0.01
-==============  =========  ========  =======================  ==========================
+=====================  =======  =========  ========  ====================  ====================
+refinement             corners  median px  p95 px    mean shift (u, v) px  mean radial px (+out)
+=====================  =======  =========  ========  ====================  ====================
+NONE                   4123     0.81       1.68      (-0.03, -0.03)        -0.72
+SUBPIX                 4119     0.57       1.35      (-0.06, -0.05)        -0.28
+CONTOUR                4122     0.68       1.17      (-0.00, +0.02)        -0.69
+APRILTAG               3527     0.63       1.05      (+0.44, +0.45)        -0.01
+APRILTAG, offset fixed 3527     0.12       0.51      (-0.00, +0.00)        -0.01
+EDGES (ours)           4120     0.13       0.51      (-0.00, +0.02)        +0.01
+=====================  =======  =========  ========  ====================  ====================
 
 NONE/SUBPIX/CONTOUR put the corners inside the true square (a marker that looks smaller looks
 farther away: depth biased long by 1-3 %); that is a scale error, not a shift, and no constant
 offset removes it.  APRILTAG is unbiased in scale but shifted by +0.45 px in u and v (the pixel-centre
-convention of its quad fit: the intrinsics put pixel centres at integer coordinates, checked to 0.03
-px by rendering); `CORNER_OFFSETS_PX` removes that shift.  The edge-line fit is unbiased in both.
+convention of its quad fit; the intrinsics put pixel centres at integer coordinates, checked to 0.03
+px by rendering); `CORNER_OFFSETS_PX` removes that shift, after which it is as accurate as ours but
+finds 14 % fewer markers and is slower.  The edge-line fit (on OpenCV's unrefined quads) is unbiased
+in both.  Its limit: an edge exactly parallel to the pixel grid in an image without anti-aliasing
+carries no sub-pixel information (every profile crosses at the same place), so a static head-on
+marker keeps an error of up to half a pixel per edge (sturm2's base markers: 23 mm in depth).
 """
 from __future__ import annotations
 
@@ -70,7 +77,7 @@ def square_corners(size: float) -> np.ndarray:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MarkerSpec:
     """One marker on a part: `part_from_marker` ``(4, 4)``; `corners_in_part` ``(4, 3)`` m, ArUco order."""
 
@@ -123,6 +130,9 @@ def layout_from_json(data: Any, *, source: str = "fiducials.json") -> FiducialLa
     def fail(where: str, what: str) -> ConfigError:
         return ConfigError(f"{source}: {where}: {what}")
 
+    if data is None:
+        raise ConfigError(f"no {source} layout: the log has no fiducial layout attachment (was it written by "
+                          "`recorder record`?)")
     if not isinstance(data, Mapping):
         raise fail("top level", f"expected an object with 'dictionary' and 'parts', got {type(data).__name__}")
     dictionary = data.get("dictionary")
@@ -190,7 +200,7 @@ class CornerRefinement(str, Enum):
 
 
 #: mean (detected - exact projection) corner offset in px, (u, v), measured on rendered sturm6 frames
-#: (3000+ markers); it is subtracted from the detected corners.  Only APRILTAG's is worth removing; the
+#: (3527 APRILTAG markers, two logs); it is subtracted from the detected corners.  Only APRILTAG's is worth removing; the
 #: others' errors are an inward scale bias (module docstring) that no constant offset fixes.
 CORNER_OFFSETS_PX: Mapping[CornerRefinement, tuple[float, float]] = {
     CornerRefinement.EDGES: (0.0, 0.0),
@@ -216,9 +226,11 @@ class PerceptionParams:
     refinement: CornerRefinement = CornerRefinement.EDGES
     #: (u, v) px subtracted from detected corners; None: `CORNER_OFFSETS_PX` of the refinement method
     corner_offset_px: tuple[float, float] | None = None
-    # OpenCV's adaptive thresholding: window sizes (px, odd) tried from min to max in steps
-    adaptive_window_min: int = 3
-    adaptive_window_max: int = 23
+    # OpenCV's adaptive thresholding: window sizes (px, odd) tried from min to max in steps.  Two
+    # windows, 5 and 15 px (a marker cell is 3-6 px at 1-1.7 m, a marker 20-35 px), find as many
+    # markers on rendered sturm6 frames as OpenCV's default three (3, 13, 23) in 35 % less time.
+    adaptive_window_min: int = 5
+    adaptive_window_max: int = 15
     adaptive_window_step: int = 10
     #: smallest marker perimeter accepted, as a fraction of the image's larger side
     min_marker_perimeter_rate: float = 0.03
@@ -229,7 +241,7 @@ class PerceptionParams:
     edge_min_contrast: float = 20.0  # grey levels between the black square and its white margin
     #: a part pose whose RMS reprojection error over its markers' corners exceeds this is dropped
     max_rms_px: float = 2.0
-    #: a marker whose corners' RMS error under its cluster's pose exceeds this is an outlier
+    #: a marker whose best three corners' RMS error under its cluster's pose exceeds this is an outlier
     max_marker_rms_px: float = 2.0
     #: a corner whose error under its cluster's pose exceeds this is left out (p99 of good ones: 1.2 px)
     max_corner_px: float = 1.5
@@ -246,6 +258,8 @@ class PerceptionParams:
     #: single cube face: prefer the flip that the cube's other faces in the image support by this much
     #: (0 switches the check off); faces more oblique than the angle are not looked at
     face_evidence_margin: float = 0.3
+    #: ...and drop the pose when they prefer the other flip by more than this, but less than the margin
+    face_evidence_veto: float = 0.1
     face_evidence_max_angle_deg: float = 80.0
     #: several markers of one part that split into equally large disagreeing groups: drop the part
     reject_conflicts: bool = True
@@ -289,7 +303,7 @@ class PerceptionParams:
 
 
 # --- results ----------------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MarkerDetection:
     """A decoded marker of the layout: `corners` ``(4, 2)`` px, ArUco order, refined and offset-corrected."""
 
@@ -305,21 +319,22 @@ class PoseMethod(str, Enum):
     CLUSTER = "cluster"  # several markers of one rigid part in one Levenberg-Marquardt PnP
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PartObservation:
     """A body part's pose in one frame.
 
     `cam_from_part` ``(4, 4)`` maps part-frame points (m) to the camera's optical frame;
-    `rms_px` is the RMS reprojection error over the `n_corners` corners of the `marker_ids` used.
+    `reprojection_px` is the RMS reprojection error over the `n_corners` corners of the `marker_ids` used.
     `flip_ratio` (single markers only, else 0) is the ratio of the chosen to the rejected IPPE
-    solution's error: near 1 the planar flip ambiguity was barely resolved.
+    solution's reprojection error: near 1 the corners alone barely resolve the planar flip, above 1
+    the cube's other faces overruled them (`method` is then SINGLE_MARKER_FACES).
     """
 
     part: str
     cam_from_part: np.ndarray = field(repr=False)
     n_markers: int
     n_corners: int
-    rms_px: float
+    reprojection_px: float
     method: PoseMethod
     marker_ids: tuple[int, ...]
     flip_ratio: float = 0.0
@@ -337,12 +352,12 @@ def _detector(dictionary: str, params: PerceptionParams) -> cv2.aruco.ArucoDetec
     return cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), prm)
 
 
-def decode_gray(data: bytes) -> np.ndarray:
-    """``(h, w)`` uint8 grey image from compressed image bytes (PNG, JPEG)."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise ValueError("image bytes could not be decoded (not a PNG or JPEG image?)")
-    return img
+def decode_gray(data: bytes) -> np.ndarray | None:
+    """``(h, w)`` uint8 grey image from compressed image bytes (PNG, JPEG); None if undecodable."""
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    except cv2.error:
+        return None
 
 
 def detect_markers(gray: np.ndarray, layout: FiducialLayout, params: PerceptionParams | None = None
@@ -516,65 +531,83 @@ def _ippe_part_poses(spec: MarkerSpec, corners: np.ndarray, K: np.ndarray) -> li
     return sols
 
 
-def _facing(cam_from_part: np.ndarray, specs: Sequence[MarkerSpec]) -> np.ndarray:
+def _normals_and_centres(specs: Sequence[MarkerSpec]) -> tuple[np.ndarray, np.ndarray]:
+    """Marker normals and centres ``(m, 3)`` in the part frame."""
+    frames = np.array([s.part_from_marker for s in specs])
+    return frames[:, :3, 2], frames[:, :3, 3]
+
+
+def _facing(cam_from_part: np.ndarray, normals: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """Cosine ``(..., m)`` between each marker's normal and its direction to the camera (> 0: facing it)."""
-    normals = np.array([s.part_from_marker[:3, 2] for s in specs])
-    centres = np.array([s.part_from_marker[:3, 3] for s in specs])
-    R = cam_from_part[..., :3, :3]
-    n_cam = normals @ np.swapaxes(R, -1, -2)
-    c_cam = centres @ np.swapaxes(R, -1, -2) + cam_from_part[..., None, :3, 3]
-    return -(n_cam * c_cam).sum(-1) / np.linalg.norm(c_cam, axis=-1)
+    Rt = np.swapaxes(cam_from_part[..., :3, :3], -1, -2)
+    n_cam = normals @ Rt
+    c_cam = centres @ Rt + cam_from_part[..., None, :3, 3]
+    return -(n_cam * c_cam).sum(-1) / np.sqrt((c_cam * c_cam).sum(-1))
 
 
 @lru_cache(maxsize=1024)
 def _marker_template(dictionary: str, marker_id: int, size: float) -> tuple[np.ndarray, np.ndarray]:
-    """Cell centres ``(64, 3)`` (marker frame, m) and expected intensities ``(64,)`` (0 black, 1 white)
-    of a marker with a one-cell white quiet zone: 6x6 cells of marker plus the ring around it."""
+    """Cell centres ``(60, 3)`` (marker frame, m) and expected intensities ``(60,)`` (0 black, 1 white)
+    of a marker with the usual one-cell white quiet zone: its 6x6 cells and the ring around them,
+    without the ring's four corner cells (they overlap a neighbouring face's margin most easily)."""
     bits = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)),
                                          marker_id, 6)
     cells = np.pad(bits, 1, constant_values=255).astype(np.float64) / 255.0  # (8, 8), row 0 at the top
     cell = size / 6.0
     rows, cols = np.mgrid[0:8, 0:8]
     points = np.stack([(cols - 3.5) * cell, (3.5 - rows) * cell, np.zeros_like(cols, dtype=float)], -1)
-    return points.reshape(-1, 3), cells.reshape(-1)
+    keep = np.ones((8, 8), dtype=bool)
+    keep[[0, 0, 7, 7], [0, 7, 0, 7]] = False
+    return points[keep], cells[keep]
 
 
 def _face_evidence(gray: np.ndarray, cam_from_part: np.ndarray, dictionary: str, specs: Sequence[MarkerSpec],
-                   K: np.ndarray, dist: np.ndarray | None, min_cos: float) -> float:
-    """How well the image shows the (undetected) markers `specs` where `cam_from_part` puts them.
+                   K: np.ndarray, dist: np.ndarray | None, min_cos: float) -> np.ndarray:
+    """How well the image shows the (undetected) markers `specs` where each of the poses
+    `cam_from_part` ``(h, 4, 4)`` puts them: ``(h,)``.
 
-    Sum over the markers facing the camera (cosine > `min_cos`) and inside the image of the cosine
-    times the correlation between the image sampled at the marker's projected cell centres and the
-    marker's known black/white pattern: near 0 where nothing (or an occluder) is, up to the cosine
-    where the marker is.  Resolves the flip of a single detected cube face, whose two IPPE
-    solutions put the neighbouring faces on opposite sides.
+    Sum over the markers facing the camera (cosine > `min_cos`) and inside the image of the square
+    root of the cosine times the correlation between the image sampled at the marker's projected cell
+    centres and the marker's known black/white pattern: near 0 where nothing (or an occluder) is, up
+    to sqrt(cosine) where the marker is.  (Of the weightings tried on rendered logs this one separated
+    right from wrong flips best; an unweighted sum trusts specks of texture on oblique faces too much.)
+    It resolves the flip of a single detected cube face: the two IPPE solutions put the neighbouring
+    faces on opposite sides of it.
     """
+    poses = np.asarray(cam_from_part).reshape(-1, 4, 4)
+    out = np.zeros(len(poses))
+    if not specs:
+        return out
     h, w = gray.shape
-    cos = _facing(cam_from_part, specs)
-    total = 0.0
-    for spec, c in zip(specs, cos):
-        if c <= min_cos:
-            continue
-        points, expected = _marker_template(dictionary, spec.marker_id, spec.size)
-        cam_from_marker = cam_from_part @ spec.part_from_marker
+    cos = _facing(poses, *_normals_and_centres(specs))  # (h, m)
+    templates = [_marker_template(dictionary, s.marker_id, s.size) for s in specs]
+    jobs = [(i, j) for i in range(len(poses)) for j in range(len(specs)) if cos[i, j] > min_cos]
+    if not jobs:
+        return out
+    uvs = []
+    for i, j in jobs:
+        cam_from_marker = poses[i] @ specs[j].part_from_marker
+        points = templates[j][0]
         if dist is None or not np.any(dist):
-            uv = _project(cam_from_marker, points, K)
+            uvs.append(_project(cam_from_marker, points, K))
         else:
             rvec = cv2.Rodrigues(cam_from_marker[:3, :3])[0]
-            uv = cv2.projectPoints(points, rvec, cam_from_marker[:3, 3], K, dist)[0].reshape(-1, 2)
-        if not (np.isfinite(uv).all() and (uv >= 0).all() and (uv[:, 0] <= w - 1).all() and (uv[:, 1] <= h - 1).all()):
-            continue
-        uv32 = uv.astype(np.float32).reshape(1, -1, 2)
-        seen = cv2.remap(gray, uv32[..., 0], uv32[..., 1], cv2.INTER_LINEAR).ravel().astype(np.float64)
-        sd = seen.std()
-        if sd < 1e-6:
-            continue
-        corr = float(np.mean((seen - seen.mean()) * (expected - expected.mean())) / (sd * expected.std()))
-        total += float(c) * corr
-    return total
+            uvs.append(cv2.projectPoints(points, rvec, cam_from_marker[:3, 3], K, dist)[0].reshape(-1, 2))
+    uv = np.array(uvs)  # (jobs, 60, 2)
+    inside = (np.isfinite(uv).all(-1) & (uv >= 0).all(-1) & (uv[..., 0] <= w - 1) & (uv[..., 1] <= h - 1)).all(-1)
+    uv32 = np.where(np.isfinite(uv), uv, 0).astype(np.float32)
+    seen = cv2.remap(gray, uv32[..., 0], uv32[..., 1], cv2.INTER_LINEAR).astype(np.float64)  # (jobs, 60)
+    expected = np.array([templates[j][1] for _, j in jobs])
+    seen_c = seen - seen.mean(1, keepdims=True)
+    exp_c = expected - expected.mean(1, keepdims=True)
+    denom = np.sqrt((seen_c**2).mean(1) * (exp_c**2).mean(1))
+    corr = np.where(inside & (denom > 1e-6), (seen_c * exp_c).mean(1) / np.maximum(denom, 1e-12), 0.0)
+    for (i, j), c in zip(jobs, corr):
+        out[i] += np.sqrt(cos[i, j]) * c
+    return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _Frame:
     """What the pose stage knows about the frame (for the face evidence)."""
 
@@ -600,12 +633,15 @@ def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, frame: 
         others = [m for m in part.markers if m.marker_id != spec.marker_id]
         if frame.gray is not None and others and params.face_evidence_margin > 0:
             min_cos = float(np.cos(np.radians(params.face_evidence_max_angle_deg)))
-            evidence = [_face_evidence(frame.gray, T, frame.dictionary, others, K, frame.dist, min_cos)
-                        for T, _ in sols]
-            if abs(evidence[1] - evidence[0]) > params.face_evidence_margin:
+            evidence = _face_evidence(frame.gray, np.array([T for T, _ in sols]), frame.dictionary, others, K,
+                                      frame.dist, min_cos)
+            lean = evidence[1] - evidence[0]  # > 0: the faces prefer the flip that fits the corners worse
+            if abs(lean) > params.face_evidence_margin:
                 method = PoseMethod.SINGLE_MARKER_FACES
-                if evidence[1] > evidence[0]:
+                if lean > 0:
                     sols = [sols[1], sols[0]]
+            elif lean > params.face_evidence_veto:
+                return None  # corners and faces disagree, neither clearly
     (cam_from_part, rms), other_rms = sols[0], (sols[1][1] if len(sols) == 2 else float("inf"))
     if not rms <= params.max_rms_px:
         return None
@@ -618,36 +654,29 @@ def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, frame: 
 
 
 def _fit_cluster(T: np.ndarray, inliers: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray,
-                 specs: Sequence[MarkerSpec], params: PerceptionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 geometry: tuple[np.ndarray, np.ndarray], params: PerceptionParams
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt from `T` on the `inliers` markers, re-deciding inliers until stable.
 
-    Returns the pose, the inlier markers ``(m,)`` and the corners used ``(4m,)``: a corner whose
-    residual exceeds ``max_corner_px`` is left out (one at a time, worst first), and a marker that
-    loses two corners is an outlier.
+    A marker is an inlier when it faces the camera and the RMS error of its best three corners is
+    below ``max_marker_rms_px``; an inlier's corner is used when its error is below ``max_corner_px``,
+    and a marker with fewer than three usable corners is an outlier.  Returns the pose, the inlier
+    markers ``(m,)`` and the corners used ``(4m,)``.
     """
     corners = np.repeat(inliers, 4)
-    for _ in range(4):
+    for _ in range(5):
+        if corners.sum() < 4:
+            break  # one marker's three corners: the caller poses that marker on its own
         T = _refine_lm(T, obj[corners], img[corners], K)
-        rms = _marker_rms(T, obj, img, K)
-        new = (rms < params.max_marker_rms_px) & (_facing(T, specs) > 0)
-        if not new.any():
-            return T, new, np.repeat(new, 4)
-        if not np.array_equal(new, inliers):
-            inliers = new
-            corners = np.repeat(inliers, 4)
-            continue
         resid = np.linalg.norm(_project(T, obj, K) - img, axis=-1)
-        resid = np.where(corners & np.isfinite(resid), resid, 0.0)
-        worst = int(np.argmax(resid))
-        if resid[worst] <= params.max_corner_px:
-            break
-        corners = corners.copy()
-        corners[worst] = False
-        lost = (~corners).reshape(-1, 4).sum(-1)
-        inliers = inliers & (lost < 2)
-        corners &= np.repeat(inliers, 4)
-        if not inliers.any():
-            break
+        resid = np.where(np.isfinite(resid), resid, np.inf).reshape(-1, 4)
+        best3 = np.sqrt((np.sort(resid, axis=1)[:, :3] ** 2).mean(1))
+        good = resid < params.max_corner_px
+        new_inliers = (best3 < params.max_marker_rms_px) & (_facing(T, *geometry) > 0) & (good.sum(1) >= 3)
+        new_corners = (good & new_inliers[:, None]).reshape(-1)
+        if not new_inliers.any() or (np.array_equal(new_inliers, inliers) and np.array_equal(new_corners, corners)):
+            return T, new_inliers, new_corners
+        inliers, corners = new_inliers, new_corners
     return T, inliers, corners
 
 
@@ -656,31 +685,32 @@ def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequen
     K = frame.K
     obj = np.concatenate([s.corners_in_part for s in specs])
     img = np.concatenate([d.corners for d in dets])
-    # hypotheses: both IPPE flips of every marker, as part poses, scored by the markers they explain
-    poses = [T for det, spec in zip(dets, specs) for T, _ in _ippe_part_poses(spec, det.corners, K)]
-    if not poses:
-        return None
-    stack = np.array(poses)
-    support = (_marker_rms(stack, obj, img, K) < params.support_rms_px) & (_facing(stack, specs) > 0)
-    n_support = support.sum(-1)
+    geometry = _normals_and_centres(specs)
+    # hypotheses: both IPPE flips of each marker, biggest marker first, as part poses scored by the
+    # markers they explain; a marker that an evaluated hypothesis already explains adds nothing new
+    areas = [abs(float(cv2.contourArea(d.corners.astype(np.float32)))) for d in dets]
     results: list[tuple[np.ndarray, np.ndarray, np.ndarray, float]] = []  # inliers, pose, corners, rms
-    for h in np.argsort(-n_support, kind="stable"):
-        if n_support[h] == 0:
-            break
-        # a hypothesis supported only by markers an evaluated one already explains cannot beat it
-        if any(not np.any(support[h] & ~r[0]) for r in results):
+    for j in (int(i) for i in np.argsort(areas)[::-1]):
+        if any(r[0][j] for r in results):
+            if results[0][0].all():
+                break  # everything is explained
             continue
-        T, inliers, corners = _fit_cluster(stack[h], support[h], obj, img, K, specs, params)
-        if inliers.any():
-            results.append((inliers, T, corners, _rms(T, obj[corners], img[corners], K)))
+        for T0, _ in _ippe_part_poses(specs[j], dets[j].corners, K):
+            support = (_marker_rms(T0, obj, img, K) < params.support_rms_px) & (_facing(T0, *geometry) > 0)
+            # a hypothesis supported only by markers an evaluated one already explains cannot beat it
+            if not support.any() or any(not np.any(support & ~r[0]) for r in results):
+                continue
+            T, inliers, corners = _fit_cluster(T0, support, obj, img, K, geometry, params)
+            if inliers.any() and corners.sum() >= 4:
+                results.append((inliers, T, corners, _rms(T, obj[corners], img[corners], K)))
+        results.sort(key=lambda r: (-int(r[0].sum()), r[3]))
     if not results:
         return None
-    results.sort(key=lambda r: (-int(r[0].sum()), r[3]))
     inliers, T, corners, err = results[0]
     if params.reject_conflicts and any(int(r[0].sum()) == int(inliers.sum()) and not np.any(r[0] & inliers)
                                        for r in results[1:]):
         return None  # e.g. two markers of one part that disagree: we cannot tell which one is misread
-    used = np.flatnonzero(inliers)
+    used = [int(j) for j in np.flatnonzero(inliers)]
     if len(used) == 1:
         # one marker left: pose it as such (flip resolution, flip ratio)
         return _pose_single(part, dets[used[0]], specs[used[0]], frame, params)
@@ -730,3 +760,25 @@ def detect_parts(gray: np.ndarray, K: np.ndarray, dist: np.ndarray | None, layou
     """6D poses of the body parts seen in a ``(h, w)`` uint8 grey frame (see the module docstring)."""
     params = params or PerceptionParams()
     return estimate_part_poses(detect_markers(gray, layout, params), K, dist, layout, params, gray)
+
+
+class ImageDetector:
+    """One camera's perception with its layout and parameters bound: frames in, part poses out.
+
+    `layout` is a `FiducialLayout` or the decoded ``fiducials.json`` attachment (None: a `ConfigError`
+    saying the log has none).
+    """
+
+    def __init__(self, layout: FiducialLayout | Mapping[str, Any] | None,
+                 params: PerceptionParams | None = None) -> None:
+        self.layout = layout if isinstance(layout, FiducialLayout) else layout_from_json(layout)
+        self.params = params or PerceptionParams()
+
+    def detect(self, gray: np.ndarray, K: np.ndarray, dist: np.ndarray | None = None) -> list[PartObservation]:
+        return detect_parts(gray, K, dist, self.layout, self.params)
+
+    def detect_compressed(self, data: bytes, K: np.ndarray, dist: np.ndarray | None = None
+                          ) -> list[PartObservation] | None:
+        """Poses from PNG/JPEG bytes (a ``sensor_msgs/CompressedImage``'s data); None if undecodable."""
+        gray = decode_gray(data)
+        return None if gray is None else self.detect(gray, K, dist)

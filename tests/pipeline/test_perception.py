@@ -1,0 +1,445 @@
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline import logs as L
+from pipeline.errors import ConfigError
+from pipeline.perception import (
+    CornerRefinement,
+    FiducialLayout,
+    ImageDetector,
+    MarkerDetection,
+    PartKind,
+    PerceptionParams,
+    PoseMethod,
+    detect_markers,
+    detect_parts,
+    estimate_part_poses,
+    layout_from_json,
+    square_corners,
+)
+from pipeline.transforms import (
+    invert,
+    matrix_from_rotvec,
+    pose_from_matrix,
+    rotation_angle,
+    transform_from_ros,
+)
+
+W, H = 640, 480
+K = np.array([[433.0, 0.0, 320.0], [0.0, 433.0, 239.0], [0.0, 0.0, 1.0]])
+SUPERSAMPLE = 4
+CUBE_FACES = (  # (normal, marker x, marker y) in the cube frame, as the recorder's cubes (no marker on -z)
+    ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+    ((0, 1, 0), (-1, 0, 0), (0, 0, 1)),
+    ((-1, 0, 0), (0, -1, 0), (0, 0, 1)),
+    ((0, -1, 0), (1, 0, 0), (0, 0, 1)),
+    ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+)
+
+
+# --- synthetic scenes -------------------------------------------------------------------------
+def cube_layout_json(ids: tuple[int, ...] = (0, 1, 2, 3, 4), size: float = 0.075, name: str = "cube",
+                     extra_parts: list[dict] | None = None) -> dict:
+    half = size * 8 / 6 / 2  # one-cell quiet zone on each side, as the recorder's cubes
+    markers = []
+    for marker_id, (normal, x_axis, y_axis) in zip(ids, CUBE_FACES):
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2] = x_axis, y_axis, normal
+        m[:3, 3] = np.array(normal, dtype=float) * half
+        t, q = pose_from_matrix(m)
+        markers.append({"id": marker_id, "size": size, "part_from_marker": {"t": t.tolist(), "q": q.tolist()}})
+    parts = [{"name": name, "kind": "cube", "markers": markers}] + (extra_parts or [])
+    return {"dictionary": "DICT_4X4_50", "marker_frame": "opencv-aruco", "parts": parts}
+
+
+def flat_part(name: str, marker_id: int, size: float) -> dict:
+    return {"name": name, "kind": "marker",
+            "markers": [{"id": marker_id, "size": size, "part_from_marker": {"t": [0, 0, 0], "q": [0, 0, 0, 1]}}]}
+
+
+def marker_texture(marker_id: int, px_per_cell: int = 24) -> np.ndarray:
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
+    img = cv2.aruco.generateImageMarker(dictionary, marker_id, 6 * px_per_cell)
+    return cv2.copyMakeBorder(img, px_per_cell, px_per_cell, px_per_cell, px_per_cell, cv2.BORDER_CONSTANT, value=255)
+
+
+def render(faces: list[tuple[int, float, np.ndarray]], background: int = 110) -> np.ndarray:
+    """Grey frame showing each (marker id, size, cam_from_marker) facing the camera, with a one-cell
+    white quiet zone; rendered at 4x and area-averaged down (anti-aliased edges, pixel centres at
+    integer coordinates in both)."""
+    s = SUPERSAMPLE
+    k_hi = np.array([[s, 0, (s - 1) / 2], [0, s, (s - 1) / 2], [0, 0, 1]]) @ K
+    frame = np.full((H * s, W * s), background, np.uint8)
+    for marker_id, size, cam_from_marker in faces:
+        if cam_from_marker[:3, 2] @ cam_from_marker[:3, 3] >= 0:
+            continue  # back-facing
+        tex = marker_texture(marker_id)
+        n = tex.shape[0]
+        extent = size * 8 / 6
+        # texture pixel (x, y) -> marker plane: pixel centres at integers, the texture spans the face
+        tex_to_plane = np.array([[extent / n, 0, -extent / 2 + extent / (2 * n)],
+                                 [0, -extent / n, extent / 2 - extent / (2 * n)], [0, 0, 1]])
+        plane_to_img = k_hi @ cam_from_marker[:3][:, [0, 1, 3]]
+        H_ = plane_to_img @ tex_to_plane
+        cv2.warpPerspective(tex, H_, (W * s, H * s), dst=frame, flags=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_TRANSPARENT)
+    return cv2.resize(frame, (W, H), interpolation=cv2.INTER_AREA)
+
+
+def cube_faces(layout: FiducialLayout, cam_from_part: np.ndarray, part: str = "cube") -> list:
+    spec = next(p for p in layout.parts if p.name == part)
+    return [(m.marker_id, m.size, cam_from_part @ m.part_from_marker) for m in spec.markers]
+
+
+def look_at(eye: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
+    """cam_from_world of an OpenCV camera at `eye` looking at `target` (the origin), world z up."""
+    up = np.array([0.0, 0.0, 1.0])
+    z = (np.zeros(3) if target is None else target) - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, 0], world_from_cam[:3, 1], world_from_cam[:3, 2], world_from_cam[:3, 3] = x, y, z, eye
+    return invert(world_from_cam)
+
+
+def errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """Translation error (mm) and rotation error (deg)."""
+    return (float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]) * 1e3),
+            float(np.degrees(rotation_angle(truth[:3, :3].T @ estimate[:3, :3]))))
+
+
+def marker_pose(distance: float, tilt_deg: float, axis: tuple[float, float, float] = (0.3, 1.0, 0.0),
+                offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """cam_from_marker: the marker facing the camera (its z towards it), tilted about `axis`."""
+    facing = np.diag([1.0, -1.0, -1.0, 1.0])  # marker z = -camera z, marker y up = -camera y
+    a = np.array(axis, dtype=float)
+    tilt = matrix_from_rotvec(np.radians(tilt_deg) * a / np.linalg.norm(a))
+    out = facing @ tilt
+    out[:3, 3] = (offset[0], offset[1], distance)
+    return out
+
+
+# --- layout and parameters --------------------------------------------------------------------
+def test_layout_parses_corners_in_part_frame() -> None:
+    layout = layout_from_json(cube_layout_json(size=0.09))
+    assert layout.part_names == ("cube",)
+    part = layout.parts[0]
+    assert part.kind is PartKind.CUBE and len(part.markers) == 5
+    top = layout.marker(4)
+    assert top is not None and layout.part_of(4) is part
+    # the +z face: corners at z = half the face side, TL at (-s/2, +s/2)
+    np.testing.assert_allclose(top.corners_in_part[:, 2], 0.06, atol=1e-9)
+    np.testing.assert_allclose(top.corners_in_part[0, :2], [-0.045, 0.045], atol=1e-9)
+    np.testing.assert_allclose(top.part_from_marker @ top.marker_from_part, np.eye(4), atol=1e-12)
+    assert layout.marker(7) is None and layout.part_of(7) is None
+
+
+def test_layout_errors_name_the_problem() -> None:
+    with pytest.raises(ConfigError, match=r"no fiducials.json layout.*recorder record"):
+        layout_from_json(None)
+    with pytest.raises(ConfigError, match=r"fiducials.json: dictionary: .*'DICT_9X9_1'"):
+        layout_from_json({**cube_layout_json(), "dictionary": "DICT_9X9_1"})
+    dup = cube_layout_json(extra_parts=[flat_part("other", 3, 0.05)])
+    with pytest.raises(ConfigError, match=r"marker id 3 is used twice \(also on part 'cube'\)"):
+        layout_from_json(dup)
+    broken = cube_layout_json()
+    del broken["parts"][0]["markers"][1]["size"]
+    with pytest.raises(ConfigError, match=r"parts\[0\] \(cube\)\.markers\[1\]: missing key 'size'"):
+        layout_from_json(broken)
+
+
+def test_params_reject_unknown_keys_and_bad_values() -> None:
+    assert PerceptionParams.from_mapping({"refinement": "apriltag"}).refinement is CornerRefinement.APRILTAG
+    with pytest.raises(ConfigError, match=r"unknown parameter\(s\) \['max_rms'\]"):
+        PerceptionParams.from_mapping({"max_rms": 1.0})
+    with pytest.raises(ConfigError, match="refinement must be one of"):
+        PerceptionParams(refinement="fancy")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="max_rms_px must be positive"):
+        PerceptionParams(max_rms_px=0)
+
+
+# --- single markers ---------------------------------------------------------------------------
+FLAT = layout_from_json({"dictionary": "DICT_4X4_50", "parts": [flat_part("plate", 7, 0.075)]})
+
+
+@pytest.mark.parametrize(("distance", "tilt", "offset"), [(0.5, 0.0, (0.0, 0.0)), (0.5, 35.0, (0.08, -0.05)),
+                                                        (0.6, 50.0, (-0.1, 0.06)), (0.45, 25.0, (0.02, 0.1))])
+def test_synthetic_marker_recovered_at_its_pose(distance: float, tilt: float, offset: tuple[float, float]) -> None:
+    truth = marker_pose(distance, tilt, offset=offset)
+    gray = render([(7, 0.075, truth)])
+    (obs,) = detect_parts(gray, K, np.zeros(5), FLAT)
+    assert obs.part == "plate" and obs.n_markers == 1 and obs.n_corners == 4
+    assert obs.method is PoseMethod.SINGLE_MARKER
+    t_err, r_err = errors(obs.cam_from_part, truth)
+    assert t_err < 2.0 and r_err < 1.0
+    assert obs.reprojection_px < 0.3
+
+
+def test_edge_refined_corners_are_unbiased() -> None:
+    """Mean corner error over many poses: no shift, no shrinking (the SUBPIX failure), unlike NONE."""
+    rng = np.random.default_rng(3)
+    shifts: list[np.ndarray] = []
+    radial: list[np.ndarray] = []
+    radial_none: list[np.ndarray] = []
+    for _ in range(12):
+        truth = marker_pose(rng.uniform(0.6, 1.0), rng.uniform(0, 45), axis=tuple(rng.normal(size=3)),
+                            offset=tuple(rng.uniform(-0.12, 0.12, 2)))
+        gray = render([(7, 0.075, truth)])
+        exact = cv2.projectPoints(square_corners(0.075), cv2.Rodrigues(truth[:3, :3])[0], truth[:3, 3], K, None)[0]
+        exact = exact.reshape(4, 2)
+        outward = exact - exact.mean(0)
+        outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+        for params, sink in ((PerceptionParams(), radial), (PerceptionParams(refinement=CornerRefinement.NONE),
+                                                            radial_none)):
+            (det,) = detect_markers(gray, FLAT, params)
+            d = det.corners - exact
+            sink.append((d * outward).sum(1))
+            if sink is radial:
+                shifts.append(d)
+    shift = np.concatenate(shifts).mean(0)
+    assert np.all(np.abs(shift) < 0.05), shift
+    assert abs(np.mean(radial)) < 0.05
+    assert np.mean(radial_none) < -0.2  # the unrefined quads sit inside the square
+    assert np.median(np.abs(np.concatenate(shifts))) < 0.15
+
+
+def test_unknown_marker_id_is_ignored() -> None:
+    truth = marker_pose(0.5, 20.0, offset=(-0.1, 0.0))
+    stranger = marker_pose(0.5, 10.0, offset=(0.12, 0.02))
+    gray = render([(7, 0.075, truth), (42, 0.075, stranger)])
+    all_ids = {d.marker_id for d in detect_markers(gray, layout_from_json(
+        {"dictionary": "DICT_4X4_50", "parts": [flat_part("plate", 7, 0.075), flat_part("x", 42, 0.075)]}))}
+    assert all_ids == {7, 42}  # both are visible and decodable...
+    assert [d.marker_id for d in detect_markers(gray, FLAT)] == [7]  # ...but 42 is not in the layout
+    (obs,) = detect_parts(gray, K, None, FLAT)
+    assert obs.marker_ids == (7,) and errors(obs.cam_from_part, truth)[0] < 2.0
+    # an unknown id handed to the pose stage directly is skipped too
+    extra = MarkerDetection(42, np.array([[300.0, 200], [330, 200], [330, 230], [300, 230]]))
+    assert [o.part for o in estimate_part_poses([extra], K, None, FLAT)] == []
+
+
+def test_distortion_is_handled_in_the_pose_stage() -> None:
+    dist = np.array([-0.25, 0.08, 0.001, -0.001, 0.0])
+    truth = marker_pose(0.7, 30.0, offset=(0.2, 0.12))
+    rvec = cv2.Rodrigues(truth[:3, :3])[0]
+    corners = cv2.projectPoints(square_corners(0.075), rvec, truth[:3, 3], K, dist)[0].reshape(4, 2)
+    (obs,) = estimate_part_poses([MarkerDetection(7, corners)], K, dist, FLAT)
+    t_err, r_err = errors(obs.cam_from_part, truth)
+    assert t_err < 0.1 and r_err < 0.05
+    # without the distortion model the same corners give a visibly wrong pose
+    (naive,) = estimate_part_poses([MarkerDetection(7, corners)], K, None, FLAT,
+                                   PerceptionParams(max_rms_px=50, max_flip_ratio=1.0))
+    assert errors(naive.cam_from_part, truth)[0] > 5.0
+
+
+def _cube_flip_cases(n: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Small cube faces tilted ~25 deg (a neighbour at ~65 deg): (truth, gray, noisy corners of face 0)."""
+    rng = np.random.default_rng(11)
+    layout = layout_from_json(cube_layout_json())
+    spec = layout.marker(0)
+    assert spec is not None
+    out = []
+    for _ in range(n):
+        # camera ~1.6 m away looking at the +x face, 25 deg off its normal: the face is ~20 px wide
+        azimuth, elevation = np.radians(rng.choice([-1, 1]) * 25 + rng.normal(0, 3)), np.radians(rng.normal(0, 5))
+        eye = 1.6 * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                              np.sin(elevation)])
+        cam_from_part = look_at(eye)
+        gray = render(cube_faces(layout, cam_from_part))
+        exact = (cam_from_part @ spec.part_from_marker)
+        corners = cv2.projectPoints(square_corners(spec.size), cv2.Rodrigues(exact[:3, :3])[0], exact[:3, 3], K,
+                                    None)[0].reshape(4, 2)
+        out.append((cam_from_part, gray, corners + rng.normal(0, 0.3, (4, 2))))
+    return out
+
+
+def test_flip_ambiguity_resolved_by_the_cubes_other_faces() -> None:
+    """One detected face with noisy corners: where reprojection error picks the wrong flip, the image of
+    the neighbouring (undetected) face picks the right one; it never picks a wrong one; and with the
+    default parameters a pose is right or absent."""
+    layout = layout_from_json(cube_layout_json())
+    loose = PerceptionParams(max_flip_ratio=1.0, face_evidence_veto=np.inf)  # keep coin tosses, to see them
+    flipped_blind = fixed = decided = kept = 0
+    for truth, gray, corners in _cube_flip_cases(30):
+        detections = [MarkerDetection(0, corners)]
+        (blind,) = estimate_part_poses(detections, K, None, layout, loose)  # no image: reprojection only
+        (seeing,) = estimate_part_poses(detections, K, None, layout, loose, gray=gray)
+        right = errors(seeing.cam_from_part, truth)[1] < 15
+        if seeing.method is PoseMethod.SINGLE_MARKER_FACES:
+            decided += 1
+            assert right, "the face evidence picked the wrong flip"
+        if errors(blind.cam_from_part, truth)[1] > 20:
+            flipped_blind += 1
+            fixed += right
+        for obs in estimate_part_poses(detections, K, None, layout, gray=gray):
+            kept += 1
+            assert errors(obs.cam_from_part, truth)[1] < 15
+    assert flipped_blind >= 3  # the cases are genuinely ambiguous
+    assert fixed >= 1
+    assert decided >= 18 and kept >= 20
+
+
+def test_single_marker_flip_chosen_by_reprojection() -> None:
+    """Small far markers: the two IPPE solutions are tens of degrees apart; with accurate corners the
+    one with the lower reprojection error is the right one."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        truth = marker_pose(1.6, rng.uniform(20, 40), axis=(rng.normal(), rng.normal(), 0.0))
+        exact = cv2.projectPoints(square_corners(0.075), cv2.Rodrigues(truth[:3, :3])[0], truth[:3, 3], K,
+                                  None)[0].reshape(4, 2)
+        corners = exact + rng.normal(0, 0.02, (4, 2))
+        n, rvecs, _, _ = cv2.solvePnPGeneric(square_corners(0.075), corners, K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        assert n == 2
+        apart = np.degrees(rotation_angle(cv2.Rodrigues(rvecs[0])[0].T @ cv2.Rodrigues(rvecs[1])[0]))
+        assert apart > 30  # a genuine two-fold ambiguity
+        (obs,) = estimate_part_poses([MarkerDetection(7, corners)], K, None, FLAT)
+        assert errors(obs.cam_from_part, truth)[1] < 3
+        assert obs.flip_ratio < PerceptionParams().max_flip_ratio
+
+
+def test_coin_toss_flips_are_dropped() -> None:
+    """Noisy corners on a small far flat marker: what is kept has a clear flip winner; the rest is
+    dropped by default, kept with ``max_flip_ratio=1``."""
+    rng = np.random.default_rng(8)
+    params = PerceptionParams()
+    dropped = 0
+    for _ in range(40):
+        truth = marker_pose(1.6, rng.uniform(15, 35), axis=tuple(rng.normal(size=3)))
+        exact = cv2.projectPoints(square_corners(0.075), cv2.Rodrigues(truth[:3, :3])[0], truth[:3, 3], K,
+                                  None)[0].reshape(4, 2)
+        det = [MarkerDetection(7, exact + rng.normal(0, 0.3, (4, 2)))]
+        (loose,) = estimate_part_poses(det, K, None, FLAT, PerceptionParams(max_flip_ratio=1.0))
+        kept = estimate_part_poses(det, K, None, FLAT, params)
+        if kept:
+            assert kept[0].flip_ratio <= params.max_flip_ratio
+            np.testing.assert_allclose(kept[0].cam_from_part, loose.cam_from_part)
+        else:
+            dropped += 1
+            assert loose.flip_ratio > params.max_flip_ratio
+    assert 5 <= dropped <= 35
+
+
+# --- clusters ---------------------------------------------------------------------------------
+def _corner_view() -> tuple[FiducialLayout, np.ndarray, np.ndarray]:
+    """A cube seen from above a corner at 0.8 m: three faces (+x, +y, +z) visible."""
+    layout = layout_from_json(cube_layout_json())
+    truth = look_at(np.array([0.5, 0.45, 0.45]), np.zeros(3))
+    return layout, truth, render(cube_faces(layout, truth))
+
+
+def test_cube_cluster_fuses_all_visible_faces() -> None:
+    layout, truth, gray = _corner_view()
+    dets = detect_markers(gray, layout)
+    assert sorted(d.marker_id for d in dets) == [0, 1, 4]
+    (obs,) = detect_parts(gray, K, None, layout)
+    assert obs.method is PoseMethod.CLUSTER and obs.n_markers == 3 and obs.n_corners == 12
+    t_err, r_err = errors(obs.cam_from_part, truth)
+    assert t_err < 1.5 and r_err < 0.5
+
+
+@pytest.mark.parametrize("corruption", ["shifted", "rotated-order", "misplaced-duplicate"])
+def test_cluster_with_one_wrong_marker_is_still_right(corruption: str) -> None:
+    layout, truth, gray = _corner_view()
+    dets = detect_markers(gray, layout)
+    good = {d.marker_id: d for d in dets}
+    expect: tuple[int, ...]
+    if corruption == "shifted":  # marker 1's corners moved 12 px (e.g. a misread elsewhere)
+        dets = [d if d.marker_id != 1 else MarkerDetection(1, d.corners + [12.0, -5.0]) for d in dets]
+        expect = (0, 4)
+    elif corruption == "rotated-order":  # marker 1 decoded with the wrong orientation
+        dets = [d if d.marker_id != 1 else MarkerDetection(1, np.roll(d.corners, 1, axis=0)) for d in dets]
+        expect = (0, 4)
+    else:  # a second "marker 2" decoded somewhere in the background
+        dets = [*dets, MarkerDetection(2, np.array([[100.0, 100], [125, 101], [124, 126], [99, 125]]))]
+        expect = (0, 1, 4)
+    (obs,) = estimate_part_poses(dets, K, None, layout, gray=gray)
+    assert tuple(sorted(obs.marker_ids)) == expect
+    t_err, r_err = errors(obs.cam_from_part, truth)
+    assert t_err < 2.0 and r_err < 1.0
+    # the clean detections give the same pose
+    (clean,) = estimate_part_poses(list(good.values()), K, None, layout)
+    assert errors(obs.cam_from_part, clean.cam_from_part)[0] < 2.0
+
+
+def test_one_bad_corner_is_left_out() -> None:
+    layout, truth, gray = _corner_view()
+    dets = detect_markers(gray, layout)
+    bent = [MarkerDetection(d.marker_id, d.corners + ([[0, 0], [0, 0], [4.0, 3.0], [0, 0]] if d.marker_id == 4 else 0))
+            for d in dets]
+    (obs,) = estimate_part_poses(bent, K, None, layout)
+    assert obs.n_markers == 3 and obs.n_corners == 11
+    assert errors(obs.cam_from_part, truth)[0] < 2.0
+
+
+def test_two_disagreeing_markers_drop_the_part() -> None:
+    layout, _, gray = _corner_view()
+    dets = [d for d in detect_markers(gray, layout) if d.marker_id in (0, 1)]
+    wrong = [d if d.marker_id != 1 else MarkerDetection(1, d.corners + [40.0, 25.0]) for d in dets]
+    assert estimate_part_poses(wrong, K, None, layout) == []
+    # with conflicts allowed, one of the two markers' poses is reported
+    (obs,) = estimate_part_poses(wrong, K, None, layout, PerceptionParams(reject_conflicts=False, max_flip_ratio=1))
+    assert obs.n_markers == 1
+
+
+# --- a rendered log ---------------------------------------------------------------------------
+@pytest.mark.sim
+def test_rendered_sturm6_log_poses_match_ground_truth(tmp_path: Path) -> None:
+    from recorder.babble import ObserveMode
+    from tests.helpers import record_log
+
+    path = tmp_path / "run.mcap"
+    record_log(path, arm="sturm6", steps=16, seed=1, observe=ObserveMode.CAMERA)
+    reader = L.LogReader(path)
+    detector = ImageDetector(reader.header().json_attachment(L.ATTACHMENT_FIDUCIALS))
+    layout = detector.layout
+    K_log = dist = None
+    truth: dict[str, np.ndarray] = {}
+    t_err, r_err, z_err = [], [], []
+    frames = posed = 0
+    for msg in reader.messages([L.TOPIC_CAMERA_INFO, L.TOPIC_GROUND_TRUTH, L.TOPIC_IMAGE]):
+        if msg.topic == L.TOPIC_CAMERA_INFO:
+            K_log, dist = np.array(msg.message.k).reshape(3, 3), np.array(msg.message.d)
+        elif msg.topic == L.TOPIC_GROUND_TRUTH:
+            truth = {t.child_frame_id: transform_from_ros(t.transform) for t in msg.message.transforms}
+        else:
+            assert K_log is not None
+            frames += 1
+            found = detector.detect_compressed(bytes(msg.message.data), K_log, dist)
+            assert found is not None
+            for obs in found:
+                posed += 1
+                te, re = errors(obs.cam_from_part, truth[obs.part])
+                t_err.append(te)
+                r_err.append(re)
+                z_err.append((obs.cam_from_part[2, 3] - truth[obs.part][2, 3]) * 1e3)
+    assert frames == 16
+    rate = posed / (frames * len(layout.parts))
+    summary = f"posed {rate:.0%}, median {np.median(t_err):.1f} mm / {np.median(r_err):.2f} deg, depth {np.mean(z_err):+.1f} mm"
+    assert rate > 0.7, summary
+    assert np.median(t_err) < 5.0 and np.median(r_err) < 1.5, summary
+    assert abs(np.mean(z_err)) < 5.0, summary  # SUBPIX corners would put this at about +18 mm
+
+
+def test_image_detector_decodes_frames() -> None:
+    truth = marker_pose(0.5, 20.0)
+    ok, png = cv2.imencode(".png", render([(7, 0.075, truth)]))
+    assert ok
+    detector = ImageDetector({"dictionary": "DICT_4X4_50", "parts": [flat_part("plate", 7, 0.075)]})
+    found = detector.detect_compressed(png.tobytes(), K)
+    assert found is not None and [o.part for o in found] == ["plate"]
+    assert errors(found[0].cam_from_part, truth)[0] < 2.0 and found[0].reprojection_px < 0.3
+    assert detector.detect_compressed(b"not an image", K) is None
+
+
+def test_params_are_hashable_and_replaceable() -> None:
+    p = dataclasses.replace(PerceptionParams(), refinement=CornerRefinement.APRILTAG)
+    assert p.offset_px == (0.445, 0.445) and hash(p) == hash(dataclasses.replace(p))
+    assert dataclasses.replace(p, corner_offset_px=(0.1, 0.2)).offset_px == (0.1, 0.2)
