@@ -63,7 +63,9 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
         raise ConfigError(f"--settle-ms must not be negative, got {settle_ms}")
     out_dir = out_dir or Path("datasets/extracted") / log.stem
     params = ExtractParams(image_topic, camera_info_topic, command_topic, observed_topic, settle_ms)
-    with click.progressbar(length=0, label=f"extracting {log.name}", file=sys.stderr) as bar:
+    topics = L.open_log(log).topics()
+    frames = topics.get(observed_topic, topics.get(image_topic, ("", 0)))[1]
+    with click.progressbar(length=max(frames, 1), label=f"extracting {log.name}", file=sys.stderr) as bar:
         result = extract(log, params, progress=bar.update)
     write_outputs(result, out_dir)
     s = result.summary

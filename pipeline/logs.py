@@ -232,7 +232,25 @@ class LogReader:
                 yield LogMessage(channel.topic, schema.name, record.log_time, decode(record.data))
 
     def topics(self) -> dict[str, tuple[str, int]]:
-        """Topic -> (type, message count), by reading the whole file."""
+        """Topic -> (type, message count): from the summary section of a complete file, else by
+        reading the whole file (a truncated one has no summary)."""
+        summary = self._summary()
+        if summary is not None and summary.statistics is not None:
+            counts = summary.statistics.channel_message_counts
+            return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "",
+                              int(counts.get(cid, 0))) for cid, c in summary.channels.items()}
+        return self._scan_topics()
+
+    def _summary(self) -> Any:
+        from mcap.reader import make_reader
+
+        try:
+            with open(self.path, "rb") as f:
+                return make_reader(f).get_summary()
+        except (McapError, EOFError, ValueError, OSError, AssertionError):
+            return None
+
+    def _scan_topics(self) -> dict[str, tuple[str, int]]:
         schemas: dict[int, str] = {}
         channels: dict[int, tuple[str, str]] = {}
         counts: dict[str, int] = {}

@@ -215,3 +215,21 @@ def test_failed_run_leaves_previous_outputs_intact(fast_log: Path, tmp_path: Pat
     result = runner.invoke(cli, ["extract", str(broken), "-o", str(out)])
     assert result.exit_code != 0
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing half-written, nothing lost
+
+
+@pytest.mark.sim
+def test_rendered_log_poses_match_ground_truth(tmp_path: Path) -> None:
+    from recorder.babble import ObserveMode
+
+    log = tmp_path / "rendered.mcap"
+    record_log(log, arm="sturm6", steps=25, seed=2, observe=ObserveMode.CAMERA)
+    runner = CliRunner()
+    result = runner.invoke(cli, ["extract", str(log), "-o", str(tmp_path / "out"), "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["source"] == "images" and summary["steps"] == 25
+    err = summary["error_vs_ground_truth"]
+    assert err["translation_mm"]["median"] < 5.0 and err["rotation_deg"]["median"] < 1.0
+    assert np.mean(list(summary["detection_rate"].values())) > 0.7
+    obs = pd.read_parquet(tmp_path / "out" / "observations.parquet")
+    assert (obs["n_markers"] >= 1).all() and (obs["reprojection_px"] < 2.0).all()
