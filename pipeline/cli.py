@@ -52,9 +52,12 @@ def inspect_command(log: Path, as_json: bool) -> None:
               help="Pre-computed part poses (tf2_msgs/TFMessage); used instead of images when present.")
 @click.option("--settle-ms", default=0.0, show_default=True, type=float,
               help="Pair each frame with the latest command sent at least this long before it.")
+@click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
+@click.option("--dictionary", default=None, help="ArUco dictionary to use instead of the layout's (e.g. DICT_4X4_50).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
-                    observed_topic: str, settle_ms: float, as_json: bool) -> None:
+                    observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
+                    as_json: bool) -> None:
     import sys
 
     from .extract import ExtractParams, extract, write_outputs
@@ -62,7 +65,8 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
     if settle_ms < 0:
         raise ConfigError(f"--settle-ms must not be negative, got {settle_ms}")
     out_dir = out_dir or Path("datasets/extracted") / log.stem
-    params = ExtractParams(image_topic, camera_info_topic, command_topic, observed_topic, settle_ms)
+    params = ExtractParams(image_topic, camera_info_topic, command_topic, observed_topic, settle_ms, layout_file,
+                           dictionary)
     topics = L.open_log(log).topics()
     frames = topics.get(observed_topic, topics.get(image_topic, ("", 0)))[1]
     with click.progressbar(length=max(frames, 1), label=f"extracting {log.name}", file=sys.stderr) as bar:

@@ -32,6 +32,8 @@ class ExtractParams:
     command_topic: str = L.TOPIC_COMMAND
     observed_topic: str = L.TOPIC_OBSERVED
     settle_ms: float = 0.0
+    layout_file: str | None = None  # a fiducials.json for logs that carry none
+    dictionary: str | None = None  # override the layout's ArUco dictionary
 
 
 @dataclass
@@ -89,9 +91,12 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
     if use_images:
         from .perception import ImageDetector  # noqa: PLC0415 - OpenCV only where frames are decoded
 
-        layout = header.json_attachment(L.ATTACHMENT_FIDUCIALS)
+        layout = _load_layout(params.layout_file) if params.layout_file else header.json_attachment(L.ATTACHMENT_FIDUCIALS)
         if layout is None:
-            raise LogFormatError(f"{log} has no {L.ATTACHMENT_FIDUCIALS} attachment describing its markers")
+            raise LogFormatError(f"{log} has no {L.ATTACHMENT_FIDUCIALS} attachment describing its markers; "
+                                 "pass --layout FIDUCIALS.json")
+        if params.dictionary:
+            layout = {**layout, "dictionary": params.dictionary}
         detector = ImageDetector(layout)
     frame_topic = params.image_topic if use_images else params.observed_topic
     wanted = [params.command_topic, frame_topic, L.TOPIC_GROUND_TRUTH]
@@ -102,6 +107,7 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
     joints: list[str] | None = None
     commands: deque[tuple[int, np.ndarray]] = deque()
     k_matrix: np.ndarray | None = None
+    dist: np.ndarray | None = None
     rows: dict[str, list[Any]] = {f.name: [] for f in T.OBSERVATIONS}
     action_rows: list[tuple[int, int, np.ndarray]] = []
     truth_errors: list[tuple[float, float]] = []
@@ -124,6 +130,8 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                 commands.append((m.log_time_ns, np.array(m.message.position, dtype=np.float64)))
             elif m.topic == params.camera_info_topic:
                 k_matrix = np.array(m.message.k, dtype=np.float64).reshape(3, 3)
+                d = np.array(m.message.d, dtype=np.float64)
+                dist = d if d.size and np.any(d != 0) else None
             elif m.topic == L.TOPIC_GROUND_TRUTH:
                 truth = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
             else:
@@ -140,7 +148,11 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                 if k_matrix is None:
                     raise LogFormatError(f"{log}: a frame at t={m.log_time_ns} comes before any "
                                          f"{params.camera_info_topic} message")
-                found = detector.detect_compressed(bytes(m.message.data), k_matrix)
+                if m.typename.endswith("CompressedImage"):
+                    found = detector.detect_compressed(bytes(m.message.data), k_matrix, dist)
+                else:
+                    gray = gray_from_raw(m.message)
+                    found = None if gray is None else detector.detect(gray, k_matrix, dist)
                 if found is None:
                     counts.undecodable_images += 1
                     continue
@@ -199,6 +211,39 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                              "p95": float(np.degrees(np.percentile(e[:, 1], 95)))},
         }
     return ExtractResult(observations, actions, summary)
+
+
+_RAW_CHANNELS = {"mono8": 1, "8UC1": 1, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "8UC3": 3}
+
+
+def gray_from_raw(msg: Any) -> np.ndarray | None:
+    """Grey image from a raw ``sensor_msgs/Image`` with 8-bit channels; None if it cannot be read."""
+    import cv2
+
+    channels = _RAW_CHANNELS.get(msg.encoding)
+    if channels is None:
+        return None
+    data = np.frombuffer(bytes(msg.data), np.uint8)
+    if data.size < msg.step * msg.height or msg.step < msg.width * channels:
+        return None
+    img = data[: msg.step * msg.height].reshape(msg.height, msg.step)[:, : msg.width * channels]
+    img = img.reshape(msg.height, msg.width, channels)
+    if channels == 1:
+        return np.ascontiguousarray(img[:, :, 0])
+    code = {("rgb8", 3): cv2.COLOR_RGB2GRAY, ("rgba8", 4): cv2.COLOR_RGBA2GRAY,
+            ("bgra8", 4): cv2.COLOR_BGRA2GRAY}.get((msg.encoding, channels), cv2.COLOR_BGR2GRAY)
+    return cv2.cvtColor(np.ascontiguousarray(img), code)
+
+
+def _load_layout(path: str) -> Any:
+    import json
+
+    try:
+        return json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise InputFileError(f"cannot read layout {path}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise InputFileError(f"layout {path} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
 
 
 def _given_poses(m: L.LogMessage) -> list[tuple[str, np.ndarray, int, float]]:

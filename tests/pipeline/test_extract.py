@@ -233,3 +233,43 @@ def test_rendered_log_poses_match_ground_truth(tmp_path: Path) -> None:
     assert np.mean(list(summary["detection_rate"].values())) > 0.7
     obs = pd.read_parquet(tmp_path / "out" / "observations.parquet")
     assert (obs["n_markers"] >= 1).all() and (obs["reprojection_px"] < 2.0).all()
+
+
+@pytest.mark.sim
+def test_raw_images_give_the_same_poses_as_png(tmp_path: Path) -> None:
+    import cv2
+
+    from recorder.babble import ObserveMode
+
+    png_log, raw_log = tmp_path / "png.mcap", tmp_path / "raw.mcap"
+    record_log(png_log, arm="sturm4", steps=6, seed=4, observe=ObserveMode.CAMERA)
+    reader = L.LogReader(png_log)
+    header = reader.header()
+    with L.LogWriter(raw_log) as w:
+        for name, data in header.attachments.items():
+            w.add_attachment(name, data)
+        for m in reader.messages([L.TOPIC_COMMAND, L.TOPIC_CAMERA_INFO, L.TOPIC_IMAGE]):
+            if m.topic == L.TOPIC_IMAGE:
+                rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(m.message.data, np.uint8), cv2.IMREAD_COLOR),
+                                   cv2.COLOR_BGR2RGB)
+                msg = {"header": L.header(m.log_time_ns, L.CAMERA_FRAME), "height": rgb.shape[0], "width": rgb.shape[1],
+                       "encoding": "rgb8", "is_bigendian": 0, "step": rgb.shape[1] * 3, "data": rgb.tobytes()}
+                w.write("/camera/image_raw", L.TYPE_IMAGE, msg, m.log_time_ns)
+            elif m.topic == L.TOPIC_COMMAND:
+                w.write(m.topic, m.typename, {"header": L.header(m.log_time_ns), "name": list(m.message.name),
+                                              "position": list(m.message.position), "velocity": [], "effort": []},
+                        m.log_time_ns)
+            else:
+                info = m.message
+                w.write(m.topic, m.typename, {
+                    "header": L.header(m.log_time_ns, L.CAMERA_FRAME), "height": info.height, "width": info.width,
+                    "distortion_model": info.distortion_model, "d": list(info.d), "k": list(info.k), "r": list(info.r),
+                    "p": list(info.p), "binning_x": 0, "binning_y": 0,
+                    "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}, m.log_time_ns)
+    png = extract(png_log).observations.to_pandas()
+    raw = extract(raw_log, ExtractParams(image_topic="/camera/image_raw")).observations.to_pandas()
+    assert len(png) > 10
+    # the same parts at the same steps; poses equal to well under a millimetre (the two grey
+    # conversions round differently)
+    assert png[["step", "part", "n_markers"]].equals(raw[["step", "part", "n_markers"]])
+    np.testing.assert_allclose(raw[["tx", "ty", "tz"]], png[["tx", "ty", "tz"]], atol=5e-4)
