@@ -18,7 +18,8 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/recorder record --arm sturm6 --scenario blocked-joint --steps 400 --seed 0 --force -o datasets/logs/blocked.mcap
 	$(BIN)/pipeline inspect datasets/logs/blocked.mcap
-	@echo "demo: the log is datasets/logs/blocked.mcap (open it in Foxglove, or: $(BIN)/pipeline inspect datasets/logs/blocked.mcap)"
+	$(BIN)/pipeline extract datasets/logs/blocked.mcap -o datasets/extracted/blocked
+	@echo "demo: log datasets/logs/blocked.mcap (opens in Foxglove); self-observations datasets/extracted/blocked/{observations,actions}.parquet and summary.json"
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline recorder tests benchmarks
@@ -29,6 +30,7 @@ test-quick: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_recorder.py
+	$(BIN)/python benchmarks/bench_extract.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache
