@@ -104,6 +104,64 @@ def import_measurements_command(measurements: Path, out_dir: Path, part: str, jo
                f"observing '{part}'", err=True)
 
 
+PARAMS_OPTION = click.option("--params", "params_file", type=click.Path(dir_okay=False, path_type=Path),
+                             default="params.yaml", show_default=True,
+                             help="Parameter file; its block for this stage sets the defaults (if the file exists).")
+
+
+@cli.command("fit", help="Fit every candidate local model (GP regression) on an extraction's tables.")
+@click.argument("extract_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--max-complexity", type=int, default=None, help="Largest action subset per model (default 2).")
+@click.option("--theta-t", type=float, default=None, help="Validity threshold, translation (m; default 0.15).")
+@click.option("--theta-r-deg", type=float, default=None, help="Validity threshold, rotation (deg; default 45).")
+@click.option("--theta", "theta_mode", type=click.Choice(["params", "auto"]), default=None,
+              help="auto: estimate the thresholds as 3 sigma of the observation noise from the data.")
+@click.option("--test-every", type=int, default=None, help="Hold out every k-th step (default 5).")
+@PARAMS_OPTION
+@click.option("--json", "as_json", is_flag=True, help="Print the machine summary on stdout.")
+def fit_command(extract_dir: Path, out_dir: Path, max_complexity: int | None, theta_t: float | None,
+                theta_r_deg: float | None, theta_mode: str | None, test_every: int | None, params_file: Path,
+                as_json: bool) -> None:
+    from .fit import FitParams, run_fit
+    from .params import stage_params
+
+    params = stage_params(FitParams, "fit", params_file, {
+        "max_complexity": max_complexity, "theta_t": theta_t, "theta_r_deg": theta_r_deg,
+        "theta_auto": None if theta_mode is None else theta_mode == "auto", "test_every": test_every})
+    info = run_fit(extract_dir, out_dir, params)
+    click.echo(f"fitted {info['n_candidates']} candidates ({info['n_valid']} valid) over {len(info['parts'])} parts and "
+               f"{len(info['joints'])} joints in {info['fit_seconds']:.2f} s; thresholds "
+               f"{info['theta_t_m'] * 1e3:.0f} mm / {info['theta_r_rad'] * 57.29578:.1f} deg ({info['theta_source']})",
+               err=True)
+    if info["noise_estimate"]:
+        n = info["noise_estimate"]
+        click.echo(f"  estimated noise (3D RMS of relative poses): {n['translation_rms_3d_m'] * 1e3:.1f} mm, "
+                   f"{n['rotation_rms_3d_rad'] * 57.29578:.2f} deg", err=True)
+    if info["diagnostics"]["joints_not_excited"]:
+        click.echo(f"  never excited (constant command): {', '.join(info['diagnostics']['joints_not_excited'])}",
+                   err=True)
+    if as_json:
+        click.echo(json.dumps(info, indent=1))
+
+
+@cli.command("select", help="Select the body schema (spanning tree of valid local models) from fitted candidates.")
+@click.argument("model_dir", type=click.Path(path_type=Path))
+@click.option("--part", "end_effector", default=None, help="The end-effector part (default: most actions to the root).")
+@click.option("--root", default=L.CAMERA_FRAME, show_default=True, help="Root part of the tree.")
+@click.option("--json", "as_json", is_flag=True, help="Print schema.json on stdout.")
+def select_command(model_dir: Path, end_effector: str | None, root: str, as_json: bool) -> None:
+    from .select import run_select
+
+    doc = run_select(model_dir, root=root, end_effector=end_effector)
+    click.echo(f"body schema: {len(doc['edges'])} local models, complexity layer {doc['layer']}, "
+               f"end-effector {doc['end_effector']}", err=True)
+    for line in doc["structure"]:
+        click.echo(f"  {line}", err=True)
+    if as_json:
+        click.echo(json.dumps(doc, indent=1))
+
+
 def main() -> None:
     run(cli, "pipeline")
 

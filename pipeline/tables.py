@@ -52,6 +52,7 @@ def _atomic(path: Path, write: Any) -> None:
     except OSError as exc:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
     os.close(fd)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600; outputs are ordinary files
     try:
         write(tmp)
         os.replace(tmp, path)
