@@ -229,6 +229,11 @@ def read_extracted(directory: Any) -> tuple[Dataset, dict[str, Any]]:
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     if obs.num_rows == 0:
         raise InputFileError(f"{d / 'observations.parquet'} has no observations")
+    seen = set(obs.column("part").to_pylist())
+    never = [p for p in summary.get("parts", []) if p not in seen]
+    if never:
+        raise InputFileError(f"{d}: body part {never[0]} is never observed; record a log in which it is visible "
+                             "(or leave it out of the fiducial layout)")
     return dataset_from_tables(obs, actions, summary.get("parts")), summary
 
 

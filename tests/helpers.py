@@ -28,3 +28,34 @@ def arm_workdir() -> Iterator[Path]:
 
 def load(name: str, workdir: Path) -> ArmModel:
     return load_arm(name, fiducials=None, workdir=workdir)
+
+
+def strip_ground_truth(src: Path, dst: Path) -> None:
+    """Copy a log without its ground-truth topics, attachments and recording metadata (raw
+    records, no re-encoding)."""
+    from mcap.records import Attachment, Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    from pipeline import logs as L
+
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        writer = Writer(f_out)
+        writer.start(profile="ros2", library="test")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        schemas: dict[int, Schema] = {}
+        for rec in StreamReader(f_in).records:
+            if isinstance(rec, Attachment) and rec.name not in L.GROUND_TRUTH_ATTACHMENTS:
+                writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel) and rec.topic not in L.GROUND_TRUTH_TOPICS:
+                s = schemas[rec.schema_id]
+                if s.id not in schema_ids:
+                    schema_ids[s.id] = writer.register_schema(s.name, s.encoding, s.data)
+                channel_ids[rec.id] = writer.register_channel(rec.topic, rec.message_encoding,
+                                                                 schema_ids[s.id])
+            elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                writer.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time)
+        writer.finish()

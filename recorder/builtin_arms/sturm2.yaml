@@ -5,7 +5,7 @@ base:
 joints:
   - name: shoulder
     axis: [0, 1, 0]
-    limits_deg: [-90, 90]
+    limits_deg: [-100, 100]
     link: {name: upper_arm, length: 0.34}
   - name: elbow
     axis: [0, 1, 0]
@@ -15,7 +15,7 @@ joints:
 fiducials:
   - {part: trunk, link: base, kind: marker, marker_size: 0.09, xyz: [0, -0.062, 0.08], rpy_deg: [90, 0, 0]}
   - {part: shoulder, link: base, kind: marker, marker_size: 0.09, xyz: [0, -0.062, 0.22], rpy_deg: [90, 0, 0]}
-  - {part: upper_arm, link: upper_arm, kind: marker, marker_size: 0.09, xyz: [0, -0.045, 0.165], rpy_deg: [90, 0, 0]}
+  - {part: upper_arm, link: upper_arm_tip, kind: marker, marker_size: 0.09, xyz: [0, -0.045, 0.05], rpy_deg: [90, 0, 0]}
   - {part: lower_arm, link: lower_arm, kind: marker, marker_size: 0.09, xyz: [0, -0.045, 0.09], rpy_deg: [90, 0, 0]}
   - {part: gripper, link: lower_arm_tip, kind: marker, marker_size: 0.09, xyz: [0, -0.045, 0.09], rpy_deg: [90, 0, 0]}
 camera:

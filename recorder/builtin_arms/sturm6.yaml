@@ -9,7 +9,7 @@ joints:
     link: {name: column, length: 0.14}
   - name: shoulder_pitch
     axis: [0, 1, 0]
-    limits_deg: [-95, 95]
+    limits_deg: [-110, 110]
     link: {name: upper_arm, length: 0.32}
   - name: elbow_pitch
     axis: [0, 1, 0]
@@ -30,7 +30,7 @@ joints:
 fiducials:
   - {part: base, link: base, kind: cube, marker_size: 0.09, xyz: [0.06, -0.17, 0.061]}
   - {part: column, link: column, kind: cube, marker_size: 0.09, xyz: [0, 0, 0.06]}
-  - {part: upper_arm, link: upper_arm, kind: cube, marker_size: 0.09, xyz: [0, 0, 0.10]}
+  - {part: upper_arm, link: upper_arm_tip, kind: cube, marker_size: 0.09, xyz: [0, 0, 0.06]}
   - {part: forearm, link: forearm, kind: cube, marker_size: 0.09, xyz: [0, 0, 0.08]}
   - {part: wrist, link: wrist, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.05]}
   - {part: hand, link: hand, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.05]}

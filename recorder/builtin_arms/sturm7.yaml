@@ -9,7 +9,7 @@ joints:
     link: {name: column, length: 0.14}
   - name: a2_pitch
     axis: [0, 1, 0]
-    limits_deg: [-95, 95]
+    limits_deg: [-120, 120]
     link: {name: upper_arm, length: 0.18}
   - name: a3_roll
     axis: [0, 0, 1]
@@ -40,7 +40,7 @@ fiducials:
   - {part: forearm, link: forearm, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.06]}
   - {part: forearm2, link: forearm2, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.05]}
   - {part: hand, link: hand, kind: cube, marker_size: 0.07, xyz: [0, 0, 0.05]}
-  - {part: tool, link: tool, kind: cube, marker_size: 0.07, xyz: [0, 0, 0.05]}
+  - {part: tool, link: tool, kind: cube, marker_size: 0.07, xyz: [0.07, 0, 0.05]}
   - {part: tool_tip, link: tool_tip, kind: marker, marker_size: 0.07, xyz: [0, -0.0405, 0.06], rpy_deg: [90, 0, 0]}
 camera:
   eye: [1.1, -1.05, 0.95]

@@ -1,0 +1,152 @@
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from pipeline import logs as L
+from pipeline.cli import cli
+from pipeline.errors import InputFileError
+from pipeline.evaluate import structure_mismatches
+from pipeline.extract import extract, write_outputs
+from pipeline.fit import FitParams, run_fit
+from pipeline.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
+from pipeline.select import run_select
+from pipeline.structure import NoValidTreeError
+from tests.helpers import record_log, strip_ground_truth
+
+
+def _learn(log: Path, work: Path, params: FitParams | None = None) -> tuple[Path, dict]:
+    params = params or FitParams()
+    ex, models = work / "extracted", work / "models"
+    write_outputs(extract(log), ex)
+    run_fit(ex, models, params)
+    return models, run_select(models)
+
+
+@pytest.mark.parametrize("arm", ["sturm2", "sturm6"])
+def test_structure_from_scratch_at_paper_noise(tmp_path: Path, arm: str) -> None:
+    log = tmp_path / "babble.mcap"
+    record_log(log, arm=arm, steps=200, seed=11, noise_mm=44 / 3**0.5, noise_deg=15 / 3**0.5, dropout=0.1,
+               teleport=True)
+    models, doc = _learn(log, tmp_path)
+    schema = BodySchema.load(models)
+    truth = L.LogReader(log).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+    # for every pair of parts, the actions on the tree path are the joints really between them
+    assert structure_mismatches(schema, truth) == []
+    assert doc["root"] == L.CAMERA_FRAME and len(doc["edges"]) == len(schema.parts) - 1
+    assert doc["end_effector"] == {"sturm2": "gripper", "sturm6": "tool"}[arm]
+    assert any("moves with" in s for s in doc["structure"])
+    assert doc["provenance"]["fit_provenance"]["log_sha256"]
+
+
+def test_learned_schema_predicts_held_out_poses(tmp_path: Path) -> None:
+    log = tmp_path / "clean.mcap"
+    record_log(log, arm="sturm2", steps=120, seed=3, noise_mm=2.0, noise_deg=0.5, teleport=True)
+    models, doc = _learn(log, tmp_path, FitParams(theta_t=0.02, theta_r_deg=5))
+    schema = BodySchema.load(models)
+    obs = pq.read_table(tmp_path / "extracted" / "observations.parquet").to_pandas()
+    act = pq.read_table(tmp_path / "extracted" / "actions.parquet").to_pandas()
+    held_out = act[act.step % 5 == 4]
+    pred = schema.predict(held_out[list(schema.joints)].to_numpy(), ["gripper"])["gripper"]
+    seen = obs[(obs.part == "gripper") & obs.step.isin(held_out.step)].set_index("step")
+    err = [np.linalg.norm(pred[i, :3, 3] - seen.loc[s, ["tx", "ty", "tz"]].to_numpy())
+           for i, s in enumerate(held_out.step) if s in seen.index]
+    # end-effector prediction on unseen steps near the observation noise (2 mm per axis)
+    assert np.median(err) < 0.008
+
+
+def test_no_ground_truth_leaks_into_learning(tmp_path: Path) -> None:
+    log, stripped = tmp_path / "full.mcap", tmp_path / "stripped.mcap"
+    record_log(log, arm="sturm4", steps=80, seed=2, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+    strip_ground_truth(log, stripped)
+    assert L.TOPIC_GROUND_TRUTH not in L.LogReader(stripped).topics()
+    a_models, a_doc = _learn(log, tmp_path / "a")
+    b_models, b_doc = _learn(stripped, tmp_path / "b")
+    assert pq.read_table(a_models / "candidates.parquet").equals(pq.read_table(b_models / "candidates.parquet"))
+    assert a_doc["edges"] == b_doc["edges"] and a_doc["structure"] == b_doc["structure"]
+
+
+def test_all_invalid_is_the_robot_saying_its_model_does_not_fit(tmp_path: Path) -> None:
+    log = tmp_path / "noisy.mcap"
+    record_log(log, arm="sturm2", steps=60, seed=1, noise_mm=30.0, noise_deg=10.0, teleport=True)
+    ex, models = tmp_path / "ex", tmp_path / "m"
+    write_outputs(extract(log), ex)
+    run_fit(ex, models, FitParams(theta_t=0.005, theta_r_deg=1.0))
+    with pytest.raises(NoValidTreeError, match=r"no valid spanning tree.*thresholds 5 mm / 1.0 deg; revisit the thresholds"):
+        run_select(models)
+    assert not (models / "schema.json").exists()
+
+
+def test_too_few_steps(tmp_path: Path) -> None:
+    log = tmp_path / "short.mcap"
+    record_log(log, arm="sturm2", steps=6, seed=1, teleport=True)
+    write_outputs(extract(log), tmp_path / "ex")
+    with pytest.raises(InputFileError, match=r"6 steps are too few to fit; need at least 10"):
+        run_fit(tmp_path / "ex", tmp_path / "m", FitParams())
+
+
+def test_missing_columns_are_named(tmp_path: Path) -> None:
+    log = tmp_path / "x.mcap"
+    record_log(log, arm="sturm2", steps=20, seed=1, teleport=True)
+    write_outputs(extract(log), tmp_path / "ex")
+    table = pq.read_table(tmp_path / "ex" / "observations.parquet").drop_columns(["qw", "tz"])
+    pq.write_table(table, tmp_path / "ex" / "observations.parquet")
+    with pytest.raises(InputFileError, match=r"observations.parquet lacks column\(s\) tz, qw"):
+        run_fit(tmp_path / "ex", tmp_path / "m", FitParams())
+
+
+def test_cli_fit_select_json_and_theta_auto(tmp_path: Path) -> None:
+    log = tmp_path / "x.mcap"
+    record_log(log, arm="sturm2", steps=100, seed=4, noise_mm=20.0, noise_deg=5.0, teleport=True)
+    write_outputs(extract(log), tmp_path / "ex")
+    runner = CliRunner()
+    res = runner.invoke(cli, ["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m"), "--theta", "auto", "--json",
+                              "--params", str(tmp_path / "none.yaml")])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.stdout)
+    sigma = info["noise_estimate"]["translation_rms_3d_m"]
+    # 20 mm per axis on each part: the relative pose's 3D RMS is sqrt(2 * 3) * 20 mm = 49 mm
+    assert 0.030 < sigma < 0.070 and math.isclose(info["theta_t_m"], 3 * sigma)
+    res = runner.invoke(cli, ["select", str(tmp_path / "m"), "--json"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.stdout)
+    assert doc["thresholds"]["theta_t_m"] == info["theta_t_m"]
+    cands = pq.read_table(tmp_path / "m" / "candidates.parquet").to_pandas()
+    assert len(cands) == 15 * 4  # 6 parts (with the camera) -> 15 pairs, subsets {}, {a}, {b}, {a, b}
+    assert {"error_t", "error_r", "error_eq6", "log_q", "valid", "complexity"} <= set(cands.columns)
+
+
+def test_params_file_unknown_key(tmp_path: Path) -> None:
+    p = tmp_path / "params.yaml"
+    p.write_text("fit:\n  max_complexty: 1\n")
+    res = CliRunner().invoke(cli, ["fit", str(tmp_path), "-o", str(tmp_path / "m"), "--params", str(p)],
+                             standalone_mode=False)
+    assert "unknown key fit.max_complexty" in str(res.exception)
+
+
+def test_jacobian_of_a_known_arm() -> None:
+    """A planar two-link arm built as an analytic schema: the Jacobian matches the closed form."""
+    l1, l2 = 0.4, 0.3
+    shift = lambda x: np.array([[1, 0, 0, x], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])  # noqa: E731
+    z = np.array([0.0, 0.0, 1.0])
+    e1 = SchemaEdge("cam", "upper", ("a1",), ModelKind.ANALYTIC, False, analytic=AnalyticModel((np.eye(4), shift(l1)), (z,)))
+    e2 = SchemaEdge("upper", "hand", ("a2",), ModelKind.ANALYTIC, False, analytic=AnalyticModel((np.eye(4), shift(l2)), (z,)))
+    schema = BodySchema("cam", ("a1", "a2"), [e1, e2])
+    assert schema.end_effector == "hand"
+    a = {"a1": 0.3, "a2": -0.7}
+    p = schema.predict(a)["hand"][:3, 3]
+    expected = [l1 * np.cos(0.3) + l2 * np.cos(-0.4), l1 * np.sin(0.3) + l2 * np.sin(-0.4), 0]
+    np.testing.assert_allclose(p, expected, atol=1e-12)
+    jac = schema.jacobian(a)
+    dx = [-l1 * np.sin(0.3) - l2 * np.sin(-0.4), -l2 * np.sin(-0.4)]
+    dy = [l1 * np.cos(0.3) + l2 * np.cos(-0.4), l2 * np.cos(-0.4)]
+    np.testing.assert_allclose(jac[0], dx, atol=1e-6)
+    np.testing.assert_allclose(jac[1], dy, atol=1e-6)
+    np.testing.assert_allclose(jac[5], [1.0, 1.0], atol=1e-6)  # both rotate about z
+    assert schema.actions_between("upper", "hand") == {"a2"}
