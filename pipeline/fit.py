@@ -129,10 +129,16 @@ def pair_vectors(ds: Dataset, pairs: list[tuple[int, int]], rows: np.ndarray) ->
     return gp.vector_from_transform(z), mask
 
 
-def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = None) -> CandidateSet:
+def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = None,
+                   rows: tuple[np.ndarray, np.ndarray] | None = None) -> CandidateSet:
+    """Fit and evaluate every candidate; `rows` gives explicit (train, test) step indices
+    (default: every `params.test_every`-th step is held out)."""
     n = len(ds.steps)
-    test = split_steps(n, params.test_every)
-    train_rows, test_rows = np.flatnonzero(~test), np.flatnonzero(test)
+    if rows is None:
+        test = split_steps(n, params.test_every)
+        train_rows, test_rows = np.flatnonzero(~test), np.flatnonzero(test)
+    else:
+        train_rows, test_rows = (np.asarray(r, dtype=np.intp) for r in rows)
     span = np.ptp(ds.actions, axis=0) if n else np.zeros(len(ds.joints))
     excited = tuple(j for j, s in zip(ds.joints, span) if s > params.excite_threshold)
     out = CandidateSet(excited=excited, not_excited=tuple(j for j in ds.joints if j not in excited),
@@ -237,7 +243,8 @@ def read_extracted(directory: Any) -> tuple[Dataset, dict[str, Any]]:
     return dataset_from_tables(obs, actions, summary.get("parts")), summary
 
 
-def write_candidates(out_dir: Any, cs: CandidateSet) -> None:
+def write_candidates(out_dir: Any, cs: CandidateSet) -> list[dict[str, Any]]:
+    """Write the models (one npz per action subset) and candidates.parquet; returns the table's rows."""
     from pathlib import Path
 
     from . import tables as T
@@ -252,6 +259,7 @@ def write_candidates(out_dir: Any, cs: CandidateSet) -> None:
     rows = [dict(r, model_file=files[r["model_subset"]]) for r in cs.rows]
     table = pa.table({f.name: pa.array([r[f.name] for r in rows], type=f.type) for f in CANDIDATES}, schema=CANDIDATES)
     T.write_table(out / "candidates.parquet", table, CANDIDATES)
+    return rows
 
 
 def run_fit(extract_dir: Any, out_dir: Any, params: FitParams) -> dict[str, Any]:

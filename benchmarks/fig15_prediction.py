@@ -1,0 +1,104 @@
+"""The paper's Fig. 15 on the 2-DOF arm: end-effector prediction error of a body schema learned
+from scratch from N samples, beside the observation noise (fast mode at the paper's noise).
+
+For each N and each seed: record a babbling log, learn the schema (all candidates, the spanning
+tree) from its first N steps, judge validity on an independent test set of 15 later steps (as the
+paper does), and predict the end-effector position on those 15 steps; errors are against the
+ground-truth pose. The observation noise is the error of the end-effector's own observations.
+
+    python benchmarks/fig15_prediction.py [--seeds 10] [--out fig15.csv]
+
+Paper (Fig. 15, 44 mm marker noise): the schema converges within about 10 observations; the
+prediction error falls below the observation noise after about 7-15 samples.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import logs as L
+from pipeline.errors import BodySchemaError
+from pipeline.extract import extract
+from pipeline.fit import CAMERA, FitParams, dataset_from_tables, fit_candidates, write_candidates
+from pipeline.schema import BodySchema
+from pipeline.select import schema_document
+from pipeline.structure import Candidate, select_tree
+from pipeline.transforms import transform_from_ros
+from recorder.arms import load_arm
+from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.scenarios import load_scenario
+
+SAMPLES = (4, 5, 7, 10, 15, 20, 30, 50, 100)
+N_TEST = 15
+
+
+def schema_from(ds, params: FitParams, train: np.ndarray, test: np.ndarray, tmp: Path) -> BodySchema:  # type: ignore[no-untyped-def]
+    cs = fit_candidates(ds, params, rows=(train, test))
+    cands = [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
+             for i, r in enumerate(cs.rows)]
+    tree = select_tree(cands, list(ds.parts), root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
+    rows = write_candidates(tmp, cs)
+    doc = schema_document(tree, rows, {"joints": list(ds.joints), "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r},
+                          end_effector=None)
+    return BodySchema.from_document(doc, tmp)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--out", type=Path, default=None, help="write the curve as CSV")
+    args = ap.parse_args()
+    params = FitParams()
+    per_axis_mm, per_axis_deg = PAPER_NOISE_3D_MM / 3**0.5, PAPER_NOISE_3D_DEG / 3**0.5
+    errors: dict[int, list[float]] = {n: [] for n in SAMPLES}
+    found: dict[int, int] = {n: 0 for n in SAMPLES}
+    noise: list[float] = []
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        arm = load_arm("sturm2", fiducials=None, workdir=tmp)
+        scen = load_scenario("babble", arm)
+        for seed in range(args.seeds):
+            log = tmp / f"s{seed}.mcap"
+            record(arm, scen, RecordSettings(steps=max(SAMPLES) + N_TEST, seed=seed, observe=ObserveMode.SYNTHETIC,
+                                             noise_mm=per_axis_mm, noise_deg=per_axis_deg, teleport=True), log)
+            result = extract(log)
+            ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
+            truth = [{t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+                     for m in L.LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
+            test = np.arange(max(SAMPLES), max(SAMPLES) + N_TEST)
+            ee = "gripper"
+            k = ds.part_index(ee)
+            noise += [float(np.linalg.norm(ds.poses[k, i, :3, 3] - truth[i][ee][:3, 3])) for i in test if ds.seen[k, i]]
+            for n in SAMPLES:
+                try:
+                    schema = schema_from(ds, params, np.arange(n), test, tmp / f"m{seed}_{n}")
+                except BodySchemaError:
+                    continue
+                found[n] += 1
+                pred = schema.predict(ds.actions[test], [ee])[ee]
+                errors[n] += [float(np.linalg.norm(pred[j, :3, 3] - truth[i][ee][:3, 3])) for j, i in enumerate(test)]
+    obs_noise = float(np.mean(noise))
+    print(f"Fig. 15: sturm2, fast mode at the paper's noise ({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS), "
+          f"{args.seeds} seeds, {N_TEST} test steps each")
+    print(f"  observation noise (mean end-effector localisation error): {obs_noise * 1e3:.1f} mm   [paper: 44 mm]")
+    print("  N samples | schema found | mean prediction error (mm) | vs noise")
+    rows = []
+    for n in SAMPLES:
+        e = float(np.mean(errors[n])) if errors[n] else float("nan")
+        rows.append((n, found[n] / args.seeds, e * 1e3, e / obs_noise))
+        print(f"  {n:9d} | {found[n] / args.seeds:11.0%} | {e * 1e3:26.1f} | {e / obs_noise:6.2f}")
+    print("  paper: below the observation noise after about 7-15 samples; converged within about 10")
+    if args.out:
+        with open(args.out, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["n_samples", "schema_found", "prediction_error_mm", "ratio_to_noise", "observation_noise_mm"])
+            for r in rows:
+                w.writerow([*r, obs_noise * 1e3])
+
+
+if __name__ == "__main__":
+    main()
