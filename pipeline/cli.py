@@ -9,7 +9,6 @@ import click
 from . import __version__
 from . import logs as L
 from .clitools import run
-from .errors import ConfigError
 
 
 @click.group(help="Learn a robot's body schema from logs of its own motor babbling.")
@@ -22,7 +21,7 @@ def cli() -> None:
 @click.argument("log", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def inspect_command(log: Path, as_json: bool) -> None:
-    reader = L.LogReader(log)
+    reader = L.open_log(log)
     header = reader.header()
     topics = reader.topics()
     summary = {"log": str(log), "truncated": reader.truncated, "recording": header.recording(),
@@ -37,6 +36,9 @@ def inspect_command(log: Path, as_json: bool) -> None:
                    f"observe {rec.get('observe')}, seed {rec.get('seed')}")
     for t, (typ, n) in sorted(topics.items()):
         click.echo(f"  {t:28s} {typ:34s} {n:6d}")
+    if not topics:
+        click.echo(f"{log}: no complete messages" + (" (truncated before its first complete chunk)"
+                                                    if reader.truncated else ""))
     if reader.truncated:
         click.echo("  (the file is truncated: read up to its last complete chunk)")
 
@@ -62,8 +64,6 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
 
     from .extract import ExtractParams, extract, write_outputs
 
-    if settle_ms < 0:
-        raise ConfigError(f"--settle-ms must not be negative, got {settle_ms}")
     out_dir = out_dir or Path("datasets/extracted") / log.stem
     params = ExtractParams(image_topic, camera_info_topic, command_topic, observed_topic, settle_ms, layout_file,
                            dictionary)

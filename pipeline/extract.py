@@ -21,7 +21,7 @@ import pyarrow as pa
 from . import __version__
 from . import logs as L
 from . import tables as T
-from .errors import InputFileError, LogFormatError
+from .errors import ConfigError, InputFileError, LogFormatError
 from .transforms import pose_from_matrix, pose_from_ros, transform_from_ros
 
 
@@ -77,9 +77,14 @@ def _grouped(messages: Iterator[L.LogMessage]) -> Iterator[list[L.LogMessage]]:
 
 def extract(log: Path, params: ExtractParams = ExtractParams(),
             progress: Callable[[int], None] | None = None) -> ExtractResult:
+    if not math.isfinite(params.settle_ms) or params.settle_ms < 0:
+        raise ConfigError(f"--settle-ms must be a finite, non-negative number of milliseconds, got {params.settle_ms}")
     reader = L.open_log(log)
     header = reader.header()
     topics = reader.topics()
+    if not topics:
+        raise LogFormatError(f"{log} holds no complete messages" + (" (it is truncated before its first complete chunk)"
+                                                                    if reader.truncated else ""))
     if params.command_topic not in topics:
         raise LogFormatError(f"no topic {params.command_topic} in {log}; it has {', '.join(sorted(topics)) or 'none'}; "
                              "pass --command-topic")
@@ -89,16 +94,34 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                              f"{', '.join(sorted(topics))}; pass --image-topic or --observed-topic")
     detector = None
     if use_images:
-        from .perception import ImageDetector  # noqa: PLC0415 - OpenCV only where frames are decoded
+        from .perception import (
+            ImageDetector,  # noqa: PLC0415 - OpenCV only where frames are decoded
+            layout_from_json,  # noqa: PLC0415
+        )
 
+        source = params.layout_file or f"{log} ({L.ATTACHMENT_FIDUCIALS})"
         layout = _load_layout(params.layout_file) if params.layout_file else header.json_attachment(L.ATTACHMENT_FIDUCIALS)
         if layout is None:
             raise LogFormatError(f"{log} has no {L.ATTACHMENT_FIDUCIALS} attachment describing its markers; "
                                  "pass --layout FIDUCIALS.json")
         if params.dictionary:
+            import cv2  # noqa: PLC0415
+
+            if not params.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, params.dictionary):
+                raise ConfigError(f"--dictionary {params.dictionary!r} is not an OpenCV ArUco dictionary "
+                                  "(e.g. DICT_4X4_50, DICT_6X6_250)")
             layout = {**layout, "dictionary": params.dictionary}
-        detector = ImageDetector(layout)
+        detector = ImageDetector(layout_from_json(layout, source=source))
     frame_topic = params.image_topic if use_images else params.observed_topic
+    _expect_type(log, topics, params.command_topic, ("JointState",), "--command-topic")
+    if use_images:
+        _expect_type(log, topics, params.image_topic, ("CompressedImage", "Image"), "--image-topic")
+        if params.camera_info_topic not in topics:
+            raise LogFormatError(f"no topic {params.camera_info_topic} in {log} for the camera intrinsics; it has "
+                                 f"{', '.join(sorted(topics))}; pass --camera-info-topic")
+        _expect_type(log, topics, params.camera_info_topic, ("CameraInfo",), "--camera-info-topic")
+    else:
+        _expect_type(log, topics, params.observed_topic, ("TFMessage", "PoseArray", "PoseStamped"), "--observed-topic")
     wanted = [params.command_topic, frame_topic, L.TOPIC_GROUND_TRUTH]
     if use_images:
         wanted.append(params.camera_info_topic)
@@ -211,6 +234,14 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                              "p95": float(np.degrees(np.percentile(e[:, 1], 95)))},
         }
     return ExtractResult(observations, actions, summary)
+
+
+def _expect_type(log: Path, topics: dict[str, tuple[str, int]], topic: str, kinds: tuple[str, ...],
+                 option: str) -> None:
+    typename = topics[topic][0]
+    if typename.split("/")[-1] not in kinds:
+        raise LogFormatError(f"topic {topic} in {log} has type {typename}; {option} expects "
+                             + " or ".join(kinds))
 
 
 _RAW_CHANNELS = {"mono8": 1, "8UC1": 1, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "8UC3": 3}

@@ -22,8 +22,12 @@ from .extract import ExtractResult, file_digest
 
 
 def import_measurements(path: Path, *, part: str = "target", joint_names: list[str] | None = None) -> ExtractResult:
+    if path.is_dir():
+        raise InputFileError(f"{path} is a directory, expected a measurements YAML file")
     try:
         data = yaml.safe_load(path.read_text())
+    except UnicodeDecodeError:
+        raise InputFileError(f"{path} is not a text (YAML) file") from None
     except OSError as exc:
         raise InputFileError(f"cannot read {path}: {exc.strerror or exc}") from None
     except yaml.YAMLError:
@@ -63,6 +67,8 @@ def import_measurements(path: Path, *, part: str = "target", joint_names: list[s
         if not all(math.isfinite(v) for v in values + [float(v) for v in joints]):
             raise InputFileError(f"{where}: non-finite value")
         q = np.array(values[3:])
+        if np.linalg.norm(q) < 1e-9:
+            raise InputFileError(f"{where}.pose: the quaternion (qx, qy, qz, qw) is zero")
         q = q / np.linalg.norm(q)
         if q[3] < 0:
             q = -q
@@ -77,6 +83,8 @@ def import_measurements(path: Path, *, part: str = "target", joint_names: list[s
     names = joint_names or [f"joint_{i + 1}" for i in range(n_joints)]
     if len(names) != n_joints:
         raise ConfigError(f"--joint-names gives {len(names)} names for {n_joints} joints")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"--joint-names has a repeated name: {', '.join(names)}")
     bad = [n for n in names if n in T.RESERVED_COLUMNS or n == ""]
     if bad:
         raise ConfigError(f"joint name {bad[0]!r} clashes with a reserved column ({', '.join(T.RESERVED_COLUMNS)})")

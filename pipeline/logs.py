@@ -95,6 +95,9 @@ class LogWriter:
         self.path = Path(path)
         if self.path.exists() and not force:
             raise OutputError(f"{self.path} exists; pass --force to overwrite it")
+        blocking = next((p for p in self.path.parents if p.exists() and not p.is_dir()), None)
+        if blocking is not None:
+            raise OutputError(f"cannot write {self.path}: {blocking} is a file, not a directory")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._stream: IO[bytes] = open(self.path, "wb")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import enum
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
@@ -73,6 +73,7 @@ class ArmModel:
     camera: CameraSpec
     source_text: str  # the spec (or placement) file as given
     source_kind: str  # "spec" or "urdf"
+    limits: dict[str, tuple[float, float]] = field(default_factory=dict)  # commanded joint -> (lower, upper) rad
 
 
 def builtin_arm_names() -> list[str]:
@@ -144,6 +145,7 @@ def _load_spec_arm(path: Path, workdir: Path) -> ArmModel:
     bends: dict[str, str] = {}
     stretches: dict[str, str] = {}
     links: list[str] = []
+    limits: dict[str, tuple[float, float]] = {}
     seen = {"base"}
     for j in joints:
         jname = j.string("name")
@@ -151,8 +153,9 @@ def _load_spec_arm(path: Path, workdir: Path) -> ArmModel:
         if np.linalg.norm(axis) < 1e-9:
             raise ConfigError(f"{j.where}.axis: must not be zero")
         lo, hi = j.vector("limits_deg", 2)
-        if not lo < hi:
-            raise ConfigError(f"{j.where}.limits_deg: expected [lower, upper] with lower < upper, got {[lo, hi]}")
+        if not -360.0 <= lo < hi <= 360.0:
+            raise ConfigError(f"{j.where}.limits_deg: expected [lower, upper] with -360 <= lower < upper <= 360, "
+                              f"got {[lo, hi]}")
         link = Section(j.required("link"), f"{j.where}.link", _LINK_KEYS)
         lname = link.string("name")
         for n in (jname, lname, lname + "_tip"):
@@ -183,6 +186,7 @@ def _load_spec_arm(path: Path, workdir: Path) -> ArmModel:
         _add_joint(robot, lname + "__stretch", "prismatic", mid, tip, (0, 0, 0), (0, 0, 0), direction,
                    (-0.5, 0.5), 5000.0)
         commanded.append(jname)
+        limits[jname] = (float(np.radians(lo)), float(np.radians(hi)))
         bends[lname] = lname + "__bend"
         stretches[lname] = lname + "__stretch"
         links.append(lname)
@@ -196,7 +200,7 @@ def _load_spec_arm(path: Path, workdir: Path) -> ArmModel:
     urdf_path = workdir / f"{name}.urdf"
     urdf_path.write_text(urdf_text)
     return ArmModel(name, urdf_path, urdf_text, tuple(commanded), bends, stretches, tuple(links), fiducials,
-                    camera, path.read_text(), "spec")
+                    camera, path.read_text(), "spec", limits)
 
 
 def _perpendicular(direction: np.ndarray) -> tuple[float, float, float]:
@@ -288,6 +292,24 @@ def _parse_fiducials(items: list[Section], links: set[str], where: str) -> tuple
     return tuple(out)
 
 
+def validate_camera(cam: CameraSpec, where: str) -> None:
+    """Refuse camera set-ups that cannot render: checked before any output is opened."""
+    values = [*cam.eye, *cam.target, *cam.up, cam.fov_deg, cam.near, cam.far]
+    if not all(np.isfinite(values)):
+        raise ConfigError(f"{where}: camera eye, target, up, fov, near and far must be finite numbers")
+    if not (16 <= cam.width <= 8192 and 16 <= cam.height <= 8192):
+        raise ConfigError(f"{where}: image size {cam.width}x{cam.height} outside 16..8192 pixels")
+    if not 0 < cam.fov_deg < 170:
+        raise ConfigError(f"{where}: fov_deg must be in (0, 170), got {cam.fov_deg}")
+    if not 0 < cam.near < cam.far:
+        raise ConfigError(f"{where}: expected 0 < near < far, got near {cam.near}, far {cam.far}")
+    view = np.subtract(cam.target, cam.eye)
+    if np.linalg.norm(view) < 1e-6:
+        raise ConfigError(f"{where}: the camera eye and target are the same point")
+    if np.linalg.norm(np.cross(view / np.linalg.norm(view), cam.up)) < 1e-3 * max(np.linalg.norm(cam.up), 1e-12):
+        raise ConfigError(f"{where}: the camera looks along its up vector {list(cam.up)}; choose another up or eye")
+
+
 def _parse_camera(raw: object, where: str) -> CameraSpec:
     if raw is None:
         return CameraSpec()
@@ -303,8 +325,7 @@ def _parse_camera(raw: object, where: str) -> CameraSpec:
         near=c.number("near", d.near, positive=True),
         far=c.number("far", d.far, positive=True),
     )
-    if cam.fov_deg >= 170:
-        raise ConfigError(f"{where}.fov_deg: expected a field of view below 170 degrees, got {cam.fov_deg}")
+    validate_camera(cam, where)
     return cam
 
 
@@ -327,6 +348,8 @@ def _load_urdf_arm(urdf: Path, placement_path: Path) -> ArmModel:
     links = {el.get("name", "") for el in root.findall("link")}
     movable = [el.get("name", "") for el in root.findall("joint") if el.get("type") in ("revolute", "prismatic", "continuous")]
     spec = Section(load_yaml(placement_path), str(placement_path), _PLACEMENT_KEYS)
+    if not movable:
+        raise InputFileError(f"{urdf} has no movable (revolute, prismatic or continuous) joint to babble with")
     commanded = spec.get("commanded_joints", movable)
     if not isinstance(commanded, list) or not commanded:
         raise ConfigError(f"{placement_path}.commanded_joints: expected a non-empty list of joint names")
@@ -338,5 +361,13 @@ def _load_urdf_arm(urdf: Path, placement_path: Path) -> ArmModel:
     chain_links = [el.find("child").get("name", "") for el in root.findall("joint")  # type: ignore[union-attr]
                    if el.get("name") in commanded]
     name = spec.string("name", root.get("name") or urdf.stem)
+    limits = {}
+    for el in root.findall("joint"):
+        limit = el.find("limit")
+        if el.get("name") in commanded and el.get("type") != "continuous" and limit is not None:
+            try:
+                limits[el.get("name", "")] = (float(limit.get("lower", "0")), float(limit.get("upper", "0")))
+            except ValueError:
+                raise InputFileError(f"{urdf}: joint {el.get('name')} has a non-numeric limit") from None
     return ArmModel(name, urdf.resolve(), urdf_text, tuple(commanded), {}, {}, tuple(chain_links), fiducials,
-                    camera, placement_path.read_text(), "urdf")
+                    camera, placement_path.read_text(), "urdf", limits)

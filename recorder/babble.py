@@ -18,7 +18,7 @@ from pipeline import logs as L
 from pipeline.errors import ConfigError
 from pipeline.transforms import matrix_from_rotvec, pose_from_matrix, transform_to_ros
 
-from .arms import ArmModel
+from .arms import ArmModel, validate_camera
 from .fiducials import layout
 from .scenarios import Action, FaultKind, Scenario, ScheduledEvent
 from .sim import CameraModel, Simulation, camera_bump
@@ -50,8 +50,11 @@ class RecordSettings:
     def __post_init__(self) -> None:
         if self.steps < 1:
             raise ConfigError(f"--steps must be at least 1, got {self.steps}")
-        if self.noise_mm < 0 or self.noise_deg < 0:
-            raise ConfigError("--noise-mm and --noise-deg must not be negative")
+        if self.seed < 0:
+            raise ConfigError(f"--seed must be a non-negative integer, got {self.seed}")
+        if not (0 <= self.noise_mm < 1e4 and 0 <= self.noise_deg < 1e4):
+            raise ConfigError(f"--noise-mm and --noise-deg must be finite and non-negative, got "
+                              f"{self.noise_mm} and {self.noise_deg}")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"--dropout must be a fraction in [0, 1), got {self.dropout}")
         if self.image_format not in ("png", "jpeg"):
@@ -73,12 +76,18 @@ def record(arm: ArmModel, scenario: Scenario, settings: RecordSettings, out: Pat
            progress: Callable[[int], None] | None = None) -> RecordSummary:
     """Record one babbling log to `out` (written in place, chunk by chunk)."""
     render = settings.observe is ObserveMode.CAMERA
+    validate_camera(arm.camera, f"arm {arm.name}")
     with tempfile.TemporaryDirectory(prefix="recorder-") as tmp:
         sim = Simulation(arm, Path(tmp), render=render)
         try:
             writer = L.LogWriter(out, force=force)
             try:
                 return _record(sim, arm, scenario, settings, writer, progress)
+            except Exception:
+                # an error is not a crash: leave no log that looks complete but is not
+                writer.close()
+                out.unlink(missing_ok=True)
+                raise
             finally:
                 writer.close()
         finally:

@@ -81,6 +81,10 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
         model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))
         model = _override_camera(model, width, height, camera_eye, camera_target)
         scen = load_scenario(scenario, model)
+        late = [e.step for e in scen.events if e.step >= steps]
+        if late:
+            click.echo(f"recorder: warning: {len(late)} scenario event(s) from step {min(late)} on lie beyond "
+                       f"--steps {steps} and will not happen", err=True)
         with click.progressbar(length=steps, label=f"recording {model.name}/{scen.name}", file=sys.stderr) as bar:
             summary = record(model, scen, settings, output, force=force, progress=bar.update)
     rates = summary.observed_rate or summary.in_view_rate
@@ -88,6 +92,10 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
     click.echo(f"wrote {summary.path}: {summary.steps} steps, {summary.sim_seconds:.1f} s simulated, "
                f"{len(summary.events)} fault events; {label} per part: "
                + ", ".join(f"{p} {r:.0%}" for p, r in rates.items()), err=True)
+    hidden = [p for p, r in summary.in_view_rate.items() if r < 0.5]
+    if hidden:
+        click.echo(f"recorder: warning: part(s) {', '.join(hidden)} were in the camera's view in less than half of "
+                   "the steps; check the camera pose and the fiducial placement", err=True)
     if as_json:
         click.echo(json.dumps({"path": str(summary.path), "steps": summary.steps, "sim_seconds": summary.sim_seconds,
                                "in_view_rate": summary.in_view_rate, "observed_rate": summary.observed_rate,

@@ -13,6 +13,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from pipeline.errors import ConfigError
 
 from .arms import ArmModel
@@ -99,8 +101,10 @@ def load_scenario(scenario: str, arm: ArmModel) -> Scenario:
     path = Path(scenario)
     if scenario in builtin_scenario_names() and not path.exists():
         path, name = _builtin_path(scenario), scenario
-    elif path.exists():
+    elif path.is_file():
         name = path.stem
+    elif path.is_dir():
+        raise ConfigError(f"scenario {scenario} is a directory, expected a YAML file or a built-in name")
     else:
         raise ConfigError(
             f"unknown scenario {scenario!r}; built-in scenarios: {', '.join(builtin_scenario_names())} (or a YAML path)"
@@ -161,6 +165,11 @@ def _parse_fault(ev: Section, fid: str, arm: ArmModel) -> Fault:
     if kind is FaultKind.BLOCK_JOINT:
         joint = _resolve(ev.string("joint", "end-effector"), arm.commanded_joints, "joint", ev.where)
         angle = ev.number("angle_deg") if ev.has("angle_deg") else None
+        if angle is not None and joint in arm.limits:
+            lo, hi = (np.degrees(v) for v in arm.limits[joint])
+            if not lo <= angle <= hi:
+                raise ConfigError(f"{ev.where}.angle_deg: {angle} is outside the limits of {joint} "
+                                  f"[{lo:.1f}, {hi:.1f}] degrees")
         return Fault(fid, kind, joint=joint, angle_deg=angle)
     if kind is FaultKind.DEFORM_LINK:
         link = _resolve(ev.string("link", "end-effector"), arm.deformable_links, "link", ev.where)

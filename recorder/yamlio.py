@@ -1,6 +1,7 @@
 """Strict reading of the recorder's YAML inputs: unknown or wrong keys name themselves."""
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -11,10 +12,14 @@ from pipeline.errors import ConfigError, InputFileError
 
 
 def load_yaml(path: Path) -> Any:
+    if path.is_dir():
+        raise InputFileError(f"{path} is a directory, expected a YAML file")
     try:
         text = path.read_text()
     except OSError as exc:
         raise InputFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise InputFileError(f"{path} is not a text (YAML) file") from None
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -49,8 +54,8 @@ class Section:
 
     def number(self, key: str, default: float | None = None, *, positive: bool = False) -> float:
         value = self.data.get(key, default) if default is not None else self.required(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{self.where}.{key}: expected a number, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{self.where}.{key}: expected a finite number, got {value!r}")
         if positive and value <= 0:
             raise ConfigError(f"{self.where}.{key}: expected a positive number, got {value!r}")
         return float(value)
@@ -76,7 +81,7 @@ class Section:
         if (
             not isinstance(value, (list, tuple))
             or len(value) != size
-            or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value)
+            or any(isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in value)
         ):
             raise ConfigError(f"{self.where}.{key}: expected a list of {size} numbers, got {value!r}")
         return tuple(float(v) for v in value)

@@ -12,13 +12,13 @@ from click.testing import CliRunner
 
 from pipeline import logs as L
 from pipeline.cli import cli
-from pipeline.errors import InputFileError, LogFormatError
+from pipeline.errors import ConfigError, InputFileError, LogFormatError
 from pipeline.extract import ExtractParams, extract, write_outputs
 from pipeline.importers import import_measurements
 from pipeline.transforms import matrix_from_pose, transform_from_ros, transform_to_ros
 from tests.helpers import record_log
 
-MEASUREMENTS = Path(__file__).resolve().parents[3] / "shared" / "data" / "kinematic_calibration" / "measurements.yaml"
+MEASUREMENTS = Path(__file__).resolve().parents[1] / "data" / "kinematic_calibration" / "measurements.yaml"
 
 
 @pytest.fixture(scope="module")
@@ -178,8 +178,6 @@ def test_bags_are_read(tmp_path: Path, kind: str) -> None:
 
 
 def test_kinematic_calibration_measurements(tmp_path: Path) -> None:
-    if not MEASUREMENTS.is_file():
-        pytest.skip("shared measurement data not present")
     result = import_measurements(MEASUREMENTS)
     write_outputs(result, tmp_path)
     obs = pd.read_parquet(tmp_path / "observations.parquet")
@@ -273,3 +271,26 @@ def test_raw_images_give_the_same_poses_as_png(tmp_path: Path) -> None:
     # conversions round differently)
     assert png[["step", "part", "n_markers"]].equals(raw[["step", "part", "n_markers"]])
     np.testing.assert_allclose(raw[["tx", "ty", "tz"]], png[["tx", "ty", "tz"]], atol=5e-4)
+
+
+def test_topic_of_the_wrong_type(fast_log: Path) -> None:
+    with pytest.raises(LogFormatError, match=r"topic /fiducials/observed .* has type tf2_msgs/msg/TFMessage; --command-topic expects JointState"):
+        extract(fast_log, ExtractParams(command_topic=L.TOPIC_OBSERVED))
+    with pytest.raises(ConfigError, match="--settle-ms must be a finite"):
+        extract(fast_log, ExtractParams(settle_ms=math.nan))
+
+
+def test_truncated_before_any_chunk(fast_log: Path, tmp_path: Path) -> None:
+    cut = tmp_path / "stub.mcap"
+    cut.write_bytes(fast_log.read_bytes()[:2000])
+    with pytest.raises(LogFormatError, match="no complete messages .*truncated before its first complete chunk"):
+        extract(cut)
+
+
+def test_measurements_bad_joint_names_and_zero_quaternion(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="repeated name"):
+        import_measurements(MEASUREMENTS, joint_names=["a", "a"])
+    bad = tmp_path / "m.yaml"
+    bad.write_text("'1': {pose: {x: 1, y: 0, z: 1, qx: 0, qy: 0, qz: 0, qw: 0}, target_joints: [0.1]}\n")
+    with pytest.raises(InputFileError, match="quaternion .* is zero"):
+        import_measurements(bad)

@@ -85,7 +85,7 @@ def test_user_spec_file(tmp_path: Path, arm_workdir: Path) -> None:
         (("limits_deg: [-90, 90]", "limits_deg: [90, -90]"), r"limits_deg: expected \[lower, upper\]"),
         (("name: j1,", "name: j1, colour: red,"), r"unknown key 'colour'"),
         (("link: l1_tip", "link: nowhere"), r"no link 'nowhere'"),
-        (("marker_size: 0.05}", "marker_size: big}"), r"marker_size: expected a number"),
+        (("marker_size: 0.05}", "marker_size: big}"), r"marker_size: expected a finite number"),
         (("axis: [0, 0, 1]", "axis: [0, 0]"), r"axis: expected a list of 3 numbers"),
         (("kind: marker", "kind: sphere"), r"kind: expected 'marker' or 'cube'"),
     ],

@@ -235,3 +235,38 @@ def test_real_robot_model_from_pybullet_data(tmp_path: Path) -> None:
     assert header.recording()["arm_source"] == "urdf"
     assert "lbr_iiwa_joint_7" in header.attachments[L.ATTACHMENT_URDF].decode()
     assert summary.steps == 8 and len(summary.in_view_rate) == 5
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--camera-eye", "0", "0", "nan"], "camera eye, target, up, fov, near and far must be finite"),
+        (["--camera-eye", "0", "0", "5", "--camera-target", "0", "0", "10"], "looks along its up vector"),
+        (["--seed", "-1"], "--seed must be a non-negative integer"),
+        (["--width", "100000"], "outside 16..8192 pixels"),
+        (["--observe", "synthetic", "--noise-mm", "nan"], "must be finite and non-negative"),
+    ],
+)
+def test_bad_settings_leave_an_existing_log_alone(tmp_path: Path, args: list[str], message: str) -> None:
+    out = tmp_path / "keep.mcap"
+    out.write_bytes(b"a good log")
+    code, err = _run(["record", *args, "--steps", "3", "--force", "-o", str(out)])
+    assert code == 1 and message in err
+    assert out.read_bytes() == b"a good log"
+
+
+def test_scenario_and_arm_paths_that_are_not_yaml_files(tmp_path: Path) -> None:
+    code, err = _run(["record", "--scenario", str(tmp_path), "--steps", "2", "-o", str(tmp_path / "x.mcap")])
+    assert code == 1 and "is a directory" in err
+    binary = tmp_path / "arm.yaml"
+    binary.write_bytes(bytes(range(256)))
+    code, err = _run(["record", "--arm", str(binary), "--steps", "2", "-o", str(tmp_path / "x.mcap")])
+    assert code == 1 and "not a text (YAML) file" in err
+    scen = tmp_path / "s.yaml"
+    scen.write_text("events:\n  - {step: 1, fault: a, kind: block-joint, joint: elbow, angle_deg: 999}\n")
+    code, err = _run(["record", "--arm", "sturm2", "--scenario", str(scen), "--steps", "2", "-o", str(tmp_path / "x.mcap")])
+    assert code == 1 and "999.0 is outside the limits of elbow" in err
+    blocker = tmp_path / "file.mcap"
+    blocker.write_bytes(b"")
+    code, err = _run(["record", "--observe", "synthetic", "--steps", "2", "-o", str(blocker / "x.mcap")])
+    assert code == 1 and "is a file, not a directory" in err
