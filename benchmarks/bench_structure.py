@@ -1,0 +1,96 @@
+"""Structure from scratch across seeds: does the learned tree imply the true dependencies?
+
+For every arm, observation mode and seed: record a babbling log, learn the body schema from its
+first N steps for growing N, and check that for every pair of body parts the actions on the tree
+path equal the joints really between them (parts on one link: none). Prints, per arm and mode,
+the fraction of seeds with the exact structure at the full length and the median number of steps
+it took (the smallest N tried that gave it).
+
+    python benchmarks/bench_structure.py [--seeds 20] [--arms sturm2,sturm4,sturm6,sturm7,kuka_iiwa]
+                                         [--modes synthetic,camera] [--steps 200]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import logs as L
+from pipeline.errors import BodySchemaError
+from pipeline.evaluate import structure_mismatches
+from pipeline.extract import extract
+from pipeline.fit import CAMERA, FitParams, dataset_from_tables, fit_candidates, write_candidates
+from pipeline.schema import BodySchema
+from pipeline.select import schema_document
+from pipeline.structure import Candidate, select_tree
+from recorder.arms import load_arm
+from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.scenarios import load_scenario
+
+
+def exact_structure(ds, n: int, truth: dict, tmp: Path) -> bool:  # type: ignore[no-untyped-def]
+    params = FitParams()
+    rows_all = np.arange(n)
+    test = rows_all[rows_all % params.test_every == params.test_every - 1]
+    train = rows_all[rows_all % params.test_every != params.test_every - 1]
+    try:
+        cs = fit_candidates(ds, params, rows=(train, test))
+        cands = [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
+                 for i, r in enumerate(cs.rows)]
+        tree = select_tree(cands, list(ds.parts), root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
+    except BodySchemaError:
+        return False
+    rows = write_candidates(tmp, cs)
+    doc = schema_document(tree, rows, {"joints": list(ds.joints), "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r},
+                          end_effector=None)
+    return not structure_mismatches(BodySchema.from_document(doc, tmp), truth)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--arms", default="sturm2,sturm4,sturm6,sturm7,kuka_iiwa")
+    ap.add_argument("--modes", default="synthetic,camera")
+    ap.add_argument("--steps", type=int, default=200)
+    args = ap.parse_args()
+    prefixes = [n for n in (25, 50, 100, 150, 200, 300, 400) if n < args.steps] + [args.steps]
+    print(f"structure from scratch, {args.seeds} seeds, prefixes {prefixes} steps; synthetic = paper noise "
+          f"({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS, 10 % dropout)")
+    print(f"{'arm':10s} {'mode':9s} {'exact':>6s} {'median steps':>13s} {'worst':>6s} {'s/seed':>7s}")
+    for arm_name in args.arms.split(","):
+        for mode in args.modes.split(","):
+            t0 = time.perf_counter()
+            needed: list[int] = []
+            exact = 0
+            with tempfile.TemporaryDirectory() as tmp_s:
+                tmp = Path(tmp_s)
+                arm = load_arm(arm_name, fiducials=None, workdir=tmp)
+                scen = load_scenario("babble", arm)
+                for seed in range(args.seeds):
+                    log = tmp / f"{seed}.mcap"
+                    synthetic = mode == "synthetic"
+                    settings = RecordSettings(
+                        steps=args.steps, seed=seed, observe=ObserveMode.SYNTHETIC if synthetic else ObserveMode.CAMERA,
+                        noise_mm=PAPER_NOISE_3D_MM / 3**0.5 if synthetic else 0.0,
+                        noise_deg=PAPER_NOISE_3D_DEG / 3**0.5 if synthetic else 0.0,
+                        dropout=0.1 if synthetic else 0.0, teleport=True)
+                    record(arm, scen, settings, log)
+                    truth = L.LogReader(log).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+                    result = extract(log)
+                    ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
+                    first = next((n for n in prefixes if exact_structure(ds, n, truth, tmp / f"m{seed}_{n}")), None)
+                    if first == args.steps or (first is not None and exact_structure(ds, args.steps, truth, tmp / "full")):
+                        exact += 1
+                    if first is not None:
+                        needed.append(first)
+            per_seed = (time.perf_counter() - t0) / args.seeds
+            med = f"{int(np.median(needed))}" if needed else "-"
+            worst = f"{max(needed)}" if needed else "-"
+            print(f"{arm_name:10s} {mode:9s} {exact / args.seeds:6.0%} {med:>13s} {worst:>6s} {per_seed:7.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
