@@ -2,7 +2,8 @@
 
 Prints rendered steps per second, the fast (synthetic) mode's steps per second with and without
 simulated motion, and the per-part marker visibility of the rendered log (plain OpenCV ArUco
-detection, the paper's Table 1 reports 86.8-91.9 %).
+detection; the paper: markers visible 86.8 % of the time in its blocked-joint runs, Table 1: 91.9 % and
+79.0 %).
 
     python benchmarks/bench_recorder.py [--arm sturm6] [--steps 100]
 """

@@ -156,6 +156,20 @@ class BodySchema:
         out = {p: poses[p] for p in wanted}
         return {p: m[0] for p, m in out.items()} if single else out
 
+    def translation_variance(self, actions: Mapping[str, float] | np.ndarray, part: str | None = None) -> np.ndarray:
+        """Predictive variance (m^2, per translation axis) of a part's position, ``(k,)``: the sum of
+        the GP edges' latent variances along its path to the root (rotation errors' lever arms
+        are not propagated; analytic edges add none)."""
+        a = self._as_matrix(actions)
+        total = np.zeros(len(a))
+        for e in self.path(part or self.end_effector):
+            if e.kind is ModelKind.GP:
+                assert e.gp_fit is not None
+                x = a[:, [self._col[j] for j in e.actions]]
+                _, var = gp.predict(e.gp_fit, x, models=e.gp_index)
+                total += var[0]
+        return total
+
     def jacobian(self, actions: Mapping[str, float] | np.ndarray, part: str | None = None,
                  step: float = 1e-4) -> np.ndarray:
         """``(6, J)`` derivative of the part's pose (translation in m, then rotation vector in rad,
