@@ -17,6 +17,7 @@ fraction of candidates with the same validity verdict when each optimises its ow
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import time
 import warnings
@@ -27,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+from sklearn.gaussian_process.kernels import RBF, Kernel, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as Constant
 
 from pipeline.gp import GPGrid, HeldOutErrors, evaluate, fit_batch, heldout_errors, vector_from_transform
@@ -123,14 +124,14 @@ class BatchedResult:
     seconds: float
 
 
-def run_batched(cands: Candidates, grid: GPGrid) -> BatchedResult:
+def run_batched(cands: Candidates, grid: GPGrid, n_threads: int = 1) -> BatchedResult:
     """Fit and evaluate all models with the batched path (one `fit_batch` per action subset)."""
     start = time.perf_counter()
     errors, ls, lam, amp = [], [], [], []
     for subset in cands.subsets:
         cols = list(subset)
-        fit = fit_batch(cands.q_train[:, cols], cands.y_train, mask=cands.mask_train, grid=grid)
-        errors.append(evaluate(fit, cands.q_test[:, cols], np.nan_to_num(cands.y_test), mask=cands.mask_test))
+        fit = fit_batch(cands.q_train[:, cols], cands.y_train, mask=cands.mask_train, grid=grid, n_threads=n_threads)
+        errors.append(evaluate(fit, cands.q_test[:, cols], cands.y_test, mask=cands.mask_test))
         ls.append(fit.length_scale)
         lam.append(fit.noise_ratio)
         amp.append(fit.amplitude)
@@ -140,7 +141,7 @@ def run_batched(cands: Candidates, grid: GPGrid) -> BatchedResult:
 
 
 def run_naive(cands: Candidates, models: np.ndarray,
-              kernel_of: Callable[[int], tuple[object, bool]]) -> tuple[HeldOutErrors, float]:
+              kernel_of: Callable[[int], tuple[Kernel, bool]]) -> tuple[HeldOutErrors, float]:
     """One scikit-learn GaussianProcessRegressor per model (12 outputs sharing one kernel).
 
     ``kernel_of(model)`` gives the kernel and whether to optimise it. The rigid models (no inputs)
@@ -160,14 +161,14 @@ def run_naive(cands: Candidates, models: np.ndarray,
                 pred[row] = mean
                 continue
             kernel, optimise = kernel_of(int(model))
-            gp = GaussianProcessRegressor(kernel=kernel, alpha=0.0 if not optimise else 1e-10,
+            gp = GaussianProcessRegressor(kernel=kernel, alpha=1e-10 if optimise else 0.0,
                                           optimizer="fmin_l_bfgs_b" if optimise else None,
                                           n_restarts_optimizer=0, normalize_y=False)
             gp.fit(cands.q_train[rows][:, list(subset)], y - mean)
             pred[row] = mean + gp.predict(cands.q_test[:, list(subset)])
     seconds = time.perf_counter() - start
     pairs = models % n_pairs
-    errors = heldout_errors(pred, np.nan_to_num(cands.y_test[pairs]), mask=cands.mask_test[pairs])
+    errors = heldout_errors(pred, cands.y_test[pairs], mask=cands.mask_test[pairs])
     return errors, seconds
 
 
@@ -189,6 +190,7 @@ def main() -> None:
     parser.add_argument("--missing", type=float, default=0.1, help="probability a part is not seen at a step")
     parser.add_argument("--naive-subset", type=int, default=None,
                         help="time the naive loop on N random models and extrapolate to the whole set")
+    parser.add_argument("--threads", type=int, default=1, help="threads of the batched path (default 1)")
     parser.add_argument("--repeat", type=int, default=3, help="batched runs; the best time is reported")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -197,62 +199,79 @@ def main() -> None:
     cands = make_candidates(samples=args.samples, test_samples=args.test_samples, noise_t=args.noise_t,
                             noise_r=args.noise_r, missing=args.missing, rng=rng)
     total = cands.n_models
-    n_gp = total - len(cands.pairs)
+    n_pairs = len(cands.pairs)
     grid = GPGrid()
     theta_t, theta_r = 3 * args.noise_t, 3 * args.noise_r
-    print(f"candidate set: {len(cands.subsets)} action subsets x {len(cands.pairs)} pairs = {total} local models "
-          f"({n_gp} GPs + {len(cands.pairs)} rigid), {args.samples} training / {args.test_samples} held-out "
-          f"samples, {100 * (1 - cands.mask_train.mean()):.1f} % of pair rows missing")
+    print(f"candidate set: {len(cands.subsets)} action subsets x {n_pairs} pairs = {total} local models "
+          f"({total - n_pairs} GPs + {n_pairs} rigid), {args.samples} training / {args.test_samples} held-out "
+          f"samples, {100 * args.missing:g} % missing per part = {100 * (1 - cands.mask_train.mean()):.1f} % "
+          "of pair rows")
     print(f"grid: {len(grid.length_scales)} length scales x {len(grid.noise_ratios)} noise ratios; "
-          f"validity: translation < {theta_t:g} m and rotation < {theta_r:g} rad")
+          f"valid: translation < {theta_t:g} m and rotation < {theta_r:g} rad")
 
-    run_batched(cands, grid)  # warm-up (imports, first-call allocations)
-    batched = min((run_batched(cands, grid) for _ in range(max(1, args.repeat))), key=lambda r: r.seconds)
-    print(f"\n(b) batched, per-model hyperparameters from the grid: {batched.seconds:.3f} s "
-          f"({1e3 * batched.seconds / total:.3f} ms per model)")
+    run_batched(cands, grid, args.threads)  # warm-up (imports, first-call allocations)
+    batched = min((run_batched(cands, grid, args.threads) for _ in range(max(1, args.repeat))),
+                  key=lambda r: r.seconds)
+    complete = dataclasses.replace(cands, mask_train=np.ones_like(cands.mask_train),
+                                   y_train=_complete(cands.y_train, cands.mask_train))
+    complete_s = min(run_batched(complete, grid, args.threads).seconds for _ in range(max(1, args.repeat)))
+    print(f"\n(b) batched, fit + held-out evaluation, per-model hyperparameters from the grid: {batched.seconds:.3f} s "
+          f"({1e3 * batched.seconds / total:.3f} ms per model); same set with no missing rows: {complete_s:.3f} s")
+
+    fine = GPGrid(length_scales=tuple(np.geomspace(grid.length_scales[0], grid.length_scales[-1], 13)),
+                  noise_ratios=tuple(np.geomspace(grid.noise_ratios[0], grid.noise_ratios[-1], 13)))
+    fine_run = run_batched(cands, fine, args.threads)
+    same_fine = np.mean(batched.errors.is_valid(max_translation=theta_t, max_rotation=theta_r)
+                        == fine_run.errors.is_valid(max_translation=theta_t, max_rotation=theta_r))
+    print(f"    a grid twice as fine (13 x 13): {fine_run.seconds:.3f} s, same validity verdict for "
+          f"{100 * same_fine:.1f} % of candidates, mean Eq. 6 error ratio default / fine "
+          f"{np.nanmean(batched.errors.eq6) / np.nanmean(fine_run.errors.eq6):.4f}")
 
     if args.naive_subset is None or args.naive_subset >= total:
         models = np.arange(total)
         label = "measured"
     else:
         models = np.sort(rng.choice(total, size=args.naive_subset, replace=False))
-        label = f"extrapolated from {models.size} random models"
+        label = f"EXTRAPOLATED from {models.size} random models"
 
-    def optimised(model: int) -> tuple[object, bool]:
-        kernel = (Constant(1.0, (1e-8, 1e4)) * RBF(1.0, (1e-2, 1e3))
-                  + WhiteKernel(1e-3, (1e-10, 1e1)))
-        return kernel, True
+    def optimised(model: int) -> tuple[Kernel, bool]:
+        return Constant(1.0, (1e-8, 1e4)) * RBF(1.0, (1e-2, 1e3)) + WhiteKernel(1e-3, (1e-10, 1e1)), True
 
-    def fixed(model: int) -> tuple[object, bool]:
+    def fixed(model: int) -> tuple[Kernel, bool]:
         c, lam = batched.amplitude[model], batched.noise_ratio[model]
-        kernel = (Constant(c, "fixed") * RBF(batched.length_scale[model], "fixed")
-                  + WhiteKernel(c * lam, "fixed"))
-        return kernel, False
+        return Constant(c, "fixed") * RBF(batched.length_scale[model], "fixed") + WhiteKernel(c * lam, "fixed"), False
 
     naive_errors, naive_s = run_naive(cands, models, optimised)
     naive_total = naive_s * total / models.size
-    print(f"(a) naive scikit-learn loop, each model optimises its own: {naive_s:.2f} s on {models.size} models; "
-          f"whole set {naive_total:.1f} s ({label})")
+    print(f"(a) naive scikit-learn loop, each model optimises its own hyperparameters: {naive_s:.1f} s on "
+          f"{models.size} models; whole set {naive_total:.1f} s ({label})")
     print(f"    time ratio naive / batched: {naive_total / batched.seconds:.0f}x ({label})")
 
     fixed_errors, fixed_s = run_naive(cands, models, fixed)
     ours = _take(batched.errors, models)
     diff = max(float(np.nanmax(np.abs(getattr(fixed_errors, f) - getattr(ours, f))))
                for f in ("translation", "rotation", "eq6"))
-    print(f"\nequal fixed hyperparameters (scikit-learn optimizer=None, {fixed_s:.2f} s on {models.size} models): "
-          f"max abs diff of held-out errors {diff:.2e} (translation, rotation, Eq. 6)")
+    print(f"\nagreement at equal fixed hyperparameters (scikit-learn optimizer=None, {fixed_s:.1f} s on {models.size} "
+          f"models): max abs diff of held-out errors (translation m, rotation rad, Eq. 6) {diff:.1e}")
 
-    valid_ours = ours.is_valid(max_translation=theta_t, max_rotation=theta_r)
-    valid_naive = naive_errors.is_valid(max_translation=theta_t, max_rotation=theta_r)
-    same = np.mean(valid_ours == valid_naive)
+    gp = models >= n_pairs  # subset 0 (rigid) is the same mean in both paths
+    valid_ours = ours.is_valid(max_translation=theta_t, max_rotation=theta_r)[gp]
+    valid_naive = naive_errors.is_valid(max_translation=theta_t, max_rotation=theta_r)[gp]
     with np.errstate(invalid="ignore", divide="ignore"):
-        rel = np.abs(ours.eq6 - naive_errors.eq6) / naive_errors.eq6
-    print(f"each optimises its own: same validity verdict for {100 * same:.1f} % of {models.size} candidates "
-          f"(valid: batched {valid_ours.sum()}, naive {valid_naive.sum()}); "
-          f"Eq. 6 error relative diff median {100 * np.nanmedian(rel):.2f} %, "
-          f"90th percentile {100 * np.nanpercentile(rel, 90):.2f} %")
-    print(f"held-out errors of valid batched models: translation median {1e3 * np.median(ours.translation[valid_ours]):.2f}"
-          f" mm, rotation median {np.median(ours.rotation[valid_ours]):.4f} rad")
+        rel = (ours.eq6 - naive_errors.eq6)[gp] / naive_errors.eq6[gp]
+    print(f"each optimises its own: same validity verdict for {100 * np.mean(valid_ours == valid_naive):.1f} % of "
+          f"{gp.sum()} GP candidates (valid: batched {valid_ours.sum()}, naive {valid_naive.sum()})")
+    print(f"    held-out Eq. 6 error, batched vs naive: median relative difference {100 * np.nanmedian(np.abs(rel)):.2f} %,"
+          f" 90th percentile {100 * np.nanpercentile(np.abs(rel), 90):.2f} %, mean ratio "
+          f"{np.nanmean(ours.eq6[gp]) / np.nanmean(naive_errors.eq6[gp]):.3f}")
+
+
+def _complete(y: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Targets with the missing rows filled in from another observed row (timing only)."""
+    out = y.copy()
+    for p in range(len(y)):
+        out[p][~mask[p]] = y[p][np.flatnonzero(mask[p])[0]]
+    return out
 
 
 if __name__ == "__main__":

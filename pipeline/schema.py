@@ -77,8 +77,7 @@ class SchemaEdge:
 
 def predict_mean(fit: gp.BatchFit, x: np.ndarray, index: int) -> tuple[np.ndarray, None]:
     """Mean 12-vectors ``(k, 12)`` of one model (no variance: cheap enough for control loops)."""
-    mean = gp._predict_mean(fit, np.asarray(x, dtype=np.float64).reshape(len(x), fit.n_inputs),
-                            np.array([index]))
+    mean = gp.predict_mean(fit, np.asarray(x, dtype=np.float64).reshape(len(x), fit.n_inputs), models=index)
     return mean[0], None
 
 
