@@ -51,9 +51,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", type=Path, default=None, help="write the curve as CSV")
+    ap.add_argument("--rotation-noise-deg", type=float, default=PAPER_NOISE_3D_DEG / 3**0.5,
+                    help="rotation noise per axis (default: the paper preset's 8.66 deg, 15 deg RMS in 3D)")
     args = ap.parse_args()
     params = FitParams()
-    per_axis_mm, per_axis_deg = PAPER_NOISE_3D_MM / 3**0.5, PAPER_NOISE_3D_DEG / 3**0.5
+    per_axis_mm, per_axis_deg = PAPER_NOISE_3D_MM / 3**0.5, args.rotation_noise_deg
     errors: dict[int, list[float]] = {n: [] for n in SAMPLES}
     found: dict[int, int] = {n: 0 for n in SAMPLES}
     noise: list[float] = []
@@ -82,8 +84,8 @@ def main() -> None:
                 pred = schema.predict(ds.actions[test], [ee])[ee]
                 errors[n] += [float(np.linalg.norm(pred[j, :3, 3] - truth[i][ee][:3, 3])) for j, i in enumerate(test)]
     obs_noise = float(np.mean(noise))
-    print(f"Fig. 15: sturm2, fast mode at the paper's noise ({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS), "
-          f"{args.seeds} seeds, {N_TEST} test steps each")
+    print(f"Fig. 15: sturm2, fast mode, {PAPER_NOISE_3D_MM:.0f} mm RMS position noise (the paper's), "
+          f"{per_axis_deg:.2f} deg per axis rotation noise, {args.seeds} seeds, {N_TEST} test steps each")
     print(f"  observation noise (mean end-effector localisation error): {obs_noise * 1e3:.1f} mm   [paper: 44 mm]")
     print("  N samples | schema found | mean prediction error (mm) | vs noise")
     rows = []

@@ -32,7 +32,7 @@ class FitParams:
     theta_r_deg: float = 45.0
     theta_auto: bool = False  # estimate the thresholds as 3 sigma from the data
     test_every: int = 5  # every k-th step is held out
-    min_samples: int = 8  # training samples a candidate needs to be valid
+    min_samples: int = 4  # training samples a candidate needs to be valid
     excite_threshold: float = 1e-6  # a joint whose command spans less (rad) was never excited
 
     def __post_init__(self) -> None:
