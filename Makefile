@@ -19,7 +19,9 @@ demo: $(STAMP)
 	$(BIN)/recorder record --arm sturm6 --scenario blocked-joint --steps 400 --seed 0 --force -o datasets/logs/blocked.mcap
 	$(BIN)/pipeline inspect datasets/logs/blocked.mcap
 	$(BIN)/pipeline extract datasets/logs/blocked.mcap -o datasets/extracted/blocked
-	@echo "demo: log datasets/logs/blocked.mcap (opens in Foxglove); self-observations datasets/extracted/blocked/{observations,actions}.parquet and summary.json"
+	$(BIN)/pipeline fit datasets/extracted/blocked -o datasets/models/blocked --first 100 --theta auto
+	$(BIN)/pipeline select datasets/models/blocked
+	@echo "demo: log datasets/logs/blocked.mcap (opens in Foxglove); self-observations in datasets/extracted/blocked/; body schema learned from the healthy first 100 steps in datasets/models/blocked/schema.json"
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline recorder tests benchmarks

@@ -35,7 +35,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    print(f"end-effector prediction on held-out steps (every 5th of {args.steps}); synthetic = paper noise")
+    print(f"end-effector prediction on held-out steps (every 5th of {args.steps}); synthetic = paper noise and "
+          "thresholds, camera = rendered frames with --theta auto")
     print(f"{'arm':8s} {'mode':9s} {'end-effector':12s} {'pred median':>11s} {'obs noise median':>16s} {'ratio':>6s}")
     for arm_name in args.arms.split(","):
         for mode in args.modes.split(","):
@@ -52,7 +53,8 @@ def main() -> None:
                 record(arm, load_scenario("babble", arm), settings, log)
                 result = extract(log)
                 write_outputs(result, tmp / "ex")
-                run_fit(tmp / "ex", tmp / "m", FitParams())
+                # the paper's thresholds belong to the paper's noise; rendered frames are far less noisy
+                run_fit(tmp / "ex", tmp / "m", FitParams(theta_auto=not synthetic))
                 doc = run_select(tmp / "m")
                 schema = BodySchema.load(tmp / "m")
                 ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])

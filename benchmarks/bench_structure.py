@@ -31,8 +31,8 @@ from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, 
 from recorder.scenarios import load_scenario
 
 
-def exact_structure(ds, n: int, truth: dict, tmp: Path) -> bool:  # type: ignore[no-untyped-def]
-    params = FitParams()
+def exact_structure(ds, n: int, truth: dict, tmp: Path, theta_auto: bool) -> bool:  # type: ignore[no-untyped-def]
+    params = FitParams(theta_auto=theta_auto)
     rows_all = np.arange(n)
     test = rows_all[rows_all % params.test_every == params.test_every - 1]
     train = rows_all[rows_all % params.test_every != params.test_every - 1]
@@ -58,7 +58,8 @@ def main() -> None:
     args = ap.parse_args()
     prefixes = [n for n in (25, 50, 100, 150, 200, 300, 400) if n < args.steps] + [args.steps]
     print(f"structure from scratch, {args.seeds} seeds, prefixes {prefixes} steps; synthetic = paper noise "
-          f"({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS, 10 % dropout)")
+          f"({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS, 10 % dropout) with the paper's thresholds; "
+          "camera = rendered frames with --theta auto")
     print(f"{'arm':10s} {'mode':9s} {'exact':>6s} {'median steps':>13s} {'worst':>6s} {'s/seed':>7s}")
     for arm_name in args.arms.split(","):
         for mode in args.modes.split(","):
@@ -81,8 +82,10 @@ def main() -> None:
                     truth = L.LogReader(log).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)
                     result = extract(log)
                     ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
-                    first = next((n for n in prefixes if exact_structure(ds, n, truth, tmp / f"m{seed}_{n}")), None)
-                    if first == args.steps or (first is not None and exact_structure(ds, args.steps, truth, tmp / "full")):
+                    auto = not synthetic  # paper thresholds for paper noise; rendered frames: 3 sigma from the data
+                    first = next((n for n in prefixes if exact_structure(ds, n, truth, tmp / f"m{seed}_{n}", auto)), None)
+                    if first == args.steps or (first is not None
+                                               and exact_structure(ds, args.steps, truth, tmp / "full", auto)):
                         exact += 1
                     if first is not None:
                         needed.append(first)

@@ -118,26 +118,31 @@ PARAMS_OPTION = click.option("--params", "params_file", type=click.Path(dir_okay
 @click.option("--theta", "theta_mode", type=click.Choice(["params", "auto"]), default=None,
               help="auto: estimate the thresholds as 3 sigma of the observation noise from the data.")
 @click.option("--test-every", type=int, default=None, help="Hold out every k-th step (default 5).")
+@click.option("--first", "first_steps", type=int, default=None, help="Learn from the first N steps only.")
 @PARAMS_OPTION
 @click.option("--json", "as_json", is_flag=True, help="Print the machine summary on stdout.")
 def fit_command(extract_dir: Path, out_dir: Path, max_complexity: int | None, theta_t: float | None,
-                theta_r_deg: float | None, theta_mode: str | None, test_every: int | None, params_file: Path,
-                as_json: bool) -> None:
+                theta_r_deg: float | None, theta_mode: str | None, test_every: int | None, first_steps: int | None,
+                params_file: Path, as_json: bool) -> None:
     from .fit import FitParams, run_fit
     from .params import stage_params
 
     params = stage_params(FitParams, "fit", params_file, {
         "max_complexity": max_complexity, "theta_t": theta_t, "theta_r_deg": theta_r_deg,
-        "theta_auto": None if theta_mode is None else theta_mode == "auto", "test_every": test_every})
+        "theta_auto": None if theta_mode is None else theta_mode == "auto", "test_every": test_every,
+        "first_steps": first_steps})
     info = run_fit(extract_dir, out_dir, params)
     click.echo(f"fitted {info['n_candidates']} candidates ({info['n_valid']} valid) over {len(info['parts'])} parts and "
                f"{len(info['joints'])} joints in {info['fit_seconds']:.2f} s; thresholds "
                f"{info['theta_t_m'] * 1e3:.0f} mm / {info['theta_r_rad'] * 57.29578:.1f} deg ({info['theta_source']})",
                err=True)
-    if info["noise_estimate"]:
-        n = info["noise_estimate"]
-        click.echo(f"  estimated noise (3D RMS of relative poses): {n['translation_rms_3d_m'] * 1e3:.1f} mm, "
-                   f"{n['rotation_rms_3d_rad'] * 57.29578:.2f} deg", err=True)
+    n = info["noise_estimate"]
+    click.echo(f"  estimated noise (3D RMS of relative poses): {n['translation_rms_3d_m'] * 1e3:.1f} mm, "
+               f"{n['rotation_rms_3d_rad'] * 57.29578:.2f} deg", err=True)
+    if info["theta_source"] == "params" and info["theta_t_m"] > 2 * 3 * n["translation_rms_3d_m"]:
+        click.echo(f"pipeline: warning: the threshold {info['theta_t_m'] * 1e3:.0f} mm is over twice 3 sigma of the "
+                   f"estimated noise ({3 * n['translation_rms_3d_m'] * 1e3:.0f} mm): wrong, simpler models may pass as "
+                   "valid; consider --theta auto", err=True)
     if info["diagnostics"]["joints_not_excited"]:
         click.echo(f"  never excited (constant command): {', '.join(info['diagnostics']['joints_not_excited'])}",
                    err=True)

@@ -32,6 +32,7 @@ class FitParams:
     theta_r_deg: float = 45.0
     theta_auto: bool = False  # estimate the thresholds as 3 sigma from the data
     test_every: int = 5  # every k-th step is held out
+    first_steps: int | None = None  # learn from the first N steps only (e.g. the healthy block of a log)
     min_samples: int = 4  # training samples a candidate needs to be valid
     excite_threshold: float = 1e-6  # a joint whose command spans less (rad) was never excited
 
@@ -95,6 +96,13 @@ def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: l
     poses[pidx, r] = mats
     seen[pidx, r] = True
     return Dataset(steps, joints, act[list(joints)].to_numpy(np.float64), parts, poses, seen)
+
+
+def first_steps(ds: Dataset, n: int) -> Dataset:
+    """The dataset restricted to its first `n` steps."""
+    if n < 1:
+        raise ConfigError(f"first_steps must be at least 1, got {n}")
+    return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n])
 
 
 @dataclass
@@ -163,8 +171,9 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
         out.fits[subset] = (fit, [(ds.parts[a], ds.parts[b]) for a, b in pairs])
         raw.append((subset, len(cols), errors, fit.n_rows))
     theta_t, theta_r = params.theta_t, params.theta_r
+    auto_t, auto_r, out.sigma_estimate = _auto_thresholds(raw, pairs, ds.parts)
     if params.theta_auto:
-        theta_t, theta_r, out.sigma_estimate = _auto_thresholds(raw, pairs, ds.parts)
+        theta_t, theta_r = auto_t, auto_r
     out.theta_t, out.theta_r = theta_t, theta_r
     for subset, complexity, errors, n_rows in raw:
         valid = errors.is_valid(max_translation=theta_t, max_rotation=theta_r) & (n_rows >= params.min_samples)
@@ -275,6 +284,8 @@ def run_fit(extract_dir: Any, out_dir: Any, params: FitParams) -> dict[str, Any]
 
     d = Path(extract_dir)
     ds, summary = read_extracted(d)
+    if params.first_steps is not None:
+        ds = first_steps(ds, params.first_steps)
     if len(ds.steps) < 2 * params.test_every:
         raise InputFileError(f"{d}: {len(ds.steps)} steps are too few to fit; need at least {2 * params.test_every} "
                              f"(with test_every={params.test_every}) and many more for a useful model")
