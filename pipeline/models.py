@@ -2,15 +2,14 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from . import gp
-from .errors import InputFileError, OutputError
+from .errors import InputFileError
+from .tables import atomic_write
 
 _ARRAYS = ("inputs", "mask", "target_mean", "weights", "length_scale", "noise_ratio", "amplitude", "noise_variance",
            "log_marginal_likelihood")
@@ -22,20 +21,12 @@ def save_batch(path: Path, fit: gp.BatchFit, *, actions: tuple[str, ...], pairs:
     arrays["grid_length_scales"] = np.array(fit.grid.length_scales)
     arrays["grid_noise_ratios"] = np.array(fit.grid.noise_ratios)
     arrays["meta"] = np.array(json.dumps({"actions": list(actions), "pairs": [list(p) for p in pairs]}))
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as exc:
-        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    os.close(fd)
-    os.chmod(tmp, 0o644)  # mkstemp makes 0600; outputs are ordinary files
-    try:
+
+    def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+
+    atomic_write(path, write)
 
 
 def load_batch(path: Path) -> tuple[gp.BatchFit, tuple[str, ...], list[tuple[str, str]]]:

@@ -37,15 +37,16 @@ def actions_schema(joints: Iterable[str]) -> pa.Schema:
 def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> None:
     if not table.schema.equals(schema):
         raise AssertionError(f"table for {path.name} does not match its schema:\n{table.schema}\nvs\n{schema}")
-    _atomic(path, lambda tmp: pq.write_table(table, tmp))
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp))
 
 
 def write_json(path: Path, data: Any) -> None:
     text = json.dumps(data, indent=1, sort_keys=False) + "\n"
-    _atomic(path, lambda tmp: Path(tmp).write_text(text))
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
-def _atomic(path: Path, write: Any) -> None:
+def atomic_write(path: Path, write: Any) -> None:
+    """Call ``write(tmp_path)`` on a temporary file beside `path`, then rename it into place."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
