@@ -194,9 +194,10 @@ def _auto_thresholds(raw: list[tuple[tuple[str, ...], int, gp.HeldOutErrors, np.
     """theta = 3 sigma, with sigma from the best model of every part.
 
     Whatever else is true, the best candidate of each part explains its motion, so its held-out
-    error is the observation noise of the relative pose. The held-out translational error is the
-    mean norm of a 3D Gaussian error: 1.596 sigma per axis, i.e. 0.921 of the 3D RMS; we report the
-    3D RMS (the paper's sigma "in 3D space") and take theta = 3 sigma in the units it is compared in.
+    error is the observation noise of the relative pose; sigma is taken from the noisiest part.
+    The held-out translational error is the mean norm of a 3D Gaussian error: 1.596 sigma per axis,
+    i.e. 0.921 of the 3D RMS. A relative pose of two observed parts carries sqrt(2) times the noise
+    of one; theta is 3 sigma of one observation (the paper's sensor model), sigma as a 3D RMS.
     """
     best_t = np.full(len(parts), np.inf)
     best_r = np.full(len(parts), np.inf)
@@ -209,10 +210,13 @@ def _auto_thresholds(raw: list[tuple[tuple[str, ...], int, gp.HeldOutErrors, np.
     finite = np.isfinite(best_t[1:])
     if not finite.any():
         raise BodySchemaError("cannot estimate the observation noise: no candidate has held-out samples")
-    mean_t = float(np.median(best_t[1:][finite]))
-    mean_r = float(np.median(best_r[1:][finite]))
-    sigma_t = mean_t / 0.921
-    sigma_r = mean_r / 0.921
+    # the worst part's best model: noise differs between parts (marker size, distance, how a single
+    # marker is seen), and one global threshold must admit every part's true model
+    mean_t = float(np.max(best_t[1:][finite]))
+    mean_r = float(np.max(best_r[1:][finite]))
+    # relative poses carry the noise of two observations: the sensor's own sigma is sqrt(2) smaller
+    sigma_t = mean_t / 0.921 / math.sqrt(2)
+    sigma_r = mean_r / 0.921 / math.sqrt(2)
     return 3 * sigma_t, 3 * sigma_r, {"translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r,
                                       "mean_best_error_t_m": mean_t, "mean_best_error_r_rad": mean_r}
 

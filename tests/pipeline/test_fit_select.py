@@ -111,8 +111,8 @@ def test_cli_fit_select_json_and_theta_auto(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     sigma = info["noise_estimate"]["translation_rms_3d_m"]
-    # 20 mm per axis on each part: the relative pose's 3D RMS is sqrt(2 * 3) * 20 mm = 49 mm
-    assert 0.030 < sigma < 0.070 and math.isclose(info["theta_t_m"], 3 * sigma)
+    # 20 mm per axis on each part: one observation's 3D RMS is sqrt(3) * 20 mm = 35 mm
+    assert 0.025 < sigma < 0.050 and math.isclose(info["theta_t_m"], 3 * sigma)
     res = runner.invoke(cli, ["select", str(tmp_path / "m"), "--json"])
     assert res.exit_code == 0, res.output
     doc = json.loads(res.stdout)
