@@ -167,6 +167,74 @@ def select_command(model_dir: Path, end_effector: str | None, root: str, as_json
         click.echo(json.dumps(doc, indent=1))
 
 
+@cli.command("detect", help="Replay logs with failure detection and adaptation; write events, timeline and summary.")
+@click.argument("logs", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output directory (default reports/<log name>; with several logs, one sub-directory each).")
+@click.option("--initial", type=click.Path(path_type=Path), default=None,
+              help="Start from this schema (a `pipeline select` directory) instead of learning from scratch.")
+@click.option("--state", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Restore the monitor from this directory if it holds a state, and save it there at the end.")
+@click.option("--d-train", type=int, default=None, help="Training samples of a new local model (default 30).")
+@click.option("--d-test", type=int, default=None, help="Test window, and steps without a valid tree before acting (15).")
+@click.option("--theta-t", type=float, default=None, help="Validity threshold, translation (m; default 0.15).")
+@click.option("--theta-r-deg", type=float, default=None, help="Validity threshold, rotation (deg; default 45).")
+@click.option("--learn-steps", type=int, default=None, help="From scratch: steps to learn the initial schema (100).")
+@click.option("--speculate/--no-speculate", default=None, help="Train replacements as soon as an edge fails.")
+@click.option("--cache", "cache_root", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("datasets/extracted"), show_default=True, help="Where extractions are kept and reused.")
+@click.option("--jobs", type=int, default=1, show_default=True, help="Logs processed in parallel.")
+@click.option("--fail-on-detection", is_flag=True, help="Exit 1 when any change was detected.")
+@PARAMS_OPTION
+@click.option("--json", "as_json", is_flag=True, help="Print the summary (a list with several logs) on stdout.")
+def detect_command(logs: tuple[Path, ...], out_dir: Path | None, initial: Path | None, state: Path | None,
+                   d_train: int | None, d_test: int | None, theta_t: float | None, theta_r_deg: float | None,
+                   learn_steps: int | None, speculate: bool | None, cache_root: Path, jobs: int,
+                   fail_on_detection: bool, params_file: Path, as_json: bool) -> None:
+    import sys
+
+    from .detect import describe, run_detect
+    from .errors import ConfigError
+    from .monitor import MonitorParams
+    from .params import stage_params
+
+    params = stage_params(MonitorParams, "detect", params_file, {
+        "d_train": d_train, "d_test": d_test, "theta_t": theta_t, "theta_r_deg": theta_r_deg,
+        "learn_steps": learn_steps, "speculate": speculate})
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {jobs}")
+    if state is not None and len(logs) > 1:
+        raise ConfigError("--state carries one robot's memory from log to log: give one log at a time")
+
+    def target(log: Path) -> Path:
+        name = log.stem if log.suffix else log.name
+        if out_dir is None:
+            return Path("reports") / name
+        return out_dir / name if len(logs) > 1 else out_dir
+
+    if jobs > 1 and len(logs) > 1:
+        from joblib import Parallel, delayed
+
+        summaries = Parallel(n_jobs=jobs)(delayed(run_detect)(log, target(log), params, cache_root=cache_root,
+                                                              initial=initial, state=state) for log in logs)
+    else:
+        summaries = [run_detect(log, target(log), params, cache_root=cache_root, initial=initial, state=state)
+                     for log in logs]
+    for log, s in zip(logs, summaries):
+        for line in describe(s):
+            click.echo(line, err=True)
+        click.echo(f"  wrote {target(log)}/events.json, timeline.parquet, summary.json", err=True)
+    if len(logs) > 1:
+        click.echo(f"{'log':40s} {'steps':>6s} {'events':>6s} {'valid tree':>10s}", err=True)
+        for log, s in zip(logs, summaries):
+            click.echo(f"{str(log)[-40:]:40s} {s['steps']:6d} {s['n_events']:6d} {s['valid_tree_fraction']:10.0%}",
+                       err=True)
+    if as_json:
+        click.echo(json.dumps(summaries[0] if len(summaries) == 1 else summaries, indent=1))
+    if fail_on_detection and any(s["n_events"] for s in summaries):
+        sys.exit(1)
+
+
 def main() -> None:
     run(cli, "pipeline")
 

@@ -1,0 +1,62 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from pipeline.cli import cli
+from pipeline.detect import TIMELINE
+from tests.helpers import record_log
+
+ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18", "--params", "none.yaml"]
+
+
+@pytest.fixture(scope="module")
+def blocked_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("detect") / "blocked.mcap"
+    record_log(path, arm="sturm4", scenario="blocked-joint", steps=230, seed=1, noise_mm=10.0, noise_deg=3.0,
+               dropout=0.1, teleport=True)
+    return path
+
+
+def test_detect_cli_writes_events_timeline_and_matches_ground_truth(blocked_log: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "report"
+    res = runner.invoke(cli, ["detect", str(blocked_log), "-o", str(out), "--cache", str(tmp_path / "cache"),
+                              "--json", *ARGS])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    events = json.loads((out / "events.json").read_text())["events"]
+    assert events and isinstance(events[0]["detected_step"], int)
+    first = summary["ground_truth"]["matched"][0]
+    assert first["step"] == 100 and first["detected"] and 0 <= first["delay"] <= 15 + 10
+    assert first["recovery_time"] is not None and first["recovery_time"] > 0
+    assert summary["ground_truth"]["false_detections"] == 0
+    timeline = pq.read_table(out / "timeline.parquet")
+    assert timeline.schema.equals(TIMELINE) and timeline.num_rows == 230
+    assert not all(timeline.column("tree_valid").to_pylist()[100:140])  # the fault shows in the timeline
+    assert summary["extraction"]["reused"] is False
+    # a second run reuses the extraction (keyed on the log's content) and exits 1 when asked to
+    res = runner.invoke(cli, ["detect", str(blocked_log), "-o", str(out), "--cache", str(tmp_path / "cache"),
+                              "--fail-on-detection", "--json", *ARGS])
+    assert res.exit_code == 1 and json.loads(res.stdout)["extraction"]["reused"] is True
+
+
+def test_fault_free_log_exits_zero_even_with_fail_on_detection(tmp_path: Path) -> None:
+    log = tmp_path / "babble.mcap"
+    record_log(log, arm="sturm4", steps=160, seed=2, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+    res = CliRunner().invoke(cli, ["detect", str(log), "-o", str(tmp_path / "r"), "--cache", str(tmp_path / "c"),
+                                   "--fail-on-detection", *ARGS])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "r" / "events.json").read_text())["events"] == []
+
+
+def test_log_too_short_for_the_windows(tmp_path: Path) -> None:
+    log = tmp_path / "short.mcap"
+    record_log(log, arm="sturm2", steps=30, seed=2, teleport=True)
+    res = CliRunner().invoke(cli, ["detect", str(log), "-o", str(tmp_path / "r"), "--cache", str(tmp_path / "c")],
+                             standalone_mode=False)
+    assert "30 steps are too short for the windows; need at least 120" in str(res.exception)
