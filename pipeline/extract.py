@@ -267,14 +267,7 @@ def gray_from_raw(msg: Any) -> np.ndarray | None:
 
 
 def _load_layout(path: str) -> Any:
-    import json
-
-    try:
-        return json.loads(Path(path).read_text())
-    except OSError as exc:
-        raise InputFileError(f"cannot read layout {path}: {exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise InputFileError(f"layout {path} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return T.read_json(Path(path), missing=f"layout {path}: no such file")
 
 
 def _given_poses(m: L.LogMessage) -> list[tuple[str, np.ndarray, int, float]]:

@@ -68,7 +68,6 @@ from __future__ import annotations
 
 import enum
 import itertools
-import json
 import math
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
@@ -83,7 +82,7 @@ from .errors import BodySchemaError, ConfigError, InputFileError
 from .fit import CAMERA, Dataset, FitParams, fit_candidates
 from .schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
 from .structure import Candidate, NoValidTreeError, select_tree
-from .tables import atomic_write, write_json
+from .tables import atomic_write, read_json, write_json
 from .transforms import invert
 
 FORMAT = "pipeline-monitor"
@@ -873,12 +872,7 @@ class Monitor:
         """A monitor saved by `save`, ready to take the next step."""
         d = Path(directory)
         path = d / STATE_JSON
-        if not path.is_file():
-            raise InputFileError(f"{d} has no {STATE_JSON}; save a monitor there first (Monitor.save / --state)")
-        try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise InputFileError(f"{path} is not valid JSON ({exc.msg})") from None
+        doc = read_json(path, missing=f"{d} has no {STATE_JSON}; save a monitor there first (Monitor.save / --state)")
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise InputFileError(f"{path} is not a monitor state (no format {FORMAT!r})")
         if doc.get("version") != FORMAT_VERSION:

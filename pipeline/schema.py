@@ -7,7 +7,6 @@ actions (for control) is taken by central differences of the learned forward mod
 from __future__ import annotations
 
 import enum
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -192,13 +191,10 @@ class BodySchema:
     # -- files ------------------------------------------------------------------------------------
     @classmethod
     def load(cls, directory: Path) -> BodySchema:
-        path = directory / "schema.json"
-        if not path.is_file():
-            raise InputFileError(f"{directory} has no schema.json; run `pipeline select {directory}` first")
-        try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise InputFileError(f"{path} is not valid JSON ({exc.msg})") from None
+        from .tables import read_json
+
+        doc = read_json(directory / "schema.json",
+                        missing=f"{directory} has no schema.json; run `pipeline select {directory}` first")
         return cls.from_document(doc, directory)
 
     @classmethod

@@ -62,6 +62,18 @@ def atomic_write(path: Path, write: Any) -> None:
         raise
 
 
+def read_json(path: Path, *, missing: str) -> Any:
+    """A JSON file; `missing` is the error message when it does not exist."""
+    if not path.is_file():
+        raise InputFileError(missing)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputFileError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(f"cannot read {path}: {exc}") from None
+
+
 def read_table(path: Path, required: pa.Schema) -> pa.Table:
     """Read a Parquet table and check that it has the required columns with their types."""
     if not path.is_file():
