@@ -1,0 +1,123 @@
+"""The paper's Table 1: recovery times after a failure, its repair and the same failure again.
+
+For each scenario (blocked-joint, deformed-limb) and seed, a 400-step log is recorded (four blocks
+of 100 steps: healthy, fault, repaired, fault again; the paper sampled such blocks from two
+recorded logs, we record one log per seed) and replayed through the monitor. Rows:
+
+- paper protocol: fast mode at the paper's noise, |D_train| 30, |D_test| 15, 150 mm / 45 deg, an
+  "engineered" start (here: a schema learned on a separate healthy 300-step log of the same arm);
+- ours: the same data learned from scratch, speculative replacement training (and `--ours-d-test`).
+
+False detections are counted on fault-free babble logs of 1,000 steps.
+
+    python benchmarks/table1_detect.py [--seeds 20] [--babble-seeds 5] [--arm sturm6]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.detect import ground_truth_events, match_events
+from pipeline.extract import extract, write_outputs
+from pipeline.fit import FitParams, dataset_from_tables, run_fit
+from pipeline.monitor import Monitor, MonitorParams, dataset_steps
+from pipeline.schema import BodySchema
+from pipeline.select import run_select
+from recorder.arms import load_arm
+from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.scenarios import load_scenario
+
+PAPER = {"blocked-joint": ("91.9 %", "16.50 +- 1.20", "0.45 +- 0.86", "0.65 +- 1.15", "about 51 mm"),
+         "deformed-limb": ("79.0 %", "20.20 +- 1.96", "11.10 +- 0.83", "12.10 +- 1.64", "about 47 mm")}
+
+
+def settings(steps: int, seed: int) -> RecordSettings:
+    return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_3D_MM / 3**0.5,
+                          noise_deg=PAPER_NOISE_3D_DEG / 3**0.5, dropout=0.1, teleport=True)
+
+
+def replay(ds, params: MonitorParams, schema: BodySchema | None):  # type: ignore[no-untyped-def]
+    monitor = Monitor(schema, params=params) if schema is not None else Monitor(params=params, parts=list(ds.parts))
+    ee = []
+    for step, actions, obs in dataset_steps(ds):
+        monitor.update(step, actions, obs)
+        ee.append(monitor.last_status.end_effector_error_t)
+    return monitor.events, np.array(ee)
+
+
+def fmt(values: list[float]) -> str:
+    v = np.array([x for x in values if x is not None], dtype=float)
+    if v.size == 0:
+        return "-"
+    missing = len(values) - v.size
+    return f"{v.mean():.2f} +- {v.std():.2f}" + (f" ({missing} not recovered)" if missing else "")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--babble-seeds", type=int, default=5)
+    ap.add_argument("--arm", default="sturm6")
+    ap.add_argument("--ours-d-test", type=int, default=15, help="|D_test| of our row (the paper's: 15)")
+    args = ap.parse_args()
+    paper_params = MonitorParams()
+    ours = MonitorParams(speculate=True, d_test=args.ours_d_test)
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        arm = load_arm(args.arm, fiducials=None, workdir=tmp)
+        healthy = tmp / "healthy.mcap"
+        record(arm, load_scenario("babble", arm), settings(300, 1000), healthy)
+        write_outputs(extract(healthy), tmp / "h_ex")
+        run_fit(tmp / "h_ex", tmp / "h_m", FitParams())
+        run_select(tmp / "h_m")
+        engineered = BodySchema.load(tmp / "h_m")
+        print(f"Table 1 on {args.arm}, fast mode at the paper's noise, {args.seeds} seeds; recovery times in steps "
+              "(mean +- std); 'engineered' start = a schema learned on a separate healthy 300-step log")
+        header = f"{'scenario':14s} {'row':22s} {'visibility':>10s} {'delay':>14s} {'after failure':>16s} " \
+                 f"{'after repair':>16s} {'same failure':>16s} {'EE err after rec.':>17s}"
+        print(header)
+        for scenario in ("blocked-joint", "deformed-limb"):
+            rows = {"paper protocol": ([], [], [], [], [], []), "ours (scratch, spec.)": ([], [], [], [], [], [])}
+            for seed in range(args.seeds):
+                log = tmp / f"{scenario}-{seed}.mcap"
+                record(arm, load_scenario(scenario, arm), settings(400, seed), log)
+                result = extract(log)
+                ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
+                truth = ground_truth_events(log)
+                for name, params, schema in (("paper protocol", paper_params, engineered),
+                                             ("ours (scratch, spec.)", ours, None)):
+                    events, ee = replay(ds, params, schema)
+                    m = match_events(events, truth, int(ds.steps[-1]))["matched"]
+                    vis, delay, fail, rep, again, err = rows[name]
+                    vis.append(float(ds.seen[1:].mean()))
+                    delay.append(m[0]["delay"])
+                    fail.append(m[0]["recovery_time"])
+                    rep.append(m[1]["recovery_time"])
+                    again.append(m[2]["recovery_time"])
+                    rec = m[0]["recovered_step"]
+                    err.append(float(np.nanmedian(ee[rec:200])) * 1e3 if rec is not None and rec < 200 else None)
+            for name, (vis, delay, fail, rep, again, err) in rows.items():
+                print(f"{scenario:14s} {name:22s} {np.mean(vis):10.1%} {fmt(delay):>14s} {fmt(fail):>16s} "
+                      f"{fmt(rep):>16s} {fmt(again):>16s} {fmt(err):>14s} mm")
+            p = PAPER[scenario]
+            print(f"{scenario:14s} {'paper (Table 1)':22s} {p[0]:>10s} {'-':>14s} {p[1]:>16s} {p[2]:>16s} {p[3]:>16s} "
+                  f"{p[4]:>17s}")
+        false = {"paper protocol": 0, "ours (scratch, spec.)": 0}
+        for seed in range(args.babble_seeds):
+            log = tmp / f"babble-{seed}.mcap"
+            record(arm, load_scenario("babble", arm), settings(1000, 500 + seed), log)
+            result = extract(log)
+            ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
+            for name, params, schema in (("paper protocol", paper_params, engineered),
+                                         ("ours (scratch, spec.)", ours, None)):
+                events, _ = replay(ds, params, schema)
+                false[name] += len(events)
+        print(f"false detections on fault-free babble ({args.babble_seeds} logs x 1,000 steps): "
+              + ", ".join(f"{k}: {v}" for k, v in false.items()))
+
+
+if __name__ == "__main__":
+    main()
