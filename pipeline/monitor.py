@@ -71,7 +71,7 @@ import itertools
 import math
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -105,6 +105,7 @@ class MonitorParams:
     learn_steps: int = 100  # from scratch: steps buffered before the initial schema is learned
     speculate: bool = False  # train replacement candidates as soon as an edge turns invalid
     recall_window: int = 5  # latest errors a history model is judged on to be recalled (d_test: the whole window)
+    theta_auto: bool = False  # from scratch: thresholds = 3 sigma estimated while learning (as `fit --theta auto`)
 
     def __post_init__(self) -> None:
         for name in ("d_train", "d_test", "min_test", "recovered_hold"):
@@ -504,7 +505,7 @@ class Monitor:
                 if p in o:
                     poses[i, k], seen[i, k] = o[p], True
         fit_params = FitParams(max_complexity=self.params.max_complexity, theta_t=self.params.theta_t,
-                               theta_r_deg=self.params.theta_r_deg)
+                               theta_r_deg=self.params.theta_r_deg, theta_auto=self.params.theta_auto)
         keep = [i for i in range(len(parts)) if i == 0 or seen[i].sum() >= 2 * fit_params.min_samples]
         parts = tuple(parts[i] for i in keep)
         ds = Dataset(steps, self.joints, np.array([x for _, x, _ in self._buffer]), parts, poses[keep], seen[keep])
@@ -522,6 +523,8 @@ class Monitor:
                 self._learn_at = cap + self.params.d_test
             return
         self.parts = parts
+        if self.params.theta_auto:  # from now on the windows are judged against the estimated noise
+            self.params = replace(self.params, theta_t=cs.theta_t, theta_r_deg=math.degrees(cs.theta_r))
         for e in tree.edges:
             row = cs.rows[e.candidate.index]
             fit, _ = cs.fits[tuple(row["actions"])]
