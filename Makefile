@@ -21,7 +21,8 @@ demo: $(STAMP)
 	$(BIN)/pipeline extract datasets/logs/blocked.mcap -o datasets/extracted/blocked
 	$(BIN)/pipeline fit datasets/extracted/blocked -o datasets/models/blocked --first 100 --theta auto
 	$(BIN)/pipeline select datasets/models/blocked
-	@echo "demo: log datasets/logs/blocked.mcap (opens in Foxglove); self-observations in datasets/extracted/blocked/; body schema learned from the healthy first 100 steps in datasets/models/blocked/schema.json"
+	$(BIN)/pipeline detect datasets/logs/blocked.mcap --theta auto --trim 0.2
+	@echo "demo: log datasets/logs/blocked.mcap (opens in Foxglove); self-observations in datasets/extracted/blocked/; body schema learned from the healthy first 100 steps in datasets/models/blocked/schema.json; detections in reports/blocked/events.json"
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline recorder tests benchmarks

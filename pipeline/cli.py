@@ -183,6 +183,8 @@ def select_command(model_dir: Path, end_effector: str | None, root: str, as_json
 @click.option("--speculate/--no-speculate", default=None, help="Train replacements as soon as an edge fails.")
 @click.option("--theta", "theta_mode", type=click.Choice(["params", "auto"]), default=None,
               help="auto: from scratch, thresholds = 3 sigma of the noise estimated while learning (rendered logs).")
+@click.option("--trim", type=float, default=None,
+              help="Leave this fraction of a window's largest errors out of its mean (default 0, the paper's mean).")
 @click.option("--cache", "cache_root", type=click.Path(file_okay=False, path_type=Path),
               default=Path("datasets/extracted"), show_default=True, help="Where extractions are kept and reused.")
 @click.option("--jobs", type=int, default=1, show_default=True, help="Logs processed in parallel.")
@@ -191,7 +193,8 @@ def select_command(model_dir: Path, end_effector: str | None, root: str, as_json
 @click.option("--json", "as_json", is_flag=True, help="Print the summary (a list with several logs) on stdout.")
 def detect_command(logs: tuple[Path, ...], out_dir: Path | None, initial: Path | None, state: Path | None,
                    d_train: int | None, d_test: int | None, theta_t: float | None, theta_r_deg: float | None,
-                   learn_steps: int | None, speculate: bool | None, theta_mode: str | None, cache_root: Path, jobs: int,
+                   learn_steps: int | None, speculate: bool | None, theta_mode: str | None, trim: float | None,
+                   cache_root: Path, jobs: int,
                    fail_on_detection: bool, params_file: Path, as_json: bool) -> None:
     import sys
 
@@ -203,7 +206,7 @@ def detect_command(logs: tuple[Path, ...], out_dir: Path | None, initial: Path |
     params = stage_params(MonitorParams, "detect", params_file, {
         "d_train": d_train, "d_test": d_test, "theta_t": theta_t, "theta_r_deg": theta_r_deg,
         "learn_steps": learn_steps, "speculate": speculate,
-        "theta_auto": None if theta_mode is None else theta_mode == "auto"})
+        "theta_auto": None if theta_mode is None else theta_mode == "auto", "trim": trim})
     if jobs < 1:
         raise ConfigError(f"--jobs must be at least 1, got {jobs}")
     if state is not None and len(logs) > 1:

@@ -106,6 +106,7 @@ class MonitorParams:
     speculate: bool = False  # train replacement candidates as soon as an edge turns invalid
     recall_window: int = 5  # latest errors a history model is judged on to be recalled (d_test: the whole window)
     theta_auto: bool = False  # from scratch: thresholds = 3 sigma estimated while learning (as `fit --theta auto`)
+    trim: float = 0.0  # fraction of a window's largest errors left out of its mean (0: the paper's mean)
 
     def __post_init__(self) -> None:
         for name in ("d_train", "d_test", "min_test", "recovered_hold"):
@@ -118,6 +119,8 @@ class MonitorParams:
         if not (math.isfinite(self.theta_t) and self.theta_t > 0 and math.isfinite(self.theta_r_deg)
                 and self.theta_r_deg > 0):
             raise ConfigError("monitor thresholds theta_t and theta_r_deg must be positive")
+        if not 0.0 <= self.trim < 0.5:
+            raise ConfigError(f"trim must be a fraction in [0, 0.5), got {self.trim}")
         if not 1 <= self.recall_window <= self.d_test:
             raise ConfigError(f"recall_window must be between 1 and d_test ({self.d_test}), got {self.recall_window}")
         if self.max_complexity < 0:
@@ -577,11 +580,16 @@ class Monitor:
         if len(m.train_steps) >= self.params.d_train:
             m.training = False
 
+    def _mean(self, values: list[float]) -> float:
+        """Mean of a window's errors, leaving out its largest `trim` fraction (heavy-tailed perception)."""
+        keep = len(values) - int(self.params.trim * len(values))
+        return sum(sorted(values)[:keep]) / keep
+
     def _window_means(self, m: _Model) -> tuple[float, float, int]:
         n = len(m.window)
         if n == 0:
             return math.nan, math.nan, 0
-        return sum(w[1] for w in m.window) / n, sum(w[2] for w in m.window) / n, n
+        return self._mean([w[1] for w in m.window]), self._mean([w[2] for w in m.window]), n
 
     def _window_verdict(self, m: _Model) -> bool | None:
         """True/False from a window of at least min_test errors, None before."""
@@ -596,8 +604,8 @@ class Monitor:
         if len(m.window) < max(k, 1):
             return False
         recent = list(m.window)[-k:]
-        return (sum(w[1] for w in recent) / k < self.params.theta_t
-                and sum(w[2] for w in recent) / k < self.params.theta_r)
+        return (self._mean([w[1] for w in recent]) < self.params.theta_t
+                and self._mean([w[2] for w in recent]) < self.params.theta_r)
 
     def _valid(self, m: _Model) -> bool:
         verdict = self._window_verdict(m)

@@ -60,3 +60,12 @@ def test_log_too_short_for_the_windows(tmp_path: Path) -> None:
     res = CliRunner().invoke(cli, ["detect", str(log), "-o", str(tmp_path / "r"), "--cache", str(tmp_path / "c")],
                              standalone_mode=False)
     assert "30 steps are too short for the windows; need at least 120" in str(res.exception)
+
+
+def test_trim_must_be_a_fraction() -> None:
+    from pipeline.errors import ConfigError
+    from pipeline.monitor import MonitorParams
+
+    with pytest.raises(ConfigError, match=r"trim must be a fraction in \[0, 0.5\)"):
+        MonitorParams(trim=0.7)
+    assert MonitorParams(trim=0.2).trim == 0.2
