@@ -241,6 +241,17 @@ def detect_command(logs: tuple[Path, ...], out_dir: Path | None, initial: Path |
         sys.exit(1)
 
 
+@cli.command("analytic", help="Build the engineered (analytic) body schema from a log's URDF, for --initial.")
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+def analytic_command(log: Path, out_dir: Path) -> None:
+    from .analytic import write_analytic
+
+    doc = write_analytic(log, out_dir)
+    click.echo(f"wrote {out_dir}/schema.json: {len(doc['edges'])} analytic local models, end-effector "
+               f"{doc['end_effector']}", err=True)
+
+
 def main() -> None:
     run(cli, "pipeline")
 
