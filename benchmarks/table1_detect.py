@@ -5,7 +5,7 @@ of 100 steps: healthy, fault, repaired, fault again; the paper sampled such bloc
 recorded logs, we record one log per seed) and replayed through the monitor. Rows:
 
 - paper protocol: fast mode at the paper's noise, |D_train| 30, |D_test| 15, 150 mm / 45 deg, an
-  "engineered" start (here: a schema learned on a separate healthy 300-step log of the same arm);
+  engineered start: the analytic schema from the log's URDF (`pipeline analytic`);
 - ours: the same data learned from scratch, speculative replacement training (and `--ours-d-test`).
 
 False detections are counted on fault-free babble logs of 1,000 steps.
@@ -20,12 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.analytic import analytic_document
 from pipeline.detect import ground_truth_events, match_events
-from pipeline.extract import extract, write_outputs
-from pipeline.fit import FitParams, dataset_from_tables, run_fit
+from pipeline.extract import extract
+from pipeline.fit import dataset_from_tables
+from pipeline.logs import LogReader
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
 from pipeline.schema import BodySchema
-from pipeline.select import run_select
 from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario
@@ -69,13 +70,10 @@ def main() -> None:
         tmp = Path(tmp_s)
         arm = load_arm(args.arm, fiducials=None, workdir=tmp)
         healthy = tmp / "healthy.mcap"
-        record(arm, load_scenario("babble", arm), settings(300, 1000), healthy)
-        write_outputs(extract(healthy), tmp / "h_ex")
-        run_fit(tmp / "h_ex", tmp / "h_m", FitParams())
-        run_select(tmp / "h_m")
-        engineered = BodySchema.load(tmp / "h_m")
+        record(arm, load_scenario("babble", arm), settings(3, 1000), healthy)
+        engineered = BodySchema.from_document(analytic_document(LogReader(healthy).header()), tmp)
         print(f"Table 1 on {args.arm}, fast mode at the paper's noise, {args.seeds} seeds; recovery times in steps "
-              "(mean +- std); 'engineered' start = a schema learned on a separate healthy 300-step log")
+              "(mean +- std); engineered start = the analytic schema from the URDF")
         header = f"{'scenario':14s} {'row':22s} {'visibility':>10s} {'delay':>14s} {'after failure':>16s} " \
                  f"{'after repair':>16s} {'same failure':>16s} {'EE err after rec.':>17s}"
         print(header)
