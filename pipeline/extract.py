@@ -21,7 +21,7 @@ import pyarrow as pa
 from . import __version__
 from . import logs as L
 from . import tables as T
-from .errors import ConfigError, InputFileError, LogFormatError
+from .errors import ConfigError, LogFormatError
 from .transforms import pose_from_matrix, pose_from_ros, transform_from_ros
 
 
@@ -298,7 +298,3 @@ def write_outputs(result: ExtractResult, out_dir: Path) -> None:
     T.write_table(out_dir / "actions.parquet", result.actions, result.actions.schema)
     T.write_json(out_dir / "summary.json", result.summary)
 
-
-def check_log_path(path: Path) -> None:
-    if not path.exists():
-        raise InputFileError(f"{path}: no such file")
