@@ -109,11 +109,14 @@ def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
         monitor = Monitor(params=params, parts=list(ds.parts))
         start = "scratch"
     rows: dict[str, list[Any]] = {f.name: [] for f in TIMELINE}
+    # a restored monitor lives on: this log's steps continue its clock, and are reported in the log's own
+    offset = 0 if monitor.last_step is None else monitor.last_step + 1 - int(ds.steps.min())
+    known = len(monitor.events)
     t0 = time.perf_counter()
     for step, actions, observations in dataset_steps(ds):
-        monitor.update(step, actions, observations)
+        monitor.update(step + offset, actions, observations)
         s = monitor.last_status
-        for name, value in (("step", s.step), ("learning", s.learning), ("tree_valid", s.tree_valid),
+        for name, value in (("step", s.step - offset), ("learning", s.learning), ("tree_valid", s.tree_valid),
                             ("tree_id", -1 if s.tree_id is None else s.tree_id), ("invalid_run", s.invalid_run),
                             ("n_models", s.n_models), ("n_training", s.n_training),
                             ("end_effector_error_t", s.end_effector_error_t),
@@ -123,7 +126,7 @@ def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
                                "window_t": e.window_t, "window_r": e.window_r, "valid": e.valid} for e in s.edges])
     seconds = time.perf_counter() - t0
     timeline = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in TIMELINE}, schema=TIMELINE)
-    events = monitor.events
+    events = [_shifted(e, -offset) for e in monitor.events[known:]]
     truth = ground_truth_events(log)
     evaluation = match_events(events, truth, int(ds.steps[-1])) if truth else None
     ee = np.array(rows["end_effector_error_t"], dtype=float)
@@ -149,6 +152,19 @@ def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
     if state is not None:
         monitor.save(state)
     return summary
+
+
+def _shifted(event: Event, by: int) -> Event:
+    """An event in another step numbering (a restored monitor's clock versus this log's steps)."""
+    if by == 0:
+        return event
+    doc = event.to_dict()
+    for key in ("detected_step", "first_invalid_step", "recovered_step"):
+        if doc[key] is not None:
+            doc[key] += by
+    for r in doc["replacements"]:
+        r["step"] += by
+    return Event.from_dict(doc)
 
 
 def describe(summary: dict[str, Any]) -> list[str]:

@@ -360,6 +360,11 @@ class Monitor:
         return list(self._events)
 
     @property
+    def last_step(self) -> int | None:
+        """The last step given to `update` (a restored monitor continues after it)."""
+        return self._last_step
+
+    @property
     def learning(self) -> bool:
         return self._learning
 

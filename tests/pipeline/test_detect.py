@@ -69,3 +69,20 @@ def test_trim_must_be_a_fraction() -> None:
     with pytest.raises(ConfigError, match=r"trim must be a fraction in \[0, 0.5\)"):
         MonitorParams(trim=0.7)
     assert MonitorParams(trim=0.2).trim == 0.2
+
+
+def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    state = tmp_path / "robot"
+    first = runner.invoke(cli, ["detect", str(blocked_log), "-o", str(tmp_path / "a"), "--cache", str(tmp_path / "c"),
+                                "--state", str(state), "--json", *ARGS])
+    assert first.exit_code == 0, first.output
+    assert json.loads(first.stdout)["provenance"]["start"] == "scratch" and (state / "monitor.json").is_file()
+    second_log = tmp_path / "next.mcap"
+    record_log(second_log, arm="sturm4", steps=40, seed=9, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+    second = runner.invoke(cli, ["detect", str(second_log), "-o", str(tmp_path / "b"), "--cache", str(tmp_path / "c"),
+                                 "--state", str(state), "--json", *ARGS])
+    assert second.exit_code == 0, second.output
+    summary = json.loads(second.stdout)
+    # no relearning: the 40-step log is too short to learn from scratch, yet the saved models run it
+    assert summary["provenance"]["start"] == "state" and summary["valid_tree_fraction"] > 0.8
