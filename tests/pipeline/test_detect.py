@@ -86,3 +86,15 @@ def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: P
     summary = json.loads(second.stdout)
     # no relearning: the 40-step log is too short to learn from scratch, yet the saved models run it
     assert summary["provenance"]["start"] == "state" and summary["valid_tree_fraction"] > 0.8
+
+
+def test_several_logs_in_parallel(blocked_log: Path, tmp_path: Path) -> None:
+    other = tmp_path / "babble.mcap"
+    record_log(other, arm="sturm4", steps=130, seed=3, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+    res = CliRunner().invoke(cli, ["detect", str(blocked_log), str(other), "-o", str(tmp_path / "r"), "--cache",
+                                   str(tmp_path / "c"), "--jobs", "2", "--json", *ARGS])
+    assert res.exit_code == 0, res.output
+    summaries = json.loads(res.stdout)
+    assert [s["steps"] for s in summaries] == [230, 130]
+    assert (tmp_path / "r" / "blocked" / "events.json").is_file() and (tmp_path / "r" / "babble" / "events.json").is_file()
+    assert "valid tree" in res.stderr  # the summary table over all logs
