@@ -35,7 +35,12 @@ PAPER = {"blocked-joint": ("91.9 %", "16.50 +- 1.20", "0.45 +- 0.86", "0.65 +- 1
          "deformed-limb": ("79.0 %", "20.20 +- 1.96", "11.10 +- 0.83", "12.10 +- 1.64", "about 47 mm")}
 
 
+CAMERA = False  # set by --mode camera
+
+
 def settings(steps: int, seed: int) -> RecordSettings:
+    if CAMERA:
+        return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.CAMERA, teleport=True)
     return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_3D_MM / 3**0.5,
                           noise_deg=PAPER_NOISE_3D_DEG / 3**0.5, dropout=0.1, teleport=True)
 
@@ -47,6 +52,11 @@ def replay(ds, params: MonitorParams, schema: BodySchema | None):  # type: ignor
         monitor.update(step, actions, obs)
         ee.append(monitor.last_status.end_effector_error_t)
     return monitor.events, np.array(ee)
+
+
+def rows_to_run(paper: MonitorParams, ours: MonitorParams, engineered: BodySchema):  # type: ignore[no-untyped-def]
+    out = [] if CAMERA else [("paper protocol", paper, engineered)]
+    return out + [("ours (scratch, spec.)", ours, None)]
 
 
 def fmt(values: list[float]) -> str:
@@ -63,16 +73,22 @@ def main() -> None:
     ap.add_argument("--babble-seeds", type=int, default=5)
     ap.add_argument("--arm", default="sturm6")
     ap.add_argument("--ours-d-test", type=int, default=15, help="|D_test| of our row (the paper's: 15)")
+    ap.add_argument("--mode", choices=["synthetic", "camera"], default="synthetic",
+                    help="camera: rendered frames; our row then uses --theta auto --trim 0.2 and the paper row "
+                         "(its thresholds belong to its noise) is left out")
     args = ap.parse_args()
+    global CAMERA
+    CAMERA = args.mode == "camera"
     paper_params = MonitorParams()
-    ours = MonitorParams(speculate=True, d_test=args.ours_d_test)
+    ours = MonitorParams(speculate=True, d_test=args.ours_d_test, theta_auto=CAMERA, trim=0.2 if CAMERA else 0.0)
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
         arm = load_arm(args.arm, fiducials=None, workdir=tmp)
         healthy = tmp / "healthy.mcap"
         record(arm, load_scenario("babble", arm), settings(3, 1000), healthy)
         engineered = BodySchema.from_document(analytic_document(LogReader(healthy).header()), tmp)
-        print(f"Table 1 on {args.arm}, fast mode at the paper's noise, {args.seeds} seeds; recovery times in steps "
+        mode = "rendered camera" if CAMERA else "fast mode at the paper's noise"
+        print(f"Table 1 on {args.arm}, {mode}, {args.seeds} seeds; recovery times in steps "
               "(mean +- std); engineered start = the analytic schema from the URDF")
         header = f"{'scenario':14s} {'row':22s} {'visibility':>10s} {'delay':>14s} {'after failure':>16s} " \
                  f"{'after repair':>16s} {'same failure':>16s} {'EE err after rec.':>17s}"
@@ -85,8 +101,7 @@ def main() -> None:
                 result = extract(log)
                 ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
                 truth = ground_truth_events(log)
-                for name, params, schema in (("paper protocol", paper_params, engineered),
-                                             ("ours (scratch, spec.)", ours, None)):
+                for name, params, schema in rows_to_run(paper_params, ours, engineered):
                     events, ee = replay(ds, params, schema)
                     m = match_events(events, truth, int(ds.steps[-1]))["matched"]
                     vis, delay, fail, rep, again, err = rows[name]
@@ -98,6 +113,8 @@ def main() -> None:
                     rec = m[0]["recovered_step"]
                     err.append(float(np.nanmedian(ee[rec:200])) * 1e3 if rec is not None and rec < 200 else None)
             for name, (vis, delay, fail, rep, again, err) in rows.items():
+                if not vis:
+                    continue
                 print(f"{scenario:14s} {name:22s} {np.mean(vis):10.1%} {fmt(delay):>14s} {fmt(fail):>16s} "
                       f"{fmt(rep):>16s} {fmt(again):>16s} {fmt(err):>14s} mm")
             p = PAPER[scenario]
@@ -109,8 +126,7 @@ def main() -> None:
             record(arm, load_scenario("babble", arm), settings(1000, 500 + seed), log)
             result = extract(log)
             ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
-            for name, params, schema in (("paper protocol", paper_params, engineered),
-                                         ("ours (scratch, spec.)", ours, None)):
+            for name, params, schema in rows_to_run(paper_params, ours, engineered):
                 events, _ = replay(ds, params, schema)
                 false[name] += len(events)
         print(f"false detections on fault-free babble ({args.babble_seeds} logs x 1,000 steps): "
