@@ -14,6 +14,8 @@ from .structure import Candidate, Tree, select_tree
 
 
 def read_candidates(model_dir: Path) -> tuple[list[Candidate], list[dict[str, Any]], dict[str, Any]]:
+    if not (model_dir / "candidates.parquet").is_file():
+        raise InputFileError(f"{model_dir} holds no candidates.parquet; run `pipeline fit EXTRACT_DIR -o {model_dir}` first")
     table = T.read_table(model_dir / "candidates.parquet", CANDIDATES)
     rows = table.to_pylist()
     fit_path = model_dir / "fit.json"
