@@ -22,10 +22,8 @@ from pipeline import logs as L
 from pipeline.errors import BodySchemaError
 from pipeline.evaluate import structure_mismatches
 from pipeline.extract import extract
-from pipeline.fit import CAMERA, FitParams, dataset_from_tables, fit_candidates, write_candidates
-from pipeline.schema import BodySchema
-from pipeline.select import schema_document
-from pipeline.structure import Candidate, select_tree
+from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
+from pipeline.select import schema_from_candidates
 from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario
@@ -37,16 +35,10 @@ def exact_structure(ds, n: int, truth: dict, tmp: Path, theta_auto: bool) -> boo
     test = rows_all[rows_all % params.test_every == params.test_every - 1]
     train = rows_all[rows_all % params.test_every != params.test_every - 1]
     try:
-        cs = fit_candidates(ds, params, rows=(train, test))
-        cands = [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
-                 for i, r in enumerate(cs.rows)]
-        tree = select_tree(cands, list(ds.parts), root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
+        schema = schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds, tmp)
     except BodySchemaError:
         return False
-    rows = write_candidates(tmp, cs)
-    doc = schema_document(tree, rows, {"joints": list(ds.joints), "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r},
-                          end_effector=None)
-    return not structure_mismatches(BodySchema.from_document(doc, tmp), truth)
+    return not structure_mismatches(schema, truth)
 
 
 def main() -> None:

@@ -23,10 +23,9 @@ import numpy as np
 from pipeline import logs as L
 from pipeline.errors import BodySchemaError
 from pipeline.extract import extract
-from pipeline.fit import CAMERA, FitParams, dataset_from_tables, fit_candidates, write_candidates
+from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
 from pipeline.schema import BodySchema
-from pipeline.select import schema_document
-from pipeline.structure import Candidate, select_tree
+from pipeline.select import schema_from_candidates
 from pipeline.transforms import transform_from_ros
 from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
@@ -37,14 +36,7 @@ N_TEST = 15
 
 
 def schema_from(ds, params: FitParams, train: np.ndarray, test: np.ndarray, tmp: Path) -> BodySchema:  # type: ignore[no-untyped-def]
-    cs = fit_candidates(ds, params, rows=(train, test))
-    cands = [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
-             for i, r in enumerate(cs.rows)]
-    tree = select_tree(cands, list(ds.parts), root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
-    rows = write_candidates(tmp, cs)
-    doc = schema_document(tree, rows, {"joints": list(ds.joints), "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r},
-                          end_effector=None)
-    return BodySchema.from_document(doc, tmp)
+    return schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds, tmp)
 
 
 def main() -> None:

@@ -81,7 +81,7 @@ from . import gp
 from .errors import BodySchemaError, ConfigError, InputFileError
 from .fit import CAMERA, Dataset, FitParams, fit_candidates
 from .schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
-from .structure import Candidate, NoValidTreeError, select_tree
+from .structure import NoValidTreeError, candidates_from_rows, select_tree
 from .tables import atomic_write, read_json, write_json
 from .transforms import invert
 
@@ -518,10 +518,8 @@ class Monitor:
         parts = tuple(parts[i] for i in keep)
         ds = Dataset(steps, self.joints, np.array([x for _, x, _ in self._buffer]), parts, poses[keep], seen[keep])
         cs = fit_candidates(ds, fit_params)
-        cands = [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
-                 for i, r in enumerate(cs.rows)]
         try:
-            tree = select_tree(cands, parts, root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
+            tree = select_tree(candidates_from_rows(cs.rows), parts, root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
         except NoValidTreeError:
             # keep buffering (the most recent steps only) and try again a test window later
             self._learn_at = len(self._buffer) + self.params.d_test

@@ -8,9 +8,9 @@ from typing import Any
 from . import __version__
 from . import tables as T
 from .errors import InputFileError
-from .fit import CAMERA, CANDIDATES
+from .fit import CAMERA, CANDIDATES, CandidateSet, Dataset, write_candidates
 from .schema import BodySchema
-from .structure import Candidate, Tree, select_tree
+from .structure import Candidate, Tree, candidates_from_rows, select_tree
 
 
 def read_candidates(model_dir: Path) -> tuple[list[Candidate], list[dict[str, Any]], dict[str, Any]]:
@@ -22,9 +22,7 @@ def read_candidates(model_dir: Path) -> tuple[list[Candidate], list[dict[str, An
     if not fit_path.is_file():
         raise InputFileError(f"{model_dir} has no fit.json; run `pipeline fit` into it first")
     fit_info = json.loads(fit_path.read_text())
-    cands = [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
-             for i, r in enumerate(rows)]
-    return cands, rows, fit_info
+    return candidates_from_rows(rows), rows, fit_info
 
 
 def describe(tree: Tree) -> list[str]:
@@ -52,10 +50,20 @@ def schema_document(tree: Tree, rows: list[dict[str, Any]], fit_info: dict[str, 
     doc: dict[str, Any] = {
         "root": tree.root, "layer": tree.layer, "joints": fit_info["joints"], "valid": True,
         "thresholds": {"theta_t_m": fit_info["theta_t_m"], "theta_r_rad": fit_info["theta_r_rad"]},
-        "edges": edges, "structure": describe(tree),
+        "edges": edges, "structure": describe(tree), "end_effector": end_effector,
     }
-    doc["end_effector"] = end_effector
     return doc
+
+
+def schema_from_candidates(cs: CandidateSet, ds: Dataset, directory: Path) -> BodySchema:
+    """The body schema of freshly fitted candidates, without the stage's files: the models are
+    written into `directory` (the schema loads them from there). Raises `NoValidTreeError`."""
+    tree = select_tree(candidates_from_rows(cs.rows), list(ds.parts), root=CAMERA, theta_t=cs.theta_t,
+                       theta_r=cs.theta_r)
+    rows = write_candidates(directory, cs)
+    doc = schema_document(tree, rows, {"joints": list(ds.joints), "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r},
+                          end_effector=None)
+    return BodySchema.from_document(doc, directory)
 
 
 def run_select(model_dir: Path, *, root: str = CAMERA, end_effector: str | None = None) -> dict[str, Any]:

@@ -7,8 +7,9 @@ the paper's Eq. 8). Ties are broken by part and action names, so the result is d
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from .errors import BodySchemaError
 
@@ -67,6 +68,13 @@ class Tree:
 
 class NoValidTreeError(BodySchemaError):
     """No layer's valid models connect every part: the model does not fit the data."""
+
+
+def candidates_from_rows(rows: Sequence[Mapping[str, Any]]) -> list[Candidate]:
+    """Candidates from the rows of a candidate table (``part_a``, ``part_b``, ``actions``, ``error_t``,
+    ``error_r``, ``valid``), indexed by row."""
+    return [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
+            for i, r in enumerate(rows)]
 
 
 def sort_key(c: Candidate, theta_t: float, theta_r: float) -> tuple[int, float, str, str, tuple[str, ...]]:
