@@ -9,17 +9,23 @@ errors.
 """
 from __future__ import annotations
 
+import hashlib
 import itertools
+import json
 import math
-from dataclasses import dataclass, field
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
-from . import gp
+from . import __version__, gp
 from . import logs as L
-from .errors import BodySchemaError, ConfigError
+from . import tables as T
+from .errors import BodySchemaError, ConfigError, InputFileError
+from .models import save_batch
 from .transforms import invert, matrix_from_pose
 
 CAMERA = L.CAMERA_FRAME
@@ -232,12 +238,6 @@ CANDIDATES = pa.schema([
 
 def read_extracted(directory: Any) -> tuple[Dataset, dict[str, Any]]:
     """The extract stage's tables (and its summary, for the part order and provenance)."""
-    import json
-    from pathlib import Path
-
-    from . import tables as T
-    from .errors import InputFileError
-
     d = Path(directory)
     if not d.is_dir():
         raise InputFileError(f"{d}: no such directory; run `pipeline extract LOG -o {d}` first")
@@ -258,11 +258,6 @@ def read_extracted(directory: Any) -> tuple[Dataset, dict[str, Any]]:
 
 def write_candidates(out_dir: Any, cs: CandidateSet) -> list[dict[str, Any]]:
     """Write the models (one npz per action subset) and candidates.parquet; returns the table's rows."""
-    from pathlib import Path
-
-    from . import tables as T
-    from .models import save_batch
-
     out = Path(out_dir)
     files = {}
     for k, (subset, (fit, pairs)) in enumerate(sorted(cs.fits.items(), key=lambda kv: (len(kv[0]), kv[0]))):
@@ -277,15 +272,6 @@ def write_candidates(out_dir: Any, cs: CandidateSet) -> list[dict[str, Any]]:
 
 def run_fit(extract_dir: Any, out_dir: Any, params: FitParams) -> dict[str, Any]:
     """Fit every candidate of an extraction into `out_dir`; returns the machine summary."""
-    import hashlib
-    import time
-    from dataclasses import asdict
-    from pathlib import Path
-
-    from . import __version__
-    from . import tables as T
-    from .errors import InputFileError
-
     d = Path(extract_dir)
     ds, summary = read_extracted(d)
     if params.first_steps is not None:
