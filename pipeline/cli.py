@@ -43,32 +43,42 @@ def inspect_command(log: Path, as_json: bool) -> None:
         click.echo("  (the file is truncated: read up to its last complete chunk)")
 
 
+PARAMS_OPTION = click.option("--params", "params_file", type=click.Path(dir_okay=False, path_type=Path),
+                             default="params.yaml", show_default=True,
+                             help="Parameter file; its block for this stage sets the defaults (if the file exists).")
+
+
 @cli.command("extract", help="Extract self-observations (part poses) and actions from a log into Parquet tables.")
 @click.argument("log", type=click.Path(path_type=Path))
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output directory (default: datasets/extracted/<log name>).")
-@click.option("--image-topic", default=L.TOPIC_IMAGE, show_default=True)
-@click.option("--camera-info-topic", default=L.TOPIC_CAMERA_INFO, show_default=True)
-@click.option("--command-topic", default=L.TOPIC_COMMAND, show_default=True)
-@click.option("--observed-topic", default=L.TOPIC_OBSERVED, show_default=True,
-              help="Pre-computed part poses (tf2_msgs/TFMessage); used instead of images when present.")
-@click.option("--settle-ms", default=0.0, show_default=True, type=float,
-              help="Pair each frame with the latest command sent at least this long before it.")
+@click.option("--image-topic", default=None, help=f"Images (default {L.TOPIC_IMAGE}).")
+@click.option("--camera-info-topic", default=None, help=f"Intrinsics (default {L.TOPIC_CAMERA_INFO}).")
+@click.option("--command-topic", default=None, help=f"Requested joint angles (default {L.TOPIC_COMMAND}).")
+@click.option("--observed-topic", default=None,
+              help=f"Pre-computed part poses (tf2_msgs/TFMessage); used instead of images when present "
+                   f"(default {L.TOPIC_OBSERVED}).")
+@click.option("--settle-ms", default=None, type=float,
+              help="Pair each frame with the latest command sent at least this long before it (default 0).")
 @click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
 @click.option("--dictionary", default=None, help="ArUco dictionary to use instead of the layout's (e.g. DICT_4X4_50).")
+@PARAMS_OPTION
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
-def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
-                    observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
-                    as_json: bool) -> None:
+def extract_command(log: Path, out_dir: Path | None, image_topic: str | None, camera_info_topic: str | None,
+                    command_topic: str | None, observed_topic: str | None, settle_ms: float | None,
+                    layout_file: str | None, dictionary: str | None, params_file: Path, as_json: bool) -> None:
     import sys
 
     from .extract import ExtractParams, extract, write_outputs
+    from .params import stage_params
 
     out_dir = out_dir or Path("datasets/extracted") / log.stem
-    params = ExtractParams(image_topic, camera_info_topic, command_topic, observed_topic, settle_ms, layout_file,
-                           dictionary)
+    params = stage_params(ExtractParams, "extract", params_file, {
+        "image_topic": image_topic, "camera_info_topic": camera_info_topic, "command_topic": command_topic,
+        "observed_topic": observed_topic, "settle_ms": settle_ms, "layout_file": layout_file,
+        "dictionary": dictionary})
     topics = L.open_log(log).topics()
-    frames = topics.get(observed_topic, topics.get(image_topic, ("", 0)))[1]
+    frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
     with click.progressbar(length=max(frames, 1), label=f"extracting {log.name}", file=sys.stderr) as bar:
         result = extract(log, params, progress=bar.update)
     write_outputs(result, out_dir)
@@ -102,11 +112,6 @@ def import_measurements_command(measurements: Path, out_dir: Path, part: str, jo
     write_outputs(result, out_dir)
     click.echo(f"wrote {out_dir}: {result.summary['steps']} steps of {len(result.summary['joints'])} joints "
                f"observing '{part}'", err=True)
-
-
-PARAMS_OPTION = click.option("--params", "params_file", type=click.Path(dir_okay=False, path_type=Path),
-                             default="params.yaml", show_default=True,
-                             help="Parameter file; its block for this stage sets the defaults (if the file exists).")
 
 
 @cli.command("fit", help="Fit every candidate local model (GP regression) on an extraction's tables.")
@@ -153,12 +158,16 @@ def fit_command(extract_dir: Path, out_dir: Path, max_complexity: int | None, th
 @cli.command("select", help="Select the body schema (spanning tree of valid local models) from fitted candidates.")
 @click.argument("model_dir", type=click.Path(path_type=Path))
 @click.option("--part", "end_effector", default=None, help="The end-effector part (default: most actions to the root).")
-@click.option("--root", default=L.CAMERA_FRAME, show_default=True, help="Root part of the tree.")
+@click.option("--root", default=None, help=f"Root part of the tree (default {L.CAMERA_FRAME}).")
+@PARAMS_OPTION
 @click.option("--json", "as_json", is_flag=True, help="Print schema.json on stdout.")
-def select_command(model_dir: Path, end_effector: str | None, root: str, as_json: bool) -> None:
+def select_command(model_dir: Path, end_effector: str | None, root: str | None, params_file: Path,
+                   as_json: bool) -> None:
+    from .params import SelectParams, stage_params
     from .select import run_select
 
-    doc = run_select(model_dir, root=root, end_effector=end_effector)
+    params = stage_params(SelectParams, "select", params_file, {"root": root, "end_effector": end_effector})
+    doc = run_select(model_dir, root=params.root, end_effector=params.end_effector)
     click.echo(f"body schema: {len(doc['edges'])} local models, complexity layer {doc['layer']}, "
                f"end-effector {doc['end_effector']}", err=True)
     for line in doc["structure"]:
@@ -239,6 +248,61 @@ def detect_command(logs: tuple[Path, ...], out_dir: Path | None, initial: Path |
         click.echo(json.dumps(summaries[0] if len(summaries) == 1 else summaries, indent=1))
     if fail_on_detection and any(s["n_events"] for s in summaries):
         sys.exit(1)
+
+
+@cli.command("metrics", help="Headline figures of a detect run (metrics.json) and its curves as CSV, for dvc metrics/plots.")
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--log", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="The log replayed (its ground truth is the reference; never used for learning).")
+@click.option("--model", "model_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="The selected body schema (a `pipeline select` directory).")
+@click.option("--extracted", "extract_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="The extraction the schema was learned from.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Metrics file (default RUN_DIR/metrics.json).")
+@click.option("--plots", "plots_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Directory of the plot CSVs (default RUN_DIR/plots).")
+@click.option("--json", "as_json", is_flag=True, help="Print the metrics on stdout.")
+def metrics_command(run_dir: Path, log: Path, model_dir: Path, extract_dir: Path, output: Path | None,
+                    plots_dir: Path | None, as_json: bool) -> None:
+    from .metrics import run_metrics
+
+    m = run_metrics(run_dir, log=log, model_dir=model_dir, extract_dir=extract_dir, output=output,
+                    plots_dir=plots_dir)
+    s, p, d = m["structure"], m["prediction"], m["detection"]
+    found = {True: "found", False: "NOT found", None: "unknown (no ground truth)"}[s["found"]]
+    err = "-" if p["error_mm"] is None else f"{p['error_mm']:.1f} mm"
+    click.echo(f"{run_dir}: structure {found}; end-effector prediction error {err} on held-out healthy steps; "
+               f"{d['false_detections']} false detection(s)", err=True)
+    if as_json:
+        click.echo(json.dumps(m, indent=1))
+
+
+@cli.command("benchmark-skipped", help="Write the result of a benchmark that was not run (a pipeline stage turned off).")
+@click.argument("name")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option("--title", required=True, help="What the benchmark reproduces.")
+@click.option("--command", "bench_command", required=True, help="How to run it.")
+@click.option("--flag", required=True, help="The parameter that turns it on (e.g. benchmarks.table1.run).")
+def benchmark_skipped_command(name: str, output: Path, title: str, bench_command: str, flag: str) -> None:
+    from . import tables as T
+    from .metrics import skipped_benchmark
+
+    T.write_json(output, skipped_benchmark(name, title=title, command=bench_command, flag=flag))
+    click.echo(f"{name}: not run ({flag} is false); wrote {output}", err=True)
+
+
+@cli.command("report", help="Write a self-contained HTML report of a `pipeline detect` run directory.")
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="The HTML file (default RUN_DIR/report.html).")
+@click.option("--benchmarks", "bench_dir", type=click.Path(path_type=Path), default=None,
+              help="A directory of benchmark result files (*.json; format in the README) to show beside the paper's.")
+def report_command(run_dir: Path, out_file: Path | None, bench_dir: Path | None) -> None:
+    from .report import write_report
+
+    info = write_report(run_dir, out_file or run_dir / "report.html", benchmarks=bench_dir)
+    click.echo(f"wrote {info.path} ({info.bytes / 1e3:.0f} kB) in {info.seconds:.1f} s", err=True)
 
 
 @cli.command("analytic", help="Build the engineered (analytic) body schema from a log's URDF, for --initial.")

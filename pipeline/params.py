@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
 
 from .errors import ConfigError
+from .logs import CAMERA_FRAME
 
 P = TypeVar("P")
 
@@ -34,3 +36,11 @@ def stage_params(cls: type[P], stage: str, path: Path | None, overrides: dict[st
         return cls(**values)
     except TypeError as exc:
         raise ConfigError(f"bad {stage} parameters: {exc}") from None
+
+
+@dataclass(frozen=True)
+class SelectParams:
+    """Block `select`: the tree's root and the end-effector (None: the part with the most actions)."""
+
+    root: str = CAMERA_FRAME
+    end_effector: str | None = None
