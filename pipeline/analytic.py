@@ -36,6 +36,16 @@ def _joints(urdf_text: str) -> dict[str, tuple[str, str, np.ndarray, np.ndarray,
     return out
 
 
+def _limits(urdf_text: str, joints: list[str]) -> dict[str, list[float]] | None:
+    """The URDF's position limits of the commanded joints (None if any has none)."""
+    out = {}
+    for j in ET.fromstring(urdf_text).findall("joint"):
+        limit = j.find("limit")
+        if j.get("name") in joints and limit is not None and "lower" in limit.attrib and "upper" in limit.attrib:
+            out[j.get("name", "")] = [float(limit.get("lower", "0")), float(limit.get("upper", "0"))]
+    return out if len(out) == len(joints) else None
+
+
 def _chain(joints: dict[str, Any], ancestor: str, link: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Joints from `ancestor` down to `link`: (name, origin, axis), root first."""
     out = []
@@ -95,6 +105,7 @@ def analytic_document(header: L.LogHeader) -> dict[str, Any]:
         edges.append({"parent": parent, "child": part, "actions": actions, "model": model})
         placed.append(part)
     return {"root": L.CAMERA_FRAME, "joints": commanded, "valid": True, "layer": None, "edges": edges,
+            "joint_ranges": _limits(urdf.decode(), commanded),
             "structure": [f"{e['child']} {'moves with ' + ' and '.join(e['actions']) if e['actions'] else 'is rigidly attached'}"
                           f" {'relative to' if e['actions'] else 'to'} {e['parent']}" for e in edges],
             "thresholds": None}

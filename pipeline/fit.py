@@ -104,6 +104,11 @@ def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: l
     return Dataset(steps, joints, act[list(joints)].to_numpy(np.float64), parts, poses, seen)
 
 
+def joint_ranges(ds: Dataset) -> dict[str, list[float]]:
+    """The range of each requested angle in the data (rad): where the local models are trained."""
+    return {j: [float(ds.actions[:, k].min()), float(ds.actions[:, k].max())] for k, j in enumerate(ds.joints)}
+
+
 def first_steps(ds: Dataset, n: int) -> Dataset:
     """The dataset restricted to its first `n` steps."""
     if n < 1:
@@ -297,7 +302,7 @@ def run_fit(extract_dir: Any, out_dir: Any, params: FitParams) -> dict[str, Any]
     info: dict[str, Any] = {
         "provenance": {"version": __version__, "stage": "fit", "input": str(d), "input_sha256": digest.hexdigest(),
                        "log_sha256": summary.get("provenance", {}).get("input_sha256"), "params": asdict(params)},
-        "parts": list(ds.parts), "joints": list(ds.joints),
+        "parts": list(ds.parts), "joints": list(ds.joints), "joint_ranges": joint_ranges(ds),
         "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r, "theta_source": "auto" if params.theta_auto else "params",
         "noise_estimate": cs.sigma_estimate,
         "n_steps": len(ds.steps), "n_train": cs.n_train, "n_test": cs.n_test,

@@ -33,6 +33,8 @@ TOPIC_JOINT_STATE = "/arm/joint_state"
 TOPIC_GROUND_TRUTH = "/fiducials/ground_truth"
 TOPIC_OBSERVED = "/fiducials/observed"
 TOPIC_EVENTS = "/scenario/events"
+TOPIC_WAYPOINTS = "/control/waypoints"  # following logs: one JSON record per commanded step (recorder follow)
+TOPIC_TARGET = "/control/target"  # following logs: the waypoint as a PoseStamped, for viewers
 
 TYPE_COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 TYPE_IMAGE = "sensor_msgs/msg/Image"

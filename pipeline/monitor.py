@@ -399,7 +399,10 @@ class Monitor:
             m = self._models[mid]
             edges.append(SchemaEdge(parent, child, m.actions, m.kind, inverted=m.a != parent, gp_fit=m.fit,
                                     gp_index=0, analytic=m.analytic, info={"model_id": m.id}))
-        return BodySchema(CAMERA, self.joints, edges, end_effector=self.end_effector)
+        ranges = {j: (float(lo), float(hi)) for j, lo, hi in zip(self.joints, self._joint_lo, self._joint_hi)
+                  if math.isfinite(lo) and math.isfinite(hi)}
+        return BodySchema(CAMERA, self.joints, edges, end_effector=self.end_effector, valid=self._tree_valid(),
+                          joint_ranges=ranges if len(ranges) == len(self.joints) else None)
 
     def update(self, step: int, actions: Mapping[str, float], observations: Mapping[str, np.ndarray]) -> list[Event]:
         """Process one step: test, train, swap, detect, repair (module docstring). Returns the events

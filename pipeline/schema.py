@@ -7,10 +7,10 @@ actions (for control) is taken by central differences of the learned forward mod
 from __future__ import annotations
 
 import enum
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from . import gp
 from .errors import BodySchemaError, InputFileError
 from .models import load_batch
 from .transforms import invert, matrix_from_pose, pose_from_matrix
+
+if TYPE_CHECKING:
+    from .ik import IKParams, IKResult
 
 
 class ModelKind(str, enum.Enum):
@@ -84,7 +87,8 @@ class BodySchema:
     """A tree of local models rooted at `root` (the camera by default)."""
 
     def __init__(self, root: str, joints: tuple[str, ...], edges: list[SchemaEdge], *,
-                 end_effector: str | None = None, valid: bool = True) -> None:
+                 end_effector: str | None = None, valid: bool = True,
+                 joint_ranges: Mapping[str, tuple[float, float]] | None = None) -> None:
         self.root = root
         self.joints = tuple(joints)
         self.edges = list(edges)
@@ -97,6 +101,9 @@ class BodySchema:
                 raise BodySchemaError(f"edge {e.parent} -> {e.child} uses unknown action {missing[0]!r}")
         self._col = {j: k for k, j in enumerate(self.joints)}
         self.end_effector = end_effector or self._default_end_effector()
+        #: the range of each action the models were trained on (None: unknown); IK stays inside it
+        self.joint_ranges = None if joint_ranges is None else {j: (float(lo), float(hi))
+                                                                for j, (lo, hi) in joint_ranges.items()}
 
     def _default_end_effector(self) -> str:
         """The part with the most actions on its path to the root (ties: the last in part order)."""
@@ -188,6 +195,15 @@ class BodySchema:
             jac[3:, j] = Rotation.from_matrix(plus[:3, :3] @ minus[:3, :3].T).as_rotvec() / (2 * step)
         return jac
 
+    def solve_ik(self, target: np.ndarray | Sequence[float], *, part: str | None = None, frame: str | None = None,
+                 start: Mapping[str, float] | None = None, limits: Mapping[str, tuple[float, float]] | None = None,
+                 params: IKParams | None = None) -> IKResult:
+        """Actions bringing `part` to a position ``(3,)`` or pose ``(4, 4)`` target in `frame` (default:
+        the root, the camera) by damped least squares on this forward model; see `pipeline.ik`."""
+        from .ik import solve_ik
+
+        return solve_ik(self, target, part=part, frame=frame, start=start, limits=limits, params=params)
+
     # -- files ------------------------------------------------------------------------------------
     @classmethod
     def load(cls, directory: Path) -> BodySchema:
@@ -219,8 +235,10 @@ class BodySchema:
                 axes = tuple(np.asarray(ax, dtype=np.float64) for ax in model["axes"])
                 edges.append(SchemaEdge(e["parent"], e["child"], tuple(e["actions"]), kind, bool(model["inverted"]),
                                         analytic=AnalyticModel(fixed, axes), info=e))
+        ranges = doc.get("joint_ranges")
         return cls(doc["root"], tuple(doc["joints"]), edges, end_effector=doc.get("end_effector"),
-                   valid=bool(doc.get("valid", True)))
+                   valid=bool(doc.get("valid", True)),
+                   joint_ranges=None if ranges is None else {j: (r[0], r[1]) for j, r in ranges.items()})
 
 
 def analytic_model_json(fixed: list[np.ndarray], axes: list[np.ndarray]) -> dict[str, Any]:

@@ -8,7 +8,7 @@ from typing import Any
 from . import __version__
 from . import tables as T
 from .errors import InputFileError
-from .fit import CAMERA, CANDIDATES, CandidateSet, Dataset, write_candidates
+from .fit import CAMERA, CANDIDATES, CandidateSet, Dataset, joint_ranges, write_candidates
 from .schema import BodySchema
 from .structure import Candidate, Tree, candidates_from_rows, select_tree
 
@@ -51,6 +51,7 @@ def schema_document(tree: Tree, rows: list[dict[str, Any]], fit_info: dict[str, 
         "root": tree.root, "layer": tree.layer, "joints": fit_info["joints"], "valid": True,
         "thresholds": {"theta_t_m": fit_info["theta_t_m"], "theta_r_rad": fit_info["theta_r_rad"]},
         "edges": edges, "structure": describe(tree), "end_effector": end_effector,
+        "joint_ranges": fit_info.get("joint_ranges"),
     }
     return doc
 
@@ -61,8 +62,8 @@ def schema_from_candidates(cs: CandidateSet, ds: Dataset, directory: Path) -> Bo
     tree = select_tree(candidates_from_rows(cs.rows), list(ds.parts), root=CAMERA, theta_t=cs.theta_t,
                        theta_r=cs.theta_r)
     rows = write_candidates(directory, cs)
-    doc = schema_document(tree, rows, {"joints": list(ds.joints), "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r},
-                          end_effector=None)
+    doc = schema_document(tree, rows, {"joints": list(ds.joints), "theta_t_m": cs.theta_t, "theta_r_rad": cs.theta_r,
+                                       "joint_ranges": joint_ranges(ds)}, end_effector=None)
     return BodySchema.from_document(doc, directory)
 
 

@@ -100,7 +100,7 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
     rng_obs = np.random.default_rng([settings.seed, 1])
     joints = arm.commanded_joints
     parts = [f.part for f in arm.fiducials]
-    _write_header(writer, sim, arm, scenario, settings)
+    write_header(writer, sim, arm, scenario, settings)
 
     blocked_angles: dict[str, float] = {}  # fault id -> angle it blocks at (kept for repeats)
     base_camera = sim.camera
@@ -108,34 +108,20 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
     observed = np.zeros(len(parts))
     rejected = 0
     events_out: list[dict[str, Any]] = []
-    sigma_t = settings.noise_mm / 1000.0
-    sigma_r = np.radians(settings.noise_deg)
     for step in range(settings.steps):
-        step_events = [_apply_event(sim, arm, ev, blocked_angles, base_camera) for ev in scenario.at(step)]
+        step_events = [apply_event(sim, arm, ev, blocked_angles, base_camera) for ev in scenario.at(step)]
         for e in step_events:
             e["step"] = step
-        command, visible, tries = _choose_command(sim, rng_cmd, joints, settings.max_tries)
+        command, visible, tries = choose_command(sim, rng_cmd, joints, settings.max_tries)
         rejected += tries - 1
         sim.drive(sim.actual_targets(command), teleport=settings.teleport)
         t_ns = sim.t_ns
         in_view += np.array(visible, dtype=float)
         cam_from_parts = sim.cam_from_parts()
 
-        writer.write(L.TOPIC_COMMAND, L.TYPE_JOINT_STATE, _joint_state(t_ns, joints, [command[j] for j in joints]), t_ns)
-        writer.write(L.TOPIC_JOINT_STATE, L.TYPE_JOINT_STATE,
-                     _joint_state(t_ns, joints, sim.joint_positions(joints).tolist()), t_ns)
-        writer.write(L.TOPIC_GROUND_TRUTH, L.TYPE_TF, _tf_message(t_ns, parts, cam_from_parts), t_ns)
-        writer.write(L.TOPIC_CAMERA_INFO, L.TYPE_CAMERA_INFO, camera_info(t_ns, sim.camera), t_ns)
-        if settings.observe is ObserveMode.CAMERA:
-            writer.write(L.TOPIC_IMAGE, L.TYPE_COMPRESSED_IMAGE,
-                         _compressed_image(t_ns, sim.render(), settings.image_format, settings.jpeg_quality), t_ns)
-        else:
-            keep = rng_obs.random(len(parts)) >= settings.dropout
-            noisy = [_noisy(m, rng_obs, sigma_t, sigma_r) for m in cam_from_parts]
-            names = [p for p, k in zip(parts, keep) if k]
-            writer.write(L.TOPIC_OBSERVED, L.TYPE_TF,
-                         _tf_message(t_ns, names, [m for m, k in zip(noisy, keep) if k]), t_ns)
-            observed += keep
+        seen = write_step(writer, sim, settings, rng_obs, command, cam_from_parts)
+        if seen.keep is not None:
+            observed += seen.keep
         for e in step_events:
             writer.write(L.TOPIC_EVENTS, L.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, t_ns)
             events_out.append(e)
@@ -151,7 +137,42 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
         rejected_commands=rejected, events=events_out)
 
 
-def _choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str, ...],
+@dataclass(frozen=True)
+class StepObservation:
+    """What one step gave the robot's eye: the rendered RGB frame (camera mode) or the noisy poses
+    of the parts kept (synthetic mode; ``keep`` says which)."""
+
+    rgb: np.ndarray | None
+    cam_from_part: dict[str, np.ndarray]
+    keep: np.ndarray | None
+
+
+def write_step(writer: L.LogWriter, sim: Simulation, settings: RecordSettings, rng_obs: np.random.Generator,
+               command: dict[str, float], cam_from_parts: list[np.ndarray]) -> StepObservation:
+    """Write one step's messages at the simulation's current time: command, joint state, ground
+    truth, camera info, and the frame (camera mode) or the noisy observed poses (synthetic mode)."""
+    t_ns = sim.t_ns
+    joints = sim.arm.commanded_joints
+    parts = [f.part for f in sim.arm.fiducials]
+    writer.write(L.TOPIC_COMMAND, L.TYPE_JOINT_STATE, _joint_state(t_ns, joints, [command[j] for j in joints]), t_ns)
+    writer.write(L.TOPIC_JOINT_STATE, L.TYPE_JOINT_STATE,
+                 _joint_state(t_ns, joints, sim.joint_positions(joints).tolist()), t_ns)
+    writer.write(L.TOPIC_GROUND_TRUTH, L.TYPE_TF, _tf_message(t_ns, parts, cam_from_parts), t_ns)
+    writer.write(L.TOPIC_CAMERA_INFO, L.TYPE_CAMERA_INFO, camera_info(t_ns, sim.camera), t_ns)
+    if settings.observe is ObserveMode.CAMERA:
+        rgb = sim.render()
+        writer.write(L.TOPIC_IMAGE, L.TYPE_COMPRESSED_IMAGE,
+                     _compressed_image(t_ns, rgb, settings.image_format, settings.jpeg_quality), t_ns)
+        return StepObservation(rgb, {}, None)
+    keep = rng_obs.random(len(parts)) >= settings.dropout
+    noisy = [_noisy(m, rng_obs, settings.noise_mm / 1000.0, np.radians(settings.noise_deg)) for m in cam_from_parts]
+    names = [p for p, k in zip(parts, keep) if k]
+    kept = [m for m, k in zip(noisy, keep) if k]
+    writer.write(L.TOPIC_OBSERVED, L.TYPE_TF, _tf_message(t_ns, names, kept), t_ns)
+    return StepObservation(None, dict(zip(names, kept)), keep)
+
+
+def choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str, ...],
                     max_tries: int) -> tuple[dict[str, float], list[bool], int]:
     """Random targets within limits; reject self-collisions and configurations hiding markers.
 
@@ -180,7 +201,7 @@ def _choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str
             return best[1], best[2], tries
 
 
-def _apply_event(sim: Simulation, arm: ArmModel, ev: ScheduledEvent, blocked_angles: dict[str, float],
+def apply_event(sim: Simulation, arm: ArmModel, ev: ScheduledEvent, blocked_angles: dict[str, float],
                  base_camera: CameraModel) -> dict[str, Any]:
     fault = ev.fault
     out = fault.describe()
@@ -263,8 +284,8 @@ def _compressed_image(t_ns: int, rgb: np.ndarray, fmt: str, quality: int) -> dic
 
 
 # --- header: metadata and attachments --------------------------------------------------------
-def _write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: Scenario,
-                  settings: RecordSettings) -> None:
+def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: Scenario,
+                  settings: RecordSettings, extra: dict[str, str] | None = None) -> None:
     parts = [f.part for f in arm.fiducials]
     noise = {"mode": settings.observe.value, "translation_sigma_mm_per_axis": settings.noise_mm,
              "rotation_sigma_deg_per_axis": settings.noise_deg, "dropout": settings.dropout}
@@ -275,7 +296,7 @@ def _write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario:
         "image_format": settings.image_format if settings.observe is ObserveMode.CAMERA else "",
         "commanded_joints": json.dumps(list(arm.commanded_joints)), "parts": json.dumps(parts),
         "recorder_version": __version__, "time_source": "simulation",
-        "motion": "teleport" if settings.teleport else "drive",
+        "motion": "teleport" if settings.teleport else "drive", **(extra or {}),
     })
     cam = sim.camera
     writer.add_attachment(L.ATTACHMENT_FIDUCIALS, json.dumps(layout(arm.fiducials), indent=1).encode(), "application/json")

@@ -7,6 +7,7 @@ import tempfile
 from pathlib import Path
 
 import click
+import numpy as np
 
 from pipeline import __version__
 from pipeline.clitools import run
@@ -62,21 +63,8 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
                    motion: str, image_format: str, width: int | None, height: int | None, camera_eye: tuple[float, ...] | None,
                    camera_target: tuple[float, ...] | None, output: Path, force: bool, as_json: bool) -> None:
-    mode = ObserveMode(observe)
-    if mode is ObserveMode.CAMERA and (noise_preset or noise_mm or noise_deg or dropout):
-        raise ConfigError("--noise, --noise-mm, --noise-deg and --dropout apply to --observe synthetic only "
-                          "(the camera's noise is the perception's own)")
-    mm, deg = 0.0, 0.0
-    if noise_preset == "paper":
-        mm, deg = PAPER_NOISE_3D_MM / 3**0.5, PAPER_NOISE_3D_DEG / 3**0.5
-    mm = noise_mm if noise_mm is not None else mm
-    deg = noise_deg if noise_deg is not None else deg
-    if output.exists() and not force:
-        raise OutputError(f"{output} exists; pass --force to overwrite it")
-    if output.suffix != ".mcap":
-        raise ConfigError(f"output {output} should end in .mcap")
-    settings = RecordSettings(steps=steps, seed=seed, observe=mode, noise_mm=mm, noise_deg=deg, dropout=dropout,
-                              image_format=image_format, teleport=motion == "teleport")
+    _check_output(output, force)
+    settings = _settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion)
     with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
         model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))
         model = _override_camera(model, width, height, camera_eye, camera_target)
@@ -100,6 +88,129 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
         click.echo(json.dumps({"path": str(summary.path), "steps": summary.steps, "sim_seconds": summary.sim_seconds,
                                "in_view_rate": summary.in_view_rate, "observed_rate": summary.observed_rate,
                                "rejected_commands": summary.rejected_commands, "events": summary.events}, indent=1))
+
+
+def _check_output(output: Path, force: bool) -> None:
+    if output.exists() and not force:
+        raise OutputError(f"{output} exists; pass --force to overwrite it")
+    if output.suffix != ".mcap":
+        raise ConfigError(f"output {output} should end in .mcap")
+
+
+def _settings(steps: int, seed: int, observe: str, noise_preset: str | None, noise_mm: float | None,
+              noise_deg: float | None, dropout: float, image_format: str, motion: str) -> RecordSettings:
+    mode = ObserveMode(observe)
+    if mode is ObserveMode.CAMERA and (noise_preset or noise_mm or noise_deg or dropout):
+        raise ConfigError("--noise, --noise-mm, --noise-deg and --dropout apply to --observe synthetic only "
+                          "(the camera's noise is the perception's own)")
+    mm, deg = 0.0, 0.0
+    if noise_preset == "paper":
+        mm, deg = PAPER_NOISE_3D_MM / 3**0.5, PAPER_NOISE_3D_DEG / 3**0.5
+    mm = noise_mm if noise_mm is not None else mm
+    deg = noise_deg if noise_deg is not None else deg
+    return RecordSettings(steps=steps, seed=seed, observe=mode, noise_mm=mm, noise_deg=deg, dropout=dropout,
+                          image_format=image_format, teleport=motion == "teleport")
+
+
+@cli.command("trajectory", help="Write a trajectory of reachable waypoints (forward kinematics of random "
+                                "configurations) for `recorder follow`.")
+@click.option("--arm", default="sturm4", show_default=True, help="Built-in arm name, arm spec YAML, or URDF path.")
+@click.option("--fiducials", "fiducials", default=None, help="Fiducial placement YAML (required with a URDF arm).")
+@click.option("--waypoints", default=30, show_default=True, type=int)
+@click.option("--anchors", default=6, show_default=True, type=int,
+              help="Random configurations the path passes through (joint-space interpolation between them).")
+@click.option("--part", default=None, help="The part to steer (default: the end-effector).")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .json file.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors: int, part: str | None, seed: int,
+                       output: Path, force: bool) -> None:
+    from pipeline.tables import write_json
+
+    from .follow import make_trajectory
+
+    if output.exists() and not force:
+        raise OutputError(f"{output} exists; pass --force to overwrite it")
+    with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
+        traj = make_trajectory(load_arm(arm, fiducials=fiducials, workdir=Path(tmp)), waypoints, seed,
+                               anchors=anchors, part=part)
+    write_json(output, traj.to_json())
+    click.echo(f"wrote {output}: {len(traj.points)} waypoints for {traj.part} in {traj.frame}", err=True)
+
+
+@cli.command("follow", help="Drive the arm through a trajectory by IK on a learned body schema (closed loop), "
+                            "optionally babbling with online adaptation first.")
+@click.option("--arm", default="sturm4", show_default=True, help="Built-in arm name, arm spec YAML, or URDF path.")
+@click.option("--fiducials", "fiducials", default=None, help="Fiducial placement YAML (required with a URDF arm).")
+@click.option("--scenario", default="babble", show_default=True,
+              help="Faults on schedule, counted in this log's steps (built-in name or scenario YAML).")
+@click.option("--schema", "schema_dir", required=True, type=click.Path(path_type=Path),
+              help="A schema directory (pipeline select / analytic) or a monitor state (pipeline detect --state).")
+@click.option("--trajectory", "trajectory_file", required=True, type=click.Path(path_type=Path),
+              help="Waypoints: a `recorder trajectory` JSON, or a CSV with columns x, y, z (m, camera frame).")
+@click.option("--part", default=None, help="The part to steer (default: the trajectory's).")
+@click.option("--adapt-steps", default=0, show_default=True, type=int,
+              help="Babble this many steps with online adaptation before following (needs a monitor: "
+                   "a --state schema, or any schema with --adapt).")
+@click.option("--adapt/--static", default=None,
+              help="Keep adapting the schema while following (default: adapt when given a monitor state).")
+@click.option("--corrections", default=0, show_default=True, type=int,
+              help="Visual re-aiming steps per waypoint (observe the miss, aim again); 0 = the paper's open loop.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed of babbling and noise.")
+@click.option("--observe", type=click.Choice([m.value for m in ObserveMode]), default="camera", show_default=True)
+@click.option("--noise", "noise_preset", type=click.Choice(["none", "paper"]), default=None)
+@click.option("--noise-mm", type=float, default=None)
+@click.option("--noise-deg", type=float, default=None)
+@click.option("--dropout", type=float, default=0.0, show_default=True)
+@click.option("--motion", type=click.Choice(["drive", "teleport"]), default="drive", show_default=True)
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .mcap file.")
+@click.option("--state-out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Save the adapted monitor here afterwards (for the next log).")
+@click.option("--params", "params_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="params.yaml whose `detect` block sets the monitor's windows and thresholds.")
+@click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
+def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: Path, trajectory_file: Path,
+                   part: str | None, adapt_steps: int, adapt: bool | None, corrections: int, seed: int, observe: str,
+                   noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
+                   motion: str, output: Path, state_out: Path | None, params_file: Path | None, force: bool,
+                   as_json: bool) -> None:
+    from pipeline.control import load_schema
+    from pipeline.monitor import STATE_JSON, Monitor, MonitorParams
+    from pipeline.params import stage_params
+
+    from .follow import FollowSettings, follow, load_trajectory
+
+    _check_output(output, force)
+    settings = _settings(1, seed, observe, noise_preset, noise_mm, noise_deg, dropout, "png", motion)
+    traj = load_trajectory(trajectory_file, part)
+    is_state = (schema_dir / STATE_JSON).is_file()
+    adapting = adapt if adapt is not None else (is_state or adapt_steps > 0)
+    monitor_params = stage_params(MonitorParams, "detect", params_file, {})
+    if adapting:
+        model = Monitor.load(schema_dir) if is_state else Monitor(load_schema(schema_dir), params=monitor_params)
+    else:
+        model = load_schema(schema_dir)
+    if state_out is not None and not isinstance(model, Monitor):
+        raise ConfigError("--state-out saves an adapting monitor; add --adapt")
+    fs = FollowSettings(record=settings, adapt_steps=adapt_steps, max_adapt_steps=max(300, adapt_steps),
+                        corrections=corrections)
+    with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
+        arm_model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))
+        scen = load_scenario(scenario, arm_model)
+        total = adapt_steps + len(traj.points) * (corrections + 1)
+        with click.progressbar(length=total, label=f"following with {arm_model.name}", file=sys.stderr) as bar:
+            summary = follow(arm_model, scen, model, traj, fs, output, force=force, progress=bar.update)
+    if state_out is not None and isinstance(model, Monitor):
+        model.save(state_out)
+    e = np.array(summary.errors_m)
+    click.echo(f"wrote {summary.path}: {summary.adapt_steps} babbling steps, then {summary.waypoints} waypoints; "
+               f"control error {e.mean() * 1e3:.1f} +- {2 * e.std() * 1e3:.1f} mm (mean +- 2 std, ground truth), "
+               f"IK converged at {summary.converged}", err=True)
+    if as_json:
+        click.echo(json.dumps({"path": str(summary.path), "steps": summary.steps, "adapt_steps": summary.adapt_steps,
+                               "waypoints": summary.waypoints, "errors_m": summary.errors_m,
+                               "converged": summary.converged, "events": summary.events}, indent=1))
 
 
 def _override_camera(model, width, height, eye, target):  # type: ignore[no-untyped-def]

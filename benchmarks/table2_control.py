@@ -1,0 +1,138 @@
+"""The paper's Table 2: following a 30-waypoint trajectory on the 4-DOF arm before and after its
+middle limb is bent by 45 degrees, with a static and with an adaptively repaired body schema.
+
+Per run (seed): a healthy babbling log of `--learn-steps` steps is recorded and the body schema
+learned from it from scratch (fit + select); the engineered schema comes from the URDF
+(`pipeline analytic`). A trajectory of 30 waypoints, reachable by construction (ground-truth
+forward kinematics of a joint-space path through random configurations), is followed by IK on
+the schema (`recorder follow`), and the error is the ground-truth distance of the hand to each
+waypoint:
+
+- (a) the unchanged arm with the initial schema;
+- (b) the bent arm with the static schema;
+- (c) the bent arm after `--adapt-steps` K steps of babbling with online adaptation (`Monitor`),
+  then following (still adapting);
+- (c+) as (c), with `--corrections` visual re-aiming steps per waypoint (beyond the paper).
+
+Errors are mean +- 2 std over all waypoints of all runs, as in the paper.
+
+    python benchmarks/table2_control.py [--runs 20] [--mode synthetic|camera] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.analytic import analytic_document
+from pipeline.extract import extract
+from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
+from pipeline.logs import LogReader
+from pipeline.monitor import Monitor, MonitorParams
+from pipeline.schema import BodySchema
+from pipeline.select import schema_from_candidates
+from pipeline.structure import NoValidTreeError
+from recorder.arms import load_arm
+from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.follow import FollowSettings, follow, make_trajectory
+from recorder.scenarios import load_scenario
+
+PAPER = {"a": "7.03 +- 10.87", "b": "189.35 +- 28.36", "c": "15.24 +- 1.86"}
+BENT_NOW = """description: The middle limb is bent by 45 degrees from the first step.
+events:
+  - {step: 0, fault: bent, kind: deform-link, link: middle, bend_deg: 45}
+"""
+ROWS = (("a", "unchanged", "static"), ("b", "deformed", "static"), ("c", "deformed", "adaptive"),
+        ("c+", "deformed", "adaptive + corrections"))
+
+
+def settings(mode: str, steps: int, seed: int) -> RecordSettings:
+    if mode == "camera":
+        return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.CAMERA, teleport=True)
+    return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_3D_MM / 3**0.5,
+                          noise_deg=PAPER_NOISE_3D_DEG / 3**0.5, teleport=True)
+
+
+def stat(errors: list[float]) -> str:
+    e = np.array(errors) * 1e3
+    return f"{e.mean():.2f} +- {2 * e.std():.2f}" if e.size else "-"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--mode", choices=["synthetic", "camera"], default="synthetic",
+                    help="synthetic: fast mode at the paper's noise; camera: rendered frames, OpenCV perception")
+    ap.add_argument("--learn-steps", type=int, default=150, help="healthy babbling steps the schema is learned from")
+    ap.add_argument("--adapt-steps", type=int, default=100, help="K: babbling steps with adaptation after the bend")
+    ap.add_argument("--corrections", type=int, default=2, help="visual re-aiming steps per waypoint in row (c+)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the table as JSON (the report's format)")
+    args = ap.parse_args()
+    camera = args.mode == "camera"
+    fit_params = FitParams(theta_auto=camera)
+    monitor_params = MonitorParams()
+    errors: dict[tuple[str, str], list[float]] = {(s, r[0]): [] for s in ("learned", "engineered") for r in ROWS}
+    unrecovered = {"learned": 0, "engineered": 0}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        arm = load_arm("sturm4", fiducials=None, workdir=tmp)
+        (tmp / "bent.yaml").write_text(BENT_NOW)
+        healthy, bent = load_scenario("babble", arm), load_scenario(str(tmp / "bent.yaml"), arm)
+        for run in range(args.runs):
+            log = tmp / f"learn-{run}.mcap"
+            record(arm, healthy, settings(args.mode, args.learn_steps, run), log)
+            ex = extract(log)
+            ds = dataset_from_tables(ex.observations, ex.actions, ex.summary["parts"])
+            learned = schema_from_candidates(fit_candidates(ds, fit_params), ds, tmp / f"m{run}")
+            engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
+            traj = make_trajectory(arm, 30, run)
+            for start, schema in (("learned", learned), ("engineered", engineered)):
+                for key, _, kind in ROWS:
+                    if start == "engineered" and key == "c+":
+                        continue
+                    rs = settings(args.mode, 1, 1000 + run)
+                    adaptive = kind.startswith("adaptive")
+                    fs = FollowSettings(record=rs, adapt_steps=args.adapt_steps if adaptive else 0,
+                                        corrections=args.corrections if key == "c+" else 0)
+                    model = Monitor(schema, params=monitor_params) if adaptive else schema
+                    try:
+                        out = follow(arm, healthy if key == "a" else bent, model, traj, fs,
+                                     tmp / f"f-{run}-{start}-{key}.mcap")
+                    except NoValidTreeError:  # an arm the monitor could not repair in time is a result
+                        unrecovered[start] += 1
+                        continue
+                    errors[(start, key)] += out.errors_m
+            print(f"  run {run + 1}/{args.runs} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+    mode = "rendered camera" if camera else "fast mode at the paper's noise (44 mm / 15 deg RMS)"
+    title = (f"Table 2 on sturm4 (middle limb bent by 45 deg), {mode}: control error in mm, mean +- 2 std over "
+             f"{args.runs} runs x 30 waypoints; schema learned from {args.learn_steps} steps, K = {args.adapt_steps}")
+    print(title)
+    columns = ["body shape", "model", "ours, learned start", "ours, engineered start", "paper (Table 2)"]
+    rows = []
+    for key, shape, kind in ROWS:
+        label = kind if key != "c+" else f"adaptive + {args.corrections} visual corrections"
+        rows.append([shape, f"({key}) {label}", stat(errors[("learned", key)]),
+                     stat(errors[("engineered", key)]) if key != "c+" else "-", PAPER.get(key, "-")])
+    print(f"  {columns[0]:10s} {columns[1]:38s} {columns[2]:>20s} {columns[3]:>22s} {columns[4]:>17s}")
+    for r in rows:
+        print(f"  {r[0]:10s} {r[1]:38s} {r[2]:>20s} {r[3]:>22s} {r[4]:>17s}")
+    notes = [f"runs where the schema was not valid again within the adaptation budget: {unrecovered}",
+             f"{time.perf_counter() - t0:.0f} s in all"]
+    for n in notes:
+        print(f"  {n}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({
+            "name": "table2" if not camera else "table2-camera", "title": title,
+            "command": "python benchmarks/table2_control.py " + " ".join(sys.argv[1:]),
+            "columns": columns, "rows": rows, "notes": notes}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
