@@ -316,6 +316,63 @@ def analytic_command(log: Path, out_dir: Path) -> None:
                f"{doc['end_effector']}", err=True)
 
 
+@cli.command("control", help="Joint angles that bring a part to a target, by IK on a learned body schema.")
+@click.argument("schema_dir", type=click.Path(path_type=Path))
+@click.option("--target", type=float, nargs=3, required=True, help="Target position X Y Z (m).")
+@click.option("--orientation", type=float, nargs=4, default=None,
+              help="Also reach this orientation, quaternion QX QY QZ QW (a full-pose target).")
+@click.option("--part", default=None, help="The part to steer (default: the schema's end-effector).")
+@click.option("--frame", default=None, help="The frame the target is given in (default: the camera).")
+@click.option("--start", "start_values", multiple=True, metavar="JOINT=RAD",
+              help="Current angle of a joint (repeatable; default: the middle of its trained range).")
+@click.option("--json", "as_json", is_flag=True, help="Print the solution as JSON on stdout.")
+def control_command(schema_dir: Path, target: tuple[float, float, float], orientation: tuple[float, ...] | None,
+                    part: str | None, frame: str | None, start_values: tuple[str, ...], as_json: bool) -> None:
+    from .control import load_schema
+    from .errors import ConfigError
+    from .transforms import matrix_from_pose
+
+    start = {}
+    for item in start_values:
+        name, sep, value = item.partition("=")
+        try:
+            start[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ConfigError(f"--start {item!r}: expected JOINT=RADIANS, e.g. --start elbow_pitch=0.5")
+    schema = load_schema(schema_dir)
+    goal = matrix_from_pose(target, orientation) if orientation is not None else list(target)
+    result = schema.solve_ik(goal, part=part, frame=frame, start=start or None)
+    if as_json:
+        click.echo(json.dumps(result.to_dict(), indent=1))
+        return
+    verdict = "reached" if result.converged else "NOT reached (closest pose found)"
+    click.echo(f"{result.part} in {result.frame}: target {verdict}, predicted miss {result.error_t * 1e3:.1f} mm, "
+               f"model uncertainty {result.predicted_std_m * 1e3:.1f} mm, {result.iterations} iterations"
+               + (f", at limit: {', '.join(result.at_limit)}" if result.at_limit else ""), err=True)
+    for j, v in result.actions.items():
+        click.echo(f"{j} {v:.6f}")
+
+
+@cli.command("control-error", help="Score a following log (recorder follow): where the part went against the targets.")
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the per-waypoint errors as JSON on stdout.")
+def control_error_command(log: Path, as_json: bool) -> None:
+    from .control import control_error
+    from .errors import InputFileError
+
+    if not log.exists():
+        raise InputFileError(f"{log}: no such file")
+    r = control_error(log)
+    if as_json:
+        click.echo(json.dumps(r, indent=1))
+        return
+    click.echo(f"{log}: {r['part']} over {r['waypoints']} waypoints: control error {r['mean_m'] * 1e3:.2f} +- "
+               f"{2 * r['std_m'] * 1e3:.2f} mm (mean +- 2 std), median {r['median_m'] * 1e3:.2f} mm, "
+               f"max {r['max_m'] * 1e3:.2f} mm; IK converged at {r['converged']} of {r['waypoints']}")
+
+
 def main() -> None:
     run(cli, "pipeline")
 
