@@ -198,13 +198,15 @@ def select_command(model_dir: Path, end_effector: str | None, root: str | None, 
               default=Path("datasets/extracted"), show_default=True, help="Where extractions are kept and reused.")
 @click.option("--jobs", type=int, default=1, show_default=True, help="Logs processed in parallel.")
 @click.option("--fail-on-detection", is_flag=True, help="Exit 1 when any change was detected.")
+@click.option("--report/--no-report", default=True, show_default=True,
+              help="Write report.html into the output directory (`pipeline report` makes it separately).")
 @PARAMS_OPTION
 @click.option("--json", "as_json", is_flag=True, help="Print the summary (a list with several logs) on stdout.")
 def detect_command(logs: tuple[Path, ...], out_dir: Path | None, initial: Path | None, state: Path | None,
                    d_train: int | None, d_test: int | None, theta_t: float | None, theta_r_deg: float | None,
                    learn_steps: int | None, speculate: bool | None, theta_mode: str | None, trim: float | None,
                    cache_root: Path, jobs: int,
-                   fail_on_detection: bool, params_file: Path, as_json: bool) -> None:
+                   fail_on_detection: bool, report: bool, params_file: Path, as_json: bool) -> None:
     import sys
 
     from .detect import describe, run_detect
@@ -231,14 +233,16 @@ def detect_command(logs: tuple[Path, ...], out_dir: Path | None, initial: Path |
         from joblib import Parallel, delayed
 
         summaries = Parallel(n_jobs=jobs)(delayed(run_detect)(log, target(log), params, cache_root=cache_root,
-                                                              initial=initial, state=state) for log in logs)
+                                                              initial=initial, state=state, report=report)
+                                          for log in logs)
     else:
-        summaries = [run_detect(log, target(log), params, cache_root=cache_root, initial=initial, state=state)
-                     for log in logs]
+        summaries = [run_detect(log, target(log), params, cache_root=cache_root, initial=initial, state=state,
+                                report=report) for log in logs]
     for log, s in zip(logs, summaries):
         for line in describe(s):
             click.echo(line, err=True)
-        click.echo(f"  wrote {target(log)}/events.json, timeline.parquet, summary.json", err=True)
+        click.echo(f"  wrote {target(log)}/events.json, timeline.parquet, trees.json, summary.json"
+                   + (", report.html" if report else ""), err=True)
     if len(logs) > 1:
         click.echo(f"{'log':40s} {'steps':>6s} {'events':>6s} {'valid tree':>10s}", err=True)
         for log, s in zip(logs, summaries):

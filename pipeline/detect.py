@@ -2,8 +2,10 @@
 
 Runs `extract` itself (reusing an extraction of the same log content), then feeds every step to a
 `pipeline.monitor.Monitor` (from scratch, from a given schema, or from a saved state), and writes
-``events.json``, ``timeline.parquet`` and ``summary.json``. Where the log carries ground-truth
-fault events, each detection is matched to its event (evaluation only: the monitor never sees them).
+``events.json``, ``timeline.parquet``, ``trees.json`` (every tree the monitor used, with its edges'
+actions, and the thresholds it judged them by: what the report draws) and ``summary.json``, and by
+default ``report.html`` (`pipeline.report`). Where the log carries ground-truth fault events, each
+detection is matched to its event (evaluation only: the monitor never sees them).
 """
 from __future__ import annotations
 
@@ -88,7 +90,7 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
 
 
 def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: Path, initial: Path | None = None,
-               state: Path | None = None) -> dict[str, Any]:
+               state: Path | None = None, report: bool = False) -> dict[str, Any]:
     if not log.exists():
         raise InputFileError(f"{log}: no such file")
     ex_dir, reused = cached_extraction(log, cache_root)
@@ -112,10 +114,13 @@ def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
     # a restored monitor lives on: this log's steps continue its clock, and are reported in the log's own
     offset = 0 if monitor.last_step is None else monitor.last_step + 1 - int(ds.steps.min())
     known = len(monitor.events)
+    trees: dict[int, dict[str, Any]] = {}
     t0 = time.perf_counter()
     for step, actions, observations in dataset_steps(ds):
         monitor.update(step + offset, actions, observations)
         s = monitor.last_status
+        if s.tree_id is not None and s.tree_id not in trees:
+            trees[s.tree_id] = _tree_doc(monitor, s.tree_id, s.step, offset)
         for name, value in (("step", s.step - offset), ("learning", s.learning), ("tree_valid", s.tree_valid),
                             ("tree_id", -1 if s.tree_id is None else s.tree_id), ("invalid_run", s.invalid_run),
                             ("n_models", s.n_models), ("n_training", s.n_training),
@@ -148,10 +153,32 @@ def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
     T.write_json(out_dir / "events.json", {"events": [e.to_dict() for e in events], "ground_truth": evaluation,
                                            "provenance": summary["provenance"]})
     T.write_table(out_dir / "timeline.parquet", timeline, TIMELINE)
+    T.write_json(out_dir / "trees.json", {
+        "end_effector": monitor.end_effector, "parts": list(monitor.parts), "joints": list(monitor.joints),
+        "theta_t": monitor.params.theta_t, "theta_r_deg": monitor.params.theta_r_deg,
+        "trees": [trees[k] for k in sorted(trees, key=lambda k: trees[k]["first_step"])]})
     T.write_json(out_dir / "summary.json", summary)
     if state is not None:
         monitor.save(state)
+    if report:
+        from .report import write_report
+
+        write_report(out_dir, out_dir / "report.html")
     return summary
+
+
+def _tree_doc(monitor: Monitor, tree_id: int, step: int, offset: int) -> dict[str, Any]:
+    """The tree in use at `step` (monitor clock): its edges with the actions, origin and training
+    interval of their models, in this log's steps (`offset`: see `_shifted`)."""
+    edges = []
+    for e in monitor.tree_edges():
+        info = monitor.model_info(e.model_id)
+        interval = info["interval"]
+        edges.append({"label": e.label, "parent": e.parent, "child": e.child, "actions": list(e.actions),
+                      "model_id": e.model_id, "origin": info["origin"], "kind": info["kind"],
+                      "created_step": info["created_step"] - offset if info["created_step"] >= 0 else None,
+                      "interval": None if interval is None else [interval[0] - offset, interval[1] - offset]})
+    return {"id": tree_id, "first_step": step - offset, "edges": edges}
 
 
 def _shifted(event: Event, by: int) -> Event:
