@@ -14,7 +14,8 @@ waypoint:
   then following (still adapting);
 - (c+) as (c), with `--corrections` visual re-aiming steps per waypoint (beyond the paper).
 
-Errors are mean +- 2 std over all waypoints of all runs, as in the paper.
+Errors are mean +- 2 std over all waypoints of all runs, and in brackets 2 std of the per-run mean
+errors (the paper's "two standard deviations of the errors obtained on 20 runs" reads either way).
 
     python benchmarks/table2_control.py [--runs 20] [--mode synthetic|camera] [--json FILE]
 """
@@ -58,9 +59,13 @@ def settings(mode: str, steps: int, seed: int) -> RecordSettings:
                           noise_deg=PAPER_NOISE_3D_DEG / 3**0.5, teleport=True)
 
 
-def stat(errors: list[float]) -> str:
-    e = np.array(errors) * 1e3
-    return f"{e.mean():.2f} +- {2 * e.std():.2f}" if e.size else "-"
+def stat(errors: list[list[float]]) -> str:
+    """mean +- 2 std over every waypoint of every run, and [+- 2 std of the per-run means]."""
+    if not errors:
+        return "-"
+    e = np.concatenate([np.asarray(r) for r in errors]) * 1e3
+    runs = np.array([np.mean(r) for r in errors]) * 1e3
+    return f"{e.mean():.2f} +- {2 * e.std():.2f} [{2 * runs.std():.2f}]"
 
 
 def main() -> None:
@@ -76,7 +81,7 @@ def main() -> None:
     camera = args.mode == "camera"
     fit_params = FitParams(theta_auto=camera)
     monitor_params = MonitorParams()
-    errors: dict[tuple[str, str], list[float]] = {(s, r[0]): [] for s in ("learned", "engineered") for r in ROWS}
+    errors: dict[tuple[str, str], list[list[float]]] = {(s, r[0]): [] for s in ("learned", "engineered") for r in ROWS}
     unrecovered = {"learned": 0, "engineered": 0}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp_s:
@@ -107,11 +112,12 @@ def main() -> None:
                     except NoValidTreeError:  # an arm the monitor could not repair in time is a result
                         unrecovered[start] += 1
                         continue
-                    errors[(start, key)] += out.errors_m
+                    errors[(start, key)].append(out.errors_m)
             print(f"  run {run + 1}/{args.runs} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     mode = "rendered camera" if camera else "fast mode at the paper's noise (44 mm / 15 deg RMS)"
     title = (f"Table 2 on sturm4 (middle limb bent by 45 deg), {mode}: control error in mm, mean +- 2 std over "
-             f"{args.runs} runs x 30 waypoints; schema learned from {args.learn_steps} steps, K = {args.adapt_steps}")
+             f"{args.runs} runs x 30 waypoints [2 std of the run means]; schema learned from {args.learn_steps} "
+             f"steps, K = {args.adapt_steps}")
     print(title)
     columns = ["body shape", "model", "ours, learned start", "ours, engineered start", "paper (Table 2)"]
     rows = []
@@ -119,9 +125,9 @@ def main() -> None:
         label = kind if key != "c+" else f"adaptive + {args.corrections} visual corrections"
         rows.append([shape, f"({key}) {label}", stat(errors[("learned", key)]),
                      stat(errors[("engineered", key)]) if key != "c+" else "-", PAPER.get(key, "-")])
-    print(f"  {columns[0]:10s} {columns[1]:38s} {columns[2]:>20s} {columns[3]:>22s} {columns[4]:>17s}")
+    print(f"  {columns[0]:10s} {columns[1]:38s} {columns[2]:>26s} {columns[3]:>26s} {columns[4]:>17s}")
     for r in rows:
-        print(f"  {r[0]:10s} {r[1]:38s} {r[2]:>20s} {r[3]:>22s} {r[4]:>17s}")
+        print(f"  {r[0]:10s} {r[1]:38s} {r[2]:>26s} {r[3]:>26s} {r[4]:>17s}")
     notes = [f"runs where the schema was not valid again within the adaptation budget: {unrecovered}",
              f"{time.perf_counter() - t0:.0f} s in all"]
     for n in notes:
