@@ -412,9 +412,9 @@ def benchmarks_section(benchmarks: Sequence[Benchmark] | None) -> Safe:
         return section("benchmarks", title, p("The benchmark directory holds no result files (*.json)."))
     body = []
     for k, b in enumerate(benchmarks):
-        ours = [table(b.columns, b.rows, caption=b.title)]
+        ours = [table(b.columns, b.rows, caption="Measured by this project")]
         if b.curves:
-            ours.append(figure(curves_svg(f"bench{k}", b.curves), f"{b.title} ({b.name})"))
+            ours.append(figure(curves_svg(f"bench{k}", b.curves), f"The curves of {Path(b.source).name}."))
         paper = PAPER.get(b.name)
         parts = [tag("div", *ours)]
         if paper is not None:
