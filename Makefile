@@ -26,6 +26,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline recorder tests benchmarks
+	.ci/install-browser
 	$(BIN)/pytest -q
 
 test-quick: $(STAMP)
