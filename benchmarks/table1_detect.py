@@ -8,13 +8,17 @@ recorded logs, we record one log per seed) and replayed through the monitor. Row
   engineered start: the analytic schema from the log's URDF (`pipeline analytic`);
 - ours: the same data learned from scratch, speculative replacement training (and `--ours-d-test`).
 
-False detections are counted on fault-free babble logs of 1,000 steps.
+False detections are counted on fault-free babble logs of 1,000 steps. `--json FILE` also writes
+the table (our rows beside the paper's) as a benchmark result for `pipeline report --benchmarks`.
 
-    python benchmarks/table1_detect.py [--seeds 20] [--babble-seeds 5] [--arm sturm6]
+    python benchmarks/table1_detect.py [--seeds 20] [--babble-seeds 5] [--arm sturm6] [--json FILE]
 """
 from __future__ import annotations
 
 import argparse
+import json
+import shlex
+import sys
 import tempfile
 from pathlib import Path
 
@@ -31,6 +35,8 @@ from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario
 
+COLUMNS = ["scenario", "row", "visibility", "detection delay", "after failure", "after repair", "same failure",
+           "end-effector error after recovery"]
 PAPER = {"blocked-joint": ("91.9 %", "16.50 +- 1.20", "0.45 +- 0.86", "0.65 +- 1.15", "about 51 mm"),
          "deformed-limb": ("79.0 %", "20.20 +- 1.96", "11.10 +- 0.83", "12.10 +- 1.64", "about 47 mm")}
 
@@ -76,6 +82,8 @@ def main() -> None:
     ap.add_argument("--mode", choices=["synthetic", "camera"], default="synthetic",
                     help="camera: rendered frames; our row then uses --theta auto --trim 0.2 and the paper row "
                          "(its thresholds belong to its noise) is left out")
+    ap.add_argument("--json", dest="json_path", type=Path, default=None,
+                    help="also write the table as a benchmark result (JSON) for `pipeline report --benchmarks`")
     args = ap.parse_args()
     global CAMERA
     CAMERA = args.mode == "camera"
@@ -93,6 +101,7 @@ def main() -> None:
         header = f"{'scenario':14s} {'row':22s} {'visibility':>10s} {'delay':>14s} {'after failure':>16s} " \
                  f"{'after repair':>16s} {'same failure':>16s} {'EE err after rec.':>17s}"
         print(header)
+        table: list[list[str]] = []
         for scenario in ("blocked-joint", "deformed-limb"):
             rows = {"paper protocol": ([], [], [], [], [], []), "ours (scratch, spec.)": ([], [], [], [], [], [])}
             for seed in range(args.seeds):
@@ -117,9 +126,12 @@ def main() -> None:
                     continue
                 print(f"{scenario:14s} {name:22s} {np.mean(vis):10.1%} {fmt(delay):>14s} {fmt(fail):>16s} "
                       f"{fmt(rep):>16s} {fmt(again):>16s} {fmt(err):>14s} mm")
+                table.append([scenario, f"{name}, {args.seeds} seeds", f"{np.mean(vis):.1%}", fmt(delay), fmt(fail),
+                              fmt(rep), fmt(again), f"{fmt(err)} mm"])
             p = PAPER[scenario]
             print(f"{scenario:14s} {'paper (Table 1)':22s} {p[0]:>10s} {'-':>14s} {p[1]:>16s} {p[2]:>16s} {p[3]:>16s} "
                   f"{p[4]:>17s}")
+            table.append([scenario, "paper (Table 1)", p[0], "-", p[1], p[2], p[3], p[4]])
         false = {"paper protocol": 0, "ours (scratch, spec.)": 0}
         for seed in range(args.babble_seeds):
             log = tmp / f"babble-{seed}.mcap"
@@ -129,8 +141,31 @@ def main() -> None:
             for name, params, schema in rows_to_run(paper_params, ours, engineered):
                 events, _ = replay(ds, params, schema)
                 false[name] += len(events)
-        print(f"false detections on fault-free babble ({args.babble_seeds} logs x 1,000 steps): "
-              + ", ".join(f"{k}: {v}" for k, v in false.items()))
+        false_line = (f"false detections on fault-free babble ({args.babble_seeds} logs x 1,000 steps): "
+                      + ", ".join(f"{k}: {v}" for k, v in false.items()))
+        print(false_line)
+    if args.json_path is not None:
+        write_result(args, table, [
+            f"{args.arm}, {mode}; recovery times in steps (mean +- std over seeds); engineered start = the analytic "
+            "schema from the URDF; the paper sampled its four blocks of 100 steps from two recorded logs, we record "
+            "one 400-step log per seed",
+            false_line])
+
+
+def write_result(args: argparse.Namespace, rows: list[list[str]], notes: list[str]) -> None:
+    """The table as a benchmark result (name, title, command, columns, rows, notes), written atomically."""
+    argv = sys.argv[1:]
+    if "--json" in argv:  # the command that reproduces the table, without where it was written
+        k = argv.index("--json")
+        argv = argv[:k] + argv[k + 2:]
+    argv = [a for a in argv if not a.startswith("--json=")]
+    doc = {"name": "table1", "title": "Table 1: recovery after a failure, its repair and the same failure again",
+           "command": " ".join(["python benchmarks/table1_detect.py", *map(shlex.quote, argv)]),
+           "columns": COLUMNS, "rows": rows, "notes": notes}
+    args.json_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.json_path.with_name(f".{args.json_path.name}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp.replace(args.json_path)
 
 
 if __name__ == "__main__":
