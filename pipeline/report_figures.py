@@ -193,13 +193,13 @@ class LocalModelCurve:
 
 
 def local_model_svg(name: str, curve: LocalModelCurve, *, colour: str = "#1f77b4") -> Safe:
-    fig = Figure(figsize=(11.0, 2.9))
+    fig = Figure(figsize=(11.0, 3.2), layout="constrained")
     axes = fig.subplots(1, 3)
     xd = np.degrees(curve.x)
     for k, (ax, comp) in enumerate(zip(axes, ("x", "y", "z"))):
         m = curve.mean[:, k] * 1e3
         s = 2 * curve.sd[:, k] * 1e3
-        ax.fill_between(xd, m - s, m + s, color=colour, alpha=0.2, lw=0, label="±2 sd (new observation)")
+        ax.fill_between(xd, m - s, m + s, color=colour, alpha=0.2, lw=0, label="±2 sd of a new observation")
         ax.plot(xd, m, color=colour, lw=1.8, label="prediction")
         ax.plot(np.degrees(curve.x_train), curve.y_train[:, k] * 1e3, "o", ms=3, color="#333", alpha=0.75,
                 label="training observations")
@@ -209,9 +209,9 @@ def local_model_svg(name: str, curve: LocalModelCurve, *, colour: str = "#1f77b4
         ax.set_ylabel(f"translation {comp} (mm)", fontsize=8.5)
         ax.tick_params(labelsize=7.5)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, loc="best")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncols=4, fontsize=7.5, frameon=False)
     fig.suptitle(_plain(curve.title), fontsize=9.5, x=0.01, ha="left")
-    fig.tight_layout()
     return svg_of(fig, name)
 
 
