@@ -309,11 +309,17 @@ def schema_section(run: Run, fitted: Fitted | None) -> Safe:
                      "" if cand is None else f"{mm(cand['error_t'])} / {deg(cand['error_r'])}"])
     thresholds = f"{mm(run.trees.get('theta_t'), 0)} / {run.trees.get('theta_r_deg', math.nan):.1f} deg"
     body = [figure(svg, caption),
-            table(["edge (parent -> child)", "actions", "model", "trained on steps", "held-out error (t / r)"], rows,
-                  caption=f"Local models of the first tree; the monitor judges them against {thresholds}"),
-            p("In words: " + "; ".join(f"{e['child']} moves with {', '.join(e['actions'])} relative to {e['parent']}"
-                                      if e["actions"] else f"{e['child']} is rigidly attached to {e['parent']}"
-                                      for e in first["edges"]) + ".")]
+            table(["edge (parent -> child)", "actions", "model", "trained on steps", "candidate's held-out error (t / r)"],
+                  rows, caption=f"Local models of the first tree; the monitor judges them against {thresholds}")]
+    if fitted is not None:
+        body.append(p(f"Held-out errors: the candidate on the same parts and actions among those fitted for this "
+                      f"report on steps 0-{fitted.n_steps - 1}"
+                      + ("." if start == "scratch" else "; the tree's own models were given, so these are learned "
+                         "models for comparison, not the ones the monitor used."), class_="note"))
+    body.append(p("In words: " + "; ".join(f"{e['child']} moves with {', '.join(e['actions'])} relative to "
+                                          f"{e['parent']}" if e["actions"] else
+                                          f"{e['child']} is rigidly attached to {e['parent']}"
+                                          for e in first["edges"]) + "."))
     if run.events:
         body.append(tag("h3", "How it changed at each event"))
     for k, e in enumerate(run.events):
@@ -340,6 +346,9 @@ def local_models_section(run: Run, fitted: Fitted | None) -> Safe:
     if fitted is None:
         return section("local-models", "Local models", p("No local models: " + next(
             (m for m in run.missing if "extraction" in m), "the extraction could not be read.")))
+    if not (run.trees or {}).get("trees"):
+        return section("local-models", "Local models", p("No local models: the run holds no tree to take them "
+                                                         "from (trees.json is missing or empty)."))
     pair = fitted.good_and_poor(run)
     if pair is None:
         return section("local-models", "Local models", p("No tree edge depends on an action: nothing to plot."))
