@@ -1,4 +1,4 @@
-# Quick start:  make demo   (set up, record the default log, run what exists of the pipeline)
+# Quick start:  make demo   (set up, then dvc repro: record the default logs, run every stage, write the reports)
 #               make test   (set up, run the whole test suite, rendering tests included)
 PYTHON ?= python3
 VENV ?= .venv
@@ -16,13 +16,9 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/recorder record --arm sturm6 --scenario blocked-joint --steps 400 --seed 0 --force -o datasets/logs/blocked.mcap
-	$(BIN)/pipeline inspect datasets/logs/blocked.mcap
-	$(BIN)/pipeline extract datasets/logs/blocked.mcap -o datasets/extracted/blocked
-	$(BIN)/pipeline fit datasets/extracted/blocked -o datasets/models/blocked --first 100 --theta auto
-	$(BIN)/pipeline select datasets/models/blocked
-	$(BIN)/pipeline detect datasets/logs/blocked.mcap --theta auto --trim 0.2
-	@echo "demo: log datasets/logs/blocked.mcap (opens in Foxglove); self-observations in datasets/extracted/blocked/; body schema learned from the healthy first 100 steps in datasets/models/blocked/schema.json; detections in reports/blocked/events.json"
+	PATH="$(abspath $(BIN)):$$PATH" $(BIN)/dvc repro
+	$(BIN)/dvc metrics show
+	@echo "demo: logs in datasets/logs/ (they open in Foxglove), self-observations in datasets/extracted/, body schemas in datasets/models/*/schema.json, detections, metrics and the HTML report in reports/<scenario>/ (report.html); dvc plots show draws the curves"
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline recorder tests benchmarks

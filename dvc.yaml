@@ -1,7 +1,7 @@
 # The pipeline, once per scenario of params.yaml:
-#   record -> extract -> fit -> select ---------> metrics -> report
-#         \-----------------------------> detect --/          /
-#   benchmarks (table1, fig15, table2; off unless params.yaml turns them on) ---/
+#   record -> extract -> fit -> select -> metrics
+#         \---------------------> detect --/ \--> report
+#   benchmarks (table1, fig15, table2; off unless params.yaml turns them on) --/
 # `dvc repro` reruns what changed: a stage depends on its inputs, on the modules it runs and on
 # its block of params.yaml. Stages run the project's own commands (put the venv's bin first on
 # PATH). Where two stages write into one directory, each lists its files, not the directory.
@@ -102,7 +102,7 @@ stages:
     do:
       cmd: >-
         pipeline detect datasets/logs/${item}.mcap -o reports/${item}
-        --cache datasets/detect-cache/${item} --params params.yaml
+        --cache datasets/detect-cache/${item} --no-report --params params.yaml
       deps:
         - datasets/logs/${item}.mcap
         - pipeline/__init__.py
@@ -128,6 +128,7 @@ stages:
         - reports/${item}/events.json
         - reports/${item}/timeline.parquet
         - reports/${item}/summary.json
+        - reports/${item}/trees.json
         - datasets/detect-cache/${item}:
             cache: false
 
@@ -175,6 +176,45 @@ stages:
             y: models_held
             title: ${item}, local models held by the monitor
 
+  # The report reads the run, the log and the extraction the run names, and the benchmark results.
+  report:
+    foreach: ${scenarios}
+    do:
+      cmd: pipeline report reports/${item} --benchmarks reports/benchmarks
+      deps:
+        - datasets/logs/${item}.mcap
+        - datasets/detect-cache/${item}
+        - reports/${item}/events.json
+        - reports/${item}/summary.json
+        - reports/${item}/timeline.parquet
+        - reports/${item}/trees.json
+        - reports/benchmarks/fig15.json
+        - reports/benchmarks/table1.json
+        - reports/benchmarks/table2.json
+        - pipeline/__init__.py
+        - pipeline/cli.py
+        - pipeline/clitools.py
+        - pipeline/detect.py
+        - pipeline/errors.py
+        - pipeline/extract.py
+        - pipeline/fit.py
+        - pipeline/gp.py
+        - pipeline/logs.py
+        - pipeline/models.py
+        - pipeline/monitor.py
+        - pipeline/perception.py
+        - pipeline/report.py
+        - pipeline/report_benchmarks.py
+        - pipeline/report_figures.py
+        - pipeline/report_frames.py
+        - pipeline/report_html.py
+        - pipeline/schema.py
+        - pipeline/structure.py
+        - pipeline/tables.py
+        - pipeline/transforms.py
+      outs:
+        - reports/${item}/report.html
+
   # The benchmarks: each writes reports/benchmarks/NAME.json (the report renders it); when its
   # `run` flag in params.yaml is false it writes a result saying it was not run.
   table1:
@@ -215,11 +255,13 @@ stages:
   table2:
     cmd: >-
       if ${benchmarks.table2.run}; then
-      python benchmarks/table2_control.py --json reports/benchmarks/table2.json;
+      python benchmarks/table2_control.py --runs ${benchmarks.table2.runs} --mode ${benchmarks.table2.mode}
+      --json reports/benchmarks/table2.json;
       else pipeline benchmark-skipped table2 -o reports/benchmarks/table2.json
       --title "Table 2: reaching targets with the learned schema, before and after a bent limb"
       --command "python benchmarks/table2_control.py" --flag benchmarks.table2.run; fi
     deps:
+      - benchmarks/table2_control.py
       - pipeline
       - recorder
     params:

@@ -51,5 +51,7 @@ benchmarks:
   fig15:  # benchmarks/fig15_prediction.py: prediction error against samples, the paper's Fig. 15
     run: false
     seeds: 10
-  table2:  # benchmarks/table2_control.py: closed-loop control, the paper's Table 2
+  table2:  # benchmarks/table2_control.py: following a trajectory before and after a bent limb, Table 2
     run: false
+    runs: 20
+    mode: synthetic

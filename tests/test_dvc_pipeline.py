@@ -1,0 +1,177 @@
+"""The DVC pipeline (dvc.yaml): it runs end to end on a fresh repository, a second run does nothing,
+a changed parameter reruns only what depends on it, and every stage depends on the code it runs."""
+from __future__ import annotations
+
+import ast
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+SCENARIO = "blocked-joint"
+
+#: fast mode, one scenario, short: the blocked joint at step 100 of 200, learned from the first 100
+TINY_PARAMS = {
+    "scenarios": [SCENARIO],
+    "record": {"arm": "sturm4", "steps": 200, "seed": 1, "observe": "synthetic", "noise-mm": 5.0, "noise-deg": 1.0,
+               "dropout": 0.1, "motion": "teleport"},
+    "extract": {},
+    "fit": {"first_steps": 100, "theta_auto": True},
+    "select": {},
+    "detect": {"d_test": 15, "theta_auto": True},
+    "benchmarks": {"table1": {"run": False, "seeds": 1, "babble_seeds": 1, "mode": "synthetic"},
+                   "fig15": {"run": False, "seeds": 1}, "table2": {"run": False, "runs": 1, "mode": "synthetic"}},
+}
+
+
+def dvc_stages() -> dict[str, dict]:
+    """Stage name -> its definition (the `do` of a foreach stage)."""
+    doc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    return {name: stage.get("do", stage) for name, stage in doc["stages"].items()}
+
+
+def run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", DVC_NO_ANALYTICS="1")
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def ran_stages(output: str) -> set[str]:
+    return set(re.findall(r"Running stage '([^']+)'", output))
+
+
+@pytest.fixture
+def repo(tmp_path: Path) -> Path:
+    """A fresh git + DVC repository holding the project's dvc.yaml and code, and the tiny params."""
+    dvc = BIN / "dvc"
+    if not dvc.exists():
+        pytest.skip("dvc is not installed (pip install -e '.[workflow]')")
+    for name in ("pipeline", "recorder", "benchmarks"):
+        shutil.copytree(ROOT / name, tmp_path / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for name in ("dvc.yaml", ".dvcignore", ".gitignore"):
+        shutil.copy(ROOT / name, tmp_path / name)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS, sort_keys=False))
+    for cmd in (["git", "init", "-q"], [str(dvc), "init", "-q"]):
+        res = run(cmd, tmp_path)
+        assert res.returncode == 0, res.stderr
+    return tmp_path
+
+
+@pytest.mark.slow
+def test_repro_runs_everything_once_then_only_what_a_parameter_changes(repo: Path) -> None:
+    dvc = str(BIN / "dvc")
+    first = run([dvc, "repro"], repo)
+    assert first.returncode == 0, first.stdout + first.stderr
+    stages = {f"{name}@{SCENARIO}" if "foreach" in yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"][name]
+              else name for name in dvc_stages()}
+    assert ran_stages(first.stdout) == stages
+
+    run_dir = repo / "reports" / SCENARIO
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["structure"] == {"found": True, "mismatched_pairs": 0}
+    assert 0 < metrics["prediction"]["error_mm"] < 30  # about the observation noise (8 mm) on a 4-DOF arm
+    assert metrics["detection"]["false_detections"] == 0
+    assert 0 < metrics["detection"]["fault_100"]["delay"] <= 30
+    for name in ("end_effector_error.csv", "models_held.csv"):
+        lines = (run_dir / "plots" / name).read_text().splitlines()
+        assert lines[0].startswith("step,") and len(lines) > 50
+    skipped = json.loads((repo / "reports" / "benchmarks" / "table1.json").read_text())
+    assert skipped["name"] == "table1" and skipped["rows"] == [] and "not run" in skipped["notes"][0]
+    if "report" in dvc_stages():
+        assert (run_dir / "report.html").is_file()
+    shown = run([dvc, "metrics", "show", "--json"], repo)
+    assert shown.returncode == 0, shown.stderr
+    assert f"reports/{SCENARIO}/metrics.json" in shown.stdout
+
+    second = run([dvc, "repro"], repo)
+    assert second.returncode == 0, second.stderr
+    assert ran_stages(second.stdout) == set() and "Data and pipelines are up to date" in second.stdout
+
+    params = yaml.safe_load((repo / "params.yaml").read_text())
+    params["detect"]["d_test"] = 12
+    (repo / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    third = run([dvc, "repro"], repo)
+    assert third.returncode == 0, third.stderr
+    downstream = {f"{s}@{SCENARIO}" for s in ("detect", "metrics", "report") if s in dvc_stages()}
+    assert ran_stages(third.stdout) == downstream
+    assert f"Stage 'fit@{SCENARIO}' didn't change" in third.stdout
+
+
+@pytest.mark.parametrize("stage, args", [
+    ("extract", ["missing.mcap"]),
+    ("fit", ["missing", "-o", "models"]),
+    ("select", ["missing"]),
+    ("detect", ["missing.mcap"]),
+])
+def test_unknown_key_in_a_params_block_is_a_one_line_error(tmp_path: Path, stage: str, args: list[str]) -> None:
+    (tmp_path / "params.yaml").write_text(f"{stage}:\n  no_such_key: 1\n")
+    res = run([str(BIN / "pipeline"), stage, *args, "--params", "params.yaml"], tmp_path)
+    assert res.returncode == 1
+    assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr
+    assert re.match(rf"pipeline: error: params.yaml: unknown key {stage}\.no_such_key \(known: ", res.stderr)
+
+
+def module_imports(path: Path) -> set[Path]:
+    """The project modules `path` imports at module level (not in functions, not for type checking)."""
+    tree = ast.parse(path.read_text())
+    package = path.parent.relative_to(ROOT)
+    out: set[Path] = set()
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom):
+            if node.level == 1:
+                names = [node.module] if node.module else [a.name for a in node.names]
+                base = package
+            elif node.module and node.module.split(".")[0] in ("pipeline", "recorder"):
+                top, *rest = node.module.split(".")
+                names, base = (rest[:1] if rest else [a.name for a in node.names]), Path(top)
+            else:
+                continue
+            out.update(base / f"{n.split('.')[0]}.py" for n in names)
+            out.add(base / "__init__.py")
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                top, *rest = a.name.split(".")
+                if top in ("pipeline", "recorder"):
+                    out.update({Path(top) / "__init__.py"} | ({Path(top) / f"{rest[0]}.py"} if rest else set()))
+    return {m for m in out if (ROOT / m).is_file()}
+
+
+def import_closure(module: Path) -> set[Path]:
+    seen: set[Path] = set()
+    todo = [module]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo.extend(module_imports(ROOT / m))
+    return seen
+
+
+#: the module each stage runs (its command's implementation)
+STAGE_MODULES = {"record": "recorder/babble.py", "extract": "pipeline/extract.py", "fit": "pipeline/fit.py",
+                 "select": "pipeline/select.py", "detect": "pipeline/detect.py", "metrics": "pipeline/metrics.py",
+                 "report": "pipeline/report.py", "table1": "benchmarks/table1_detect.py",
+                 "fig15": "benchmarks/fig15_prediction.py", "table2": "benchmarks/table2_control.py"}
+
+
+def test_every_stage_depends_on_the_code_it_runs() -> None:
+    for name, stage in dvc_stages().items():
+        deps = [d for d in stage["deps"] if d.endswith(".py") or d in ("pipeline", "recorder")]  # the code
+        for d in deps:
+            assert (ROOT / d).exists(), f"dvc.yaml: stage {name} depends on {d}, which does not exist"
+        needed = import_closure(Path(STAGE_MODULES[name]))
+        if stage["cmd"].startswith("pipeline "):
+            needed |= {Path("pipeline/cli.py"), Path("pipeline/clitools.py")}
+        if "--params" in stage["cmd"]:
+            needed |= import_closure(Path("pipeline/params.py"))
+        missing = sorted(str(m) for m in needed
+                         if not any(m == Path(d) or Path(d) in m.parents for d in deps))
+        assert not missing, (f"dvc.yaml: stage {name} runs {', '.join(missing)} but does not depend on it; "
+                             "add it to the stage's deps")
