@@ -56,9 +56,10 @@ class GraphEdge:
     note: str = ""  # shown beside the local model (e.g. "new at 125")
 
 
-def tree_layout(root: str, parts: Sequence[str], edges: Sequence[GraphEdge]) -> dict[str, tuple[float, float]]:
-    """Positions layered by tree depth: x = depth, leaves one row apart, a parent centred on its
-    children. Parts the tree does not reach get a column of their own at the end."""
+def tree_layout(root: str, parts: Sequence[str], edges: Sequence[GraphEdge], *, dx: float = 2.6
+                ) -> dict[str, tuple[float, float]]:
+    """Positions layered by tree depth: x = depth * `dx`, leaves one row apart, a parent centred on
+    its children. Parts the tree does not reach get a column of their own at the end."""
     children: dict[str, list[str]] = {}
     for e in edges:
         children.setdefault(e.parent, []).append(e.child)
@@ -80,7 +81,7 @@ def tree_layout(root: str, parts: Sequence[str], edges: Sequence[GraphEdge]) -> 
     depth = max((x for x, _ in pos.values()), default=0.0) + 1
     for k, part in enumerate(p for p in parts if p not in pos):
         pos[part] = (depth, float(k))
-    return {k: (x * 2.6, -y * 1.9) for k, (x, y) in pos.items()}
+    return {k: (x * dx, -y * 1.9) for k, (x, y) in pos.items()}
 
 
 def _bezier(p0: np.ndarray, p2: np.ndarray, bend: float, n: int = 40) -> np.ndarray:
@@ -105,7 +106,8 @@ def schema_graph_svg(name: str, root: str, parts: Sequence[str], tree: Sequence[
     beside the edge they replace. `candidates` maps a pair of parts to (valid, total) candidate
     counts: pairs outside the tree are drawn as grey arcs, faded and dotted when none is valid.
     """
-    pos = tree_layout(root, parts, tree)
+    longest = max((len(str(p)) for p in parts), default=8)
+    pos = tree_layout(root, parts, tree, dx=max(2.6, 0.75 + 0.17 * longest))  # room for the dot between labels
     xy = {k: np.array(v) for k, v in pos.items()}
     width = max(x for x, _ in pos.values()) - min(x for x, _ in pos.values())
     height = max(y for _, y in pos.values()) - min(y for _, y in pos.values())
