@@ -424,7 +424,7 @@ def benchmarks_section(benchmarks: Sequence[Benchmark] | None) -> Safe:
         ours = [table(b.columns, b.rows, caption="Measured by this project")]
         if b.curves:
             ours.append(figure(curves_svg(f"bench{k}", b.curves), f"The curves of {Path(b.source).name}."))
-        paper = PAPER.get(b.name)
+        paper = PAPER.get(b.name) or PAPER.get(b.name.split("-")[0])  # e.g. table2-camera
         parts = [tag("div", *ours)]
         if paper is not None:
             parts.append(tag("div", table(paper.columns, paper.rows, caption=paper.title),
