@@ -5,7 +5,8 @@ import enum
 import json
 import tempfile
 import xml.etree.ElementTree as ET
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,14 +76,20 @@ class RecordSummary:
 def record(arm: ArmModel, scenario: Scenario, settings: RecordSettings, out: Path, *, force: bool = False,
            progress: Callable[[int], None] | None = None) -> RecordSummary:
     """Record one babbling log to `out` (written in place, chunk by chunk)."""
-    render = settings.observe is ObserveMode.CAMERA
+    with simulated_log(arm, out, render=settings.observe is ObserveMode.CAMERA, force=force) as (sim, writer):
+        return _record(sim, arm, scenario, settings, writer, progress)
+
+
+@contextmanager
+def simulated_log(arm: ArmModel, out: Path, *, render: bool, force: bool) -> Iterator[tuple[Simulation, L.LogWriter]]:
+    """A simulation of `arm` and a log writer to `out`; on an error the half-written log is removed."""
     validate_camera(arm.camera, f"arm {arm.name}")
     with tempfile.TemporaryDirectory(prefix="recorder-") as tmp:
         sim = Simulation(arm, Path(tmp), render=render)
         try:
             writer = L.LogWriter(out, force=force)
             try:
-                return _record(sim, arm, scenario, settings, writer, progress)
+                yield sim, writer
             except Exception:
                 # an error is not a crash: leave no log that looks complete but is not
                 writer.close()

@@ -33,8 +33,16 @@ from pipeline.perception import ImageDetector
 from pipeline.schema import BodySchema
 from pipeline.structure import NoValidTreeError
 
-from .arms import ArmModel, validate_camera
-from .babble import ObserveMode, RecordSettings, apply_event, choose_command, write_header, write_step
+from .arms import ArmModel
+from .babble import (
+    ObserveMode,
+    RecordSettings,
+    apply_event,
+    choose_command,
+    simulated_log,
+    write_header,
+    write_step,
+)
 from .fiducials import layout
 from .scenarios import Scenario
 from .sim import Simulation
@@ -155,22 +163,9 @@ def follow(arm: ArmModel, scenario: Scenario, schema: BodySchema | Monitor, traj
     `Monitor` that keeps adapting (it is updated in place). Adaptation needs a `Monitor`."""
     if settings.adapt_steps and not isinstance(schema, Monitor):
         raise ConfigError("babbling with adaptation needs a monitor (a --state directory or an adapting schema)")
-    validate_camera(arm.camera, f"arm {arm.name}")
     render = settings.record.observe is ObserveMode.CAMERA
-    with tempfile.TemporaryDirectory(prefix="recorder-") as tmp:
-        sim = Simulation(arm, Path(tmp), render=render)
-        try:
-            writer = L.LogWriter(out, force=force)
-            try:
-                return _follow(sim, arm, scenario, schema, trajectory, settings, writer, progress)
-            except Exception:
-                writer.close()
-                out.unlink(missing_ok=True)
-                raise
-            finally:
-                writer.close()
-        finally:
-            sim.close()
+    with simulated_log(arm, out, render=render, force=force) as (sim, writer):
+        return _follow(sim, arm, scenario, schema, trajectory, settings, writer, progress)
 
 
 def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchema | Monitor, traj: Trajectory,
