@@ -1,7 +1,7 @@
-# The pipeline, once per scenario of params.yaml:
-#   record -> extract -> fit -> select -> metrics
-#         \---------------------> detect --/ \--> report
-#   benchmarks (table1, fig15, table2; off unless params.yaml turns them on) --/
+# The pipeline, once per scenario S of params.yaml:
+#   record@S -> extract@S -> fit@S -> select@S -> metrics@S
+#   record@S -> detect@S -> metrics@S, report@S
+#   table1, fig15, table2 (the benchmarks; off unless params.yaml turns them on) -> report@S
 # `dvc repro` reruns what changed: a stage depends on its inputs, on the modules it runs and on
 # its block of params.yaml. Stages run the project's own commands (put the venv's bin first on
 # PATH). Where two stages write into one directory, each lists its files, not the directory.
