@@ -12,7 +12,9 @@ waypoint:
 - (b) the bent arm with the static schema;
 - (c) the bent arm after `--adapt-steps` K steps of babbling with online adaptation (`Monitor`),
   then following (still adapting);
-- (c+) as (c), with `--corrections` visual re-aiming steps per waypoint (beyond the paper).
+- (c') as (c), but a new local model goes on learning while it is valid, up to `--refine-to`
+  samples (`MonitorParams.refine_to`; the paper's models stop at |D_train| = 30; beyond the paper);
+- (c+) as (c'), with `--corrections` visual re-aiming steps per waypoint (beyond the paper).
 
 Errors are mean +- 2 std over all waypoints of all runs, and in brackets 2 std of the per-run mean
 errors (the paper's "two standard deviations of the errors obtained on 20 runs" reads either way).
@@ -49,7 +51,7 @@ events:
   - {step: 0, fault: bent, kind: deform-link, link: middle, bend_deg: 45}
 """
 ROWS = (("a", "unchanged", "static"), ("b", "deformed", "static"), ("c", "deformed", "adaptive"),
-        ("c+", "deformed", "adaptive + corrections"))
+        ("c'", "deformed", "adaptive, refining"), ("c+", "deformed", "adaptive, refining + corrections"))
 
 
 def settings(mode: str, steps: int, seed: int) -> RecordSettings:
@@ -76,11 +78,13 @@ def main() -> None:
     ap.add_argument("--learn-steps", type=int, default=150, help="healthy babbling steps the schema is learned from")
     ap.add_argument("--adapt-steps", type=int, default=100, help="K: babbling steps with adaptation after the bend")
     ap.add_argument("--corrections", type=int, default=2, help="visual re-aiming steps per waypoint in row (c+)")
+    ap.add_argument("--refine-to", type=int, default=100, help="training samples a new model grows to in (c'), (c+)")
     ap.add_argument("--json", type=Path, default=None, help="also write the table as JSON (the report's format)")
     args = ap.parse_args()
     camera = args.mode == "camera"
     fit_params = FitParams(theta_auto=camera)
     monitor_params = MonitorParams()
+    refining = MonitorParams(refine_to=args.refine_to)
     errors: dict[tuple[str, str], list[list[float]]] = {(s, r[0]): [] for s in ("learned", "engineered") for r in ROWS}
     unrecovered = {"learned": 0, "engineered": 0}
     t0 = time.perf_counter()
@@ -105,7 +109,8 @@ def main() -> None:
                     adaptive = kind.startswith("adaptive")
                     fs = FollowSettings(record=rs, adapt_steps=args.adapt_steps if adaptive else 0,
                                         corrections=args.corrections if key == "c+" else 0)
-                    model = Monitor(schema, params=monitor_params) if adaptive else schema
+                    model = (Monitor(schema, params=monitor_params if key == "c" else refining) if adaptive
+                             else schema)
                     try:
                         out = follow(arm, healthy if key == "a" else bent, model, traj, fs,
                                      tmp / f"f-{run}-{start}-{key}.mcap")
@@ -122,12 +127,13 @@ def main() -> None:
     columns = ["body shape", "model", "ours, learned start", "ours, engineered start", "paper (Table 2)"]
     rows = []
     for key, shape, kind in ROWS:
-        label = kind if key != "c+" else f"adaptive + {args.corrections} visual corrections"
+        label = {"c'": f"adaptive, models grow to {args.refine_to} samples",
+                 "c+": f"(c') + {args.corrections} visual corrections"}.get(key, kind)
         rows.append([shape, f"({key}) {label}", stat(errors[("learned", key)]),
                      stat(errors[("engineered", key)]) if key != "c+" else "-", PAPER.get(key, "-")])
-    print(f"  {columns[0]:10s} {columns[1]:38s} {columns[2]:>26s} {columns[3]:>26s} {columns[4]:>17s}")
+    print(f"  {columns[0]:10s} {columns[1]:44s} {columns[2]:>26s} {columns[3]:>26s} {columns[4]:>17s}")
     for r in rows:
-        print(f"  {r[0]:10s} {r[1]:38s} {r[2]:>26s} {r[3]:>26s} {r[4]:>17s}")
+        print(f"  {r[0]:10s} {r[1]:44s} {r[2]:>26s} {r[3]:>26s} {r[4]:>17s}")
     notes = [f"runs where the schema was not valid again within the adaptation budget: {unrecovered}",
              f"{time.perf_counter() - t0:.0f} s in all"]
     for n in notes:

@@ -15,7 +15,10 @@ Semantics, in the order `update` applies them:
   step, the error of its prediction is computed *before* the sample is added to anything, and
   appended to its window. A model in training (fewer than ``d_train`` samples) then adds the sample
   to its training set and is refitted (one small GP fit, `pipeline.gp.fit_batch`, on at most
-  ``d_train`` rows); at ``d_train`` samples it stops learning for good. Nothing else is ever refitted.
+  ``d_train`` rows); at ``d_train`` samples it stops learning for good. Nothing else is ever refitted,
+  unless ``refine_to`` > ``d_train`` (off by default, the paper's protocol): then a model the
+  monitor made itself goes on adding samples while it is a valid tree edge and the sample's own
+  error is below the thresholds, refitted every ``refine_every`` samples, up to ``refine_to``.
 - **Verdicts.** Only the current tree's edges are monitored. A model is invalid when its window
   holds at least ``min_test`` errors and the mean translational error is >= ``theta_t`` or the mean
   rotational error >= ``theta_r``; valid when it holds ``min_test`` and both means are below. With
@@ -107,6 +110,8 @@ class MonitorParams:
     recall_window: int = 5  # latest errors a history model is judged on to be recalled (d_test: the whole window)
     theta_auto: bool = False  # from scratch: thresholds = 3 sigma estimated while learning (as `fit --theta auto`)
     trim: float = 0.0  # fraction of a window's largest errors left out of its mean (0: the paper's mean)
+    refine_to: int = 0  # > d_train: a new model keeps learning while valid in the tree, up to this many samples
+    refine_every: int = 5  # refit a refining model every this many added samples
 
     def __post_init__(self) -> None:
         for name in ("d_train", "d_test", "min_test", "recovered_hold"):
@@ -125,6 +130,10 @@ class MonitorParams:
             raise ConfigError(f"recall_window must be between 1 and d_test ({self.d_test}), got {self.recall_window}")
         if self.max_complexity < 0:
             raise ConfigError(f"max_complexity must be >= 0, got {self.max_complexity}")
+        if self.refine_to and self.refine_to <= self.d_train:
+            raise ConfigError(f"refine_to must be 0 (off) or above d_train ({self.d_train}), got {self.refine_to}")
+        if self.refine_every < 1:
+            raise ConfigError(f"refine_every must be >= 1, got {self.refine_every}")
         if self.learn_steps < 10:
             raise ConfigError(f"learn_steps must be >= 10 to learn a schema, got {self.learn_steps}")
 
@@ -380,6 +389,10 @@ class Monitor:
         """The tree in use, breadth-first from the camera."""
         return [self._edge_ref(p, c, mid) for p, c, mid in self._edges]
 
+    def models(self) -> list[dict[str, Any]]:
+        """`model_info` of every held model, oldest first."""
+        return [self.model_info(mid) for mid in sorted(self._models)]
+
     def model_info(self, model_id: int) -> dict[str, Any]:
         """What is known about a held model: parts, actions, origin, training interval, window means."""
         m = self._models[model_id]
@@ -443,6 +456,8 @@ class Monitor:
                 m.window.append((step, *step_errors[m.id]))
             if m.training:
                 self._train(m, step, x, a_from_b)
+            elif self._refining(m, step_errors.get(m.id)):
+                self._refine(m, step, x, a_from_b)
         for mid in self._tree:
             m = self._models[mid]
             if not m.in_history and self._window_verdict(m) is True:
@@ -585,6 +600,21 @@ class Monitor:
             m.fit = gp.fit_batch(inputs, np.array(m.train_y)[None])
         if len(m.train_steps) >= self.params.d_train:
             m.training = False
+
+    def _refining(self, m: _Model, error: tuple[float, float] | None) -> bool:
+        p = self.params
+        return (p.refine_to > 0 and m.origin == "new" and m.fit is not None and len(m.train_steps) < p.refine_to
+                and error is not None and error[0] < p.theta_t and error[1] < p.theta_r
+                and m.id in self._tree and self._window_verdict(m) is True)
+
+    def _refine(self, m: _Model, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
+        m.train_steps.append(step)
+        m.train_x.append(x[m.cols])
+        m.train_y.append(gp.vector_from_transform(a_from_b))
+        m.interval = (m.train_steps[0], step)
+        if (len(m.train_steps) - self.params.d_train) % self.params.refine_every == 0:
+            inputs = np.array(m.train_x).reshape(len(m.train_x), len(m.actions))
+            m.fit = gp.fit_batch(inputs, np.array(m.train_y)[None])
 
     def _mean(self, values: list[float]) -> float:
         """Mean of a window's errors, leaving out its largest `trim` fraction (heavy-tailed perception)."""

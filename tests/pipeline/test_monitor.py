@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -277,3 +277,21 @@ def test_bad_input_is_named(tmp_path: Path) -> None:
     (tmp_path / "monitor.json").write_text('{"format": "something else"}')
     with pytest.raises(InputFileError, match=r"is not a monitor state"):
         Monitor.load(tmp_path)
+
+
+def test_refining_grows_a_new_model_beyond_d_train_and_only_when_asked(blocked: Log,
+                                                                        blocked_run: tuple[Monitor, list[StepStatus]],
+                                                                        tmp_path: Path) -> None:
+    plain, _ = blocked_run
+    new_plain = plain.models()
+    assert all(i["n_train"] <= PARAMS.d_train for i in new_plain if i["origin"] == "new")
+    refining = Monitor(params=replace(PARAMS, refine_to=60, refine_every=5))
+    _replay(refining, blocked.steps)
+    grown = [i for i in refining.models() if i["origin"] == "new" and i["n_train"] > PARAMS.d_train]
+    assert grown and all(i["n_train"] <= 60 for i in grown)
+    # the detections themselves are the paper protocol's: refining starts after a model is valid
+    assert [e.detected_step for e in refining.events][:1] == [e.detected_step for e in plain.events][:1]
+    refining.save(tmp_path / "state")
+    assert Monitor.load(tmp_path / "state").params.refine_to == 60
+    with pytest.raises(ConfigError, match="refine_to"):
+        MonitorParams(refine_to=10)
