@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import logs as L
 from pipeline.analytic import analytic_document
 from pipeline.detect import ground_truth_events, match_events
 from pipeline.extract import extract
@@ -31,14 +32,15 @@ from pipeline.fit import dataset_from_tables
 from pipeline.logs import LogReader
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
 from pipeline.schema import BodySchema
+from pipeline.transforms import transform_from_ros
 from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario
 
 COLUMNS = ["scenario", "row", "visibility", "detection delay", "after failure", "after repair", "same failure",
            "end-effector error after recovery"]
-PAPER = {"blocked-joint": ("91.9 %", "16.50 +- 1.20", "0.45 +- 0.86", "0.65 +- 1.15", "about 51 mm"),
-         "deformed-limb": ("79.0 %", "20.20 +- 1.96", "11.10 +- 0.83", "12.10 +- 1.64", "about 47 mm")}
+PAPER = {"blocked-joint": ("91.9 %", "16.50 +- 1.20", "0.45 +- 0.86", "0.65 +- 1.15", "about 51 mm (1.16 x noise)"),
+         "deformed-limb": ("79.0 %", "20.20 +- 1.96", "11.10 +- 0.83", "12.10 +- 1.64", "about 47 mm (1.07 x noise)")}
 
 
 CAMERA = False  # set by --mode camera
@@ -63,6 +65,16 @@ def replay(ds, params: MonitorParams, schema: BodySchema | None):  # type: ignor
 def rows_to_run(paper: MonitorParams, ours: MonitorParams, engineered: BodySchema):  # type: ignore[no-untyped-def]
     out = [] if CAMERA else [("paper protocol", paper, engineered)]
     return out + [("ours (scratch, spec.)", ours, None)]
+
+
+def observation_noise(log: Path, ds, part: str) -> float:  # type: ignore[no-untyped-def]
+    """RMS 3D error (m) of the part's observed position against the ground truth, over the steps seen."""
+    truth = [{t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+             for m in LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
+    k = ds.part_index(part)
+    d = [np.linalg.norm(ds.poses[k, i, :3, 3] - truth[int(s)][part][:3, 3]) for i, s in enumerate(ds.steps)
+         if ds.seen[k, i]]
+    return float(np.sqrt(np.mean(np.square(d))))
 
 
 def fmt(values: list[float]) -> str:
@@ -104,12 +116,14 @@ def main() -> None:
         table: list[list[str]] = []
         for scenario in ("blocked-joint", "deformed-limb"):
             rows = {"paper protocol": ([], [], [], [], [], []), "ours (scratch, spec.)": ([], [], [], [], [], [])}
+            noise: list[float] = []
             for seed in range(args.seeds):
                 log = tmp / f"{scenario}-{seed}.mcap"
                 record(arm, load_scenario(scenario, arm), settings(400, seed), log)
                 result = extract(log)
                 ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
                 truth = ground_truth_events(log)
+                noise.append(observation_noise(log, ds, engineered.end_effector) * 1e3)
                 for name, params, schema in rows_to_run(paper_params, ours, engineered):
                     events, ee = replay(ds, params, schema)
                     m = match_events(events, truth, int(ds.steps[-1]))["matched"]
@@ -121,13 +135,17 @@ def main() -> None:
                     again.append(m[2]["recovery_time"])
                     rec = m[0]["recovered_step"]
                     err.append(float(np.nanmedian(ee[rec:200])) * 1e3 if rec is not None and rec < 200 else None)
+            rms = float(np.mean(noise))
             for name, (vis, delay, fail, rep, again, err) in rows.items():
                 if not vis:
                     continue
+                e = [x for x in err if x is not None]
+                cell = f"{fmt(err)} mm ({np.mean(e) / rms:.2f} x noise)" if e else "-"
                 print(f"{scenario:14s} {name:22s} {np.mean(vis):10.1%} {fmt(delay):>14s} {fmt(fail):>16s} "
-                      f"{fmt(rep):>16s} {fmt(again):>16s} {fmt(err):>14s} mm")
+                      f"{fmt(rep):>16s} {fmt(again):>16s} {cell:>30s}")
                 table.append([scenario, f"{name}, {args.seeds} seeds", f"{np.mean(vis):.1%}", fmt(delay), fmt(fail),
-                              fmt(rep), fmt(again), f"{fmt(err)} mm"])
+                              fmt(rep), fmt(again), cell])
+            print(f"{scenario:14s} our observation noise of the end-effector: {rms:.1f} mm RMS (3D)")
             p = PAPER[scenario]
             print(f"{scenario:14s} {'paper (Table 1)':22s} {p[0]:>10s} {'-':>14s} {p[1]:>16s} {p[2]:>16s} {p[3]:>16s} "
                   f"{p[4]:>17s}")
