@@ -82,6 +82,8 @@ def prediction_figures(schema: BodySchema, ds: Dataset, rows: np.ndarray,
     unknown), or None: then the error is against the observations (where the end-effector was
     seen) and the observation noise is unknown. The observation noise is the error of the
     end-effector's own observations on those rows against ground truth."""
+    if not rows.any():  # nothing held out and healthy (a fault right after the training steps)
+        return {"error_mm": None, "observation_noise_mm": None}
     part = schema.end_effector
     p = ds.part_index(part)
     predicted = schema.predict(ds.actions[rows], [part])[part][:, :3, 3]

@@ -13,12 +13,13 @@ from pipeline import logs as L
 from pipeline.cli import cli
 from pipeline.detect import run_detect
 from pipeline.extract import extract, write_outputs
-from pipeline.fit import FitParams, run_fit
+from pipeline.fit import FitParams, read_extracted, run_fit
 from pipeline.metrics import (
     curves_from_timeline,
     detection_figures,
     evaluation_rows,
     plot_tables,
+    prediction_figures,
     run_metrics,
     skipped_benchmark,
     structure_figures,
@@ -92,6 +93,13 @@ def test_evaluation_rows_leave_out_training_and_faulty_steps() -> None:
     rows = evaluation_rows(20, first_steps=10, test_every=5, healthy_until=15)
     assert np.flatnonzero(rows).tolist() == [4, 9, 10, 11, 12, 13, 14]
     assert np.flatnonzero(evaluation_rows(10, first_steps=None, test_every=5, healthy_until=None)).tolist() == [4, 9]
+
+
+def test_no_evaluation_rows_no_prediction_error(run: dict[str, Path]) -> None:
+    ds, _ = read_extracted(run["extracted"])
+    none = np.zeros(len(ds.steps), dtype=bool)
+    assert prediction_figures(BodySchema.load(run["models"]), ds, none, None) == {"error_mm": None,
+                                                                                 "observation_noise_mm": None}
 
 
 def test_detection_figures_per_event_and_false_detections() -> None:
