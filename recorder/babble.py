@@ -70,6 +70,7 @@ class RecordSummary:
     in_view_rate: dict[str, float]  # parts whose markers could be seen (geometry, before occlusion)
     observed_rate: dict[str, float] | None  # synthetic mode: after dropout
     rejected_commands: int
+    unjammed: int = 0  # driven steps that got caught on the way and were placed at their targets
     events: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -119,7 +120,8 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
         step_events = [apply_event(sim, arm, ev, blocked_angles, base_camera) for ev in scenario.at(step)]
         for e in step_events:
             e["step"] = step
-        command, visible, tries = choose_command(sim, rng_cmd, joints, settings.max_tries)
+        command, visible, tries = choose_command(sim, rng_cmd, joints, settings.max_tries,
+                                                 start=None if settings.teleport else sim.current())
         rejected += tries - 1
         sim.drive(sim.actual_targets(command), teleport=settings.teleport)
         t_ns = sim.t_ns
@@ -141,7 +143,7 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
         path=writer.path, steps=settings.steps, sim_seconds=sim.t_ns / 1e9,
         in_view_rate={p: float(v / n) for p, v in zip(parts, in_view)},
         observed_rate=None if settings.observe is ObserveMode.CAMERA else {p: float(v / n) for p, v in zip(parts, observed)},
-        rejected_commands=rejected, events=events_out)
+        rejected_commands=rejected, events=events_out, unjammed=sim.unjammed)
 
 
 @dataclass(frozen=True)
@@ -179,9 +181,10 @@ def write_step(writer: L.LogWriter, sim: Simulation, settings: RecordSettings, r
     return StepObservation(None, dict(zip(names, kept)), keep)
 
 
-def choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str, ...],
-                    max_tries: int) -> tuple[dict[str, float], list[bool], int]:
-    """Random targets within limits; reject self-collisions and configurations hiding markers.
+def choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str, ...], max_tries: int,
+                   start: dict[str, float] | None = None) -> tuple[dict[str, float], list[bool], int]:
+    """Random targets within limits; reject self-collisions and configurations hiding markers, and
+    (given the `start` configuration, for driven motion) targets whose path from there collides.
 
     After `max_tries` candidates the collision-free one showing the most parts is taken.
     """
@@ -194,7 +197,7 @@ def choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str,
         values = rng.uniform(lo, hi)
         command = {j: float(v) for j, v in zip(joints, values)}
         actual = sim.actual_targets(command)
-        if sim.collides(actual):
+        if sim.collides(actual) or (start is not None and sim.path_collides(start, actual)):
             if tries > 20 * max_tries and best is None:
                 raise ConfigError(f"arm {sim.arm.name}: no collision-free configuration found in {tries} tries; "
                                   "check the joint limits and link geometry")

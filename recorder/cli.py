@@ -80,6 +80,9 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
     click.echo(f"wrote {summary.path}: {summary.steps} steps, {summary.sim_seconds:.1f} s simulated, "
                f"{len(summary.events)} fault events; {label} per part: "
                + ", ".join(f"{p} {r:.0%}" for p, r in rates.items()), err=True)
+    if summary.unjammed:
+        click.echo(f"recorder: note: {summary.unjammed} driven step(s) got caught on the way and were placed at "
+                   "their targets", err=True)
     hidden = [p for p, r in summary.in_view_rate.items() if r < 0.5]
     if hidden:
         click.echo(f"recorder: warning: part(s) {', '.join(hidden)} were in the camera's view in less than half of "
@@ -87,7 +90,8 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
     if as_json:
         click.echo(json.dumps({"path": str(summary.path), "steps": summary.steps, "sim_seconds": summary.sim_seconds,
                                "in_view_rate": summary.in_view_rate, "observed_rate": summary.observed_rate,
-                               "rejected_commands": summary.rejected_commands, "events": summary.events}, indent=1))
+                               "rejected_commands": summary.rejected_commands, "unjammed": summary.unjammed,
+                               "events": summary.events}, indent=1))
 
 
 def _check_output(output: Path, force: bool) -> None:

@@ -220,7 +220,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
         if babbled >= settings.max_adapt_steps:
             raise NoValidTreeError(f"the body schema has no valid tree after {babbled} steps of babbling with adaptation "
                               "(--max-adapt-steps); the arm may have changed beyond what the monitor can repair")
-        take_step(choose_command(sim, rng_cmd, joints, rs.max_tries)[0])
+        take_step(choose_command(sim, rng_cmd, joints, rs.max_tries, start=None if rs.teleport else sim.current())[0])
         babbled += 1
     command = {j: float(v) for j, v in zip(joints, sim.joint_positions(joints))}
     errors: list[float] = []

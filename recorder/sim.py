@@ -21,6 +21,7 @@ from .fiducials import marker_corners, part_from_markers, visual_mesh
 TIME_STEP = 1.0 / 240.0
 MAX_SETTLE_STEPS = 1200  # 5 s of simulated time
 SETTLE_VELOCITY = 2e-3  # rad/s (or m/s): below this on every joint, the arm has settled
+JAM_TOLERANCE = 0.05  # rad: a settled joint this far from its target is caught on something
 FACING_COS = np.cos(np.radians(75.0))  # markers seen more obliquely than this are not observable
 
 
@@ -129,6 +130,7 @@ class Simulation:
         self._collision_pairs = self._find_collision_pairs()
         self.camera = CameraModel.from_spec(arm.camera)
         self.t_ns = 0
+        self.unjammed = 0  # drives that ended caught on something and were placed at their targets
 
     def close(self) -> None:
         for client in (self.client, self.check_client):
@@ -180,6 +182,15 @@ class Simulation:
                 return True
         for a, b in self._collision_pairs:
             if pb.getClosestPoints(self.checker, self.checker, 0.0, linkIndexA=a, linkIndexB=b, physicsClientId=c):
+                return True
+        return False
+
+    def path_collides(self, start: dict[str, float], end: dict[str, float], samples: int = 8) -> bool:
+        """Whether the straight joint-space path from `start` to `end` (what position control of
+        every joint with the same gains roughly follows) passes through a collision, at `samples`
+        evenly spaced intermediate configurations."""
+        for s in np.linspace(0.0, 1.0, samples + 2)[1:-1]:
+            if self.collides({j: start[j] + s * (end[j] - start[j]) for j in end}):
                 return True
         return False
 
@@ -241,6 +252,16 @@ class Simulation:
                 states = pb.getJointStates(self.body, idx, physicsClientId=c)
                 if max(abs(s[1]) for s in states) < SETTLE_VELOCITY:
                     break
+        reached = np.array([s[0] for s in pb.getJointStates(self.body, idx, physicsClientId=c)])
+        if not teleport and np.max(np.abs(reached - np.array([goal[n] for n in names]))) > JAM_TOLERANCE:
+            # caught on the floor or itself on the way (a path check samples the path, it cannot
+            # prove it free): the operator frees the arm and places it at its target
+            self.unjammed += 1
+            for name in targets:
+                pb.resetJointState(self.body, self.joint_index[name], goal[name], physicsClientId=c)
+            for _ in range(MAX_SETTLE_STEPS // 4):
+                pb.stepSimulation(physicsClientId=c)
+                steps += 1
         dt = int(round(steps * TIME_STEP * 1e9))
         self.t_ns += dt
         return dt
@@ -251,6 +272,11 @@ class Simulation:
         if snap:
             for name, value in values.items():
                 pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=self.client)
+
+    def current(self) -> dict[str, float]:
+        """The commanded joints' present angles (rad)."""
+        joints = self.arm.commanded_joints
+        return dict(zip(joints, map(float, self.joint_positions(joints))))
 
     def joint_positions(self, names: tuple[str, ...]) -> np.ndarray:
         states = pb.getJointStates(self.body, [self.joint_index[n] for n in names], physicsClientId=self.client)

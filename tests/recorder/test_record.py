@@ -270,3 +270,17 @@ def test_scenario_and_arm_paths_that_are_not_yaml_files(tmp_path: Path) -> None:
     blocker.write_bytes(b"")
     code, err = _run(["record", "--observe", "synthetic", "--steps", "2", "-o", str(blocker / "x.mcap")])
     assert code == 1 and "is a file, not a directory" in err
+
+
+@pytest.mark.slow
+def test_driven_babbling_reaches_every_command(tmp_path: Path) -> None:
+    # seed 0 once drove the tool into the floor at step 366 and the arm stayed caught there for the
+    # rest of the log (a false "body change" for the monitor): paths are now checked, and a drive
+    # that still ends caught is placed at its target
+    path = tmp_path / "drive.mcap"
+    summary = record_log(path, steps=400, seed=0)
+    commands = [np.array(m.message.position) for m in L.LogReader(path).messages([L.TOPIC_COMMAND])]
+    actual = [np.array(m.message.position) for m in L.LogReader(path).messages([L.TOPIC_JOINT_STATE])]
+    deviation = np.degrees(np.max(np.abs(np.array(actual) - np.array(commands)), axis=1))
+    assert deviation.max() < 3.0, np.flatnonzero(deviation >= 3.0)
+    assert summary.unjammed <= 5
