@@ -22,6 +22,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check pipeline recorder tests benchmarks
+	$(BIN)/mypy
 	.ci/install-browser
 	$(BIN)/pytest -q
 

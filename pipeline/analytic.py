@@ -76,7 +76,8 @@ def analytic_document(header: L.LogHeader) -> dict[str, Any]:
         info = parts[part]
         link_from_part = matrix_from_pose(info["link_from_part"]["t"], info["link_from_part"]["q"])
         # parent: the placed part whose link is the nearest ancestor (or the same link); else the camera
-        parent, chain, parent_from_link = L.CAMERA_FRAME, None, None
+        parent, chain = L.CAMERA_FRAME, None
+        parent_from_link = np.eye(4)
         best = -1
         for other in placed:
             o = parts[other]

@@ -119,6 +119,7 @@ def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
     for step, actions, observations in dataset_steps(ds):
         monitor.update(step + offset, actions, observations)
         s = monitor.last_status
+        assert s is not None  # set by every update
         if s.tree_id is not None and s.tree_id not in trees:
             trees[s.tree_id] = _tree_doc(monitor, s.tree_id, s.step, offset)
         for name, value in (("step", s.step - offset), ("learning", s.learning), ("tree_valid", s.tree_valid),

@@ -306,7 +306,7 @@ def validate_camera(cam: CameraSpec, where: str) -> None:
     view = np.subtract(cam.target, cam.eye)
     if np.linalg.norm(view) < 1e-6:
         raise ConfigError(f"{where}: the camera eye and target are the same point")
-    if np.linalg.norm(np.cross(view / np.linalg.norm(view), cam.up)) < 1e-3 * max(np.linalg.norm(cam.up), 1e-12):
+    if np.linalg.norm(np.cross(view / np.linalg.norm(view), cam.up)) < 1e-3 * max(float(np.linalg.norm(cam.up)), 1e-12):
         raise ConfigError(f"{where}: the camera looks along its up vector {list(cam.up)}; choose another up or eye")
 
 

@@ -182,6 +182,7 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
     from pipeline.control import load_schema
     from pipeline.monitor import STATE_JSON, Monitor, MonitorParams
     from pipeline.params import stage_params
+    from pipeline.schema import BodySchema
 
     from .follow import FollowSettings, follow, load_trajectory
 
@@ -191,6 +192,7 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
     is_state = (schema_dir / STATE_JSON).is_file()
     adapting = adapt if adapt is not None else (is_state or adapt_steps > 0)
     monitor_params = stage_params(MonitorParams, "detect", params_file, {})
+    model: BodySchema | Monitor
     if adapting:
         model = Monitor.load(schema_dir) if is_state else Monitor(load_schema(schema_dir), params=monitor_params)
     else:

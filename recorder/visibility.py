@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from pipeline import logs as L
+from pipeline.errors import LogFormatError
 from pipeline.transforms import matrix_from_pose, transform_from_ros
 
 
@@ -28,6 +29,8 @@ class Visibility:
 def marker_visibility(path: Path) -> Visibility:
     reader = L.LogReader(path)
     layout = reader.header().json_attachment(L.ATTACHMENT_FIDUCIALS)
+    if layout is None:
+        raise LogFormatError(f"{path} has no {L.ATTACHMENT_FIDUCIALS} attachment: record it with the recorder")
     markers = {}
     for part in layout["parts"]:
         for m in part["markers"]:
