@@ -1,0 +1,82 @@
+"""Speed of the replay with failure detection and adaptation (`pipeline detect`'s inner loop).
+
+A 400-step sturm6 log with a blocked joint (fast mode at the paper's noise) is replayed through
+`Monitor.update`, from scratch and from the engineered schema, and the steps per second printed.
+The baseline, in the same process, is what the monitor avoids: refitting everything every step
+(all candidate local models on the latest |D_train| steps, then the spanning tree), timed on
+`--baseline-steps` steps and reported per step.
+
+    python benchmarks/bench_detect.py [--steps 400] [--baseline-steps 20]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.analytic import analytic_document
+from pipeline.extract import extract
+from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
+from pipeline.logs import LogReader
+from pipeline.monitor import Monitor, MonitorParams, dataset_steps
+from pipeline.schema import BodySchema
+from pipeline.structure import NoValidTreeError, candidates_from_rows, select_tree
+from recorder.arms import load_arm
+from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.scenarios import load_scenario
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--baseline-steps", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        arm = load_arm("sturm6", fiducials=None, workdir=tmp)
+        log = tmp / "blocked.mcap"
+        record(arm, load_scenario("blocked-joint", arm),
+               RecordSettings(steps=args.steps, seed=args.seed, observe=ObserveMode.SYNTHETIC,
+                              noise_mm=PAPER_NOISE_3D_MM / 3**0.5, noise_deg=PAPER_NOISE_3D_DEG / 3**0.5,
+                              dropout=0.1, teleport=True), log)
+        ex = extract(log)
+        ds = dataset_from_tables(ex.observations, ex.actions, ex.summary["parts"])
+        engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
+        steps = list(dataset_steps(ds))
+        params = MonitorParams()
+        rates = {}
+        for name, make in (("from scratch", lambda: Monitor(params=params, parts=list(ds.parts))),
+                           ("from the engineered schema", lambda: Monitor(engineered, params=params))):
+            monitor = make()
+            t0 = time.perf_counter()
+            for step, actions, obs in steps:
+                monitor.update(step, actions, obs)
+            seconds = time.perf_counter() - t0
+            rates[name] = len(steps) / seconds
+            print(f"monitor, {name}: {len(steps)} steps in {seconds:.2f} s = {rates[name]:.0f} steps/s, "
+                  f"{len(monitor.events)} event(s), {monitor.n_models} models held")
+        fit = FitParams(theta_t=params.theta_t, theta_r_deg=params.theta_r_deg)
+        t0 = time.perf_counter()
+        k0 = params.learn_steps
+        for k in range(k0, k0 + args.baseline_steps):
+            window = np.arange(max(0, k - params.d_train), k + 1)
+            train, test = window[:-params.d_test // 3], window[-params.d_test // 3:]
+            cs = fit_candidates(ds, fit, rows=(train, test))
+            try:
+                select_tree(candidates_from_rows(cs.rows), list(ds.parts), root=ds.parts[0], theta_t=cs.theta_t,
+                            theta_r=cs.theta_r)
+            except NoValidTreeError:
+                pass
+        per_step = (time.perf_counter() - t0) / args.baseline_steps
+        print(f"baseline, refit every candidate and the tree every step: {1 / per_step:.1f} steps/s "
+              f"({per_step:.2f} s per step, timed on {args.baseline_steps} steps)")
+        for name, rate in rates.items():
+            print(f"  monitor {name} is {rate * per_step:.0f}x faster than the baseline")
+
+
+if __name__ == "__main__":
+    main()
