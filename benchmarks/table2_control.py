@@ -16,6 +16,10 @@ waypoint:
   samples (`MonitorParams.refine_to`; the paper's models stop at |D_train| = 30; beyond the paper);
 - (c+) as (c'), with `--corrections` visual re-aiming steps per waypoint (beyond the paper).
 
+In the fast mode the monitor uses the paper's thresholds (150 mm, 45 deg); on rendered logs 3 sigma
+of the noise estimated when the schema was learned (as `--theta auto`) and `--trim 0.2`, as
+`pipeline detect` recommends there.
+
 Errors are mean +- 2 std over all waypoints of all runs, and in brackets 2 std of the per-run mean
 errors (the paper's "two standard deviations of the errors obtained on 20 runs" reads either way).
 
@@ -28,6 +32,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +103,12 @@ def main() -> None:
             record(arm, healthy, settings(args.mode, args.learn_steps, run), log)
             ex = extract(log)
             ds = dataset_from_tables(ex.observations, ex.actions, ex.summary["parts"])
-            learned = schema_from_candidates(fit_candidates(ds, fit_params), ds, tmp / f"m{run}")
+            cs = fit_candidates(ds, fit_params)
+            learned = schema_from_candidates(cs, ds, tmp / f"m{run}")
+            if camera:  # the paper's 150 mm / 45 deg belong to its 44 mm noise: judge by 3 sigma of ours
+                monitor_params = MonitorParams(theta_t=cs.theta_t, theta_r_deg=float(np.degrees(cs.theta_r)),
+                                               trim=0.2)
+                refining = replace(monitor_params, refine_to=args.refine_to)
             engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
             traj = make_trajectory(arm, 30, run)
             for start, schema in (("learned", learned), ("engineered", engineered)):
