@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import click
@@ -345,6 +346,13 @@ def control_command(schema_dir: Path, target: tuple[float, float, float], orient
             sep = ""
         if not sep:
             raise ConfigError(f"--start {item!r}: expected JOINT=RADIANS, e.g. --start elbow_pitch=0.5")
+    if orientation is not None and not (all(math.isfinite(v) for v in orientation)
+                                        and math.sqrt(sum(v * v for v in orientation)) > 1e-9):
+        raise ConfigError(f"--orientation {' '.join(map(str, orientation))}: expected a finite, non-zero "
+                          "quaternion QX QY QZ QW (it is normalised)")
+    bad = [f"{j}={v}" for j, v in start.items() if not math.isfinite(v)]
+    if bad:
+        raise ConfigError(f"--start {bad[0]}: expected a finite angle in radians")
     schema = load_schema(schema_dir)
     goal = matrix_from_pose(target, orientation) if orientation is not None else list(target)
     result = schema.solve_ik(goal, part=part, frame=frame, start=start or None)

@@ -10,6 +10,7 @@ detection is matched to its event (evaluation only: the monitor never sees them)
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -139,10 +140,12 @@ def run_detect(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
     valid = np.array(rows["tree_valid"])
     summary: dict[str, Any] = {
         "provenance": {"version": __version__, "stage": "detect", "input": str(log),
+                       "input_from_run": os.path.relpath(log.resolve(), out_dir.resolve()),
                        "input_sha256": ex_summary.get("provenance", {}).get("input_sha256"),
                        "params": asdict(params), "start": start,
                        "initial": None if initial is None else str(initial)},
-        "extraction": {"dir": str(ex_dir), "reused": reused},
+        "extraction": {"dir": str(ex_dir), "reused": reused,
+                       "dir_from_run": os.path.relpath(ex_dir.resolve(), out_dir.resolve())},
         "steps": len(ds.steps), "replay_seconds": seconds, "steps_per_second": len(ds.steps) / max(seconds, 1e-9),
         "n_events": len(events), "events": [e.to_dict() for e in events],
         "valid_tree_fraction": float(valid.mean()),

@@ -91,8 +91,10 @@ def solve_ik(schema: BodySchema, target: np.ndarray | Sequence[float], *, part: 
             raise BodySchemaError(f"no {what} {name!r} in the schema (parts: {', '.join(schema.parts)})")
     goal = np.asarray(target, dtype=np.float64)
     full_pose = goal.shape == (4, 4)
-    if goal.shape not in ((3,), (4, 4)) or not np.all(np.isfinite(goal)):
-        raise BodySchemaError(f"an IK target is a finite position (3,) or pose (4, 4), got shape {goal.shape}")
+    if goal.shape not in ((3,), (4, 4)):
+        raise BodySchemaError(f"an IK target is a position (3,) or a pose (4, 4), got shape {goal.shape}")
+    if not np.all(np.isfinite(goal)):
+        raise BodySchemaError(f"an IK target must be finite, got {goal.tolist()}")
     lo, hi = _limits(schema, limits)
     active = np.array([j in schema.actions_between(frame, part) for j in schema.joints])
     x0 = np.array([float(start[j]) if start is not None and j in start else 0.5 * (lo[k] + hi[k])
@@ -101,6 +103,8 @@ def solve_ik(schema: BodySchema, target: np.ndarray | Sequence[float], *, part: 
         unknown = [j for j in start if j not in schema.joints]
         if unknown:
             raise BodySchemaError(f"start names unknown action {unknown[0]!r} (actions: {', '.join(schema.joints)})")
+        if not all(math.isfinite(float(v)) for v in start.values()):
+            raise BodySchemaError("start angles must be finite")
     x0 = np.clip(x0, lo, hi)
 
     def residual(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -138,7 +138,7 @@ def load_run(run_dir: Path) -> Run:
     if trees is None:
         run.missing.append("trees.json is missing (runs of an older `pipeline detect`): the Bayesian network "
                            "cannot be drawn; rerun `pipeline detect`.")
-    log = Path(str(summary["provenance"].get("input", "")))
+    log = _locate(summary["provenance"].get("input"), summary["provenance"].get("input_from_run"), run_dir)
     if log.exists():
         run.log = log
         try:
@@ -147,7 +147,8 @@ def load_run(run_dir: Path) -> Run:
             run.missing.append(f"the log could not be read ({exc}).")
     else:
         run.missing.append(f"the log {log} is no longer there: no camera frames or recording metadata.")
-    ex_dir = Path(str(summary.get("extraction", {}).get("dir", "")))
+    ex = summary.get("extraction", {})
+    ex_dir = _locate(ex.get("dir"), ex.get("dir_from_run"), run_dir)
     if (ex_dir / "summary.json").is_file():
         run.extraction_dir = ex_dir
         run.extraction_summary = T.read_json(ex_dir / "summary.json", missing="")
@@ -155,6 +156,16 @@ def load_run(run_dir: Path) -> Run:
         run.missing.append(f"the extraction {ex_dir} is no longer there: no local models or candidates "
                            "(`pipeline detect` makes it again).")
     return run
+
+
+def _locate(given: Any, from_run: Any, run_dir: Path) -> Path:
+    """A path `detect` recorded: as given (relative to where it ran), else relative to the run
+    directory (a report built from elsewhere, or a moved checkout)."""
+    path = Path(str(given or ""))
+    if path.exists() or not from_run:
+        return path
+    other = run_dir / str(from_run)
+    return other if other.exists() else path
 
 
 def load_benchmarks(directory: Path) -> list[Benchmark]:

@@ -209,9 +209,14 @@ class BodySchema:
     def load(cls, directory: Path) -> BodySchema:
         from .tables import read_json
 
-        doc = read_json(directory / "schema.json",
-                        missing=f"{directory} has no schema.json; run `pipeline select {directory}` first")
-        return cls.from_document(doc, directory)
+        path = directory / "schema.json"
+        doc = read_json(path, missing=f"{directory} has no schema.json; run `pipeline select {directory}` first")
+        try:
+            return cls.from_document(doc, directory)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            what = f"no key {exc}" if isinstance(exc, KeyError) else f"{type(exc).__name__}: {exc}"
+            raise InputFileError(f"{path} is not a body schema ({what}); write it with `pipeline select` or "
+                                 "`pipeline analytic`") from None
 
     @classmethod
     def from_document(cls, doc: Mapping[str, Any], directory: Path) -> BodySchema:

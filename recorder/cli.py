@@ -156,6 +156,8 @@ def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors:
 @click.option("--adapt-steps", default=0, show_default=True, type=int,
               help="Babble this many steps with online adaptation before following (needs a monitor: "
                    "a --state schema, or any schema with --adapt).")
+@click.option("--max-adapt-steps", default=300, show_default=True, type=int,
+              help="Give up when the adapting schema has no valid tree after this many babbling steps.")
 @click.option("--adapt/--static", default=None,
               help="Keep adapting the schema while following (default: adapt when given a monitor state).")
 @click.option("--corrections", default=0, show_default=True, type=int,
@@ -175,7 +177,7 @@ def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors:
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: Path, trajectory_file: Path,
-                   part: str | None, adapt_steps: int, adapt: bool | None, corrections: int, seed: int, observe: str,
+                   part: str | None, adapt_steps: int, max_adapt_steps: int, adapt: bool | None, corrections: int, seed: int, observe: str,
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
                    motion: str, output: Path, state_out: Path | None, params_file: Path | None, force: bool,
                    as_json: bool) -> None:
@@ -199,7 +201,7 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
         model = load_schema(schema_dir)
     if state_out is not None and not isinstance(model, Monitor):
         raise ConfigError("--state-out saves an adapting monitor; add --adapt")
-    fs = FollowSettings(record=settings, adapt_steps=adapt_steps, max_adapt_steps=max(300, adapt_steps),
+    fs = FollowSettings(record=settings, adapt_steps=adapt_steps, max_adapt_steps=max(max_adapt_steps, adapt_steps),
                         corrections=corrections)
     with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
         arm_model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))

@@ -18,7 +18,7 @@ import csv
 import json
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +104,8 @@ def make_trajectory(arm: ArmModel, n: int, seed: int, *, anchors: int = 6, part:
     marker in view), in the camera frame of the healthy arm."""
     if n < 2:
         raise ConfigError(f"a trajectory needs at least 2 waypoints, got {n}")
+    if anchors < 2:
+        raise ConfigError(f"a trajectory passes through at least 2 anchor configurations, got --anchors {anchors}")
     parts = [f.part for f in arm.fiducials]
     part = part or _end_effector(arm)
     if part not in parts:
@@ -113,7 +115,7 @@ def make_trajectory(arm: ArmModel, n: int, seed: int, *, anchors: int = 6, part:
     with tempfile.TemporaryDirectory(prefix="recorder-") as tmp:
         sim = Simulation(arm, Path(tmp), render=False)
         try:
-            configs = [choose_command(sim, rng, joints, 300)[0] for _ in range(max(2, anchors))]
+            configs = [choose_command(sim, rng, joints, 300)[0] for _ in range(anchors)]
             q = np.array([[c[j] for j in joints] for c in configs])
             s = np.linspace(0.0, len(q) - 1.0, n)
             path = np.stack([np.interp(s, np.arange(len(q)), q[:, k]) for k in range(len(joints))], axis=1)
@@ -122,7 +124,8 @@ def make_trajectory(arm: ArmModel, n: int, seed: int, *, anchors: int = 6, part:
                                for row in path])
         finally:
             sim.close()
-    return Trajectory(points, part, source=f"recorder trajectory --arm {arm.name} --waypoints {n} --seed {seed}")
+    return Trajectory(points, part, source=f"recorder trajectory --arm {arm.name} --waypoints {n} --anchors {anchors} "
+                                           f"--seed {seed} --part {part}")
 
 
 def _end_effector(arm: ArmModel) -> str:
@@ -178,7 +181,12 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
     if traj.part not in parts:
         raise ConfigError(f"the trajectory steers part {traj.part!r}, which arm {arm.name} does not have "
                           f"(parts: {', '.join(parts)})")
-    write_header(writer, sim, arm, scenario, rs, extra={
+    schema_joints = model.joints
+    if set(schema_joints) != set(joints):
+        raise ConfigError(f"the schema's actions ({', '.join(schema_joints)}) are not arm {arm.name}'s joints "
+                          f"({', '.join(joints)}): give the arm the schema was learned on")
+    planned = settings.adapt_steps + len(traj.points) * (settings.corrections + 1)
+    write_header(writer, sim, arm, scenario, replace(rs, steps=max(planned, 1)), extra={
         "kind": "follow", "control_part": traj.part, "control_frame": traj.frame, "waypoints": str(len(traj.points)),
         "adapt_steps": str(settings.adapt_steps), "corrections": str(settings.corrections),
         "schema": "adaptive" if isinstance(model, Monitor) else "static"})
@@ -219,7 +227,8 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
     while babbled < settings.adapt_steps or (monitor is not None and not _usable(monitor)):
         if babbled >= settings.max_adapt_steps:
             raise NoValidTreeError(f"the body schema has no valid tree after {babbled} steps of babbling with adaptation "
-                              "(--max-adapt-steps); the arm may have changed beyond what the monitor can repair")
+                                   "(--max-adapt-steps); babble longer, or the arm changed beyond what the monitor "
+                                   "can repair")
         take_step(choose_command(sim, rng_cmd, joints, rs.max_tries, start=None if rs.teleport else sim.current())[0])
         babbled += 1
     command = {j: float(v) for j, v in zip(joints, sim.joint_positions(joints))}

@@ -100,8 +100,12 @@ def test_refuses_a_schema_without_a_valid_tree(exact: BodySchema) -> None:
 
 
 def test_bad_targets_and_names(exact: BodySchema) -> None:
-    with pytest.raises(BodySchemaError, match="finite position"):
+    with pytest.raises(BodySchemaError, match=r"position \(3,\) or a pose"):
         exact.solve_ik([0.0, 1.0])
+    with pytest.raises(BodySchemaError, match="must be finite"):
+        exact.solve_ik([0.0, float("nan"), 1.0])
+    with pytest.raises(BodySchemaError, match="start angles must be finite"):
+        exact.solve_ik([0.0, 0.0, 1.0], start={exact.joints[0]: float("nan")})
     with pytest.raises(BodySchemaError, match="no part 'gripper'"):
         exact.solve_ik([0.0, 0.0, 1.0], part="gripper")
     with pytest.raises(BodySchemaError, match="unknown action 'elbow'"):
@@ -151,3 +155,12 @@ def test_control_cli_errors_are_one_line(tmp_path: Path) -> None:
     res = subprocess.run([str(exe), "control", str(tmp_path / "empty"), "--target", "0", "0", "1"],
                          capture_output=True, text=True)
     assert res.returncode == 1 and "neither schema.json nor monitor.json" in res.stderr
+    (tmp_path / "empty" / "schema.json").write_text("{}")
+    res = subprocess.run([str(exe), "control", str(tmp_path / "empty"), "--target", "0", "0", "1"],
+                         capture_output=True, text=True)
+    assert res.returncode == 1 and "is not a body schema (no key 'edges')" in res.stderr, res.stderr
+    for args, message in ((["--orientation", "0", "0", "0", "0"], "non-zero quaternion"),
+                          (["--start", "elbow_pitch=nan"], "finite angle")):
+        res = subprocess.run([str(exe), "control", str(tmp_path / "empty"), "--target", "0", "0", "1", *args],
+                             capture_output=True, text=True)
+        assert res.returncode == 1 and message in res.stderr and "Traceback" not in res.stderr, res.stderr

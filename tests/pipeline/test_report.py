@@ -191,3 +191,17 @@ def test_report_without_the_extraction_or_log_still_builds(blocked_run: Path, tm
     html = (run / "report.html").read_text()
     assert "is no longer there" in html and "change(s) detected" in html
     assert html.count("<svg") >= 2  # the network and the timeline come from the run's own files
+
+
+def test_report_built_from_another_directory_finds_the_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # detect run with relative paths, as `dvc repro` does, then the report built from elsewhere
+    (tmp_path / "project").mkdir()
+    monkeypatch.chdir(tmp_path / "project")
+    record_log(Path("blocked.mcap"), arm="sturm4", scenario="blocked-joint", steps=150, seed=2, **NOISE)
+    res = CliRunner().invoke(cli, ["detect", "blocked.mcap", "-o", "run", "--cache", "cache", "--no-report", *ARGS])
+    assert res.exit_code == 0, res.output
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["report", "project/run"])
+    assert res.exit_code == 0, res.output
+    html = (tmp_path / "project" / "run" / "report.html").read_text()
+    assert "is no longer there" not in html and "sturm4" in html

@@ -137,3 +137,14 @@ def test_follow_cli_end_to_end(world, tmp_path: Path) -> None:  # type: ignore[n
                           "-o", str(tmp_path / "g.mcap")], capture_output=True, text=True)
     assert res.returncode == 1 and res.stderr.strip().count("\n") == 0 and "no such trajectory" in res.stderr
     assert not (tmp_path / "g.mcap").exists()
+
+
+def test_a_schema_of_another_arm_is_refused(world) -> None:  # type: ignore[no-untyped-def]
+    tmp, _, exact, traj = world
+    other = load_arm("sturm2", fiducials=None, workdir=tmp)
+    bad = Trajectory(traj.points, other.fiducials[-1].part)
+    with pytest.raises(ConfigError, match="are not arm sturm2's joints"):
+        follow(other, load_scenario("babble", other), exact, bad, FollowSettings(record=fast()), tmp / "y.mcap")
+    assert not (tmp / "y.mcap").exists()
+    with pytest.raises(ConfigError, match="--anchors 1"):
+        make_trajectory(other, 5, seed=0, anchors=1)
