@@ -40,6 +40,9 @@ def inspect_command(log: Path, as_json: bool) -> None:
     if not topics:
         click.echo(f"{log}: no complete messages" + (" (truncated before its first complete chunk)"
                                                     if reader.truncated else ""))
+    commands = topics.get(L.TOPIC_COMMAND, ("", 0))[1]
+    if rec and str(rec.get("steps", "")).isdigit() and 0 < commands < int(rec["steps"]):
+        click.echo(f"  (only {commands} of the {rec['steps']} steps recorded are in the file: it ends early)")
     if reader.truncated:
         click.echo("  (the file is truncated: read up to its last complete chunk)")
 

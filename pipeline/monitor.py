@@ -930,8 +930,9 @@ class Monitor:
                 arrays = {k: data[k] for k in data.files}
         except FileNotFoundError:
             raise InputFileError(f"{d} has no {STATE_ARRAYS} beside {STATE_JSON}") from None
-        except (OSError, ValueError) as exc:
-            raise InputFileError(f"{d / STATE_ARRAYS} is not readable ({exc})") from None
+        except (OSError, ValueError):
+            raise InputFileError(f"{d / STATE_ARRAYS} is not the array file of a monitor state (an .npz written "
+                                 "by Monitor.save / pipeline detect --state)") from None
         try:
             return cls._from_state(doc, arrays)
         except (KeyError, TypeError, ValueError) as exc:
