@@ -92,6 +92,7 @@ def main() -> None:
     refining = MonitorParams(refine_to=args.refine_to)
     errors: dict[tuple[str, str], list[list[float]]] = {(s, r[0]): [] for s in ("learned", "engineered") for r in ROWS}
     unrecovered = {"learned": 0, "engineered": 0}
+    stale = {"learned": 0, "engineered": 0}
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
@@ -128,6 +129,7 @@ def main() -> None:
                         unrecovered[start] += 1
                         continue
                     errors[(start, key)].append(out.errors_m)
+                    stale[start] += out.stale_steps
             print(f"  run {run + 1}/{args.runs} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     mode = "rendered camera" if camera else "fast mode at the paper's noise (44 mm / 15 deg RMS)"
     title = (f"Table 2 on sturm4 (middle limb bent by 45 deg), {mode}: control error in mm, mean +- 2 std over "
@@ -144,7 +146,8 @@ def main() -> None:
     print(f"  {columns[0]:10s} {columns[1]:44s} {columns[2]:>26s} {columns[3]:>26s} {columns[4]:>17s}")
     for r in rows:
         print(f"  {r[0]:10s} {r[1]:44s} {r[2]:>26s} {r[3]:>26s} {r[4]:>17s}")
-    notes = [f"runs where the schema was not valid again within the adaptation budget: {unrecovered}",
+    notes = [f"adaptive follows left out because the schema had no valid tree after 300 babbling steps: {unrecovered}",
+             f"commanded steps steered with the last valid tree while a repair was under way: {stale}",
              f"{time.perf_counter() - t0:.0f} s in all"]
     for n in notes:
         print(f"  {n}")

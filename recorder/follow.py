@@ -9,7 +9,8 @@ schema predicted the part would go, whether IK converged) and the target as a Po
 Protocol of the paper's Table 2 (c): faults apply on the scenario's schedule, counted in this
 log's steps; the robot first babbles ``adapt_steps`` steps while a `Monitor` adapts its schema
 (and goes on babbling while the schema has no valid tree, up to ``max_adapt_steps``), then steers
-to each waypoint from where it stands, still adapting. With ``corrections`` > 0 it also looks at
+to each waypoint from where it stands, still adapting (while a repair is under way it steers with
+the last valid tree, and the waypoint record says so). With ``corrections`` > 0 it also looks at
 where the part ended up and re-aims by the observed miss (visual servoing; beyond the paper).
 """
 from __future__ import annotations
@@ -157,6 +158,7 @@ class FollowSummary:
     events: list[dict[str, Any]]
     errors_m: list[float]  # per waypoint: ground-truth distance of the part to the target, last attempt
     converged: int
+    stale_steps: int = 0  # steps steered with the last valid tree because the current one had none
 
 
 def follow(arm: ArmModel, scenario: Scenario, schema: BodySchema | Monitor, trajectory: Trajectory,
@@ -234,22 +236,26 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
     command = {j: float(v) for j, v in zip(joints, sim.joint_positions(joints))}
     errors: list[float] = []
     converged = 0
+    stale = 0  # commanded steps steered with the last valid tree while the current one had none
+    last_valid = current()
     k_part = parts.index(traj.part)
     for w, target in enumerate(traj.points):
         aim = target.copy()
         for attempt in range(settings.corrections + 1):
             schema = current()
-            if not schema.valid:
-                raise NoValidTreeError(f"the body schema lost its valid tree at waypoint {w} (step {step}); "
-                                  "babble longer first (--adapt-steps)")
-            frame_aim = aim
-            result = schema.solve_ik(frame_aim, part=traj.part, frame=traj.frame, start=command, params=settings.ik)
+            fresh = schema.valid
+            if fresh:
+                last_valid = schema
+            else:  # mid-repair while following: steer with the last valid tree, and say so
+                schema = last_valid
+                stale += 1
+            result = schema.solve_ik(aim, part=traj.part, frame=traj.frame, start=command, params=settings.ik)
             command = result.actions
             obs = take_step(command)
             truth = sim.cam_from_parts()[k_part]
             t_ns = sim.t_ns
             record = {"waypoint": w, "attempt": attempt, "target": target.tolist(), "aim": aim.tolist(),
-                      "frame": traj.frame, "part": traj.part, "step": step - 1,
+                      "frame": traj.frame, "part": traj.part, "step": step - 1, "schema_valid": fresh,
                       "predicted": result.pose[:3, 3].tolist(), "converged": result.converged,
                       "ik_error_m": result.error_t, "predicted_std_m": result.predicted_std_m,
                       "actions": result.actions}
@@ -264,7 +270,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
                 aim = aim + (target - seen_pos)
     writer.flush()
     return FollowSummary(path=writer.path, steps=step, adapt_steps=babbled, waypoints=len(traj.points),
-                         events=events_out, errors_m=errors, converged=converged)
+                         events=events_out, errors_m=errors, converged=converged, stale_steps=stale)
 
 
 def _usable(monitor: Monitor) -> bool:
