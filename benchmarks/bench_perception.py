@@ -37,7 +37,7 @@ from pipeline.perception import (
     layout_from_json,
     square_corners,
 )
-from pipeline.transforms import invert, rotation_angle, transform_from_ros
+from pipeline.transforms import invert, poses_from_tf, rotation_angle
 
 
 @dataclass
@@ -66,8 +66,7 @@ def load_frames(path: Path) -> tuple[FiducialLayout, list[Frame]]:
             K = np.array(msg.message.k, dtype=np.float64).reshape(3, 3)
             dist = np.array(msg.message.d, dtype=np.float64)
         elif msg.topic == L.TOPIC_GROUND_TRUTH:
-            truth[msg.log_time_ns] = {t.child_frame_id: transform_from_ros(t.transform)
-                                      for t in msg.message.transforms}
+            truth[msg.log_time_ns] = poses_from_tf(msg.message)
         elif K is not None and msg.log_time_ns in truth:
             frames.append(Frame(bytes(msg.message.data), K, dist, truth.pop(msg.log_time_ns)))  # type: ignore[arg-type]
     return layout, frames

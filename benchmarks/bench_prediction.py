@@ -22,7 +22,7 @@ from pipeline.extract import extract, write_outputs
 from pipeline.fit import FitParams, dataset_from_tables, run_fit, split_steps
 from pipeline.schema import BodySchema
 from pipeline.select import run_select
-from pipeline.transforms import transform_from_ros
+from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario
@@ -59,7 +59,7 @@ def main() -> None:
                 schema = BodySchema.load(tmp / "m")
                 ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
                 ee = doc["end_effector"]
-                truth = [{t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+                truth = [poses_from_tf(m.message)
                          for m in L.LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
                 test = np.flatnonzero(split_steps(len(ds.steps), FitParams().test_every))
                 pred = schema.predict(ds.actions[test], [ee])[ee]

@@ -35,7 +35,7 @@ from pipeline.extract import extract
 from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
 from pipeline.schema import BodySchema
 from pipeline.select import schema_from_candidates
-from pipeline.transforms import transform_from_ros
+from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario
@@ -73,7 +73,7 @@ def main() -> None:
             result = extract(log)
             exact = BodySchema.from_document(analytic_document(L.LogReader(log).header()), tmp)
             ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
-            truth = [{t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+            truth = [poses_from_tf(m.message)
                      for m in L.LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
             test = np.arange(max(SAMPLES), max(SAMPLES) + N_TEST)
             ee = "gripper"

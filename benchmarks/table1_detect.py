@@ -32,7 +32,7 @@ from pipeline.fit import dataset_from_tables
 from pipeline.logs import LogReader
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
 from pipeline.schema import BodySchema
-from pipeline.transforms import transform_from_ros
+from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
 from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario
@@ -69,7 +69,7 @@ def rows_to_run(paper: MonitorParams, ours: MonitorParams, engineered: BodySchem
 
 def observation_noise(log: Path, ds, part: str) -> float:  # type: ignore[no-untyped-def]
     """RMS 3D error (m) of the part's observed position against the ground truth, over the steps seen."""
-    truth = [{t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+    truth = [poses_from_tf(m.message)
              for m in LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
     k = ds.part_index(part)
     d = [np.linalg.norm(ds.poses[k, i, :3, 3] - truth[int(s)][part][:3, 3]) for i, s in enumerate(ds.steps)

@@ -11,7 +11,7 @@ import numpy as np
 from . import logs as L
 from .errors import InputFileError, LogFormatError
 from .schema import BodySchema
-from .transforms import transform_from_ros
+from .transforms import poses_from_tf
 
 
 def load_schema(directory: Path) -> BodySchema:
@@ -42,7 +42,7 @@ def control_error(log: Path) -> dict[str, Any]:
             except (json.JSONDecodeError, AttributeError):
                 raise LogFormatError(f"{log}: a {L.TOPIC_WAYPOINTS} message is not a JSON record") from None
         else:
-            truth[m.log_time_ns] = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+            truth[m.log_time_ns] = poses_from_tf(m.message)
     if not records:
         raise LogFormatError(f"{log} has no {L.TOPIC_WAYPOINTS} messages: it is not a following log "
                              "(record one with `recorder follow`)")

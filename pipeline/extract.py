@@ -22,7 +22,7 @@ from . import __version__
 from . import logs as L
 from . import tables as T
 from .errors import ConfigError, LogFormatError
-from .transforms import pose_from_matrix, pose_from_ros, transform_from_ros
+from .transforms import pose_from_matrix, pose_from_ros, poses_from_tf, transform_from_ros
 
 
 @dataclass(frozen=True)
@@ -156,7 +156,7 @@ def extract(log: Path, params: ExtractParams = ExtractParams(),
                 d = np.array(m.message.d, dtype=np.float64)
                 dist = d if d.size and np.any(d != 0) else None
             elif m.topic == L.TOPIC_GROUND_TRUTH:
-                truth = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+                truth = poses_from_tf(m.message)
             else:
                 frames.append(m)
         for m in frames:

@@ -112,6 +112,11 @@ def transform_from_ros(msg: Any) -> np.ndarray:
     return matrix_from_pose(t, q)
 
 
+def poses_from_tf(msg: Any) -> dict[str, np.ndarray]:
+    """``child_frame_id -> transform`` of a decoded ``tf2_msgs/TFMessage`` (each parent_from_child)."""
+    return {_field(t, "child_frame_id"): transform_from_ros(_field(t, "transform")) for t in _field(msg, "transforms")}
+
+
 def pose_from_ros(msg: Any) -> np.ndarray:
     """Transform from a decoded ``geometry_msgs/Pose`` (position + orientation)."""
     pos = _field(msg, "position")

@@ -12,7 +12,7 @@ import numpy as np
 
 from pipeline import logs as L
 from pipeline.errors import LogFormatError
-from pipeline.transforms import matrix_from_pose, transform_from_ros
+from pipeline.transforms import matrix_from_pose, poses_from_tf
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,7 @@ def marker_visibility(path: Path) -> Visibility:
         if m.topic == L.TOPIC_CAMERA_INFO:
             k = np.array(m.message.k).reshape(3, 3)
         elif m.topic == L.TOPIC_GROUND_TRUTH:
-            truth = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+            truth = poses_from_tf(m.message)
         else:
             gray = cv2.imdecode(np.frombuffer(m.message.data, np.uint8), cv2.IMREAD_GRAYSCALE)
             if gray is None or k is None:

@@ -27,8 +27,8 @@ from pipeline.transforms import (
     invert,
     matrix_from_rotvec,
     pose_from_matrix,
+    poses_from_tf,
     rotation_angle,
-    transform_from_ros,
 )
 
 W, H = 640, 480
@@ -408,7 +408,7 @@ def test_rendered_sturm6_log_poses_match_ground_truth(tmp_path: Path) -> None:
         if msg.topic == L.TOPIC_CAMERA_INFO:
             K_log, dist = np.array(msg.message.k).reshape(3, 3), np.array(msg.message.d)
         elif msg.topic == L.TOPIC_GROUND_TRUTH:
-            truth = {t.child_frame_id: transform_from_ros(t.transform) for t in msg.message.transforms}
+            truth = poses_from_tf(msg.message)
         else:
             assert K_log is not None
             frames += 1

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline import logs as L
-from pipeline.transforms import invert, rotation_angle, transform_from_ros
+from pipeline.transforms import invert, poses_from_tf, rotation_angle
 from recorder.babble import joints_to_root
 from recorder.sim import Simulation
 from tests.helpers import load, record_log
@@ -44,7 +44,7 @@ def test_builtin_fault_is_detectable(tmp_path: Path, arm_workdir: Path, scenario
         if m.topic == L.TOPIC_COMMAND:
             commands.append(dict(zip(m.message.name, m.message.position)))
         else:
-            truths.append({t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms})
+            truths.append(poses_from_tf(m.message))
     sim = Simulation(arm, arm_workdir, render=False)
     try:
         change = {p: [] for p in pairs}

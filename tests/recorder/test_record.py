@@ -15,7 +15,7 @@ from mcap_ros2.reader import read_ros2_messages
 from rosbags.highlevel import AnyReader
 
 from pipeline import logs as L
-from pipeline.transforms import invert, rotation_angle, transform_from_ros
+from pipeline.transforms import invert, poses_from_tf, rotation_angle
 from recorder.cli import cli
 from tests.helpers import record_log
 
@@ -74,7 +74,7 @@ def test_noise_and_dropout_as_asked(fast_log: Path) -> None:
     observed: dict[int, dict[str, np.ndarray]] = {}
     for m in L.LogReader(fast_log).messages([L.TOPIC_GROUND_TRUTH, L.TOPIC_OBSERVED]):
         table = truth if m.topic == L.TOPIC_GROUND_TRUTH else observed
-        table[m.log_time_ns] = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+        table[m.log_time_ns] = poses_from_tf(m.message)
     dt, dr, seen, total = [], [], 0, 0
     for t_ns, parts in truth.items():
         total += len(parts)
@@ -119,7 +119,7 @@ def test_deformation_moves_the_parts_beyond_it(tmp_path: Path) -> None:
     record_log(path, arm="sturm4", scenario="bent-middle-limb", steps=110, teleport=True)
     rel = []
     for m in L.LogReader(path).messages([L.TOPIC_GROUND_TRUTH]):
-        poses = {t.child_frame_id: transform_from_ros(t.transform) for t in m.message.transforms}
+        poses = poses_from_tf(m.message)
         rel.append((invert(poses["forearm"]) @ poses["hand"], invert(poses["column"]) @ poses["upper_arm"]))
     cmd = _series(path, L.TOPIC_COMMAND)
     # forearm -> hand depends only on wrist_pitch: compare steps with similar wrist commands
