@@ -278,6 +278,18 @@ class _Model:
     def tokens(self) -> frozenset[str]:
         return _tokens(self.a, self.b, self.actions)
 
+    def add_sample(self, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
+        """One training sample: the step, this model's inputs from the full action vector ``x (J,)``."""
+        self.train_steps.append(step)
+        self.train_x.append(x[self.cols])
+        self.train_y.append(gp.vector_from_transform(a_from_b))
+        self.interval = (self.train_steps[0], step)
+
+    def refit(self) -> None:
+        """Fit the GP again on every training sample."""
+        inputs = np.array(self.train_x).reshape(len(self.train_x), len(self.actions))
+        self.fit = gp.fit_batch(inputs, np.array(self.train_y)[None])
+
 
 @dataclass
 class _Repair:
@@ -591,13 +603,9 @@ class Monitor:
         return out
 
     def _train(self, m: _Model, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
-        m.train_steps.append(step)
-        m.train_x.append(x[m.cols])
-        m.train_y.append(gp.vector_from_transform(a_from_b))
-        m.interval = (m.train_steps[0], step)
+        m.add_sample(step, x, a_from_b)
         if len(m.train_steps) >= 2:
-            inputs = np.array(m.train_x).reshape(len(m.train_x), len(m.actions))
-            m.fit = gp.fit_batch(inputs, np.array(m.train_y)[None])
+            m.refit()
         if len(m.train_steps) >= self.params.d_train:
             m.training = False
 
@@ -608,13 +616,9 @@ class Monitor:
                 and m.id in self._tree and self._window_verdict(m) is True)
 
     def _refine(self, m: _Model, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
-        m.train_steps.append(step)
-        m.train_x.append(x[m.cols])
-        m.train_y.append(gp.vector_from_transform(a_from_b))
-        m.interval = (m.train_steps[0], step)
+        m.add_sample(step, x, a_from_b)
         if (len(m.train_steps) - self.params.d_train) % self.params.refine_every == 0:
-            inputs = np.array(m.train_x).reshape(len(m.train_x), len(m.actions))
-            m.fit = gp.fit_batch(inputs, np.array(m.train_y)[None])
+            m.refit()
 
     def _mean(self, values: list[float]) -> float:
         """Mean of a window's errors, leaving out its largest `trim` fraction (heavy-tailed perception)."""
