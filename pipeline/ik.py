@@ -119,26 +119,25 @@ def solve_ik(schema: BodySchema, target: np.ndarray | Sequence[float], *, part: 
 
     rows = 6 if full_pose else 3
     rng = np.random.default_rng(p.seed)
-    best: tuple[float, np.ndarray, int] | None = None
+    best: tuple[float, np.ndarray, np.ndarray, np.ndarray] | None = None  # cost, actions, error, pose
     iterations = 0
     for attempt in range(p.restarts + 1):
         x = x0 if attempt == 0 else np.where(active, rng.uniform(lo, hi), x0)
         x, used = _descend(x, residual, rows, active, lo, hi, p)
         iterations += used
-        cost = _cost(residual(x[None])[0][0], rows)
+        err, poses = residual(x[None])
+        cost = _cost(err[0], rows)
         if best is None or cost < best[0]:
-            best = (cost, x, attempt)
-        if _converged(residual(x[None])[0][0], full_pose, p):
+            best = (cost, x, err[0], poses[0])
+        if _converged(err[0], full_pose, p):
             break
     assert best is not None
-    x = best[1]
-    err, poses = residual(x[None])
-    e = err[0]
+    _, x, e, pose = best
     converged = _converged(e, full_pose, p)
     std = float(np.sqrt(max(float(schema.translation_variance(x[None], part)[0]), 0.0)))
     at_limit = tuple(j for k, j in enumerate(schema.joints)
                      if active[k] and (x[k] <= lo[k] + 1e-9 or x[k] >= hi[k] - 1e-9))
-    return IKResult(actions={j: float(v) for j, v in zip(schema.joints, x)}, pose=poses[0],
+    return IKResult(actions={j: float(v) for j, v in zip(schema.joints, x)}, pose=pose,
                     error_t=float(np.linalg.norm(e[:3])),
                     error_r=float(np.linalg.norm(e[3:]) / p.rotation_weight) if full_pose else None,
                     predicted_std_m=std, converged=converged, iterations=iterations, part=part, frame=frame,
