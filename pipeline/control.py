@@ -3,6 +3,7 @@ a following log (``recorder follow``) against its ground truth."""
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +12,7 @@ import numpy as np
 from . import logs as L
 from .errors import InputFileError, LogFormatError
 from .schema import BodySchema
-from .transforms import poses_from_tf
+from .transforms import invert, poses_from_tf
 
 
 def load_schema(directory: Path) -> BodySchema:
@@ -27,6 +28,14 @@ def load_schema(directory: Path) -> BodySchema:
         return Monitor.load(directory).current_schema()
     raise InputFileError(f"{directory} has neither schema.json nor {STATE_JSON}; run `pipeline select` or "
                          "`pipeline detect --state` into it first")
+
+
+def frame_from_part(cam_from: Mapping[str, np.ndarray], frame: str, part: str) -> np.ndarray | None:
+    """`part`'s pose in `frame` from camera-frame poses by name (the camera's own: the identity);
+    None if either is missing."""
+    if part not in cam_from or (frame != L.CAMERA_FRAME and frame not in cam_from):
+        return None
+    return cam_from[part] if frame == L.CAMERA_FRAME else invert(cam_from[frame]) @ cam_from[part]
 
 
 def control_error(log: Path) -> dict[str, Any]:
@@ -52,11 +61,10 @@ def control_error(log: Path) -> dict[str, Any]:
     rows = []
     for w in sorted(last):
         t_ns, r = last[w]
-        gt = truth.get(t_ns)
-        if gt is None or r["part"] not in gt or (r["frame"] != L.CAMERA_FRAME and r["frame"] not in gt):
+        pose = frame_from_part(truth.get(t_ns, {}), r["frame"], r["part"])
+        if pose is None:
             raise LogFormatError(f"{log}: no ground truth of {r['part']} at waypoint {w}; control error needs a "
                                  "simulated log with /fiducials/ground_truth")
-        pose = gt[r["part"]] if r["frame"] == L.CAMERA_FRAME else np.linalg.inv(gt[r["frame"]]) @ gt[r["part"]]
         target = np.asarray(r["target"], dtype=np.float64)
         rows.append({"waypoint": w, "step": r["step"], "attempts": r["attempt"] + 1, "converged": r["converged"],
                      "error_m": float(np.linalg.norm(pose[:3, 3] - target)),

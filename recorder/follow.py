@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from pipeline import logs as L
+from pipeline.control import frame_from_part
 from pipeline.errors import BodySchemaError, ConfigError, InputFileError
 from pipeline.ik import IKParams
 from pipeline.monitor import Monitor
@@ -200,7 +201,8 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
     monitor = model if isinstance(model, Monitor) else None
     first = 0 if monitor is None or monitor.last_step is None else monitor.last_step + 1
 
-    def take_step(command: dict[str, float]) -> dict[str, np.ndarray]:
+    def take_step(command: dict[str, float]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """Drive, log and observe one step: (what the robot saw, the ground truth), by part."""
         nonlocal step
         for ev in scenario.at(step):
             e = apply_event(sim, arm, ev, blocked, base_camera)
@@ -208,7 +210,8 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
             writer.write(L.TOPIC_EVENTS, L.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, sim.t_ns)
             events_out.append(e)
         sim.drive(sim.actual_targets(command), teleport=rs.teleport)
-        seen = write_step(writer, sim, rs, rng_obs, command, sim.cam_from_parts())
+        truth = sim.cam_from_parts()
+        seen = write_step(writer, sim, rs, rng_obs, command, truth)
         obs = seen.cam_from_part
         if detector is not None and seen.rgb is not None:
             gray = cv2.cvtColor(seen.rgb, cv2.COLOR_RGB2GRAY)
@@ -220,7 +223,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
             writer.flush()
         if progress is not None:
             progress(1)
-        return obs
+        return obs, dict(zip(parts, truth))
 
     def current() -> BodySchema:
         return monitor.current_schema() if monitor is not None else model  # type: ignore[return-value]
@@ -238,7 +241,6 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
     converged = 0
     stale = 0  # commanded steps steered with the last valid tree while the current one had none
     last_valid = current()
-    k_part = parts.index(traj.part)
     for w, target in enumerate(traj.points):
         aim = target.copy()
         for attempt in range(settings.corrections + 1):
@@ -251,8 +253,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
                 stale += 1
             result = schema.solve_ik(aim, part=traj.part, frame=traj.frame, start=command, params=settings.ik)
             command = result.actions
-            obs = take_step(command)
-            truth = sim.cam_from_parts()[k_part]
+            obs, truth = take_step(command)
             t_ns = sim.t_ns
             record = {"waypoint": w, "attempt": attempt, "target": target.tolist(), "aim": aim.tolist(),
                       "frame": traj.frame, "part": traj.part, "step": step - 1, "schema_valid": fresh,
@@ -261,13 +262,14 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
                       "actions": result.actions}
             writer.write(TOPIC_WAYPOINTS, L.TYPE_STRING, {"data": json.dumps(record, sort_keys=True)}, t_ns)
             writer.write(TOPIC_TARGET, L.TYPE_POSE_STAMPED, _pose_stamped(t_ns, traj.frame, target), t_ns)
+            seen_pose = frame_from_part(obs, traj.frame, traj.part)
             if attempt == settings.corrections:
-                errors.append(float(np.linalg.norm(_in_frame(sim, traj.frame, truth)[:3, 3] - target)))
+                reached = frame_from_part(truth, traj.frame, traj.part)
+                assert reached is not None  # the simulation knows every part
+                errors.append(float(np.linalg.norm(reached[:3, 3] - target)))
                 converged += int(result.converged)
-            elif traj.part in obs and (traj.frame == L.CAMERA_FRAME or traj.frame in obs):
-                seen_pos = (obs[traj.part] if traj.frame == L.CAMERA_FRAME
-                            else np.linalg.inv(obs[traj.frame]) @ obs[traj.part])[:3, 3]
-                aim = aim + (target - seen_pos)
+            elif seen_pose is not None:
+                aim = aim + (target - seen_pose[:3, 3])
     writer.flush()
     return FollowSummary(path=writer.path, steps=step, adapt_steps=babbled, waypoints=len(traj.points),
                          events=events_out, errors_m=errors, converged=converged, stale_steps=stale)
@@ -278,13 +280,6 @@ def _usable(monitor: Monitor) -> bool:
         return monitor.current_schema().valid
     except BodySchemaError:
         return False
-
-
-def _in_frame(sim: Simulation, frame: str, cam_from_part: np.ndarray) -> np.ndarray:
-    if frame == L.CAMERA_FRAME:
-        return cam_from_part
-    parts = [f.part for f in sim.arm.fiducials]
-    return np.linalg.inv(sim.cam_from_parts()[parts.index(frame)]) @ cam_from_part
 
 
 def _pose_stamped(t_ns: int, frame: str, point: np.ndarray) -> dict[str, Any]:
