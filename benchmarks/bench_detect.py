@@ -25,7 +25,13 @@ from pipeline.monitor import Monitor, MonitorParams, dataset_steps
 from pipeline.schema import BodySchema
 from pipeline.structure import NoValidTreeError, candidates_from_rows, select_tree
 from recorder.arms import load_arm
-from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.babble import (
+    PAPER_NOISE_DEG_PER_AXIS,
+    PAPER_NOISE_MM_PER_AXIS,
+    ObserveMode,
+    RecordSettings,
+    record,
+)
 from recorder.scenarios import load_scenario
 
 
@@ -41,7 +47,7 @@ def main() -> None:
         log = tmp / "blocked.mcap"
         record(arm, load_scenario("blocked-joint", arm),
                RecordSettings(steps=args.steps, seed=args.seed, observe=ObserveMode.SYNTHETIC,
-                              noise_mm=PAPER_NOISE_3D_MM / 3**0.5, noise_deg=PAPER_NOISE_3D_DEG / 3**0.5,
+                              noise_mm=PAPER_NOISE_MM_PER_AXIS, noise_deg=PAPER_NOISE_DEG_PER_AXIS,
                               dropout=0.1, teleport=True), log)
         ex = extract(log)
         ds = dataset_from_tables(ex.observations, ex.actions, ex.summary["parts"])

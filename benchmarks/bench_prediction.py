@@ -24,7 +24,13 @@ from pipeline.schema import BodySchema
 from pipeline.select import run_select
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
-from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.babble import (
+    PAPER_NOISE_DEG_PER_AXIS,
+    PAPER_NOISE_MM_PER_AXIS,
+    ObserveMode,
+    RecordSettings,
+    record,
+)
 from recorder.scenarios import load_scenario
 
 
@@ -47,8 +53,8 @@ def main() -> None:
                 settings = RecordSettings(
                     steps=args.steps, seed=args.seed, teleport=True,
                     observe=ObserveMode.SYNTHETIC if synthetic else ObserveMode.CAMERA,
-                    noise_mm=PAPER_NOISE_3D_MM / 3**0.5 if synthetic else 0.0,
-                    noise_deg=PAPER_NOISE_3D_DEG / 3**0.5 if synthetic else 0.0, dropout=0.1 if synthetic else 0.0)
+                    noise_mm=PAPER_NOISE_MM_PER_AXIS if synthetic else 0.0,
+                    noise_deg=PAPER_NOISE_DEG_PER_AXIS if synthetic else 0.0, dropout=0.1 if synthetic else 0.0)
                 log = tmp / "log.mcap"
                 record(arm, load_scenario("babble", arm), settings, log)
                 result = extract(log)

@@ -25,7 +25,15 @@ from pipeline.extract import extract
 from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
 from pipeline.select import schema_from_candidates
 from recorder.arms import load_arm
-from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.babble import (
+    PAPER_NOISE_3D_DEG,
+    PAPER_NOISE_3D_MM,
+    PAPER_NOISE_DEG_PER_AXIS,
+    PAPER_NOISE_MM_PER_AXIS,
+    ObserveMode,
+    RecordSettings,
+    record,
+)
 from recorder.scenarios import load_scenario
 
 
@@ -67,8 +75,8 @@ def main() -> None:
                     synthetic = mode == "synthetic"
                     settings = RecordSettings(
                         steps=args.steps, seed=seed, observe=ObserveMode.SYNTHETIC if synthetic else ObserveMode.CAMERA,
-                        noise_mm=PAPER_NOISE_3D_MM / 3**0.5 if synthetic else 0.0,
-                        noise_deg=PAPER_NOISE_3D_DEG / 3**0.5 if synthetic else 0.0,
+                        noise_mm=PAPER_NOISE_MM_PER_AXIS if synthetic else 0.0,
+                        noise_deg=PAPER_NOISE_DEG_PER_AXIS if synthetic else 0.0,
                         dropout=0.1 if synthetic else 0.0, teleport=True)
                     record(arm, scen, settings, log)
                     truth = L.LogReader(log).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)

@@ -37,7 +37,14 @@ from pipeline.schema import BodySchema
 from pipeline.select import schema_from_candidates
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
-from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.babble import (
+    PAPER_NOISE_3D_MM,
+    PAPER_NOISE_DEG_PER_AXIS,
+    PAPER_NOISE_MM_PER_AXIS,
+    ObserveMode,
+    RecordSettings,
+    record,
+)
 from recorder.scenarios import load_scenario
 
 SAMPLES = (4, 5, 7, 10, 15, 20, 30, 50, 100)
@@ -53,11 +60,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--out", type=Path, default=None, help="write the curve as CSV")
     ap.add_argument("--json", type=Path, default=None, help="write the figure as JSON (the report's format)")
-    ap.add_argument("--rotation-noise-deg", type=float, default=PAPER_NOISE_3D_DEG / 3**0.5,
+    ap.add_argument("--rotation-noise-deg", type=float, default=PAPER_NOISE_DEG_PER_AXIS,
                     help="rotation noise per axis (default: the paper preset's 8.66 deg, 15 deg RMS in 3D)")
     args = ap.parse_args()
     params = FitParams()
-    per_axis_mm, per_axis_deg = PAPER_NOISE_3D_MM / 3**0.5, args.rotation_noise_deg
+    per_axis_mm, per_axis_deg = PAPER_NOISE_MM_PER_AXIS, args.rotation_noise_deg
     errors: dict[int, list[float]] = {n: [] for n in SAMPLES}
     control: dict[int, list[float]] = {n: [] for n in SAMPLES}
     found: dict[int, int] = {n: 0 for n in SAMPLES}

@@ -34,7 +34,13 @@ from pipeline.monitor import Monitor, MonitorParams, dataset_steps
 from pipeline.schema import BodySchema
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
-from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.babble import (
+    PAPER_NOISE_DEG_PER_AXIS,
+    PAPER_NOISE_MM_PER_AXIS,
+    ObserveMode,
+    RecordSettings,
+    record,
+)
 from recorder.scenarios import load_scenario
 
 COLUMNS = ["scenario", "row", "visibility", "detection delay", "after failure", "after repair", "same failure",
@@ -49,8 +55,8 @@ CAMERA = False  # set by --mode camera
 def settings(steps: int, seed: int) -> RecordSettings:
     if CAMERA:
         return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.CAMERA, teleport=True)
-    return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_3D_MM / 3**0.5,
-                          noise_deg=PAPER_NOISE_3D_DEG / 3**0.5, dropout=0.1, teleport=True)
+    return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_MM_PER_AXIS,
+                          noise_deg=PAPER_NOISE_DEG_PER_AXIS, dropout=0.1, teleport=True)
 
 
 def replay(ds, params: MonitorParams, schema: BodySchema | None):  # type: ignore[no-untyped-def]

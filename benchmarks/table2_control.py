@@ -46,7 +46,13 @@ from pipeline.schema import BodySchema
 from pipeline.select import schema_from_candidates
 from pipeline.structure import NoValidTreeError
 from recorder.arms import load_arm
-from recorder.babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from recorder.babble import (
+    PAPER_NOISE_DEG_PER_AXIS,
+    PAPER_NOISE_MM_PER_AXIS,
+    ObserveMode,
+    RecordSettings,
+    record,
+)
 from recorder.follow import FollowSettings, follow, make_trajectory
 from recorder.scenarios import load_scenario
 
@@ -62,8 +68,8 @@ ROWS = (("a", "unchanged", "static"), ("b", "deformed", "static"), ("c", "deform
 def settings(mode: str, steps: int, seed: int) -> RecordSettings:
     if mode == "camera":
         return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.CAMERA, teleport=True)
-    return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_3D_MM / 3**0.5,
-                          noise_deg=PAPER_NOISE_3D_DEG / 3**0.5, teleport=True)
+    return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_MM_PER_AXIS,
+                          noise_deg=PAPER_NOISE_DEG_PER_AXIS, teleport=True)
 
 
 def stat(errors: list[list[float]]) -> str:

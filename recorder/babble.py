@@ -27,6 +27,8 @@ from .sim import CameraModel, Simulation, camera_bump
 #: the paper's marker noise (44 mm, 15 degrees) read as the RMS of the 3D error; per axis it is /sqrt(3)
 PAPER_NOISE_3D_MM = 44.0
 PAPER_NOISE_3D_DEG = 15.0
+PAPER_NOISE_MM_PER_AXIS = PAPER_NOISE_3D_MM / 3**0.5  # 25.4 mm: what --noise paper draws per axis
+PAPER_NOISE_DEG_PER_AXIS = PAPER_NOISE_3D_DEG / 3**0.5  # 8.66 deg
 
 
 class ObserveMode(str, enum.Enum):

@@ -14,7 +14,13 @@ from pipeline.clitools import run
 from pipeline.errors import ConfigError, OutputError
 
 from .arms import builtin_arm_description, builtin_arm_names, load_arm
-from .babble import PAPER_NOISE_3D_DEG, PAPER_NOISE_3D_MM, ObserveMode, RecordSettings, record
+from .babble import (
+    PAPER_NOISE_DEG_PER_AXIS,
+    PAPER_NOISE_MM_PER_AXIS,
+    ObserveMode,
+    RecordSettings,
+    record,
+)
 from .scenarios import builtin_scenario_description, builtin_scenario_names, load_scenario
 
 
@@ -109,7 +115,7 @@ def _settings(steps: int, seed: int, observe: str, noise_preset: str | None, noi
                           "(the camera's noise is the perception's own)")
     mm, deg = 0.0, 0.0
     if noise_preset == "paper":
-        mm, deg = PAPER_NOISE_3D_MM / 3**0.5, PAPER_NOISE_3D_DEG / 3**0.5
+        mm, deg = PAPER_NOISE_MM_PER_AXIS, PAPER_NOISE_DEG_PER_AXIS
     mm = noise_mm if noise_mm is not None else mm
     deg = noise_deg if noise_deg is not None else deg
     return RecordSettings(steps=steps, seed=seed, observe=mode, noise_mm=mm, noise_deg=deg, dropout=dropout,
