@@ -1,10 +1,11 @@
-# The pipeline, once per scenario S of params.yaml:
+# The pipeline, once per scenario S of params.yaml; each stage reads its predecessor's files:
 #   record@S -> extract@S -> fit@S -> select@S -> metrics@S
-#   record@S -> detect@S -> metrics@S, report@S
+#               extract@S -> detect@S -> metrics@S, report@S   (detect learns its own schema from scratch)
 #   table1, fig15, table2 (the benchmarks; off unless params.yaml turns them on) -> report@S
-# `dvc repro` reruns what changed: a stage depends on its inputs, on the modules it runs and on
-# its block of params.yaml. Stages run the project's own commands (put the venv's bin first on
-# PATH). Where two stages write into one directory, each lists its files, not the directory.
+# `dvc dag` draws it. `dvc repro` reruns what changed: a stage depends on its inputs, on the code it
+# runs (a test checks these lists against the imports) and on its block of params.yaml, which every
+# `pipeline` command is given explicitly (--params). Stages run the project's own commands (put the
+# venv's bin first on PATH). Where two stages write into one directory, each lists its files.
 stages:
   record:
     foreach: ${scenarios}
@@ -13,10 +14,13 @@ stages:
       deps:
         - recorder
         - pipeline/__init__.py
-        - pipeline/clitools.py
         - pipeline/errors.py
-        - pipeline/logs.py
         - pipeline/transforms.py
+        - pipeline/io/__init__.py
+        - pipeline/io/contracts.py
+        - pipeline/io/logs.py
+        - pipeline/cli/__init__.py
+        - pipeline/cli/common.py
       params:
         - record
       outs:
@@ -25,19 +29,22 @@ stages:
   extract:
     foreach: ${scenarios}
     do:
-      cmd: pipeline extract datasets/logs/${item}.mcap -o datasets/extracted/${item} --params params.yaml
+      cmd: pipeline extract datasets/logs/${item}.mcap -o datasets/extracted/${item} --force --params params.yaml
       deps:
         - datasets/logs/${item}.mcap
         - pipeline/__init__.py
-        - pipeline/cli.py
-        - pipeline/clitools.py
         - pipeline/errors.py
-        - pipeline/extract.py
-        - pipeline/logs.py
-        - pipeline/params.py
-        - pipeline/perception.py
-        - pipeline/tables.py
         - pipeline/transforms.py
+        - pipeline/io
+        - pipeline/perception
+        - pipeline/learn/__init__.py
+        - pipeline/learn/dataset.py
+        - pipeline/cli/__init__.py
+        - pipeline/cli/common.py
+        - pipeline/cli/main.py
+        - pipeline/cli/extract.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/extract.py
       params:
         - extract
       outs:
@@ -46,20 +53,21 @@ stages:
   fit:
     foreach: ${scenarios}
     do:
-      cmd: pipeline fit datasets/extracted/${item} -o datasets/models/${item} --params params.yaml
+      cmd: pipeline fit datasets/extracted/${item} -o datasets/models/${item} --force --params params.yaml
       deps:
         - datasets/extracted/${item}
         - pipeline/__init__.py
-        - pipeline/cli.py
-        - pipeline/clitools.py
         - pipeline/errors.py
-        - pipeline/fit.py
-        - pipeline/gp.py
-        - pipeline/logs.py
-        - pipeline/models.py
-        - pipeline/params.py
-        - pipeline/tables.py
         - pipeline/transforms.py
+        - pipeline/io
+        - pipeline/learn
+        - pipeline/cli/__init__.py
+        - pipeline/cli/common.py
+        - pipeline/cli/main.py
+        - pipeline/cli/fit.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/fit.py
+        - pipeline/stages/select.py
       params:
         - fit
       outs:  # select writes schema.json into the same directory
@@ -76,52 +84,31 @@ stages:
         - datasets/models/${item}/fit.json
         - datasets/models/${item}/models
         - pipeline/__init__.py
-        - pipeline/cli.py
-        - pipeline/clitools.py
         - pipeline/errors.py
-        - pipeline/fit.py
-        - pipeline/gp.py
-        - pipeline/logs.py
-        - pipeline/models.py
-        - pipeline/params.py
-        - pipeline/schema.py
-        - pipeline/select.py
-        - pipeline/structure.py
-        - pipeline/tables.py
         - pipeline/transforms.py
+        - pipeline/io
+        - pipeline/learn
+        - pipeline/cli/__init__.py
+        - pipeline/cli/common.py
+        - pipeline/cli/main.py
+        - pipeline/cli/fit.py
+        - pipeline/stages/__init__.py
+        - pipeline/stages/select.py
       params:
         - select
       outs:
         - datasets/models/${item}/schema.json
 
-  # From scratch (the monitor learns its schema from the first detect.learn_steps steps), not
-  # from select's schema: see "The DVC pipeline" in the README. detect extracts the log itself
-  # into its own cache (keyed on the log's content), which is this stage's uncached output.
+  # From scratch (the monitor learns its schema from the first detect.learn_steps steps of the
+  # extraction), not from select's schema: see docs/explanation.md.
   detect:
     foreach: ${scenarios}
     do:
       cmd: >-
-        pipeline detect datasets/logs/${item}.mcap -o reports/${item}
-        --cache datasets/detect-cache/${item} --no-report --params params.yaml
+        pipeline detect datasets/extracted/${item} -o reports/${item} --no-report --force --params params.yaml
       deps:
-        - datasets/logs/${item}.mcap
-        - pipeline/__init__.py
-        - pipeline/cli.py
-        - pipeline/clitools.py
-        - pipeline/detect.py
-        - pipeline/errors.py
-        - pipeline/extract.py
-        - pipeline/fit.py
-        - pipeline/gp.py
-        - pipeline/logs.py
-        - pipeline/models.py
-        - pipeline/monitor.py
-        - pipeline/params.py
-        - pipeline/perception.py
-        - pipeline/schema.py
-        - pipeline/structure.py
-        - pipeline/tables.py
-        - pipeline/transforms.py
+        - datasets/extracted/${item}
+        - pipeline
       params:
         - detect
       outs:
@@ -129,8 +116,8 @@ stages:
         - reports/${item}/timeline.parquet
         - reports/${item}/summary.json
         - reports/${item}/trees.json
-        - datasets/detect-cache/${item}:
-            cache: false
+        - reports/${item}/candidates.parquet
+        - reports/${item}/models
 
   metrics:
     foreach: ${scenarios}
@@ -146,24 +133,7 @@ stages:
         - datasets/models/${item}/schema.json
         - reports/${item}/events.json
         - reports/${item}/timeline.parquet
-        - pipeline/__init__.py
-        - pipeline/cli.py
-        - pipeline/clitools.py
-        - pipeline/detect.py
-        - pipeline/errors.py
-        - pipeline/evaluate.py
-        - pipeline/extract.py
-        - pipeline/fit.py
-        - pipeline/gp.py
-        - pipeline/logs.py
-        - pipeline/metrics.py
-        - pipeline/models.py
-        - pipeline/monitor.py
-        - pipeline/perception.py
-        - pipeline/schema.py
-        - pipeline/structure.py
-        - pipeline/tables.py
-        - pipeline/transforms.py
+        - pipeline
       metrics:
         - reports/${item}/metrics.json
       plots:
@@ -176,42 +146,25 @@ stages:
             y: models_held
             title: ${item}, local models held by the monitor
 
-  # The report reads the run, the log and the extraction the run names, and the benchmark results.
+  # The report reads the run, the extraction and the log the run names (to draw a few camera frames
+  # with what extract found in them), and the benchmark results; it detects and fits nothing.
   report:
     foreach: ${scenarios}
     do:
       cmd: pipeline report reports/${item} --benchmarks reports/benchmarks
       deps:
         - datasets/logs/${item}.mcap
-        - datasets/detect-cache/${item}
+        - datasets/extracted/${item}
         - reports/${item}/events.json
         - reports/${item}/summary.json
         - reports/${item}/timeline.parquet
         - reports/${item}/trees.json
+        - reports/${item}/candidates.parquet
+        - reports/${item}/models
         - reports/benchmarks/fig15.json
         - reports/benchmarks/table1.json
         - reports/benchmarks/table2.json
-        - pipeline/__init__.py
-        - pipeline/cli.py
-        - pipeline/clitools.py
-        - pipeline/detect.py
-        - pipeline/errors.py
-        - pipeline/extract.py
-        - pipeline/fit.py
-        - pipeline/gp.py
-        - pipeline/logs.py
-        - pipeline/models.py
-        - pipeline/monitor.py
-        - pipeline/perception.py
-        - pipeline/report.py
-        - pipeline/report_benchmarks.py
-        - pipeline/report_figures.py
-        - pipeline/report_frames.py
-        - pipeline/report_html.py
-        - pipeline/schema.py
-        - pipeline/structure.py
-        - pipeline/tables.py
-        - pipeline/transforms.py
+        - pipeline
       outs:
         - reports/${item}/report.html
 

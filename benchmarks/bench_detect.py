@@ -17,13 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.analytic import analytic_document
-from pipeline.extract import extract
-from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
-from pipeline.logs import LogReader
+from pipeline.io.logs import LogReader
+from pipeline.learn.analytic import analytic_document
+from pipeline.learn.candidates import FitParams, fit_candidates
+from pipeline.learn.dataset import dataset_from_tables
+from pipeline.learn.schema import BodySchema
+from pipeline.learn.structure import NoValidTreeError, candidates_from_rows, select_tree
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
-from pipeline.schema import BodySchema
-from pipeline.structure import NoValidTreeError, candidates_from_rows, select_tree
+from pipeline.stages.extract import extract
 from recorder.arms import load_arm
 from recorder.babble import (
     PAPER_NOISE_DEG_PER_AXIS,
@@ -50,7 +51,7 @@ def main() -> None:
                               noise_mm=PAPER_NOISE_MM_PER_AXIS, noise_deg=PAPER_NOISE_DEG_PER_AXIS,
                               dropout=0.1, teleport=True), log)
         ex = extract(log)
-        ds = dataset_from_tables(ex.observations, ex.actions, ex.summary["parts"])
+        ds = dataset_from_tables(ex.observations, ex.actions, ex.summary.parts)
         engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
         steps = list(dataset_steps(ds))
         params = MonitorParams()

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 from threadpoolctl import threadpool_limits
 
-from pipeline.extract import extract
+from pipeline.stages.extract import extract
 from recorder.arms import load_arm
 from recorder.babble import ObserveMode, RecordSettings, record
 from recorder.scenarios import load_scenario

@@ -31,8 +31,14 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, Kernel, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as Constant
 
-from pipeline.gp import GPGrid, HeldOutErrors, evaluate, fit_batch, heldout_errors, vector_from_transform
-from pipeline.transforms import invert
+from pipeline.learn.gp import (
+    GPGrid,
+    HeldOutErrors,
+    evaluate,
+    fit_batch,
+    heldout_errors,
+)
+from pipeline.transforms import invert, vector_from_transform
 
 N_JOINTS = 7
 N_PARTS = 10  # observed parts; the camera is part 0 of the pairs

@@ -24,14 +24,15 @@ import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from pipeline import logs as L
-from pipeline.perception import (
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.perception.images import decode_gray
+from pipeline.perception.markers import (
     CornerRefinement,
     FiducialLayout,
     PartObservation,
     PerceptionParams,
     PoseMethod,
-    decode_gray,
     detect_markers,
     detect_parts,
     layout_from_json,
@@ -57,15 +58,15 @@ def gray_from_png(data: bytes) -> np.ndarray:
 
 def load_frames(path: Path) -> tuple[FiducialLayout, list[Frame]]:
     reader = L.LogReader(path)
-    layout = layout_from_json(reader.header().json_attachment(L.ATTACHMENT_FIDUCIALS))
+    layout = layout_from_json(reader.header().json_attachment(C.ATTACHMENT_FIDUCIALS))
     frames: list[Frame] = []
     K = dist = None
     truth: dict[int, dict[str, np.ndarray]] = {}
-    for msg in reader.messages([L.TOPIC_IMAGE, L.TOPIC_CAMERA_INFO, L.TOPIC_GROUND_TRUTH]):
-        if msg.topic == L.TOPIC_CAMERA_INFO:
+    for msg in reader.messages([C.TOPIC_IMAGE, C.TOPIC_CAMERA_INFO, C.TOPIC_GROUND_TRUTH]):
+        if msg.topic == C.TOPIC_CAMERA_INFO:
             K = np.array(msg.message.k, dtype=np.float64).reshape(3, 3)
             dist = np.array(msg.message.d, dtype=np.float64)
-        elif msg.topic == L.TOPIC_GROUND_TRUTH:
+        elif msg.topic == C.TOPIC_GROUND_TRUTH:
             truth[msg.log_time_ns] = poses_from_tf(msg.message)
         elif K is not None and msg.log_time_ns in truth:
             frames.append(Frame(bytes(msg.message.data), K, dist, truth.pop(msg.log_time_ns)))  # type: ignore[arg-type]

@@ -17,11 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import logs as L
-from pipeline.extract import extract, write_outputs
-from pipeline.fit import FitParams, dataset_from_tables, run_fit, split_steps
-from pipeline.schema import BodySchema
-from pipeline.select import run_select
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.io.extracted import write_extracted
+from pipeline.io.schemas import load_schema
+from pipeline.learn.candidates import FitParams
+from pipeline.learn.dataset import dataset_from_tables, split_steps
+from pipeline.stages.extract import extract
+from pipeline.stages.fit import run_fit
+from pipeline.stages.select import run_select
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
 from recorder.babble import (
@@ -58,15 +62,15 @@ def main() -> None:
                 log = tmp / "log.mcap"
                 record(arm, load_scenario("babble", arm), settings, log)
                 result = extract(log)
-                write_outputs(result, tmp / "ex")
+                write_extracted(result, tmp / "ex")
                 # the paper's thresholds belong to the paper's noise; rendered frames are far less noisy
                 run_fit(tmp / "ex", tmp / "m", FitParams(theta_auto=not synthetic))
                 doc = run_select(tmp / "m")
-                schema = BodySchema.load(tmp / "m")
-                ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
-                ee = doc["end_effector"]
+                schema = load_schema(tmp / "m")
+                ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+                ee = doc.end_effector
                 truth = [poses_from_tf(m.message)
-                         for m in L.LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
+                         for m in L.LogReader(log).messages([C.TOPIC_GROUND_TRUTH])]
                 test = np.flatnonzero(split_steps(len(ds.steps), FitParams().test_every))
                 pred = schema.predict(ds.actions[test], [ee])[ee]
                 k = ds.part_index(ee)

@@ -18,12 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import logs as L
 from pipeline.errors import BodySchemaError
-from pipeline.evaluate import structure_mismatches
-from pipeline.extract import extract
-from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
-from pipeline.select import schema_from_candidates
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.learn.candidates import FitParams, fit_candidates
+from pipeline.learn.dataset import dataset_from_tables
+from pipeline.learn.evaluate import structure_mismatches
+from pipeline.learn.schema import schema_from_candidates
+from pipeline.stages.extract import extract
 from recorder.arms import load_arm
 from recorder.babble import (
     PAPER_NOISE_3D_DEG,
@@ -79,9 +81,9 @@ def main() -> None:
                         noise_deg=PAPER_NOISE_DEG_PER_AXIS if synthetic else 0.0,
                         dropout=0.1 if synthetic else 0.0, teleport=True)
                     record(arm, scen, settings, log)
-                    truth = L.LogReader(log).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+                    truth = L.LogReader(log).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
                     result = extract(log)
-                    ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
+                    ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
                     auto = not synthetic  # paper thresholds for paper noise; rendered frames: 3 sigma from the data
                     first = next((n for n in prefixes if exact_structure(ds, n, truth, tmp / f"m{seed}_{n}", auto)), None)
                     if first == args.steps or (first is not None

@@ -21,20 +21,21 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import logs as L
-from pipeline.analytic import analytic_document
+from pipeline.control.ik import solve_ik
 from pipeline.errors import BodySchemaError
-from pipeline.extract import extract
-from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
-from pipeline.schema import BodySchema
-from pipeline.select import schema_from_candidates
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.io.benchmarks import write_benchmark
+from pipeline.learn.analytic import analytic_document
+from pipeline.learn.candidates import FitParams, fit_candidates
+from pipeline.learn.dataset import dataset_from_tables
+from pipeline.learn.schema import BodySchema, schema_from_candidates
+from pipeline.stages.extract import extract
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
 from recorder.babble import (
@@ -79,9 +80,9 @@ def main() -> None:
                                              noise_mm=per_axis_mm, noise_deg=per_axis_deg, teleport=True), log)
             result = extract(log)
             exact = BodySchema.from_document(analytic_document(L.LogReader(log).header()), tmp)
-            ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
+            ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
             truth = [poses_from_tf(m.message)
-                     for m in L.LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
+                     for m in L.LogReader(log).messages([C.TOPIC_GROUND_TRUTH])]
             test = np.arange(max(SAMPLES), max(SAMPLES) + N_TEST)
             ee = "gripper"
             k = ds.part_index(ee)
@@ -96,7 +97,7 @@ def main() -> None:
                 errors[n] += [float(np.linalg.norm(pred[j, :3, 3] - truth[i][ee][:3, 3])) for j, i in enumerate(test)]
                 for i in test:
                     target = truth[i][ee][:3, 3]
-                    angles = schema.solve_ik(target, part=ee).actions
+                    angles = solve_ik(schema, target, part=ee).actions
                     control[n].append(float(np.linalg.norm(exact.predict(angles, [ee])[ee][:3, 3] - target)))
     obs_noise = float(np.mean(noise))
     print(f"Fig. 15: sturm2, fast mode, {PAPER_NOISE_3D_MM:.0f} mm RMS position noise (the paper's), "
@@ -121,22 +122,21 @@ def main() -> None:
                 w.writerow([*r, obs_noise * 1e3])
     if args.json:
         ns = [float(r[0]) for r in rows]
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
-            "name": "fig15", "title": f"Fig. 15: sturm2, fast mode at the paper's noise, {args.seeds} seeds",
-            "command": "python benchmarks/fig15_prediction.py " + " ".join(sys.argv[1:]),
-            "columns": ["N samples", "schema found", "prediction error (mm)", "prediction / noise",
-                        "control error (mm)", "control / noise"],
-            "rows": [[str(r[0]), f"{r[1]:.0%}", f"{r[2]:.1f}", f"{r[3]:.2f}", f"{r[4]:.1f}", f"{r[5]:.2f}"]
-                     for r in rows],
-            "notes": [f"observation noise (mean end-effector localisation error): {obs_noise * 1e3:.1f} mm; paper 44 mm",
-                      "paper: prediction below the observation noise after about 7-15 samples; control error about "
-                      "the perception noise (~50 mm)"],
-            "curves": [{"label": label, "x": ns, "y": [r[k] for r in rows], "x_label": "samples N",
-                        "y_label": "error (mm)"}
-                       for label, k in (("prediction", 2), ("control", 4))]
-                      + [{"label": "observation noise", "x": ns, "y": [obs_noise * 1e3] * len(ns),
-                          "x_label": "samples N", "y_label": "error (mm)"}]}, indent=1))
+        write_benchmark(
+            args.json, name="fig15", title=f"Fig. 15: sturm2, fast mode at the paper's noise, {args.seeds} seeds",
+            script="benchmarks/fig15_prediction.py",
+            columns=["N samples", "schema found", "prediction error (mm)", "prediction / noise",
+                     "control error (mm)", "control / noise"],
+            rows=[[str(r[0]), f"{r[1]:.0%}", f"{r[2]:.1f}", f"{r[3]:.2f}", f"{r[4]:.1f}", f"{r[5]:.2f}"] for r in rows],
+            notes=[f"observation noise (mean end-effector localisation error): {obs_noise * 1e3:.1f} mm; paper 44 mm",
+                   "paper: prediction below the observation noise after about 7-15 samples; control error about "
+                   "the perception noise (~50 mm)"],
+            curves=[{"label": label, "x": ns, "y": [r[k] for r in rows], "x_label": "samples N",
+                     "y_label": "error (mm)"} for label, k in (("prediction", 2), ("control", 4))]
+            + [{"label": "observation noise", "x": ns, "y": [obs_noise * 1e3] * len(ns), "x_label": "samples N",
+                "y_label": "error (mm)"}],
+            figures={"samples": [int(r[0]) for r in rows], "prediction_error_mm": [r[2] for r in rows],
+                     "control_error_mm": [r[4] for r in rows], "observation_noise_mm": obs_noise * 1e3})
 
 
 if __name__ == "__main__":

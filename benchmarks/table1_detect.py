@@ -16,22 +16,20 @@ the table (our rows beside the paper's) as a benchmark result for `pipeline repo
 from __future__ import annotations
 
 import argparse
-import json
-import shlex
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import logs as L
-from pipeline.analytic import analytic_document
-from pipeline.detect import ground_truth_events, match_events
-from pipeline.extract import extract
-from pipeline.fit import dataset_from_tables
-from pipeline.logs import LogReader
+from pipeline.io import contracts as C
+from pipeline.io.benchmarks import write_benchmark
+from pipeline.io.logs import LogReader
+from pipeline.learn.analytic import analytic_document
+from pipeline.learn.dataset import dataset_from_tables
+from pipeline.learn.schema import BodySchema
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
-from pipeline.schema import BodySchema
+from pipeline.stages.detect import match_events
+from pipeline.stages.extract import extract
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
 from recorder.babble import (
@@ -63,8 +61,7 @@ def replay(ds, params: MonitorParams, schema: BodySchema | None):  # type: ignor
     monitor = Monitor(schema, params=params) if schema is not None else Monitor(params=params, parts=list(ds.parts))
     ee = []
     for step, actions, obs in dataset_steps(ds):
-        monitor.update(step, actions, obs)
-        ee.append(monitor.last_status.end_effector_error_t)
+        ee.append(monitor.update(step, actions, obs).status.end_effector_error_t)
     return monitor.events, np.array(ee)
 
 
@@ -76,7 +73,7 @@ def rows_to_run(paper: MonitorParams, ours: MonitorParams, engineered: BodySchem
 def observation_noise(log: Path, ds, part: str) -> float:  # type: ignore[no-untyped-def]
     """RMS 3D error (m) of the part's observed position against the ground truth, over the steps seen."""
     truth = [poses_from_tf(m.message)
-             for m in LogReader(log).messages([L.TOPIC_GROUND_TRUTH])]
+             for m in LogReader(log).messages([C.TOPIC_GROUND_TRUTH])]
     k = ds.part_index(part)
     d = [np.linalg.norm(ds.poses[k, i, :3, 3] - truth[int(s)][part][:3, 3]) for i, s in enumerate(ds.steps)
          if ds.seen[k, i]]
@@ -127,12 +124,12 @@ def main() -> None:
                 log = tmp / f"{scenario}-{seed}.mcap"
                 record(arm, load_scenario(scenario, arm), settings(400, seed), log)
                 result = extract(log)
-                ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
-                truth = ground_truth_events(log)
+                ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+                truth = result.summary.ground_truth_events or []
                 noise.append(observation_noise(log, ds, engineered.end_effector) * 1e3)
                 for name, params, schema in rows_to_run(paper_params, ours, engineered):
                     events, ee = replay(ds, params, schema)
-                    m = match_events(events, truth, int(ds.steps[-1]))["matched"]
+                    m = [r.model_dump() for r in match_events(events, truth, int(ds.steps[-1])).matched]
                     vis, delay, fail, rep, again, err = rows[name]
                     vis.append(float(ds.seen[1:].mean()))
                     delay.append(m[0]["delay"])
@@ -161,7 +158,7 @@ def main() -> None:
             log = tmp / f"babble-{seed}.mcap"
             record(arm, load_scenario("babble", arm), settings(1000, 500 + seed), log)
             result = extract(log)
-            ds = dataset_from_tables(result.observations, result.actions, result.summary["parts"])
+            ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
             for name, params, schema in rows_to_run(paper_params, ours, engineered):
                 events, _ = replay(ds, params, schema)
                 false[name] += len(events)
@@ -177,19 +174,10 @@ def main() -> None:
 
 
 def write_result(args: argparse.Namespace, rows: list[list[str]], notes: list[str]) -> None:
-    """The table as a benchmark result (name, title, command, columns, rows, notes), written atomically."""
-    argv = sys.argv[1:]
-    if "--json" in argv:  # the command that reproduces the table, without where it was written
-        k = argv.index("--json")
-        argv = argv[:k] + argv[k + 2:]
-    argv = [a for a in argv if not a.startswith("--json=")]
-    doc = {"name": "table1", "title": "Table 1: recovery after a failure, its repair and the same failure again",
-           "command": " ".join(["python benchmarks/table1_detect.py", *map(shlex.quote, argv)]),
-           "columns": COLUMNS, "rows": rows, "notes": notes}
-    args.json_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.json_path.with_name(f".{args.json_path.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    tmp.replace(args.json_path)
+    """The table as a benchmark result, written atomically."""
+    write_benchmark(args.json_path, name="table1",
+                    title="Table 1: recovery after a failure, its repair and the same failure again",
+                    script="benchmarks/table1_detect.py", columns=COLUMNS, rows=rows, notes=notes)
 
 
 if __name__ == "__main__":

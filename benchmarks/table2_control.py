@@ -28,7 +28,6 @@ errors (the paper's "two standard deviations of the errors obtained on 20 runs" 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -37,14 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.analytic import analytic_document
-from pipeline.extract import extract
-from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
-from pipeline.logs import LogReader
+from pipeline.io.benchmarks import write_benchmark
+from pipeline.io.logs import LogReader
+from pipeline.learn.analytic import analytic_document
+from pipeline.learn.candidates import FitParams, fit_candidates
+from pipeline.learn.dataset import dataset_from_tables
+from pipeline.learn.schema import BodySchema, schema_from_candidates
+from pipeline.learn.structure import NoValidTreeError
 from pipeline.monitor import Monitor, MonitorParams
-from pipeline.schema import BodySchema
-from pipeline.select import schema_from_candidates
-from pipeline.structure import NoValidTreeError
+from pipeline.stages.extract import extract
 from recorder.arms import load_arm
 from recorder.babble import (
     PAPER_NOISE_DEG_PER_AXIS,
@@ -109,9 +109,9 @@ def main() -> None:
             log = tmp / f"learn-{run}.mcap"
             record(arm, healthy, settings(args.mode, args.learn_steps, run), log)
             ex = extract(log)
-            ds = dataset_from_tables(ex.observations, ex.actions, ex.summary["parts"])
+            ds = dataset_from_tables(ex.observations, ex.actions, ex.summary.parts)
             cs = fit_candidates(ds, fit_params)
-            learned = schema_from_candidates(cs, ds, tmp / f"m{run}")
+            learned = schema_from_candidates(cs, ds)
             if camera:  # the paper's 150 mm / 45 deg belong to its 44 mm noise: judge by 3 sigma of ours
                 monitor_params = MonitorParams(theta_t=cs.theta_t, theta_r_deg=float(np.degrees(cs.theta_r)),
                                                trim=0.2)
@@ -158,11 +158,8 @@ def main() -> None:
     for n in notes:
         print(f"  {n}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
-            "name": "table2" if not camera else "table2-camera", "title": title,
-            "command": "python benchmarks/table2_control.py " + " ".join(sys.argv[1:]),
-            "columns": columns, "rows": rows, "notes": notes}, indent=1))
+        write_benchmark(args.json, name="table2" if not camera else "table2-camera", title=title,
+                        script="benchmarks/table2_control.py", columns=columns, rows=rows, notes=notes)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,10 @@ from scipy.spatial.transform import Rotation
 # OpenGL cameras look down -Z with +Y up; OpenCV's optical frame looks down +Z with +Y down.
 CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
+CAMERA_FRAME = "camera_optical"
+"""The camera's optical frame (OpenCV convention): the root of every body schema, a virtual body part
+whose pose is the identity at every step."""
+
 
 def matrix_from_pose(translation: Any, quat_xyzw: Any) -> np.ndarray:
     """Transform(s) from translation ``(..., 3)`` and quaternion ``(..., 4)`` (x, y, z, w)."""
@@ -79,10 +83,43 @@ def invert(transform: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(rotation: np.ndarray) -> np.ndarray:
-    """Geodesic angle (radians) of rotation matrices ``(..., 3, 3)``."""
+    """Geodesic angle (radians) of rotation matrices ``(..., 3, 3)``.
+
+    Uses ``atan2(|sin|, cos)`` rather than ``arccos`` of the trace, which loses half the digits for
+    small angles (held-out errors are small angles)."""
     r = np.asarray(rotation, dtype=np.float64)
     cos = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.arccos(np.clip(cos, -1.0, 1.0))
+    skew = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], axis=-1)
+    return np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), cos)
+
+
+def geodesic_angle(rotation_a: np.ndarray, rotation_b: np.ndarray) -> np.ndarray:
+    """Angle (radians) of ``rotation_a^T rotation_b`` for rotations ``(..., 3, 3)``."""
+    return rotation_angle(np.swapaxes(rotation_a, -1, -2) @ rotation_b)
+
+
+def pose_errors(predicted: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m) and geodesic rotation (rad) errors of transforms ``(..., 4, 4)``."""
+    p = np.asarray(predicted, dtype=np.float64)
+    o = np.asarray(observed, dtype=np.float64)
+    return np.linalg.norm(p[..., :3, 3] - o[..., :3, 3], axis=-1), geodesic_angle(p[..., :3, :3], o[..., :3, :3])
+
+
+def vector_from_transform(transform: np.ndarray) -> np.ndarray:
+    """12-vectors ``(..., 12)`` (rotation row-major, then translation) of transforms ``(..., 4, 4)``."""
+    t = np.asarray(transform, dtype=np.float64)
+    return np.concatenate([t[..., :3, :3].reshape(*t.shape[:-2], 9), t[..., :3, 3]], axis=-1)
+
+
+def transform_from_vector(vector: np.ndarray) -> np.ndarray:
+    """Transforms ``(..., 4, 4)`` from 12-vectors ``(..., 12)``, the rotation part projected to the
+    nearest proper rotation by SVD (for a mean of rotations this is the chordal mean)."""
+    v = np.asarray(vector, dtype=np.float64)
+    out = np.zeros((*v.shape[:-1], 4, 4))
+    out[..., :3, :3] = project_to_rotation(v[..., :9].reshape(*v.shape[:-1], 3, 3))
+    out[..., :3, 3] = v[..., 9:12]
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def project_to_rotation(matrix: np.ndarray) -> np.ndarray:

@@ -15,9 +15,10 @@ import cv2
 import numpy as np
 
 from pipeline import __version__
-from pipeline import logs as L
 from pipeline.errors import ConfigError
-from pipeline.transforms import matrix_from_rotvec, pose_from_matrix, transform_to_ros
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.transforms import CAMERA_FRAME, matrix_from_rotvec, pose_from_matrix, transform_to_ros
 
 from .arms import ArmModel, validate_camera
 from .fiducials import layout
@@ -134,7 +135,7 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
         if seen.keep is not None:
             observed += seen.keep
         for e in step_events:
-            writer.write(L.TOPIC_EVENTS, L.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, t_ns)
+            writer.write(C.TOPIC_EVENTS, C.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, t_ns)
             events_out.append(e)
         if (step + 1) % settings.chunk_steps == 0:
             writer.flush()
@@ -165,21 +166,21 @@ def write_step(writer: L.LogWriter, sim: Simulation, settings: RecordSettings, r
     t_ns = sim.t_ns
     joints = sim.arm.commanded_joints
     parts = [f.part for f in sim.arm.fiducials]
-    writer.write(L.TOPIC_COMMAND, L.TYPE_JOINT_STATE, _joint_state(t_ns, joints, [command[j] for j in joints]), t_ns)
-    writer.write(L.TOPIC_JOINT_STATE, L.TYPE_JOINT_STATE,
+    writer.write(C.TOPIC_COMMAND, C.TYPE_JOINT_STATE, _joint_state(t_ns, joints, [command[j] for j in joints]), t_ns)
+    writer.write(C.TOPIC_JOINT_STATE, C.TYPE_JOINT_STATE,
                  _joint_state(t_ns, joints, sim.joint_positions(joints).tolist()), t_ns)
-    writer.write(L.TOPIC_GROUND_TRUTH, L.TYPE_TF, _tf_message(t_ns, parts, cam_from_parts), t_ns)
-    writer.write(L.TOPIC_CAMERA_INFO, L.TYPE_CAMERA_INFO, camera_info(t_ns, sim.camera), t_ns)
+    writer.write(C.TOPIC_GROUND_TRUTH, C.TYPE_TF, _tf_message(t_ns, parts, cam_from_parts), t_ns)
+    writer.write(C.TOPIC_CAMERA_INFO, C.TYPE_CAMERA_INFO, camera_info(t_ns, sim.camera), t_ns)
     if settings.observe is ObserveMode.CAMERA:
         rgb = sim.render()
-        writer.write(L.TOPIC_IMAGE, L.TYPE_COMPRESSED_IMAGE,
+        writer.write(C.TOPIC_IMAGE, C.TYPE_COMPRESSED_IMAGE,
                      _compressed_image(t_ns, rgb, settings.image_format, settings.jpeg_quality), t_ns)
         return StepObservation(rgb, {}, None)
     keep = rng_obs.random(len(parts)) >= settings.dropout
     noisy = [_noisy(m, rng_obs, settings.noise_mm / 1000.0, np.radians(settings.noise_deg)) for m in cam_from_parts]
     names = [p for p, k in zip(parts, keep) if k]
     kept = [m for m, k in zip(noisy, keep) if k]
-    writer.write(L.TOPIC_OBSERVED, L.TYPE_TF, _tf_message(t_ns, names, kept), t_ns)
+    writer.write(C.TOPIC_OBSERVED, C.TYPE_TF, _tf_message(t_ns, names, kept), t_ns)
     return StepObservation(None, dict(zip(names, kept)), keep)
 
 
@@ -271,7 +272,7 @@ def _joint_state(t_ns: int, names: tuple[str, ...], positions: list[float]) -> d
 
 
 def _tf_message(t_ns: int, names: list[str], cam_from_parts: list[np.ndarray]) -> dict[str, Any]:
-    return {"transforms": [{"header": L.header(t_ns, L.CAMERA_FRAME), "child_frame_id": n,
+    return {"transforms": [{"header": L.header(t_ns, CAMERA_FRAME), "child_frame_id": n,
                             "transform": transform_to_ros(m)} for n, m in zip(names, cam_from_parts)]}
 
 
@@ -279,7 +280,7 @@ def camera_info(t_ns: int, cam: CameraModel) -> dict[str, Any]:
     k = cam.K
     p = np.zeros((3, 4))
     p[:, :3] = k
-    return {"header": L.header(t_ns, L.CAMERA_FRAME), "height": cam.height, "width": cam.width,
+    return {"header": L.header(t_ns, CAMERA_FRAME), "height": cam.height, "width": cam.width,
             "distortion_model": "plumb_bob", "d": [0.0] * 5, "k": k.flatten().tolist(),
             "r": np.eye(3).flatten().tolist(), "p": p.flatten().tolist(), "binning_x": 0, "binning_y": 0,
             "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}
@@ -292,7 +293,7 @@ def _compressed_image(t_ns: int, rgb: np.ndarray, fmt: str, quality: int) -> dic
     else:
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
     assert ok
-    return {"header": L.header(t_ns, L.CAMERA_FRAME), "format": fmt, "data": buf.tobytes()}
+    return {"header": L.header(t_ns, CAMERA_FRAME), "format": fmt, "data": buf.tobytes()}
 
 
 # --- header: metadata and attachments --------------------------------------------------------
@@ -301,7 +302,7 @@ def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: 
     parts = [f.part for f in arm.fiducials]
     noise = {"mode": settings.observe.value, "translation_sigma_mm_per_axis": settings.noise_mm,
              "rotation_sigma_deg_per_axis": settings.noise_deg, "dropout": settings.dropout}
-    writer.add_metadata(L.METADATA_RECORDING, {
+    writer.add_metadata(C.METADATA_RECORDING, {
         "arm": arm.name, "arm_source": arm.source_kind, "scenario": scenario.name, "seed": str(settings.seed),
         "steps": str(settings.steps), "observe": settings.observe.value,
         "noise_mm": str(settings.noise_mm), "noise_deg": str(settings.noise_deg), "dropout": str(settings.dropout),
@@ -311,16 +312,16 @@ def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: 
         "motion": "teleport" if settings.teleport else "drive", **(extra or {}),
     })
     cam = sim.camera
-    writer.add_attachment(L.ATTACHMENT_FIDUCIALS, json.dumps(layout(arm.fiducials), indent=1).encode(), "application/json")
-    writer.add_attachment(L.ATTACHMENT_CAMERA, json.dumps({
-        "frame_id": L.CAMERA_FRAME, "width": cam.width, "height": cam.height, "k": cam.K.flatten().tolist(),
+    writer.add_attachment(C.ATTACHMENT_FIDUCIALS, json.dumps(layout(arm.fiducials), indent=1).encode(), "application/json")
+    writer.add_attachment(C.ATTACHMENT_CAMERA, json.dumps({
+        "frame_id": CAMERA_FRAME, "width": cam.width, "height": cam.height, "k": cam.K.flatten().tolist(),
         "distortion_model": "plumb_bob", "d": [0.0] * 5}, indent=1).encode(), "application/json")
-    writer.add_attachment(L.ATTACHMENT_URDF, arm.urdf_text.encode(), "application/xml")
-    writer.add_attachment(L.ATTACHMENT_ARM_SPEC, arm.source_text.encode(), "application/yaml")
-    writer.add_attachment(L.ATTACHMENT_SCENARIO, scenario.source_text.encode(), "application/yaml")
+    writer.add_attachment(C.ATTACHMENT_URDF, arm.urdf_text.encode(), "application/xml")
+    writer.add_attachment(C.ATTACHMENT_ARM_SPEC, arm.source_text.encode(), "application/yaml")
+    writer.add_attachment(C.ATTACHMENT_SCENARIO, scenario.source_text.encode(), "application/yaml")
     t, q = pose_from_matrix(cam.world_from_cam)
     paths = joints_to_root(arm)
-    writer.add_attachment(L.ATTACHMENT_GROUND_TRUTH, json.dumps({
+    writer.add_attachment(C.ATTACHMENT_GROUND_TRUTH, json.dumps({
         "commanded_joints": list(arm.commanded_joints),
         "hidden_joints": sim.hidden_joints,
         "parts": {f.part: {"link": f.link, "joints_to_root": paths[f.link],

@@ -10,7 +10,7 @@ import click
 import numpy as np
 
 from pipeline import __version__
-from pipeline.clitools import run
+from pipeline.cli.common import run
 from pipeline.errors import ConfigError, OutputError
 
 from .arms import builtin_arm_description, builtin_arm_names, load_arm
@@ -135,7 +135,7 @@ def _settings(steps: int, seed: int, observe: str, noise_preset: str | None, noi
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors: int, part: str | None, seed: int,
                        output: Path, force: bool) -> None:
-    from pipeline.tables import write_json
+    from pipeline.io.files import write_json
 
     from .follow import make_trajectory
 
@@ -187,10 +187,12 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
                    motion: str, output: Path, state_out: Path | None, params_file: Path | None, force: bool,
                    as_json: bool) -> None:
-    from pipeline.control import load_schema
-    from pipeline.monitor import STATE_JSON, Monitor, MonitorParams
-    from pipeline.params import stage_params
-    from pipeline.schema import BodySchema
+    from pipeline.io.params import stage_params
+    from pipeline.io.schemas import load_schema
+    from pipeline.io.state import STATE_JSON, load_monitor, save_monitor
+    from pipeline.learn.schema import BodySchema
+    from pipeline.monitor import Monitor, MonitorParams
+    from pipeline.stages.control import load_control_schema
 
     from .follow import FollowSettings, follow, load_trajectory
 
@@ -202,9 +204,9 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
     monitor_params = stage_params(MonitorParams, "detect", params_file, {})
     model: BodySchema | Monitor
     if adapting:
-        model = Monitor.load(schema_dir) if is_state else Monitor(load_schema(schema_dir), params=monitor_params)
+        model = load_monitor(schema_dir) if is_state else Monitor(load_schema(schema_dir), params=monitor_params)
     else:
-        model = load_schema(schema_dir)
+        model = load_control_schema(schema_dir)
     if state_out is not None and not isinstance(model, Monitor):
         raise ConfigError("--state-out saves an adapting monitor; add --adapt")
     fs = FollowSettings(record=settings, adapt_steps=adapt_steps, max_adapt_steps=max(max_adapt_steps, adapt_steps),
@@ -216,7 +218,7 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
         with click.progressbar(length=total, label=f"following with {arm_model.name}", file=sys.stderr) as bar:
             summary = follow(arm_model, scen, model, traj, fs, output, force=force, progress=bar.update)
     if state_out is not None and isinstance(model, Monitor):
-        model.save(state_out)
+        save_monitor(model, state_out)
     e = np.array(summary.errors_m)
     click.echo(f"wrote {summary.path}: {summary.adapt_steps} babbling steps, then {summary.waypoints} waypoints; "
                f"control error {e.mean() * 1e3:.1f} +- {2 * e.std() * 1e3:.1f} mm (mean +- 2 std, ground truth), "

@@ -26,14 +26,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline import logs as L
-from pipeline.control import frame_from_part
+from pipeline.control.following import frame_from_part
+from pipeline.control.ik import IKParams, solve_ik
 from pipeline.errors import BodySchemaError, ConfigError, InputFileError
-from pipeline.ik import IKParams
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.learn.schema import BodySchema
+from pipeline.learn.structure import NoValidTreeError
 from pipeline.monitor import Monitor
-from pipeline.perception import ImageDetector
-from pipeline.schema import BodySchema
-from pipeline.structure import NoValidTreeError
+from pipeline.perception.markers import ImageDetector
+from pipeline.transforms import CAMERA_FRAME
 
 from .arms import ArmModel
 from .babble import (
@@ -49,8 +51,8 @@ from .fiducials import layout
 from .scenarios import Scenario
 from .sim import Simulation
 
-TOPIC_WAYPOINTS = L.TOPIC_WAYPOINTS
-TOPIC_TARGET = L.TOPIC_TARGET
+TOPIC_WAYPOINTS = C.TOPIC_WAYPOINTS
+TOPIC_TARGET = C.TOPIC_TARGET
 TRAJECTORY_FORMAT = "bodyschema-trajectory"
 
 
@@ -60,7 +62,7 @@ class Trajectory:
 
     points: np.ndarray
     part: str
-    frame: str = L.CAMERA_FRAME
+    frame: str = CAMERA_FRAME
     source: str = ""
 
     def to_json(self) -> dict[str, Any]:
@@ -94,7 +96,7 @@ def load_trajectory(path: Path, part: str | None = None) -> Trajectory:
             pts = np.array(doc["waypoints"], dtype=np.float64)
         except (KeyError, TypeError, ValueError):
             raise InputFileError(f"{path}: waypoints must be a list of [x, y, z] in metres") from None
-        traj = Trajectory(pts, part or str(doc["part"]), str(doc.get("frame", L.CAMERA_FRAME)), str(path))
+        traj = Trajectory(pts, part or str(doc["part"]), str(doc.get("frame", CAMERA_FRAME)), str(path))
     if traj.points.ndim != 2 or traj.points.shape[1] != 3 or len(traj.points) == 0 or not np.isfinite(traj.points).all():
         raise InputFileError(f"{path}: waypoints must be a non-empty list of finite [x, y, z] in metres")
     return traj
@@ -207,7 +209,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
         for ev in scenario.at(step):
             e = apply_event(sim, arm, ev, blocked, base_camera)
             e["step"] = step
-            writer.write(L.TOPIC_EVENTS, L.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, sim.t_ns)
+            writer.write(C.TOPIC_EVENTS, C.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, sim.t_ns)
             events_out.append(e)
         sim.drive(sim.actual_targets(command), teleport=rs.teleport)
         truth = sim.cam_from_parts()
@@ -251,7 +253,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
             else:  # mid-repair while following: steer with the last valid tree, and say so
                 schema = last_valid
                 stale += 1
-            result = schema.solve_ik(aim, part=traj.part, frame=traj.frame, start=command, params=settings.ik)
+            result = solve_ik(schema, aim, part=traj.part, frame=traj.frame, start=command, params=settings.ik)
             command = result.actions
             obs, truth = take_step(command)
             t_ns = sim.t_ns
@@ -260,8 +262,8 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
                       "predicted": result.pose[:3, 3].tolist(), "converged": result.converged,
                       "ik_error_m": result.error_t, "predicted_std_m": result.predicted_std_m,
                       "actions": result.actions}
-            writer.write(TOPIC_WAYPOINTS, L.TYPE_STRING, {"data": json.dumps(record, sort_keys=True)}, t_ns)
-            writer.write(TOPIC_TARGET, L.TYPE_POSE_STAMPED, _pose_stamped(t_ns, traj.frame, target), t_ns)
+            writer.write(TOPIC_WAYPOINTS, C.TYPE_STRING, {"data": json.dumps(record, sort_keys=True)}, t_ns)
+            writer.write(TOPIC_TARGET, C.TYPE_POSE_STAMPED, _pose_stamped(t_ns, traj.frame, target), t_ns)
             seen_pose = frame_from_part(obs, traj.frame, traj.part)
             if attempt == settings.corrections:
                 reached = frame_from_part(truth, traj.frame, traj.part)

@@ -10,8 +10,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline import logs as L
 from pipeline.errors import LogFormatError
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
 from pipeline.transforms import matrix_from_pose, poses_from_tf
 
 
@@ -28,9 +29,9 @@ class Visibility:
 
 def marker_visibility(path: Path) -> Visibility:
     reader = L.LogReader(path)
-    layout = reader.header().json_attachment(L.ATTACHMENT_FIDUCIALS)
+    layout = reader.header().json_attachment(C.ATTACHMENT_FIDUCIALS)
     if layout is None:
-        raise LogFormatError(f"{path} has no {L.ATTACHMENT_FIDUCIALS} attachment: record it with the recorder")
+        raise LogFormatError(f"{path} has no {C.ATTACHMENT_FIDUCIALS} attachment: record it with the recorder")
     markers = {}
     for part in layout["parts"]:
         for m in part["markers"]:
@@ -43,10 +44,10 @@ def marker_visibility(path: Path) -> Visibility:
     frames = 0
     seen = {p["name"]: 0 for p in layout["parts"]}
     errors: list[np.ndarray] = []
-    for m in reader.messages([L.TOPIC_CAMERA_INFO, L.TOPIC_GROUND_TRUTH, L.TOPIC_IMAGE]):
-        if m.topic == L.TOPIC_CAMERA_INFO:
+    for m in reader.messages([C.TOPIC_CAMERA_INFO, C.TOPIC_GROUND_TRUTH, C.TOPIC_IMAGE]):
+        if m.topic == C.TOPIC_CAMERA_INFO:
             k = np.array(m.message.k).reshape(3, 3)
-        elif m.topic == L.TOPIC_GROUND_TRUTH:
+        elif m.topic == C.TOPIC_GROUND_TRUTH:
             truth = poses_from_tf(m.message)
         else:
             gray = cv2.imdecode(np.frombuffer(m.message.data, np.uint8), cv2.IMREAD_GRAYSCALE)

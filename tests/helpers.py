@@ -37,7 +37,7 @@ def strip_ground_truth(src: Path, dst: Path) -> None:
     from mcap.stream_reader import StreamReader
     from mcap.writer import Writer
 
-    from pipeline import logs as L
+    from pipeline.io import contracts as C
 
     with open(src, "rb") as f_in, open(dst, "wb") as f_out:
         writer = Writer(f_out)
@@ -46,11 +46,11 @@ def strip_ground_truth(src: Path, dst: Path) -> None:
         channel_ids: dict[int, int] = {}
         schemas: dict[int, Schema] = {}
         for rec in StreamReader(f_in).records:
-            if isinstance(rec, Attachment) and rec.name not in L.GROUND_TRUTH_ATTACHMENTS:
+            if isinstance(rec, Attachment) and rec.name not in C.GROUND_TRUTH_ATTACHMENTS:
                 writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
             elif isinstance(rec, Schema):
                 schemas[rec.id] = rec
-            elif isinstance(rec, Channel) and rec.topic not in L.GROUND_TRUTH_TOPICS:
+            elif isinstance(rec, Channel) and rec.topic not in C.GROUND_TRUTH_TOPICS:
                 s = schemas[rec.schema_id]
                 if s.id not in schema_ids:
                     schema_ids[s.id] = writer.register_schema(s.name, s.encoding, s.data)

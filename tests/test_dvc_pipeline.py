@@ -118,29 +118,42 @@ def test_unknown_key_in_a_params_block_is_a_one_line_error(tmp_path: Path, stage
     assert re.match(rf"pipeline: error: params.yaml: unknown key {stage}\.no_such_key \(known: ", res.stderr)
 
 
+def module_file(name: str) -> Path | None:
+    """The file of a project module (``pipeline.io.logs`` -> pipeline/io/logs.py or its package's __init__)."""
+    parts = name.split(".")
+    for candidate in (Path(*parts).with_suffix(".py"), Path(*parts) / "__init__.py"):
+        if (ROOT / candidate).is_file():
+            return candidate
+    return None
+
+
 def module_imports(path: Path) -> set[Path]:
-    """The project modules `path` imports at module level (not in functions, not for type checking)."""
-    tree = ast.parse(path.read_text())
-    package = path.parent.relative_to(ROOT)
-    out: set[Path] = set()
+    """The project modules `path` imports at module level (not in functions, not for type checking),
+    with the __init__ of every package on the way."""
+    tree = ast.parse((ROOT / path).read_text())
+    package = ".".join(path.parent.parts)
+    names: set[str] = set()
     for node in tree.body:
         if isinstance(node, ast.ImportFrom):
-            if node.level == 1:
-                names = [node.module] if node.module else [a.name for a in node.names]
-                base = package
-            elif node.module and node.module.split(".")[0] in ("pipeline", "recorder"):
-                top, *rest = node.module.split(".")
-                names, base = (rest[:1] if rest else [a.name for a in node.names]), Path(top)
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1])
+                module = f"{base}.{node.module}" if node.module else base
             else:
+                module = node.module or ""
+            if module.split(".")[0] not in ("pipeline", "recorder"):
                 continue
-            out.update(base / f"{n.split('.')[0]}.py" for n in names)
-            out.add(base / "__init__.py")
+            names.add(module)
+            names.update(f"{module}.{a.name}" for a in node.names)  # `from pkg import module`
         elif isinstance(node, ast.Import):
-            for a in node.names:
-                top, *rest = a.name.split(".")
-                if top in ("pipeline", "recorder"):
-                    out.update({Path(top) / "__init__.py"} | ({Path(top) / f"{rest[0]}.py"} if rest else set()))
-    return {m for m in out if (ROOT / m).is_file()}
+            names.update(a.name for a in node.names if a.name.split(".")[0] in ("pipeline", "recorder"))
+    out: set[Path] = set()
+    for name in names:
+        parts = name.split(".")
+        for k in range(1, len(parts) + 1):
+            f = module_file(".".join(parts[:k]))
+            if f is not None:
+                out.add(f)
+    return out
 
 
 def import_closure(module: Path) -> set[Path]:
@@ -150,27 +163,29 @@ def import_closure(module: Path) -> set[Path]:
         m = todo.pop()
         if m not in seen:
             seen.add(m)
-            todo.extend(module_imports(ROOT / m))
+            todo.extend(module_imports(m))
     return seen
 
 
-#: the module each stage runs (its command's implementation)
-STAGE_MODULES = {"record": "recorder/babble.py", "extract": "pipeline/extract.py", "fit": "pipeline/fit.py",
-                 "select": "pipeline/select.py", "detect": "pipeline/detect.py", "metrics": "pipeline/metrics.py",
-                 "report": "pipeline/report.py", "table1": "benchmarks/table1_detect.py",
-                 "fig15": "benchmarks/fig15_prediction.py", "table2": "benchmarks/table2_control.py"}
+#: the modules each stage runs (its command's implementation: the stage and its CLI command)
+STAGE_MODULES = {"record": ["recorder/cli.py"], "extract": ["pipeline/cli/extract.py", "pipeline/stages/extract.py"],
+                 "fit": ["pipeline/cli/fit.py", "pipeline/stages/fit.py"],
+                 "select": ["pipeline/cli/fit.py", "pipeline/stages/select.py"],
+                 "detect": ["pipeline/cli/detect.py", "pipeline/stages/detect.py"],
+                 "metrics": ["pipeline/cli/report.py", "pipeline/stages/metrics.py"],
+                 "report": ["pipeline/cli/report.py", "pipeline/stages/report.py"],
+                 "table1": ["benchmarks/table1_detect.py"], "fig15": ["benchmarks/fig15_prediction.py"],
+                 "table2": ["benchmarks/table2_control.py"]}
 
 
 def test_every_stage_depends_on_the_code_it_runs() -> None:
     for name, stage in dvc_stages().items():
-        deps = [d for d in stage["deps"] if d.endswith(".py") or d in ("pipeline", "recorder")]  # the code
+        deps = [d for d in stage["deps"] if d.split("/")[0] in ("pipeline", "recorder", "benchmarks")]  # the code
         for d in deps:
             assert (ROOT / d).exists(), f"dvc.yaml: stage {name} depends on {d}, which does not exist"
-        needed = import_closure(Path(STAGE_MODULES[name]))
+        needed = set().union(*(import_closure(Path(m)) for m in STAGE_MODULES[name]))
         if stage["cmd"].startswith("pipeline "):
-            needed |= {Path("pipeline/cli.py"), Path("pipeline/clitools.py")}
-        if "--params" in stage["cmd"]:
-            needed |= import_closure(Path("pipeline/params.py"))
+            needed |= import_closure(Path("pipeline/cli/main.py"))
         missing = sorted(str(m) for m in needed
                          if not any(m == Path(d) or Path(d) in m.parents for d in deps))
         assert not missing, (f"dvc.yaml: stage {name} runs {', '.join(missing)} but does not depend on it; "

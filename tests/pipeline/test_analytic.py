@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pipeline.cli import cli
-from pipeline.schema import BodySchema, ModelKind
+from pipeline.cli.main import cli
+from pipeline.io.schemas import load_schema
+from pipeline.learn.schema import ModelKind
 from recorder.arms import load_arm
 from recorder.sim import Simulation
 from tests.helpers import record_log
@@ -20,7 +21,7 @@ def test_analytic_schema_is_the_urdf_kinematics(tmp_path: Path, arm_name: str) -
     record_log(log, arm=arm_name, steps=3, seed=1, teleport=True)
     res = CliRunner().invoke(cli, ["analytic", str(log), "-o", str(tmp_path / "an")])
     assert res.exit_code == 0, res.output
-    schema = BodySchema.load(tmp_path / "an")
+    schema = load_schema(tmp_path / "an")
     assert all(e.kind is ModelKind.ANALYTIC for e in schema.edges)
     with tempfile.TemporaryDirectory() as tmp:
         arm = load_arm(arm_name, fiducials=None, workdir=Path(tmp))

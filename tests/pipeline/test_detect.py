@@ -7,11 +7,11 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from pipeline.cli import cli
-from pipeline.detect import TIMELINE
+from pipeline.cli.main import cli
+from pipeline.io.contracts import TIMELINE
 from tests.helpers import record_log
 
-ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18", "--params", "none.yaml"]
+ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18"]
 
 
 @pytest.fixture(scope="module")
@@ -38,11 +38,11 @@ def test_detect_cli_writes_events_timeline_and_matches_ground_truth(blocked_log:
     timeline = pq.read_table(out / "timeline.parquet")
     assert timeline.schema.equals(TIMELINE) and timeline.num_rows == 230
     assert not all(timeline.column("tree_valid").to_pylist()[100:140])  # the fault shows in the timeline
-    assert summary["extraction"]["reused"] is False
+    assert summary["inputs"]["extraction_reused"] is False
     # a second run reuses the extraction (keyed on the log's content) and exits 1 when asked to
     res = runner.invoke(cli, ["detect", str(blocked_log), "-o", str(out), "--cache", str(tmp_path / "cache"),
                               "--fail-on-detection", "--json", *ARGS])
-    assert res.exit_code == 1 and json.loads(res.stdout)["extraction"]["reused"] is True
+    assert res.exit_code == 1 and json.loads(res.stdout)["inputs"]["extraction_reused"] is True
 
 
 def test_fault_free_log_exits_zero_even_with_fail_on_detection(tmp_path: Path) -> None:
@@ -77,7 +77,7 @@ def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: P
     first = runner.invoke(cli, ["detect", str(blocked_log), "-o", str(tmp_path / "a"), "--cache", str(tmp_path / "c"),
                                 "--state", str(state), "--json", *ARGS])
     assert first.exit_code == 0, first.output
-    assert json.loads(first.stdout)["provenance"]["start"] == "scratch" and (state / "monitor.json").is_file()
+    assert json.loads(first.stdout)["start"] == "scratch" and (state / "monitor.json").is_file()
     second_log = tmp_path / "next.mcap"
     record_log(second_log, arm="sturm4", steps=40, seed=9, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
     second = runner.invoke(cli, ["detect", str(second_log), "-o", str(tmp_path / "b"), "--cache", str(tmp_path / "c"),
@@ -85,7 +85,7 @@ def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: P
     assert second.exit_code == 0, second.output
     summary = json.loads(second.stdout)
     # no relearning: the 40-step log is too short to learn from scratch, yet the saved models run it
-    assert summary["provenance"]["start"] == "state" and summary["valid_tree_fraction"] > 0.8
+    assert summary["start"] == "state" and summary["valid_tree_fraction"] > 0.8
 
 
 def test_several_logs_in_parallel(blocked_log: Path, tmp_path: Path) -> None:

@@ -10,12 +10,15 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 
-from pipeline import logs as L
-from pipeline.cli import cli
+from pipeline.cli.main import cli
 from pipeline.errors import ConfigError, InputFileError, LogFormatError
-from pipeline.extract import ExtractParams, extract, write_outputs
-from pipeline.importers import import_measurements
-from pipeline.transforms import matrix_from_pose, transform_from_ros, transform_to_ros
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.io.extracted import write_extracted
+from pipeline.io.importers import import_measurements
+from pipeline.perception.extraction import ExtractParams
+from pipeline.stages.extract import extract
+from pipeline.transforms import CAMERA_FRAME, matrix_from_pose, transform_from_ros, transform_to_ros
 from tests.helpers import record_log
 
 MEASUREMENTS = Path(__file__).resolve().parents[1] / "data" / "kinematic_calibration" / "measurements.yaml"
@@ -30,13 +33,13 @@ def fast_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_fast_mode_passes_observations_through(fast_log: Path, tmp_path: Path) -> None:
     result = extract(fast_log)
-    write_outputs(result, tmp_path)
+    write_extracted(result, tmp_path)
     obs = pd.read_parquet(tmp_path / "observations.parquet")
     act = pd.read_parquet(tmp_path / "actions.parquet")
     assert list(act.columns[:2]) == ["step", "t_ns"] and len(act) == 30
     expected_obs, expected_cmd = [], []
-    for m in L.LogReader(fast_log).messages([L.TOPIC_OBSERVED, L.TOPIC_COMMAND]):
-        if m.topic == L.TOPIC_COMMAND:
+    for m in L.LogReader(fast_log).messages([C.TOPIC_OBSERVED, C.TOPIC_COMMAND]):
+        if m.topic == C.TOPIC_COMMAND:
             expected_cmd.append(list(m.message.position))
         else:
             expected_obs += [(m.log_time_ns, t.child_frame_id, transform_from_ros(t.transform)) for t in m.message.transforms]
@@ -60,23 +63,23 @@ def test_truncated_log_keeps_complete_steps(fast_log: Path, tmp_path: Path) -> N
     data = fast_log.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.85)])
     result = extract(cut)
-    assert result.summary["truncated"]
-    assert 0 < result.summary["steps"] < 30 and result.summary["steps"] % 10 == 0  # whole chunks of 10 steps
+    assert result.summary.truncated
+    assert 0 < result.summary.steps < 30 and result.summary.steps % 10 == 0  # whole chunks of 10 steps
     runner = CliRunner()
     out = runner.invoke(cli, ["extract", str(cut), "-o", str(tmp_path / "x")])
     assert out.exit_code == 0 and "truncated; kept its" in out.output
 
 
 def _write_log(path: Path, joints: list[str], poses: list[dict[str, np.ndarray]], *, command_offset_ns: int = 0,
-               command_topic: str = L.TOPIC_COMMAND) -> None:
+               command_topic: str = C.TOPIC_COMMAND) -> None:
     with L.LogWriter(path) as w:
         for k, parts in enumerate(poses):
             t = 1_000_000_000 * (k + 1)
-            w.write(command_topic, L.TYPE_JOINT_STATE,
+            w.write(command_topic, C.TYPE_JOINT_STATE,
                     {"header": L.header(t), "name": joints, "position": [0.1 * k] * len(joints),
                      "velocity": [], "effort": []}, t - command_offset_ns)
-            w.write(L.TOPIC_OBSERVED, L.TYPE_TF, {"transforms": [
-                {"header": L.header(t, L.CAMERA_FRAME), "child_frame_id": n, "transform": transform_to_ros(m)}
+            w.write(C.TOPIC_OBSERVED, C.TYPE_TF, {"transforms": [
+                {"header": L.header(t, CAMERA_FRAME), "child_frame_id": n, "transform": transform_to_ros(m)}
                 for n, m in parts.items()]}, t)
 
 
@@ -85,7 +88,7 @@ def test_missing_topic_lists_what_the_log_has(tmp_path: Path) -> None:
     _write_log(path, ["a"], [{"p": np.eye(4)}], command_topic="/robot/cmd")
     with pytest.raises(LogFormatError, match=r"no topic /arm/joint_command in .*it has /fiducials/observed, /robot/cmd; pass --command-topic"):
         extract(path)
-    assert extract(path, ExtractParams(command_topic="/robot/cmd")).summary["steps"] == 1
+    assert extract(path, ExtractParams(command_topic="/robot/cmd")).summary.steps == 1
 
 
 def test_reserved_joint_name_is_refused(tmp_path: Path) -> None:
@@ -101,7 +104,7 @@ def test_non_finite_poses_are_dropped_and_counted(tmp_path: Path) -> None:
     bad[0, 3] = math.nan
     _write_log(path, ["a"], [{"p": np.eye(4), "q": bad}, {"p": np.eye(4)}])
     result = extract(path)
-    assert result.observations.num_rows == 2 and result.summary["non_finite_poses_dropped"] == 1
+    assert result.observations.num_rows == 2 and result.summary.non_finite_poses_dropped == 1
 
 
 def test_no_marker_ever_seen(tmp_path: Path) -> None:
@@ -137,7 +140,7 @@ def _bag_messages(typestore, n: int = 5):  # type: ignore[no-untyped-def]
         t = 1_000_000_000 * (k + 1)
         stamp = T["builtin_interfaces/msg/Time"](sec=k + 1, nanosec=0)
         extra = {"seq": k} if "seq" in header_fields else {}
-        hdr = T["std_msgs/msg/Header"](stamp=stamp, frame_id=L.CAMERA_FRAME, **extra)
+        hdr = T["std_msgs/msg/Header"](stamp=stamp, frame_id=CAMERA_FRAME, **extra)
         cmd = T["sensor_msgs/msg/JointState"](header=hdr, name=["j1", "j2"], position=np.array([0.1 * k, -0.2 * k]),
                                                velocity=np.zeros(0), effort=np.zeros(0))
         pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.1 * k, y=0.0, z=1.0),
@@ -172,14 +175,14 @@ def test_bags_are_read(tmp_path: Path, kind: str) -> None:
             writer.write(c_obs, t, ser(arr, "geometry_msgs/msg/PoseArray"))
     result = extract(path, ExtractParams(command_topic="/cmd", observed_topic="/markers"))
     obs = result.observations.to_pandas()
-    assert result.summary["steps"] == 5 and sorted(set(obs["part"])) == ["markers/0", "markers/1"]
+    assert result.summary.steps == 5 and sorted(set(obs["part"])) == ["markers/0", "markers/1"]
     np.testing.assert_allclose(obs[obs.part == "markers/0"]["tx"], [0.0, 0.1, 0.2, 0.3, 0.4])
     np.testing.assert_allclose(result.actions.to_pandas()["j2"], [0.0, -0.2, -0.4, -0.6, -0.8])
 
 
 def test_kinematic_calibration_measurements(tmp_path: Path) -> None:
     result = import_measurements(MEASUREMENTS)
-    write_outputs(result, tmp_path)
+    write_extracted(result, tmp_path)
     obs = pd.read_parquet(tmp_path / "observations.parquet")
     act = pd.read_parquet(tmp_path / "actions.parquet")
     assert len(obs) == len(act) == 205
@@ -246,21 +249,21 @@ def test_raw_images_give_the_same_poses_as_png(tmp_path: Path) -> None:
     with L.LogWriter(raw_log) as w:
         for name, data in header.attachments.items():
             w.add_attachment(name, data)
-        for m in reader.messages([L.TOPIC_COMMAND, L.TOPIC_CAMERA_INFO, L.TOPIC_IMAGE]):
-            if m.topic == L.TOPIC_IMAGE:
+        for m in reader.messages([C.TOPIC_COMMAND, C.TOPIC_CAMERA_INFO, C.TOPIC_IMAGE]):
+            if m.topic == C.TOPIC_IMAGE:
                 rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(m.message.data, np.uint8), cv2.IMREAD_COLOR),
                                    cv2.COLOR_BGR2RGB)
-                msg = {"header": L.header(m.log_time_ns, L.CAMERA_FRAME), "height": rgb.shape[0], "width": rgb.shape[1],
+                msg = {"header": L.header(m.log_time_ns, CAMERA_FRAME), "height": rgb.shape[0], "width": rgb.shape[1],
                        "encoding": "rgb8", "is_bigendian": 0, "step": rgb.shape[1] * 3, "data": rgb.tobytes()}
-                w.write("/camera/image_raw", L.TYPE_IMAGE, msg, m.log_time_ns)
-            elif m.topic == L.TOPIC_COMMAND:
+                w.write("/camera/image_raw", C.TYPE_IMAGE, msg, m.log_time_ns)
+            elif m.topic == C.TOPIC_COMMAND:
                 w.write(m.topic, m.typename, {"header": L.header(m.log_time_ns), "name": list(m.message.name),
                                               "position": list(m.message.position), "velocity": [], "effort": []},
                         m.log_time_ns)
             else:
                 info = m.message
                 w.write(m.topic, m.typename, {
-                    "header": L.header(m.log_time_ns, L.CAMERA_FRAME), "height": info.height, "width": info.width,
+                    "header": L.header(m.log_time_ns, CAMERA_FRAME), "height": info.height, "width": info.width,
                     "distortion_model": info.distortion_model, "d": list(info.d), "k": list(info.k), "r": list(info.r),
                     "p": list(info.p), "binning_x": 0, "binning_y": 0,
                     "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}, m.log_time_ns)
@@ -275,7 +278,7 @@ def test_raw_images_give_the_same_poses_as_png(tmp_path: Path) -> None:
 
 def test_topic_of_the_wrong_type(fast_log: Path) -> None:
     with pytest.raises(LogFormatError, match=r"topic /fiducials/observed .* has type tf2_msgs/msg/TFMessage; --command-topic expects JointState"):
-        extract(fast_log, ExtractParams(command_topic=L.TOPIC_OBSERVED))
+        extract(fast_log, ExtractParams(command_topic=C.TOPIC_OBSERVED))
     with pytest.raises(ConfigError, match="--settle-ms must be a finite"):
         extract(fast_log, ExtractParams(settle_ms=math.nan))
 

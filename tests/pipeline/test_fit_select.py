@@ -9,24 +9,29 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from pipeline import logs as L
-from pipeline.cli import cli
+from pipeline.cli.main import cli
 from pipeline.errors import InputFileError
-from pipeline.evaluate import structure_mismatches
-from pipeline.extract import extract, write_outputs
-from pipeline.fit import FitParams, run_fit
-from pipeline.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
-from pipeline.select import run_select
-from pipeline.structure import NoValidTreeError
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.io.extracted import write_extracted
+from pipeline.io.schemas import load_schema
+from pipeline.learn.candidates import FitParams
+from pipeline.learn.evaluate import structure_mismatches
+from pipeline.learn.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
+from pipeline.learn.structure import NoValidTreeError
+from pipeline.stages.extract import extract
+from pipeline.stages.fit import run_fit
+from pipeline.stages.select import run_select
+from pipeline.transforms import CAMERA_FRAME
 from tests.helpers import record_log, strip_ground_truth
 
 
 def _learn(log: Path, work: Path, params: FitParams | None = None) -> tuple[Path, dict]:
     params = params or FitParams()
     ex, models = work / "extracted", work / "models"
-    write_outputs(extract(log), ex)
+    write_extracted(extract(log), ex)
     run_fit(ex, models, params)
-    return models, run_select(models)
+    return models, run_select(models).model_dump(mode="json")
 
 
 @pytest.mark.parametrize("arm", ["sturm2", "sturm6"])
@@ -35,21 +40,21 @@ def test_structure_from_scratch_at_paper_noise(tmp_path: Path, arm: str) -> None
     record_log(log, arm=arm, steps=200, seed=11, noise_mm=44 / 3**0.5, noise_deg=15 / 3**0.5, dropout=0.1,
                teleport=True)
     models, doc = _learn(log, tmp_path)
-    schema = BodySchema.load(models)
-    truth = L.LogReader(log).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+    schema = load_schema(models)
+    truth = L.LogReader(log).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
     # for every pair of parts, the actions on the tree path are the joints really between them
     assert structure_mismatches(schema, truth) == []
-    assert doc["root"] == L.CAMERA_FRAME and len(doc["edges"]) == len(schema.parts) - 1
+    assert doc["root"] == CAMERA_FRAME and len(doc["edges"]) == len(schema.parts) - 1
     assert doc["end_effector"] == {"sturm2": "gripper", "sturm6": "tool"}[arm]
     assert any("moves with" in s for s in doc["structure"])
-    assert doc["provenance"]["fit_provenance"]["log_sha256"]
+    assert doc["provenance"]["upstream"][0]["upstream"][0]["input_sha256"]  # select -> fit -> extract: the log
 
 
 def test_learned_schema_predicts_held_out_poses(tmp_path: Path) -> None:
     log = tmp_path / "clean.mcap"
     record_log(log, arm="sturm2", steps=120, seed=3, noise_mm=2.0, noise_deg=0.5, teleport=True)
     models, doc = _learn(log, tmp_path, FitParams(theta_t=0.02, theta_r_deg=5))
-    schema = BodySchema.load(models)
+    schema = load_schema(models)
     obs = pq.read_table(tmp_path / "extracted" / "observations.parquet").to_pandas()
     act = pq.read_table(tmp_path / "extracted" / "actions.parquet").to_pandas()
     held_out = act[act.step % 5 == 4]
@@ -65,7 +70,7 @@ def test_no_ground_truth_leaks_into_learning(tmp_path: Path) -> None:
     log, stripped = tmp_path / "full.mcap", tmp_path / "stripped.mcap"
     record_log(log, arm="sturm4", steps=80, seed=2, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
     strip_ground_truth(log, stripped)
-    assert L.TOPIC_GROUND_TRUTH not in L.LogReader(stripped).topics()
+    assert C.TOPIC_GROUND_TRUTH not in L.LogReader(stripped).topics()
     a_models, a_doc = _learn(log, tmp_path / "a")
     b_models, b_doc = _learn(stripped, tmp_path / "b")
     assert pq.read_table(a_models / "candidates.parquet").equals(pq.read_table(b_models / "candidates.parquet"))
@@ -76,7 +81,7 @@ def test_all_invalid_is_the_robot_saying_its_model_does_not_fit(tmp_path: Path) 
     log = tmp_path / "noisy.mcap"
     record_log(log, arm="sturm2", steps=60, seed=1, noise_mm=30.0, noise_deg=10.0, teleport=True)
     ex, models = tmp_path / "ex", tmp_path / "m"
-    write_outputs(extract(log), ex)
+    write_extracted(extract(log), ex)
     run_fit(ex, models, FitParams(theta_t=0.005, theta_r_deg=1.0))
     with pytest.raises(NoValidTreeError, match=r"no valid spanning tree.*thresholds 5 mm / 1.0 deg; revisit the thresholds"):
         run_select(models)
@@ -86,7 +91,7 @@ def test_all_invalid_is_the_robot_saying_its_model_does_not_fit(tmp_path: Path) 
 def test_too_few_steps(tmp_path: Path) -> None:
     log = tmp_path / "short.mcap"
     record_log(log, arm="sturm2", steps=6, seed=1, teleport=True)
-    write_outputs(extract(log), tmp_path / "ex")
+    write_extracted(extract(log), tmp_path / "ex")
     with pytest.raises(InputFileError, match=r"6 steps are too few to fit; need at least 10"):
         run_fit(tmp_path / "ex", tmp_path / "m", FitParams())
 
@@ -94,7 +99,7 @@ def test_too_few_steps(tmp_path: Path) -> None:
 def test_missing_columns_are_named(tmp_path: Path) -> None:
     log = tmp_path / "x.mcap"
     record_log(log, arm="sturm2", steps=20, seed=1, teleport=True)
-    write_outputs(extract(log), tmp_path / "ex")
+    write_extracted(extract(log), tmp_path / "ex")
     table = pq.read_table(tmp_path / "ex" / "observations.parquet").drop_columns(["qw", "tz"])
     pq.write_table(table, tmp_path / "ex" / "observations.parquet")
     with pytest.raises(InputFileError, match=r"observations.parquet lacks column\(s\) tz, qw"):
@@ -104,10 +109,9 @@ def test_missing_columns_are_named(tmp_path: Path) -> None:
 def test_cli_fit_select_json_and_theta_auto(tmp_path: Path) -> None:
     log = tmp_path / "x.mcap"
     record_log(log, arm="sturm2", steps=100, seed=4, noise_mm=20.0, noise_deg=5.0, teleport=True)
-    write_outputs(extract(log), tmp_path / "ex")
+    write_extracted(extract(log), tmp_path / "ex")
     runner = CliRunner()
-    res = runner.invoke(cli, ["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m"), "--theta", "auto", "--json",
-                              "--params", str(tmp_path / "none.yaml")])
+    res = runner.invoke(cli, ["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m"), "--theta", "auto", "--json"])
     assert res.exit_code == 0, res.output
     info = json.loads(res.stdout)
     sigma = info["noise_estimate"]["translation_rms_3d_m"]

@@ -8,21 +8,19 @@ from sklearn.gaussian_process.kernels import RBF, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as Constant
 
 from pipeline.errors import BodySchemaError, ConfigError
-from pipeline.gp import (
+from pipeline.learn.gp import (
     BatchFit,
     GPGrid,
     InsufficientDataError,
     evaluate,
     fit_batch,
-    geodesic_angle,
     heldout_errors,
     loo_errors,
     loo_residuals,
     predict,
     predict_mean,
-    transform_from_vector,
-    vector_from_transform,
 )
+from pipeline.transforms import geodesic_angle, transform_from_vector, vector_from_transform
 
 
 def chain_targets(q: np.ndarray, *, noise: float, rng: np.random.Generator) -> np.ndarray:

@@ -8,15 +8,17 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from pipeline.analytic import analytic_document, write_analytic
-from pipeline.cli import cli
+from pipeline.cli.main import cli
+from pipeline.control.ik import IKParams, solve_ik
 from pipeline.errors import BodySchemaError
-from pipeline.extract import extract
-from pipeline.fit import FitParams, dataset_from_tables, fit_candidates
-from pipeline.ik import IKParams
-from pipeline.logs import LogReader
-from pipeline.schema import BodySchema
-from pipeline.select import schema_from_candidates
+from pipeline.io.logs import LogReader
+from pipeline.io.schemas import load_schema
+from pipeline.learn.analytic import analytic_document
+from pipeline.learn.candidates import FitParams, fit_candidates
+from pipeline.learn.dataset import dataset_from_tables
+from pipeline.learn.schema import BodySchema, schema_from_candidates
+from pipeline.stages.analytic import run_analytic
+from pipeline.stages.extract import extract
 from pipeline.transforms import invert
 from tests.helpers import record_log
 
@@ -43,7 +45,7 @@ def configurations(schema: BodySchema, n: int, seed: int) -> np.ndarray:
 def test_reaches_reachable_positions_within_tolerance(exact: BodySchema) -> None:
     for q in configurations(exact, 10, 0):
         target = exact.predict(q, [exact.end_effector])[exact.end_effector][:3, 3]
-        r = exact.solve_ik(target)
+        r = solve_ik(exact, target)
         assert r.converged, r
         reached = exact.predict(r.actions)[exact.end_effector][:3, 3]
         assert np.linalg.norm(reached - target) < 1e-3
@@ -54,7 +56,7 @@ def test_reaches_full_poses(exact: BodySchema) -> None:
     # sturm4's hand has 4 DOF: a pose of a reachable configuration is reachable
     for q in configurations(exact, 5, 1):
         target = exact.predict(q)[exact.end_effector]
-        r = exact.solve_ik(target, start={j: 0.0 for j in exact.joints})
+        r = solve_ik(exact, target, start={j: 0.0 for j in exact.joints})
         assert r.converged and r.error_r is not None
         assert r.error_t < 1e-3 and r.error_r < np.radians(1.0)
 
@@ -63,7 +65,7 @@ def test_target_in_a_part_frame(exact: BodySchema) -> None:
     q = configurations(exact, 1, 2)[0]
     poses = exact.predict(q)
     base_from_hand = invert(poses["base"]) @ poses["hand"]
-    r = exact.solve_ik(base_from_hand[:3, 3], frame="base")
+    r = solve_ik(exact, base_from_hand[:3, 3], frame="base")
     assert r.converged and r.frame == "base"
     got = exact.predict(r.actions)
     assert np.linalg.norm((invert(got["base"]) @ got["hand"])[:3, 3] - base_from_hand[:3, 3]) < 1e-3
@@ -73,7 +75,7 @@ def test_unreachable_target_gives_closest_pose_not_an_exception(exact: BodySchem
     base = exact.predict(np.zeros(len(exact.joints)))["base"][:3, 3]
     direction = np.array([0.3, 0.2, -0.9]) / np.linalg.norm([0.3, 0.2, -0.9])
     far = base + 5.0 * direction  # 5 m from the base; the arm reaches under 1 m
-    r = exact.solve_ik(far)
+    r = solve_ik(exact, far)
     assert not r.converged
     reached = exact.predict(r.actions)[exact.end_effector][:3, 3]
     # stretched towards the target: at least 4 m short, not more than the reach
@@ -86,7 +88,7 @@ def test_joint_limits_are_respected(exact: BodySchema) -> None:
     tight = {j: (-0.2, 0.2) for j in exact.joints}
     q = configurations(exact, 1, 4)[0]
     target = exact.predict(q)[exact.end_effector][:3, 3]
-    r = exact.solve_ik(target, limits=tight)
+    r = solve_ik(exact, target, limits=tight)
     for v in r.actions.values():
         assert -0.2 - 1e-12 <= v <= 0.2 + 1e-12
     if not r.converged:
@@ -96,33 +98,33 @@ def test_joint_limits_are_respected(exact: BodySchema) -> None:
 def test_refuses_a_schema_without_a_valid_tree(exact: BodySchema) -> None:
     broken = BodySchema(exact.root, exact.joints, exact.edges, end_effector=exact.end_effector, valid=False)
     with pytest.raises(BodySchemaError, match="not valid"):
-        broken.solve_ik([0.0, 0.0, 1.0])
+        solve_ik(broken, [0.0, 0.0, 1.0])
 
 
 def test_bad_targets_and_names(exact: BodySchema) -> None:
     with pytest.raises(BodySchemaError, match=r"position \(3,\) or a pose"):
-        exact.solve_ik([0.0, 1.0])
+        solve_ik(exact, [0.0, 1.0])
     with pytest.raises(BodySchemaError, match="must be finite"):
-        exact.solve_ik([0.0, float("nan"), 1.0])
+        solve_ik(exact, [0.0, float("nan"), 1.0])
     with pytest.raises(BodySchemaError, match="start angles must be finite"):
-        exact.solve_ik([0.0, 0.0, 1.0], start={exact.joints[0]: float("nan")})
+        solve_ik(exact, [0.0, 0.0, 1.0], start={exact.joints[0]: float("nan")})
     with pytest.raises(BodySchemaError, match="no part 'gripper'"):
-        exact.solve_ik([0.0, 0.0, 1.0], part="gripper")
+        solve_ik(exact, [0.0, 0.0, 1.0], part="gripper")
     with pytest.raises(BodySchemaError, match="unknown action 'elbow'"):
-        exact.solve_ik([0.0, 0.0, 1.0], start={"elbow": 0.1})
+        solve_ik(exact, [0.0, 0.0, 1.0], start={"elbow": 0.1})
     with pytest.raises(BodySchemaError, match="tolerances"):
         IKParams(tol_t=0.0)
 
 
 def test_learned_schema_steers_close_to_the_true_arm(sturm4_log: Path, exact: BodySchema, tmp_path: Path) -> None:
     ex = extract(sturm4_log)
-    ds = dataset_from_tables(ex.observations, ex.actions, ex.summary["parts"])
-    learned = schema_from_candidates(fit_candidates(ds, FitParams()), ds, tmp_path)
+    ds = dataset_from_tables(ex.observations, ex.actions, ex.summary.parts)
+    learned = schema_from_candidates(fit_candidates(ds, FitParams()), ds)
     assert learned.joint_ranges is not None
     errors = []
     for q in configurations(learned, 10, 5):
         target = exact.predict(q)[exact.end_effector][:3, 3]
-        r = learned.solve_ik(target)
+        r = solve_ik(learned, target)
         assert r.converged
         # where the true arm goes with the learned schema's angles
         errors.append(np.linalg.norm(exact.predict(r.actions)[exact.end_effector][:3, 3] - target))
@@ -130,8 +132,8 @@ def test_learned_schema_steers_close_to_the_true_arm(sturm4_log: Path, exact: Bo
 
 
 def test_control_cli(sturm4_log: Path, tmp_path: Path) -> None:
-    write_analytic(sturm4_log, tmp_path / "eng")
-    exact = BodySchema.load(tmp_path / "eng")
+    run_analytic(sturm4_log, tmp_path / "eng")
+    exact = load_schema(tmp_path / "eng")
     target = exact.predict(configurations(exact, 1, 6)[0])["hand"][:3, 3]
     runner = CliRunner()
     res = runner.invoke(cli, ["control", str(tmp_path / "eng"), "--target", *map(str, target), "--json"])
@@ -158,9 +160,10 @@ def test_control_cli_errors_are_one_line(tmp_path: Path) -> None:
     (tmp_path / "empty" / "schema.json").write_text("{}")
     res = subprocess.run([str(exe), "control", str(tmp_path / "empty"), "--target", "0", "0", "1"],
                          capture_output=True, text=True)
-    assert res.returncode == 1 and "is not a body schema (no key 'edges')" in res.stderr, res.stderr
+    assert res.returncode == 1 and "schema.json: no key 'root'" in res.stderr, res.stderr
     for args, message in ((["--orientation", "0", "0", "0", "0"], "non-zero quaternion"),
                           (["--start", "elbow_pitch=nan"], "finite angle")):
         res = subprocess.run([str(exe), "control", str(tmp_path / "empty"), "--target", "0", "0", "1", *args],
                              capture_output=True, text=True)
-        assert res.returncode == 1 and message in res.stderr and "Traceback" not in res.stderr, res.stderr
+        # a bad option value is a usage error (exit 2), as click reports them
+        assert res.returncode == 2 and message in res.stderr and "Traceback" not in res.stderr, res.stderr

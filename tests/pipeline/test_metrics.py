@@ -9,12 +9,17 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
-from pipeline import logs as L
-from pipeline.cli import cli
-from pipeline.detect import run_detect
-from pipeline.extract import extract, write_outputs
-from pipeline.fit import FitParams, read_extracted, run_fit
-from pipeline.metrics import (
+from pipeline.cli.main import cli
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.io.extracted import read_extracted, write_extracted
+from pipeline.io.schemas import load_schema
+from pipeline.learn.candidates import FitParams
+from pipeline.monitor import MonitorParams
+from pipeline.stages.detect import run_detect
+from pipeline.stages.extract import extract
+from pipeline.stages.fit import run_fit
+from pipeline.stages.metrics import (
     curves_from_timeline,
     detection_figures,
     evaluation_rows,
@@ -24,9 +29,7 @@ from pipeline.metrics import (
     skipped_benchmark,
     structure_figures,
 )
-from pipeline.monitor import MonitorParams
-from pipeline.schema import BodySchema
-from pipeline.select import run_select
+from pipeline.stages.select import run_select
 from tests.helpers import record_log
 
 
@@ -38,7 +41,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     record_log(log, arm="sturm4", scenario="blocked-joint", steps=200, seed=1, noise_mm=5.0, noise_deg=1.0,
                dropout=0.1, teleport=True)
     ex = root / "extracted"
-    write_outputs(extract(log), ex)
+    write_extracted(extract(log), ex)
     models = root / "models"
     run_fit(ex, models, FitParams(first_steps=100, theta_auto=True))
     run_select(models)
@@ -78,8 +81,8 @@ def test_plot_csvs_hold_the_timeline(run: dict[str, Path]) -> None:
 
 
 def test_wrong_structure_is_reported(run: dict[str, Path]) -> None:
-    schema = BodySchema.load(run["models"])
-    truth = L.LogReader(run["log"]).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+    schema = load_schema(run["models"])
+    truth = L.LogReader(run["log"]).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
     assert structure_figures(schema, truth)["found"] is True
     # move a part to the root's side of its first joint: every pair across that joint now disagrees
     part = schema.end_effector
@@ -98,7 +101,7 @@ def test_evaluation_rows_leave_out_training_and_faulty_steps() -> None:
 def test_no_evaluation_rows_no_prediction_error(run: dict[str, Path]) -> None:
     ds, _ = read_extracted(run["extracted"])
     none = np.zeros(len(ds.steps), dtype=bool)
-    assert prediction_figures(BodySchema.load(run["models"]), ds, none, None) == {"error_mm": None,
+    assert prediction_figures(load_schema(run["models"]), ds, none, None) == {"error_mm": None,
                                                                                  "observation_noise_mm": None}
 
 
@@ -141,5 +144,6 @@ def test_skipped_benchmark_follows_the_result_contract(tmp_path: Path) -> None:
     doc = json.loads(out.read_text())
     assert doc == skipped_benchmark("table1", title="Table 1", command="python benchmarks/table1_detect.py",
                                     flag="benchmarks.table1.run")
-    assert set(doc) == {"name", "title", "command", "columns", "rows", "notes"} and doc["rows"] == []
+    assert set(doc) == {"format", "format_version", "name", "title", "command", "columns", "rows", "notes"} \
+        and doc["rows"] == []
     assert "benchmarks.table1.run is false" in doc["notes"][0]

@@ -10,11 +10,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import logs as L
 from pipeline.errors import BodySchemaError, ConfigError, InputFileError
-from pipeline.evaluate import true_joints_between
-from pipeline.extract import extract, write_outputs
-from pipeline.fit import CAMERA, FitParams, dataset_from_tables, run_fit
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.io.extracted import write_extracted
+from pipeline.io.schemas import load_schema
+from pipeline.io.state import load_monitor, save_monitor
+from pipeline.learn.candidates import FitParams
+from pipeline.learn.dataset import CAMERA, dataset_from_tables
+from pipeline.learn.evaluate import true_joints_between
+from pipeline.learn.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
 from pipeline.monitor import (
     EventKind,
     EventTrigger,
@@ -24,8 +29,9 @@ from pipeline.monitor import (
     StepStatus,
     dataset_steps,
 )
-from pipeline.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
-from pipeline.select import run_select
+from pipeline.stages.extract import extract
+from pipeline.stages.fit import run_fit
+from pipeline.stages.select import run_select
 from tests.helpers import record_log
 
 # sturm4, 10 mm and 3 degrees per axis per part: the relative pose of two parts has a 3D RMS of
@@ -47,8 +53,8 @@ def _log(directory: Path, scenario: str, *, seed: int, steps: int = 300, dropout
     path = directory / f"{scenario}-{seed}.mcap"
     record_log(path, arm="sturm4", scenario=scenario, steps=steps, seed=seed, dropout=dropout, **NOISE)
     result = extract(path)
-    ds = dataset_from_tables(result.observations, result.actions, result.summary.get("parts"))
-    truth = L.LogReader(path).header().json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+    ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+    truth = L.LogReader(path).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
     assert truth is not None
     return Log(path, list(dataset_steps(ds)), truth)
 
@@ -56,9 +62,9 @@ def _log(directory: Path, scenario: str, *, seed: int, steps: int = 300, dropout
 def _replay(monitor: Monitor, steps: list[Step]) -> list[StepStatus]:
     out = []
     for step, actions, observed in steps:
-        monitor.update(step, actions, observed)
-        assert monitor.last_status is not None
-        out.append(monitor.last_status)
+        status = monitor.update(step, actions, observed).status
+        assert status is not None
+        out.append(status)
     return out
 
 
@@ -171,19 +177,19 @@ def test_occlusion_alone_raises_no_detection(tmp_path: Path) -> None:
 
 def test_save_and_load_give_the_same_subsequent_events(blocked: Log, tmp_path: Path) -> None:
     ex, models = tmp_path / "ex", tmp_path / "models"
-    write_outputs(extract(blocked.path), ex)
+    write_extracted(extract(blocked.path), ex)
     run_fit(ex, models, FitParams(theta_t=PARAMS.theta_t, theta_r_deg=PARAMS.theta_r_deg, first_steps=100))
     run_select(models)
-    monitor = Monitor(BodySchema.load(models), params=PARAMS)  # the engineered start
+    monitor = Monitor(load_schema(models), params=PARAMS)  # the engineered start
     statuses = _replay(monitor, blocked.steps)
     assert [e.trigger for e in monitor.events][:2] == [EventTrigger.NO_VALID_TREE, EventTrigger.RECALLED]
     # save while a candidate is in training (its samples must survive), and once more later
     cut = next(k for k, s in enumerate(statuses) if s.n_training)
     for k in (cut, cut + 40):
-        first = Monitor(BodySchema.load(models), params=PARAMS)
+        first = Monitor(load_schema(models), params=PARAMS)
         _replay(first, blocked.steps[:k + 1])
-        first.save(tmp_path / f"state{k}")
-        restored = Monitor.load(tmp_path / f"state{k}")
+        save_monitor(first, tmp_path / f"state{k}")
+        restored = load_monitor(tmp_path / f"state{k}")
         assert restored.events == first.events and restored.tree_id == first.tree_id
         rest = _replay(restored, blocked.steps[k + 1:])
         assert restored.events == monitor.events
@@ -192,8 +198,8 @@ def test_save_and_load_give_the_same_subsequent_events(blocked: Log, tmp_path: P
     # and while still learning from scratch
     learner = Monitor(params=PARAMS)
     _replay(learner, blocked.steps[:60])
-    learner.save(tmp_path / "learning")
-    resumed = Monitor.load(tmp_path / "learning")
+    save_monitor(learner, tmp_path / "learning")
+    resumed = load_monitor(tmp_path / "learning")
     assert resumed.learning and resumed.tree_id is None
     assert [repr(s) for s in _replay(resumed, blocked.steps[60:130])] == \
         [repr(s) for s in _replay(learner, blocked.steps[60:130])]
@@ -273,10 +279,10 @@ def test_bad_input_is_named(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"min_test \(20\) must not exceed d_test \(15\)"):
         MonitorParams(min_test=20)
     with pytest.raises(InputFileError, match=r"has no monitor.json; save a monitor there first"):
-        Monitor.load(tmp_path)
+        load_monitor(tmp_path)
     (tmp_path / "monitor.json").write_text('{"format": "something else"}')
     with pytest.raises(InputFileError, match=r"is not a monitor state"):
-        Monitor.load(tmp_path)
+        load_monitor(tmp_path)
 
 
 def test_refining_grows_a_new_model_beyond_d_train_and_only_when_asked(blocked: Log,
@@ -291,7 +297,7 @@ def test_refining_grows_a_new_model_beyond_d_train_and_only_when_asked(blocked: 
     assert grown and all(i["n_train"] <= 60 for i in grown)
     # the detections themselves are the paper protocol's: refining starts after a model is valid
     assert [e.detected_step for e in refining.events][:1] == [e.detected_step for e in plain.events][:1]
-    refining.save(tmp_path / "state")
-    assert Monitor.load(tmp_path / "state").params.refine_to == 60
+    save_monitor(refining, tmp_path / "state")
+    assert load_monitor(tmp_path / "state").params.refine_to == 60
     with pytest.raises(ConfigError, match="refine_to"):
         MonitorParams(refine_to=10)

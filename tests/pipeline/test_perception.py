@@ -7,9 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import logs as L
 from pipeline.errors import ConfigError
-from pipeline.perception import (
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.perception.markers import (
     CornerRefinement,
     FiducialLayout,
     ImageDetector,
@@ -398,16 +399,16 @@ def test_rendered_sturm6_log_poses_match_ground_truth(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     record_log(path, arm="sturm6", steps=16, seed=1, observe=ObserveMode.CAMERA)
     reader = L.LogReader(path)
-    detector = ImageDetector(reader.header().json_attachment(L.ATTACHMENT_FIDUCIALS))
+    detector = ImageDetector(reader.header().json_attachment(C.ATTACHMENT_FIDUCIALS))
     layout = detector.layout
     K_log = dist = None
     truth: dict[str, np.ndarray] = {}
     t_err, r_err, z_err = [], [], []
     frames = posed = 0
-    for msg in reader.messages([L.TOPIC_CAMERA_INFO, L.TOPIC_GROUND_TRUTH, L.TOPIC_IMAGE]):
-        if msg.topic == L.TOPIC_CAMERA_INFO:
+    for msg in reader.messages([C.TOPIC_CAMERA_INFO, C.TOPIC_GROUND_TRUTH, C.TOPIC_IMAGE]):
+        if msg.topic == C.TOPIC_CAMERA_INFO:
             K_log, dist = np.array(msg.message.k).reshape(3, 3), np.array(msg.message.d)
-        elif msg.topic == L.TOPIC_GROUND_TRUTH:
+        elif msg.topic == C.TOPIC_GROUND_TRUTH:
             truth = poses_from_tf(msg.message)
         else:
             assert K_log is not None

@@ -13,10 +13,10 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from pipeline.cli import cli, main
+from pipeline.cli.main import cli, main
 from tests.helpers import record_log
 
-ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18", "--params", "none.yaml"]
+ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18"]
 NOISE = {"noise_mm": 10.0, "noise_deg": 3.0, "dropout": 0.1, "teleport": True}
 BENCHMARKS = Path(__file__).parents[1] / "data" / "benchmarks"
 HOSTILE_PART = "<script>alert(1)</script>"
@@ -183,8 +183,8 @@ def test_report_without_the_extraction_or_log_still_builds(blocked_run: Path, tm
     run = tmp_path / "moved"
     shutil.copytree(blocked_run, run)
     summary = json.loads((run / "summary.json").read_text())
-    summary["provenance"]["input"] = str(tmp_path / "gone.mcap")
-    summary["extraction"]["dir"] = str(tmp_path / "gone")
+    summary["inputs"]["log"] = str(tmp_path / "gone.mcap")
+    summary["inputs"]["extraction"] = str(tmp_path / "gone")
     (run / "summary.json").write_text(json.dumps(summary))
     res = CliRunner().invoke(cli, ["report", str(run)])
     assert res.exit_code == 0, res.output

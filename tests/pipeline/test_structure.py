@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.structure import Candidate, NoValidTreeError, select_tree
+from pipeline.learn.structure import Candidate, NoValidTreeError, select_tree
 
 TT, TR = 0.15, 0.785
 

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import logs as L
-from pipeline.transforms import invert, poses_from_tf, rotation_angle
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.transforms import CAMERA_FRAME, invert, poses_from_tf, rotation_angle
 from recorder.babble import joints_to_root
 from recorder.sim import Simulation
 from tests.helpers import load, record_log
@@ -33,15 +34,15 @@ def test_builtin_fault_is_detectable(tmp_path: Path, arm_workdir: Path, scenario
     parts = [f.part for f in arm.fiducials]
     paths = joints_to_root(arm)
     part_paths = {f.part: paths[f.link] for f in arm.fiducials}
-    part_paths[L.CAMERA_FRAME] = []
-    names = [L.CAMERA_FRAME, *parts]
+    part_paths[CAMERA_FRAME] = []
+    names = [CAMERA_FRAME, *parts]
     pairs = [(a, b) for a in names for b in names if a != b
              and part_paths[b][: len(part_paths[a])] == part_paths[a] and len(part_paths[b]) - len(part_paths[a]) <= 2
              and (a < b or part_paths[a] != part_paths[b])]
 
     commands, truths = [], []
-    for m in L.LogReader(log).messages([L.TOPIC_COMMAND, L.TOPIC_GROUND_TRUTH]):
-        if m.topic == L.TOPIC_COMMAND:
+    for m in L.LogReader(log).messages([C.TOPIC_COMMAND, C.TOPIC_GROUND_TRUTH]):
+        if m.topic == C.TOPIC_COMMAND:
             commands.append(dict(zip(m.message.name, m.message.position)))
         else:
             truths.append(poses_from_tf(m.message))
@@ -50,9 +51,9 @@ def test_builtin_fault_is_detectable(tmp_path: Path, arm_workdir: Path, scenario
         change = {p: [] for p in pairs}
         for step in range(start, stop):
             healthy = dict(zip(parts, sim.healthy_cam_from_parts({j: commands[step][j] for j in joints}, sim.camera)))
-            healthy[L.CAMERA_FRAME] = np.eye(4)
+            healthy[CAMERA_FRAME] = np.eye(4)
             truth = dict(truths[step])
-            truth[L.CAMERA_FRAME] = np.eye(4)
+            truth[CAMERA_FRAME] = np.eye(4)
             for a, b in pairs:
                 d = invert(invert(healthy[a]) @ healthy[b]) @ (invert(truth[a]) @ truth[b])
                 change[(a, b)].append(np.linalg.norm(d[:3, 3]) / THETA_T + rotation_angle(d[:3, :3]) / THETA_R)
@@ -60,7 +61,7 @@ def test_builtin_fault_is_detectable(tmp_path: Path, arm_workdir: Path, scenario
         for step in range(start - 20, start):  # and the healthy arm matches its reference
             healthy = dict(zip(parts, sim.healthy_cam_from_parts({j: commands[step][j] for j in joints}, sim.camera)))
             a, b = pairs[0]
-            if a != L.CAMERA_FRAME:
+            if a != CAMERA_FRAME:
                 d = invert(invert(healthy[a]) @ healthy[b]) @ (invert(truths[step][a]) @ truths[step][b])
                 before[(a, b)].append(np.linalg.norm(d[:3, 3]))
     finally:

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.analytic import write_analytic
-from pipeline.control import control_error
+from pipeline.control.ik import solve_ik
 from pipeline.errors import BodySchemaError, ConfigError, InputFileError, LogFormatError
+from pipeline.io.schemas import load_schema
 from pipeline.monitor import Monitor
-from pipeline.schema import BodySchema
+from pipeline.stages.analytic import run_analytic
+from pipeline.stages.control import control_error
 from recorder.arms import load_arm
 from recorder.babble import ObserveMode, RecordSettings
 from recorder.follow import FollowSettings, Trajectory, follow, load_trajectory, make_trajectory
@@ -31,10 +32,10 @@ def world(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-
     tmp = tmp_path_factory.mktemp("follow")
     log = tmp / "healthy.mcap"
     record_log(log, arm="sturm4", steps=5, seed=1, teleport=True)
-    write_analytic(log, tmp / "eng")
+    run_analytic(log, tmp / "eng")
     arm = load_arm("sturm4", fiducials=None, workdir=tmp)
     (tmp / "bent.yaml").write_text(BENT_NOW)
-    return tmp, arm, BodySchema.load(tmp / "eng"), make_trajectory(arm, 8, seed=2)
+    return tmp, arm, load_schema(tmp / "eng"), make_trajectory(arm, 8, seed=2)
 
 
 def fast(seed: int = 0) -> RecordSettings:
@@ -47,7 +48,7 @@ def test_trajectory_is_reachable_by_construction(world) -> None:  # type: ignore
     assert np.all(np.linalg.norm(np.diff(traj.points, axis=0), axis=1) > 0)  # it moves
     start = None
     for p in traj.points:
-        r = exact.solve_ik(p, start=start)
+        r = solve_ik(exact, p, start=start)
         assert r.converged
         start = r.actions
 

@@ -14,12 +14,13 @@ from click.testing import CliRunner
 from mcap_ros2.reader import read_ros2_messages
 from rosbags.highlevel import AnyReader
 
-from pipeline import logs as L
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
 from pipeline.transforms import invert, poses_from_tf, rotation_angle
 from recorder.cli import cli
 from tests.helpers import record_log
 
-TOPICS_SYNTHETIC = {L.TOPIC_COMMAND, L.TOPIC_JOINT_STATE, L.TOPIC_GROUND_TRUTH, L.TOPIC_CAMERA_INFO, L.TOPIC_OBSERVED}
+TOPICS_SYNTHETIC = {C.TOPIC_COMMAND, C.TOPIC_JOINT_STATE, C.TOPIC_GROUND_TRUTH, C.TOPIC_CAMERA_INFO, C.TOPIC_OBSERVED}
 
 
 @pytest.fixture(scope="module")
@@ -46,10 +47,10 @@ def test_log_reads_with_mcap_ros2(fast_log: Path) -> None:
 def test_log_reads_with_rosbags_anyreader(fast_log: Path) -> None:
     with AnyReader([fast_log]) as reader:
         types = {c.topic: c.msgtype for c in reader.connections}
-        assert types[L.TOPIC_COMMAND] == L.TYPE_JOINT_STATE
-        assert types[L.TOPIC_OBSERVED] == L.TYPE_TF
+        assert types[C.TOPIC_COMMAND] == C.TYPE_JOINT_STATE
+        assert types[C.TOPIC_OBSERVED] == C.TYPE_TF
         n = 0
-        for conn, _t, raw in reader.messages(connections=[c for c in reader.connections if c.topic == L.TOPIC_COMMAND]):
+        for conn, _t, raw in reader.messages(connections=[c for c in reader.connections if c.topic == C.TOPIC_COMMAND]):
             msg = reader.deserialize(raw, conn.msgtype)
             assert list(msg.name) == ["shoulder_yaw", "shoulder_pitch", "elbow_pitch", "wrist_roll", "wrist_pitch",
                                       "tool_roll"]
@@ -61,19 +62,19 @@ def test_log_is_self_describing(fast_log: Path) -> None:
     header = L.LogReader(fast_log).header()
     rec = header.recording()
     assert rec["arm"] == "sturm6" and rec["seed"] == "3" and rec["observe"] == "synthetic"
-    assert set(L.GROUND_TRUTH_ATTACHMENTS) | {L.ATTACHMENT_FIDUCIALS, L.ATTACHMENT_CAMERA} <= set(header.attachments)
-    gt = header.json_attachment(L.ATTACHMENT_GROUND_TRUTH)
+    assert set(C.GROUND_TRUTH_ATTACHMENTS) | {C.ATTACHMENT_FIDUCIALS, C.ATTACHMENT_CAMERA} <= set(header.attachments)
+    gt = header.json_attachment(C.ATTACHMENT_GROUND_TRUTH)
     assert gt["parts"]["tool"]["joints_to_root"] == list(json.loads(rec["commanded_joints"]))
     assert gt["parts"]["base"]["joints_to_root"] == []
-    layout = header.json_attachment(L.ATTACHMENT_FIDUCIALS)
+    layout = header.json_attachment(C.ATTACHMENT_FIDUCIALS)
     assert "link" not in json.dumps(layout)  # perception needs no knowledge of links
 
 
 def test_noise_and_dropout_as_asked(fast_log: Path) -> None:
     truth: dict[int, dict[str, np.ndarray]] = {}
     observed: dict[int, dict[str, np.ndarray]] = {}
-    for m in L.LogReader(fast_log).messages([L.TOPIC_GROUND_TRUTH, L.TOPIC_OBSERVED]):
-        table = truth if m.topic == L.TOPIC_GROUND_TRUTH else observed
+    for m in L.LogReader(fast_log).messages([C.TOPIC_GROUND_TRUTH, C.TOPIC_OBSERVED]):
+        table = truth if m.topic == C.TOPIC_GROUND_TRUTH else observed
         table[m.log_time_ns] = poses_from_tf(m.message)
     dt, dr, seen, total = [], [], 0, 0
     for t_ns, parts in truth.items():
@@ -104,13 +105,13 @@ def _series(path: Path, topic: str) -> np.ndarray:
 def test_blocked_joint_stops_moving(tmp_path: Path) -> None:
     path = tmp_path / "blocked.mcap"
     record_log(path, arm="sturm4", scenario="blocked-joint", steps=125, teleport=True)
-    cmd, measured = _series(path, L.TOPIC_COMMAND), _series(path, L.TOPIC_JOINT_STATE)
+    cmd, measured = _series(path, C.TOPIC_COMMAND), _series(path, C.TOPIC_JOINT_STATE)
     j = -1  # the end-effector joint is blocked at step 100
     assert np.max(np.abs(cmd[:100, j] - measured[:100, j])) < 0.05  # healthy: it follows its command
     assert np.std(cmd[100:, j]) > 0.3  # the robot keeps commanding it ...
     assert np.ptp(measured[100:, j]) < 5e-3  # ... but it does not move (0.3 deg of sag under load)
     assert abs(measured[100, j] - measured[99, j]) < 0.05  # blocked where it was
-    events = [json.loads(m.message.data) for m in L.LogReader(path).messages([L.TOPIC_EVENTS])]
+    events = [json.loads(m.message.data) for m in L.LogReader(path).messages([C.TOPIC_EVENTS])]
     assert [(e["step"], e["kind"], e["action"]) for e in events] == [(100, "block-joint", "fault")]
 
 
@@ -118,10 +119,10 @@ def test_deformation_moves_the_parts_beyond_it(tmp_path: Path) -> None:
     path = tmp_path / "bent.mcap"
     record_log(path, arm="sturm4", scenario="bent-middle-limb", steps=110, teleport=True)
     rel = []
-    for m in L.LogReader(path).messages([L.TOPIC_GROUND_TRUTH]):
+    for m in L.LogReader(path).messages([C.TOPIC_GROUND_TRUTH]):
         poses = poses_from_tf(m.message)
         rel.append((invert(poses["forearm"]) @ poses["hand"], invert(poses["column"]) @ poses["upper_arm"]))
-    cmd = _series(path, L.TOPIC_COMMAND)
+    cmd = _series(path, C.TOPIC_COMMAND)
     # forearm -> hand depends only on wrist_pitch: compare steps with similar wrist commands
     before = [k for k in range(100)]
     after = list(range(100, 110))
@@ -217,12 +218,12 @@ def test_cli_lists(tmp_path: Path) -> None:
 def test_repeated_block_uses_the_same_angle(tmp_path: Path) -> None:
     path = tmp_path / "repeat.mcap"
     record_log(path, arm="sturm2", scenario="blocked-joint", steps=310, teleport=True)
-    measured = _series(path, L.TOPIC_JOINT_STATE)[:, -1]
+    measured = _series(path, C.TOPIC_JOINT_STATE)[:, -1]
     first, repaired, again = measured[100:200], measured[200:300], measured[300:]
     assert np.ptp(first) < 5e-3 and np.ptp(again) < 5e-3
     assert abs(np.mean(again) - np.mean(first)) < 5e-3  # blocked again at the same angle
     assert np.std(repaired) > 0.3  # and free in between
-    events = [json.loads(m.message.data) for m in L.LogReader(path).messages([L.TOPIC_EVENTS])]
+    events = [json.loads(m.message.data) for m in L.LogReader(path).messages([C.TOPIC_EVENTS])]
     assert [(e["step"], e["action"], e["repeat"]) for e in events] == [
         (100, "fault", False), (200, "repair", False), (300, "fault", True)]
     assert events[0]["angle_rad"] == events[2]["angle_rad"]
@@ -233,7 +234,7 @@ def test_real_robot_model_from_pybullet_data(tmp_path: Path) -> None:
     summary = record_log(path, arm="kuka_iiwa", scenario="blocked-joint", steps=8, teleport=True)
     header = L.LogReader(path).header()
     assert header.recording()["arm_source"] == "urdf"
-    assert "lbr_iiwa_joint_7" in header.attachments[L.ATTACHMENT_URDF].decode()
+    assert "lbr_iiwa_joint_7" in header.attachments[C.ATTACHMENT_URDF].decode()
     assert summary.steps == 8 and len(summary.in_view_rate) == 5
 
 
@@ -279,8 +280,8 @@ def test_driven_babbling_reaches_every_command(tmp_path: Path) -> None:
     # that still ends caught is placed at its target
     path = tmp_path / "drive.mcap"
     summary = record_log(path, steps=400, seed=0)
-    commands = [np.array(m.message.position) for m in L.LogReader(path).messages([L.TOPIC_COMMAND])]
-    actual = [np.array(m.message.position) for m in L.LogReader(path).messages([L.TOPIC_JOINT_STATE])]
+    commands = [np.array(m.message.position) for m in L.LogReader(path).messages([C.TOPIC_COMMAND])]
+    actual = [np.array(m.message.position) for m in L.LogReader(path).messages([C.TOPIC_JOINT_STATE])]
     deviation = np.degrees(np.max(np.abs(np.array(actual) - np.array(commands)), axis=1))
     assert deviation.max() < 3.0, np.flatnonzero(deviation >= 3.0)
     assert summary.unjammed <= 5

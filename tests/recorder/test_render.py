@@ -6,7 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import logs as L
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.transforms import CAMERA_FRAME
 from recorder.babble import ObserveMode
 from recorder.visibility import marker_visibility
 from tests.helpers import record_log
@@ -29,8 +31,8 @@ def rendered_sturm6(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_frames_decode(rendered_sturm6: Path) -> None:
     import cv2
 
-    images = [m.message for m in L.LogReader(rendered_sturm6).messages([L.TOPIC_IMAGE])]
-    assert len(images) == 40 and images[0].format == "png" and images[0].header.frame_id == L.CAMERA_FRAME
+    images = [m.message for m in L.LogReader(rendered_sturm6).messages([C.TOPIC_IMAGE])]
+    assert len(images) == 40 and images[0].format == "png" and images[0].header.frame_id == CAMERA_FRAME
     img = cv2.imdecode(np.frombuffer(images[0].data, np.uint8), cv2.IMREAD_COLOR)
     assert img.shape == (480, 640, 3) and img.std() > 10  # a real picture, not a blank frame
 
@@ -57,6 +59,6 @@ def test_moved_camera_still_sees_the_arm(tmp_path: Path) -> None:
     path = tmp_path / "moved.mcap"
     summary = record_log(path, arm="sturm6", scenario="camera-moved", steps=215, seed=0, teleport=True)
     assert summary.events and summary.events[0]["kind"] == "move-camera"
-    info = [m.message for m in L.LogReader(path).messages([L.TOPIC_CAMERA_INFO])]
+    info = [m.message for m in L.LogReader(path).messages([C.TOPIC_CAMERA_INFO])]
     assert list(info[0].k) == list(info[-1].k)  # intrinsics unchanged: only the pose moved
     assert min(summary.in_view_rate.values()) > 0.95

@@ -1,0 +1,181 @@
+"""What the command-line programs share: error reporting and the options defined once.
+
+Conventions (pip-tools style): one click group, one module per command; ``--params FILE`` fills the
+command's defaults from that file's block for the stage (``--help`` shows the built-in defaults;
+options given on the command line win; nothing is read from a file that was not named); bad usage
+(an unknown option, a value of the wrong type, conflicting options) exits 2, bad input exits 1 with
+one line on stderr; ``--json`` prints the command's result on stdout.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import click
+import yaml
+
+from pipeline.errors import BodySchemaError, ConfigError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def run(group: click.Group, prog_name: str) -> None:
+    """Run a click group; the project's own errors become one line on stderr and exit code 1."""
+    try:
+        group.main(prog_name=prog_name, standalone_mode=False)
+    except BodySchemaError as exc:
+        click.echo(f"{prog_name}: error: {exc}", err=True)
+        sys.exit(1)
+    except click.exceptions.Abort:
+        click.echo(f"{prog_name}: aborted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except BrokenPipeError:
+        sys.exit(1)
+    except KeyboardInterrupt:
+        click.echo(f"{prog_name}: interrupted", err=True)
+        sys.exit(130)
+
+
+json_option = click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
+force_option = click.option("--force", is_flag=True,
+                            help="Replace outputs made from other inputs (outputs of the same inputs are always "
+                                 "replaced; other files never are).")
+
+
+def output_option(*, required: bool = False, help: str = "Output directory.") -> Callable[[F], F]:
+    return click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+                        required=required, default=None, help=help)
+
+
+class FiniteFloat(click.ParamType):
+    """A float that must be finite (and, with `positive`, > 0; with `non_negative`, >= 0)."""
+
+    name = "number"
+
+    def __init__(self, *, positive: bool = False, non_negative: bool = False) -> None:
+        self.positive = positive
+        self.non_negative = non_negative
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> float:
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            self.fail(f"{value!r} is not a number", param, ctx)
+        if not math.isfinite(v):
+            self.fail(f"{value!r} is not finite", param, ctx)
+        if self.positive and v <= 0:
+            self.fail(f"{value!r} must be > 0", param, ctx)
+        if self.non_negative and v < 0:
+            self.fail(f"{value!r} must be >= 0", param, ctx)
+        return v
+
+
+def positive_int(minimum: int = 1) -> click.IntRange:
+    return click.IntRange(min=minimum)
+
+
+def emit_json(value: Any) -> None:
+    """`value` (a pydantic model, or plain JSON data) on stdout."""
+    if hasattr(value, "model_dump"):
+        value = value.model_dump(mode="json")
+    click.echo(json.dumps(value, indent=1))
+
+
+def _load_block(path: Path, stage: str) -> Mapping[str, Any]:
+    from pipeline.io.files import read_bytes
+
+    try:
+        doc = yaml.safe_load(read_bytes(path, what="parameter file").decode("utf-8")) or {}
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not a text (YAML) file") from None
+    except (yaml.YAMLError, RecursionError):
+        raise ConfigError(f"{path} is not valid YAML") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: expected a mapping of stage blocks")
+    block = doc.get(stage, {}) or {}
+    if not isinstance(block, dict):
+        raise ConfigError(f"{path}: block {stage!r} must be a mapping")
+    return block
+
+
+def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[Any], Any]]] | None = None,
+                  known: Callable[[], list[str]] | None = None) -> Callable[[F], F]:
+    """``--params FILE``: the defaults of this command from the `stage` block of a parameter file.
+
+    `keys` maps a block key to the option it sets (by parameter name), with a converter where the
+    values differ (``theta_auto: true`` -> ``--theta auto``); other keys set the option of their own
+    name. `known` lists the keys the block accepts (default: the options'). An unknown key or a value
+    of the wrong type is one line naming the file and key."""
+    mapping = dict(keys or {})
+
+    def callback(ctx: click.Context, param: click.Parameter, value: Path | None) -> Path | None:
+        if value is None or ctx.resilient_parsing:
+            return value
+        block = _load_block(value, stage)
+        params = {p.name: p for p in ctx.command.params if p.name}
+        allowed = sorted(known() if known else
+                         [k for k in set(params) | set(mapping) if k not in ("params_file", "as_json", "force")])
+        defaults: dict[str, Any] = dict(ctx.default_map or {})
+        for key, raw in block.items():
+            if key not in allowed:
+                raise ConfigError(f"{value}: unknown key {stage}.{key} (known: {', '.join(allowed)})")
+            target = mapping.get(key, key)
+            name, convert = (target, None) if isinstance(target, str) else target
+            if raw is None:
+                continue
+            if name not in params:  # a key the stage knows that this command has no option for: kept as is
+                defaults[name] = raw
+                continue
+            try:
+                converted = convert(raw) if convert else raw
+                defaults[name] = params[name].type_cast_value(ctx, converted)
+            except (click.BadParameter, TypeError, ValueError) as exc:
+                what = exc.format_message() if isinstance(exc, click.BadParameter) else str(exc)
+                raise ConfigError(f"{value}: {stage}.{key}: {what}") from None
+        ctx.default_map = defaults
+        return value
+
+    return click.option("--params", "params_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                        is_eager=True, expose_value=True, callback=callback,
+                        help=f"Parameter file (e.g. params.yaml): its `{stage}` block sets this command's defaults; "
+                             "options given here win.")
+
+
+def defaults_from(cls: type) -> dict[str, Any]:
+    """A params dataclass's defaults by field name (for options' `default=` and --help)."""
+    import dataclasses
+
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return out
+
+
+def progress(length: int, label: str) -> Any:
+    """A progress bar on stderr when it is a terminal (nothing otherwise)."""
+    if not sys.stderr.isatty():
+        return _NoBar()
+    return click.progressbar(length=max(length, 1), label=label, file=sys.stderr)
+
+
+class _NoBar:
+    def __enter__(self) -> _NoBar:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def update(self, n: int) -> None:
+        return None

@@ -1,0 +1,91 @@
+"""``pipeline extract LOG -o DIR``: self-observations (part poses) and actions of a log as tables."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.cli.common import (
+    FiniteFloat,
+    defaults_from,
+    emit_json,
+    force_option,
+    json_option,
+    params_option,
+    progress,
+)
+from pipeline.perception.extraction import ExtractParams
+
+D = defaults_from(ExtractParams)
+
+
+@click.command("extract", help="Extract self-observations (part poses) and actions from a log into Parquet tables.")
+@click.argument("log", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output directory (default: datasets/extracted/<log name>).")
+@click.option("--image-topic", default=D["image_topic"], show_default=True, help="Camera images.")
+@click.option("--camera-info-topic", default=D["camera_info_topic"], show_default=True, help="Camera intrinsics.")
+@click.option("--command-topic", default=D["command_topic"], show_default=True, help="Requested joint values.")
+@click.option("--observed-topic", default=D["observed_topic"], show_default=True,
+              help="Pre-computed part poses (TFMessage, PoseArray, PoseStamped); used instead of images when present.")
+@click.option("--settle-ms", default=D["settle_ms"], show_default=True, type=FiniteFloat(non_negative=True),
+              help="Pair each frame with the latest command sent at least this long before it.")
+@click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
+@click.option("--dictionary", default=None, help="ArUco dictionary to use instead of the layout's (e.g. DICT_4X4_50).")
+@params_option("extract", known=lambda: sorted(D))
+@force_option
+@json_option
+def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
+                    observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
+                    params_file: Path | None, force: bool, as_json: bool) -> None:
+    from pipeline.io.logs import open_log
+    from pipeline.stages.extract import run_extract
+
+    out_dir = out_dir or Path("datasets/extracted") / log.stem
+    params = ExtractParams(image_topic=image_topic, camera_info_topic=camera_info_topic, command_topic=command_topic,
+                           observed_topic=observed_topic, settle_ms=settle_ms, layout_file=layout_file,
+                           dictionary=dictionary)
+    topics = open_log(log).topics()
+    frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
+    with progress(frames, f"extracting {log.name}") as bar:
+        result = run_extract(log, out_dir, params, force=force, progress=bar.update)
+    s = result.summary
+    if s.truncated:
+        click.echo(f"pipeline: warning: {log} is truncated; kept its {s.steps} complete steps", err=True)
+    rates = ", ".join(f"{p} {r:.0%}" for p, r in s.detection_rate.items())
+    click.echo(f"wrote {out_dir}/observations.parquet ({result.observations.num_rows} rows), actions.parquet "
+               f"({s.steps} steps, {len(s.joints)} joints), summary.json; detection per part: {rates}", err=True)
+    if s.error_vs_ground_truth is not None:
+        e = s.error_vs_ground_truth
+        click.echo(f"  against ground truth: translation median {e.translation_mm.median:.1f} mm "
+                   f"(p95 {e.translation_mm.p95:.1f}), rotation median {e.rotation_deg.median:.2f} deg "
+                   f"(p95 {e.rotation_deg.p95:.2f})", err=True)
+    if as_json:
+        emit_json(s)
+
+
+@click.command("import-measurements",
+               help="Import real measurements (industrial_calibration YAML: joints + camera-to-target pose) as an "
+                    "extraction.")
+@click.argument("measurements", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--part", default="target", show_default=True, help="Name of the observed body part.")
+@click.option("--joint-names", default=None, help="Comma-separated joint names (default joint_1, joint_2, ...).")
+@force_option
+@json_option
+def import_measurements_command(measurements: Path, out_dir: Path, part: str, joint_names: str | None, force: bool,
+                                as_json: bool) -> None:
+    from pipeline.io.extracted import check_output_directory, write_extracted
+    from pipeline.io.files import file_digest
+    from pipeline.io.importers import import_measurements
+
+    names = [n.strip() for n in joint_names.split(",")] if joint_names else None
+    result = import_measurements(measurements, part=part, joint_names=names)
+    check_output_directory(out_dir, input_sha256=file_digest(measurements), force=force)
+    write_extracted(result, out_dir)
+    click.echo(f"wrote {out_dir}: {result.summary.steps} steps of {len(result.summary.joints)} joints "
+               f"observing '{part}'", err=True)
+    if as_json:
+        emit_json(result.summary)
+
+

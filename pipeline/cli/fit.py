@@ -1,0 +1,114 @@
+"""``pipeline fit EXTRACT_DIR -o MODEL_DIR`` and ``pipeline select MODEL_DIR``: the candidates and the schema."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import click
+
+from pipeline.cli.common import (
+    FiniteFloat,
+    defaults_from,
+    emit_json,
+    force_option,
+    json_option,
+    params_option,
+    positive_int,
+)
+from pipeline.learn.candidates import FitParams
+from pipeline.stages.select import SelectParams
+
+D = defaults_from(FitParams)
+
+
+def theta_options(defaults: dict[str, object]):  # type: ignore[no-untyped-def]
+    """The validity thresholds, shared by fit and detect: fixed (``--theta-t``, ``--theta-r-deg``) or
+    estimated from the data (``--theta auto``); both at once is a usage error."""
+    def decorate(f):  # type: ignore[no-untyped-def]
+        f = click.option("--theta", "theta", type=click.Choice(["params", "auto"]),
+                         default="auto" if defaults["theta_auto"] else "params", show_default=True,
+                         help="auto: thresholds = 3 sigma of the observation noise estimated from the data; "
+                              "params: --theta-t and --theta-r-deg.")(f)
+        f = click.option("--theta-r-deg", type=FiniteFloat(positive=True), default=defaults["theta_r_deg"],
+                         show_default=True, help="Validity threshold, rotation (deg).")(f)
+        f = click.option("--theta-t", type=FiniteFloat(positive=True), default=defaults["theta_t"],
+                         show_default=True, help="Validity threshold, translation (m).")(f)
+        return f
+    return decorate
+
+
+THETA_KEYS = {"theta_auto": ("theta", lambda v: "auto" if v else "params")}
+
+
+def check_theta(ctx: click.Context, theta: str) -> None:
+    """--theta auto with an explicit threshold is a contradiction."""
+    given = [p for p in ("theta_t", "theta_r_deg")
+             if ctx.get_parameter_source(p) == click.core.ParameterSource.COMMANDLINE]
+    if theta == "auto" and given:
+        raise click.UsageError(f"--theta auto estimates the thresholds; do not give --{given[0].replace('_', '-')} "
+                               "as well (use --theta params)")
+
+
+@click.command("fit", help="Fit every candidate local model (GP regression) on an extraction's tables.")
+@click.argument("extract_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--max-complexity", type=click.IntRange(min=0), default=D["max_complexity"], show_default=True,
+              help="Largest action subset per model.")
+@theta_options(D)
+@click.option("--test-every", type=positive_int(2), default=D["test_every"], show_default=True,
+              help="Hold out every k-th step.")
+@click.option("--first", "first_steps", type=positive_int(), default=D["first_steps"],
+              help="Learn from the first N steps only (default: all).")
+@params_option("fit", keys={**THETA_KEYS}, known=lambda: sorted(D))
+@force_option
+@json_option
+@click.pass_context
+def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_complexity: int, theta: str,
+                theta_t: float, theta_r_deg: float, test_every: int, first_steps: int | None, params_file: Path | None,
+                force: bool, as_json: bool) -> None:
+    from pipeline.stages.fit import run_fit
+
+    check_theta(ctx, theta)
+    block = ctx.default_map or {}
+    params = FitParams(max_complexity=max_complexity, theta_t=theta_t, theta_r_deg=theta_r_deg,
+                       theta_auto=theta == "auto", test_every=test_every, first_steps=first_steps,
+                       **{k: block[k] for k in ("min_samples", "excite_threshold") if k in block})
+    info = run_fit(extract_dir, out_dir, params, force=force)
+    click.echo(f"fitted {info.n_candidates} candidates ({info.n_valid} valid) over {len(info.parts)} parts and "
+               f"{len(info.joints)} joints in {info.fit_seconds:.2f} s; thresholds "
+               f"{info.theta_t_m * 1e3:.1f} mm / {math.degrees(info.theta_r_rad):.2f} deg ({info.theta_source})",
+               err=True)
+    n = info.noise_estimate
+    click.echo(f"  estimated noise (3D RMS of relative poses): {n.translation_rms_3d_m * 1e3:.1f} mm, "
+               f"{math.degrees(n.rotation_rms_3d_rad):.2f} deg", err=True)
+    if info.theta_source == "params" and info.theta_t_m > 2 * 3 * n.translation_rms_3d_m:
+        click.echo(f"pipeline: warning: the threshold {info.theta_t_m * 1e3:.0f} mm is over twice 3 sigma of the "
+                   f"estimated noise ({3 * n.translation_rms_3d_m * 1e3:.0f} mm): wrong, simpler models may pass as "
+                   "valid; consider --theta auto", err=True)
+    if info.diagnostics.joints_not_excited:
+        click.echo(f"  never excited (constant command): {', '.join(info.diagnostics.joints_not_excited)}", err=True)
+    if as_json:
+        emit_json(info)
+
+
+S = defaults_from(SelectParams)
+
+
+@click.command("select", help="Select the body schema (spanning tree of valid local models) from fitted candidates.")
+@click.argument("model_dir", type=click.Path(path_type=Path))
+@click.option("--part", "end_effector", default=S["end_effector"],
+              help="The end-effector part (default: the part with the most actions to the root).")
+@click.option("--root", default=S["root"], show_default=True, help="Root part of the tree.")
+@params_option("select", known=lambda: sorted(S))
+@json_option
+def select_command(model_dir: Path, end_effector: str | None, root: str, params_file: Path | None,
+                   as_json: bool) -> None:
+    from pipeline.stages.select import run_select
+
+    doc = run_select(model_dir, SelectParams(root=root, end_effector=end_effector))
+    click.echo(f"body schema: {len(doc.edges)} local models, complexity layer {doc.layer}, "
+               f"end-effector {doc.end_effector}", err=True)
+    for line in doc.structure:
+        click.echo(f"  {line}", err=True)
+    if as_json:
+        emit_json(doc)

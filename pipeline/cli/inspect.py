@@ -1,0 +1,40 @@
+"""``pipeline inspect LOG``: topics, message counts and recording metadata of a log."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from pipeline.cli.common import emit_json, json_option
+from pipeline.io import contracts as C
+
+
+@click.command("inspect", help="Summarise a log: topics, message counts, recording metadata.")
+@click.argument("log", type=click.Path(path_type=Path))
+@json_option
+def inspect_command(log: Path, as_json: bool) -> None:
+    from pipeline.io.logs import open_log
+
+    reader = open_log(log)
+    header = reader.header()
+    topics = reader.topics()
+    summary = {"log": str(log), "truncated": reader.truncated, "recording": header.recording(),
+               "attachments": sorted(header.attachments),
+               "topics": {t: {"type": typ, "messages": n} for t, (typ, n) in sorted(topics.items())}}
+    if as_json:
+        emit_json(summary)
+        return
+    rec = header.recording()
+    if rec:
+        click.echo(f"{log}: arm {rec.get('arm')}, scenario {rec.get('scenario')}, {rec.get('steps')} steps, "
+                   f"observe {rec.get('observe')}, seed {rec.get('seed')}")
+    for t, (typ, n) in sorted(topics.items()):
+        click.echo(f"  {t:28s} {typ:34s} {n:6d}")
+    if not topics:
+        click.echo(f"{log}: no complete messages" + (" (truncated before its first complete chunk)"
+                                                    if reader.truncated else ""))
+    commands = topics.get(C.TOPIC_COMMAND, ("", 0))[1]
+    if rec and str(rec.get("steps", "")).isdigit() and 0 < commands < int(rec["steps"]):
+        click.echo(f"  (only {commands} of the {rec['steps']} steps recorded are in the file: it ends early)")
+    if reader.truncated:
+        click.echo("  (the file is truncated: read up to its last complete chunk)")

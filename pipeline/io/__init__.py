@@ -1,0 +1,1 @@
+"""Reading and writing the files stages exchange: logs, tables, JSON documents and their contracts."""

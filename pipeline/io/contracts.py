@@ -1,0 +1,734 @@
+"""The contracts between stages: every table and every JSON document they exchange, declared once.
+
+Tables are Parquet files with the pyarrow schemas below; JSON documents are pydantic models (typed,
+checked on read and on write). Every document carries its ``format`` and ``format_version``; a
+reader refuses a document of another format or version with one line that names the file, instead
+of misreading it. `pipeline.io.files` reads and writes them atomically; the reference page of the
+docs (docs/reference/contracts.md) is generated from this module (`contracts_markdown`) and a test
+checks that it is up to date.
+
+Conventions (the project's): a pose is ``tx, ty, tz, qx, qy, qz, qw`` (metres, ROS quaternion
+order) in a named frame; time is integer nanoseconds ``t_ns``; lengths in JSON are metres unless a
+key ends in ``_mm``; angles are radians unless a key ends in ``_deg``.
+"""
+from __future__ import annotations
+
+import json
+import typing
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import pyarrow as pa
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pipeline import __version__
+from pipeline.errors import LogFormatError
+
+# --- the log ---------------------------------------------------------------------------------------
+# MCAP files (or ROS bags) with ROS 2 messages of standard types; the recorder writes them, extract
+# reads them. A real robot's log needs only the command topic and either images with camera info
+# or part poses (see docs/reference/logs.md).
+
+TOPIC_IMAGE = "/camera/image/compressed"
+TOPIC_CAMERA_INFO = "/camera/camera_info"
+TOPIC_COMMAND = "/arm/joint_command"
+TOPIC_JOINT_STATE = "/arm/joint_state"
+TOPIC_GROUND_TRUTH = "/fiducials/ground_truth"
+TOPIC_OBSERVED = "/fiducials/observed"
+TOPIC_EVENTS = "/scenario/events"
+TOPIC_WAYPOINTS = "/control/waypoints"  # following logs: one JSON record per commanded step (recorder follow)
+TOPIC_TARGET = "/control/target"  # following logs: the waypoint as a PoseStamped, for viewers
+
+TYPE_COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+TYPE_IMAGE = "sensor_msgs/msg/Image"
+TYPE_CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
+TYPE_JOINT_STATE = "sensor_msgs/msg/JointState"
+TYPE_TF = "tf2_msgs/msg/TFMessage"
+TYPE_STRING = "std_msgs/msg/String"
+TYPE_POSE_ARRAY = "geometry_msgs/msg/PoseArray"
+TYPE_POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+
+#: topics that carry ground truth: the learning stages never read them.
+GROUND_TRUTH_TOPICS = (TOPIC_JOINT_STATE, TOPIC_GROUND_TRUTH, TOPIC_EVENTS)
+
+#: MCAP metadata record describing the recording (string values; JSON where structured).
+METADATA_RECORDING = "recording"
+
+#: attachments; those in GROUND_TRUTH_ATTACHMENTS are for evaluation only.
+ATTACHMENT_URDF = "robot.urdf"
+ATTACHMENT_FIDUCIALS = "fiducials.json"
+ATTACHMENT_CAMERA = "camera.json"
+ATTACHMENT_ARM_SPEC = "arm.yaml"
+ATTACHMENT_SCENARIO = "scenario.yaml"
+ATTACHMENT_GROUND_TRUTH = "ground_truth.json"
+GROUND_TRUTH_ATTACHMENTS = (ATTACHMENT_URDF, ATTACHMENT_ARM_SPEC, ATTACHMENT_SCENARIO, ATTACHMENT_GROUND_TRUTH)
+
+
+@dataclass(frozen=True)
+class LogMessage:
+    topic: str
+    typename: str
+    log_time_ns: int
+    message: Any
+
+
+@dataclass
+class LogHeader:
+    """What a log says about itself before its first message."""
+
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+
+    def recording(self) -> dict[str, str]:
+        return self.metadata.get(METADATA_RECORDING, {})
+
+    def json_attachment(self, name: str) -> Any | None:
+        """A JSON attachment decoded (None if the log has none of that name); a damaged one is a
+        `LogFormatError` naming it."""
+        data = self.attachments.get(name)
+        if data is None:
+            return None
+        try:
+            return json.loads(data.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+            raise LogFormatError(f"the log's {name} attachment is not valid JSON (a damaged file?)") from None
+
+
+# --- tables ------------------------------------------------------------------------------------
+RESERVED_COLUMNS = ("step", "t_ns")
+
+#: ``observations.parquet`` (extract): one row per (step, observed body part); the pose is
+#: cam_from_part in ``camera_optical``. A part not seen at a step has no row.
+OBSERVATIONS = pa.schema([
+    pa.field("step", pa.int64(), metadata={"doc": "step index (0-based, in log order)"}),
+    pa.field("t_ns", pa.int64(), metadata={"doc": "log time of the frame (ns)"}),
+    pa.field("part", pa.string(), metadata={"doc": "body part name"}),
+    pa.field("tx", pa.float64(), metadata={"doc": "translation x (m)"}),
+    pa.field("ty", pa.float64(), metadata={"doc": "translation y (m)"}),
+    pa.field("tz", pa.float64(), metadata={"doc": "translation z (m)"}),
+    pa.field("qx", pa.float64(), metadata={"doc": "quaternion x"}),
+    pa.field("qy", pa.float64(), metadata={"doc": "quaternion y"}),
+    pa.field("qz", pa.float64(), metadata={"doc": "quaternion z"}),
+    pa.field("qw", pa.float64(), metadata={"doc": "quaternion w (>= 0)"}),
+    pa.field("n_markers", pa.int32(), metadata={"doc": "markers fused into this pose (0: given as a pose by the log)"}),
+    pa.field("reprojection_px", pa.float64(),
+             metadata={"doc": "RMS reprojection error of the fused PnP (NaN: not from images)"}),
+])
+
+#: ``actions.parquet`` (extract): one row per step, the requested value of each commanded joint
+#: (rad, or m for a prismatic joint) in columns named by the joints, after ``step`` and ``t_ns``.
+ACTIONS_HEAD = pa.schema([
+    pa.field("step", pa.int64(), metadata={"doc": "step index"}),
+    pa.field("t_ns", pa.int64(), metadata={"doc": "log time of the frame the command is paired with (ns)"}),
+])
+
+
+def actions_schema(joints: typing.Iterable[str]) -> pa.Schema:
+    """``actions.parquet`` with a float64 column per commanded joint."""
+    return pa.schema(list(ACTIONS_HEAD) + [pa.field(j, pa.float64()) for j in joints])
+
+
+#: ``candidates.parquet`` (fit; also written by detect for the schema it learned): one row per
+#: candidate local model (a pair of parts and an action subset).
+CANDIDATES = pa.schema([
+    pa.field("part_a", pa.string(), metadata={"doc": "the model predicts a_from_b (Z_a->b)"}),
+    pa.field("part_b", pa.string(), metadata={"doc": "second part"}),
+    pa.field("actions", pa.list_(pa.string()), metadata={"doc": "the action subset (joint names)"}),
+    pa.field("complexity", pa.int32(), metadata={"doc": "number of actions"}),
+    pa.field("n_train", pa.int32(), metadata={"doc": "training samples (steps where both parts were seen)"}),
+    pa.field("n_test", pa.int32(), metadata={"doc": "held-out samples"}),
+    pa.field("error_t", pa.float64(), metadata={"doc": "mean held-out translational error (m)"}),
+    pa.field("error_r", pa.float64(), metadata={"doc": "mean held-out rotational error (rad)"}),
+    pa.field("error_eq6", pa.float64(), metadata={"doc": "the paper's Eq. 6 error"}),
+    pa.field("valid", pa.bool_(), metadata={"doc": "both errors below the thresholds, enough samples"}),
+    pa.field("log_q", pa.float64(), metadata={"doc": "the paper's model quality (Eq. 8)"}),
+    pa.field("model_file", pa.string(), metadata={"doc": "the .npz holding the model, relative to the directory"}),
+    pa.field("model_index", pa.int32(), metadata={"doc": "the model's index in that file"}),
+])
+
+#: one tree edge's status in a timeline row
+TIMELINE_EDGE = pa.struct([
+    pa.field("label", pa.string()), pa.field("error_t", pa.float64()), pa.field("error_r", pa.float64()),
+    pa.field("window_t", pa.float64()), pa.field("window_r", pa.float64()), pa.field("valid", pa.bool_()),
+])
+
+#: ``timeline.parquet`` (detect): one row per replayed step, what the monitor knew after it.
+TIMELINE = pa.schema([
+    pa.field("step", pa.int64(), metadata={"doc": "the log's step"}),
+    pa.field("learning", pa.bool_(), metadata={"doc": "still buffering steps to learn the first schema"}),
+    pa.field("tree_valid", pa.bool_(), metadata={"doc": "a valid tree holds after the step"}),
+    pa.field("tree_id", pa.int32(), metadata={"doc": "the tree in use (trees.json; -1 while learning)"}),
+    pa.field("invalid_run", pa.int32(), metadata={"doc": "consecutive steps without a valid tree"}),
+    pa.field("n_models", pa.int32(), metadata={"doc": "local models held"}),
+    pa.field("n_training", pa.int32(), metadata={"doc": "of which still learning"}),
+    pa.field("end_effector_error_t", pa.float64(), metadata={"doc": "prediction error of the end-effector (m)"}),
+    pa.field("end_effector_error_r", pa.float64(), metadata={"doc": "(rad); NaN where it was not seen"}),
+    pa.field("edges", pa.list_(TIMELINE_EDGE),
+             metadata={"doc": "the tree's edges: label, this step's and the window's errors, verdict"}),
+])
+
+#: ``markers.parquet`` (extract, rendered logs): the marker corners perception found, one row per
+#: (step, marker), so that the report can draw them without detecting again.
+MARKERS = pa.schema([
+    pa.field("step", pa.int64(), metadata={"doc": "step index"}),
+    pa.field("marker_id", pa.int32(), metadata={"doc": "fiducial id"}),
+    pa.field("part", pa.string(), metadata={"doc": "the body part it belongs to"}),
+    pa.field("corners_px", pa.list_(pa.float64(), 8),
+             metadata={"doc": "the four corners u0, v0, ..., u3, v3 (px), ArUco order"}),
+])
+
+TABLES: dict[str, pa.Schema] = {"observations.parquet": OBSERVATIONS, "actions.parquet": ACTIONS_HEAD,
+                                "candidates.parquet": CANDIDATES, "timeline.parquet": TIMELINE,
+                                "markers.parquet": MARKERS}
+
+
+# --- documents ---------------------------------------------------------------------------------
+class Part(BaseModel):
+    """A nested part of a document (no format of its own)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Document(Part):
+    """A JSON file of its own: declares its ``format`` and ``format_version``."""
+
+    FORMAT: ClassVar[str] = ""
+    VERSION: ClassVar[int] = 1
+    FILE: ClassVar[str] = ""  # the usual file name
+    WRITER: ClassVar[str] = ""  # what writes it (for error messages)
+    WHAT: ClassVar[str] = "document"  # what it is, in words
+
+    format: str = ""
+    format_version: int = 0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _stamp(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            data = dict(data)
+            data.setdefault("format", cls.FORMAT)
+            data.setdefault("format_version", cls.VERSION)
+        return data
+
+    @model_validator(mode="after")
+    def _check_format(self) -> Document:
+        if self.format != self.FORMAT:
+            raise ValueError(f"format is {self.format!r}, expected {self.FORMAT!r} ({self.FILE} written by "
+                             f"{self.WRITER})")
+        if self.format_version != self.VERSION:
+            raise ValueError(f"format_version is {self.format_version}, this pipeline reads version {self.VERSION}; "
+                             f"rerun {self.WRITER}")
+        return self
+
+
+class Provenance(Part):
+    """Where a file came from: the stage, its input and the parameters it ran with."""
+
+    version: str = __version__
+    stage: str
+    input: str
+    input_sha256: str | None = None
+    params: dict[str, Any] = Field(default_factory=dict)
+    upstream: list[Provenance] = Field(default_factory=list)  # the provenance of the inputs, if known
+
+
+class ErrorStats(Part):
+    median: float
+    p95: float
+
+
+class ErrorVsTruth(Part):
+    """Observations against the log's ground truth (evaluation only)."""
+
+    translation_mm: ErrorStats
+    rotation_deg: ErrorStats
+
+
+class ExtractSummary(Document):
+    """``summary.json`` beside extract's tables (also written by `import-measurements`)."""
+
+    FORMAT: ClassVar[str] = "bodyschema.extract"
+    FILE: ClassVar[str] = "summary.json"
+    WRITER: ClassVar[str] = "`pipeline extract`"
+    WHAT: ClassVar[str] = "extraction summary"
+
+    provenance: Provenance
+    source: Literal["images", "poses", "measurements"]
+    frames_read: int
+    steps: int
+    truncated: bool
+    frames_without_command: int = 0
+    undecodable_images: int = 0
+    non_finite_poses_dropped: int = 0
+    joints: list[str]
+    parts: list[str]
+    detection_rate: dict[str, float]
+    error_vs_ground_truth: ErrorVsTruth | None = None
+    ground_truth_events: list[dict[str, Any]] | None = None  # the log's scenario events (evaluation only)
+    tables: dict[str, str] = Field(default_factory=dict)  # file name -> sha256: the set belongs together
+
+
+class NoiseEstimate(Part):
+    """The observation noise estimated from the best candidate of every part (`--theta auto`)."""
+
+    translation_rms_3d_m: float
+    rotation_rms_3d_rad: float
+    mean_best_error_t_m: float
+    mean_best_error_r_rad: float
+
+
+class FitDiagnostics(Part):
+    joints_not_excited: list[str] = Field(default_factory=list)
+    visibility: dict[str, float] = Field(default_factory=dict)
+
+
+class FitInfo(Document):
+    """``fit.json``: what `pipeline fit` learned from and decided (thresholds, noise)."""
+
+    FORMAT: ClassVar[str] = "bodyschema.fit"
+    FILE: ClassVar[str] = "fit.json"
+    WRITER: ClassVar[str] = "`pipeline fit`"
+    WHAT: ClassVar[str] = "fit summary"
+
+    provenance: Provenance
+    parts: list[str]
+    joints: list[str]
+    joint_ranges: dict[str, tuple[float, float]]
+    theta_t_m: float = Field(gt=0)
+    theta_r_rad: float = Field(gt=0)
+    theta_source: Literal["auto", "params"]
+    noise_estimate: NoiseEstimate
+    n_steps: int
+    n_train: int
+    n_test: int
+    n_candidates: int
+    n_valid: int
+    fit_seconds: float
+    diagnostics: FitDiagnostics = Field(default_factory=FitDiagnostics)
+
+
+class Thresholds(Part):
+    theta_t_m: float
+    theta_r_rad: float
+
+
+class PoseDoc(Part):
+    """A transform as translation ``t`` (m) and quaternion ``q`` (x, y, z, w)."""
+
+    t: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+
+
+class GPModelRef(Part):
+    """A Gaussian-process local model stored in a batch file of the schema's directory."""
+
+    kind: Literal["gp"] = "gp"
+    file: str
+    index: int = Field(ge=0)
+    inverted: bool
+    fitted_as: tuple[str, str] | None = None
+
+    @model_validator(mode="after")
+    def _inside(self) -> GPModelRef:
+        check_relative_file(self.file)
+        return self
+
+
+class AnalyticModelDoc(Part):
+    """A fixed chain ``fixed[0] @ J(a_1) @ fixed[1] @ ...`` of joints about ``axes``."""
+
+    kind: Literal["analytic"] = "analytic"
+    fixed: list[PoseDoc]
+    axes: list[tuple[float, float, float]]
+    joint_types: list[Literal["revolute", "prismatic"]] | None = None  # None: all revolute
+    inverted: bool = False
+
+    @model_validator(mode="after")
+    def _sizes(self) -> AnalyticModelDoc:
+        if len(self.fixed) != len(self.axes) + 1:
+            raise ValueError(f"an analytic model needs one more fixed transform than axes; got {len(self.fixed)} "
+                             f"and {len(self.axes)}")
+        if self.joint_types is not None and len(self.joint_types) != len(self.axes):
+            raise ValueError("joint_types must give one type per axis")
+        return self
+
+
+class SchemaEdgeDoc(Part):
+    parent: str
+    child: str
+    actions: list[str]
+    model: GPModelRef | AnalyticModelDoc = Field(discriminator="kind")
+    error_t: float | None = None
+    error_r: float | None = None
+    error_eq6: float | None = None
+    log_q: float | None = None
+    complexity: int | None = None
+    n_train: int | None = None
+    n_test: int | None = None
+
+
+class SchemaDoc(Document):
+    """``schema.json``: the body schema, a tree of local models rooted at the camera."""
+
+    FORMAT: ClassVar[str] = "bodyschema.schema"
+    FILE: ClassVar[str] = "schema.json"
+    WRITER: ClassVar[str] = "`pipeline select` or `pipeline analytic`"
+    WHAT: ClassVar[str] = "body schema"
+
+    root: str
+    layer: int | None = None
+    joints: list[str]
+    valid: bool = True
+    thresholds: Thresholds | None = None
+    edges: list[SchemaEdgeDoc]
+    structure: list[str] = Field(default_factory=list)
+    end_effector: str | None = None
+    joint_ranges: dict[str, tuple[float, float]] | None = None
+    diagnostics: FitDiagnostics | None = None
+    provenance: Provenance | None = None
+
+
+class EdgeRefDoc(Part):
+    label: str
+    parent: str
+    child: str
+    actions: list[str]
+    model_id: int
+
+
+class ReplacementDoc(Part):
+    replaced: str
+    source: Literal["history", "new"]
+    edge: EdgeRefDoc
+    step: int
+    candidates_tried: int
+
+
+class EventDoc(Part):
+    """A detected change of the body (or of the camera) and how it was repaired."""
+
+    index: int
+    kind: Literal["body-change", "camera-moved"]
+    trigger: Literal["no-valid-tree", "recalled"]
+    detected_step: int
+    first_invalid_step: int | None
+    mismatching: list[EdgeRefDoc]
+    replacements: list[ReplacementDoc] = Field(default_factory=list)
+    recovered_step: int | None = None
+
+
+class MatchedEvent(Part):
+    """A ground-truth event of the log with the first detection in its interval (evaluation only)."""
+
+    step: int
+    action: str | None = None
+    kind: str | None = None
+    fault: str | None = None
+    repeat: bool = False
+    detected: bool
+    detected_step: int | None = None
+    delay: int | None = None
+    localised: list[str] = Field(default_factory=list)
+    recovered_step: int | None = None
+    recovery_time: int | None = None
+
+
+class GroundTruthEval(Part):
+    matched: list[MatchedEvent]
+    false_detections: int
+    false_detection_steps: list[int] = Field(default_factory=list)
+
+
+class EventsDoc(Document):
+    """``events.json`` (detect)."""
+
+    FORMAT: ClassVar[str] = "bodyschema.events"
+    FILE: ClassVar[str] = "events.json"
+    WRITER: ClassVar[str] = "`pipeline detect`"
+    WHAT: ClassVar[str] = "list of events"
+
+    events: list[EventDoc]
+    ground_truth: GroundTruthEval | None = None
+    provenance: Provenance
+
+
+class TreeEdgeDoc(Part):
+    label: str
+    parent: str
+    child: str
+    actions: list[str]
+    model_id: int
+    origin: str
+    kind: str
+    created_step: int | None = None
+    interval: tuple[int, int] | None = None
+
+
+class TreeDoc(Part):
+    id: int
+    first_step: int
+    edges: list[TreeEdgeDoc]
+
+
+class TreesDoc(Document):
+    """``trees.json`` (detect): every tree the monitor used, and the thresholds it judged them by."""
+
+    FORMAT: ClassVar[str] = "bodyschema.trees"
+    FILE: ClassVar[str] = "trees.json"
+    WRITER: ClassVar[str] = "`pipeline detect`"
+    WHAT: ClassVar[str] = "list of trees"
+
+    end_effector: str | None
+    parts: list[str]
+    joints: list[str]
+    theta_t: float
+    theta_r_deg: float
+    trees: list[TreeDoc]
+
+
+class RunInputs(Part):
+    """Where the files a detect run read are, as given and relative to the run directory."""
+
+    log: str | None = None
+    log_from_run: str | None = None
+    extraction: str
+    extraction_from_run: str
+    extraction_reused: bool = False
+    initial: str | None = None  # the schema it started from (start "initial")
+    candidates: str | None = None  # candidates.parquet of the first schema, relative to the run (None: none)
+
+
+class DetectSummary(Document):
+    """``summary.json`` of a detect run."""
+
+    FORMAT: ClassVar[str] = "bodyschema.detect"
+    FILE: ClassVar[str] = "summary.json"
+    WRITER: ClassVar[str] = "`pipeline detect`"
+    WHAT: ClassVar[str] = "detect run summary"
+
+    provenance: Provenance
+    start: Literal["scratch", "initial", "state"]
+    inputs: RunInputs
+    steps: int
+    replay_seconds: float
+    steps_per_second: float
+    n_events: int
+    events: list[EventDoc]
+    valid_tree_fraction: float
+    end_effector_error_median_m: float | None = None
+    visibility: dict[str, float] = Field(default_factory=dict)
+    ground_truth: GroundTruthEval | None = None
+    learned_on_steps: tuple[int, int] | None = None  # the steps the first schema was learned from (scratch)
+
+
+class StructureMetrics(Part):
+    found: bool | None
+    mismatched_pairs: int | None
+
+
+class PredictionMetrics(Part):
+    error_mm: float | None
+    observation_noise_mm: float | None
+
+
+class EventMetric(Part):
+    delay: int | None
+    recovery_time: int | None
+
+
+class DetectionMetrics(BaseModel):
+    """``false_detections`` and, per ground-truth event named by action and step (``fault_100``), its
+    detection delay and recovery time."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    __pydantic_extra__: dict[str, EventMetric] = Field(init=False)  # type: ignore[assignment]
+
+    false_detections: int
+
+
+class MonitorMetrics(Part):
+    valid_tree_fraction: float | None
+    end_effector_error_mm: float | None
+    models_held_max: int
+
+
+class MetricsDoc(Document):
+    """``metrics.json`` (metrics): the headline figures of a run, for ``dvc metrics show``."""
+
+    FORMAT: ClassVar[str] = "bodyschema.metrics"
+    FILE: ClassVar[str] = "metrics.json"
+    WRITER: ClassVar[str] = "`pipeline metrics`"
+    WHAT: ClassVar[str] = "metrics file"
+
+    structure: StructureMetrics
+    prediction: PredictionMetrics
+    detection: DetectionMetrics
+    monitor: MonitorMetrics
+
+
+class CurveDoc(Part):
+    label: str
+    x: list[float]
+    y: list[float]
+    x_label: str = ""
+    y_label: str = ""
+
+    @model_validator(mode="after")
+    def _lengths(self) -> CurveDoc:
+        if len(self.x) != len(self.y):
+            raise ValueError(f"curve {self.label!r}: x has {len(self.x)} values, y {len(self.y)}")
+        return self
+
+
+Cell = str | float | int | bool | None
+
+
+class BenchmarkResult(Document):
+    """``reports/benchmarks/NAME.json``: one benchmark's table (and curves) for the report and
+    docs/results.md; benchmark scripts write it with ``--json``."""
+
+    FORMAT: ClassVar[str] = "bodyschema.benchmark"
+    FILE: ClassVar[str] = "NAME.json"
+    WRITER: ClassVar[str] = "a benchmark script (--json)"
+    WHAT: ClassVar[str] = "benchmark result"
+
+    name: str
+    title: str
+    command: str
+    columns: list[str]
+    rows: list[list[Cell]]
+    notes: list[str] = Field(default_factory=list)
+    curves: list[CurveDoc] = Field(default_factory=list)
+    figures: dict[str, Any] = Field(default_factory=dict)  # machine-readable headline numbers
+
+    @model_validator(mode="after")
+    def _row_lengths(self) -> BenchmarkResult:
+        for k, r in enumerate(self.rows):
+            if len(r) != len(self.columns):
+                raise ValueError(f"row {k} has {len(r)} cells for {len(self.columns)} columns")
+        return self
+
+
+class HeldModelDoc(Part):
+    """A local model held by a monitor (its arrays are in ``monitor.npz`` under ``m<id>.``)."""
+
+    id: int
+    a: str
+    b: str
+    actions: list[str]
+    origin: str
+    created_step: int
+    has_fit: bool
+    has_analytic: bool
+    training: bool
+    prior_valid: bool
+    in_history: bool
+    interval: tuple[int, int] | None
+    window: list[tuple[int, float, float]]
+
+
+class RepairDoc(Part):
+    failing: int
+    a: str
+    b: str
+    queue: list[list[str]]
+    position: int
+    candidate: int | None
+    tried: int
+
+
+class MonitorState(Document):
+    """``monitor.json`` (detect --state): a monitor's whole state; arrays in ``monitor.npz``."""
+
+    FORMAT: ClassVar[str] = "bodyschema.monitor"
+    FILE: ClassVar[str] = "monitor.json"
+    WRITER: ClassVar[str] = "`pipeline detect --state` or `Monitor` state files"
+    WHAT: ClassVar[str] = "monitor state"
+
+    params: dict[str, Any]
+    thresholds: tuple[float, float] | None = None  # (theta_t m, theta_r rad) in force, once learned
+    parts: list[str]
+    joints: list[str]
+    end_effector: str | None
+    wanted_parts: list[str] | None
+    learning: bool
+    learn_at: int
+    buffer_parts: list[list[str]]
+    last_step: int | None
+    next_id: int
+    joint_lo: list[float | None]
+    joint_hi: list[float | None]
+    models: list[HeldModelDoc]
+    tree: list[int]
+    tree_ids: list[tuple[list[int], int]]
+    repairs: list[RepairDoc]
+    events: list[EventDoc]
+    open_event: int | None
+    invalid_run: int
+    invalid_since: int | None
+    valid_since: int | None
+
+
+DOCUMENTS: tuple[type[Document], ...] = (ExtractSummary, FitInfo, SchemaDoc, EventsDoc, TreesDoc, DetectSummary,
+                                         MetricsDoc, MonitorState, BenchmarkResult)
+
+
+def check_relative_file(name: str) -> str:
+    """A file name from a document that must stay inside the document's directory."""
+    from pathlib import PurePosixPath
+
+    p = PurePosixPath(name)
+    if not name or p.is_absolute() or ".." in p.parts or "\\" in name or ":" in name:
+        raise ValueError(f"file {name!r} must be a relative path inside the directory (no '..', not absolute)")
+    return name
+
+
+# --- the reference page ------------------------------------------------------------------------
+def _type_name(annotation: Any) -> str:
+    text = str(annotation).replace("typing.", "").replace("pipeline.io.contracts.", "")
+    return text.replace("NoneType", "None").replace("<class '", "").replace("'>", "")
+
+
+def _rows(model: type[BaseModel], prefix: str = "") -> Iterator[tuple[str, str]]:
+    for name, f in model.model_fields.items():
+        if name in ("format", "format_version"):
+            continue
+        yield f"{prefix}{name}", _type_name(f.annotation)
+        args = [a for a in typing.get_args(f.annotation) if isinstance(a, type)] or (
+            [f.annotation] if isinstance(f.annotation, type) else [])
+        for a in args:
+            for inner in typing.get_args(a) or (a,):
+                if isinstance(inner, type) and issubclass(inner, Part) and not issubclass(inner, Document) \
+                        and inner is not Provenance and not prefix.count(".") > 2:
+                    yield from _rows(inner, f"{prefix}{name}.")
+
+
+def contracts_markdown() -> str:
+    """The contracts as a Markdown page (docs/reference/contracts.md)."""
+    out = ["# File contracts", "",
+           "Generated from `pipeline/io/contracts.py` by `python -m pipeline.io.contracts > "
+           "docs/reference/contracts.md`; a test checks that it is up to date. Lengths are metres and angles "
+           "radians unless a name ends in `_mm` or `_deg`; time is integer nanoseconds.", "", "## Tables", ""]
+    for name, schema in TABLES.items():
+        out += [f"### `{name}`", "", "| column | type | meaning |", "|---|---|---|"]
+        for f in schema:
+            doc = (f.metadata or {}).get(b"doc", b"").decode()
+            out.append(f"| `{f.name}` | {f.type} | {doc} |")
+        if name == "actions.parquet":
+            out.append("| *joint name* | double | the requested value of that joint (rad; m if prismatic) |")
+        out.append("")
+    out += ["## JSON documents", "",
+            "Every document has `format` and `format_version`; readers refuse another format or version.", ""]
+    for cls in DOCUMENTS:
+        doc = " ".join((cls.__doc__ or "").split())
+        out += [f"### `{cls.FILE}` (format `{cls.FORMAT}`, version {cls.VERSION})", "", doc, "",
+                "| key | type |", "|---|---|"]
+        out += [f"| `{k}` | `{t}` |" for k, t in _rows(cls)]
+        out.append("")
+    out += ["`provenance` everywhere: " + ", ".join(f"`{k}` ({t})" for k, t in _rows(Provenance)) + ".", ""]
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    print(contracts_markdown(), end="")

@@ -1,0 +1,249 @@
+"""Reading and writing the files stages exchange, checked against their contracts (`pipeline.io.contracts`).
+
+Writes are atomic (a temporary file in the same directory, then rename): an interrupted run never
+leaves a half-written file that a later stage would read. Reads check what they read: a table's
+columns and types, a document's keys and types; malformed content is one `InputFileError` line
+naming the file and the key.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import stat
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TypeVar
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from pydantic import ValidationError
+
+from pipeline.errors import InputFileError, OutputError
+from pipeline.io.contracts import Document
+
+D = TypeVar("D", bound=Document)
+
+#: documents are small; anything bigger is not one of ours (and would be read into memory)
+MAX_DOCUMENT_BYTES = 256 * 1024 * 1024
+
+
+def atomic_write(path: Path, write: Callable[[str], Any]) -> None:
+    """Call ``write(tmp_path)`` on a temporary file beside `path`, then rename it into place."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    os.close(fd)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600; outputs are ordinary files
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def replaced_directory(target: Path) -> Iterator[Path]:
+    """A fresh temporary directory beside `target`; on success it replaces `target` as a whole
+    (the old set of files or the new one, never a mix), on failure it is removed."""
+    target = Path(target)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    except OSError as exc:
+        raise OutputError(f"cannot write {target}: {exc.strerror or exc}") from None
+    try:
+        yield tmp
+        tmp.chmod(0o755)
+        old = None
+        if target.exists():
+            old = target.parent / f".{target.name}.old-{os.getpid()}"
+            os.replace(target, old)
+        os.replace(tmp, target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise OutputError(f"cannot write {target}: {exc.strerror or exc}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> None:
+    if not table.schema.equals(schema):
+        raise AssertionError(f"table for {path.name} does not match its schema:\n{table.schema}\nvs\n{schema}")
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp))
+
+
+def write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def write_json(path: Path, data: Any) -> None:
+    write_text(path, json.dumps(data, indent=1, sort_keys=False) + "\n")
+
+
+def write_document(path: Path, doc: Document) -> None:
+    """A document as indented JSON (checked against its contract when it was made)."""
+    write_text(path, doc.model_dump_json(indent=1) + "\n")
+
+
+def regular_file(path: Path, what: str = "file") -> Path:
+    """`path` if it is a regular file; else a one-line error (FIFOs and devices never end)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise InputFileError(f"{path}: no such {what}") from None
+    except OSError as exc:
+        raise InputFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(mode):
+        raise InputFileError(f"{path} is a directory, expected a {what}")
+    if not stat.S_ISREG(mode):
+        raise InputFileError(f"{path} is not a regular file (a pipe or a device?); expected a {what}")
+    return Path(path)
+
+
+def read_bytes(path: Path, *, limit: int = MAX_DOCUMENT_BYTES, what: str = "file") -> bytes:
+    regular_file(path, what)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except OSError as exc:
+        raise InputFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if len(data) > limit:
+        raise InputFileError(f"{path} is larger than {limit >> 20} MB: not a {what} of this pipeline")
+    return data
+
+
+def read_json(path: Path, *, missing: str) -> Any:
+    """A JSON file; `missing` is the error message when it does not exist."""
+    if not Path(path).exists():
+        raise InputFileError(missing)
+    data = read_bytes(path, what="JSON file")
+    try:
+        return json.loads(data.decode("utf-8"))
+    except json.JSONDecodeError as exc:
+        raise InputFileError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except UnicodeDecodeError:
+        raise InputFileError(f"{path} is not a UTF-8 text file (expected JSON)") from None
+    except RecursionError:
+        raise InputFileError(f"{path} nests too deeply to be a JSON document of this pipeline") from None
+
+
+def describe_validation_error(exc: ValidationError) -> str:
+    """The first problem of a failed validation, as ``key a.b: what`` (and how many more)."""
+    errors = exc.errors()
+    first = errors[0]
+    where = ".".join(str(x) for x in first["loc"])
+    msg = first["msg"].removeprefix("Value error, ")
+    got = first.get("input")
+    shown = "" if first["type"] in ("missing", "value_error") or isinstance(got, (dict, list)) \
+        else f" (got {str(got)[:40]!r})"
+    more = f", and {len(errors) - 1} more problem(s)" if len(errors) > 1 else ""
+    if first["type"] == "missing":
+        return f"no key {where!r}{more}"
+    return f"{'key ' + where + ': ' if where else ''}{msg}{shown}{more}"
+
+
+def parse_document(cls: type[D], data: Any, source: str) -> D:
+    """A document from decoded JSON; `InputFileError` naming `source` and the first bad key.
+
+    A document without ``format`` is read as the current version (and must then validate as one);
+    one of another format or version is refused."""
+    if not isinstance(data, dict):
+        raise InputFileError(f"{source} is not a {cls.WHAT} (expected a JSON object as written by {cls.WRITER}, "
+                             f"got {type(data).__name__})")
+    fmt = data.get("format")
+    if fmt is not None and fmt != cls.FORMAT:
+        raise InputFileError(f"{source} is not a {cls.WHAT} (its format is {str(fmt)[:40]!r}, expected "
+                             f"{cls.FORMAT!r}, written by {cls.WRITER})")
+    try:
+        return cls.model_validate(data)
+    except ValidationError as exc:
+        raise InputFileError(f"{source}: {describe_validation_error(exc)} (expected a {cls.WHAT} as written by "
+                             f"{cls.WRITER})") from None
+
+
+def read_document(path: Path, cls: type[D], *, missing: str | None = None) -> D:
+    """A document of type `cls` from `path`, checked against its contract."""
+    data = read_json(path, missing=missing or f"{path}: no such file; {cls.WRITER} writes it")
+    return parse_document(cls, data, str(path))
+
+
+def read_table(path: Path, required: pa.Schema) -> pa.Table:
+    """Read a Parquet table and check that it has the required columns with their types."""
+    regular_file(path, "table")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise InputFileError(f"{path} is not a readable Parquet table: {str(exc).splitlines()[0]}") from None
+    missing = [f.name for f in required if f.name not in table.schema.names]
+    if missing:
+        raise InputFileError(f"{path} lacks column(s) {', '.join(missing)}")
+    for f in required:
+        if not table.schema.field(f.name).type.equals(f.type):
+            raise InputFileError(f"{path}: column {f.name} is {table.schema.field(f.name).type}, expected {f.type}")
+    return table
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of a file's content (a directory: of its files in name order)."""
+    h = hashlib.sha256()
+    path = Path(path)
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [regular_file(path)]
+    for f in files:
+        try:
+            with open(f, "rb") as stream:
+                for block in iter(lambda: stream.read(1 << 20), b""):
+                    h.update(block)
+        except OSError as exc:
+            raise InputFileError(f"cannot read {f}: {exc.strerror or exc}") from None
+    return h.hexdigest()
+
+
+def digests(directory: Path, names: Iterable[str]) -> dict[str, str]:
+    return {n: file_digest(Path(directory) / n) for n in names}
+
+
+def check_run_directory(out: Path, *, own: Iterable[str], document: str, cls: type[Document],
+                        input_sha256: str | None, force: bool, what: str) -> None:
+    """Whether a stage may write its outputs into `out`.
+
+    The rule: a new or empty directory, or one holding this stage's own outputs (`own` file names)
+    made from the same input (`document`'s ``provenance.input_sha256``), is written (derived data is
+    replaced); outputs made from another input are replaced only with `force`; a directory holding
+    other files is never written into."""
+    out = Path(out)
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise OutputError(f"{out} exists and is not a directory")
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    if not names:
+        return
+    foreign = sorted(names - set(own))
+    if foreign:
+        raise OutputError(f"{out} holds other files ({', '.join(foreign[:3])}); give an empty or new directory "
+                          f"for {what}")
+    try:
+        old = parse_document(cls, read_json(out / document, missing=""), str(out / document))
+        old_input = getattr(getattr(old, "provenance", None), "input_sha256", None)
+        old_name = getattr(getattr(old, "provenance", None), "input", "?")
+    except InputFileError:
+        old, old_input, old_name = None, None, "?"
+    if old is not None and input_sha256 is not None and old_input == input_sha256:
+        return
+    if not force:
+        was = "outputs it cannot read" if old is None else f"those of {old_name}"
+        raise OutputError(f"{out} already holds {what} ({was}); pass --force to replace it")

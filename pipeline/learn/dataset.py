@@ -1,0 +1,109 @@
+"""The learning data: observed poses of every body part aligned on the steps, with the actions.
+
+Body parts are the observed parts plus the camera, a virtual part ``camera_optical`` whose pose is
+the identity at every step (`CAMERA`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.errors import BodySchemaError, ConfigError
+from pipeline.transforms import CAMERA_FRAME, invert, matrix_from_pose, vector_from_transform
+
+CAMERA = CAMERA_FRAME
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """Observations aligned on steps: ``poses[p, k]`` is cam_from_part of part p at step k."""
+
+    steps: np.ndarray  # (n,) int64
+    joints: tuple[str, ...]
+    actions: np.ndarray  # (n, J) requested angles, rad
+    parts: tuple[str, ...]  # camera first, then the log's part order
+    poses: np.ndarray  # (P, n, 4, 4), NaN where unseen
+    seen: np.ndarray  # (P, n) bool
+
+    def part_index(self, name: str) -> int:
+        return self.parts.index(name)
+
+
+def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: list[str] | None = None, *,
+                        source: str = "the extraction") -> Dataset:
+    """Align the observations (contracts.OBSERVATIONS) and actions tables on the steps; `source`
+    names them in errors."""
+    act = actions.to_pandas()
+    joints = tuple(c for c in act.columns if c not in ("step", "t_ns"))
+    if not joints:
+        raise BodySchemaError(f"{source}: the actions table has no joint columns")
+    steps = act["step"].to_numpy(np.int64)
+    if len(np.unique(steps)) != len(steps):
+        raise BodySchemaError(f"{source}: the actions table has repeated steps")
+    values = act[list(joints)].to_numpy(np.float64)
+    if not np.all(np.isfinite(values)):
+        k, j = (int(v[0]) for v in np.nonzero(~np.isfinite(values)))
+        raise BodySchemaError(f"{source}: action {joints[j]} is not finite at step {steps[k]} ({values[k, j]})")
+    obs = observations.to_pandas()
+    seen_parts = list(dict.fromkeys(obs["part"].tolist()))
+    order = [p for p in (part_order or []) if p in seen_parts] + [p for p in seen_parts if p not in (part_order or [])]
+    if CAMERA in order:
+        order.remove(CAMERA)
+    parts = (CAMERA, *order)
+    index = {s: i for i, s in enumerate(steps)}
+    n = len(steps)
+    poses = np.full((len(parts), n, 4, 4), np.nan)
+    poses[0] = np.eye(4)
+    seen = np.zeros((len(parts), n), dtype=bool)
+    seen[0] = True
+    rows = obs["step"].map(index)
+    if rows.isna().any():
+        missing = obs.loc[rows.isna(), "step"].iloc[0]
+        raise BodySchemaError(f"{source}: observation at step {missing} has no row in the actions table")
+    t = obs[["tx", "ty", "tz"]].to_numpy(np.float64)
+    q = obs[["qx", "qy", "qz", "qw"]].to_numpy(np.float64)
+    bad = ~(np.isfinite(t).all(axis=1) & np.isfinite(q).all(axis=1)) | (np.linalg.norm(q, axis=1) < 1e-9)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise BodySchemaError(f"{source}: the pose of {obs['part'].iloc[k]} at step {obs['step'].iloc[k]} is not "
+                              "finite or has a zero quaternion")
+    mats = matrix_from_pose(t, q).reshape(-1, 4, 4)
+    pidx = obs["part"].map({p: i for i, p in enumerate(parts)}).to_numpy()
+    r = rows.to_numpy(np.int64)
+    if len(np.unique(pidx * n + r)) != len(r):
+        raise BodySchemaError(f"{source}: a body part is observed twice at one step (repeated rows)")
+    poses[pidx, r] = mats
+    seen[pidx, r] = True
+    return Dataset(steps, joints, values, parts, poses, seen)
+
+
+def joint_ranges(ds: Dataset) -> dict[str, tuple[float, float]]:
+    """The range of each requested angle in the data (rad): where the local models are trained."""
+    return {j: (float(ds.actions[:, k].min()), float(ds.actions[:, k].max())) for k, j in enumerate(ds.joints)}
+
+
+def first_steps(ds: Dataset, n: int) -> Dataset:
+    """The dataset restricted to its first `n` steps."""
+    if n < 1:
+        raise ConfigError(f"first_steps must be at least 1, got {n}")
+    return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n])
+
+
+def split_steps(n: int, test_every: int) -> np.ndarray:
+    """``(n,)`` bool, True for held-out steps (every `test_every`-th)."""
+    return (np.arange(n) % test_every) == test_every - 1
+
+
+def pair_vectors(ds: Dataset, pairs: list[tuple[int, int]], rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Z_a->b = Y_a^-1 Y_b as 12-vectors ``(m, len(rows), 12)`` and where both were seen ``(m, len(rows))``."""
+    a = np.array([p[0] for p in pairs])
+    b = np.array([p[1] for p in pairs])
+    mask = ds.seen[a][:, rows] & ds.seen[b][:, rows]
+    ya = np.where(mask[..., None, None], ds.poses[a][:, rows], np.eye(4))
+    yb = np.where(mask[..., None, None], ds.poses[b][:, rows], np.eye(4))
+    z = invert(ya) @ yb
+    return vector_from_transform(z), mask
+
+

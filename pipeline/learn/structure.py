@@ -1,0 +1,162 @@
+"""Structure search (paper section 3.2): the body schema as a spanning tree of valid local models.
+
+Search by complexity layers: the first layer k at which the valid models of complexity <= k
+connect every body part, and within it a minimum spanning tree (Kruskal) on the key
+(complexity, e_t / theta_t + e_r / theta_r), so a simpler valid model always wins (the intent of
+the paper's Eq. 8). Ties are broken by part and action names, so the result is deterministic.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from pipeline.errors import BodySchemaError
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A fitted local model between parts `a` and `b` (fitted as Z_a->b) on `actions`."""
+
+    a: str
+    b: str
+    actions: tuple[str, ...]
+    error_t: float  # held-out translational error, metres
+    error_r: float  # held-out rotational error, radians
+    valid: bool
+    index: int = -1  # position in the candidate table
+
+    @property
+    def complexity(self) -> int:
+        return len(self.actions)
+
+
+@dataclass(frozen=True)
+class TreeEdge:
+    parent: str
+    child: str
+    candidate: Candidate
+    inverted: bool  # the tree uses Z_child->parent's inverse: the model was fitted as Z_b->a
+
+
+@dataclass(frozen=True)
+class Tree:
+    root: str
+    layer: int
+    edges: tuple[TreeEdge, ...]  # in breadth-first order from the root
+
+    def path_to_root(self, part: str) -> list[TreeEdge]:
+        by_child = {e.child: e for e in self.edges}
+        out = []
+        while part != self.root:
+            edge = by_child[part]
+            out.append(edge)
+            part = edge.parent
+        return out[::-1]
+
+    def actions_between(self, a: str, b: str) -> set[str]:
+        """Actions on the tree path between two parts (symmetric difference of root paths)."""
+        pa = {id(e): e for e in self.path_to_root(a)}
+        pb = {id(e): e for e in self.path_to_root(b)}
+        shared = pa.keys() & pb.keys()
+        acts: set[str] = set()
+        for key, e in list(pa.items()) + list(pb.items()):
+            if key not in shared:
+                acts |= set(e.candidate.actions)
+        return acts
+
+
+class NoValidTreeError(BodySchemaError):
+    """No layer's valid models connect every part: the model does not fit the data."""
+
+
+def candidates_from_rows(rows: Sequence[Mapping[str, Any]]) -> list[Candidate]:
+    """Candidates from the rows of a candidate table (``part_a``, ``part_b``, ``actions``, ``error_t``,
+    ``error_r``, ``valid``), indexed by row."""
+    return [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
+            for i, r in enumerate(rows)]
+
+
+def sort_key(c: Candidate, theta_t: float, theta_r: float) -> tuple[int, float, str, str, tuple[str, ...]]:
+    return (c.complexity, c.error_t / theta_t + c.error_r / theta_r, min(c.a, c.b), max(c.a, c.b), c.actions)
+
+
+class _UnionFind:
+    def __init__(self, items: Sequence[str]) -> None:
+        self.parent = {x: x for x in items}
+
+    def find(self, x: str) -> str:
+        while self.parent[x] != x:
+            self.parent[x] = self.parent[self.parent[x]]
+            x = self.parent[x]
+        return x
+
+    def union(self, a: str, b: str) -> bool:
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return False
+        self.parent[max(ra, rb)] = min(ra, rb)
+        return True
+
+
+def select_tree(candidates: Sequence[Candidate], parts: Sequence[str], *, root: str, theta_t: float,
+                theta_r: float, max_layer: int | None = None) -> Tree:
+    """The spanning tree of the first complexity layer whose valid models connect all `parts`."""
+    if root not in parts:
+        raise BodySchemaError(f"root part {root!r} is not among the parts ({', '.join(parts)})")
+    valid = sorted((c for c in candidates if c.valid), key=lambda c: sort_key(c, theta_t, theta_r))
+    top = max((c.complexity for c in candidates), default=0) if max_layer is None else max_layer
+    for layer in range(top + 1):
+        uf = _UnionFind(parts)
+        chosen: list[Candidate] = []
+        for c in valid:
+            if c.complexity > layer:
+                break
+            if c.a in uf.parent and c.b in uf.parent and uf.union(c.a, c.b):
+                chosen.append(c)
+        if len(chosen) == len(parts) - 1:
+            return Tree(root, layer, _orient(chosen, root))
+    raise NoValidTreeError(_explain(candidates, parts, theta_t, theta_r))
+
+
+def _orient(chosen: list[Candidate], root: str) -> tuple[TreeEdge, ...]:
+    adjacent: dict[str, list[Candidate]] = {}
+    for c in chosen:
+        adjacent.setdefault(c.a, []).append(c)
+        adjacent.setdefault(c.b, []).append(c)
+    edges: list[TreeEdge] = []
+    seen = {root}
+    frontier = [root]
+    while frontier:
+        nxt = []
+        for parent in frontier:
+            for c in sorted(adjacent.get(parent, []), key=lambda c: (c.a, c.b, c.actions)):
+                child = c.b if c.a == parent else c.a
+                if child in seen:
+                    continue
+                seen.add(child)
+                edges.append(TreeEdge(parent, child, c, inverted=c.a != parent))
+                nxt.append(child)
+        frontier = nxt
+    return tuple(edges)
+
+
+def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: float, theta_r: float) -> str:
+    uf = _UnionFind(parts)
+    for c in candidates:
+        if c.valid and c.a in uf.parent and c.b in uf.parent:
+            uf.union(c.a, c.b)
+    groups: dict[str, list[str]] = {}
+    for p in parts:
+        groups.setdefault(uf.find(p), []).append(p)
+    isolated = [g for g in groups.values() if len(g) < len(parts)]
+    smallest = min(isolated, key=len) if isolated else list(parts)
+    best = min((c for c in candidates if set(smallest) & {c.a, c.b}),
+               key=lambda c: c.error_t / theta_t + c.error_r / theta_r, default=None)
+    msg = (f"no valid spanning tree: the valid local models leave {len(groups)} groups of parts unconnected "
+           f"(e.g. {', '.join(smallest)}); ")
+    if best is not None:
+        msg += (f"the best model there, {best.a}-{best.b} on [{', '.join(best.actions)}], has errors "
+                f"{best.error_t * 1e3:.0f} mm / {best.error_r * 57.2958:.1f} deg against thresholds "
+                f"{theta_t * 1e3:.0f} mm / {theta_r * 57.2958:.1f} deg; ")
+    return msg + "revisit the thresholds (--theta), the maximum complexity, or the log's visibility"

@@ -1,0 +1,526 @@
+"""The monitor: a body schema's local models watched step by step (semantics in `pipeline.monitor`)."""
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import BodySchemaError
+from pipeline.learn import gp
+from pipeline.learn.candidates import CandidateSet, FitParams, fit_candidates
+from pipeline.learn.dataset import CAMERA, Dataset
+from pipeline.learn.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
+from pipeline.learn.structure import NoValidTreeError, Tree, candidates_from_rows, select_tree
+from pipeline.monitor.events import (
+    EdgeRef,
+    EdgeStatus,
+    Event,
+    EventKind,
+    EventLog,
+    EventTrigger,
+    Replacement,
+    ReplacementSource,
+    StepResult,
+    StepStatus,
+)
+from pipeline.monitor.held import HeldModel, single_fit
+from pipeline.monitor.params import MonitorParams
+from pipeline.monitor.repair import Repair, best_recall, candidate_queue
+from pipeline.monitor.windows import WindowJudge
+from pipeline.transforms import invert, pose_errors
+
+
+@dataclass(frozen=True)
+class InitialLearning:
+    """What a monitor learned its first schema from (when it started from scratch)."""
+
+    dataset: Dataset  # the buffered steps
+    candidates: CandidateSet  # every candidate fitted on them
+    tree: Tree  # the tree selected among them
+
+
+def _errors(predicted: np.ndarray, observed: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and geodesic rotation (rad) error of one predicted transform."""
+    et, er = pose_errors(predicted, observed)
+    return float(et), float(er)
+
+
+class Monitor:
+    """Time-windowed failure detection and life-long adaptation of a body schema (`pipeline.monitor`).
+
+    ``schema``: the initial body schema (GP or analytic edges); without it the monitor learns one from
+    its first ``params.learn_steps`` steps. ``parts``: from scratch, the body parts to learn (default:
+    every part seen while learning); ``end_effector``: the part whose prediction error the status
+    reports (default: the schema's, or the part with the most actions on its path to the camera).
+    """
+
+    def __init__(self, schema: BodySchema | None = None, *, params: MonitorParams | None = None,
+                 parts: Sequence[str] | None = None, end_effector: str | None = None) -> None:
+        self.params = params or MonitorParams()
+        self.parts: tuple[str, ...] = ()
+        self.joints: tuple[str, ...] = ()
+        self.end_effector: str | None = end_effector
+        #: from scratch: what the first schema was learned from (None until then, or given a schema)
+        self.initial_learning: InitialLearning | None = None
+        self._judge = WindowJudge(self.params, self.params.theta_t, self.params.theta_r)
+        self._wanted_parts = tuple(parts) if parts is not None else None
+        self._col: dict[str, int] = {}
+        self._models: dict[int, HeldModel] = {}
+        self._tree: list[int] = []
+        self._edges: list[tuple[str, str, int]] = []  # (parent, child, model id), breadth-first
+        self._paths: dict[str, list[tuple[int, bool]]] = {}  # part -> (model id, forward) from the camera
+        self._tree_ids: dict[frozenset[int], int] = {}
+        self._repairs: dict[int, Repair] = {}
+        self._log = EventLog()
+        self._invalid_run = 0
+        self._invalid_since: int | None = None
+        self._valid_since: int | None = None
+        self._last_step: int | None = None
+        self._next_id = 0
+        self._joint_lo = np.zeros(0)
+        self._joint_hi = np.zeros(0)
+        self._learning = schema is None
+        self._learn_at = self.params.learn_steps
+        self._buffer: list[tuple[int, np.ndarray, dict[str, np.ndarray]]] = []
+        if schema is not None:
+            self._start_from_schema(schema)
+
+    # -- public ------------------------------------------------------------------------------------
+    @property
+    def events(self) -> list[Event]:
+        """Every event so far (latest snapshots)."""
+        return list(self._log.events)
+
+    @property
+    def last_step(self) -> int | None:
+        """The last step given to `update` (a restored monitor continues after it)."""
+        return self._last_step
+
+    @property
+    def learning(self) -> bool:
+        return self._learning
+
+    @property
+    def thresholds(self) -> tuple[float, float]:
+        """``(theta_t m, theta_r rad)`` the windows are judged by: the parameters', or from scratch with
+        ``theta_auto`` the ones estimated while learning."""
+        return self._judge.theta_t, self._judge.theta_r
+
+    @property
+    def tree_id(self) -> int | None:
+        return None if self._learning else self._tree_ids[frozenset(self._tree)]
+
+    @property
+    def n_models(self) -> int:
+        return len(self._models)
+
+    def tree_edges(self) -> list[EdgeRef]:
+        """The tree in use, breadth-first from the camera."""
+        return [self._edge_ref(p, c, mid) for p, c, mid in self._edges]
+
+    def models(self) -> list[dict[str, Any]]:
+        """`model_info` of every held model, oldest first."""
+        return [self.model_info(mid) for mid in sorted(self._models)]
+
+    def model_info(self, model_id: int) -> dict[str, Any]:
+        """What is known about a held model: parts, actions, origin, training interval, window means."""
+        m = self._models[model_id]
+        et, er, n = self._judge.window_means(m)
+        return {"id": m.id, "a": m.a, "b": m.b, "actions": list(m.actions), "origin": m.origin,
+                "kind": m.kind.value, "created_step": m.created_step, "interval": m.interval,
+                "training": m.training, "n_train": len(m.train_steps), "in_history": m.in_history,
+                "in_tree": m.id in self._tree, "window_t": et, "window_r": er, "n_window": n}
+
+    def current_schema(self) -> BodySchema:
+        """The tree in use as a `BodySchema` (for prediction, Jacobians and control)."""
+        if self._learning:
+            raise BodySchemaError("the monitor is still learning its initial schema "
+                                  f"({len(self._buffer)} of {self._learn_at} steps seen)")
+        edges = []
+        for parent, child, mid in self._edges:
+            m = self._models[mid]
+            edges.append(SchemaEdge(parent, child, m.actions, m.kind, inverted=m.a != parent, gp_fit=m.fit,
+                                    gp_index=0, analytic=m.analytic, info={"model_id": m.id}))
+        ranges = {j: (float(lo), float(hi)) for j, lo, hi in zip(self.joints, self._joint_lo, self._joint_hi)
+                  if math.isfinite(lo) and math.isfinite(hi)}
+        return BodySchema(CAMERA, self.joints, edges, end_effector=self.end_effector, valid=self._tree_valid(),
+                          joint_ranges=ranges if len(ranges) == len(self.joints) else None)
+
+    def update(self, step: int, actions: Mapping[str, float], observations: Mapping[str, np.ndarray]) -> StepResult:
+        """Process one step: test, train, swap, detect, repair (`pipeline.monitor`). Returns the events
+        created or changed at this step and the status after it."""
+        step = int(step)
+        if self._last_step is not None and step <= self._last_step:
+            raise BodySchemaError(f"steps must increase: got step {step} after step {self._last_step}")
+        x = self._action_vector(actions)
+        obs = self._observations(observations)
+        self._last_step = step
+        self._joint_lo = np.minimum(self._joint_lo, x)
+        self._joint_hi = np.maximum(self._joint_hi, x)
+        if self._learning:
+            self._buffer.append((step, x, obs))
+            if len(self._buffer) >= self._learn_at:
+                self._learn_initial(step)
+            return StepResult([], self._status(step, math.nan, math.nan, {}))
+        changed: set[int] = set()
+        # predict first: the tree in use at the start of the step
+        predictions = {mid: self._models[mid].predict(x) for mid in self._tree}
+        ee_t = ee_r = math.nan
+        if self.end_effector is not None and self.end_effector in obs:
+            cam_from_ee = np.eye(4)
+            for mid, forward in self._paths[self.end_effector]:
+                z = predictions[mid]
+                cam_from_ee = cam_from_ee @ (z if forward else invert(z))
+            ee_t, ee_r = _errors(cam_from_ee, obs[self.end_effector])
+        # then test every held model out of sample, and train those still learning
+        step_errors: dict[int, tuple[float, float]] = {}
+        for m in list(self._models.values()):
+            if m.a not in obs or m.b not in obs:
+                continue
+            a_from_b = invert(obs[m.a]) @ obs[m.b]
+            if m.can_predict:
+                z = predictions[m.id] if m.id in predictions else m.predict(x)
+                step_errors[m.id] = _errors(z, a_from_b)
+                m.window.append((step, *step_errors[m.id]))
+            if m.training:
+                self._train(m, step, x, a_from_b)
+            elif self._refining(m, step_errors.get(m.id)):
+                self._refine(m, step, x, a_from_b)
+        for mid in self._tree:
+            m = self._models[mid]
+            if not m.in_history and self._judge.window_verdict(m) is True:
+                m.in_history = True
+        self._recall(step, changed)
+        valid = self._tree_valid()
+        if not valid:
+            if self._invalid_run == 0:
+                self._invalid_since = step
+            self._invalid_run += 1
+        if self._invalid_run >= self.params.d_test and self._log.open is None:
+            invalid = self._invalid_edges()
+            self._open_event(step, EventTrigger.NO_VALID_TREE, [self._edge_ref_of(mid) for mid in invalid],
+                             set(invalid), changed)
+        self._repair(step, changed)
+        valid = self._tree_valid()
+        if valid:
+            self._invalid_run, self._invalid_since = 0, None
+            if self._valid_since is None:
+                self._valid_since = step
+        else:
+            self._valid_since = None
+        self._track_open_event(step, valid, changed)
+        return StepResult([self._log.events[i] for i in sorted(changed)],
+                          self._status(step, ee_t, ee_r, step_errors))
+
+    # -- starting ------------------------------------------------------------------------------------
+    def _start_from_schema(self, schema: BodySchema) -> None:
+        if schema.root != CAMERA:
+            raise BodySchemaError(f"the monitor needs a schema rooted at {CAMERA}; this one is rooted at {schema.root}")
+        self.parts = tuple(schema.parts)
+        self._set_joints(schema.joints)
+        if self.end_effector is None:
+            self.end_effector = schema.end_effector
+        self._learning = False
+        for e in schema.edges:
+            a, b = (e.child, e.parent) if e.inverted else (e.parent, e.child)
+            if e.kind is ModelKind.GP:
+                assert e.gp_fit is not None
+                m = self._new_model(a, b, e.actions, "initial", -1, fit=single_fit(e.gp_fit, e.gp_index))
+            else:
+                m = self._new_model(a, b, e.actions, "initial", -1, analytic=e.analytic)
+            m.prior_valid = m.in_history = True
+            self._tree.append(m.id)
+        self._tree_changed()
+        self._check_end_effector()
+
+    def _set_joints(self, joints: Sequence[str]) -> None:
+        self.joints = tuple(joints)
+        self._col = {j: k for k, j in enumerate(self.joints)}
+        self._joint_lo = np.full(len(self.joints), np.inf)
+        self._joint_hi = np.full(len(self.joints), -np.inf)
+
+    def _check_end_effector(self) -> None:
+        if self.end_effector is None:
+            self.end_effector = self.current_schema().end_effector
+        elif self.end_effector not in self.parts:
+            raise BodySchemaError(f"end effector {self.end_effector!r} is not a body part ({', '.join(self.parts)})")
+
+    def _learn_initial(self, step: int) -> None:
+        """Learn the initial schema from the buffered steps (fit every candidate, select the tree)."""
+        steps = np.array([s for s, _, _ in self._buffer], dtype=np.int64)
+        seen_parts = list(dict.fromkeys(p for _, _, o in self._buffer for p in o if p != CAMERA))
+        order = [p for p in self._wanted_parts if p in seen_parts] if self._wanted_parts is not None else seen_parts
+        parts = (CAMERA, *order)
+        n = len(steps)
+        poses = np.full((len(parts), n, 4, 4), np.nan)
+        seen = np.zeros((len(parts), n), dtype=bool)
+        for k, (_, _, o) in enumerate(self._buffer):
+            for i, p in enumerate(parts):
+                if p in o:
+                    poses[i, k], seen[i, k] = o[p], True
+        fit_params = FitParams(max_complexity=self.params.max_complexity, theta_t=self.params.theta_t,
+                               theta_r_deg=self.params.theta_r_deg, theta_auto=self.params.theta_auto)
+        keep = [i for i in range(len(parts)) if i == 0 or seen[i].sum() >= 2 * fit_params.min_samples]
+        parts = tuple(parts[i] for i in keep)
+        ds = Dataset(steps, self.joints, np.array([x for _, x, _ in self._buffer]), parts, poses[keep], seen[keep])
+        cs = fit_candidates(ds, fit_params)
+        try:
+            tree = select_tree(candidates_from_rows(cs.rows), parts, root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
+        except NoValidTreeError:
+            # keep buffering (the most recent steps only) and try again a test window later
+            self._learn_at = len(self._buffer) + self.params.d_test
+            cap = 3 * self.params.learn_steps
+            if len(self._buffer) > cap:
+                self._buffer = self._buffer[-cap:]
+                self._learn_at = cap + self.params.d_test
+            return
+        self.parts = parts
+        self.initial_learning = InitialLearning(ds, cs, tree)
+        if self.params.theta_auto:  # from now on the windows are judged against the estimated noise
+            self._judge = WindowJudge(self.params, cs.theta_t, cs.theta_r)
+        for e in tree.edges:
+            row = cs.rows[e.candidate.index]
+            fit, _ = cs.fits[tuple(row["actions"])]
+            m = self._new_model(row["part_a"], row["part_b"], tuple(row["actions"]), "initial", step,
+                                fit=single_fit(fit, int(row["model_index"])))
+            m.interval = (int(steps[0]), int(steps[-1]))
+            m.prior_valid = m.in_history = True
+            self._tree.append(m.id)
+        self._learning = False
+        self._buffer = []
+        self._tree_changed()
+        self._check_end_effector()
+
+    # -- per-step machinery --------------------------------------------------------------------------
+    def _action_vector(self, actions: Mapping[str, float]) -> np.ndarray:
+        if not self.joints:
+            self._set_joints(tuple(actions))
+            if not self.joints:
+                raise BodySchemaError("the actions of a step name no joints")
+        missing = [j for j in self.joints if j not in actions]
+        if missing:
+            raise BodySchemaError(f"no value for action {missing[0]!r} (the monitor's joints: {', '.join(self.joints)})")
+        x = np.array([float(actions[j]) for j in self.joints])
+        if not np.all(np.isfinite(x)):
+            bad = self.joints[int(np.flatnonzero(~np.isfinite(x))[0])]
+            raise BodySchemaError(f"action {bad!r} is not finite ({actions[bad]!r})")
+        return x
+
+    def _observations(self, observations: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """cam_from_part of the parts seen (the camera itself always, as the identity)."""
+        out = {CAMERA: np.eye(4)}
+        for part, pose in observations.items():
+            if part == CAMERA or (not self._learning and part not in self.parts):
+                continue  # a part the schema does not know cannot be monitored
+            t = np.asarray(pose, dtype=np.float64)
+            if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+                raise BodySchemaError(f"observation of {part!r} must be a finite (4, 4) cam_from_part transform; "
+                                      f"got shape {t.shape}")
+            out[part] = t
+        return out
+
+    def _train(self, m: HeldModel, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
+        m.add_sample(step, x, a_from_b)
+        if len(m.train_steps) >= 2:
+            m.refit()
+        if len(m.train_steps) >= self.params.d_train:
+            m.training = False
+
+    def _refining(self, m: HeldModel, error: tuple[float, float] | None) -> bool:
+        p = self.params
+        return (p.refine_to > 0 and m.origin == "new" and m.fit is not None and len(m.train_steps) < p.refine_to
+                and error is not None and self._judge.sample_valid(error)
+                and m.id in self._tree and self._judge.window_verdict(m) is True)
+
+    def _refine(self, m: HeldModel, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
+        m.add_sample(step, x, a_from_b)
+        if (len(m.train_steps) - self.params.d_train) % self.params.refine_every == 0:
+            m.refit()
+
+    def _tree_valid(self) -> bool:
+        return all(self._judge.valid(self._models[mid]) for mid in self._tree)
+
+    def _invalid_edges(self) -> list[int]:
+        return [mid for _, _, mid in self._edges if not self._judge.valid(self._models[mid])]
+
+    def _reconnects(self, failing: int, candidate: HeldModel) -> bool:
+        """Whether `candidate` joins the two halves of the tree left without edge `failing`."""
+        parent = {p: p for p in self.parts}
+
+        def find(p: str) -> str:
+            while parent[p] != p:
+                parent[p] = parent[parent[p]]
+                p = parent[p]
+            return p
+
+        for mid in self._tree:
+            if mid != failing:
+                m = self._models[mid]
+                parent[find(m.a)] = find(m.b)
+        return candidate.a in parent and candidate.b in parent and find(candidate.a) != find(candidate.b)
+
+    def _recall(self, step: int, changed: set[int]) -> None:
+        """Swap invalid tree edges for valid history models that reconnect the tree."""
+        invalid = self._invalid_edges()
+        for failing in invalid:
+            history = [m for m in self._models.values()
+                       if m.in_history and m.id not in self._tree and self._judge.recent_verdict(m)
+                       and self._reconnects(failing, m)]
+            if not history:
+                continue
+            best = best_recall(self._models[failing], history)
+            old = self._edge_ref_of(failing)
+            if self._log.open is None:
+                self._open_event(step, EventTrigger.RECALLED, [old], set(invalid), changed)
+            # judged from now on by the errors of the regime it was recalled for
+            best.window = deque(list(best.window)[-self.params.recall_window:], maxlen=self.params.d_test)
+            self._swap(failing, best)
+            self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
+                                                       self._edge_ref_of(best.id), step, 0), changed)
+
+    def _repair(self, step: int, changed: set[int]) -> None:
+        """Instantiate, judge and swap in new candidates for the invalid tree edges."""
+        p = self.params
+        invalid = set(self._invalid_edges())
+        for failing in list(self._repairs):
+            if failing not in invalid:  # valid again, or replaced: the search is over
+                self._drop_repair(failing)
+        rule = self._invalid_run >= p.d_test
+        for failing in [mid for _, _, mid in self._edges if mid in invalid]:
+            rep = self._repairs.get(failing)
+            if rep is None:
+                if not (rule or p.speculate):
+                    continue
+                f = self._models[failing]
+                excited = [j for j, lo, hi in zip(self.joints, self._joint_lo, self._joint_hi) if hi - lo > 1e-6]
+                rep = Repair(failing, f.a, f.b, candidate_queue(f, excited, self._col, p.max_complexity))
+                self._repairs[failing] = rep
+                self._next_candidate(rep, step)
+                continue
+            assert rep.candidate is not None
+            cand = self._models[rep.candidate]
+            verdict = self._judge.window_verdict(cand)
+            if verdict is True and rule:
+                old = self._edge_ref_of(failing)
+                del self._repairs[failing]
+                cand.in_history = True
+                self._swap(failing, cand)
+                self._log.add_replacement(old, Replacement(old.label, ReplacementSource.NEW,
+                                                           self._edge_ref_of(cand.id), step, rep.tried), changed)
+            elif (verdict is False and len(cand.window) >= p.d_test
+                  and not (cand.training and self._judge.recent_verdict(cand))):
+                # a candidate still learning whose latest errors are valid is converging: let it finish
+                del self._models[cand.id]
+                self._next_candidate(rep, step)
+
+    def _next_candidate(self, rep: Repair, step: int) -> None:
+        m = self._new_model(rep.a, rep.b, rep.next_subset(), "new", step)
+        m.training = True
+        rep.candidate = m.id
+
+    def _drop_repair(self, failing: int) -> None:
+        rep = self._repairs.pop(failing)
+        if rep.candidate is not None and rep.candidate not in self._tree:
+            self._models.pop(rep.candidate, None)
+
+    def _new_model(self, a: str, b: str, actions: Sequence[str], origin: str, step: int, *,
+                   fit: gp.BatchFit | None = None, analytic: AnalyticModel | None = None) -> HeldModel:
+        unknown = [j for j in actions if j not in self._col]
+        if unknown:
+            raise BodySchemaError(f"model {a}-{b} uses unknown action {unknown[0]!r}")
+        m = HeldModel(self._next_id, a, b, tuple(actions), origin, step,
+                      np.array([self._col[j] for j in actions], dtype=np.intp),
+                      deque(maxlen=self.params.d_test), fit=fit, analytic=analytic)
+        self._next_id += 1
+        self._models[m.id] = m
+        return m
+
+    def _swap(self, failing: int, replacement: HeldModel) -> None:
+        self._tree = [replacement.id if mid == failing else mid for mid in self._tree]
+        old = self._models[failing]
+        old.training = False  # a model leaving the tree learns no data of the regime that failed it
+        self._tree_changed()
+
+    def _tree_changed(self) -> None:
+        """Orient the tree breadth-first from the camera; register its id."""
+        adjacent: dict[str, list[HeldModel]] = {}
+        for mid in self._tree:
+            m = self._models[mid]
+            adjacent.setdefault(m.a, []).append(m)
+            adjacent.setdefault(m.b, []).append(m)
+        order = {p: i for i, p in enumerate(self.parts)}
+        self._edges, self._paths = [], {CAMERA: []}
+        frontier = [CAMERA]
+        while frontier:
+            nxt = []
+            for parent in frontier:
+                for m in sorted(adjacent.get(parent, []), key=lambda m: order[m.b if m.a == parent else m.a]):
+                    child = m.b if m.a == parent else m.a
+                    if child in self._paths:
+                        continue
+                    self._edges.append((parent, child, m.id))
+                    self._paths[child] = [*self._paths[parent], (m.id, m.a == parent)]
+                    nxt.append(child)
+            frontier = nxt
+        if len(self._paths) != len(self.parts):
+            raise AssertionError(f"the tree does not span the parts: {sorted(set(self.parts) - set(self._paths))}")
+        self._tree_ids.setdefault(frozenset(self._tree), len(self._tree_ids))
+
+    # -- events ----------------------------------------------------------------------------------------
+    def _edge_ref(self, parent: str, child: str, mid: int) -> EdgeRef:
+        return EdgeRef(f"{parent} -> {child}", parent, child, self._models[mid].actions, mid)
+
+    def _edge_ref_of(self, mid: int) -> EdgeRef:
+        for parent, child, m in self._edges:
+            if m == mid:
+                return self._edge_ref(parent, child, mid)
+        raise AssertionError(f"model {mid} is not in the tree")
+
+    def _open_event(self, step: int, trigger: EventTrigger, mismatching: list[EdgeRef], failing: set[int],
+                    changed: set[int]) -> None:
+        """Open an event; `failing`: every invalid tree edge now (decides camera-moved vs body-change)."""
+        at_camera = {mid for parent, _, mid in self._edges if parent == CAMERA}
+        kind = EventKind.CAMERA_MOVED if failing and failing == at_camera else EventKind.BODY_CHANGE
+        self._log.open_event(Event(self._log.new_index(), kind, trigger, step, self._invalid_since,
+                                   tuple(mismatching)), changed)
+
+    def _track_open_event(self, step: int, valid: bool, changed: set[int]) -> None:
+        event = self._log.current()
+        if event is None:
+            return
+        if not valid:
+            # an edge failing while the event is open belongs to it
+            known = {r.model_id for r in event.mismatching} | {r.edge.model_id for r in event.replacements}
+            extra = tuple(self._edge_ref_of(mid) for mid in self._invalid_edges() if mid not in known)
+            if extra:
+                self._log.update_open(changed, mismatching=(*event.mismatching, *extra))
+            return
+        assert self._valid_since is not None
+        start = max(self._valid_since, event.detected_step)
+        if step - start + 1 >= self.params.recovered_hold:
+            self._log.recovered(start, changed)
+
+    def _status(self, step: int, ee_t: float, ee_r: float, step_errors: Mapping[int, tuple[float, float]]
+                ) -> StepStatus:
+        edges = []
+        for parent, child, mid in self._edges:
+            m = self._models[mid]
+            et, er, n = self._judge.window_means(m)
+            now = step_errors.get(mid, (math.nan, math.nan))
+            edges.append(EdgeStatus(self._edge_ref(parent, child, mid), now[0], now[1], et, er, n, self._judge.valid(m)))
+        return StepStatus(step, self._learning, self.tree_id, (not self._learning) and self._tree_valid(),
+                          self._invalid_run, len(self._models), sum(m.training for m in self._models.values()),
+                          self.end_effector, ee_t, ee_r, tuple(edges))
+
+
+def dataset_steps(ds: Dataset) -> Iterator[tuple[int, dict[str, float], dict[str, np.ndarray]]]:
+    """The steps of a `Dataset` as `Monitor.update` takes them: ``(step, actions by joint, cam_from_part
+    of the parts seen)``, in step order (the camera is left out: the monitor adds it)."""
+    for k in np.argsort(ds.steps, kind="stable"):
+        actions = {j: float(v) for j, v in zip(ds.joints, ds.actions[k])}
+        seen = {p: ds.poses[i, k] for i, p in enumerate(ds.parts) if p != CAMERA and ds.seen[i, k]}
+        yield int(ds.steps[k]), actions, seen

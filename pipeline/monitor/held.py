@@ -1,0 +1,90 @@
+"""The local models a monitor holds: the tree's edges, the history and the candidates in training.
+
+A held model predicts ``Z_a->b`` (a_from_b) from its actions and keeps a sliding window of its latest
+out-of-sample errors; while it trains it refits on every new sample.
+"""
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.learn import gp
+from pipeline.learn.schema import AnalyticModel, ModelKind
+from pipeline.transforms import transform_from_vector, vector_from_transform
+
+
+@dataclass(eq=False)
+class HeldModel:
+    """A held local model predicting ``Z_a->b`` (a_from_b) from the actions `actions`."""
+
+    id: int
+    a: str
+    b: str
+    actions: tuple[str, ...]
+    origin: str  # "initial" or "new"
+    created_step: int
+    cols: np.ndarray  # columns of the actions in the monitor's joint order
+    window: deque[tuple[int, float, float]]
+    fit: gp.BatchFit | None = None  # a single model (m = 1)
+    analytic: AnalyticModel | None = None
+    training: bool = False
+    prior_valid: bool = False
+    in_history: bool = False
+    interval: tuple[int, int] | None = None
+    train_steps: list[int] = field(default_factory=list)
+    train_x: list[np.ndarray] = field(default_factory=list)
+    train_y: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def kind(self) -> ModelKind:
+        return ModelKind.ANALYTIC if self.analytic is not None else ModelKind.GP
+
+    @property
+    def can_predict(self) -> bool:
+        return self.analytic is not None or self.fit is not None
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """a_from_b ``(4, 4)`` at the full action vector ``x (J,)``."""
+        inputs = x[self.cols][None, :]
+        if self.analytic is not None:
+            return self.analytic.predict(inputs)[0]
+        assert self.fit is not None
+        return transform_from_vector(gp.predict_mean(self.fit, inputs)[0, 0])
+
+    def tokens(self) -> frozenset[str]:
+        return tokens(self.a, self.b, self.actions)
+
+    def add_sample(self, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
+        """One training sample: the step, this model's inputs from the full action vector ``x (J,)``."""
+        self.train_steps.append(step)
+        self.train_x.append(x[self.cols])
+        self.train_y.append(vector_from_transform(a_from_b))
+        self.interval = (self.train_steps[0], step)
+
+    def refit(self) -> None:
+        """Fit the GP again on every training sample."""
+        inputs = np.array(self.train_x).reshape(len(self.train_x), len(self.actions))
+        self.fit = gp.fit_batch(inputs, np.array(self.train_y)[None])
+
+
+def tokens(a: str, b: str, actions: Sequence[str]) -> frozenset[str]:
+    return frozenset([f"part:{a}", f"part:{b}", *(f"action:{x}" for x in actions)])
+
+
+def jaccard(x: frozenset[str], y: frozenset[str]) -> float:
+    return len(x & y) / len(x | y) if x | y else 1.0
+
+
+def single_fit(fit: gp.BatchFit, index: int) -> gp.BatchFit:
+    """Model `index` of a batch as a batch of one, on its own rows (its weights are 0 elsewhere)."""
+    rows = fit.mask[index]
+    k = slice(index, index + 1)
+    lml = fit.lml_grid[k] if fit.lml_grid.shape[0] == fit.n_models else np.zeros((1, 0, 0))
+    return gp.BatchFit(inputs=fit.inputs[rows], mask=np.ones((1, int(rows.sum())), dtype=bool),
+                       target_mean=fit.target_mean[k], weights=fit.weights[k][:, rows],
+                       length_scale=fit.length_scale[k], noise_ratio=fit.noise_ratio[k], amplitude=fit.amplitude[k],
+                       noise_variance=fit.noise_variance[k], log_marginal_likelihood=fit.log_marginal_likelihood[k],
+                       lml_grid=lml, grid=fit.grid)

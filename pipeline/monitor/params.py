@@ -1,0 +1,56 @@
+"""The monitor's parameters: windows, thresholds and limits (the paper's Scenario 1/2 protocol by default)."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pipeline.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class MonitorParams:
+    """Windows, thresholds and limits of the monitor (the paper's Scenario 1/2 protocol by default)."""
+
+    d_train: int = 30  # training samples of a new local model
+    d_test: int = 15  # out-of-sample errors in a model's window; steps without a valid tree before the rule fires
+    min_test: int = 5  # errors a window needs before its verdict counts
+    theta_t: float = 0.150  # metres, mean translational error of a valid model
+    theta_r_deg: float = 45.0  # degrees, mean rotational error of a valid model
+    max_complexity: int = 2  # actions of a new candidate (and of the schema learned from scratch)
+    recovered_hold: int = 5  # consecutive valid steps that make a recovery
+    learn_steps: int = 100  # from scratch: steps buffered before the initial schema is learned
+    speculate: bool = False  # train replacement candidates as soon as an edge turns invalid
+    recall_window: int = 5  # latest errors a history model is judged on to be recalled (d_test: the whole window)
+    theta_auto: bool = False  # from scratch: thresholds = 3 sigma estimated while learning (as `fit --theta auto`)
+    trim: float = 0.0  # fraction of a window's largest errors left out of its mean (0: the paper's mean)
+    refine_to: int = 0  # > d_train: a new model keeps learning while valid in the tree, up to this many samples
+    refine_every: int = 5  # refit a refining model every this many added samples
+
+    def __post_init__(self) -> None:
+        for name in ("d_train", "d_test", "min_test", "recovered_hold"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"monitor parameter {name} must be >= 1, got {getattr(self, name)}")
+        if self.d_train < 2:
+            raise ConfigError(f"monitor parameter d_train must be >= 2 (a GP needs two rows), got {self.d_train}")
+        if self.min_test > self.d_test:
+            raise ConfigError(f"min_test ({self.min_test}) must not exceed d_test ({self.d_test})")
+        if not (math.isfinite(self.theta_t) and self.theta_t > 0 and math.isfinite(self.theta_r_deg)
+                and self.theta_r_deg > 0):
+            raise ConfigError("monitor thresholds theta_t and theta_r_deg must be positive")
+        if not 0.0 <= self.trim < 0.5:
+            raise ConfigError(f"trim must be a fraction in [0, 0.5), got {self.trim}")
+        if not 1 <= self.recall_window <= self.d_test:
+            raise ConfigError(f"recall_window must be between 1 and d_test ({self.d_test}), got {self.recall_window}")
+        if self.max_complexity < 0:
+            raise ConfigError(f"max_complexity must be >= 0, got {self.max_complexity}")
+        if self.refine_to and self.refine_to <= self.d_train:
+            raise ConfigError(f"refine_to must be 0 (off) or above d_train ({self.d_train}), got {self.refine_to}")
+        if self.refine_every < 1:
+            raise ConfigError(f"refine_every must be >= 1, got {self.refine_every}")
+        if self.learn_steps < 10:
+            raise ConfigError(f"learn_steps must be >= 10 to learn a schema, got {self.learn_steps}")
+
+    @property
+    def theta_r(self) -> float:
+        """Rotational threshold in radians."""
+        return math.radians(self.theta_r_deg)

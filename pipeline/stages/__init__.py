@@ -1,0 +1,1 @@
+"""The stages of the pipeline: read inputs, call the algorithms, write outputs."""

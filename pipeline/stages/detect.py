@@ -1,0 +1,266 @@
+"""Stage `detect`: replay an extraction step by step with failure detection and life-long adaptation.
+
+The input is an extraction directory (`pipeline extract`'s output, what the DVC pipeline passes) or
+a log, which is extracted first by the same stage function into a cache keyed on its content. Every
+step goes to a `pipeline.monitor.Monitor` (from scratch, from a given schema, or from a saved
+state). The run directory gets ``events.json``, ``timeline.parquet``, ``trees.json`` (every tree
+the monitor used, with its edges' actions and the thresholds it judged them by), ``summary.json``
+and, when the monitor learned its first schema itself, ``candidates.parquet`` and ``models/`` (every
+candidate it chose among): all the report needs, so the report only reads. Where the extraction
+carries the log's ground-truth fault events, each detection is matched to its event (evaluation
+only: the monitor never sees them).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.errors import InputFileError
+from pipeline.io import contracts as C
+from pipeline.io.extracted import SUMMARY, read_extracted, read_summary
+from pipeline.io.files import check_run_directory, file_digest, write_document, write_table
+from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
+from pipeline.io.state import has_state, load_monitor, save_monitor
+from pipeline.monitor import Event, Monitor, MonitorParams, dataset_steps
+from pipeline.stages.extract import run_extract
+from pipeline.stages.fit import extraction_digest
+
+EVENTS_FILE = C.EventsDoc.FILE
+TIMELINE_FILE = "timeline.parquet"
+TREES_FILE = C.TreesDoc.FILE
+SUMMARY_FILE = C.DetectSummary.FILE
+REPORT_FILE = "report.html"
+#: what a run directory holds: detect's files, then the report's and the metrics stage's
+RUN_FILES = (EVENTS_FILE, TIMELINE_FILE, TREES_FILE, SUMMARY_FILE, CANDIDATES_FILE, MODELS_DIR, REPORT_FILE,
+             "metrics.json", "plots", "monitor.json", "monitor.npz")
+
+
+@dataclass(frozen=True)
+class Source:
+    """What a detect run reads: an extraction, and the log it came from if that is still there."""
+
+    extraction: Path
+    log: Path | None
+    reused: bool  # an extraction made earlier (given, or found in the cache)
+
+
+def is_extraction(path: Path) -> bool:
+    return Path(path).is_dir() and (Path(path) / SUMMARY).is_file() and not (Path(path) / "metadata.yaml").exists()
+
+
+def resolve_source(source: Path, cache_root: Path) -> Source:
+    """An extraction directory as given, or a log's extraction from the cache (made if missing)."""
+    source = Path(source)
+    if not source.exists():
+        raise InputFileError(f"{source}: no such file or directory; give a log or an extraction directory")
+    if is_extraction(source):
+        summary = read_summary(source)
+        log = Path(summary.provenance.input)
+        if not log.is_absolute() and not log.exists():
+            log = source / ".." / log
+        return Source(source, log if log.exists() else None, True)
+    digest = file_digest(source)
+    out = Path(cache_root) / f"{source.stem if source.is_file() else source.name}-{digest[:12]}"
+    try:
+        if read_summary(out).provenance.input_sha256 == digest:
+            return Source(out, source, True)
+    except InputFileError:
+        pass
+    run_extract(source, out, force=True)
+    return Source(out, source, False)
+
+
+def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step: int) -> C.GroundTruthEval:
+    """Each ground-truth event with the first detection in its interval, the delay and the recovery time.
+
+    Recovery time: ``recovered_step`` minus the ground-truth step, or 0 if the tree never went
+    invalid in the interval (a remembered model took over at once, or nothing needed replacing).
+    """
+    rows = []
+    used: set[int] = set()
+    for k, g in enumerate(truth):
+        start = int(g["step"])
+        stop = int(truth[k + 1]["step"]) if k + 1 < len(truth) else last_step + 1
+        inside = [d for d in detections if start <= d.detected_step < stop]
+        first = inside[0] if inside else None
+        invalid = any(d.first_invalid_step is not None for d in inside)
+        if first is not None:
+            used.update(d.index for d in inside)
+        recovered = next((d.recovered_step for d in inside if d.recovered_step is not None), None)
+        rows.append(C.MatchedEvent(
+            step=start, action=g.get("action"), kind=g.get("kind"), fault=g.get("fault"),
+            repeat=bool(g.get("repeat", False)), detected=first is not None,
+            detected_step=None if first is None else first.detected_step,
+            delay=None if first is None else first.detected_step - start,
+            localised=[] if first is None else [e.label for e in first.mismatching], recovered_step=recovered,
+            recovery_time=(recovered - start) if (invalid and recovered is not None) else (0 if not invalid else None)))
+    false = [d for d in detections if d.index not in used and (not truth or d.detected_step < int(truth[0]["step"]))]
+    return C.GroundTruthEval(matched=rows, false_detections=len(false),
+                             false_detection_steps=[d.detected_step for d in false])
+
+
+def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root: Path,
+               initial: Path | None = None, state: Path | None = None, force: bool = False,
+               on_event: Callable[[Event], None] | None = None,
+               progress: Callable[[int], None] | None = None) -> C.DetectSummary:
+    """Replay `source` (an extraction or a log) into `out_dir`; returns the run's summary."""
+    out_dir = Path(out_dir)
+    src = resolve_source(Path(source), Path(cache_root))
+    ds, ex_summary = read_extracted(src.extraction)
+    digest = extraction_digest(ex_summary) or ex_summary.provenance.input_sha256
+    check_run_directory(out_dir, own=RUN_FILES, document=SUMMARY_FILE, cls=C.DetectSummary, input_sha256=digest,
+                        force=force, what="a detect run")
+    restored = state is not None and has_state(state)
+    need = params.d_test + params.recovered_hold + (0 if initial or restored else params.learn_steps)
+    if len(ds.steps) < need:
+        raise InputFileError(f"{source}: {len(ds.steps)} steps are too short for the windows; need at least {need} "
+                             f"(d_test {params.d_test} + recovered_hold {params.recovered_hold}"
+                             + ("" if initial or restored else f" + learn_steps {params.learn_steps}") + ")")
+    if restored:
+        assert state is not None
+        monitor = load_monitor(state)
+        start = "state"
+    elif initial is not None:
+        monitor = Monitor(load_schema(initial), params=params)
+        start = "initial"
+    else:
+        monitor = Monitor(params=params, parts=list(ds.parts))
+        start = "scratch"
+    rows: dict[str, list[Any]] = {f.name: [] for f in C.TIMELINE}
+    # a restored monitor lives on: this log's steps continue its clock, and are reported in the log's own
+    offset = 0 if monitor.last_step is None else monitor.last_step + 1 - int(ds.steps.min())
+    known = len(monitor.events)
+    trees: dict[int, C.TreeDoc] = {}
+    t0 = time.perf_counter()
+    for step, actions, observations in dataset_steps(ds):
+        result = monitor.update(step + offset, actions, observations)
+        s = result.status
+        if on_event is not None:
+            for e in result.events:
+                on_event(shifted(e, -offset))
+        if s.tree_id is not None and s.tree_id not in trees:
+            trees[s.tree_id] = _tree_doc(monitor, s.tree_id, s.step, offset)
+        for name, value in (("step", s.step - offset), ("learning", s.learning), ("tree_valid", s.tree_valid),
+                            ("tree_id", -1 if s.tree_id is None else s.tree_id), ("invalid_run", s.invalid_run),
+                            ("n_models", s.n_models), ("n_training", s.n_training),
+                            ("end_effector_error_t", s.end_effector_error_t),
+                            ("end_effector_error_r", s.end_effector_error_r)):
+            rows[name].append(value)
+        rows["edges"].append([{"label": e.edge.label, "error_t": e.error_t, "error_r": e.error_r,
+                               "window_t": e.window_t, "window_r": e.window_r, "valid": e.valid} for e in s.edges])
+        if progress is not None:
+            progress(1)
+    seconds = time.perf_counter() - t0
+    timeline = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.TIMELINE}, schema=C.TIMELINE)
+    events = [shifted(e, -offset) for e in monitor.events[known:]]
+    event_docs = [C.EventDoc.model_validate(e.to_dict()) for e in events]
+    truth = ex_summary.ground_truth_events
+    evaluation = match_events(events, truth, int(ds.steps[-1])) if truth else None
+    ee = np.array(rows["end_effector_error_t"], dtype=float)
+    valid = np.array(rows["tree_valid"])
+    learned = monitor.initial_learning
+    provenance = C.Provenance(stage="detect", input=str(src.extraction), input_sha256=digest, params=asdict(params),
+                              upstream=[ex_summary.provenance])
+    candidates = None
+    if learned is not None:
+        candidates = CANDIDATES_FILE
+    elif initial is not None and (Path(initial) / CANDIDATES_FILE).is_file():
+        candidates = os.path.relpath((Path(initial) / CANDIDATES_FILE).resolve(), out_dir.resolve())
+    inputs = C.RunInputs(
+        log=None if src.log is None else str(src.log),
+        log_from_run=None if src.log is None else os.path.relpath(src.log.resolve(), out_dir.resolve()),
+        extraction=str(src.extraction),
+        extraction_from_run=os.path.relpath(src.extraction.resolve(), out_dir.resolve()),
+        extraction_reused=src.reused, initial=None if initial is None else str(initial), candidates=candidates)
+    summary = C.DetectSummary(
+        provenance=provenance, start=start, inputs=inputs,  # type: ignore[arg-type]
+        steps=len(ds.steps), replay_seconds=seconds, steps_per_second=len(ds.steps) / max(seconds, 1e-9),
+        n_events=len(events), events=event_docs, valid_tree_fraction=float(valid.mean()),
+        end_effector_error_median_m=float(np.nanmedian(ee)) if np.isfinite(ee).any() else None,
+        visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts) if i > 0}, ground_truth=evaluation,
+        learned_on_steps=None if learned is None else (int(learned.dataset.steps[0]) - offset,
+                                                       int(learned.dataset.steps[-1]) - offset))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(out_dir / MODELS_DIR, ignore_errors=True)
+    (out_dir / CANDIDATES_FILE).unlink(missing_ok=True)
+    if learned is not None:
+        write_candidates(out_dir, learned.candidates)
+    write_document(out_dir / EVENTS_FILE, C.EventsDoc(events=event_docs, ground_truth=evaluation,
+                                                      provenance=provenance))
+    write_table(out_dir / TIMELINE_FILE, timeline, C.TIMELINE)
+    theta_t, theta_r = monitor.thresholds
+    write_document(out_dir / TREES_FILE, C.TreesDoc(
+        end_effector=monitor.end_effector, parts=list(monitor.parts), joints=list(monitor.joints),
+        theta_t=theta_t, theta_r_deg=float(np.degrees(theta_r)),
+        trees=[trees[k] for k in sorted(trees, key=lambda k: trees[k].first_step)]))
+    write_document(out_dir / SUMMARY_FILE, summary)
+    if state is not None:
+        save_monitor(monitor, state)
+    return summary
+
+
+def _tree_doc(monitor: Monitor, tree_id: int, step: int, offset: int) -> C.TreeDoc:
+    """The tree in use at `step` (monitor clock): its edges with the actions, origin and training
+    interval of their models, in this log's steps (`offset`: see `shifted`)."""
+    edges = []
+    for e in monitor.tree_edges():
+        info = monitor.model_info(e.model_id)
+        interval = info["interval"]
+        edges.append(C.TreeEdgeDoc(
+            label=e.label, parent=e.parent, child=e.child, actions=list(e.actions), model_id=e.model_id,
+            origin=info["origin"], kind=info["kind"],
+            created_step=info["created_step"] - offset if info["created_step"] >= 0 else None,
+            interval=None if interval is None else (interval[0] - offset, interval[1] - offset)))
+    return C.TreeDoc(id=tree_id, first_step=step - offset, edges=edges)
+
+
+def shifted(event: Event, by: int) -> Event:
+    """An event in another step numbering (a restored monitor's clock versus this log's steps)."""
+    if by == 0:
+        return event
+    doc = event.to_dict()
+    for key in ("detected_step", "first_invalid_step", "recovered_step"):
+        if doc[key] is not None:
+            doc[key] += by
+    for r in doc["replacements"]:
+        r["step"] += by
+    return Event.from_dict(doc)
+
+
+def describe_event(e: C.EventDoc) -> str:
+    where = ", ".join(m.label for m in e.mismatching)
+    reps = "; ".join(f"{r.replaced} <- {r.source} [{', '.join(r.edge.actions)}] at {r.step}" for r in e.replacements)
+    rec = e.recovered_step if e.recovered_step is not None else "not yet"
+    return (f"{e.kind} ({e.trigger}) detected at step {e.detected_step}: {where}; replaced {reps or 'nothing yet'}; "
+            f"valid again from step {rec}")
+
+
+def describe(summary: C.DetectSummary) -> list[str]:
+    """The one-screen summary."""
+    source = summary.inputs.log or summary.inputs.extraction
+    out = [f"{source}: {summary.steps} steps replayed at {summary.steps_per_second:.0f} steps/s (start: "
+           f"{summary.start}), {summary.n_events} change(s) detected, valid tree {summary.valid_tree_fraction:.0%} of "
+           "the steps"]
+    out += [f"  {describe_event(e)}" for e in summary.events]
+    gt = summary.ground_truth
+    if gt:
+        for r in gt.matched:
+            what = f"{r.action} {r.kind}" + (" (repeat)" if r.repeat else "")
+            if r.detected:
+                out.append(f"  truth: {what} at step {r.step}: detected after {r.delay} steps, "
+                           f"recovery time {r.recovery_time}")
+            else:
+                out.append(f"  truth: {what} at step {r.step}: no detection, recovery time {r.recovery_time}")
+        out.append(f"  false detections before the first fault: {gt.false_detections}")
+    if summary.end_effector_error_median_m is not None:
+        out.append(f"  end-effector prediction error, median over the log: "
+                   f"{summary.end_effector_error_median_m * 1e3:.1f} mm")
+    return out
