@@ -110,6 +110,7 @@ def test_repro_runs_everything_once_then_only_what_a_parameter_changes(repo: Pat
     ("select", ["missing"]),
     ("detect", ["missing.mcap"]),
 ])
+@pytest.mark.slow
 def test_unknown_key_in_a_params_block_is_a_one_line_error(tmp_path: Path, stage: str, args: list[str]) -> None:
     (tmp_path / "params.yaml").write_text(f"{stage}:\n  no_such_key: 1\n")
     res = run([str(BIN / "pipeline"), stage, *args, "--params", "params.yaml"], tmp_path)
@@ -178,6 +179,7 @@ STAGE_MODULES = {"record": ["recorder/cli.py"], "extract": ["pipeline/cli/extrac
                  "table2": ["benchmarks/table2_control.py"]}
 
 
+@pytest.mark.slow
 def test_every_stage_depends_on_the_code_it_runs() -> None:
     for name, stage in dvc_stages().items():
         deps = [d for d in stage["deps"] if d.split("/")[0] in ("pipeline", "recorder", "benchmarks")]  # the code

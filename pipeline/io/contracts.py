@@ -114,7 +114,13 @@ OBSERVATIONS = pa.schema([
     pa.field("n_markers", pa.int32(), metadata={"doc": "markers fused into this pose (0: given as a pose by the log)"}),
     pa.field("reprojection_px", pa.float64(),
              metadata={"doc": "RMS reprojection error of the fused PnP (NaN: not from images)"}),
+    pa.field("sigma_t_m", pa.float64(),
+             metadata={"doc": "1-sigma 3D position uncertainty of the pose, from the PnP's reprojection Jacobian "
+                              "(NaN: unknown, e.g. a pose given by the log)"}),
+    pa.field("sigma_r_rad", pa.float64(), metadata={"doc": "1-sigma 3D orientation uncertainty (NaN: unknown)"}),
 ])
+#: the columns an observations table needs (older extractions lack the uncertainty columns)
+OBSERVATIONS_REQUIRED = pa.schema([f for f in OBSERVATIONS if f.name not in ("sigma_t_m", "sigma_r_rad")])
 
 #: ``actions.parquet`` (extract): one row per step, the requested value of each commanded joint
 #: (rad, or m for a prismatic joint) in columns named by the joints, after ``step`` and ``t_ns``.

@@ -75,7 +75,7 @@ def read_extracted_tables(directory: Path) -> tuple[pa.Table, pa.Table, C.Extrac
     """The observations and actions tables and the summary, checked to belong together."""
     d = Path(directory)
     summary = read_summary(d)
-    obs = read_table(d / OBSERVATIONS_FILE, C.OBSERVATIONS)
+    obs = read_table(d / OBSERVATIONS_FILE, C.OBSERVATIONS_REQUIRED)
     actions = read_table(d / ACTIONS_FILE, C.ACTIONS_HEAD)
     if summary.tables:
         now = digests(d, [n for n in summary.tables if (d / n).is_file()])

@@ -72,7 +72,8 @@ def import_measurements(path: Path, *, part: str = "target", joint_names: list[s
             q = -q
         t_ns = int(round(stamp * 1e9))
         for name, value in zip(("step", "t_ns", "part", "tx", "ty", "tz", "qx", "qy", "qz", "qw",
-                                "n_markers", "reprojection_px"), (step, t_ns, part, *values[:3], *q, 0, math.nan)):
+                                "n_markers", "reprojection_px", "sigma_t_m", "sigma_r_rad"),
+                               (step, t_ns, part, *values[:3], *q, 0, math.nan, math.nan, math.nan)):
             rows[name].append(value)
         actions.append([float(v) for v in joints])
         steps.append(step)

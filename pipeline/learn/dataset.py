@@ -26,6 +26,9 @@ class Dataset:
     parts: tuple[str, ...]  # camera first, then the log's part order
     poses: np.ndarray  # (P, n, 4, 4), NaN where unseen
     seen: np.ndarray  # (P, n) bool
+    #: (P, n, 2) 1-sigma uncertainty of each observation, position (m) and orientation (rad); NaN where
+    #: unknown (the camera's own "observation" is exact: 0); None: unknown everywhere
+    sigma: np.ndarray | None = None
 
     def part_index(self, name: str) -> int:
         return self.parts.index(name)
@@ -76,7 +79,13 @@ def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: l
         raise BodySchemaError(f"{source}: a body part is observed twice at one step (repeated rows)")
     poses[pidx, r] = mats
     seen[pidx, r] = True
-    return Dataset(steps, joints, values, parts, poses, seen)
+    sigma = None
+    if "sigma_t_m" in obs.columns and "sigma_r_rad" in obs.columns:
+        sigma = np.full((len(parts), n, 2), np.nan)
+        sigma[0] = 0.0
+        sigma[pidx, r, 0] = obs["sigma_t_m"].to_numpy(np.float64)
+        sigma[pidx, r, 1] = obs["sigma_r_rad"].to_numpy(np.float64)
+    return Dataset(steps, joints, values, parts, poses, seen, sigma)
 
 
 def joint_ranges(ds: Dataset) -> dict[str, tuple[float, float]]:
@@ -88,7 +97,8 @@ def first_steps(ds: Dataset, n: int) -> Dataset:
     """The dataset restricted to its first `n` steps."""
     if n < 1:
         raise ConfigError(f"first_steps must be at least 1, got {n}")
-    return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n])
+    return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n],
+                   None if ds.sigma is None else ds.sigma[:, :n])
 
 
 def split_steps(n: int, test_every: int) -> np.ndarray:

@@ -225,19 +225,20 @@ def extract_messages(messages: Iterable[C.LogMessage], plan: ExtractPlan, params
                 for det in found.markers:
                     spec = detector.layout.part_of(det.marker_id)
                     markers.add(step, det.marker_id, spec.name if spec is not None else "", det.corners)
-                poses = [(o.part, o.cam_from_part, o.n_markers, o.reprojection_px) for o in found.parts]
+                poses = [(o.part, o.cam_from_part, o.n_markers, o.reprojection_px, o.sigma_t, o.sigma_r)
+                         for o in found.parts]
             else:
                 poses = _given_poses(m)
             counts.steps += 1
             action_rows.append((step, m.log_time_ns, commands[0][1]))
-            for part, cam_from_part, n_markers, reproj in poses:
+            for part, cam_from_part, n_markers, reproj, sigma_t, sigma_r in poses:
                 if not np.all(np.isfinite(cam_from_part)):
                     counts.non_finite_poses += 1
                     continue
                 t, q = pose_from_matrix(cam_from_part)
                 for key, value in zip(("step", "t_ns", "part", "tx", "ty", "tz", "qx", "qy", "qz", "qw",
-                                       "n_markers", "reprojection_px"),
-                                      (step, m.log_time_ns, part, *t, *q, n_markers, reproj)):
+                                       "n_markers", "reprojection_px", "sigma_t_m", "sigma_r_rad"),
+                                      (step, m.log_time_ns, part, *t, *q, n_markers, reproj, sigma_t, sigma_r)):
                     rows[key].append(value)
                 counts.per_part[part] = counts.per_part.get(part, 0) + 1
                 if truth is not None and part in truth:
@@ -271,16 +272,17 @@ def extract_messages(messages: Iterable[C.LogMessage], plan: ExtractPlan, params
                       "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events)
 
 
-def _given_poses(m: C.LogMessage) -> list[tuple[str, np.ndarray, int, float]]:
+def _given_poses(m: C.LogMessage) -> list[tuple[str, np.ndarray, int, float, float, float]]:
     """Part poses a log carries already: TFMessage (parts named by child frame), PoseArray
     (``<topic>/<index>``) or PoseStamped (the topic's last name)."""
     if m.typename.endswith("TFMessage"):
-        return [(t.child_frame_id, transform_from_ros(t.transform), 0, math.nan) for t in m.message.transforms]
+        return [(t.child_frame_id, transform_from_ros(t.transform), 0, math.nan, math.nan, math.nan)
+                for t in m.message.transforms]
     if m.typename.endswith("PoseArray"):
-        return [(f"{m.topic.rstrip('/').split('/')[-1]}/{i}", pose_from_ros(p), 0, math.nan)
+        return [(f"{m.topic.rstrip('/').split('/')[-1]}/{i}", pose_from_ros(p), 0, math.nan, math.nan, math.nan)
                 for i, p in enumerate(m.message.poses)]
     if m.typename.endswith("PoseStamped"):
-        return [(m.topic.rstrip("/").split("/")[-1], pose_from_ros(m.message.pose), 0, math.nan)]
+        return [(m.topic.rstrip("/").split("/")[-1], pose_from_ros(m.message.pose), 0, math.nan, math.nan, math.nan)]
     raise LogFormatError(f"topic {m.topic} has type {m.typename}; expected tf2_msgs/TFMessage, "
                          "geometry_msgs/PoseArray or geometry_msgs/PoseStamped")
 

@@ -263,6 +263,9 @@ class PerceptionParams:
     face_evidence_max_angle_deg: float = 80.0
     #: several markers of one part that split into equally large disagreeing groups: drop the part
     reject_conflicts: bool = True
+    #: px: floor of the corner noise in the pose uncertainty (the fit's own RMS where larger; EDGES' median
+    #: corner error is 0.13 px: with 0.15 the median error is 0.4 sigma and 1 % of poses exceed 3 sigma)
+    corner_sigma_px: float = 0.15
 
     def __post_init__(self) -> None:
         if not isinstance(self.refinement, CornerRefinement):
@@ -338,6 +341,8 @@ class PartObservation:
     method: PoseMethod
     marker_ids: tuple[int, ...]
     flip_ratio: float = 0.0
+    sigma_t: float = float("nan")  # m: 1-sigma 3D position uncertainty of the part's origin (from the PnP)
+    sigma_r: float = float("nan")  # rad: 1-sigma 3D orientation uncertainty
 
 
 # --- detection --------------------------------------------------------------------------------
@@ -493,6 +498,35 @@ def _matrix(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     return out
 
 
+def pose_uncertainty(cam_from_part: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray,
+                     sigma_px: float) -> tuple[float, float]:
+    """1-sigma 3D uncertainty of a PnP pose: position of the part's origin (m) and orientation (rad),
+    from the reprojection Jacobian at the solution, ``sigma_px^2 (J^T J)^-1``, for object points
+    ``obj (n, 3)`` (part frame, m) seen at ``img (n, 2)`` (px, undistorted) with intrinsics `K`.
+
+    A pose perturbed by ``exp([dtheta]) R, t + dt`` moves a point ``p = R X + t`` by
+    ``dtheta x (R X) + dt``: ``dt`` is exactly the origin's displacement."""
+    R, tr = cam_from_part[:3, :3], cam_from_part[:3, 3]
+    rx = obj @ R.T  # (n, 3)
+    p = rx + tr
+    z = p[:, 2]
+    if len(obj) < 3 or np.any(z <= 1e-9) or not np.all(np.isfinite(p)):
+        return float("nan"), float("nan")
+    fx, fy = K[0, 0], K[1, 1]
+    du = np.stack([fx / z, np.zeros_like(z), -fx * p[:, 0] / z**2], axis=1)  # (n, 3)
+    dv = np.stack([np.zeros_like(z), fy / z, -fy * p[:, 1] / z**2], axis=1)
+    skew = np.zeros((len(obj), 3, 3))  # d(dtheta x rx)/d dtheta = -[rx]x
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = rx[:, 2], -rx[:, 1], rx[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = -rx[:, 2], rx[:, 1], -rx[:, 0]
+    dp = np.concatenate([skew, np.broadcast_to(np.eye(3), (len(obj), 3, 3))], axis=2)  # (n, 3, 6): [dtheta, dt]
+    J = np.concatenate([np.einsum("nk,nkj->nj", du, dp), np.einsum("nk,nkj->nj", dv, dp)])  # (2n, 6)
+    try:
+        cov = sigma_px**2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return float("inf"), float("inf")
+    return float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0))), float(np.sqrt(max(np.trace(cov[:3, :3]), 0.0)))
+
+
 def _refine_lm(cam_from_part: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray) -> np.ndarray:
     rvec = cv2.Rodrigues(cam_from_part[:3, :3])[0]
     tvec = cam_from_part[:3, 3].reshape(3, 1).copy()
@@ -642,7 +676,8 @@ def _pose_single(part: PartSpec, det: MarkerDetection, spec: MarkerSpec, frame: 
         apart = float(np.degrees(rotation_angle(sols[0][0][:3, :3].T @ sols[1][0][:3, :3])))
         if apart > params.flip_tolerance_deg:
             return None  # a coin toss between poses this far apart: no pose is better than a wrong one
-    return PartObservation(part.name, cam_from_part, 1, 4, rms, method, (det.marker_id,), ratio)
+    st, sr = pose_uncertainty(cam_from_part, spec.corners_in_part, det.corners, K, max(rms, params.corner_sigma_px))
+    return PartObservation(part.name, cam_from_part, 1, 4, rms, method, (det.marker_id,), ratio, st, sr)
 
 
 def _fit_cluster(T: np.ndarray, inliers: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray,
@@ -708,8 +743,9 @@ def _pose_cluster(part: PartSpec, dets: Sequence[MarkerDetection], specs: Sequen
         return _pose_single(part, dets[used[0]], specs[used[0]], frame, params)
     if not err <= params.max_rms_px:
         return None
+    st, sr = pose_uncertainty(T, obj[corners], img[corners], K, max(err, params.corner_sigma_px))
     return PartObservation(part.name, T, len(used), int(corners.sum()), err, PoseMethod.CLUSTER,
-                           tuple(dets[j].marker_id for j in used))
+                           tuple(dets[j].marker_id for j in used), 0.0, st, sr)
 
 
 def estimate_part_poses(detections: Sequence[MarkerDetection], K: np.ndarray, dist: np.ndarray | None,

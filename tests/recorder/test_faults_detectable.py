@@ -19,6 +19,8 @@ THETA_T, THETA_R = 0.150, np.radians(45.0)
 CASES = [(s, a) for s in ("blocked-joint", "deformed-limb", "bent-middle-limb", "camera-moved")
          for a in ("sturm2", "sturm4", "sturm6", "sturm7") if (s, a) != ("bent-middle-limb", "sturm2")]
 
+pytestmark = pytest.mark.slow  # 15 recordings of every built-in fault
+
 
 def _fault_window(scenario: str) -> tuple[int, int]:
     return (200, 230) if scenario == "camera-moved" else (100, 130)

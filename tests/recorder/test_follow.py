@@ -65,6 +65,7 @@ def test_exact_schema_follows_closely_and_a_bend_throws_it_off(world) -> None:  
     assert control_error(tmp / "b.mcap")["mean_m"] > 0.08
 
 
+@pytest.mark.slow
 def test_adaptation_repairs_control_after_a_bend(world) -> None:  # type: ignore[no-untyped-def]
     tmp, arm, exact, traj = world
     bent = load_scenario(str(tmp / "bent.yaml"), arm)
@@ -75,6 +76,7 @@ def test_adaptation_repairs_control_after_a_bend(world) -> None:  # type: ignore
     assert control_error(tmp / "c.mcap")["mean_m"] < 0.04  # the static schema misses by > 80 mm (test above)
 
 
+@pytest.mark.slow
 def test_visual_corrections_reduce_the_miss(world) -> None:  # type: ignore[no-untyped-def]
     tmp, arm, exact, traj = world
     bent = load_scenario(str(tmp / "bent.yaml"), arm)
@@ -117,6 +119,7 @@ def test_control_error_of_a_babbling_log_says_what_is_wrong(world) -> None:  # t
     assert issubclass(LogFormatError, BodySchemaError)
 
 
+@pytest.mark.slow
 def test_follow_cli_end_to_end(world, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     tmp, *_ = world
     bin_dir = Path(sys.executable).parent

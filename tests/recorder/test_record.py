@@ -30,6 +30,7 @@ def fast_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_log_reads_with_mcap_ros2(fast_log: Path) -> None:
     counts: dict[str, int] = {}
     stamps: dict[int, set[str]] = {}
@@ -102,6 +103,7 @@ def _series(path: Path, topic: str) -> np.ndarray:
     return np.array([list(m.message.position) for m in L.LogReader(path).messages([topic])])
 
 
+@pytest.mark.slow
 def test_blocked_joint_stops_moving(tmp_path: Path) -> None:
     path = tmp_path / "blocked.mcap"
     record_log(path, arm="sturm4", scenario="blocked-joint", steps=125, teleport=True)
@@ -115,6 +117,7 @@ def test_blocked_joint_stops_moving(tmp_path: Path) -> None:
     assert [(e["step"], e["kind"], e["action"]) for e in events] == [(100, "block-joint", "fault")]
 
 
+@pytest.mark.slow
 def test_deformation_moves_the_parts_beyond_it(tmp_path: Path) -> None:
     path = tmp_path / "bent.mcap"
     record_log(path, arm="sturm4", scenario="bent-middle-limb", steps=110, teleport=True)
@@ -132,6 +135,7 @@ def test_deformation_moves_the_parts_beyond_it(tmp_path: Path) -> None:
         assert moved > 0.05, f"step {k}: the hand did not move relative to the forearm ({moved:.3f} m)"
 
 
+@pytest.mark.slow
 def test_killed_recording_reads_to_last_complete_chunk(tmp_path: Path) -> None:
     out = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-m", "recorder.cli", "record", "--arm", "sturm2", "--steps", "5000",
@@ -200,6 +204,7 @@ def test_cli_unwritable_output_directory(tmp_path: Path) -> None:
     assert code == 1 and "cannot write" in err
 
 
+@pytest.mark.slow
 def test_cli_main_exit_code_and_stderr(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-m", "recorder.cli", "record", "--arm", "nope", "-o", str(tmp_path / "x.mcap")],
                           capture_output=True, text=True)
@@ -215,6 +220,7 @@ def test_cli_lists(tmp_path: Path) -> None:
     assert code == 0 and "camera-moved" in out
 
 
+@pytest.mark.slow
 def test_repeated_block_uses_the_same_angle(tmp_path: Path) -> None:
     path = tmp_path / "repeat.mcap"
     record_log(path, arm="sturm2", scenario="blocked-joint", steps=310, teleport=True)

@@ -21,7 +21,7 @@ from pipeline.stages.extract import extract
 from pipeline.transforms import CAMERA_FRAME, matrix_from_pose, transform_from_ros, transform_to_ros
 from tests.helpers import record_log
 
-MEASUREMENTS = Path(__file__).resolve().parents[1] / "data" / "kinematic_calibration" / "measurements.yaml"
+MEASUREMENTS = Path(__file__).resolve().parents[2] / "data" / "kinematic_calibration" / "measurements.yaml"
 
 
 @pytest.fixture(scope="module")
@@ -31,6 +31,7 @@ def fast_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_fast_mode_passes_observations_through(fast_log: Path, tmp_path: Path) -> None:
     result = extract(fast_log)
     write_extracted(result, tmp_path)

@@ -42,6 +42,7 @@ def configurations(schema: BodySchema, n: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), (n, len(lo)))
 
 
+@pytest.mark.slow
 def test_reaches_reachable_positions_within_tolerance(exact: BodySchema) -> None:
     for q in configurations(exact, 10, 0):
         target = exact.predict(q, [exact.end_effector])[exact.end_effector][:3, 3]
@@ -144,6 +145,7 @@ def test_control_cli(sturm4_log: Path, tmp_path: Path) -> None:
     assert res.exit_code != 0 and "JOINT=RADIANS" in str(res.exception) + res.output
 
 
+@pytest.mark.slow
 def test_control_cli_errors_are_one_line(tmp_path: Path) -> None:
     import subprocess
     import sys

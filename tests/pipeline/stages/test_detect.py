@@ -22,6 +22,7 @@ def blocked_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_detect_cli_writes_events_timeline_and_matches_ground_truth(blocked_log: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     out = tmp_path / "report"
@@ -45,6 +46,7 @@ def test_detect_cli_writes_events_timeline_and_matches_ground_truth(blocked_log:
     assert res.exit_code == 1 and json.loads(res.stdout)["inputs"]["extraction_reused"] is True
 
 
+@pytest.mark.slow
 def test_fault_free_log_exits_zero_even_with_fail_on_detection(tmp_path: Path) -> None:
     log = tmp_path / "babble.mcap"
     record_log(log, arm="sturm4", steps=160, seed=2, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
@@ -71,6 +73,7 @@ def test_trim_must_be_a_fraction() -> None:
     assert MonitorParams(trim=0.2).trim == 0.2
 
 
+@pytest.mark.slow
 def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     state = tmp_path / "robot"
@@ -88,6 +91,7 @@ def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: P
     assert summary["start"] == "state" and summary["valid_tree_fraction"] > 0.8
 
 
+@pytest.mark.slow
 def test_several_logs_in_parallel(blocked_log: Path, tmp_path: Path) -> None:
     other = tmp_path / "babble.mcap"
     record_log(other, arm="sturm4", steps=130, seed=3, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)

@@ -83,6 +83,7 @@ def _fault_steps(truth: dict[str, Any]) -> list[tuple[int, str, str]]:
     return [(e["step"], e["action"], e.get("joint", "")) for e in truth["schedule"]]
 
 
+@pytest.mark.slow
 def test_blocked_joint_is_detected_localised_and_repaired(blocked: Log,
                                                           blocked_run: tuple[Monitor, list[StepStatus]]) -> None:
     monitor, statuses = blocked_run
@@ -144,6 +145,7 @@ def test_repair_switches_back_to_the_remembered_model(blocked: Log,
     assert monitor.n_models == len(statuses[-1].edges) + 1  # the tree plus the remembered blocked model
 
 
+@pytest.mark.slow
 def test_fault_free_log_raises_no_detection(tmp_path: Path) -> None:
     log = _log(tmp_path, "babble", seed=1)
     monitor = Monitor(params=PARAMS)
@@ -157,6 +159,7 @@ def test_fault_free_log_raises_no_detection(tmp_path: Path) -> None:
     assert np.nanmedian(errors) < PARAMS.theta_t
 
 
+@pytest.mark.slow
 def test_occlusion_alone_raises_no_detection(tmp_path: Path) -> None:
     log = _log(tmp_path, "babble", seed=2, dropout=0.3)
     hidden = "forearm"
@@ -175,6 +178,7 @@ def test_occlusion_alone_raises_no_detection(tmp_path: Path) -> None:
     assert len(windows) == 2 and all(len(w) == 1 for w in windows.values())
 
 
+@pytest.mark.slow
 def test_save_and_load_give_the_same_subsequent_events(blocked: Log, tmp_path: Path) -> None:
     ex, models = tmp_path / "ex", tmp_path / "models"
     write_extracted(extract(blocked.path), ex)
@@ -205,6 +209,7 @@ def test_save_and_load_give_the_same_subsequent_events(blocked: Log, tmp_path: P
         [repr(s) for s in _replay(learner, blocked.steps[60:130])]
 
 
+@pytest.mark.slow
 def test_a_moved_camera_is_reported_as_such_and_re_anchored(tmp_path: Path) -> None:
     log = _log(tmp_path, "camera-moved", seed=3, steps=280)
     monitor = Monitor(params=MonitorParams(theta_t=PARAMS.theta_t, theta_r_deg=PARAMS.theta_r_deg, speculate=True))

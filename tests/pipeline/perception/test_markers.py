@@ -262,6 +262,7 @@ def _cube_flip_cases(n: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     return out
 
 
+@pytest.mark.slow
 def test_flip_ambiguity_resolved_by_the_cubes_other_faces() -> None:
     """One detected face with noisy corners: where reprojection error picks the wrong flip, the image of
     the neighbouring (undetected) face picks the right one; it never picks a wrong one; and with the

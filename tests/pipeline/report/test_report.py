@@ -18,7 +18,7 @@ from tests.helpers import record_log
 
 ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18"]
 NOISE = {"noise_mm": 10.0, "noise_deg": 3.0, "dropout": 0.1, "teleport": True}
-BENCHMARKS = Path(__file__).parents[1] / "data" / "benchmarks"
+BENCHMARKS = Path(__file__).parents[2] / "data" / "benchmarks"
 HOSTILE_PART = "<script>alert(1)</script>"
 HOSTILE_ARM = "<img src=x onerror=alert(1)>"
 CHROMIUM = Path("/usr/bin/chromium")
@@ -41,6 +41,7 @@ def blocked_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return detect(log, tmp / "run")
 
 
+@pytest.mark.slow
 def test_detect_writes_a_report_with_every_section(blocked_run: Path) -> None:
     html = (blocked_run / "report.html").read_text()
     events = json.loads((blocked_run / "events.json").read_text())["events"]
@@ -72,6 +73,7 @@ def test_detect_writes_a_report_with_every_section(blocked_run: Path) -> None:
     assert len(html.encode()) < 3_000_000
 
 
+@pytest.mark.slow
 def test_report_command_with_benchmarks_beside_the_paper(blocked_run: Path, tmp_path: Path) -> None:
     out = tmp_path / "with-benchmarks.html"
     res = CliRunner().invoke(cli, ["report", str(blocked_run), "-o", str(out), "--benchmarks", str(BENCHMARKS)])
@@ -97,6 +99,7 @@ def test_benchmark_file_breaking_the_contract(blocked_run: Path, tmp_path: Path)
     assert "table9.json: row 0 has 1 cells for 2 columns" in str(res.exception)
 
 
+@pytest.mark.slow
 def test_babble_run_says_nothing_was_wrong(tmp_path: Path) -> None:
     log = tmp_path / "babble.mcap"
     record_log(log, arm="sturm4", steps=160, seed=2, **NOISE)
@@ -107,6 +110,7 @@ def test_babble_run_says_nothing_was_wrong(tmp_path: Path) -> None:
     assert "How it changed at each event" not in html
 
 
+@pytest.mark.slow
 def test_hostile_names_appear_only_escaped(tmp_path: Path) -> None:
     spec = yaml.safe_load((resources.files("recorder") / "builtin_arms" / "sturm4.yaml").read_text())
     spec["name"] = HOSTILE_ARM
@@ -179,6 +183,7 @@ def test_report_renders_in_a_headless_browser(blocked_run: Path, tmp_path: Path)
     assert not [line for line in dom.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
 
 
+@pytest.mark.slow
 def test_report_without_the_extraction_or_log_still_builds(blocked_run: Path, tmp_path: Path) -> None:
     run = tmp_path / "moved"
     shutil.copytree(blocked_run, run)
@@ -193,6 +198,7 @@ def test_report_without_the_extraction_or_log_still_builds(blocked_run: Path, tm
     assert html.count("<svg") >= 2  # the network and the timeline come from the run's own files
 
 
+@pytest.mark.slow
 def test_report_built_from_another_directory_finds_the_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # detect run with relative paths, as `dvc repro` does, then the report built from elsewhere
     (tmp_path / "project").mkdir()

@@ -34,6 +34,7 @@ def _learn(log: Path, work: Path, params: FitParams | None = None) -> tuple[Path
     return models, run_select(models).model_dump(mode="json")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arm", ["sturm2", "sturm6"])
 def test_structure_from_scratch_at_paper_noise(tmp_path: Path, arm: str) -> None:
     log = tmp_path / "babble.mcap"
@@ -50,6 +51,7 @@ def test_structure_from_scratch_at_paper_noise(tmp_path: Path, arm: str) -> None
     assert doc["provenance"]["upstream"][0]["upstream"][0]["input_sha256"]  # select -> fit -> extract: the log
 
 
+@pytest.mark.slow
 def test_learned_schema_predicts_held_out_poses(tmp_path: Path) -> None:
     log = tmp_path / "clean.mcap"
     record_log(log, arm="sturm2", steps=120, seed=3, noise_mm=2.0, noise_deg=0.5, teleport=True)
@@ -66,6 +68,7 @@ def test_learned_schema_predicts_held_out_poses(tmp_path: Path) -> None:
     assert np.median(err) < 0.008
 
 
+@pytest.mark.slow
 def test_no_ground_truth_leaks_into_learning(tmp_path: Path) -> None:
     log, stripped = tmp_path / "full.mcap", tmp_path / "stripped.mcap"
     record_log(log, arm="sturm4", steps=80, seed=2, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)

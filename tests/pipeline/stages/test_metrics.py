@@ -50,6 +50,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {"log": log, "extracted": ex, "models": models, "run": out}
 
 
+@pytest.mark.slow
 def test_metrics_of_a_blocked_joint_run(run: dict[str, Path]) -> None:
     m = run_metrics(run["run"], log=run["log"], model_dir=run["models"], extract_dir=run["extracted"])
     assert json.loads((run["run"] / "metrics.json").read_text()) == m
