@@ -1,0 +1,1657 @@
+"""Parametric kinematic local models: rigid links, revolute and prismatic joints and chains of them.
+
+A local model predicts the relative transform ``a_from_b`` of two body parts from the commands of
+an action subset of ``k`` actions (``k = 0``: the rigid model). It is a product of exponentials
+(POE) written in frame ``a`` at a reference command ``r`` (the training mean of each action)::
+
+    a_from_b(q) = T_1(s_1 (q_c1 - r_c1)) T_2(s_2 (q_c2 - r_c2)) ... T_k(...) · home
+    T_i(alpha)  = F_i · J(alpha) · F_i^-1
+
+``F_i`` is the frame of the ``i``-th joint of the chain (counted from ``a``) at the reference
+command, in frame ``a``: its z axis is the joint axis, its origin (revolute) a point on the axis.
+``J(alpha)`` is a rotation about z by ``alpha`` radians (revolute) or a translation along z by
+``alpha`` metres (prismatic); ``s_i`` is the joint's scale (radians or metres per unit of command,
+so a gear ratio or a command in other units is learned, not assumed) and ``c_i`` the action column
+that drives the ``i``-th joint (`KinematicFit.order`). ``home`` is ``a_from_b`` at the reference.
+This is the form ``A J_1(s_1 q_1) B_1 J_2(s_2 q_2) B_2 ...`` with the fixed offsets absorbed:
+`describe` gives that form back (``A = F_1'``, ``B_i = F_i'^-1 F_i+1'``, ``B_k = F_k'^-1 home``).
+
+Parameters and redundancies. The fitted state is kept as transforms (``home``, ``F_i``) and
+scales; the optimiser and the covariance work in a minimal tangent space, ``6 + 5`` per revolute
+and ``6 + 3`` per prismatic joint:
+
+- ``home``: a body-frame perturbation ``home <- home · exp(rho, phi)``, 6 slots (rho metres, phi rad);
+- each joint: ``F_i <- F_i · exp(rho_x, rho_y, 0, phi_x, phi_y, 0)`` and ``s_i <- s_i + ds``, 5 slots
+  ``[rho_x, rho_y, phi_x, phi_y, ds]``. Turning ``F_i`` about its own z or sliding it along z does
+  not change ``T_i`` (nor, for a prismatic joint, moving its origin at all), so those directions
+  are not parameters: a revolute joint has 5 (axis direction 2, axis position 2, scale 1), a
+  prismatic joint 3 (direction 2, scale 1; its two ``rho`` slots are kept at zero). The sign
+  ambiguity (axis, scale) = (-axis, -scale) is a discrete one and is harmless to the optimiser;
+  `describe` reports the scale as positive. ``covariance`` is ``(m, 6 + 5k, 6 + 5k)`` in this slot
+  layout (home first, then each joint in chain order; unused prismatic slots are zero), computed
+  with a pseudo-inverse, so a direction the data does not determine does not poison the others.
+
+Residuals, per sample: the translation difference ``t_pred - t_obs`` (metres, frame a) divided by
+``sigma_t`` and the rotation ``log(R_pred R_obs^T)`` (radians) divided by ``sigma_r`` (both
+per-axis standard deviations). A sample's squared norm ``z^2`` goes through a robust loss
+(`RobustLoss`) that bends at ``z^2 = 6 f_scale^2`` (a sample whose RMS whitened component exceeds
+``f_scale``). The fit is Levenberg-Marquardt with iteratively reweighted normal equations and an
+analytic Jacobian, vectorised over all models of a call (one batched solve per iteration; models
+leave the batch as they converge).
+
+Initialisation is from the data (`fit_kinematic` documents each kind). A chain's joint order from
+``a`` to ``b`` is not known: both orders of a two-joint chain are fitted in the same batch and the
+one with the lower robust cost is kept (two prismatic joints commute, so they get one order).
+
+Degenerate input never raises: a model with too few rows, a constant action, or a joint whose
+axis or motion the data do not determine is marked not usable (`KinematicFit.usable`, with a reason)
+and predicts its robust rigid mean (its scales are set to 0). Invalid arguments raise
+`KinematicInputError`.
+"""
+from __future__ import annotations
+
+import enum
+import itertools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import BodySchemaError
+from ..gp import HeldOutErrors, geodesic_angle, single_blas_thread, vector_from_transform
+from ..transforms import project_to_rotation
+
+HOME_SLOTS = 6
+"""Tangent slots of the home transform: body-frame translation (3, m), then rotation (3, rad)."""
+JOINT_SLOTS = 5
+"""Tangent slots per joint: ``rho_x, rho_y`` (m), ``phi_x, phi_y`` (rad) of its frame, ``ds`` of its scale."""
+
+_LOG_2PI = math.log(2.0 * math.pi)
+_CHI3_MEDIAN = 1.5382  # median of a chi distribution with 3 degrees of freedom
+# Rank test of the normal matrix: eigenvalues below this fraction of the largest are directions
+# the data do not determine (the pseudo-inverse drops them; a model that needs one is degenerate).
+_RANK_RTOL = 1e-10
+_MAX_DAMPING = 1e10
+# Per-sample values a chunk of the optimiser's batch may hold (about 4 MB of float64).
+_CHUNK_VALUES = 500_000
+
+
+class KinematicInputError(BodySchemaError):
+    """Invalid arguments to a kinematic fit or prediction (shapes, non-finite inputs, options)."""
+
+
+class JointKind(str, enum.Enum):
+    """Kind of one joint of a kinematic local model."""
+
+    REVOLUTE = "revolute"
+    PRISMATIC = "prismatic"
+
+    @property
+    def n_params(self) -> int:
+        """Parameters of the joint: axis direction 2, position 2 (revolute only), scale 1."""
+        return 5 if self is JointKind.REVOLUTE else 3
+
+
+class RobustLoss(str, enum.Enum):
+    """Loss ``rho(u)`` of a sample's scaled squared residual ``u = z^2 / (6 f_scale^2)``
+    (scipy.optimize.least_squares's conventions: ``rho(u) ~ u`` for small ``u``)."""
+
+    LINEAR = "linear"  # rho = u: plain least squares
+    SOFT_L1 = "soft_l1"  # rho = 2 (sqrt(1 + u) - 1)
+    HUBER = "huber"  # rho = u below 1, 2 sqrt(u) - 1 above
+    CAUCHY = "cauchy"  # rho = log(1 + u)
+
+
+def n_params(kinds: Sequence[JointKind | str]) -> int:
+    """Parameter count of a model: 6 (home) + 5 per revolute + 3 per prismatic joint."""
+    return HOME_SLOTS + sum(JointKind(k).n_params for k in kinds)
+
+
+# ---------------------------------------------------------------------------------------------
+# results
+
+
+@dataclass(frozen=True)
+class KinematicFit:
+    """``m`` kinematic local models of one kind tuple (``k`` actions), fitted together.
+
+    Arrays over chain positions (``order``, ``joint_frames``, ``scales``) run from part ``a``
+    towards part ``b``; ``reference`` is per action column. Covariance slots are described in the
+    module docstring. Costs are in whitened units (residuals divided by ``sigma_t``/``sigma_r``).
+    """
+
+    kinds: tuple[JointKind, ...]
+    """Kind of the joint driven by each action column."""
+    order: np.ndarray
+    """``(m, k)`` int: the action column driving each chain position, from ``a`` to ``b``."""
+    reference: np.ndarray
+    """``(m, k)`` command of each action column at which the chain is at ``home``."""
+    home: np.ndarray
+    """``(m, 4, 4)`` ``a_from_b`` at the reference command."""
+    joint_frames: np.ndarray
+    """``(m, k, 4, 4)`` joint frames ``F_i`` at the reference command, in frame ``a`` (z = axis)."""
+    scales: np.ndarray
+    """``(m, k)`` joint scales (rad or m per unit of command); 0 for a model that is not usable."""
+    covariance: np.ndarray
+    """``(m, 6 + 5k, 6 + 5k)`` parameter covariance in the tangent slots (scaled by the residual
+    variance factor; zero outside the home block for a model that is not usable)."""
+    n_params: int
+    """Parameters of the kind: 6 + 5 per revolute + 3 per prismatic joint."""
+    usable: np.ndarray
+    """``(m,)`` bool: the model is identifiable from its rows (else it predicts its rigid mean)."""
+    reasons: tuple[str, ...]
+    """Why each model is not usable ("" if it is)."""
+    converged: np.ndarray
+    """``(m,)`` bool: the optimiser met its tolerance (or could not decrease the cost further)."""
+    iterations: np.ndarray
+    """``(m,)`` int: Levenberg-Marquardt iterations."""
+    n_rows: np.ndarray
+    """``(m,)`` int: training samples used (mask and positive weight)."""
+    cost: np.ndarray
+    """``(m,)`` final robust cost ``1/2 sum_rows w 6 f^2 rho(z^2 / (6 f^2))`` (whitened units)."""
+    chi2: np.ndarray
+    """``(m,)`` ``sum_rows w z^2``: the unrobust whitened residual sum at the solution."""
+    log_likelihood: np.ndarray
+    """``(m,)`` ``-cost - n_rows (3 log(2 pi sigma_t^2) + 3 log(2 pi sigma_r^2)) / 2``: the Gaussian
+    log-likelihood with the given sigmas for the linear loss, its robust analogue otherwise;
+    comparable between kinds fitted on the same rows (`bic`)."""
+    residual_sigma_t: np.ndarray
+    """``(m,)`` robust per-axis translation residual sigma (m): the median residual distance / 1.5382."""
+    residual_sigma_r: np.ndarray
+    """``(m,)`` robust per-axis rotation residual sigma (rad): the median geodesic residual / 1.5382."""
+    sigma_t: float
+    """Given per-axis translation noise (m)."""
+    sigma_r: float
+    """Given per-axis rotation noise (rad)."""
+    loss: RobustLoss
+    f_scale: float
+
+    @property
+    def n_models(self) -> int:
+        return int(self.home.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.kinds)
+
+    @property
+    def is_rigid(self) -> bool:
+        return not self.kinds
+
+    def chain_kinds(self, index: int) -> tuple[JointKind, ...]:
+        """Kinds of model ``index``'s joints in chain order (from ``a`` to ``b``)."""
+        return tuple(self.kinds[int(c)] for c in self.order[index])
+
+
+@dataclass(frozen=True)
+class KinematicHeldOutErrors(HeldOutErrors):
+    """`pipeline.gp.HeldOutErrors` plus medians over each model's test samples (robust to the few
+    gross errors of a real detector): ``median_translation`` (m), ``median_rotation`` (rad)."""
+
+    median_translation: np.ndarray
+    median_rotation: np.ndarray
+
+
+# ---------------------------------------------------------------------------------------------
+# small SO(3) / SE(3) helpers on stacks
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products of ``(..., 3)`` stacks (broadcasting); faster than numpy.cross on stacks."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def _exp_so3(phi: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)`` (Rodrigues)."""
+    angle = np.linalg.norm(phi, axis=-1)
+    small = angle < 1e-8
+    safe = np.where(small, 1.0, angle)
+    a = np.where(small, 1.0 - angle**2 / 6.0, np.sin(angle) / safe)
+    b = np.where(small, 0.5 - angle**2 / 24.0, (1.0 - np.cos(angle)) / safe**2)
+    k = _skew(phi)
+    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def _rotation_about(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotations ``(m, n, 3, 3)`` about unit axes ``(m, 3)`` by angles ``(m, n)``."""
+    p, q, s = _rotation_terms(axis)
+    c, sn = np.cos(angle)[..., None, None], np.sin(angle)[..., None, None]
+    return p[:, None] + c * q[:, None] + sn * s[:, None]
+
+
+def _rotation_terms(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(u u^T, I - u u^T, [u]x)`` of unit axes ``(..., 3)``: ``R(alpha) = P + cos(alpha) Q + sin(alpha) S``."""
+    p = axis[..., :, None] * axis[..., None, :]
+    return p, np.eye(3) - p, _skew(axis)
+
+
+def _log_relative(rot_pred: np.ndarray, rot_obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``log(R_pred R_obs^T)`` as rotation vectors ``(..., 3)`` and their angles ``(...)`` (rad).
+
+    Built from the columns (``vee`` of the skew part is ``1/2 sum_j o_j x p_j``) and the trace,
+    without forming the product; the angle is ``atan2(|sin|, cos)``, accurate for small angles."""
+    o, p = rot_obs, rot_pred
+    w = 0.5 * np.stack([(o[..., 1, :] * p[..., 2, :] - o[..., 2, :] * p[..., 1, :]).sum(-1),
+                        (o[..., 2, :] * p[..., 0, :] - o[..., 0, :] * p[..., 2, :]).sum(-1),
+                        (o[..., 0, :] * p[..., 1, :] - o[..., 1, :] * p[..., 0, :]).sum(-1)], axis=-1)
+    cos = 0.5 * ((o * p).sum(axis=(-2, -1)) - 1.0)
+    sin = np.linalg.norm(w, axis=-1)
+    angle = np.arctan2(sin, cos)
+    factor = np.where(sin > 1e-12, angle / np.maximum(sin, 1e-300), 1.0)
+    return w * factor[..., None], angle
+
+
+def _frame_from_axis(axis: np.ndarray) -> np.ndarray:
+    """Rotations ``(..., 3, 3)`` whose third column is the unit ``axis (..., 3)``."""
+    z = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-300)
+    helper = np.where((np.abs(z[..., 0]) < 0.9)[..., None], np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    x = _cross(helper, z)
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.stack([x, _cross(z, x), z], axis=-1)
+
+
+def _homogeneous(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    out = np.zeros((*rot.shape[:-2], 4, 4))
+    out[..., :3, :3] = rot
+    out[..., :3, 3] = trans
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _top_eigenvector(sym: np.ndarray) -> np.ndarray:
+    """Eigenvector of the largest eigenvalue of symmetric ``(..., 3, 3)`` stacks."""
+    _, vec = np.linalg.eigh(sym)
+    return vec[..., :, -1]
+
+
+# ---------------------------------------------------------------------------------------------
+# the model state and its forward kinematics (internal, shared with pipeline.learn.refine)
+
+
+@dataclass
+class _State:
+    """Mutable parameter arrays of ``m`` chains of ``k`` joints (chain order)."""
+
+    home_rot: np.ndarray  # (m, 3, 3)
+    home_trans: np.ndarray  # (m, 3)
+    frame_rot: np.ndarray  # (m, k, 3, 3)
+    frame_origin: np.ndarray  # (m, k, 3)
+    scale: np.ndarray  # (m, k)
+
+    @property
+    def m(self) -> int:
+        return int(self.home_rot.shape[0])
+
+    @property
+    def k(self) -> int:
+        return int(self.scale.shape[1])
+
+    def take(self, idx: np.ndarray) -> _State:
+        return _State(self.home_rot[idx], self.home_trans[idx], self.frame_rot[idx], self.frame_origin[idx],
+                      self.scale[idx])
+
+    def assign(self, idx: np.ndarray, other: _State) -> None:
+        self.home_rot[idx] = other.home_rot
+        self.home_trans[idx] = other.home_trans
+        self.frame_rot[idx] = other.frame_rot
+        self.frame_origin[idx] = other.frame_origin
+        self.scale[idx] = other.scale
+
+    def copy(self) -> _State:
+        return self.take(np.arange(self.m))
+
+    @classmethod
+    def concatenate(cls, states: Sequence[_State]) -> _State:
+        return cls(*(np.concatenate([getattr(s, f) for s in states]) for f in
+                     ("home_rot", "home_trans", "frame_rot", "frame_origin", "scale")))
+
+
+@dataclass
+class _Forward:
+    """Per-sample quantities of a forward pass (``m`` models, ``n`` samples, ``k`` joints)."""
+
+    pose: np.ndarray  # (m, n, 3, 4): [R | t] of a_from_b
+    frames: list[np.ndarray]  # k x (m, n, 3, 4): joint frame i at the sample, before its own motion
+    basis: np.ndarray  # (m, n, k, 3): (1, cos, sin) of revolute angles, (1, alpha, 0) prismatic
+
+    def take(self, idx: np.ndarray) -> _Forward:
+        return _Forward(self.pose[idx], [f[idx] for f in self.frames], self.basis[idx])
+
+
+def _joint_terms(state: _State, revolute: np.ndarray) -> np.ndarray:
+    """``(m, k, 3, 4, 4)`` terms ``E_a`` with ``T_i(alpha) = E_0 + f_1(alpha) E_1 + f_2(alpha) E_2``:
+    revolute ``f = (cos, sin)``, prismatic ``f = (alpha, 0)``."""
+    m, k = state.scale.shape
+    u = state.frame_rot[..., :, 2]
+    origin = state.frame_origin
+    p, q, s = _rotation_terms(u)
+    out = np.zeros((m, k, 3, 4, 4))
+    out[..., 0, :3, :3] = p
+    out[..., 0, :3, 3] = np.einsum("mkij,mkj->mki", q, origin)
+    out[..., 0, 3, 3] = 1.0
+    out[..., 1, :3, :3] = q
+    out[..., 1, :3, 3] = -out[..., 0, :3, 3]
+    out[..., 2, :3, :3] = s
+    out[..., 2, :3, 3] = -_cross(u, origin)
+    if not revolute.all():
+        prismatic = np.zeros((m, k, 3, 4, 4))
+        prismatic[..., 0, :, :] = np.eye(4)
+        prismatic[..., 1, :3, 3] = u
+        out = np.where(revolute[:, :, None, None, None], out, prismatic)
+    return out
+
+
+def _basis(revolute: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """``(m, n, k, 3)`` per-joint basis ``(1, cos, sin)`` (revolute) or ``(1, alpha, 0)`` (prismatic)."""
+    out = np.empty((*alpha.shape, 3))
+    out[..., 0] = 1.0
+    rev = revolute[:, None, :]
+    out[..., 1] = np.where(rev, np.cos(alpha), alpha)
+    out[..., 2] = np.where(rev, np.sin(alpha), 0.0)
+    return out
+
+
+def _forward(state: _State, revolute: np.ndarray, theta: np.ndarray) -> _Forward:
+    """Poses and joint frames at chain displacements ``theta (m, n, k)`` (command - reference).
+
+    The chain product is multilinear in the per-joint bases, so every per-sample quantity is a
+    batched matrix product of the tensor basis ``(m, n, 3^i)`` with per-model coefficients
+    (``3^i x 12``) built from the joint terms: no per-sample 3x3 products."""
+    m, n, k = theta.shape
+    basis = _basis(revolute, state.scale[:, None, :] * theta)
+    terms = _joint_terms(state, revolute)
+    prefix = np.broadcast_to(np.eye(4), (m, 1, 4, 4))
+    beta = np.ones((m, n, 1))
+    frames = []
+    for i in range(k):
+        frame = _homogeneous(state.frame_rot[:, i], state.frame_origin[:, i])
+        coef = (prefix @ frame[:, None])[:, :, :3, :].reshape(m, -1, 12)
+        frames.append((beta @ coef).reshape(m, n, 3, 4))
+        prefix = (prefix[:, :, None] @ terms[:, i, None]).reshape(m, -1, 4, 4)
+        beta = (beta[..., :, None] * basis[:, :, i, None, :]).reshape(m, n, -1)
+    home = _homogeneous(state.home_rot, state.home_trans)
+    coef = (prefix @ home[:, None])[:, :, :3, :].reshape(m, -1, 12)
+    return _Forward((beta @ coef).reshape(m, n, 3, 4), frames, basis)
+
+
+def _jacobian(fwd: _Forward, revolute: np.ndarray, theta: np.ndarray, reference_point: np.ndarray | None = None
+              ) -> np.ndarray:
+    """``(m, n, 6, 6 + 5k)`` derivative of the residual ``(t_pred - t_obs, log(R_pred R_obs^T))``
+    with respect to the tangent slots (unwhitened: metres and radians).
+
+    ``reference_point (m, n, 3)``: the point whose translation is the residual, in frame ``a``
+    (default: the origin of ``b``, the model's own prediction). `pipeline.learn.refine` passes
+    the position of a part further down a tree."""
+    m, n, k = theta.shape
+    rot, trans = fwd.pose[..., :3], fwd.pose[..., 3]
+    jac = np.zeros((m, n, 6, HOME_SLOTS + JOINT_SLOTS * k))
+    jac[..., 0:3, 0:3] = rot
+    jac[..., 3:6, 3:6] = rot
+    if reference_point is None:
+        reference_point = trans
+    else:
+        jac[..., 0:3, 3:6] = np.swapaxes(_cross((trans - reference_point)[..., None, :], np.swapaxes(rot, -1, -2)),
+                                         -1, -2)
+    for i in range(k):
+        g = fwd.frames[i]
+        gx, gy, gz, gt = g[..., 0], g[..., 1], g[..., 2], g[..., 3]
+        f1, f2 = fwd.basis[:, :, i, 1, None], fwd.basis[:, :, i, 2, None]
+        th = theta[:, :, i, None]
+        base = HOME_SLOTS + JOINT_SLOTS * i
+        rev = revolute[:, i]
+        if rev.any():
+            lever = gt - reference_point
+            ax = (1.0 - f1) * gx - f2 * gy
+            ay = f2 * gx + (1.0 - f1) * gy
+            cols_t = [ax, ay, _cross(lever, ax), _cross(lever, ay), th * _cross(lever, gz)]
+            cols_r = [None, None, ax, ay, th * gz]
+            sel = rev[:, None, None]
+            for j in range(JOINT_SLOTS):
+                jac[..., 0:3, base + j] = np.where(sel, cols_t[j], 0.0) if not rev.all() else cols_t[j]
+                col_r = cols_r[j]
+                if col_r is not None:
+                    jac[..., 3:6, base + j] = np.where(sel, col_r, 0.0) if not rev.all() else col_r
+        if not rev.all():
+            pri = ~rev[:, None, None]
+            # alpha = f1 for a prismatic joint
+            for j, col in ((2, -f1 * gy), (3, f1 * gx), (4, th * gz)):
+                jac[..., 0:3, base + j] = np.where(pri, col, jac[..., 0:3, base + j])
+    return jac
+
+
+def _retract(state: _State, delta: np.ndarray) -> _State:
+    """The state moved by tangent steps ``delta (m, 6 + 5k)`` (slot layout of the module docstring)."""
+    rho, phi = delta[:, 0:3], delta[:, 3:6]
+    home_rot = state.home_rot @ _exp_so3(phi)
+    home_trans = state.home_trans + np.einsum("mij,mj->mi", state.home_rot, rho)
+    k = state.k
+    if k == 0:
+        return _State(home_rot, home_trans, state.frame_rot.copy(), state.frame_origin.copy(), state.scale.copy())
+    joint = delta[:, HOME_SLOTS:].reshape(-1, k, JOINT_SLOTS)
+    zeros = np.zeros(joint.shape[:2])
+    local_rho = np.stack([joint[..., 0], joint[..., 1], zeros], axis=-1)
+    local_phi = np.stack([joint[..., 2], joint[..., 3], zeros], axis=-1)
+    frame_rot = state.frame_rot @ _exp_so3(local_phi)
+    frame_origin = state.frame_origin + np.einsum("mkij,mkj->mki", state.frame_rot, local_rho)
+    return _State(home_rot, home_trans, frame_rot, frame_origin, state.scale + joint[..., 4])
+
+
+def _inactive_slots(revolute: np.ndarray) -> np.ndarray:
+    """``(m, 6 + 5k)`` bool: slots that are not parameters (the ``rho`` slots of prismatic joints)."""
+    m, k = revolute.shape
+    out = np.zeros((m, HOME_SLOTS + JOINT_SLOTS * k), dtype=bool)
+    for i in range(k):
+        out[:, HOME_SLOTS + JOINT_SLOTS * i] = ~revolute[:, i]
+        out[:, HOME_SLOTS + JOINT_SLOTS * i + 1] = ~revolute[:, i]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# robust loss and the Levenberg-Marquardt core
+
+
+@dataclass(frozen=True)
+class _Objective:
+    sigma_t: float
+    sigma_r: float
+    loss: RobustLoss
+    f_scale: float
+
+    @property
+    def c2(self) -> float:
+        """Squared-residual scale at which the loss bends: 6 components of RMS ``f_scale``."""
+        return 6.0 * self.f_scale**2
+
+    def rho(self, z2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-sample cost ``c2/2 rho(z2/c2)`` and IRLS weight ``rho'(z2/c2)``."""
+        c2 = self.c2
+        u = z2 / c2
+        if self.loss is RobustLoss.LINEAR:
+            return 0.5 * z2, np.ones_like(z2)
+        if self.loss is RobustLoss.SOFT_L1:
+            root = np.sqrt(1.0 + u)
+            return c2 * (root - 1.0), 1.0 / root
+        if self.loss is RobustLoss.HUBER:
+            big = u > 1.0
+            root = np.sqrt(np.where(big, u, 1.0))
+            return 0.5 * c2 * np.where(big, 2.0 * root - 1.0, u), np.where(big, 1.0 / root, 1.0)
+        return 0.5 * c2 * np.log1p(u), 1.0 / (1.0 + u)
+
+    def residuals(self, pose: np.ndarray, rot_obs: np.ndarray, trans_obs: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unwhitened residuals ``(m, n, 6)``, rotation angles ``(m, n)`` and ``z^2 (m, n)``."""
+        dt = pose[..., 3] - trans_obs
+        dr, angle = _log_relative(pose[..., :3], rot_obs)
+        z2 = (dt**2).sum(-1) / self.sigma_t**2 + angle**2 / self.sigma_r**2
+        return np.concatenate([dt, dr], axis=-1), angle, z2
+
+    @property
+    def whitening(self) -> np.ndarray:
+        return np.array([1.0 / self.sigma_t] * 3 + [1.0 / self.sigma_r] * 3)
+
+
+@dataclass
+class _Solution:
+    state: _State
+    cost: np.ndarray  # (m,)
+    hessian: np.ndarray  # (m, P, P) whitened J^T W J at the solution (IRLS weights)
+    irls_chi2: np.ndarray  # (m,) sum w rho' z^2
+    converged: np.ndarray
+    iterations: np.ndarray
+
+
+# the 12 outputs of a [R | t] 3x4 block, row-major: which are rotation entries
+_ROTATION_ENTRIES = np.array([1.0, 1.0, 1.0, 0.0] * 3)
+_TRANSLATION_ENTRIES = 1.0 - _ROTATION_ENTRIES
+_ROTATION_ROWS = np.flatnonzero(_ROTATION_ENTRIES)
+
+
+def _kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Products ``a_i b_j`` ``(m, I J, 4, 4)`` of term stacks ``(m, I, 4, 4)`` and ``(m, J, 4, 4)``,
+    ordered like the tensor basis (earlier joints vary slowest)."""
+    return (a[:, :, None] @ b[:, None]).reshape(a.shape[0], -1, 4, 4)
+
+
+def _output_whitening(obj: _Objective) -> np.ndarray:
+    """``(4,)`` column scales of ``[R | t]`` that whiten its 12 entries: ``1 / (sqrt(2) sigma_r)``
+    for rotation entries (the chordal metric of a small rotation is twice its squared angle),
+    ``1 / sigma_t`` for the translation."""
+    return np.array([1.0 / (math.sqrt(2.0) * obj.sigma_r)] * 3 + [1.0 / obj.sigma_t])
+
+
+@dataclass
+class _Coefficients:
+    """The chain as multilinear coefficients of the tensor basis (``B = 3^k`` products of the
+    per-joint bases): whitened ``[R | t] diag(whitening)`` ``= beta(theta) @ value``."""
+
+    value: np.ndarray  # (m, B, 12)
+    slope: np.ndarray | None = None  # (m, B, 12, 6 + 4k): d value / d (home and frame slots)
+
+
+def _term_slopes(state: _State, revolute: np.ndarray) -> np.ndarray:
+    """``(m, k, 4, 3, 4, 4)`` derivatives of the joint terms ``E_a`` (`_joint_terms`) along the
+    frame slots ``rho_x, rho_y, phi_x, phi_y``: ``F <- F exp(eps)`` moves the axis ``u = z_F`` by
+    ``(-phi_x y_F + phi_y x_F)`` and the point by ``(rho_x x_F + rho_y y_F)``."""
+    m, k = state.scale.shape
+    x, y, u = state.frame_rot[..., 0], state.frame_rot[..., 1], state.frame_rot[..., 2]
+    p = state.frame_origin
+    out = np.zeros((m, k, 4, 3, 4, 4))
+    # point slots (revolute only): E_0 t += d, E_1 t -= d, E_2 t -= u x d
+    for slot, d, ud in ((0, x, y), (1, y, -x)):
+        out[:, :, slot, 0, :3, 3] = d
+        out[:, :, slot, 1, :3, 3] = -d
+        out[:, :, slot, 2, :3, 3] = -ud
+    for slot, du in ((2, -y), (3, x)):
+        sym = du[..., :, None] * u[..., None, :] + u[..., :, None] * du[..., None, :]
+        out[:, :, slot, 0, :3, :3] = sym
+        out[:, :, slot, 0, :3, 3] = -np.einsum("mkij,mkj->mki", sym, p)
+        out[:, :, slot, 1, :3, :] = -out[:, :, slot, 0, :3, :]
+        out[:, :, slot, 2, :3, :3] = _skew(du)
+        out[:, :, slot, 2, :3, 3] = -_cross(du, p)
+    if not revolute.all():
+        prismatic = np.zeros((m, k, 4, 3, 4, 4))
+        prismatic[:, :, 2, 1, :3, 3] = -y
+        prismatic[:, :, 3, 1, :3, 3] = x
+        out = np.where(revolute[:, :, None, None, None, None], out, prismatic)
+    return out
+
+
+def _coefficients(state: _State, revolute: np.ndarray, whitening: np.ndarray, *, derivatives: bool
+                  ) -> _Coefficients:
+    m, k = state.scale.shape
+    terms = _joint_terms(state, revolute)
+    home = _homogeneous(state.home_rot, state.home_trans) * whitening
+    suffix: list[np.ndarray] = [home[:, None]]
+    for i in range(k - 1, -1, -1):
+        suffix.insert(0, _kron(terms[:, i], suffix[0]))
+    value = suffix[0][:, :, :3, :]
+    n_basis = value.shape[1]
+    if not derivatives:
+        return _Coefficients(value.reshape(m, n_basis, 12))
+    slope = np.zeros((m, n_basis, 3, 4, HOME_SLOTS + 4 * k))
+    # home <- home exp(delta): value G_j (whitened): a rho_j moves the translation column by the
+    # rotation's column j; a phi_j turns the rotation columns by [e_j]x
+    rot = value[..., :3]
+    ratio = whitening[3] / whitening[0]
+    for j in range(3):
+        slope[..., 3, j] = rot[..., j] * ratio
+    slope[..., 1, 3], slope[..., 2, 3] = rot[..., 2], -rot[..., 1]
+    slope[..., 0, 4], slope[..., 2, 4] = -rot[..., 2], rot[..., 0]
+    slope[..., 0, 5], slope[..., 1, 5] = rot[..., 1], -rot[..., 0]
+    if k:
+        d_terms = _term_slopes(state, revolute)
+        prefix = None
+        for i in range(k):
+            part = (d_terms[:, i, :, :, None] @ suffix[i + 1][:, None, None]).reshape(m, 4, -1, 4, 4)
+            if prefix is None:
+                prefix = terms[:, 0]
+            else:
+                part = (prefix[:, None, :, None] @ part[:, :, None]).reshape(m, 4, n_basis, 4, 4)
+                prefix = _kron(prefix, terms[:, i])
+            slope[..., HOME_SLOTS + 4 * i:HOME_SLOTS + 4 * i + 4] = np.moveaxis(part[:, :, :, :3, :], 1, -1)
+    return _Coefficients(value.reshape(m, n_basis, 12), slope.reshape(m, n_basis, 12, -1))
+
+
+def _scale_values(value: np.ndarray, revolute: np.ndarray) -> np.ndarray:
+    """``(m, k, B, 12)`` coefficients of ``d [R | t] / d alpha_i``: the derivative of a joint's
+    basis is a signed selection of it (revolute ``(1, c, s)' = (0, -s, c)``, prismatic
+    ``(1, a, 0)' = (0, 1, 0)``), so ``d/d alpha_i (beta @ value) = beta @ V_i``."""
+    m, n_basis, _ = value.shape
+    k = revolute.shape[1]
+    out = np.zeros((m, k, n_basis, 12))
+    for i in range(k):
+        v = value.reshape(m, 3**i, 3, 3 ** (k - 1 - i), 12)
+        o = out[:, i].reshape(m, 3**i, 3, 3 ** (k - 1 - i), 12)
+        rev = revolute[:, i, None, None, None]
+        o[:, :, 0] = np.where(rev, 0.0, v[:, :, 1])
+        o[:, :, 1] = np.where(rev, v[:, :, 2], 0.0)
+        o[:, :, 2] = np.where(rev, -v[:, :, 1], 0.0)
+    return out
+
+
+def _tensor_basis(revolute: np.ndarray, scale: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``(m, 3^k, n)`` products of the per-joint bases ``(1, cos, sin)`` (revolute) or
+    ``(1, alpha, 0)`` (prismatic) at displacements ``theta (m, k, n)`` (earlier joints slowest).
+    Samples are the last axis throughout the optimiser: numpy's inner loops then run over them."""
+    m, k, n = theta.shape
+    beta = np.ones((m, 1, n))
+    for i in range(k):
+        alpha = scale[:, i, None] * theta[:, i]
+        f = np.zeros((m, 3, n))
+        f[:, 0] = 1.0
+        rev = revolute[:, i]
+        if rev.all():
+            f[:, 1], f[:, 2] = np.cos(alpha), np.sin(alpha)
+        elif not rev.any():
+            f[:, 1] = alpha
+        else:
+            f[:, 1] = alpha
+            f[rev, 1], f[rev, 2] = np.cos(alpha[rev]), np.sin(alpha[rev])
+        beta = f if i == 0 else (beta[:, :, None, :] * f[:, None, :, :]).reshape(m, -1, n)
+    return beta
+
+
+@dataclass
+class _Data:
+    """What an optimiser batch fits (samples last): chain displacements ``(m, k, n)``, kinds
+    ``(m, k)``, whitened observed ``[R | t]`` ``(m, 12, n)`` and weights ``(m, n)``."""
+
+    theta: np.ndarray
+    revolute: np.ndarray
+    target: np.ndarray
+    weight: np.ndarray
+
+    def take(self, idx: np.ndarray) -> _Data:
+        return _Data(self.theta[idx], self.revolute[idx], self.target[idx], self.weight[idx])
+
+
+@dataclass
+class _Evaluation:
+    cost: np.ndarray  # (m,)
+    beta: np.ndarray  # (m, B, n)
+    residual: np.ndarray  # (m, 12, n) whitened predicted - observed [R | t]
+    z2: np.ndarray  # (m, n)
+    angle: np.ndarray  # (m, n) geodesic rotation error (rad)
+
+    def take(self, idx: np.ndarray) -> _Evaluation:
+        return _Evaluation(self.cost[idx], self.beta[idx], self.residual[idx], self.z2[idx], self.angle[idx])
+
+
+def _evaluate(state: _State, data: _Data, obj: _Objective) -> _Evaluation:
+    """Robust cost of each model; the rotation error is the exact geodesic angle, from the chordal
+    distance ``|R_pred - R_obs|_F = sqrt(8) sin(angle / 2)``."""
+    coef = _coefficients(state, data.revolute, _output_whitening(obj), derivatives=False)
+    beta = _tensor_basis(data.revolute, state.scale, data.theta)
+    residual = np.swapaxes(coef.value, 1, 2) @ beta - data.target
+    sq = residual * residual
+    chord2 = (_ROTATION_ENTRIES @ sq) * (2.0 * obj.sigma_r**2)
+    angle = 2.0 * np.arcsin(np.minimum(np.sqrt(chord2 / 8.0), 1.0))
+    z2 = _TRANSLATION_ENTRIES @ sq + angle**2 / obj.sigma_r**2
+    rows, _ = obj.rho(z2)
+    return _Evaluation((data.weight * rows).sum(1), beta, residual, z2, angle)
+
+
+def _normal_equations(state: _State, data: _Data, obj: _Objective, ev: _Evaluation
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """IRLS normal matrix ``(m, P, P)`` and gradient ``(m, P)`` in the slot layout, and
+    ``sum w rho' z^2``, from moments of the tensor basis.
+
+    The Jacobian of the whitened ``[R | t]`` entries is ``beta_n @ slope`` for the home and frame
+    slots and ``theta_n,i beta_n @ V_i`` for scale ``i`` (`_scale_values`), so the normal matrix
+    is a contraction of the per-model moments ``M_ij = sum_n w_n theta_i theta_j beta_n beta_n^T``
+    (``theta_0 = 1``; one batched product): no per-sample Jacobian. On rotation entries the chordal
+    metric of a tangent change equals the squared rotation vector, so this is the Gauss-Newton
+    matrix of the (translation, rotation-vector) residual; the gradient of the geodesic cost is the
+    chordal one weighted by ``angle / sin(angle)`` per sample."""
+    m, k, n = data.theta.shape
+    coef = _coefficients(state, data.revolute, _output_whitening(obj), derivatives=True)
+    assert coef.slope is not None
+    _, drho = obj.rho(ev.z2)
+    w = data.weight * drho
+    safe = np.clip(ev.angle, 1e-12, 3.0)
+    kappa = np.where(ev.angle > 1e-6, np.minimum(safe / np.sin(safe), 10.0), 1.0)
+    res = ev.residual.copy()
+    res[:, _ROTATION_ROWS] *= kappa[:, None, :]
+    beta = ev.beta
+    nb = beta.shape[1]
+    if k:
+        aug = (beta[:, None] * np.concatenate([np.ones((m, 1, n)), data.theta], axis=1)[:, :, None]
+               ).reshape(m, (1 + k) * nb, n)  # [beta, theta_1 beta, ...]
+    else:
+        aug = beta
+    left = aug * w[:, None, :]
+    moments = left @ np.swapaxes(aug, 1, 2)  # (m, (1+k) B, (1+k) B): blocks M_ij
+    grad_moments = left @ np.swapaxes(res, 1, 2)  # (m, (1+k) B, 12): blocks sum w theta_i beta^T res
+    slope = coef.slope
+    pg = slope.shape[-1]
+    slope_t = np.swapaxes(slope.reshape(m, nb * 12, pg), 1, 2)
+    spread = (moments[:, :nb, :nb] @ slope.reshape(m, nb, 12 * pg)).reshape(m, nb * 12, pg)
+    p_full = pg + k
+    hess = np.empty((m, p_full, p_full))
+    grad = np.empty((m, p_full))
+    hess[:, :pg, :pg] = slope_t @ spread
+    grad[:, :pg] = (slope_t @ grad_moments[:, :nb].reshape(m, nb * 12, 1))[..., 0]
+    if k:
+        scale_values = _scale_values(coef.value, data.revolute)  # (m, k, B, 12)
+        blocks = moments.reshape(m, 1 + k, nb, 1 + k, nb)
+        for i in range(k):
+            # M_0i V_i -> cross terms with the geometric slots; V_j^T M_ji V_i -> scale block
+            mv = blocks[:, :, :, 1 + i, :] @ scale_values[:, i, None]  # (m, 1+k, B, 12)
+            hess[:, :pg, pg + i] = (slope_t @ mv[:, 0].reshape(m, nb * 12, 1))[..., 0]
+            hess[:, pg:, pg + i] = np.einsum("mjbo,mjbo->mj", scale_values, mv[:, 1:])
+            grad[:, pg + i] = np.einsum("mbo,mbo->m", scale_values[:, i], grad_moments[:, (1 + i) * nb:(2 + i) * nb])
+        hess[:, pg:, :pg] = np.swapaxes(hess[:, :pg, pg:], 1, 2)
+    perm = _slot_permutation(k)
+    hess = hess[:, perm][:, :, perm]
+    grad = grad[:, perm]
+    inactive = _inactive_slots(data.revolute)
+    if inactive.any():
+        hess = np.where(inactive[:, :, None] | inactive[:, None, :], 0.0, hess)
+        grad = np.where(inactive, 0.0, grad)
+    return hess, grad, (w * ev.z2).sum(1)
+
+
+def _slot_permutation(k: int) -> np.ndarray:
+    """Slot layout from the moment layout (home 6, frame slots 4 per joint, then the k scales)."""
+    pg = HOME_SLOTS + 4 * k
+    perm = list(range(HOME_SLOTS))
+    for i in range(k):
+        perm += [HOME_SLOTS + 4 * i + j for j in range(4)] + [pg + i]
+    return np.array(perm)
+
+
+def _chunks(idx: np.ndarray, n: int, k: int) -> list[np.ndarray]:
+    """Pieces of ``idx`` whose per-sample arrays (about ``(1 + k) 3^k n`` values per model) stay in
+    cache: the optimiser is bound by memory traffic, not arithmetic, at large batches."""
+    size = max(8, _CHUNK_VALUES // max(1, (1 + k) * 3**k * n))
+    return [idx[i:i + size] for i in range(0, idx.size, size)]
+
+
+def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_iterations: int, tolerance: float,
+                         owner: np.ndarray | None = None) -> _Solution:
+    """Robust (IRLS) Levenberg-Marquardt of ``m`` models at once, in cache-sized chunks.
+
+    A model leaves the batch when the decrease its next step predicts (or, failing that, achieves)
+    is below ``tolerance (1 + cost)``, or when no damping finds a lower cost. ``owner (m,)``:
+    several starts of one model (chain orders) share an owner; a start whose cost exceeds its
+    owner's best by more than ``max(25, best / 2)`` (whitened units) stops: it is not the order
+    that will be kept."""
+    state = state.copy()
+    m, k = state.m, state.k
+    n = data.theta.shape[2]
+    p = HOME_SLOTS + JOINT_SLOTS * k
+    cost = np.full(m, np.inf)
+    hess = np.zeros((m, p, p))
+    grad = np.zeros((m, p))
+    chi2 = np.zeros(m)
+    evaluations = []
+    for chunk in _chunks(np.arange(m), n, k):
+        evaluations.append(_evaluate(state.take(chunk), data.take(chunk), obj))
+        cost[chunk] = evaluations[-1].cost
+    active = _race(np.flatnonzero(np.isfinite(cost)), cost, owner)
+    reuse = active.size == m  # same chunks as above: keep their evaluations
+    for j, chunk in enumerate(_chunks(active, n, k)):
+        ev = evaluations[j] if reuse else _evaluate(state.take(chunk), data.take(chunk), obj)
+        hess[chunk], grad[chunk], chi2[chunk] = _normal_equations(state.take(chunk), data.take(chunk), obj, ev)
+    del evaluations
+    inactive = _inactive_slots(data.revolute)
+    damping = np.full(m, 1e-3)
+    converged = np.zeros(m, dtype=bool)
+    iterations = np.zeros(m, dtype=np.int64)
+    eye = np.eye(p)
+    for _ in range(max_iterations):
+        active = _race(active, cost, owner)
+        if active.size == 0:
+            break
+        done = np.zeros(m, dtype=bool)
+        for chunk in _chunks(active, n, k):
+            h, g = hess[chunk], grad[chunk]
+            diag = np.diagonal(h, axis1=1, axis2=2)
+            scale = np.where(inactive[chunk], 1.0,
+                             np.maximum(diag, 1e-12 * diag.max(axis=1, keepdims=True) + 1e-300))
+            system = h + eye * (damping[chunk, None] * scale + np.where(inactive[chunk], 1.0, 0.0))[:, :, None]
+            try:
+                step = np.linalg.solve(system, -g[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                step = np.stack([np.linalg.lstsq(a, -b, rcond=None)[0] for a, b in zip(system, g)])
+            # decrease the quadratic model predicts: -(g.step + step.H.step / 2)
+            predicted = -np.einsum("mp,mp->m", g, step) - 0.5 * np.einsum("mp,mpq,mq->m", step, h, step)
+            limit = tolerance * (1.0 + cost[chunk])
+            finished = (predicted <= limit) & (damping[chunk] <= 1e-2)
+            done[chunk[finished]] = True
+            go = np.flatnonzero(~finished)
+            if not go.size:
+                continue
+            ids = chunk[go]
+            sub = data.take(ids)
+            trial = _retract(state.take(ids), step[go])
+            trial_ev = _evaluate(trial, sub, obj)
+            iterations[ids] += 1
+            better = np.isfinite(trial_ev.cost) & (trial_ev.cost <= cost[ids])
+            accepted, rejected = ids[better], ids[~better]
+            damping[accepted] = np.maximum(damping[accepted] / 3.0, 1e-9)
+            damping[rejected] *= 4.0
+            done[rejected[damping[rejected] > _MAX_DAMPING]] = True
+            if accepted.size:
+                pick = np.flatnonzero(better)
+                decrease = cost[accepted] - trial_ev.cost[pick]
+                state.assign(accepted, trial.take(pick))
+                cost[accepted] = trial_ev.cost[pick]
+                hess[accepted], grad[accepted], chi2[accepted] = _normal_equations(
+                    state.take(accepted), sub.take(pick), obj, trial_ev.take(pick))
+                done[accepted[decrease <= tolerance * (1.0 + cost[accepted])]] = True
+        converged |= done
+        active = active[~done[active]]
+    return _Solution(state, cost, hess, chi2, converged, iterations)
+
+
+def _race(active: np.ndarray, cost: np.ndarray, owner: np.ndarray | None) -> np.ndarray:
+    """The active starts still in the race: within ``max(25, best / 2)`` of their owner's best cost."""
+    if owner is None or not active.size:
+        return active
+    best = np.full(int(owner.max()) + 1, np.inf)
+    np.minimum.at(best, owner, np.where(np.isfinite(cost), cost, np.inf))
+    lead = best[owner[active]]
+    return active[cost[active] <= lead + np.maximum(25.0, 0.5 * lead)]
+
+
+# ---------------------------------------------------------------------------------------------
+# initialisation from the data
+
+
+def _chordal_mean(rot: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Weighted chordal mean rotation ``(m, 3, 3)`` of ``(m, n, 3, 3)``."""
+    return project_to_rotation(np.einsum("mn,mnij->mij", weight, rot) + 1e-300 * np.eye(3))
+
+
+def _init_rigid(rot_obs: np.ndarray, trans_obs: np.ndarray, weight: np.ndarray) -> _State:
+    m = rot_obs.shape[0]
+    total = np.maximum(weight.sum(1), 1e-300)
+    trans = np.einsum("mn,mni->mi", weight, trans_obs) / total[:, None]
+    return _State(_chordal_mean(rot_obs, weight), trans, np.zeros((m, 0, 3, 3)), np.zeros((m, 0, 3)),
+                  np.zeros((m, 0)))
+
+
+def _init_revolute_rotation(rot_obs: np.ndarray, weight: np.ndarray, theta: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Axis ``(m, 3)`` (frame a), scale ``(m,)`` and home rotation ``(m, 3, 3)`` of one revolute joint.
+
+    With ``R(q) = Rot(u, s q + a) R0``, the chordal mean is a rotation about the same axis, so the
+    rotation vectors of ``R_i mean^T`` all lie along ``u`` (their principal direction); their signed
+    angles, unwrapped in the order of the command, are a line in the command whose slope is the
+    scale (any scale: no wrap-around assumption beyond neighbouring samples)."""
+    m, n = theta.shape
+    mean = _chordal_mean(rot_obs, weight)
+    rel = rot_obs @ np.swapaxes(mean, -1, -2)[:, None]
+    rotvec, _ = _log_relative(rel, np.broadcast_to(np.eye(3), rel.shape))
+    scatter = np.einsum("mn,mni,mnj->mij", weight, rotvec, rotvec)
+    axis = _top_eigenvector(scatter)
+    angle = np.einsum("mni,mi->mn", rotvec, axis)
+    used = weight > 0
+    order = np.argsort(np.where(used, theta, np.inf), axis=1, kind="stable")
+    angle_sorted = np.unwrap(np.take_along_axis(angle, order, axis=1), axis=1)
+    th = np.take_along_axis(theta, order, axis=1)
+    w = np.take_along_axis(weight, order, axis=1)
+    sw = np.maximum(w.sum(1), 1e-300)
+    mt = (w * th).sum(1) / sw
+    ma = (w * angle_sorted).sum(1) / sw
+    var = (w * (th - mt[:, None]) ** 2).sum(1)
+    slope = np.where(var > 0, (w * (th - mt[:, None]) * (angle_sorted - ma[:, None])).sum(1) / np.maximum(var, 1e-300),
+                     0.0)
+    offset = ma - slope * mt
+    flip = np.where(slope < 0, -1.0, 1.0)
+    axis = axis * flip[:, None]
+    home_rot = _rotation_about(axis, (offset * flip)[:, None])[:, 0] @ mean
+    return axis, slope * flip, home_rot
+
+
+def _prefix_rotations(axes: np.ndarray, revolute: np.ndarray, alpha: np.ndarray) -> list[np.ndarray]:
+    """Per-sample products ``L_i = R_1 ... R_i`` ``(m, n, 3, 3)`` for ``i = 0..k`` (``L_0 = I``) of
+    joints about ``axes (m, k, 3)`` turned by ``alpha (m, n, k)`` (prismatic joints: identity)."""
+    m, n, k = alpha.shape
+    out = [np.broadcast_to(np.eye(3), (m, n, 3, 3))]
+    prefix = np.broadcast_to(np.eye(3), (m, 1, 3, 3))
+    beta = np.ones((m, n, 1))
+    basis = _basis(revolute, alpha)
+    for i in range(k):
+        p, q, s = _rotation_terms(axes[:, i])
+        terms = np.stack([p, q, s], axis=1)  # (m, 3, 3, 3)
+        terms = np.where(revolute[:, i, None, None, None], terms,
+                         np.stack([np.broadcast_to(np.eye(3), p.shape), np.zeros_like(p), np.zeros_like(p)], axis=1))
+        prefix = (prefix[:, :, None] @ terms[:, None]).reshape(m, -1, 3, 3)
+        beta = (beta[..., :, None] * basis[:, :, i, None, :]).reshape(m, n, -1)
+        out.append((beta @ prefix.reshape(m, -1, 9)).reshape(m, n, 3, 3))
+    return out
+
+
+def _init_translation(home_rot: np.ndarray, axes: np.ndarray, revolute: np.ndarray, alpha: np.ndarray,
+                      theta: np.ndarray, trans_obs: np.ndarray, weight: np.ndarray) -> _State:
+    """The full state, given the rotational part: translations are linear in the revolute joints'
+    points, the prismatic joints' velocity vectors ``s u`` and the home translation
+    (``t = sum_i L_i-1 (I - R_i) c_i + L_i-1 theta_i w_i + L_k t_home``): one weighted linear
+    least-squares solve per model, the unobservable along-axis part of each point set to zero."""
+    m, n, k = alpha.shape
+    prefix = _prefix_rotations(axes, revolute, alpha)
+    cols = []
+    for i in range(k):
+        rev = revolute[:, i, None, None, None]
+        cols.append(np.where(rev, prefix[i] - prefix[i + 1], theta[:, :, i, None, None] * prefix[i]))
+    cols.append(prefix[k])
+    design = np.concatenate(cols, axis=-1)  # (m, n, 3, 3k + 3)
+    root = np.sqrt(weight)[..., None, None]
+    dw = (design * root).reshape(m, 3 * n, -1)
+    rhs = (trans_obs[..., None] * root).reshape(m, 3 * n, 1)
+    normal = np.swapaxes(dw, 1, 2) @ dw
+    size = normal.shape[-1]
+    level = np.trace(normal, axis1=1, axis2=2)[:, None, None] / size + 1e-300
+    normal = normal + 1e-12 * level * np.eye(size)
+    for i in range(k):
+        # the along-axis part of a revolute joint's point is in the null space: penalise it alone
+        along = axes[:, i, :, None] * axes[:, i, None, :]
+        blk = slice(3 * i, 3 * i + 3)
+        normal[:, blk, blk] += np.where(revolute[:, i, None, None], 1e-6 * level * along, 0.0)
+    x = np.linalg.solve(normal, np.swapaxes(dw, 1, 2) @ rhs)[..., 0]
+    joint = x[:, :3 * k].reshape(m, k, 3)
+    home_trans = x[:, 3 * k:]
+    speed = np.linalg.norm(joint, axis=-1)
+    direction = np.where(revolute[..., None], axes,
+                         np.where(speed[..., None] > 0, joint / np.maximum(speed, 1e-300)[..., None],
+                                  np.array([0.0, 0.0, 1.0])))
+    scale = np.where(revolute, 1.0, speed)
+    origin = np.where(revolute[..., None], joint, 0.0)
+    return _State(home_rot, home_trans, _frame_from_axis(direction), origin, scale)
+
+
+def _init_revolute_pair(rot_obs: np.ndarray, weight: np.ndarray, theta: np.ndarray, guess: np.ndarray
+                        ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Two revolute joints, for both orders: ``[(axes (m, 2, 3) in chain order, frame a at home;
+    home rotation (m, 3, 3); chain order (2,))]``.
+
+    Every rotation entry is bilinear in ``(1, cos, sin)`` of the two angles (``alpha = guess theta``,
+    the scale magnitudes assumed), so a linear regression on the 9 products gives coefficient
+    matrices ``C_ab = F1_a F2_b R_home`` (``F = (u u^T, I - u u^T, [u]x)``). For the joint next to
+    ``a``, the coefficients that do not depend on its angle share its axis as their only column
+    direction; for the joint next to ``b``, the coefficients constant in its angle share its axis (in
+    frame b) as their only row direction: two 3x3 eigenproblems per order give both axes. The axis
+    signs come from the consistency of the implied home rotation (trigonometric moments of the data)."""
+    m, n, _ = theta.shape
+    basis = _basis(np.ones((m, 2), dtype=bool), guess[:, None, :] * theta)  # (m, n, 2, 3)
+    beta = (basis[:, :, 0, :, None] * basis[:, :, 1, None, :]).reshape(m, n, 9)
+    y = rot_obs.reshape(m, n, 9)
+    bw = beta * weight[..., None]
+    gram = np.swapaxes(bw, 1, 2) @ beta
+    moments = np.swapaxes(bw, 1, 2) @ y  # (m, 9, 9): sum w beta_ab vec(R)
+    ridge = 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / 9 + 1e-300
+    coef = np.linalg.solve(gram + ridge * np.eye(9), moments).reshape(m, 3, 3, 3, 3)  # [a, b] -> 3x3
+    mom = moments.reshape(m, 3, 3, 3, 3)
+    c0b, ca0 = coef[:, 0], coef[:, :, 0]  # (m, 3 (b or a), 3, 3)
+    out = []
+    for first in (0, 1):
+        if first == 0:
+            u = _top_eigenvector(np.einsum("mbij,mbkj->mik", c0b, c0b))
+            e = _top_eigenvector(np.einsum("maji,majk->mik", ca0, ca0))
+            moment = mom  # [a: first joint, b: last joint]
+        else:
+            u = _top_eigenvector(np.einsum("maij,makj->mik", ca0, ca0))
+            e = _top_eigenvector(np.einsum("mbji,mbjk->mik", c0b, c0b))
+            moment = np.swapaxes(mom, 1, 2)
+        pu, qu, su = _rotation_terms(u)
+        pe, qe, se = _rotation_terms(e)
+        # sum_i R_u(sf alpha_f)^T R_i R_e(sl alpha_l)^T = sum_ab G_a M_ab H_b with G = (P, Q, -sf S)
+        g_terms = [pu, qu, -su]
+        h_terms = [pe, qe, -se]
+        parts = np.zeros((m, 2, 2, 3, 3))  # [sign-dependence of first][of last]
+        for a in range(3):
+            for b in range(3):
+                term = g_terms[a] @ moment[:, a, b] @ h_terms[b]
+                parts[:, int(a == 2), int(b == 2)] += term
+        best_norm = np.full(m, -np.inf)
+        best = np.zeros((m, 3, 3))
+        signs = np.ones((m, 2))
+        for sf, sl in itertools.product((1.0, -1.0), repeat=2):
+            total = parts[:, 0, 0] + sf * parts[:, 1, 0] + sl * parts[:, 0, 1] + sf * sl * parts[:, 1, 1]
+            norm = np.linalg.norm(total, axis=(1, 2))
+            pick = norm > best_norm
+            best_norm = np.where(pick, norm, best_norm)
+            best = np.where(pick[:, None, None], total, best)
+            signs = np.where(pick[:, None], np.array([sf, sl]), signs)
+        home_rot = project_to_rotation(best + 1e-300 * np.eye(3))
+        axis_first = u * signs[:, 0, None]
+        axis_last = np.einsum("mij,mj->mi", home_rot, e * signs[:, 1, None])
+        out.append((np.stack([axis_first, axis_last], axis=1), home_rot, np.array([first, 1 - first])))
+    return out
+
+
+def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot_obs: np.ndarray, trans_obs: np.ndarray,
+                    weight: np.ndarray, guess: np.ndarray) -> list[tuple[_State, np.ndarray]]:
+    """Starting states of every chain order to try: ``[(state (m models), order (k,))]``."""
+    m, n, k = theta.shape
+    revolute_cols = np.array([kd is JointKind.REVOLUTE for kd in kinds], dtype=bool)
+    if k == 0:
+        return [(_init_rigid(rot_obs, trans_obs, weight), np.zeros(0, dtype=np.intp))]
+    if k == 1:
+        rev = np.broadcast_to(revolute_cols, (m, 1))
+        if revolute_cols[0]:
+            axis, scale, home_rot = _init_revolute_rotation(rot_obs, weight, theta[..., 0])
+            state = _init_translation(home_rot, axis[:, None], rev, scale[:, None, None] * theta, theta, trans_obs,
+                                      weight)
+            state.scale[:] = scale[:, None]
+        else:
+            state = _init_translation(_chordal_mean(rot_obs, weight), np.zeros((m, 1, 3)), rev, theta, theta,
+                                      trans_obs, weight)
+        return [(state, np.zeros(1, dtype=np.intp))]
+    if k != 2:
+        raise KinematicInputError(f"chains of {k} joints are not supported yet (k = 0, 1, 2); "
+                                  "fit sub-chains of at most two actions")
+    out = []
+    if revolute_cols.all():
+        for axes, home_rot, order in _init_revolute_pair(rot_obs, weight, theta, guess):
+            th = theta[..., order]
+            g = guess[:, order]
+            state = _init_translation(home_rot, axes, np.ones((m, 2), dtype=bool), g[:, None, :] * th, th,
+                                      trans_obs, weight)
+            state.scale[:] = g
+            out.append((state, order))
+        return out
+    if not revolute_cols.any():
+        state = _init_translation(_chordal_mean(rot_obs, weight), np.zeros((m, 2, 3)), np.zeros((m, 2), dtype=bool),
+                                  theta, theta, trans_obs, weight)
+        return [(state, np.arange(2))]
+    r = int(np.flatnonzero(revolute_cols)[0])
+    axis, scale, home_rot = _init_revolute_rotation(rot_obs, weight, theta[..., r])
+    for order in (np.array([r, 1 - r]), np.array([1 - r, r])):
+        rev = np.broadcast_to(revolute_cols[order], (m, 2))
+        th = theta[..., order]
+        pos = int(np.flatnonzero(order == r)[0])
+        axes = np.zeros((m, 2, 3))
+        axes[:, pos] = axis
+        alpha = th.copy()
+        alpha[..., pos] *= scale[:, None]
+        state = _init_translation(home_rot, axes, rev, alpha, th, trans_obs, weight)
+        state.scale[:, pos] = scale
+        out.append((state, order))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the fit
+
+
+def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: float, sigma_r: float,
+                  mask: Any = None, weights: Any = None, loss: RobustLoss | str = RobustLoss.SOFT_L1,
+                  f_scale: float = 2.0, scale_guess: Sequence[float] | None = None, min_rows: int | None = None,
+                  init: KinematicFit | None = None, max_iterations: int = 50, tolerance: float = 1e-6
+                  ) -> KinematicFit:
+    """Fit ``m`` kinematic local models of one kind tuple by robust Levenberg-Marquardt.
+
+    ``X``: ``(n, k)`` commands of the action subset at the training steps, shared by all models,
+    or ``(m, n, k)`` per model (to fit many subsets of one kind tuple in one batch). ``Z``:
+    ``(m, n, 4, 4)`` observed ``a_from_b`` of each model (pair of parts); entries off ``mask``
+    ``(m, n)`` are ignored and may be NaN. ``kinds``: the joint kind of each action column (``()``
+    is the rigid model). ``sigma_t`` (m) and ``sigma_r`` (rad): per-axis noise of a relative pose,
+    the residuals' scale. ``weights``: optional ``(m, n)`` non-negative per-sample weights (e.g. the
+    inverse variance ratio of an observation). ``loss``/``f_scale``: the robust loss and where it
+    bends (`RobustLoss`). ``scale_guess``: per action column, the magnitude of a revolute joint's
+    scale at the start of a two-revolute chain (default 1: commands in radians; single joints and
+    chains with a prismatic joint estimate it from the data). ``min_rows``: rows a model needs
+    (default: ``ceil(n_params / 6) + 1``, i.e. more residuals than parameters plus one sample).
+    ``init``: a previous fit of the same kinds (``m`` or 1 models) to start from; its chain
+    order and reference are kept (the online monitor's refit after one more sample).
+
+    Initialisation: rigid, the chordal mean rotation and the mean translation; revolute, the axis
+    from the relative rotations to their chordal mean, the scale by regressing their unwrapped
+    angles on the command, the centre by the linear circle fit ``t_i = (I - R_i) c + R_i t_home``;
+    prismatic, the direction and scale by regressing the translations on the command; two joints,
+    both orders: a revolute+prismatic chain takes the revolute joint's rotation fit and solves the
+    translations linearly for each order; two revolute joints, the axes from a linear regression of
+    the rotations on products of ``(1, cos, sin)`` of both angles (`_init_revolute_pair`); two
+    prismatic joints commute (one order). Both orders are refined in one batch and the lower robust
+    cost is kept.
+    """
+    kind_tuple = _parse_kinds(kinds)
+    k = len(kind_tuple)
+    obj = _objective(sigma_t, sigma_r, loss, f_scale)
+    x, z, mask_arr, base_weight = _validate(X, Z, mask, weights, k)
+    m, n = mask_arr.shape
+    if max_iterations < 0 or not (tolerance > 0):
+        raise KinematicInputError(f"max_iterations must be >= 0 and tolerance > 0; got {max_iterations}, {tolerance}")
+    p = n_params(kind_tuple)
+    need = math.ceil(p / 6) + 1 if min_rows is None else int(min_rows)
+    guess = _scale_guess(scale_guess, k, m)
+    rot_obs = np.where(mask_arr[..., None, None], z[..., :3, :3], np.eye(3))
+    trans_obs = np.where(mask_arr[..., None], z[..., :3, 3], 0.0)
+    target = np.swapaxes((np.concatenate([rot_obs, trans_obs[..., None]], axis=-1) * _output_whitening(obj)
+                          ).reshape(m, n, 12), 1, 2).copy()  # (m, 12, n): samples last
+    used = base_weight > 0
+    n_rows = used.sum(1)
+    reasons = [""] * m
+    for i in np.flatnonzero(n_rows < need):
+        reasons[i] = f"{n_rows[i]} rows, a {p}-parameter model needs at least {need}"
+    if k:
+        lo = np.where(used[..., None], x, np.inf).min(1)
+        hi = np.where(used[..., None], x, -np.inf).max(1)
+        span = hi - lo
+        for i, c in zip(*np.nonzero(span <= 1e-9 * np.maximum(1.0, np.abs(np.where(np.isfinite(lo), lo, 0.0))))):
+            if not reasons[i] and n_rows[i]:
+                reasons[i] = f"action column {c} is constant on the model's rows"
+    if init is not None:
+        reference = _warm_reference(init, kind_tuple, m)
+    else:
+        total = np.maximum(base_weight.sum(1), 1e-300)
+        reference = np.einsum("mn,mnk->mk", base_weight, x) / total[:, None] if k else np.zeros((m, 0))
+    theta_cols = x - reference[:, None, :]
+    fit_models = np.array([not r for r in reasons], dtype=bool)
+    idx = np.flatnonzero(fit_models)
+    revolute_cols = np.array([kd is JointKind.REVOLUTE for kd in kind_tuple], dtype=bool)
+
+    state = _State(np.tile(np.eye(3), (m, 1, 1)), np.zeros((m, 3)), np.tile(np.eye(3), (m, k, 1, 1)),
+                   np.zeros((m, k, 3)), np.zeros((m, k)))
+    order = np.tile(np.arange(k), (m, 1))
+    hessian = np.zeros((m, HOME_SLOTS + JOINT_SLOTS * k, HOME_SLOTS + JOINT_SLOTS * k))
+    cost = np.full(m, np.nan)
+    irls_chi2 = np.zeros(m)
+    converged = np.zeros(m, dtype=bool)
+    iterations = np.zeros(m, dtype=np.int64)
+    with single_blas_thread():
+        if idx.size:
+            starts: list[tuple[_State, np.ndarray | None]]
+            if init is not None:
+                starts = [(_warm_state(init, m).take(idx), None)]
+            else:
+                starts = list(_initial_states(kind_tuple, theta_cols[idx], rot_obs[idx], trans_obs[idx],
+                                              base_weight[idx], guess[idx]))
+            states, orders, owners = [], [], []
+            for start, start_order in starts:
+                states.append(start)
+                if start_order is None:
+                    orders.append(_warm_order(init, m)[idx])
+                else:
+                    orders.append(np.tile(start_order, (idx.size, 1)))
+                owners.append(idx)
+            batch = _State.concatenate(states)
+            batch_order = np.concatenate(orders)
+            owner = np.concatenate(owners)
+            theta = np.take_along_axis(theta_cols[owner], batch_order[:, None, :], axis=2)
+            data = _Data(np.ascontiguousarray(np.swapaxes(theta, 1, 2)), revolute_cols[batch_order], target[owner],
+                         base_weight[owner])
+            sol = _levenberg_marquardt(batch, data, obj, max_iterations=max_iterations, tolerance=tolerance,
+                                       owner=owner if len(starts) > 1 else None)
+            best = _best_per_owner(owner, sol.cost, m)
+            keep = best[idx]
+            state.assign(idx, sol.state.take(keep))
+            order[idx] = batch_order[keep]
+            hessian[idx], cost[idx], irls_chi2[idx] = sol.hessian[keep], sol.cost[keep], sol.irls_chi2[keep]
+            converged[idx], iterations[idx] = sol.converged[keep], sol.iterations[keep]
+        revolute = revolute_cols[order] if k else np.zeros((m, 0), dtype=bool)
+        dof = np.maximum(6 * n_rows - p, 1)
+        factor = irls_chi2 / dof
+        covariance, rank_ok = _covariance(hessian, factor, _inactive_slots(revolute))
+        joint_reasons = _joint_degeneracy(covariance, state.scale, order) if k else [""] * m
+        diverged = ~np.isfinite(cost) | ~np.isfinite(state.scale).all(1)
+        for i in idx:
+            if diverged[i]:
+                reasons[i] = "the fit diverged"
+            elif not rank_ok[i]:
+                reasons[i] = "degenerate: the rows do not determine every parameter (axis or motion unobservable)"
+            else:
+                reasons[i] = joint_reasons[i]
+        unusable = np.array([bool(r) for r in reasons], dtype=bool)
+        fallback = np.flatnonzero(unusable & (n_rows > 0))
+        if fallback.size:
+            rigid = _levenberg_marquardt(
+                _init_rigid(rot_obs[fallback], trans_obs[fallback], base_weight[fallback]),
+                _Data(np.zeros((fallback.size, 0, n)), np.zeros((fallback.size, 0), dtype=bool), target[fallback],
+                      base_weight[fallback]), obj, max_iterations=max_iterations, tolerance=tolerance)
+            state.home_rot[fallback] = rigid.state.home_rot
+            state.home_trans[fallback] = rigid.state.home_trans
+            rigid_cov, _ = _covariance(rigid.hessian, rigid.irls_chi2 / np.maximum(6 * n_rows[fallback] - 6, 1),
+                                       np.zeros((fallback.size, HOME_SLOTS), dtype=bool))
+            covariance[fallback] = 0.0
+            covariance[fallback, :HOME_SLOTS, :HOME_SLOTS] = rigid_cov
+            cost[fallback], converged[fallback], iterations[fallback] = rigid.cost, rigid.converged, rigid.iterations
+        state.scale[unusable] = 0.0
+        empty = unusable & (n_rows == 0)
+        cost[empty] = 0.0
+        stats_theta = np.take_along_axis(theta_cols, order[:, None, :], axis=2) if k else np.zeros((m, n, 0))
+        final = _Data(np.ascontiguousarray(np.swapaxes(stats_theta, 1, 2)), revolute, target, base_weight)
+        z2 = np.empty((m, n))
+        angle = np.empty((m, n))
+        distance = np.empty((m, n))
+        for chunk in _chunks(np.arange(m), n, k):
+            ev = _evaluate(state.take(chunk), final.take(chunk), obj)
+            z2[chunk], angle[chunk] = ev.z2, ev.angle
+            distance[chunk] = np.sqrt(_TRANSLATION_ENTRIES @ (ev.residual * ev.residual)) * obj.sigma_t
+    chi2 = (base_weight * z2).sum(1)
+    sig_t = _robust_sigma(distance, used)
+    sig_r = _robust_sigma(angle, used)
+    log_lik = -cost - 0.5 * n_rows * (3 * math.log(2 * math.pi * obj.sigma_t**2)
+                                      + 3 * math.log(2 * math.pi * obj.sigma_r**2))
+    frames = _homogeneous(state.frame_rot, state.frame_origin)
+    return KinematicFit(kinds=kind_tuple, order=order, reference=reference, home=_homogeneous(state.home_rot,
+                                                                                             state.home_trans),
+                        joint_frames=frames, scales=state.scale, covariance=covariance, n_params=p,
+                        usable=~unusable, reasons=tuple(reasons), converged=converged, iterations=iterations,
+                        n_rows=n_rows, cost=cost, chi2=chi2, log_likelihood=log_lik, residual_sigma_t=sig_t,
+                        residual_sigma_r=sig_r, sigma_t=obj.sigma_t, sigma_r=obj.sigma_r, loss=obj.loss,
+                        f_scale=obj.f_scale)
+
+
+def _best_per_owner(owner: np.ndarray, cost: np.ndarray, m: int) -> np.ndarray:
+    """``(m,)`` index into the batch of the lowest-cost start of each model (-1 if none)."""
+    key = np.where(np.isfinite(cost), cost, np.inf)
+    ranked = np.lexsort((np.arange(owner.size), key, owner))  # by owner, then cost, then start
+    first = np.ones(ranked.size, dtype=bool)
+    first[1:] = owner[ranked][1:] != owner[ranked][:-1]
+    best = np.full(m, -1)
+    best[owner[ranked[first]]] = ranked[first]
+    return best
+
+
+def _covariance(hessian: np.ndarray, factor: np.ndarray, inactive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pseudo-inverse covariance ``(m, P, P)`` (times the variance factor) and whether the active
+    block had full rank, from whitened normal matrices.
+
+    On the matrix scaled to unit diagonal (so the test does not depend on the slots' units): a
+    Cholesky factorisation for the well-conditioned ones, and an eigendecomposition (dropping
+    eigenvalues below ``1e-10`` of the largest) for those with a small pivot."""
+    m, p, _ = hessian.shape
+    active = ~inactive
+    h = np.where(active[:, :, None] & active[:, None, :], hessian, 0.0)
+    h = 0.5 * (h + np.swapaxes(h, 1, 2))
+    d = np.sqrt(np.maximum(np.diagonal(h, axis1=1, axis2=2), 0.0))
+    ok_d = d > 0
+    inv_d = np.where(ok_d, 1.0 / np.where(ok_d, d, 1.0), 0.0)
+    hn = h * inv_d[:, :, None] * inv_d[:, None, :]
+    unused = ~(ok_d & active)
+    padded = hn + np.eye(p) * (unused[:, :, None] + 1e-13)
+    cov_n = np.zeros((m, p, p))
+    rank_ok = np.zeros(m, dtype=bool)
+    try:
+        lower = np.linalg.cholesky(padded)
+        pivots = np.diagonal(lower, axis1=1, axis2=2) ** 2
+        good = (np.where(unused, 1.0, pivots).min(axis=1) > 1e-8) & (ok_d | inactive).all(1)
+    except np.linalg.LinAlgError:
+        good = np.zeros(m, dtype=bool)
+    if good.any():
+        cov_n[good] = np.where(unused[good, :, None] | unused[good, None, :], 0.0, np.linalg.inv(padded[good]))
+        rank_ok[good] = True
+    bad = np.flatnonzero(~good)
+    if bad.size:
+        vals, vecs = np.linalg.eigh(hn[bad])
+        top = np.maximum(vals[:, -1:], 1e-300)
+        keep = vals > _RANK_RTOL * top
+        inv_vals = np.where(keep, 1.0 / np.where(keep, vals, 1.0), 0.0)
+        cov_n[bad] = (vecs * inv_vals[:, None, :]) @ np.swapaxes(vecs, 1, 2)
+        rank_ok[bad] = (keep.sum(1) >= active[bad].sum(1)) & (ok_d[bad] | inactive[bad]).all(1)
+    return cov_n * inv_d[:, :, None] * inv_d[:, None, :] * factor[:, None, None], rank_ok
+
+
+def _joint_degeneracy(cov: np.ndarray, scale: np.ndarray, order: np.ndarray) -> list[str]:
+    """Why each fitted model's joints are not determined ("" if they are): a scale within three
+    standard deviations of zero, or an axis direction uncertain by more than 0.2 rad."""
+    m, k = scale.shape
+    base = HOME_SLOTS + JOINT_SLOTS * np.arange(k)
+    diag = np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)
+    sd_scale = np.sqrt(diag[:, base + 4])
+    sd_axis = np.sqrt(diag[:, base + 2] + diag[:, base + 3])
+    still = np.abs(scale) <= 3.0 * sd_scale
+    loose = sd_axis > 0.2
+    out = [""] * m
+    for i in np.flatnonzero((still | loose).any(1)):
+        j = int(np.flatnonzero(still[i] | loose[i])[0])
+        c = int(order[i, j])
+        if still[i, j]:
+            out[i] = (f"action column {c} does not move the pair measurably "
+                      f"(scale {scale[i, j]:.3g} +- {sd_scale[i, j]:.2g})")
+        else:
+            out[i] = f"the axis of action column {c} is undetermined (+- {math.degrees(sd_axis[i, j]):.0f} deg)"
+    return out
+
+
+def _robust_sigma(norms: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """``(m,)`` robust per-axis sigma from the norms ``(m, n)`` of 3D errors on each model's used
+    rows: their median divided by 1.5382, the median of a chi distribution with 3 degrees of freedom."""
+    out = np.full(norms.shape[0], np.nan)
+    has = used.any(1)
+    if has.any():
+        out[has] = np.nanmedian(np.where(used, norms, np.nan)[has], axis=1) / _CHI3_MEDIAN
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# validation
+
+
+def _parse_kinds(kinds: Sequence[JointKind | str]) -> tuple[JointKind, ...]:
+    if isinstance(kinds, (str, JointKind)):
+        raise KinematicInputError(f"kinds must be a sequence of joint kinds, one per action column; got {kinds!r} "
+                                  f"(write kinds=({str(kinds)!r},) for one action)")
+    out = []
+    for kd in kinds:
+        try:
+            out.append(JointKind(kd))
+        except ValueError:
+            names = ", ".join(j.value for j in JointKind)
+            raise KinematicInputError(f"unknown joint kind {kd!r}; expected one of {names}") from None
+    return tuple(out)
+
+
+def _objective(sigma_t: float, sigma_r: float, loss: RobustLoss | str, f_scale: float) -> _Objective:
+    for name, value in (("sigma_t", sigma_t), ("sigma_r", sigma_r), ("f_scale", f_scale)):
+        if not (isinstance(value, (int, float, np.floating)) and math.isfinite(value) and value > 0):
+            raise KinematicInputError(f"{name} must be a finite positive number; got {value!r}")
+    try:
+        loss_kind = RobustLoss(loss)
+    except ValueError:
+        names = ", ".join(x.value for x in RobustLoss)
+        raise KinematicInputError(f"unknown loss {loss!r}; expected one of {names}") from None
+    return _Objective(float(sigma_t), float(sigma_r), loss_kind, float(f_scale))
+
+
+def _validate(X: Any, Z: Any, mask: Any, weights: Any, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    try:
+        z = np.asarray(Z, dtype=np.float64)
+        x = np.asarray(X, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise KinematicInputError(f"X and Z must be numeric arrays ({exc})") from None
+    if z.ndim != 4 or z.shape[2:] != (4, 4):
+        raise KinematicInputError(f"Z must be (m, n, 4, 4) transforms a_from_b; got shape {z.shape}")
+    m, n = z.shape[:2]
+    if x.ndim == 1 and k == 1:
+        x = x[:, None]
+    if x.ndim == 2:
+        if x.shape != (n, k):
+            raise KinematicInputError(f"X must be ({n}, {k}) commands for Z of {n} steps and {k} kinds; "
+                                      f"got shape {x.shape}")
+        x = np.broadcast_to(x, (m, n, k))
+    elif x.ndim != 3 or x.shape != (m, n, k):
+        raise KinematicInputError(f"X must be ({n}, {k}) or ({m}, {n}, {k}) commands; got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise KinematicInputError("X has non-finite entries; commands are always known, drop those steps")
+    if mask is None:
+        mask_arr = np.ones((m, n), dtype=bool)
+    else:
+        mask_arr = np.asarray(mask)
+        if mask_arr.shape != (m, n):
+            raise KinematicInputError(f"mask must be ({m}, {n}) for Z of shape {z.shape}; got shape {mask_arr.shape}")
+        mask_arr = mask_arr.astype(bool)
+    bad = mask_arr & ~np.isfinite(z).all(axis=(2, 3))
+    if bad.any():
+        models = sorted({int(i) for i in np.nonzero(bad)[0]})
+        raise KinematicInputError(f"Z has non-finite entries on the rows of models {models[:5]}; mask those rows out")
+    if weights is None:
+        w = mask_arr.astype(np.float64)
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (m, n):
+            raise KinematicInputError(f"weights must be ({m}, {n}); got shape {w.shape}")
+        if not np.all(np.isfinite(w[mask_arr])) or np.any(w[mask_arr] < 0):
+            raise KinematicInputError("weights must be finite and >= 0 on the masked rows")
+        w = np.where(mask_arr, w, 0.0)
+    return x, z, mask_arr, w
+
+
+def _scale_guess(scale_guess: Sequence[float] | None, k: int, m: int) -> np.ndarray:
+    if scale_guess is None:
+        return np.ones((m, k))
+    g = np.asarray(scale_guess, dtype=np.float64)
+    if g.shape != (k,) or not np.all(np.isfinite(g)) or np.any(g == 0):
+        raise KinematicInputError(f"scale_guess must be {k} finite non-zero numbers; got {scale_guess!r}")
+    return np.tile(np.abs(g), (m, 1))
+
+
+def _warm_reference(init: KinematicFit, kinds: tuple[JointKind, ...], m: int) -> np.ndarray:
+    if init.kinds != kinds:
+        raise KinematicInputError(f"init has kinds {[k.value for k in init.kinds]}, the fit asks for "
+                                  f"{[k.value for k in kinds]}")
+    if init.n_models not in (1, m):
+        raise KinematicInputError(f"init holds {init.n_models} models; give 1 or {m}")
+    return np.broadcast_to(init.reference, (m, len(kinds))).copy()
+
+
+def _warm_state(init: KinematicFit, m: int) -> _State:
+    idx = np.zeros(m, dtype=np.intp) if init.n_models == 1 else np.arange(m)
+    state = _state_of(init).take(idx)
+    # a model that fell back to its rigid mean restarts with small moving joints
+    state.scale = np.where(state.scale == 0.0, 1e-3, state.scale)
+    return state
+
+
+def _warm_order(init: KinematicFit | None, m: int) -> np.ndarray:
+    assert init is not None
+    return np.broadcast_to(init.order, (m, init.n_actions)).copy()
+
+
+def _state_of(fit: KinematicFit) -> _State:
+    return _State(fit.home[:, :3, :3].copy(), fit.home[:, :3, 3].copy(), fit.joint_frames[..., :3, :3].copy(),
+                  fit.joint_frames[..., :3, 3].copy(), fit.scales.copy())
+
+
+# ---------------------------------------------------------------------------------------------
+# prediction, uncertainty, evaluation
+
+
+def _model_indices(fit: KinematicFit, models: int | Sequence[int] | np.ndarray | None) -> np.ndarray:
+    if models is None:
+        return np.arange(fit.n_models)
+    idx = np.atleast_1d(np.asarray(models))
+    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer) or np.any((idx < -fit.n_models)
+                                                                           | (idx >= fit.n_models)):
+        raise KinematicInputError(f"models must be indices into {fit.n_models} models; got {models!r}")
+    return idx.astype(np.intp) % fit.n_models
+
+
+def _chain_inputs(fit: KinematicFit, X_new: Any, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Chain displacements ``(m', q, k)`` and revolute flags ``(m', k)`` at commands ``X_new``."""
+    k = fit.n_actions
+    try:
+        x = np.asarray(X_new, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise KinematicInputError(f"X_new must be a numeric array ({exc})") from None
+    if x.ndim == 1 and k <= 1:
+        x = x.reshape(-1, k)
+    if x.ndim == 2 and x.shape[1] == k:
+        x = np.broadcast_to(x, (idx.size, *x.shape))
+    elif not (x.ndim == 3 and x.shape[0] == idx.size and x.shape[2] == k):
+        raise KinematicInputError(f"X_new must be (q, {k}) commands (or ({idx.size}, q, {k})); got shape {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise KinematicInputError("X_new has non-finite entries")
+    order = fit.order[idx]
+    theta = np.take_along_axis(x - fit.reference[idx][:, None, :], order[:, None, :], axis=2)
+    revolute = np.array([kd is JointKind.REVOLUTE for kd in fit.kinds], dtype=bool)[order] if k else \
+        np.zeros((idx.size, 0), dtype=bool)
+    return theta, revolute
+
+
+def predict(fit: KinematicFit, X_new: Any, *, models: int | Sequence[int] | np.ndarray | None = None) -> np.ndarray:
+    """Predicted ``a_from_b`` ``(m', q, 4, 4)`` at commands ``X_new (q, k)`` (or ``(m', q, k)``).
+
+    ``models``: indices of the models to predict with (default all; an int gives ``m' = 1``). A
+    model that is not usable predicts its rigid mean."""
+    idx = _model_indices(fit, models)
+    theta, revolute = _chain_inputs(fit, X_new, idx)
+    with single_blas_thread():
+        pose = _forward(_state_of(fit).take(idx), revolute, theta).pose
+    out = np.zeros((*pose.shape[:2], 4, 4))
+    out[..., :3, :] = pose
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def translation_variance(fit: KinematicFit, X_new: Any, *, models: int | Sequence[int] | np.ndarray | None = None,
+                         include_noise: bool = False) -> np.ndarray:
+    """Predictive variance ``(m', q)`` (m^2 per axis) of ``b``'s origin in frame ``a`` at
+    ``X_new``, by the delta method from the parameter covariance: ``trace(J C J^T) / 3``; with
+    ``include_noise`` plus the robust residual variance ``residual_sigma_t^2`` (a new observation)."""
+    idx = _model_indices(fit, models)
+    theta, revolute = _chain_inputs(fit, X_new, idx)
+    with single_blas_thread():
+        fwd = _forward(_state_of(fit).take(idx), revolute, theta)
+        jac_t = _jacobian(fwd, revolute, theta)[..., 0:3, :]  # (m', q, 3, P)
+        cov = fit.covariance[idx]
+        var = np.einsum("mqip,mpr,mqir->mq", jac_t, cov, jac_t) / 3.0
+    if include_noise:
+        var = var + np.nan_to_num(fit.residual_sigma_t[idx])[:, None] ** 2
+    return np.maximum(var, 0.0)
+
+
+def heldout_errors(fit: KinematicFit, X_test: Any, Z_test: Any, *, mask: Any = None,
+                   models: int | Sequence[int] | np.ndarray | None = None) -> KinematicHeldOutErrors:
+    """Errors of the models at test commands ``X_test (q, k)`` against observed ``Z_test (m', q, 4, 4)``.
+
+    ``mask (m', q)``: test samples at which each model's parts were both seen (default all).
+    Means as `pipeline.gp.HeldOutErrors` (translation norm, geodesic rotation, Eq. 6 of the
+    12-vectors), plus the medians over each model's samples (NaN without samples)."""
+    idx = _model_indices(fit, models)
+    pred = predict(fit, X_test, models=idx)
+    try:
+        obs = np.asarray(Z_test, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise KinematicInputError(f"Z_test must be a numeric array ({exc})") from None
+    if obs.shape != pred.shape:
+        raise KinematicInputError(f"Z_test must be {pred.shape} (models, test steps, 4, 4); got shape {obs.shape}")
+    mk = np.ones(pred.shape[:2], dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if mk.shape != pred.shape[:2]:
+        raise KinematicInputError(f"mask must be {pred.shape[:2]}; got shape {mk.shape}")
+    if not np.isfinite(obs[mk]).all():
+        raise KinematicInputError("Z_test has non-finite entries on masked-in samples; mask those samples out")
+    obs = np.where(mk[..., None, None], obs, pred)
+    trans = np.linalg.norm(pred[..., :3, 3] - obs[..., :3, 3], axis=-1)
+    rot = geodesic_angle(pred[..., :3, :3], obs[..., :3, :3])
+    eq6 = np.linalg.norm(vector_from_transform(pred) - vector_from_transform(obs), axis=-1) / 12.0
+    count = mk.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        def mean(v: np.ndarray) -> np.ndarray:
+            return np.where(count > 0, np.where(mk, v, 0.0).sum(1) / np.maximum(count, 1), np.nan)
+
+        def median(v: np.ndarray) -> np.ndarray:
+            out = np.full(v.shape[0], np.nan)
+            has = count > 0
+            if has.any():
+                out[has] = np.nanmedian(np.where(mk, v, np.nan)[has], axis=1)
+            return out
+
+        return KinematicHeldOutErrors(translation=mean(trans), rotation=mean(rot), eq6=mean(eq6), n_samples=count,
+                                      median_translation=median(trans), median_rotation=median(rot))
+
+
+def bic(fit: KinematicFit) -> np.ndarray:
+    """``(m,)`` Bayesian information criterion ``n_params log(6 n_rows) - 2 log_likelihood`` (lower
+    is better; a model that is not usable counts the rigid model's 6 parameters)."""
+    count = np.where(fit.usable, fit.n_params, HOME_SLOTS)
+    return count * np.log(np.maximum(6 * fit.n_rows, 1)) - 2.0 * fit.log_likelihood
+
+
+def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit) -> JointKind:
+    """The kind of one action's joint for every pair: revolute iff its summed `bic` over the pairs
+    that either kind can use is lower than the prismatic one's (the fits must be of the same
+    models, ``kinds=('revolute',)`` and ``('prismatic',)``)."""
+    if revolute.kinds != (JointKind.REVOLUTE,) or prismatic.kinds != (JointKind.PRISMATIC,):
+        raise KinematicInputError("decide_joint_kind needs a single-revolute and a single-prismatic fit")
+    if revolute.n_models != prismatic.n_models:
+        raise KinematicInputError(f"the fits hold {revolute.n_models} and {prismatic.n_models} models; "
+                                  "fit the same pairs with both kinds")
+    either = revolute.usable | prismatic.usable
+    if not either.any():
+        return JointKind.REVOLUTE
+    diff = (bic(revolute) - bic(prismatic))[either]
+    return JointKind.REVOLUTE if float(np.sum(diff)) <= 0.0 else JointKind.PRISMATIC
+
+
+# ---------------------------------------------------------------------------------------------
+# selection, storage, description
+
+
+def select(fit: KinematicFit, index: int | Sequence[int] | np.ndarray) -> KinematicFit:
+    """The models ``index`` of ``fit`` as a fit of their own (an int gives ``m = 1``)."""
+    idx = _model_indices(fit, index)
+    arrays = {name: getattr(fit, name)[idx] for name in _PER_MODEL}
+    return KinematicFit(kinds=fit.kinds, reasons=tuple(fit.reasons[i] for i in idx), n_params=fit.n_params,
+                        sigma_t=fit.sigma_t, sigma_r=fit.sigma_r, loss=fit.loss, f_scale=fit.f_scale, **arrays)
+
+
+_PER_MODEL = ("order", "reference", "home", "joint_frames", "scales", "covariance", "usable", "converged",
+              "iterations", "n_rows", "cost", "chi2", "log_likelihood", "residual_sigma_t", "residual_sigma_r")
+
+
+def to_arrays(fit: KinematicFit) -> dict[str, np.ndarray]:
+    """Plain arrays for ``numpy.savez`` (no pickle: strings are unicode arrays)."""
+    out = {name: np.asarray(getattr(fit, name)) for name in _PER_MODEL}
+    out["kinds"] = np.array([k.value for k in fit.kinds], dtype=np.str_)
+    out["reasons"] = np.array(fit.reasons, dtype=np.str_).reshape(fit.n_models)
+    out["n_params"] = np.array(fit.n_params)
+    out["sigmas"] = np.array([fit.sigma_t, fit.sigma_r, fit.f_scale])
+    out["loss"] = np.array(fit.loss.value)
+    return out
+
+
+def from_arrays(arrays: Mapping[str, np.ndarray]) -> KinematicFit:
+    """A fit back from `to_arrays` (e.g. an ``np.load`` of its ``.npz``); checks the shapes."""
+    missing = [k for k in (*_PER_MODEL, "kinds", "reasons", "n_params", "sigmas", "loss") if k not in arrays]
+    if missing:
+        raise KinematicInputError(f"not a kinematic fit: no arrays {', '.join(missing)}; write it with to_arrays")
+    kinds = _parse_kinds([str(k) for k in np.asarray(arrays["kinds"]).reshape(-1)])
+    values = {name: np.asarray(arrays[name]) for name in _PER_MODEL}
+    m, k = values["home"].shape[0], len(kinds)
+    p = HOME_SLOTS + JOINT_SLOTS * k
+    expected = {"order": (m, k), "reference": (m, k), "home": (m, 4, 4), "joint_frames": (m, k, 4, 4),
+                "scales": (m, k), "covariance": (m, p, p)}
+    for name, shape in expected.items():
+        if values[name].shape != shape:
+            raise KinematicInputError(f"not a kinematic fit: {name} has shape {values[name].shape}, expected {shape}")
+    for name in _PER_MODEL:
+        if name not in expected and values[name].shape != (m,):
+            raise KinematicInputError(f"not a kinematic fit: {name} has shape {values[name].shape}, expected ({m},)")
+    sigma_t, sigma_r, f_scale = (float(v) for v in np.asarray(arrays["sigmas"]).reshape(3))
+    values["order"] = values["order"].astype(np.intp)
+    values["usable"] = values["usable"].astype(bool)
+    values["converged"] = values["converged"].astype(bool)
+    return KinematicFit(kinds=kinds, reasons=tuple(str(r) for r in np.asarray(arrays["reasons"]).reshape(m)),
+                        n_params=int(arrays["n_params"]), sigma_t=sigma_t, sigma_r=sigma_r,
+                        loss=RobustLoss(str(arrays["loss"])), f_scale=f_scale, **values)
+
+
+def describe(fit: KinematicFit, index: int) -> dict[str, Any]:
+    """Human-readable model ``index`` at command 0, for reports and URDF export.
+
+    ``joints`` in chain order from ``a``: ``kind``, ``action`` (column), ``axis_in_a`` (unit,
+    frame a, at command 0), ``point_in_a`` (revolute: the point of the axis nearest to a's origin;
+    prismatic: the joint frame's origin), ``scale`` (>= 0; the axis carries the sign). ``fixed``:
+    the transforms ``[A, B_1, ..., B_k]`` of ``a_from_b(q) = A J_1(s_1 q_c1) B_1 ... J_k(s_k q_ck) B_k``
+    with ``J`` a rotation about / translation along z (the URDF joint form: joint origins ``A``,
+    ``B_1``, ... and axis z)."""
+    (i,) = _model_indices(fit, index)
+    k = fit.n_actions
+    frames = []
+    joints = []
+    for pos in range(k):
+        col = int(fit.order[i, pos])
+        kind = fit.kinds[col]
+        s = float(fit.scales[i, pos])
+        frame = fit.joint_frames[i, pos].copy()
+        # move the frame to command 0: F' = F J(-s r); same axis, another point / zero angle
+        shift = -s * float(fit.reference[i, col])
+        frame = frame @ _joint_motion(kind, shift)
+        if s < 0:
+            frame = frame @ np.diag([1.0, -1.0, -1.0, 1.0])
+            s = -s
+        axis = frame[:3, 2].copy()
+        point = frame[:3, 3].copy()
+        if kind is JointKind.REVOLUTE:
+            along = float(point @ axis)
+            point = point - along * axis
+            frame = frame @ _joint_motion(JointKind.PRISMATIC, -along)  # slide the origin along the axis
+        frames.append(frame)
+        joints.append({"kind": kind.value, "action": col, "axis_in_a": axis.tolist(), "point_in_a": point.tolist(),
+                       "scale": s})
+    home = fit.home[i]
+    if k:
+        fixed = [frames[0]] + [np.linalg.solve(frames[j], frames[j + 1]) for j in range(k - 1)] + \
+            [np.linalg.solve(frames[-1], home)]
+    else:
+        fixed = [home]
+    return {"usable": bool(fit.usable[i]), "reason": fit.reasons[i], "n_params": fit.n_params if fit.usable[i] else 6,
+            "joints": joints, "fixed": [f.tolist() for f in fixed],
+            "residual_sigma_t": float(fit.residual_sigma_t[i]), "residual_sigma_r": float(fit.residual_sigma_r[i])}
+
+
+def _joint_motion(kind: JointKind, alpha: float) -> np.ndarray:
+    out = np.eye(4)
+    if kind is JointKind.REVOLUTE:
+        c, s = math.cos(alpha), math.sin(alpha)
+        out[:2, :2] = [[c, -s], [s, c]]
+    else:
+        out[2, 3] = alpha
+    return out
