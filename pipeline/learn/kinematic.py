@@ -51,7 +51,6 @@ and predicts its robust rigid mean (its scales are set to 0). Invalid arguments 
 from __future__ import annotations
 
 import enum
-import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -516,6 +515,7 @@ class _Solution:
 _ROTATION_ENTRIES = np.array([1.0, 1.0, 1.0, 0.0] * 3)
 _TRANSLATION_ENTRIES = 1.0 - _ROTATION_ENTRIES
 _ROTATION_ROWS = np.flatnonzero(_ROTATION_ENTRIES)
+_TRANSLATION_ROWS = np.flatnonzero(_TRANSLATION_ENTRIES)
 
 
 def _kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -852,33 +852,49 @@ def _race(active: np.ndarray, cost: np.ndarray, owner: np.ndarray | None) -> np.
 
 
 def _chordal_mean(rot: np.ndarray, weight: np.ndarray) -> np.ndarray:
-    """Weighted chordal mean rotation ``(m, 3, 3)`` of ``(m, n, 3, 3)``."""
-    return project_to_rotation(np.einsum("mn,mnij->mij", weight, rot) + 1e-300 * np.eye(3))
+    """Weighted chordal mean rotation ``(m, 3, 3)`` of rotations ``(m, 9, n)`` (entries row-major)."""
+    total = (rot @ weight[..., None])[..., 0].reshape(-1, 3, 3)
+    return project_to_rotation(total + 1e-300 * np.eye(3))
 
 
-def _init_rigid(rot_obs: np.ndarray, trans_obs: np.ndarray, weight: np.ndarray) -> _State:
-    m = rot_obs.shape[0]
+def _init_rigid(rot: np.ndarray, trans: np.ndarray, weight: np.ndarray) -> _State:
+    """The chordal mean rotation and the mean translation (``rot (m, 9, n)``, ``trans (m, 3, n)``)."""
+    m = rot.shape[0]
     total = np.maximum(weight.sum(1), 1e-300)
-    trans = np.einsum("mn,mni->mi", weight, trans_obs) / total[:, None]
-    return _State(_chordal_mean(rot_obs, weight), trans, np.zeros((m, 0, 3, 3)), np.zeros((m, 0, 3)),
-                  np.zeros((m, 0)))
+    mean_t = (trans @ weight[..., None])[..., 0] / total[:, None]
+    return _State(_chordal_mean(rot, weight), mean_t, np.zeros((m, 0, 3, 3)), np.zeros((m, 0, 3)), np.zeros((m, 0)))
 
 
-def _init_revolute_rotation(rot_obs: np.ndarray, weight: np.ndarray, theta: np.ndarray
+def _init_revolute_rotation(rot: np.ndarray, weight: np.ndarray, theta: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Axis ``(m, 3)`` (frame a), scale ``(m,)`` and home rotation ``(m, 3, 3)`` of one revolute joint.
+    """Axis ``(m, 3)`` (frame a), scale ``(m,)`` and home rotation ``(m, 3, 3)`` of one revolute
+    joint from rotations ``(m, 9, n)`` and displacements ``theta (m, n)``.
 
-    With ``R(q) = Rot(u, s q + a) R0``, the chordal mean is a rotation about the same axis, so the
-    rotation vectors of ``R_i mean^T`` all lie along ``u`` (their principal direction); their signed
-    angles, unwrapped in the order of the command, are a line in the command whose slope is the
-    scale (any scale: no wrap-around assumption beyond neighbouring samples)."""
-    m, n = theta.shape
-    mean = _chordal_mean(rot_obs, weight)
-    rel = rot_obs @ np.swapaxes(mean, -1, -2)[:, None]
-    rotvec, _ = _log_relative(rel, np.broadcast_to(np.eye(3), rel.shape))
-    scatter = np.einsum("mn,mni,mnj->mij", weight, rotvec, rotvec)
-    axis = _top_eigenvector(scatter)
-    angle = np.einsum("mni,mi->mn", rotvec, axis)
+    With ``R(q) = Rot(u, s q + a) R0`` the chordal mean is a rotation about the same axis, so
+    ``R_i mean^T = Rot(u, phi_i)``: the skew parts ``sin(phi_i) u`` share the axis as principal
+    direction, and ``phi_i = atan2(skew . u, (trace - 1) / 2)``. Unwrapped in the order of the
+    command the angles are a line whose slope is the scale (any scale: only neighbouring samples
+    must be less than half a turn apart)."""
+    m, _, n = rot.shape
+    mean = _chordal_mean(rot, weight)
+    r = rot.reshape(m, 3, 3, n)
+    rel = sum(r[:, :, None, j, :] * mean[:, None, :, j, None] for j in range(3))  # (m, 3, 3, n): R_i mean^T
+    assert isinstance(rel, np.ndarray)
+    skew = 0.5 * np.stack([rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0], rel[:, 1, 0] - rel[:, 0, 1]],
+                          axis=1)  # (m, 3, n)
+    cos = 0.5 * (rel[:, 0, 0] + rel[:, 1, 1] + rel[:, 2, 2] - 1.0)
+    axis = _top_eigenvector((skew * weight[:, None, :]) @ np.swapaxes(skew, 1, 2))
+    angle = np.arctan2(np.einsum("min,mi->mn", skew, axis), cos)
+    slope, offset = _angle_line(angle, theta, weight)
+    flip = np.where(slope < 0, -1.0, 1.0)
+    axis = axis * flip[:, None]
+    home_rot = _rotation_about(axis, (offset * flip)[:, None])[:, 0] @ mean
+    return axis, slope * flip, home_rot
+
+
+def _angle_line(angle: np.ndarray, theta: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Slope and offset ``(m,)`` of ``angle ~ offset + slope theta`` (``(m, n)``, weighted least
+    squares) after unwrapping the angles in the order of the command."""
     used = weight > 0
     order = np.argsort(np.where(used, theta, np.inf), axis=1, kind="stable")
     angle_sorted = np.unwrap(np.take_along_axis(angle, order, axis=1), axis=1)
@@ -890,178 +906,170 @@ def _init_revolute_rotation(rot_obs: np.ndarray, weight: np.ndarray, theta: np.n
     var = (w * (th - mt[:, None]) ** 2).sum(1)
     slope = np.where(var > 0, (w * (th - mt[:, None]) * (angle_sorted - ma[:, None])).sum(1) / np.maximum(var, 1e-300),
                      0.0)
-    offset = ma - slope * mt
-    flip = np.where(slope < 0, -1.0, 1.0)
-    axis = axis * flip[:, None]
-    home_rot = _rotation_about(axis, (offset * flip)[:, None])[:, 0] @ mean
-    return axis, slope * flip, home_rot
+    return slope, ma - slope * mt
 
 
-def _prefix_rotations(axes: np.ndarray, revolute: np.ndarray, alpha: np.ndarray) -> list[np.ndarray]:
-    """Per-sample products ``L_i = R_1 ... R_i`` ``(m, n, 3, 3)`` for ``i = 0..k`` (``L_0 = I``) of
-    joints about ``axes (m, k, 3)`` turned by ``alpha (m, n, k)`` (prismatic joints: identity)."""
-    m, n, k = alpha.shape
-    out = [np.broadcast_to(np.eye(3), (m, n, 3, 3))]
-    prefix = np.broadcast_to(np.eye(3), (m, 1, 3, 3))
-    beta = np.ones((m, n, 1))
-    basis = _basis(revolute, alpha)
-    for i in range(k):
-        p, q, s = _rotation_terms(axes[:, i])
-        terms = np.stack([p, q, s], axis=1)  # (m, 3, 3, 3)
-        terms = np.where(revolute[:, i, None, None, None], terms,
-                         np.stack([np.broadcast_to(np.eye(3), p.shape), np.zeros_like(p), np.zeros_like(p)], axis=1))
-        prefix = (prefix[:, :, None] @ terms[:, None]).reshape(m, -1, 3, 3)
-        beta = (beta[..., :, None] * basis[:, :, i, None, :]).reshape(m, n, -1)
-        out.append((beta @ prefix.reshape(m, -1, 9)).reshape(m, n, 3, 3))
+def _angle_about(vectors: np.ndarray, axis: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """``(m, n)`` angles of ``vectors (m, 3, n)`` about unit ``axis (m, 3)``, from their weighted
+    mean direction in the plane normal to the axis."""
+    mean = (vectors @ weight[..., None])[..., 0]
+    x = mean - np.einsum("mi,mi->m", mean, axis)[:, None] * axis
+    x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-300)
+    y = _cross(axis, x)
+    return np.arctan2(np.einsum("min,mi->mn", vectors, y), np.einsum("min,mi->mn", vectors, x))
+
+
+def _rotation_kron(factors: list[np.ndarray]) -> np.ndarray:
+    """``(m, 3^k, 3, 3)`` products of per-joint 3x3 factor stacks ``(m, 3, 3, 3)`` (earlier slowest)."""
+    out = factors[0]
+    for f in factors[1:]:
+        out = (out[:, :, None] @ f[:, None]).reshape(out.shape[0], -1, 3, 3)
     return out
 
 
-def _init_translation(home_rot: np.ndarray, axes: np.ndarray, revolute: np.ndarray, alpha: np.ndarray,
-                      theta: np.ndarray, trans_obs: np.ndarray, weight: np.ndarray) -> _State:
-    """The full state, given the rotational part: translations are linear in the revolute joints'
-    points, the prismatic joints' velocity vectors ``s u`` and the home translation
-    (``t = sum_i L_i-1 (I - R_i) c_i + L_i-1 theta_i w_i + L_k t_home``): one weighted linear
-    least-squares solve per model, the unobservable along-axis part of each point set to zero."""
-    m, n, k = alpha.shape
-    prefix = _prefix_rotations(axes, revolute, alpha)
-    cols = []
+def _init_translation(home_rot: np.ndarray, axes: np.ndarray, revolute: np.ndarray, scale: np.ndarray,
+                      theta: np.ndarray, trans: np.ndarray, weight: np.ndarray) -> _State:
+    """The full state, given the rotational part (``axes (m, k, 3)`` in frame a at home; revolute
+    ``scale (m, k)``; ``theta (m, k, n)``; ``trans (m, 3, n)``).
+
+    Translations are linear in the revolute joints' points, the prismatic joints' velocity vectors
+    ``s u`` and the home translation: ``t = sum_i L_i-1 (I - R_i) c_i + theta_i L_i-1 w_i + L_k
+    t_home`` with ``L_i = R_1 ... R_i``. The design is multilinear in the engine's tensor basis
+    (``D_n = sum_b beta_nb G_b``), so the normal equations are ``G^T (M (x) I) G`` with the moments
+    ``M = sum_n w_n beta_n beta_n^T``: one small solve per model; the unobservable along-axis part of
+    each point is set to zero."""
+    m, k, n = theta.shape
+    eye = np.broadcast_to(np.eye(3), (m, 3, 3))
+    zero = np.zeros((m, 3, 3))
+    constant = np.stack([eye, zero, zero], axis=1)  # a joint that has not turned yet: f_0 only
+    p, q, s = _rotation_terms(axes)  # (m, k, 3, 3)
+    turn = np.where(revolute[:, :, None, None, None], np.stack([p, q, s], axis=2), constant[:, None])
+    blocks = []
     for i in range(k):
-        rev = revolute[:, i, None, None, None]
-        cols.append(np.where(rev, prefix[i] - prefix[i + 1], theta[:, :, i, None, None] * prefix[i]))
-    cols.append(prefix[k])
-    design = np.concatenate(cols, axis=-1)  # (m, n, 3, 3k + 3)
-    root = np.sqrt(weight)[..., None, None]
-    dw = (design * root).reshape(m, 3 * n, -1)
-    rhs = (trans_obs[..., None] * root).reshape(m, 3 * n, 1)
-    normal = np.swapaxes(dw, 1, 2) @ dw
-    size = normal.shape[-1]
-    level = np.trace(normal, axis1=1, axis2=2)[:, None, None] / size + 1e-300
-    normal = normal + 1e-12 * level * np.eye(size)
+        before = [turn[:, j] for j in range(i)]
+        after = [constant] * (k - 1 - i)
+        if revolute[:, i].all():
+            blocks.append(_rotation_kron([*before, constant, *after]) - _rotation_kron([*before, turn[:, i], *after]))
+        elif not revolute[:, i].any():
+            blocks.append(_rotation_kron([*before, np.stack([zero, eye, zero], axis=1), *after]))
+        else:
+            rev_block = _rotation_kron([*before, constant, *after]) - _rotation_kron([*before, turn[:, i], *after])
+            pri_block = _rotation_kron([*before, np.stack([zero, eye, zero], axis=1), *after])
+            blocks.append(np.where(revolute[:, i, None, None, None], rev_block, pri_block))
+    blocks.append(_rotation_kron([turn[:, j] for j in range(k)]) if k else eye[:, None])
+    design = np.concatenate(blocks, axis=-1)  # (m, B, 3, 3 (k + 1))
+    n_basis, width = design.shape[1], design.shape[-1]
+    beta = _tensor_basis(revolute, np.where(revolute, scale, 1.0), theta)  # (m, B, n)
+    bw = beta * weight[:, None, :]
+    moments = bw @ np.swapaxes(beta, 1, 2)
+    flat = design.reshape(m, n_basis * 3, width)
+    normal = np.swapaxes(flat, 1, 2) @ (moments @ design.reshape(m, n_basis, 3 * width)).reshape(m, n_basis * 3, width)
+    rhs = np.swapaxes(flat, 1, 2) @ (bw @ np.swapaxes(trans, 1, 2)).reshape(m, n_basis * 3, 1)
+    level = np.trace(normal, axis1=1, axis2=2)[:, None, None] / width + 1e-300
+    normal = normal + 1e-12 * level * np.eye(width)
     for i in range(k):
         # the along-axis part of a revolute joint's point is in the null space: penalise it alone
         along = axes[:, i, :, None] * axes[:, i, None, :]
         blk = slice(3 * i, 3 * i + 3)
         normal[:, blk, blk] += np.where(revolute[:, i, None, None], 1e-6 * level * along, 0.0)
-    x = np.linalg.solve(normal, np.swapaxes(dw, 1, 2) @ rhs)[..., 0]
+    x = np.linalg.solve(normal, rhs)[..., 0]
     joint = x[:, :3 * k].reshape(m, k, 3)
-    home_trans = x[:, 3 * k:]
     speed = np.linalg.norm(joint, axis=-1)
     direction = np.where(revolute[..., None], axes,
                          np.where(speed[..., None] > 0, joint / np.maximum(speed, 1e-300)[..., None],
                                   np.array([0.0, 0.0, 1.0])))
-    scale = np.where(revolute, 1.0, speed)
-    origin = np.where(revolute[..., None], joint, 0.0)
-    return _State(home_rot, home_trans, _frame_from_axis(direction), origin, scale)
+    return _State(home_rot, x[:, 3 * k:], _frame_from_axis(direction), np.where(revolute[..., None], joint, 0.0),
+                  np.where(revolute, scale, speed))
 
 
-def _init_revolute_pair(rot_obs: np.ndarray, weight: np.ndarray, theta: np.ndarray, guess: np.ndarray
-                        ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def _init_revolute_pair(rot: np.ndarray, weight: np.ndarray, theta: np.ndarray
+                        ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Two revolute joints, for both orders: ``[(axes (m, 2, 3) in chain order, frame a at home;
-    home rotation (m, 3, 3); chain order (2,))]``.
+    scales (m, 2) in chain order; home rotation (m, 3, 3); chain order (2,))]`` from rotations
+    ``(m, 9, n)`` and displacements ``theta (m, 2, n)`` per action column.
 
-    Every rotation entry is bilinear in ``(1, cos, sin)`` of the two angles (``alpha = guess theta``,
-    the scale magnitudes assumed), so a linear regression on the 9 products gives coefficient
-    matrices ``C_ab = F1_a F2_b R_home`` (``F = (u u^T, I - u u^T, [u]x)``). For the joint next to
-    ``a``, the coefficients that do not depend on its angle share its axis as their only column
-    direction; for the joint next to ``b``, the coefficients constant in its angle share its axis (in
-    frame b) as their only row direction: two 3x3 eigenproblems per order give both axes. The axis
-    signs come from the consistency of the implied home rotation (trigonometric moments of the data)."""
-    m, n, _ = theta.shape
-    basis = _basis(np.ones((m, 2), dtype=bool), guess[:, None, :] * theta)  # (m, n, 2, 3)
-    beta = (basis[:, :, 0, :, None] * basis[:, :, 1, None, :]).reshape(m, n, 9)
-    y = rot_obs.reshape(m, n, 9)
-    bw = beta * weight[..., None]
-    gram = np.swapaxes(bw, 1, 2) @ beta
-    moments = np.swapaxes(bw, 1, 2) @ y  # (m, 9, 9): sum w beta_ab vec(R)
-    ridge = 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / 9 + 1e-300
-    coef = np.linalg.solve(gram + ridge * np.eye(9), moments).reshape(m, 3, 3, 3, 3)  # [a, b] -> 3x3
-    mom = moments.reshape(m, 3, 3, 3, 3)
-    c0b, ca0 = coef[:, 0], coef[:, :, 0]  # (m, 3 (b or a), 3, 3)
+    With ``R_i = R_u(a_1) R_home R_e(a_2)`` (``u``: the axis next to ``a`` in frame a, ``e``: the axis
+    next to ``b`` in frame b), ``u^T R_i e`` is the same for every sample, whatever the angles: ``W =
+    u e^T`` is the null vector of the moments of ``[vec(R_i), -1]`` (a 10x10 eigenproblem; no scale
+    assumed). Then ``R_i e`` turns about ``u`` by exactly the first joint's angle and ``R_i^T u`` about
+    ``e`` by minus the second's: regressing those angles on the commands (each order assigns them
+    to the other column) gives the scales with their signs. The home rotation is the chordal mean
+    of ``R_u(-a_1) R_i R_e(-a_2)``, from trigonometric moments of the data."""
+    m, _, n = rot.shape
+    aug = np.concatenate([rot, -np.ones((m, 1, n))], axis=1)
+    _, vecs = np.linalg.eigh((aug * weight[:, None, :]) @ np.swapaxes(aug, 1, 2))
+    w_mat = vecs[:, :9, 0].reshape(m, 3, 3)
+    left, _, right_t = np.linalg.svd(w_mat)
+    u, e = left[:, :, 0], right_t[:, 0, :]
+    r = rot.reshape(m, 3, 3, n)
+    angle_first = _angle_about(np.einsum("mijn,mj->min", r, e), u, weight)  # R_i e about u
+    angle_last = -_angle_about(np.einsum("mjin,mj->min", r, u), e, weight)  # R_i^T u about e
+    pu, qu, su = _rotation_terms(u)
+    pe, qe, se = _rotation_terms(e)
     out = []
     for first in (0, 1):
-        if first == 0:
-            u = _top_eigenvector(np.einsum("mbij,mbkj->mik", c0b, c0b))
-            e = _top_eigenvector(np.einsum("maji,majk->mik", ca0, ca0))
-            moment = mom  # [a: first joint, b: last joint]
-        else:
-            u = _top_eigenvector(np.einsum("maij,makj->mik", ca0, ca0))
-            e = _top_eigenvector(np.einsum("mbji,mbjk->mik", c0b, c0b))
-            moment = np.swapaxes(mom, 1, 2)
-        pu, qu, su = _rotation_terms(u)
-        pe, qe, se = _rotation_terms(e)
-        # sum_i R_u(sf alpha_f)^T R_i R_e(sl alpha_l)^T = sum_ab G_a M_ab H_b with G = (P, Q, -sf S)
-        g_terms = [pu, qu, -su]
-        h_terms = [pe, qe, -se]
-        parts = np.zeros((m, 2, 2, 3, 3))  # [sign-dependence of first][of last]
-        for a in range(3):
-            for b in range(3):
-                term = g_terms[a] @ moment[:, a, b] @ h_terms[b]
-                parts[:, int(a == 2), int(b == 2)] += term
-        best_norm = np.full(m, -np.inf)
-        best = np.zeros((m, 3, 3))
-        signs = np.ones((m, 2))
-        for sf, sl in itertools.product((1.0, -1.0), repeat=2):
-            total = parts[:, 0, 0] + sf * parts[:, 1, 0] + sl * parts[:, 0, 1] + sf * sl * parts[:, 1, 1]
-            norm = np.linalg.norm(total, axis=(1, 2))
-            pick = norm > best_norm
-            best_norm = np.where(pick, norm, best_norm)
-            best = np.where(pick[:, None, None], total, best)
-            signs = np.where(pick[:, None], np.array([sf, sl]), signs)
-        home_rot = project_to_rotation(best + 1e-300 * np.eye(3))
-        axis_first = u * signs[:, 0, None]
-        axis_last = np.einsum("mij,mj->mi", home_rot, e * signs[:, 1, None])
-        out.append((np.stack([axis_first, axis_last], axis=1), home_rot, np.array([first, 1 - first])))
+        order = np.array([first, 1 - first])
+        th = np.ascontiguousarray(theta[:, order])
+        s_first, _ = _angle_line(angle_first, th[:, 0], weight)
+        s_last, _ = _angle_line(angle_last, th[:, 1], weight)
+        # a negative scale is the same joint about the opposite axis: keep scales positive
+        sign_f = np.where(s_first < 0, -1.0, 1.0)
+        sign_l = np.where(s_last < 0, -1.0, 1.0)
+        scales = np.stack([np.abs(s_first), np.abs(s_last)], axis=1)
+        beta = _tensor_basis(np.ones((m, 2), dtype=bool), scales, th)  # (m, 9, n)
+        moment = ((beta * weight[:, None, :]) @ np.swapaxes(rot, 1, 2)).reshape(m, 3, 3, 3, 3)
+        # sum_i R_u(a_1)^T R_i R_e(a_2)^T = sum_ab G_a M_ab H_b, G = (P, Q, -S) in the basis (1, cos, sin)
+        g_terms = [pu, qu, -su * sign_f[:, None, None]]
+        h_terms = [pe, qe, -se * sign_l[:, None, None]]
+        total = sum(g_terms[a] @ moment[:, a, b] @ h_terms[b] for a in range(3) for b in range(3))
+        assert isinstance(total, np.ndarray)
+        home_rot = project_to_rotation(total + 1e-300 * np.eye(3))
+        axes = np.stack([u * sign_f[:, None], np.einsum("mij,mj->mi", home_rot, e * sign_l[:, None])], axis=1)
+        out.append((axes, scales, home_rot, order))
     return out
 
 
-def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot_obs: np.ndarray, trans_obs: np.ndarray,
+def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.ndarray, trans: np.ndarray,
                     weight: np.ndarray, guess: np.ndarray) -> list[tuple[_State, np.ndarray]]:
-    """Starting states of every chain order to try: ``[(state (m models), order (k,))]``."""
-    m, n, k = theta.shape
+    """Starting states of every chain order to try: ``[(state (m models), order (k,))]``, from
+    displacements ``theta (m, k, n)`` per action column, rotations ``(m, 9, n)``, translations
+    ``(m, 3, n)``."""
+    m, k, n = theta.shape
     revolute_cols = np.array([kd is JointKind.REVOLUTE for kd in kinds], dtype=bool)
     if k == 0:
-        return [(_init_rigid(rot_obs, trans_obs, weight), np.zeros(0, dtype=np.intp))]
+        return [(_init_rigid(rot, trans, weight), np.zeros(0, dtype=np.intp))]
     if k == 1:
         rev = np.broadcast_to(revolute_cols, (m, 1))
         if revolute_cols[0]:
-            axis, scale, home_rot = _init_revolute_rotation(rot_obs, weight, theta[..., 0])
-            state = _init_translation(home_rot, axis[:, None], rev, scale[:, None, None] * theta, theta, trans_obs,
-                                      weight)
-            state.scale[:] = scale[:, None]
+            axis, scale, home_rot = _init_revolute_rotation(rot, weight, theta[:, 0])
+            state = _init_translation(home_rot, axis[:, None], rev, scale[:, None], theta, trans, weight)
         else:
-            state = _init_translation(_chordal_mean(rot_obs, weight), np.zeros((m, 1, 3)), rev, theta, theta,
-                                      trans_obs, weight)
+            state = _init_translation(_chordal_mean(rot, weight), np.zeros((m, 1, 3)), rev, np.ones((m, 1)), theta,
+                                      trans, weight)
         return [(state, np.zeros(1, dtype=np.intp))]
     if k != 2:
         raise KinematicInputError(f"chains of {k} joints are not supported yet (k = 0, 1, 2); "
                                   "fit sub-chains of at most two actions")
     out = []
     if revolute_cols.all():
-        for axes, home_rot, order in _init_revolute_pair(rot_obs, weight, theta, guess):
-            th = theta[..., order]
-            g = guess[:, order]
-            state = _init_translation(home_rot, axes, np.ones((m, 2), dtype=bool), g[:, None, :] * th, th,
-                                      trans_obs, weight)
-            state.scale[:] = g
-            out.append((state, order))
+        for axes, scales, home_rot, order in _init_revolute_pair(rot, weight, theta):
+            out.append((_init_translation(home_rot, axes, np.ones((m, 2), dtype=bool), scales,
+                                          np.ascontiguousarray(theta[:, order]), trans, weight), order))
         return out
     if not revolute_cols.any():
-        state = _init_translation(_chordal_mean(rot_obs, weight), np.zeros((m, 2, 3)), np.zeros((m, 2), dtype=bool),
-                                  theta, theta, trans_obs, weight)
+        state = _init_translation(_chordal_mean(rot, weight), np.zeros((m, 2, 3)), np.zeros((m, 2), dtype=bool),
+                                  np.ones((m, 2)), theta, trans, weight)
         return [(state, np.arange(2))]
     r = int(np.flatnonzero(revolute_cols)[0])
-    axis, scale, home_rot = _init_revolute_rotation(rot_obs, weight, theta[..., r])
+    axis, scale, home_rot = _init_revolute_rotation(rot, weight, theta[:, r])
     for order in (np.array([r, 1 - r]), np.array([1 - r, r])):
-        rev = np.broadcast_to(revolute_cols[order], (m, 2))
-        th = theta[..., order]
         pos = int(np.flatnonzero(order == r)[0])
         axes = np.zeros((m, 2, 3))
         axes[:, pos] = axis
-        alpha = th.copy()
-        alpha[..., pos] *= scale[:, None]
-        state = _init_translation(home_rot, axes, rev, alpha, th, trans_obs, weight)
-        state.scale[:, pos] = scale
-        out.append((state, order))
+        scales = np.ones((m, 2))
+        scales[:, pos] = scale
+        out.append((_init_translation(home_rot, axes, np.broadcast_to(revolute_cols[order], (m, 2)), scales,
+                                      np.ascontiguousarray(theta[:, order]), trans, weight), order))
     return out
 
 
@@ -1110,10 +1118,12 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     p = n_params(kind_tuple)
     need = math.ceil(p / 6) + 1 if min_rows is None else int(min_rows)
     guess = _scale_guess(scale_guess, k, m)
-    rot_obs = np.where(mask_arr[..., None, None], z[..., :3, :3], np.eye(3))
-    trans_obs = np.where(mask_arr[..., None], z[..., :3, 3], 0.0)
-    target = np.swapaxes((np.concatenate([rot_obs, trans_obs[..., None]], axis=-1) * _output_whitening(obj)
-                          ).reshape(m, n, 12), 1, 2).copy()  # (m, 12, n): samples last
+    # [R | t] entries row-major with samples last (m, 12, n); unseen rows become the identity
+    observed = np.ascontiguousarray(np.swapaxes(np.where(mask_arr[..., None, None], z, np.eye(4))[..., :3, :]
+                                                .reshape(m, n, 12), 1, 2))
+    rot_obs = np.ascontiguousarray(observed[:, _ROTATION_ROWS])
+    trans_obs = np.ascontiguousarray(observed[:, _TRANSLATION_ROWS])
+    target = observed * np.tile(_output_whitening(obj), 3)[:, None]
     used = base_weight > 0
     n_rows = used.sum(1)
     reasons = [""] * m
@@ -1150,8 +1160,8 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
             if init is not None:
                 starts = [(_warm_state(init, m).take(idx), None)]
             else:
-                starts = list(_initial_states(kind_tuple, theta_cols[idx], rot_obs[idx], trans_obs[idx],
-                                              base_weight[idx], guess[idx]))
+                starts = list(_initial_states(kind_tuple, np.ascontiguousarray(np.swapaxes(theta_cols[idx], 1, 2)),
+                                              rot_obs[idx], trans_obs[idx], base_weight[idx], guess[idx]))
             states, orders, owners = [], [], []
             for start, start_order in starts:
                 states.append(start)
