@@ -73,6 +73,9 @@ _CHI3_MEDIAN = 1.5382  # median of a chi distribution with 3 degrees of freedom
 # the data do not determine (the pseudo-inverse drops them; a model that needs one is degenerate).
 _RANK_RTOL = 1e-10
 _MAX_DAMPING = 1e10
+# A model whose residual variance factor exceeds this is a misfit; it gets this many iterations.
+_MISFIT_FACTOR = 9.0
+_MISFIT_ITERATIONS = 3
 # Per-sample values a chunk of the optimiser's batch may hold (about 4 MB of float64).
 _CHUNK_VALUES = 500_000
 
@@ -149,7 +152,11 @@ class KinematicFit:
     n_rows: np.ndarray
     """``(m,)`` int: training samples used (mask and positive weight)."""
     cost: np.ndarray
-    """``(m,)`` final robust cost ``1/2 sum_rows w 6 f^2 rho(z^2 / (6 f^2))`` (whitened units)."""
+    """``(m,)`` final robust cost ``1/2 sum_rows w 6 f^2 rho(z^2 / (6 f^2))`` (whitened units) of
+    what the model predicts (its rigid mean if it is not usable)."""
+    fitted_cost: np.ndarray
+    """``(m,)`` robust cost of the kind's own fit, before a model that is not usable fell back to
+    its rigid mean (NaN if it was never fitted): evidence that an action moves a pair at all."""
     chi2: np.ndarray
     """``(m,)`` ``sum_rows w z^2``: the unrobust whitened residual sum at the solution."""
     log_likelihood: np.ndarray
@@ -505,10 +512,13 @@ class _Objective:
 class _Solution:
     state: _State
     cost: np.ndarray  # (m,)
-    hessian: np.ndarray  # (m, P, P) whitened J^T W J at the solution (IRLS weights)
+    hessian: np.ndarray  # (m, P, P) whitened J^T W J at (or one negligible step before) the solution
     irls_chi2: np.ndarray  # (m,) sum w rho' z^2
     converged: np.ndarray
     iterations: np.ndarray
+    z2: np.ndarray  # (m, n) whitened squared residual per sample at the solution
+    angle: np.ndarray  # (m, n) rotation error (rad)
+    distance: np.ndarray  # (m, n) translation error (m)
 
 
 # the 12 outputs of a [R | t] 3x4 block, row-major: which are rotation entries
@@ -764,7 +774,7 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
     """Robust (IRLS) Levenberg-Marquardt of ``m`` models at once, in cache-sized chunks.
 
     A model leaves the batch when the decrease its next step predicts (or, failing that, achieves)
-    is below ``tolerance (1 + cost)``, or when no damping finds a lower cost. ``owner (m,)``:
+    is below `_stop_limit`, or when no damping finds a lower cost. ``owner (m,)``:
     several starts of one model (chain orders) share an owner; a start whose cost exceeds its
     owner's best by more than ``max(25, best / 2)`` (whitened units) stops: it is not the order
     that will be kept."""
@@ -776,11 +786,21 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
     hess = np.zeros((m, p, p))
     grad = np.zeros((m, p))
     chi2 = np.zeros(m)
+    z2 = np.zeros((m, n))
+    angle = np.zeros((m, n))
+    distance = np.zeros((m, n))
+    rows = (data.weight > 0).sum(1)
+    misfit_steps = np.zeros(m, dtype=np.int64)
+
+    def keep(ids: np.ndarray, ev: _Evaluation) -> None:
+        cost[ids], z2[ids], angle[ids] = ev.cost, ev.z2, ev.angle
+        distance[ids] = np.sqrt(_TRANSLATION_ENTRIES @ (ev.residual * ev.residual)) * obj.sigma_t
+
     evaluations = []
     for chunk in _chunks(np.arange(m), n, k):
         evaluations.append(_evaluate(state.take(chunk), data.take(chunk), obj))
-        cost[chunk] = evaluations[-1].cost
-    active = _race(np.flatnonzero(np.isfinite(cost)), cost, owner)
+        keep(chunk, evaluations[-1])
+    active = _race(np.flatnonzero(np.isfinite(cost)), cost, owner, rows)
     reuse = active.size == m  # same chunks as above: keep their evaluations
     for j, chunk in enumerate(_chunks(active, n, k)):
         ev = evaluations[j] if reuse else _evaluate(state.take(chunk), data.take(chunk), obj)
@@ -792,7 +812,7 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
     iterations = np.zeros(m, dtype=np.int64)
     eye = np.eye(p)
     for _ in range(max_iterations):
-        active = _race(active, cost, owner)
+        active = _race(active, cost, owner, rows)
         if active.size == 0:
             break
         done = np.zeros(m, dtype=bool)
@@ -808,8 +828,10 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
                 step = np.stack([np.linalg.lstsq(a, -b, rcond=None)[0] for a, b in zip(system, g)])
             # decrease the quadratic model predicts: -(g.step + step.H.step / 2)
             predicted = -np.einsum("mp,mp->m", g, step) - 0.5 * np.einsum("mp,mpq,mq->m", step, h, step)
-            limit = tolerance * (1.0 + cost[chunk])
-            finished = (predicted <= limit) & (damping[chunk] <= 1e-2)
+            factor = _variance_factor(chi2[chunk], rows[chunk], p)
+            misfit_steps[chunk] += factor > _MISFIT_FACTOR
+            finished = ((predicted <= _stop_limit(cost[chunk], factor, tolerance)) & (damping[chunk] <= 1e-2)) | \
+                (misfit_steps[chunk] > _MISFIT_ITERATIONS)
             done[chunk[finished]] = True
             go = np.flatnonzero(~finished)
             if not go.size:
@@ -828,23 +850,55 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
                 pick = np.flatnonzero(better)
                 decrease = cost[accepted] - trial_ev.cost[pick]
                 state.assign(accepted, trial.take(pick))
-                cost[accepted] = trial_ev.cost[pick]
-                hess[accepted], grad[accepted], chi2[accepted] = _normal_equations(
-                    state.take(accepted), sub.take(pick), obj, trial_ev.take(pick))
-                done[accepted[decrease <= tolerance * (1.0 + cost[accepted])]] = True
+                keep(accepted, trial_ev.take(pick))
+                # after a negligible step the normal equations are those of the previous point
+                # (they serve the covariance only): do not recompute them
+                small = decrease <= _stop_limit(cost[accepted], _variance_factor(chi2[accepted], rows[accepted], p),
+                                                tolerance)
+                done[accepted[small]] = True
+                more = np.flatnonzero(~small)
+                if more.size:
+                    hess[accepted[more]], grad[accepted[more]], chi2[accepted[more]] = _normal_equations(
+                        state.take(accepted[more]), sub.take(pick[more]), obj, trial_ev.take(pick[more]))
         converged |= done
         active = active[~done[active]]
-    return _Solution(state, cost, hess, chi2, converged, iterations)
+    return _Solution(state, cost, hess, chi2, converged, iterations, z2, angle, distance)
 
 
-def _race(active: np.ndarray, cost: np.ndarray, owner: np.ndarray | None) -> np.ndarray:
-    """The active starts still in the race: within ``max(25, best / 2)`` of their owner's best cost."""
+def _variance_factor(chi2: np.ndarray, rows: np.ndarray, n_slots: int) -> np.ndarray:
+    """IRLS ``chi^2`` per degree of freedom: 1 for residuals at the given noise."""
+    return chi2 / np.maximum(6 * rows - n_slots, 1)
+
+
+def _stop_limit(cost: np.ndarray, factor: np.ndarray, tolerance: float) -> np.ndarray:
+    """Cost decrease below which a model has converged.
+
+    In whitened units the decrease of a Gauss-Newton step is half its squared length in standard
+    errors (for a residual variance factor ``s^2`` of 1), so ``tolerance = 1e-4`` stops at steps of
+    about 1.4 % of a standard error: the limit is ``tolerance max(1, s^2)``. A misfit (``s^2 > 9``,
+    residuals over three times the given noise: a pair moved by actions outside the subset) stops
+    at ``1e-3`` of its cost, or after `_MISFIT_ITERATIONS`: its exact minimum does not matter,
+    and in the L1-like regime of a robust loss it would creep for dozens of iterations."""
+    return np.where(factor > _MISFIT_FACTOR, 1e-3 * cost, tolerance * np.maximum(1.0, factor))
+
+
+def _race(active: np.ndarray, cost: np.ndarray, owner: np.ndarray | None, rows: np.ndarray) -> np.ndarray:
+    """The active starts still in the race: within ``max(25, best / 2)`` of their owner's best cost;
+    if even the best is a misfit (a cost over `_MISFIT_FACTOR` times that of residuals at the noise,
+    about 3 per row) only the best: the pair is not this subset's, its order does not matter."""
     if owner is None or not active.size:
         return active
     best = np.full(int(owner.max()) + 1, np.inf)
-    np.minimum.at(best, owner, np.where(np.isfinite(cost), cost, np.inf))
+    finite = np.where(np.isfinite(cost), cost, np.inf)
+    np.minimum.at(best, owner, finite)
     lead = best[owner[active]]
-    return active[cost[active] <= lead + np.maximum(25.0, 0.5 * lead)]
+    keep = cost[active] <= lead + np.maximum(25.0, 0.5 * lead)
+    misfit = lead > _MISFIT_FACTOR * 3.0 * rows[active]
+    first = np.zeros(active.size, dtype=bool)
+    is_best = np.flatnonzero(finite[active] <= lead)
+    _, pos = np.unique(owner[active][is_best], return_index=True)
+    first[is_best[pos]] = True
+    return active[np.where(misfit, first, keep)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -892,11 +946,13 @@ def _init_revolute_rotation(rot: np.ndarray, weight: np.ndarray, theta: np.ndarr
     return axis, slope * flip, home_rot
 
 
-def _angle_line(angle: np.ndarray, theta: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _angle_line(angle: np.ndarray, theta: np.ndarray, weight: np.ndarray, order: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Slope and offset ``(m,)`` of ``angle ~ offset + slope theta`` (``(m, n)``, weighted least
-    squares) after unwrapping the angles in the order of the command."""
-    used = weight > 0
-    order = np.argsort(np.where(used, theta, np.inf), axis=1, kind="stable")
+    squares) after unwrapping the angles in the order of the command (``order``: that sort, if
+    known; rows of zero weight last)."""
+    if order is None:
+        order = np.argsort(np.where(weight > 0, theta, np.inf), axis=1, kind="stable")
     angle_sorted = np.unwrap(np.take_along_axis(angle, order, axis=1), axis=1)
     th = np.take_along_axis(theta, order, axis=1)
     w = np.take_along_axis(weight, order, axis=1)
@@ -1007,11 +1063,15 @@ def _init_revolute_pair(rot: np.ndarray, weight: np.ndarray, theta: np.ndarray
     pu, qu, su = _rotation_terms(u)
     pe, qe, se = _rotation_terms(e)
     out = []
+    lines = {}
+    for col in (0, 1):
+        ranks = np.argsort(np.where(weight > 0, theta[:, col], np.inf), axis=1, kind="stable")
+        lines[col] = (_angle_line(angle_first, theta[:, col], weight, ranks)[0],
+                      _angle_line(angle_last, theta[:, col], weight, ranks)[0])
     for first in (0, 1):
         order = np.array([first, 1 - first])
         th = np.ascontiguousarray(theta[:, order])
-        s_first, _ = _angle_line(angle_first, th[:, 0], weight)
-        s_last, _ = _angle_line(angle_last, th[:, 1], weight)
+        s_first, s_last = lines[first][0], lines[1 - first][1]
         # a negative scale is the same joint about the opposite axis: keep scales positive
         sign_f = np.where(s_first < 0, -1.0, 1.0)
         sign_l = np.where(s_last < 0, -1.0, 1.0)
@@ -1030,7 +1090,7 @@ def _init_revolute_pair(rot: np.ndarray, weight: np.ndarray, theta: np.ndarray
 
 
 def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.ndarray, trans: np.ndarray,
-                    weight: np.ndarray, guess: np.ndarray) -> list[tuple[_State, np.ndarray]]:
+                    weight: np.ndarray) -> list[tuple[_State, np.ndarray]]:
     """Starting states of every chain order to try: ``[(state (m models), order (k,))]``, from
     displacements ``theta (m, k, n)`` per action column, rotations ``(m, 9, n)``, translations
     ``(m, 3, n)``."""
@@ -1079,9 +1139,8 @@ def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nda
 
 def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: float, sigma_r: float,
                   mask: Any = None, weights: Any = None, loss: RobustLoss | str = RobustLoss.SOFT_L1,
-                  f_scale: float = 2.0, scale_guess: Sequence[float] | None = None, min_rows: int | None = None,
-                  init: KinematicFit | None = None, max_iterations: int = 50, tolerance: float = 1e-6
-                  ) -> KinematicFit:
+                  f_scale: float = 2.0, min_rows: int | None = None, init: KinematicFit | None = None,
+                  max_iterations: int = 50, tolerance: float = 1e-4) -> KinematicFit:
     """Fit ``m`` kinematic local models of one kind tuple by robust Levenberg-Marquardt.
 
     ``X``: ``(n, k)`` commands of the action subset at the training steps, shared by all models,
@@ -1091,9 +1150,7 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     is the rigid model). ``sigma_t`` (m) and ``sigma_r`` (rad): per-axis noise of a relative pose,
     the residuals' scale. ``weights``: optional ``(m, n)`` non-negative per-sample weights (e.g. the
     inverse variance ratio of an observation). ``loss``/``f_scale``: the robust loss and where it
-    bends (`RobustLoss`). ``scale_guess``: per action column, the magnitude of a revolute joint's
-    scale at the start of a two-revolute chain (default 1: commands in radians; single joints and
-    chains with a prismatic joint estimate it from the data). ``min_rows``: rows a model needs
+    bends (`RobustLoss`). ``min_rows``: rows a model needs
     (default: ``ceil(n_params / 6) + 1``, i.e. more residuals than parameters plus one sample).
     ``init``: a previous fit of the same kinds (``m`` or 1 models) to start from; its chain
     order and reference are kept (the online monitor's refit after one more sample).
@@ -1109,15 +1166,23 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     cost is kept.
     """
     kind_tuple = _parse_kinds(kinds)
-    k = len(kind_tuple)
     obj = _objective(sigma_t, sigma_r, loss, f_scale)
-    x, z, mask_arr, base_weight = _validate(X, Z, mask, weights, k)
-    m, n = mask_arr.shape
+    x, z, mask_arr, base_weight = _validate(X, Z, mask, weights, len(kind_tuple))
     if max_iterations < 0 or not (tolerance > 0):
         raise KinematicInputError(f"max_iterations must be >= 0 and tolerance > 0; got {max_iterations}, {tolerance}")
+    return _fit(x, z, mask_arr, base_weight, kind_tuple, obj, min_rows=min_rows, init=init,
+                max_iterations=max_iterations, tolerance=tolerance)
+
+
+def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.ndarray, kind_tuple: tuple[JointKind, ...],
+         obj: _Objective, *, min_rows: int | None, init: KinematicFit | None, max_iterations: int, tolerance: float,
+         preset: Sequence[str] | None = None) -> KinematicFit:
+    """`fit_kinematic` on validated arrays (``x (m, n, k)``); ``preset``: reasons that mark models
+    not usable before fitting (they get their rigid mean only)."""
+    k = len(kind_tuple)
+    m, n = mask_arr.shape
     p = n_params(kind_tuple)
     need = math.ceil(p / 6) + 1 if min_rows is None else int(min_rows)
-    guess = _scale_guess(scale_guess, k, m)
     # [R | t] entries row-major with samples last (m, 12, n); unseen rows become the identity
     observed = np.ascontiguousarray(np.swapaxes(np.where(mask_arr[..., None, None], z, np.eye(4))[..., :3, :]
                                                 .reshape(m, n, 12), 1, 2))
@@ -1126,7 +1191,7 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     target = observed * np.tile(_output_whitening(obj), 3)[:, None]
     used = base_weight > 0
     n_rows = used.sum(1)
-    reasons = [""] * m
+    reasons = [""] * m if preset is None else list(preset)
     for i in np.flatnonzero(n_rows < need):
         reasons[i] = f"{n_rows[i]} rows, a {p}-parameter model needs at least {need}"
     if k:
@@ -1154,6 +1219,7 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     irls_chi2 = np.zeros(m)
     converged = np.zeros(m, dtype=bool)
     iterations = np.zeros(m, dtype=np.int64)
+    z2, angle, distance = np.zeros((m, n)), np.zeros((m, n)), np.zeros((m, n))  # per-sample errors at the end
     with single_blas_thread():
         if idx.size:
             starts: list[tuple[_State, np.ndarray | None]]
@@ -1161,7 +1227,7 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
                 starts = [(_warm_state(init, m).take(idx), None)]
             else:
                 starts = list(_initial_states(kind_tuple, np.ascontiguousarray(np.swapaxes(theta_cols[idx], 1, 2)),
-                                              rot_obs[idx], trans_obs[idx], base_weight[idx], guess[idx]))
+                                              rot_obs[idx], trans_obs[idx], base_weight[idx]))
             states, orders, owners = [], [], []
             for start, start_order in starts:
                 states.append(start)
@@ -1184,6 +1250,8 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
             order[idx] = batch_order[keep]
             hessian[idx], cost[idx], irls_chi2[idx] = sol.hessian[keep], sol.cost[keep], sol.irls_chi2[keep]
             converged[idx], iterations[idx] = sol.converged[keep], sol.iterations[keep]
+            z2[idx], angle[idx], distance[idx] = sol.z2[keep], sol.angle[keep], sol.distance[keep]
+        fitted_cost = cost.copy()
         revolute = revolute_cols[order] if k else np.zeros((m, 0), dtype=bool)
         dof = np.maximum(6 * n_rows - p, 1)
         factor = irls_chi2 / dof
@@ -1211,18 +1279,10 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
             covariance[fallback] = 0.0
             covariance[fallback, :HOME_SLOTS, :HOME_SLOTS] = rigid_cov
             cost[fallback], converged[fallback], iterations[fallback] = rigid.cost, rigid.converged, rigid.iterations
+            z2[fallback], angle[fallback], distance[fallback] = rigid.z2, rigid.angle, rigid.distance
         state.scale[unusable] = 0.0
         empty = unusable & (n_rows == 0)
         cost[empty] = 0.0
-        stats_theta = np.take_along_axis(theta_cols, order[:, None, :], axis=2) if k else np.zeros((m, n, 0))
-        final = _Data(np.ascontiguousarray(np.swapaxes(stats_theta, 1, 2)), revolute, target, base_weight)
-        z2 = np.empty((m, n))
-        angle = np.empty((m, n))
-        distance = np.empty((m, n))
-        for chunk in _chunks(np.arange(m), n, k):
-            ev = _evaluate(state.take(chunk), final.take(chunk), obj)
-            z2[chunk], angle[chunk] = ev.z2, ev.angle
-            distance[chunk] = np.sqrt(_TRANSLATION_ENTRIES @ (ev.residual * ev.residual)) * obj.sigma_t
     chi2 = (base_weight * z2).sum(1)
     sig_t = _robust_sigma(distance, used)
     sig_r = _robust_sigma(angle, used)
@@ -1233,9 +1293,114 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
                                                                                              state.home_trans),
                         joint_frames=frames, scales=state.scale, covariance=covariance, n_params=p,
                         usable=~unusable, reasons=tuple(reasons), converged=converged, iterations=iterations,
-                        n_rows=n_rows, cost=cost, chi2=chi2, log_likelihood=log_lik, residual_sigma_t=sig_t,
+                        n_rows=n_rows, cost=cost, fitted_cost=fitted_cost, chi2=chi2, log_likelihood=log_lik, residual_sigma_t=sig_t,
                         residual_sigma_r=sig_r, sigma_t=obj.sigma_t, sigma_r=obj.sigma_r, loss=obj.loss,
                         f_scale=obj.f_scale)
+
+
+@dataclass(frozen=True)
+class SubsetFits:
+    """Kinematic local models of every requested action subset of one candidate set (`fit_subsets`)."""
+
+    fits: dict[tuple[int, ...], KinematicFit]
+    """Per action subset (action columns, ascending), the ``m`` models of the candidate pairs."""
+    kinds: dict[int, JointKind]
+    """The joint kind decided (or given) for each action column that occurs in a subset."""
+    moves: np.ndarray
+    """``(J, m)`` bool: action column ``j`` measurably moves pair ``i`` (one of its single-joint fits,
+    usable or not, lowers the robust cost below the rigid model's by more than ``relevance``)."""
+
+
+def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma_t: float, sigma_r: float,
+                mask: Any = None, weights: Any = None, loss: RobustLoss | str = RobustLoss.SOFT_L1,
+                f_scale: float = 2.0, kinds: Mapping[int, JointKind | str] | None = None, relevance: float = 12.5,
+                max_iterations: int = 50, tolerance: float = 1e-4) -> SubsetFits:
+    """Fit the models of every action subset (sizes 0, 1, 2) of ``m`` candidate pairs, batched.
+
+    ``actions (n, J)``: all commands; ``Z (m, n, 4, 4)``, ``mask``, ``weights``, ``loss``, ``sigma_*``
+    as in `fit_kinematic`; ``subsets``: tuples of action columns. The work is cut by two decisions:
+
+    - each joint has one kind for every pair: its single-action models are fitted as revolute and
+      as prismatic (all pairs and joints in one batch per kind) and `decide_joint_kind` picks the
+      lower summed BIC, unless ``kinds`` gives it;
+    - a two-action model is fitted only for pairs that both its joints move measurably
+      (``moves``: a single-joint fit whose robust cost is ``relevance`` below the rigid model's,
+      about ``chi^2 = 25`` for 3-5 extra parameters). The others are not usable ("action j does not
+      move the pair") and predict their rigid mean: a pair one of whose joints does not move it is
+      explained by the smaller subset, which is a candidate of its own.
+
+    The two-action models of all subsets of one kind tuple are fitted in one batch (commands per
+    model). Raises `KinematicInputError` for a subset of more than two actions."""
+    obj = _objective(sigma_t, sigma_r, loss, f_scale)
+    try:
+        a = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise KinematicInputError(f"actions must be a numeric array ({exc})") from None
+    if a.ndim != 2:
+        raise KinematicInputError(f"actions must be (n, J) commands; got shape {a.shape}")
+    n_joints = a.shape[1]
+    wanted = []
+    for subset in subsets:
+        cols = tuple(sorted(int(c) for c in subset))
+        if len(set(cols)) != len(cols) or any(not 0 <= c < n_joints for c in cols):
+            raise KinematicInputError(f"subset {tuple(subset)} must hold distinct action columns in 0..{n_joints - 1}")
+        if len(cols) > 2:
+            raise KinematicInputError(f"subset {cols} has {len(cols)} actions; fit_subsets fits subsets of at most 2")
+        wanted.append(cols)
+    _, z, mask_arr, base_weight = _validate(a[:, :0], Z, mask, weights, 0)
+    m, n = mask_arr.shape
+    settings = {"min_rows": None, "init": None, "max_iterations": max_iterations, "tolerance": tolerance}
+
+    def batch(cols_per_model: Sequence[tuple[int, ...]], model_of: np.ndarray, kind_tuple: tuple[JointKind, ...],
+              preset: list[str] | None = None) -> KinematicFit:
+        x = np.stack([a[:, list(c)] for c in cols_per_model]) if kind_tuple else np.zeros((len(model_of), n, 0))
+        return _fit(x, z[model_of], mask_arr[model_of], base_weight[model_of], kind_tuple, obj, preset=preset,
+                    **settings)  # type: ignore[arg-type]
+
+    everyone = np.arange(m)
+    rigid = batch([()] * m, everyone, ())
+    joints = sorted({c for cols in wanted for c in cols})
+    given = {int(j): JointKind(kd) for j, kd in (kinds or {}).items()}
+    singles: dict[int, KinematicFit] = {}
+    decided: dict[int, JointKind] = {}
+    moves = np.zeros((n_joints, m), dtype=bool)
+    if joints:
+        model_of = np.tile(everyone, len(joints))
+        single_cols = [(j,) for j in joints for _ in range(m)]
+        per_kind = {}
+        for kind in JointKind:
+            if any(given.get(j, kind) is kind for j in joints):
+                per_kind[kind] = batch(single_cols, model_of, (kind,))
+        for pos, j in enumerate(joints):
+            part = np.arange(pos * m, (pos + 1) * m)
+            options = {kind: select(fit, part) for kind, fit in per_kind.items()}
+            if j in given:
+                decided[j] = given[j]
+            else:
+                decided[j] = decide_joint_kind(options[JointKind.REVOLUTE], options[JointKind.PRISMATIC])
+            singles[j] = options[decided[j]]
+            best = np.nanmin(np.stack([np.where(np.isfinite(f.fitted_cost), f.fitted_cost, np.inf)
+                                       for f in options.values()]), axis=0)
+            moves[j] = rigid.cost - best > relevance
+    out: dict[tuple[int, ...], KinematicFit] = {}
+    pairs = [cols for cols in dict.fromkeys(wanted) if len(cols) == 2]
+    for kind_tuple in dict.fromkeys(tuple(decided[c] for c in cols) for cols in pairs):
+        group = [cols for cols in pairs if tuple(decided[c] for c in cols) == kind_tuple]
+        preset = []
+        for cols in group:
+            for i in range(m):
+                still = [c for c in cols if not moves[c, i]]
+                preset.append(f"action column {still[0]} does not move the pair (its single-joint fit is no better "
+                              "than the rigid model)" if still else "")
+        fit = batch([cols for cols in group for _ in range(m)], np.tile(everyone, len(group)), kind_tuple, preset)
+        for g, cols in enumerate(group):
+            out[cols] = select(fit, np.arange(g * m, (g + 1) * m))
+    for cols in wanted:
+        if not cols:
+            out[cols] = rigid
+        elif len(cols) == 1:
+            out[cols] = singles[cols[0]]
+    return SubsetFits(fits={cols: out[cols] for cols in dict.fromkeys(wanted)}, kinds=decided, moves=moves)
 
 
 def _best_per_owner(owner: np.ndarray, cost: np.ndarray, m: int) -> np.ndarray:
@@ -1393,15 +1558,6 @@ def _validate(X: Any, Z: Any, mask: Any, weights: Any, k: int) -> tuple[np.ndarr
     return x, z, mask_arr, w
 
 
-def _scale_guess(scale_guess: Sequence[float] | None, k: int, m: int) -> np.ndarray:
-    if scale_guess is None:
-        return np.ones((m, k))
-    g = np.asarray(scale_guess, dtype=np.float64)
-    if g.shape != (k,) or not np.all(np.isfinite(g)) or np.any(g == 0):
-        raise KinematicInputError(f"scale_guess must be {k} finite non-zero numbers; got {scale_guess!r}")
-    return np.tile(np.abs(g), (m, 1))
-
-
 def _warm_reference(init: KinematicFit, kinds: tuple[JointKind, ...], m: int) -> np.ndarray:
     if init.kinds != kinds:
         raise KinematicInputError(f"init has kinds {[k.value for k in init.kinds]}, the fit asks for "
@@ -1544,20 +1700,30 @@ def bic(fit: KinematicFit) -> np.ndarray:
     return count * np.log(np.maximum(6 * fit.n_rows, 1)) - 2.0 * fit.log_likelihood
 
 
-def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit) -> JointKind:
-    """The kind of one action's joint for every pair: revolute iff its summed `bic` over the pairs
-    that either kind can use is lower than the prismatic one's (the fits must be of the same
-    models, ``kinds=('revolute',)`` and ``('prismatic',)``)."""
+def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within: float = 3.0) -> JointKind:
+    """The kind of one action's joint for every pair, from its single-action fits of the same
+    models as revolute and as prismatic: revolute iff its summed `bic` is the lower one over the
+    pairs that one of the kinds explains to within the noise (robust residual sigmas below
+    ``within`` times the given ones: pairs moved by this joint alone). Pairs moved by other joints
+    too say little about the kind (both fit badly). Without such a pair, the summed robust costs
+    over all pairs decide."""
     if revolute.kinds != (JointKind.REVOLUTE,) or prismatic.kinds != (JointKind.PRISMATIC,):
         raise KinematicInputError("decide_joint_kind needs a single-revolute and a single-prismatic fit")
     if revolute.n_models != prismatic.n_models:
         raise KinematicInputError(f"the fits hold {revolute.n_models} and {prismatic.n_models} models; "
                                   "fit the same pairs with both kinds")
-    either = revolute.usable | prismatic.usable
-    if not either.any():
-        return JointKind.REVOLUTE
-    diff = (bic(revolute) - bic(prismatic))[either]
-    return JointKind.REVOLUTE if float(np.sum(diff)) <= 0.0 else JointKind.PRISMATIC
+
+    def explains(fit: KinematicFit) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            return fit.usable & (fit.residual_sigma_t < within * fit.sigma_t) & \
+                (fit.residual_sigma_r < within * fit.sigma_r)
+
+    alone = explains(revolute) | explains(prismatic)
+    if alone.any():
+        diff = float(np.sum((bic(revolute) - bic(prismatic))[alone]))
+    else:
+        diff = float(np.nansum(revolute.fitted_cost - prismatic.fitted_cost))
+    return JointKind.REVOLUTE if diff <= 0.0 else JointKind.PRISMATIC
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1573,7 +1739,8 @@ def select(fit: KinematicFit, index: int | Sequence[int] | np.ndarray) -> Kinema
 
 
 _PER_MODEL = ("order", "reference", "home", "joint_frames", "scales", "covariance", "usable", "converged",
-              "iterations", "n_rows", "cost", "chi2", "log_likelihood", "residual_sigma_t", "residual_sigma_r")
+              "iterations", "n_rows", "cost", "fitted_cost", "chi2", "log_likelihood", "residual_sigma_t",
+              "residual_sigma_r")
 
 
 def to_arrays(fit: KinematicFit) -> dict[str, np.ndarray]:
