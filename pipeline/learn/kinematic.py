@@ -59,8 +59,18 @@ from typing import Any
 import numpy as np
 
 from ..errors import BodySchemaError
-from ..gp import HeldOutErrors, geodesic_angle, single_blas_thread, vector_from_transform
-from ..transforms import project_to_rotation
+from ..gp import (
+    BatchFit,
+    GPGrid,
+    HeldOutErrors,
+    fit_batch,
+    geodesic_angle,
+    predict_mean,
+    single_blas_thread,
+    transform_from_vector,
+    vector_from_transform,
+)
+from ..transforms import invert, project_to_rotation
 
 HOME_SLOTS = 6
 """Tangent slots of the home transform: body-frame translation (3, m), then rotation (3, rad)."""
@@ -1089,6 +1099,27 @@ def _init_revolute_pair(rot: np.ndarray, weight: np.ndarray, theta: np.ndarray
     return out
 
 
+def _init_revolute_peeled(rot: np.ndarray, weight: np.ndarray, theta: np.ndarray, first: int
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A two-revolute start that does not need both joints to move the pair: the single-joint
+    estimate of column ``first`` (next to ``a``; the other joint's motion counts as noise), then the
+    single-joint estimate of the other column on the rotations with the first joint turned back,
+    ``Rot(u_1, -a_1) R_i = Rot(u_2, a_2) R_home``. Same outputs as `_init_revolute_pair`."""
+    m, _, n = rot.shape
+    order = np.array([first, 1 - first])
+    th = np.ascontiguousarray(theta[:, order])
+    u1, s1, _ = _init_revolute_rotation(rot, weight, th[:, 0])
+    p, q, s = _rotation_terms(u1)
+    c, sn = np.cos(s1[:, None] * th[:, 0]), np.sin(s1[:, None] * th[:, 0])
+    back = p[..., None] + q[..., None] * c[:, None, None, :] - s[..., None] * sn[:, None, None, :]  # (m, 3, 3, n)
+    r = rot.reshape(m, 3, 3, n)
+    peeled = sum(back[:, :, j, None, :] * r[:, j, None, :, :] for j in range(3))
+    assert isinstance(peeled, np.ndarray)
+    u2, s2, home_rot = _init_revolute_rotation(peeled.reshape(m, 9, n), weight, th[:, 1])
+    scales = np.stack([s1, s2], axis=1)
+    return np.stack([u1, u2], axis=1), np.where(scales > 1e-9, scales, 1.0), home_rot, order
+
+
 def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.ndarray, trans: np.ndarray,
                     weight: np.ndarray) -> list[tuple[_State, np.ndarray]]:
     """Starting states of every chain order to try: ``[(state (m models), order (k,))]``, from
@@ -1112,7 +1143,9 @@ def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nda
                                   "fit sub-chains of at most two actions")
     out = []
     if revolute_cols.all():
-        for axes, scales, home_rot, order in _init_revolute_pair(rot, weight, theta):
+        starts = _init_revolute_pair(rot, weight, theta) + [_init_revolute_peeled(rot, weight, theta, first)
+                                                             for first in (0, 1)]
+        for axes, scales, home_rot, order in starts:
             out.append((_init_translation(home_rot, axes, np.ones((m, 2), dtype=bool), scales,
                                           np.ascontiguousarray(theta[:, order]), trans, weight), order))
         return out
@@ -1160,10 +1193,11 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     angles on the command, the centre by the linear circle fit ``t_i = (I - R_i) c + R_i t_home``;
     prismatic, the direction and scale by regressing the translations on the command; two joints,
     both orders: a revolute+prismatic chain takes the revolute joint's rotation fit and solves the
-    translations linearly for each order; two revolute joints, the axes from a linear regression of
-    the rotations on products of ``(1, cos, sin)`` of both angles (`_init_revolute_pair`); two
-    prismatic joints commute (one order). Both orders are refined in one batch and the lower robust
-    cost is kept.
+    translations linearly for each order; two revolute joints, both axes from the invariant
+    ``u^T R_i e = const`` (a 10x10 eigenproblem, no scale assumed) and the scales from the angles
+    it then exposes (`_init_revolute_pair`); two prismatic joints commute (one order). Both orders are refined in one batch and the lower robust
+    cost is kept. Two revolute joints get two more starts that do not need both to move the pair
+    (`_init_revolute_peeled`); a start far behind its model's best stops early.
     """
     kind_tuple = _parse_kinds(kinds)
     obj = _objective(sigma_t, sigma_r, loss, f_scale)
@@ -1307,8 +1341,7 @@ class SubsetFits:
     kinds: dict[int, JointKind]
     """The joint kind decided (or given) for each action column that occurs in a subset."""
     moves: np.ndarray
-    """``(J, m)`` bool: action column ``j`` measurably moves pair ``i`` (one of its single-joint fits,
-    usable or not, lowers the robust cost below the rigid model's by more than ``relevance``)."""
+    """``(J, m)`` bool: action column ``j`` moves pair ``i`` (`fit_subsets` says how this is decided)."""
 
 
 def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma_t: float, sigma_r: float,
@@ -1323,11 +1356,14 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     - each joint has one kind for every pair: its single-action models are fitted as revolute and
       as prismatic (all pairs and joints in one batch per kind) and `decide_joint_kind` picks the
       lower summed BIC, unless ``kinds`` gives it;
-    - a two-action model is fitted only for pairs that both its joints move measurably
-      (``moves``: a single-joint fit whose robust cost is ``relevance`` below the rigid model's,
-      about ``chi^2 = 25`` for 3-5 extra parameters). The others are not usable ("action j does not
-      move the pair") and predict their rigid mean: a pair one of whose joints does not move it is
-      explained by the smaller subset, which is a candidate of its own.
+    - a two-action model is fitted only for pairs that both its joints move (``moves``). A pair
+      that a single-joint model explains to within the noise (robust residual sigmas below three
+      times the given ones) is moved by that joint alone; otherwise a joint moves it if one of its
+      single-joint fits lowers the robust cost below the rigid model's by more than ``relevance``
+      (about ``chi^2 = 25`` for 3-5 extra parameters) and 2 % (what extra parameters gain by chance
+      when other joints' motion is the residual). The others are not usable ("action j does not
+      move the pair") and predict their rigid mean: such a pair is explained by a smaller subset,
+      a candidate of its own. Erring towards "moves" costs time, not models.
 
     The two-action models of all subsets of one kind tuple are fitted in one batch (commands per
     model). Raises `KinematicInputError` for a subset of more than two actions."""
@@ -1364,6 +1400,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     singles: dict[int, KinematicFit] = {}
     decided: dict[int, JointKind] = {}
     moves = np.zeros((n_joints, m), dtype=bool)
+    explained = np.zeros((n_joints, m), dtype=bool)
     if joints:
         model_of = np.tile(everyone, len(joints))
         single_cols = [(j,) for j in joints for _ in range(m)]
@@ -1381,7 +1418,12 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
             singles[j] = options[decided[j]]
             best = np.nanmin(np.stack([np.where(np.isfinite(f.fitted_cost), f.fitted_cost, np.inf)
                                        for f in options.values()]), axis=0)
-            moves[j] = rigid.cost - best > relevance
+            gain = rigid.cost - best
+            moves[j] = gain > np.maximum(relevance, 0.02 * rigid.cost)
+            explained[j] = _explains(singles[j], 3.0)
+    # a pair that one joint explains to within the noise is moved by that joint alone
+    alone = explained.any(0)
+    moves[:, alone] = explained[:, alone]
     out: dict[tuple[int, ...], KinematicFit] = {}
     pairs = [cols for cols in dict.fromkeys(wanted) if len(cols) == 2]
     for kind_tuple in dict.fromkeys(tuple(decided[c] for c in cols) for cols in pairs):
@@ -1700,6 +1742,12 @@ def bic(fit: KinematicFit) -> np.ndarray:
     return count * np.log(np.maximum(6 * fit.n_rows, 1)) - 2.0 * fit.log_likelihood
 
 
+def _explains(fit: KinematicFit, within: float) -> np.ndarray:
+    """``(m,)``: usable models whose robust residual sigmas are below ``within`` times the given ones."""
+    with np.errstate(invalid="ignore"):
+        return fit.usable & (fit.residual_sigma_t < within * fit.sigma_t) & (fit.residual_sigma_r < within * fit.sigma_r)
+
+
 def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within: float = 3.0) -> JointKind:
     """The kind of one action's joint for every pair, from its single-action fits of the same
     models as revolute and as prismatic: revolute iff its summed `bic` is the lower one over the
@@ -1713,17 +1761,72 @@ def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within
         raise KinematicInputError(f"the fits hold {revolute.n_models} and {prismatic.n_models} models; "
                                   "fit the same pairs with both kinds")
 
-    def explains(fit: KinematicFit) -> np.ndarray:
-        with np.errstate(invalid="ignore"):
-            return fit.usable & (fit.residual_sigma_t < within * fit.sigma_t) & \
-                (fit.residual_sigma_r < within * fit.sigma_r)
-
-    alone = explains(revolute) | explains(prismatic)
+    alone = _explains(revolute, within) | _explains(prismatic, within)
     if alone.any():
         diff = float(np.sum((bic(revolute) - bic(prismatic))[alone]))
     else:
         diff = float(np.nansum(revolute.fitted_cost - prismatic.fitted_cost))
     return JointKind.REVOLUTE if diff <= 0.0 else JointKind.PRISMATIC
+
+
+# ---------------------------------------------------------------------------------------------
+# a kinematic mean with a Gaussian-process correction
+
+
+@dataclass(frozen=True)
+class CorrectedFit:
+    """Kinematic models with a Gaussian process on their residual transform.
+
+    ``a_from_b(q) = kinematic(q) · C(q)``, ``C`` the GP mean of the correction ``kinematic(q_i)^-1
+    Z_i`` (a transform in frame b; its 12-vector as in `pipeline.gp`). Near the training data the
+    correction adds what the joints do not explain (encoder and gear errors, elasticity, a
+    detector's pose bias); away from it the GP reverts to its training mean, about the identity,
+    so the prediction extrapolates like the kinematic model."""
+
+    kinematic: KinematicFit
+    correction: BatchFit
+
+    @property
+    def n_models(self) -> int:
+        return self.kinematic.n_models
+
+
+def fit_correction(fit: KinematicFit, X: Any, Z: Any, *, mask: Any = None, grid: GPGrid | None = None
+                   ) -> CorrectedFit:
+    """The GP correction of ``fit`` from its training data: ``X (n, k)`` commands (shared by the
+    models), ``Z (m, n, 4, 4)`` observed ``a_from_b``, ``mask (m, n)`` (`pipeline.gp.fit_batch`
+    with ``grid``; a grid whose noise ratios reach 1e-8 lets a dense, precise data set be
+    interpolated)."""
+    x = np.asarray(X, dtype=np.float64)
+    if x.ndim == 1 and fit.n_actions == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[1] != fit.n_actions:
+        raise KinematicInputError(f"X must be (n, {fit.n_actions}) commands shared by the models; got shape {x.shape}")
+    z = np.asarray(Z, dtype=np.float64)
+    if z.shape != (fit.n_models, x.shape[0], 4, 4):
+        raise KinematicInputError(f"Z must be ({fit.n_models}, {x.shape[0]}, 4, 4); got shape {z.shape}")
+    mk = np.ones(z.shape[:2], dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if mk.shape != z.shape[:2]:
+        raise KinematicInputError(f"mask must be {z.shape[:2]}; got shape {mk.shape}")
+    observed = np.where(mk[..., None, None], z, np.eye(4))
+    correction = invert(predict(fit, x)) @ observed
+    try:
+        gp_fit = fit_batch(x, vector_from_transform(correction), mask=mk, grid=grid)
+    except ValueError as exc:
+        raise KinematicInputError(f"cannot fit the correction: {exc}") from None
+    return CorrectedFit(kinematic=fit, correction=gp_fit)
+
+
+def predict_corrected(model: CorrectedFit, X_new: Any, *, models: int | Sequence[int] | np.ndarray | None = None
+                      ) -> np.ndarray:
+    """``(m', q, 4, 4)`` ``kinematic(X_new) · C(X_new)`` at commands ``X_new (q, k)``."""
+    idx = _model_indices(model.kinematic, models)
+    x = np.asarray(X_new, dtype=np.float64)
+    if x.ndim == 1 and model.kinematic.n_actions <= 1:
+        x = x.reshape(-1, model.kinematic.n_actions)
+    base = predict(model.kinematic, x, models=idx)
+    correction = transform_from_vector(predict_mean(model.correction, x, models=idx))
+    return base @ correction
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1791,18 +1894,20 @@ def describe(fit: KinematicFit, index: int) -> dict[str, Any]:
     ``B_1``, ... and axis z)."""
     (i,) = _model_indices(fit, index)
     k = fit.n_actions
+    one = select(fit, i)
+    revolute = np.array([fit.kinds[int(c)] is JointKind.REVOLUTE for c in one.order[0]], dtype=bool)[None]
+    # the joint frames and a_from_b at command 0: the forward pass at chain displacement -reference
+    zero = -np.take_along_axis(one.reference, one.order, axis=1)[:, None, :]
+    fwd = _forward(_state_of(one), revolute, zero)
     frames = []
     joints = []
     for pos in range(k):
         col = int(fit.order[i, pos])
         kind = fit.kinds[col]
         s = float(fit.scales[i, pos])
-        frame = fit.joint_frames[i, pos].copy()
-        # move the frame to command 0: F' = F J(-s r); same axis, another point / zero angle
-        shift = -s * float(fit.reference[i, col])
-        frame = frame @ _joint_motion(kind, shift)
+        frame = _homogeneous(fwd.frames[pos][0, 0, :, :3], fwd.frames[pos][0, 0, :, 3])
         if s < 0:
-            frame = frame @ np.diag([1.0, -1.0, -1.0, 1.0])
+            frame = frame @ np.diag([1.0, -1.0, -1.0, 1.0])  # the same joint about the opposite axis
             s = -s
         axis = frame[:3, 2].copy()
         point = frame[:3, 3].copy()
@@ -1813,7 +1918,7 @@ def describe(fit: KinematicFit, index: int) -> dict[str, Any]:
         frames.append(frame)
         joints.append({"kind": kind.value, "action": col, "axis_in_a": axis.tolist(), "point_in_a": point.tolist(),
                        "scale": s})
-    home = fit.home[i]
+    home = _homogeneous(fwd.pose[0, 0, :, :3], fwd.pose[0, 0, :, 3])
     if k:
         fixed = [frames[0]] + [np.linalg.solve(frames[j], frames[j + 1]) for j in range(k - 1)] + \
             [np.linalg.solve(frames[-1], home)]
