@@ -1520,11 +1520,18 @@ def _joint_degeneracy(cov: np.ndarray, scale: np.ndarray, order: np.ndarray) -> 
 def _robust_sigma(norms: np.ndarray, used: np.ndarray) -> np.ndarray:
     """``(m,)`` robust per-axis sigma from the norms ``(m, n)`` of 3D errors on each model's used
     rows: their median divided by 1.5382, the median of a chi distribution with 3 degrees of freedom."""
-    out = np.full(norms.shape[0], np.nan)
-    has = used.any(1)
-    if has.any():
-        out[has] = np.nanmedian(np.where(used, norms, np.nan)[has], axis=1) / _CHI3_MEDIAN
-    return out
+    return _masked_median(norms, used) / _CHI3_MEDIAN
+
+
+def _masked_median(values: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """``(m,)`` median of each row of ``values (m, n)`` over its ``used`` entries (NaN if none);
+    a sort, where `numpy.nanmedian` goes through masked arrays and costs milliseconds."""
+    ordered = np.sort(np.where(used, values, np.inf), axis=1)
+    count = used.sum(1)
+    rows = np.arange(values.shape[0])
+    lo = ordered[rows, np.maximum(count - 1, 0) // 2]
+    hi = ordered[rows, np.minimum(count // 2, values.shape[1] - 1)]
+    return np.where(count > 0, 0.5 * (lo + hi), np.nan)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1725,11 +1732,7 @@ def heldout_errors(fit: KinematicFit, X_test: Any, Z_test: Any, *, mask: Any = N
             return np.where(count > 0, np.where(mk, v, 0.0).sum(1) / np.maximum(count, 1), np.nan)
 
         def median(v: np.ndarray) -> np.ndarray:
-            out = np.full(v.shape[0], np.nan)
-            has = count > 0
-            if has.any():
-                out[has] = np.nanmedian(np.where(mk, v, np.nan)[has], axis=1)
-            return out
+            return _masked_median(v, mk)
 
         return KinematicHeldOutErrors(translation=mean(trans), rotation=mean(rot), eq6=mean(eq6), n_samples=count,
                                       median_translation=median(trans), median_rotation=median(rot))
