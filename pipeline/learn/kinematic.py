@@ -85,7 +85,7 @@ _RANK_RTOL = 1e-10
 _MAX_DAMPING = 1e10
 # A model whose residual variance factor exceeds this is a misfit; it gets this many iterations.
 _MISFIT_FACTOR = 9.0
-_MISFIT_ITERATIONS = 3
+_MISFIT_ITERATIONS = 2
 # Per-sample values a chunk of the optimiser's batch may hold (about 4 MB of float64).
 _CHUNK_VALUES = 500_000
 
@@ -1210,9 +1210,10 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
 
 def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.ndarray, kind_tuple: tuple[JointKind, ...],
          obj: _Objective, *, min_rows: int | None, init: KinematicFit | None, max_iterations: int, tolerance: float,
-         preset: Sequence[str] | None = None) -> KinematicFit:
+         preset: Sequence[str] | None = None, rigid_fit: KinematicFit | None = None) -> KinematicFit:
     """`fit_kinematic` on validated arrays (``x (m, n, k)``); ``preset``: reasons that mark models
-    not usable before fitting (they get their rigid mean only)."""
+    not usable before fitting (they get their rigid mean only); ``rigid_fit``: the rigid models of
+    the same ``m`` pairs and rows, to take a fallback from instead of fitting it again."""
     k = len(kind_tuple)
     m, n = mask_arr.shape
     p = n_params(kind_tuple)
@@ -1301,7 +1302,14 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
                 reasons[i] = joint_reasons[i]
         unusable = np.array([bool(r) for r in reasons], dtype=bool)
         fallback = np.flatnonzero(unusable & (n_rows > 0))
-        if fallback.size:
+        if fallback.size and rigid_fit is not None:
+            state.home_rot[fallback] = rigid_fit.home[fallback, :3, :3]
+            state.home_trans[fallback] = rigid_fit.home[fallback, :3, 3]
+            covariance[fallback] = 0.0
+            covariance[fallback, :HOME_SLOTS, :HOME_SLOTS] = rigid_fit.covariance[fallback]
+            cost[fallback], converged[fallback] = rigid_fit.cost[fallback], rigid_fit.converged[fallback]
+            iterations[fallback] = rigid_fit.iterations[fallback]
+        elif fallback.size:
             rigid = _levenberg_marquardt(
                 _init_rigid(rot_obs[fallback], trans_obs[fallback], base_weight[fallback]),
                 _Data(np.zeros((fallback.size, 0, n)), np.zeros((fallback.size, 0), dtype=bool), target[fallback],
@@ -1320,6 +1328,10 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
     chi2 = (base_weight * z2).sum(1)
     sig_t = _robust_sigma(distance, used)
     sig_r = _robust_sigma(angle, used)
+    if rigid_fit is not None and fallback.size:
+        chi2[fallback] = rigid_fit.chi2[fallback]
+        sig_t[fallback] = rigid_fit.residual_sigma_t[fallback]
+        sig_r[fallback] = rigid_fit.residual_sigma_r[fallback]
     log_lik = -cost - 0.5 * n_rows * (3 * math.log(2 * math.pi * obj.sigma_t**2)
                                       + 3 * math.log(2 * math.pi * obj.sigma_r**2))
     frames = _homogeneous(state.frame_rot, state.frame_origin)
@@ -1346,7 +1358,7 @@ class SubsetFits:
 
 def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma_t: float, sigma_r: float,
                 mask: Any = None, weights: Any = None, loss: RobustLoss | str = RobustLoss.SOFT_L1,
-                f_scale: float = 2.0, kinds: Mapping[int, JointKind | str] | None = None, relevance: float = 12.5,
+                f_scale: float = 2.0, kinds: Mapping[int, JointKind | str] | None = None, relevance: float = 10.0,
                 max_iterations: int = 50, tolerance: float = 1e-4) -> SubsetFits:
     """Fit the models of every action subset (sizes 0, 1, 2) of ``m`` candidate pairs, batched.
 
@@ -1358,12 +1370,13 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
       lower summed BIC, unless ``kinds`` gives it;
     - a two-action model is fitted only for pairs that both its joints move (``moves``). A pair
       that a single-joint model explains to within the noise (robust residual sigmas below three
-      times the given ones) is moved by that joint alone; otherwise a joint moves it if one of its
-      single-joint fits lowers the robust cost below the rigid model's by more than ``relevance``
-      (about ``chi^2 = 25`` for 3-5 extra parameters) and 2 % (what extra parameters gain by chance
-      when other joints' motion is the residual). The others are not usable ("action j does not
-      move the pair") and predict their rigid mean: such a pair is explained by a smaller subset,
-      a candidate of its own. Erring towards "moves" costs time, not models.
+      times the given ones) is moved by that joint alone; otherwise a joint moves it if the F
+      statistic of its first-order effect (`_motion_statistics`: a linear regression of the pair's
+      whitened 12-vector on ``(cos q, sin q, q)`` of every command, tested per command and entry)
+      exceeds ``relevance``. The
+      other two-action models are not usable ("action j does not move the pair") and predict their
+      rigid mean: such a pair is explained by a smaller subset, a candidate of its own. Erring
+      towards "moves" costs time, not models.
 
     The two-action models of all subsets of one kind tuple are fitted in one batch (commands per
     model). Raises `KinematicInputError` for a subset of more than two actions."""
@@ -1387,11 +1400,14 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     m, n = mask_arr.shape
     settings = {"min_rows": None, "init": None, "max_iterations": max_iterations, "tolerance": tolerance}
 
+    rigid: KinematicFit | None = None
+
     def batch(cols_per_model: Sequence[tuple[int, ...]], model_of: np.ndarray, kind_tuple: tuple[JointKind, ...],
               preset: list[str] | None = None) -> KinematicFit:
         x = np.stack([a[:, list(c)] for c in cols_per_model]) if kind_tuple else np.zeros((len(model_of), n, 0))
+        fallback = None if rigid is None else select(rigid, model_of)
         return _fit(x, z[model_of], mask_arr[model_of], base_weight[model_of], kind_tuple, obj, preset=preset,
-                    **settings)  # type: ignore[arg-type]
+                    rigid_fit=fallback, **settings)  # type: ignore[arg-type]
 
     everyone = np.arange(m)
     rigid = batch([()] * m, everyone, ())
@@ -1416,11 +1432,9 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
             else:
                 decided[j] = decide_joint_kind(options[JointKind.REVOLUTE], options[JointKind.PRISMATIC])
             singles[j] = options[decided[j]]
-            best = np.nanmin(np.stack([np.where(np.isfinite(f.fitted_cost), f.fitted_cost, np.inf)
-                                       for f in options.values()]), axis=0)
-            gain = rigid.cost - best
-            moves[j] = gain > np.maximum(relevance, 0.02 * rigid.cost)
             explained[j] = _explains(singles[j], 3.0)
+        moves = _motion_statistics(a, z, base_weight, obj) > relevance
+        moves[[j for j in range(n_joints) if j not in decided]] = False
     # a pair that one joint explains to within the noise is moved by that joint alone
     alone = explained.any(0)
     moves[:, alone] = explained[:, alone]
@@ -1443,6 +1457,36 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
         elif len(cols) == 1:
             out[cols] = singles[cols[0]]
     return SubsetFits(fits={cols: out[cols] for cols in dict.fromkeys(wanted)}, kinds=decided, moves=moves)
+
+
+def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, obj: _Objective) -> np.ndarray:
+    """``(J, m)`` evidence that command ``j`` moves pair ``i``: the largest over the 12 whitened
+    entries of ``Z (m, n, 4, 4)`` of the partial F statistic of ``j``'s first-order features
+    ``(cos q_j, sin q_j, q_j)`` in a weighted linear regression on those of all commands (3 and
+    ``rows - 1 - 3 J`` degrees of freedom). Linear, so it does not depend on a nonlinear fit
+    converging; the other commands' first-order motion is regressed out, so a joint shows even
+    when another one moves the pair far more."""
+    m, n = weight.shape
+    n_cmd = actions.shape[1]
+    y = np.swapaxes(np.where(weight[..., None, None] > 0, z, np.eye(4))[..., :3, :].reshape(m, n, 12), 1, 2)
+    y = y * np.tile(_output_whitening(obj), 3)[:, None]  # (m, 12, n)
+    features = np.concatenate([np.ones((1, n)), np.cos(actions.T), np.sin(actions.T), actions.T])  # (1 + 3J, n)
+    width = features.shape[0]
+    fw = features[None] * weight[:, None, :]
+    gram = fw @ features.T
+    gram = gram + 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / width * np.eye(width)
+    rhs = fw @ np.swapaxes(y, 1, 2)  # (m, F, 12)
+    inverse = np.linalg.inv(gram)
+    coef = inverse @ rhs
+    rss = np.maximum(np.einsum("mn,mon->mo", weight, y * y) - np.einsum("mfo,mfo->mo", rhs, coef), 1e-300)  # (m, 12)
+    dof = np.maximum((weight > 0).sum(1) - width, 1)
+    out = np.zeros((n_cmd, m))
+    for j in range(n_cmd):
+        block = np.array([1 + j, 1 + n_cmd + j, 1 + 2 * n_cmd + j])
+        c = coef[:, block]  # (m, 3, 12)
+        wald = np.einsum("mfo,mfg,mgo->mo", c, np.linalg.inv(inverse[:, block][:, :, block]), c)
+        out[j] = np.max((wald / 3.0) / (rss / dof[:, None]), axis=1)
+    return np.where((weight > 0).sum(1) > width, out, np.inf)  # too few rows to tell: assume it moves
 
 
 def _best_per_owner(owner: np.ndarray, cost: np.ndarray, m: int) -> np.ndarray:
