@@ -35,18 +35,37 @@ Residuals, per sample: the translation difference ``t_pred - t_obs`` (metres, fr
 ``sigma_t`` and the rotation ``log(R_pred R_obs^T)`` (radians) divided by ``sigma_r`` (both
 per-axis standard deviations). A sample's squared norm ``z^2`` goes through a robust loss
 (`RobustLoss`) that bends at ``z^2 = 6 f_scale^2`` (a sample whose RMS whitened component exceeds
-``f_scale``). The fit is Levenberg-Marquardt with iteratively reweighted normal equations and an
-analytic Jacobian, vectorised over all models of a call (one batched solve per iteration; models
-leave the batch as they converge).
+``f_scale``). Optional per-sample weights multiply a sample's loss; masked rows are ignored.
+
+The optimiser is Levenberg-Marquardt with iteratively reweighted (IRLS) normal equations, all
+models of a call in one batch, in cache-sized chunks; a model leaves the batch when its next step
+would move it by about 1 % of a standard error. It works in coefficient space: a chain's
+``[R | t]`` is multilinear in the per-joint bases ``(1, cos, sin)`` (revolute) and ``(1, alpha)``
+(prismatic), so predictions, the analytic Jacobian and the normal matrix come from batched matrix
+products with per-model coefficients and moments of that basis, never from per-sample 3x3
+products (numpy's per-sample small products were the cost). The rotation error is the exact
+geodesic angle (from the chordal distance ``sqrt(8) sin(angle/2)``); the normal matrix equals that
+of the rotation-vector residual, and the gradient is the geodesic one (`_normal_equations`). A
+model whose residuals stay above three times the given noise (a pair moved by actions outside
+the subset) gets two iterations: its exact minimum does not matter. `_jacobian` gives the same
+derivatives per sample for the covariance's delta method and for `pipeline.learn.refine`.
 
 Initialisation is from the data (`fit_kinematic` documents each kind). A chain's joint order from
-``a`` to ``b`` is not known: both orders of a two-joint chain are fitted in the same batch and the
-one with the lower robust cost is kept (two prismatic joints commute, so they get one order).
+``a`` to ``b`` is not known: both orders of a two-joint chain (and, for two revolute joints, two
+more starts) are fitted in the same batch, a start far behind its model's best leaves early, and
+the lowest robust cost is kept; two prismatic joints commute, so they get one order. Chains of
+more than two joints are not supported yet.
 
 Degenerate input never raises: a model with too few rows, a constant action, or a joint whose
-axis or motion the data do not determine is marked not usable (`KinematicFit.usable`, with a reason)
-and predicts its robust rigid mean (its scales are set to 0). Invalid arguments raise
-`KinematicInputError`.
+axis or motion the data do not determine is marked not usable (`KinematicFit.usable`, with a
+reason) and predicts its robust rigid mean (its scales are set to 0). "Usable" means identifiable,
+not a good fit: a model of the wrong actions is usable and shows its misfit in its residual
+sigmas and held-out errors. Invalid arguments raise `KinematicInputError`.
+
+Beyond single fits: `fit_subsets` fits every action subset of a candidate set in a few batches
+(a per-joint kind decision; chains only for pairs both joints move), `fit_correction` adds a GP on
+the residual transform of a kinematic mean (interpolates like a GP, extrapolates like the joints),
+and `describe` gives a model in URDF joint form.
 """
 from __future__ import annotations
 
@@ -57,6 +76,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..errors import BodySchemaError
 from ..gp import (
@@ -230,14 +250,8 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)`` (Rodrigues)."""
-    angle = np.linalg.norm(phi, axis=-1)
-    small = angle < 1e-8
-    safe = np.where(small, 1.0, angle)
-    a = np.where(small, 1.0 - angle**2 / 6.0, np.sin(angle) / safe)
-    b = np.where(small, 0.5 - angle**2 / 24.0, (1.0 - np.cos(angle)) / safe**2)
-    k = _skew(phi)
-    return np.eye(3) + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)``."""
+    return Rotation.from_rotvec(phi.reshape(-1, 3)).as_matrix().reshape(*phi.shape[:-1], 3, 3)
 
 
 def _rotation_about(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -342,9 +356,6 @@ class _Forward:
     frames: list[np.ndarray]  # k x (m, n, 3, 4): joint frame i at the sample, before its own motion
     basis: np.ndarray  # (m, n, k, 3): (1, cos, sin) of revolute angles, (1, alpha, 0) prismatic
 
-    def take(self, idx: np.ndarray) -> _Forward:
-        return _Forward(self.pose[idx], [f[idx] for f in self.frames], self.basis[idx])
-
 
 def _joint_terms(state: _State, revolute: np.ndarray) -> np.ndarray:
     """``(m, k, 3, 4, 4)`` terms ``E_a`` with ``T_i(alpha) = E_0 + f_1(alpha) E_1 + f_2(alpha) E_2``:
@@ -369,14 +380,26 @@ def _joint_terms(state: _State, revolute: np.ndarray) -> np.ndarray:
     return out
 
 
+def _joint_basis(revolute: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """``(m, 3, n)`` basis of one joint at ``alpha (m, n)``: ``(1, cos, sin)`` where ``revolute (m,)``,
+    ``(1, alpha, 0)`` (prismatic) elsewhere; the joint's transform is ``E_0 + f_1 E_1 + f_2 E_2``."""
+    m, n = alpha.shape
+    f = np.zeros((m, 3, n))
+    f[:, 0] = 1.0
+    if revolute.all():
+        f[:, 1], f[:, 2] = np.cos(alpha), np.sin(alpha)
+    else:
+        f[:, 1] = alpha
+        if revolute.any():  # trigonometric functions only where they are needed: they cost
+            f[revolute, 1], f[revolute, 2] = np.cos(alpha[revolute]), np.sin(alpha[revolute])
+    return f
+
+
 def _basis(revolute: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """``(m, n, k, 3)`` per-joint basis ``(1, cos, sin)`` (revolute) or ``(1, alpha, 0)`` (prismatic)."""
-    out = np.empty((*alpha.shape, 3))
-    out[..., 0] = 1.0
-    rev = revolute[:, None, :]
-    out[..., 1] = np.where(rev, np.cos(alpha), alpha)
-    out[..., 2] = np.where(rev, np.sin(alpha), 0.0)
-    return out
+    """``(m, n, k, 3)`` per-joint bases (`_joint_basis`) at angles/displacements ``alpha (m, n, k)``."""
+    k = alpha.shape[2]
+    return np.stack([_joint_basis(revolute[:, i], alpha[:, :, i]) for i in range(k)], axis=-1).transpose(0, 2, 3, 1) \
+        if k else np.ones((*alpha.shape, 3))
 
 
 def _forward(state: _State, revolute: np.ndarray, theta: np.ndarray) -> _Forward:
@@ -505,18 +528,6 @@ class _Objective:
             return 0.5 * c2 * np.where(big, 2.0 * root - 1.0, u), np.where(big, 1.0 / root, 1.0)
         return 0.5 * c2 * np.log1p(u), 1.0 / (1.0 + u)
 
-    def residuals(self, pose: np.ndarray, rot_obs: np.ndarray, trans_obs: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Unwhitened residuals ``(m, n, 6)``, rotation angles ``(m, n)`` and ``z^2 (m, n)``."""
-        dt = pose[..., 3] - trans_obs
-        dr, angle = _log_relative(pose[..., :3], rot_obs)
-        z2 = (dt**2).sum(-1) / self.sigma_t**2 + angle**2 / self.sigma_r**2
-        return np.concatenate([dt, dr], axis=-1), angle, z2
-
-    @property
-    def whitening(self) -> np.ndarray:
-        return np.array([1.0 / self.sigma_t] * 3 + [1.0 / self.sigma_r] * 3)
-
 
 @dataclass
 class _Solution:
@@ -539,9 +550,9 @@ _TRANSLATION_ROWS = np.flatnonzero(_TRANSLATION_ENTRIES)
 
 
 def _kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Products ``a_i b_j`` ``(m, I J, 4, 4)`` of term stacks ``(m, I, 4, 4)`` and ``(m, J, 4, 4)``,
+    """Products ``a_i b_j`` ``(m, I J, d, d)`` of term stacks ``(m, I, d, d)`` and ``(m, J, d, d)``,
     ordered like the tensor basis (earlier joints vary slowest)."""
-    return (a[:, :, None] @ b[:, None]).reshape(a.shape[0], -1, 4, 4)
+    return (a[:, :, None] @ b[:, None]).reshape(a.shape[0], -1, *a.shape[-2:])
 
 
 def _output_whitening(obj: _Objective) -> np.ndarray:
@@ -642,23 +653,13 @@ def _scale_values(value: np.ndarray, revolute: np.ndarray) -> np.ndarray:
 
 
 def _tensor_basis(revolute: np.ndarray, scale: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``(m, 3^k, n)`` products of the per-joint bases ``(1, cos, sin)`` (revolute) or
-    ``(1, alpha, 0)`` (prismatic) at displacements ``theta (m, k, n)`` (earlier joints slowest).
-    Samples are the last axis throughout the optimiser: numpy's inner loops then run over them."""
+    """``(m, 3^k, n)`` products of the per-joint bases (`_joint_basis`) at displacements ``theta
+    (m, k, n)`` (earlier joints slowest). Samples are the last axis throughout the optimiser:
+    numpy's inner loops then run over them."""
     m, k, n = theta.shape
     beta = np.ones((m, 1, n))
     for i in range(k):
-        alpha = scale[:, i, None] * theta[:, i]
-        f = np.zeros((m, 3, n))
-        f[:, 0] = 1.0
-        rev = revolute[:, i]
-        if rev.all():
-            f[:, 1], f[:, 2] = np.cos(alpha), np.sin(alpha)
-        elif not rev.any():
-            f[:, 1] = alpha
-        else:
-            f[:, 1] = alpha
-            f[rev, 1], f[rev, 2] = np.cos(alpha[rev]), np.sin(alpha[rev])
+        f = _joint_basis(revolute[:, i], scale[:, i, None] * theta[:, i])
         beta = f if i == 0 else (beta[:, :, None, :] * f[:, None, :, :]).reshape(m, -1, n)
     return beta
 
@@ -989,7 +990,7 @@ def _rotation_kron(factors: list[np.ndarray]) -> np.ndarray:
     """``(m, 3^k, 3, 3)`` products of per-joint 3x3 factor stacks ``(m, 3, 3, 3)`` (earlier slowest)."""
     out = factors[0]
     for f in factors[1:]:
-        out = (out[:, :, None] @ f[:, None]).reshape(out.shape[0], -1, 3, 3)
+        out = _kron(out, f)
     return out
 
 

@@ -347,15 +347,18 @@ def test_the_analytic_jacobian_matches_finite_differences(kinds: tuple[str, ...]
     fwd = K._forward(state, revolute, theta)
     rot_obs = fwd.pose[..., :3]  # the rotation residual's derivative is exact at zero residual
     trans_obs = rng.normal(size=(m, n, 3))
-    obj = K._Objective(1.0, 1.0, K.RobustLoss.LINEAR, 1.0)
+
+    def residual(st: K._State) -> np.ndarray:
+        """(translation difference, log(R_pred R_obs^T)) per sample, as the Jacobian defines them."""
+        pose = K._forward(st, revolute, theta).pose
+        return np.concatenate([pose[..., 3] - trans_obs, K._log_relative(pose[..., :3], rot_obs)[0]], axis=-1)
+
     jac = K._jacobian(fwd, revolute, theta)
     numeric = np.zeros_like(jac)
     for slot in range(jac.shape[-1]):
         step = np.zeros((m, jac.shape[-1]))
         step[:, slot] = 1e-6
-        plus, _, _ = obj.residuals(K._forward(K._retract(state, step), revolute, theta).pose, rot_obs, trans_obs)
-        minus, _, _ = obj.residuals(K._forward(K._retract(state, -step), revolute, theta).pose, rot_obs, trans_obs)
-        numeric[..., slot] = (plus - minus) / 2e-6
+        numeric[..., slot] = (residual(K._retract(state, step)) - residual(K._retract(state, -step))) / 2e-6
     numeric[..., K._inactive_slots(revolute)[0]] = 0.0
     np.testing.assert_allclose(jac, numeric, atol=1e-7)
 
