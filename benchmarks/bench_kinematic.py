@@ -163,7 +163,7 @@ def bench_candidates(repeat: int, gp_repeat: int) -> dict[str, Any]:
         label = "+".join(k.value for k in fit.kinds) or "rigid"
         counts[label] = counts.get(label, 0) + fit.n_models
         usable[label] = usable.get(label, 0) + int(fit.usable.sum())
-        skipped += sum("does not move the pair (its single" in r for r in fit.reasons)
+        skipped += sum("(not fitted:" in r for r in fit.reasons)
         ke = K.heldout_errors(fit, cands.q_test[:, list(subset)], z_test, mask=cands.mask_test)
         ge = gp.evaluate(gp_fit, cands.q_test[:, list(subset)], cands.y_test, mask=cands.mask_test)
         kin_valid.append(ke.is_valid(max_translation=theta_t, max_rotation=theta_r) & fit.usable)

@@ -108,6 +108,7 @@ _MISFIT_FACTOR = 9.0
 _MISFIT_ITERATIONS = 2
 # Per-sample values a chunk of the optimiser's batch may hold (about 4 MB of float64).
 _CHUNK_VALUES = 500_000
+_NOT_MOVED = "no first-order effect on it, or another joint explains it alone"
 
 
 class KinematicInputError(BodySchemaError):
@@ -1447,8 +1448,8 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
         for cols in group:
             for i in range(m):
                 still = [c for c in cols if not moves[c, i]]
-                preset.append(f"action column {still[0]} does not move the pair (its single-joint fit is no better "
-                              "than the rigid model)" if still else "")
+                preset.append(f"action column {still[0]} does not move the pair (not fitted: {_NOT_MOVED})"
+                              if still else "")
         fit = batch([cols for cols in group for _ in range(m)], np.tile(everyone, len(group)), kind_tuple, preset)
         for g, cols in enumerate(group):
             out[cols] = select(fit, np.arange(g * m, (g + 1) * m))
