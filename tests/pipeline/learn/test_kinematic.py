@@ -332,21 +332,27 @@ def test_a_gp_correction_interpolates_systematic_errors_and_extrapolates_like_th
 # the optimiser's internals
 
 
-@pytest.mark.parametrize("kinds", [(), ("revolute",), ("prismatic",), ("revolute", "prismatic"),
-                                   ("prismatic", "revolute"), ("revolute", "revolute")])
-def test_the_analytic_jacobian_matches_finite_differences(kinds: tuple[str, ...]) -> None:
+def random_state(kinds: tuple[str, ...], m: int, n: int, *, seed: int) -> tuple[K._State, np.ndarray, np.ndarray]:
+    """Arbitrary parameters of ``m`` chains of ``kinds``, their revolute flags and displacements ``(m, n, k)``."""
     from scipy.spatial.transform import Rotation
 
-    rng = np.random.default_rng(1)
-    m, n, k = 2, 6, len(kinds)
+    rng = np.random.default_rng(seed)
+    k = len(kinds)
     revolute = np.array([kd == "revolute" for kd in kinds], dtype=bool)[None].repeat(m, 0)
     state = K._State(Rotation.random(m, random_state=rng).as_matrix(), rng.normal(size=(m, 3)),
                      Rotation.random(m * k, random_state=rng).as_matrix().reshape(m, k, 3, 3),
                      rng.normal(size=(m, k, 3)), rng.normal(size=(m, k)))
-    theta = rng.normal(size=(m, n, k))
+    return state, revolute, rng.normal(size=(m, n, k))
+
+
+@pytest.mark.parametrize("kinds", [(), ("revolute",), ("prismatic",), ("revolute", "prismatic"),
+                                   ("prismatic", "revolute"), ("revolute", "revolute")])
+def test_the_analytic_jacobian_matches_finite_differences(kinds: tuple[str, ...]) -> None:
+    m, n = 2, 6
+    state, revolute, theta = random_state(kinds, m, n, seed=1)
     fwd = K._forward(state, revolute, theta)
     rot_obs = fwd.pose[..., :3]  # the rotation residual's derivative is exact at zero residual
-    trans_obs = rng.normal(size=(m, n, 3))
+    trans_obs = np.random.default_rng(4).normal(size=(m, n, 3))
 
     def residual(st: K._State) -> np.ndarray:
         """(translation difference, log(R_pred R_obs^T)) per sample, as the Jacobian defines them."""
@@ -365,15 +371,9 @@ def test_the_analytic_jacobian_matches_finite_differences(kinds: tuple[str, ...]
 
 @pytest.mark.parametrize("kinds", [("revolute",), ("revolute", "prismatic"), ("revolute", "revolute")])
 def test_the_moment_normal_equations_equal_the_per_sample_jacobians(kinds: tuple[str, ...]) -> None:
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(2)
-    m, n, k = 3, 25, len(kinds)
-    revolute = np.array([kd == "revolute" for kd in kinds], dtype=bool)[None].repeat(m, 0)
-    state = K._State(Rotation.random(m, random_state=rng).as_matrix(), rng.normal(size=(m, 3)),
-                     Rotation.random(m * k, random_state=rng).as_matrix().reshape(m, k, 3, 3),
-                     rng.normal(size=(m, k, 3)), rng.normal(size=(m, k)))
-    theta = rng.normal(size=(m, n, k))
+    m, n = 3, 25
+    state, revolute, theta = random_state(kinds, m, n, seed=2)
+    rng = np.random.default_rng(3)
     obj = K._Objective(0.002, 0.01, K.RobustLoss.LINEAR, 2.0)
     fwd = K._forward(state, revolute, theta)
     target = np.swapaxes(fwd.pose.reshape(m, n, 12) * np.tile(K._output_whitening(obj), 3), 1, 2).copy()
