@@ -34,12 +34,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_gp import make_candidates  # noqa: E402  (same folder)
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from pipeline import gp  # noqa: E402
 from pipeline.errors import BodySchemaError  # noqa: E402
-from pipeline.importers import import_measurements  # noqa: E402
+from pipeline.io.importers import import_measurements  # noqa: E402
+from pipeline.learn import gp  # noqa: E402
 from pipeline.learn import kinematic as K  # noqa: E402
 from pipeline.learn.refine import ParametricEdge, TreeEdge, predict_tree, refine_tree  # noqa: E402
-from pipeline.transforms import invert, matrix_from_pose  # noqa: E402
+from pipeline.transforms import (  # noqa: E402
+    geodesic_angle,
+    invert,
+    matrix_from_pose,
+    transform_from_vector,
+    vector_from_transform,
+)
 
 # the repository's copy of shared/data/kinematic_calibration (the same file, see its NOTICE)
 MEASUREMENTS = Path(__file__).resolve().parents[1] / "tests" / "data" / "kinematic_calibration" / "measurements.yaml"
@@ -88,8 +94,8 @@ def positioner_methods() -> dict[str, Callable[[np.ndarray, np.ndarray, np.ndarr
 
     def plain_gp(grid: gp.GPGrid) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
         def run(q: np.ndarray, z: np.ndarray, q_test: np.ndarray) -> np.ndarray:
-            fit = gp.fit_batch(q, gp.vector_from_transform(z)[None], grid=grid)
-            return gp.transform_from_vector(gp.predict_mean(fit, q_test))[0]
+            fit = gp.fit_batch(q, vector_from_transform(z)[None], grid=grid)
+            return transform_from_vector(gp.predict_mean(fit, q_test))[0]
         return run
 
     return {
@@ -102,7 +108,7 @@ def positioner_methods() -> dict[str, Callable[[np.ndarray, np.ndarray, np.ndarr
 
 
 def errors(pred: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return (np.linalg.norm(pred[:, :3, 3] - obs[:, :3, 3], axis=1), gp.geodesic_angle(pred[:, :3, :3], obs[:, :3, :3]))
+    return (np.linalg.norm(pred[:, :3, 3] - obs[:, :3, 3], axis=1), geodesic_angle(pred[:, :3, :3], obs[:, :3, :3]))
 
 
 def bench_positioner(path: Path) -> dict[str, Any]:
@@ -140,8 +146,8 @@ def bench_positioner(path: Path) -> dict[str, Any]:
 def bench_candidates(repeat: int, gp_repeat: int) -> dict[str, Any]:
     cands = make_candidates(samples=100, test_samples=15, noise_t=0.005, noise_r=0.01, missing=0.1,
                             rng=np.random.default_rng(0))
-    z = gp.transform_from_vector(np.nan_to_num(cands.y_train))
-    z_test = gp.transform_from_vector(np.nan_to_num(cands.y_test))
+    z = transform_from_vector(np.nan_to_num(cands.y_train))
+    z_test = transform_from_vector(np.nan_to_num(cands.y_test))
     sigma_t, sigma_r = 0.005, 0.01
 
     def kinematic() -> K.SubsetFits:

@@ -78,19 +78,15 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..errors import BodySchemaError
-from ..gp import (
-    BatchFit,
-    GPGrid,
-    HeldOutErrors,
-    fit_batch,
+from pipeline.errors import BodySchemaError
+from pipeline.learn.gp import BatchFit, GPGrid, HeldOutErrors, fit_batch, predict_mean, single_blas_thread
+from pipeline.transforms import (
     geodesic_angle,
-    predict_mean,
-    single_blas_thread,
+    invert,
+    project_to_rotation,
     transform_from_vector,
     vector_from_transform,
 )
-from ..transforms import invert, project_to_rotation
 
 HOME_SLOTS = 6
 """Tangent slots of the home transform: body-frame translation (3, m), then rotation (3, rad)."""

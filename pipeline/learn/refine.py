@@ -24,9 +24,8 @@ from typing import Any
 
 import numpy as np
 
-from ..gp import geodesic_angle, single_blas_thread
-from ..transforms import invert
-from .kinematic import (
+from pipeline.learn.gp import single_blas_thread
+from pipeline.learn.kinematic import (
     HOME_SLOTS,
     JOINT_SLOTS,
     JointKind,
@@ -45,6 +44,7 @@ from .kinematic import (
     _state_of,
     select,
 )
+from pipeline.transforms import geodesic_angle, invert
 
 Predictor = Callable[[np.ndarray], np.ndarray]
 """A fixed edge model: commands ``(q, k)`` of its actions to ``parent_from_child`` ``(q, 4, 4)``."""

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from pipeline.errors import BodySchemaError
-from pipeline.gp import GPGrid, geodesic_angle
 from pipeline.learn import kinematic as K
+from pipeline.learn.gp import GPGrid
 from pipeline.learn.kinematic import JointKind, KinematicInputError
+from pipeline.transforms import geodesic_angle
 
 from .chains import add_noise, axis_angle_error, line_distance, random_chain
 

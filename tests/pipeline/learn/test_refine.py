@@ -5,11 +5,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from pipeline.gp import geodesic_angle
 from pipeline.learn import kinematic as K
 from pipeline.learn.kinematic import KinematicInputError
 from pipeline.learn.refine import FixedEdge, ParametricEdge, TreeEdge, predict_tree, refine_tree
-from pipeline.transforms import invert
+from pipeline.transforms import geodesic_angle, invert
 
 from .chains import add_noise, joint_motion, random_transform
 
