@@ -59,20 +59,28 @@ def check_theta(ctx: click.Context, theta: str) -> None:
               help="Hold out every k-th step.")
 @click.option("--first", "first_steps", type=positive_int(), default=D["first_steps"],
               help="Learn from the first N steps only (default: all).")
+@click.option("--kinds", type=click.Choice(["auto", "gp", "kinematic"]), default=D["kinds"], show_default=True,
+              help="Local model kinds: auto (joint models and GPs, the better per candidate), gp (the paper's), "
+                   "kinematic (joint models only).")
+@click.option("--folds", type=click.IntRange(min=0), default=D["folds"], show_default=True,
+              help="k >= 2: choose among the candidates by k-fold held-out errors, then refit the chosen models on "
+                   "every step (for small, precious data sets); 0: hold out every --test-every-th step.")
 @params_option("fit", keys={**THETA_KEYS}, known=lambda: sorted(D))
 @force_option
 @json_option
 @click.pass_context
 def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_complexity: int, theta: str,
-                theta_t: float, theta_r_deg: float, test_every: int, first_steps: int | None, params_file: Path | None,
-                force: bool, as_json: bool) -> None:
+                theta_t: float, theta_r_deg: float, test_every: int, first_steps: int | None, kinds: str, folds: int,
+                params_file: Path | None, force: bool, as_json: bool) -> None:
     from pipeline.stages.fit import run_fit
 
     check_theta(ctx, theta)
     block = ctx.default_map or {}
     params = FitParams(max_complexity=max_complexity, theta_t=theta_t, theta_r_deg=theta_r_deg,
-                       theta_auto=theta == "auto", test_every=test_every, first_steps=first_steps,
-                       **{k: block[k] for k in ("min_samples", "excite_threshold") if k in block})
+                       theta_auto=theta == "auto", test_every=test_every, first_steps=first_steps, kinds=kinds,
+                       folds=folds,
+                       **{k: block[k] for k in ("min_samples", "excite_threshold", "robust", "prefer_simpler")
+                          if k in block})
     info = run_fit(extract_dir, out_dir, params, force=force)
     click.echo(f"fitted {info.n_candidates} candidates ({info.n_valid} valid) over {len(info.parts)} parts and "
                f"{len(info.joints)} joints in {info.fit_seconds:.2f} s; thresholds "

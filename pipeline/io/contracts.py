@@ -142,6 +142,7 @@ CANDIDATES = pa.schema([
     pa.field("part_b", pa.string(), metadata={"doc": "second part"}),
     pa.field("actions", pa.list_(pa.string()), metadata={"doc": "the action subset (joint names)"}),
     pa.field("complexity", pa.int32(), metadata={"doc": "number of actions"}),
+    pa.field("kind", pa.string(), metadata={"doc": "the kind chosen: kinematic, corrected or gp"}),
     pa.field("n_train", pa.int32(), metadata={"doc": "training samples (steps where both parts were seen)"}),
     pa.field("n_test", pa.int32(), metadata={"doc": "held-out samples"}),
     pa.field("error_t", pa.float64(), metadata={"doc": "mean held-out translational error (m)"}),
@@ -151,7 +152,13 @@ CANDIDATES = pa.schema([
     pa.field("log_q", pa.float64(), metadata={"doc": "the paper's model quality (Eq. 8)"}),
     pa.field("model_file", pa.string(), metadata={"doc": "the .npz holding the model, relative to the directory"}),
     pa.field("model_index", pa.int32(), metadata={"doc": "the model's index in that file"}),
+    pa.field("alt_kinds", pa.list_(pa.string()), metadata={"doc": "every kind fitted for this candidate"}),
+    pa.field("alt_error_t", pa.list_(pa.float64()), metadata={"doc": "their held-out translational errors (m)"}),
+    pa.field("alt_error_r", pa.list_(pa.float64()), metadata={"doc": "their held-out rotational errors (rad)"}),
 ])
+#: the columns a candidates table needs (older tables lack the kinds)
+CANDIDATES_REQUIRED = pa.schema([f for f in CANDIDATES if f.name not in ("kind", "alt_kinds", "alt_error_t",
+                                                                          "alt_error_r")])
 
 #: one tree edge's status in a timeline row
 TIMELINE_EDGE = pa.struct([
@@ -326,17 +333,31 @@ class PoseDoc(Part):
     q: tuple[float, float, float, float]
 
 
-class GPModelRef(Part):
-    """A Gaussian-process local model stored in a batch file of the schema's directory."""
+class JointDoc(Part):
+    """One joint of a learned kinematic model, at command 0, in the frame of the part it was fitted
+    from (``fitted_as[0]``): what a reader (or a URDF export) needs."""
 
-    kind: Literal["gp"] = "gp"
+    kind: Literal["revolute", "prismatic"]
+    action: str
+    axis: tuple[float, float, float]
+    point: tuple[float, float, float] | None = None  # a point on a revolute joint's axis (m)
+    scale: float  # rad (or m) per unit of command
+
+
+class ModelRef(Part):
+    """A learned local model stored in a file of the schema's directory: a Gaussian process (``gp``),
+    a kinematic model (``kinematic``: rigid, a joint or a chain) or a kinematic model with a GP on
+    its residual (``corrected``)."""
+
+    kind: Literal["gp", "kinematic", "corrected"] = "gp"
     file: str
     index: int = Field(ge=0)
     inverted: bool
     fitted_as: tuple[str, str] | None = None
+    joints: list[JointDoc] | None = None  # kinematic and corrected models: their joints
 
     @model_validator(mode="after")
-    def _inside(self) -> GPModelRef:
+    def _inside(self) -> ModelRef:
         check_relative_file(self.file)
         return self
 
@@ -360,11 +381,32 @@ class AnalyticModelDoc(Part):
         return self
 
 
+class RefinedErrors(Part):
+    """Median errors of a part's predicted pose (from the camera along the tree) against its observations."""
+
+    before_t: float
+    before_r: float
+    after_t: float
+    after_r: float
+
+
+class RefinementDoc(Part):
+    """Whole-tree refinement in `select`: every parametric edge refined against every observation."""
+
+    n_parameters: int
+    iterations: int
+    converged: bool
+    translation_median_before: float
+    translation_median_after: float
+    rotation_median_before: float
+    rotation_median_after: float
+
+
 class SchemaEdgeDoc(Part):
     parent: str
     child: str
     actions: list[str]
-    model: GPModelRef | AnalyticModelDoc = Field(discriminator="kind")
+    model: ModelRef | AnalyticModelDoc = Field(union_mode="left_to_right")
     error_t: float | None = None
     error_r: float | None = None
     error_eq6: float | None = None
@@ -372,6 +414,7 @@ class SchemaEdgeDoc(Part):
     complexity: int | None = None
     n_train: int | None = None
     n_test: int | None = None
+    refined: RefinedErrors | None = None  # the child's errors against its observations, before and after
 
 
 class SchemaDoc(Document):
@@ -392,6 +435,7 @@ class SchemaDoc(Document):
     end_effector: str | None = None
     joint_ranges: dict[str, tuple[float, float]] | None = None
     diagnostics: FitDiagnostics | None = None
+    refinement: RefinementDoc | None = None
     provenance: Provenance | None = None
 
 
@@ -632,6 +676,11 @@ class HeldModelDoc(Part):
     in_history: bool
     interval: tuple[int, int] | None
     window: list[tuple[int, float, float]]
+    has_kinematic: bool = False
+    has_corrected: bool = False
+    learns: Literal["gp", "kinematic"] = "gp"
+    joint_kinds: list[Literal["revolute", "prismatic"]] = Field(default_factory=list)
+    noise: tuple[float, float] = (0.01, 0.02)
 
 
 class RepairDoc(Part):
@@ -674,6 +723,8 @@ class MonitorState(Document):
     invalid_run: int
     invalid_since: int | None
     valid_since: int | None
+    joint_kinds: dict[str, Literal["revolute", "prismatic"]] = Field(default_factory=dict)
+    noise: tuple[float, float] | None = None
 
 
 DOCUMENTS: tuple[type[Document], ...] = (ExtractSummary, FitInfo, SchemaDoc, EventsDoc, TreesDoc, DetectSummary,

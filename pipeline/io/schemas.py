@@ -19,8 +19,9 @@ from pipeline.errors import BodySchemaError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.files import atomic_write, read_document, read_table, regular_file, write_table
 from pipeline.learn import gp
+from pipeline.learn import kinematic as kin
 from pipeline.learn.candidates import CandidateSet
-from pipeline.learn.schema import BodySchema
+from pipeline.learn.schema import BodySchema, LearnedModels, kind_of
 
 CANDIDATES_FILE = "candidates.parquet"
 FIT_FILE = "fit.json"
@@ -48,8 +49,43 @@ def save_batch(path: Path, fit: gp.BatchFit, *, actions: tuple[str, ...], pairs:
     atomic_write(path, write)
 
 
-def load_batch(path: Path) -> tuple[gp.BatchFit, tuple[str, ...], list[tuple[str, str]]]:
-    """A batch written by `save_batch`; a damaged or foreign file is one `InputFileError` line."""
+def save_kinematic(path: Path, fit: kin.KinematicFit | kin.CorrectedFit, *, actions: tuple[str, ...],
+                   pairs: list[tuple[str, str]]) -> None:
+    """One action subset's kinematic (or corrected) models in one ``.npz``: the kinematic arrays
+    (`pipeline.learn.kinematic.to_arrays`) under ``kin.``, a correction's GP arrays under ``gp.``."""
+    base = fit.kinematic if isinstance(fit, kin.CorrectedFit) else fit
+    arrays: dict[str, Any] = {f"kin.{k}": v for k, v in kin.to_arrays(base).items()}
+    kind = "kinematic"
+    if isinstance(fit, kin.CorrectedFit):
+        kind = "corrected"
+        g = fit.correction
+        arrays.update({f"gp.{name}": getattr(g, name) for name in _ARRAYS})
+        arrays["gp.grid_length_scales"] = np.array(g.grid.length_scales)
+        arrays["gp.grid_noise_ratios"] = np.array(g.grid.noise_ratios)
+    arrays["meta"] = np.array(json.dumps({"kind": kind, "actions": list(actions), "pairs": [list(p) for p in pairs]}))
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
+
+    atomic_write(path, write)
+
+
+def _gp_from(arrays: Any, prefix: str = "") -> gp.BatchFit:
+    values = {name: np.asarray(arrays[prefix + name], dtype=np.float64 if name != "mask" else bool) for name in _ARRAYS}
+    grid = gp.GPGrid(tuple(arrays[prefix + "grid_length_scales"].tolist()),
+                     tuple(arrays[prefix + "grid_noise_ratios"].tolist()))
+    m = values["mask"].shape[0]
+    fit = gp.BatchFit(**values, lml_grid=np.zeros((m, 0, 0)), grid=grid)
+    n = fit.inputs.shape[0]
+    if fit.inputs.ndim != 2 or fit.weights.shape != (m, n, 12) or fit.mask.shape != (m, n):
+        raise ValueError("array shapes do not agree")
+    return fit
+
+
+def load_model_file(path: Path) -> tuple[LearnedModels, tuple[str, ...], list[tuple[str, str]]]:
+    """The models of a file written by `save_batch` or `save_kinematic`, their actions and pairs; a
+    damaged or foreign file is one `InputFileError` line."""
     if not Path(path).exists():
         raise InputFileError(f"{path}: no such model file")
     regular_file(path, "model file")
@@ -58,17 +94,23 @@ def load_batch(path: Path) -> tuple[gp.BatchFit, tuple[str, ...], list[tuple[str
             if sum(i.file_size for i in z.infolist()) > MAX_BATCH_BYTES:
                 raise InputFileError(f"{path} decompresses to more than {MAX_BATCH_BYTES >> 30} GB: not a model file")
         with np.load(path, allow_pickle=False) as data:
-            arrays = {name: np.asarray(data[name], dtype=np.float64 if name != "mask" else bool) for name in _ARRAYS}
-            grid = gp.GPGrid(tuple(data["grid_length_scales"].tolist()), tuple(data["grid_noise_ratios"].tolist()))
-            meta = json.loads(str(data["meta"]))
+            arrays = {k: data[k] for k in data.files}
+        meta = json.loads(str(arrays["meta"]))
         actions = tuple(str(a) for a in meta["actions"])
         pairs = [(str(p[0]), str(p[1])) for p in meta["pairs"]]
-        m = arrays["mask"].shape[0]
-        fit = gp.BatchFit(**arrays, lml_grid=np.zeros((m, 0, 0)), grid=grid)
-        n = fit.inputs.shape[0]
-        if fit.inputs.ndim != 2 or fit.inputs.shape[1] != len(actions) or fit.weights.shape != (m, n, 12) \
-                or fit.mask.shape != (m, n) or len(pairs) != m:
-            raise ValueError("array shapes do not agree")
+        kind = meta.get("kind", "gp")
+        fit: LearnedModels
+        if kind == "gp":
+            fit = _gp_from(arrays)
+            if fit.inputs.shape[1] != len(actions):
+                raise ValueError("the inputs do not match the actions")
+        else:
+            base = kin.from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("kin.")})
+            if base.n_actions != len(actions):
+                raise ValueError("the models do not match the actions")
+            fit = base if kind == "kinematic" else kin.CorrectedFit(base, _gp_from(arrays, "gp."))
+        if fit.n_models != len(pairs):
+            raise ValueError("the models do not match the pairs")
     except InputFileError:
         raise
     except (OSError, KeyError, ValueError, TypeError, IndexError, zipfile.BadZipFile, json.JSONDecodeError,
@@ -77,15 +119,38 @@ def load_batch(path: Path) -> tuple[gp.BatchFit, tuple[str, ...], list[tuple[str
     return fit, actions, pairs
 
 
+def load_batch(path: Path) -> tuple[gp.BatchFit, tuple[str, ...], list[tuple[str, str]]]:
+    """A GP batch written by `save_batch`."""
+    fit, actions, pairs = load_model_file(path)
+    if not isinstance(fit, gp.BatchFit):
+        raise InputFileError(f"{path} holds {kind_of(fit).value} models, not Gaussian processes")
+    return fit, actions, pairs
+
+
 def write_candidates(out_dir: Path, cs: CandidateSet) -> list[dict[str, Any]]:
-    """Write the models (one npz per action subset) and candidates.parquet; returns the table's rows."""
+    """Write the models (one npz per action subset and kind) and candidates.parquet; returns the
+    table's rows."""
     out = Path(out_dir)
-    files = {}
-    for k, (subset, (fit, pairs)) in enumerate(sorted(cs.fits.items(), key=lambda kv: (len(kv[0]), kv[0]))):
-        name = f"{MODELS_DIR}/subset_{k:03d}.npz"
-        save_batch(out / name, fit, actions=subset, pairs=pairs)
-        files[",".join(subset)] = name
-    rows = [dict(r, model_file=files[r["model_subset"]]) for r in cs.rows]
+    files: dict[tuple[str, str], str] = {}
+    order = sorted(set(cs.fits) | set(cs.kinematic), key=lambda s: (len(s), s))
+    for k, subset in enumerate(order):
+        key = ",".join(subset)
+        if subset in cs.fits:
+            fit, pairs = cs.fits[subset]
+            files[("gp", key)] = name = f"{MODELS_DIR}/subset_{k:03d}.npz"
+            save_batch(out / name, fit, actions=subset, pairs=pairs)
+        if subset in cs.kinematic:
+            files[("kinematic", key)] = name = f"{MODELS_DIR}/kinematic_{k:03d}.npz"
+            save_kinematic(out / name, cs.kinematic[subset], actions=subset, pairs=cs.pairs)
+        if subset in cs.corrected:
+            files[("corrected", key)] = name = f"{MODELS_DIR}/corrected_{k:03d}.npz"
+            save_kinematic(out / name, cs.corrected[subset], actions=subset, pairs=cs.pairs)
+    rows = []
+    for r in cs.rows:
+        alts = r.get("alternatives", {})
+        rows.append(dict(r, kind=r.get("kind", "gp"), model_file=files[(r.get("kind", "gp"), r["model_subset"])],
+                         alt_kinds=list(alts), alt_error_t=[v[0] for v in alts.values()],
+                         alt_error_r=[v[1] for v in alts.values()]))
     table = pa.table({f.name: pa.array([r[f.name] for r in rows], type=f.type) for f in C.CANDIDATES},
                      schema=C.CANDIDATES)
     write_table(out / CANDIDATES_FILE, table, C.CANDIDATES)
@@ -97,7 +162,7 @@ def read_candidate_rows(model_dir: Path) -> list[dict[str, Any]]:
     if not path.exists():
         raise InputFileError(f"{model_dir} holds no {CANDIDATES_FILE}; run `pipeline fit EXTRACT_DIR -o {model_dir}` "
                              "first")
-    rows = read_table(path, C.CANDIDATES).to_pylist()
+    rows = read_table(path, C.CANDIDATES_REQUIRED).to_pylist()
     for k, r in enumerate(rows):
         if any(r[c] is None for c in ("part_a", "part_b", "actions", "valid", "model_file", "model_index")):
             raise InputFileError(f"{path}: row {k} has a null where a value is required")
@@ -113,8 +178,8 @@ def read_fit_info(model_dir: Path) -> C.FitInfo:
                          missing=f"{model_dir} has no {FIT_FILE}; run `pipeline fit` into it first")
 
 
-def load_batches(directory: Path, files: Iterable[str]) -> dict[str, tuple[gp.BatchFit, tuple[str, ...]]]:
-    """The model batches named (relative to `directory`, which they must not leave)."""
+def load_batches(directory: Path, files: Iterable[str]) -> dict[str, tuple[LearnedModels, tuple[str, ...]]]:
+    """The model files named (relative to `directory`, which they must not leave), by name."""
     out = {}
     root = Path(directory).resolve()
     for name in dict.fromkeys(files):
@@ -125,19 +190,14 @@ def load_batches(directory: Path, files: Iterable[str]) -> dict[str, tuple[gp.Ba
         path = (root / name).resolve()
         if root not in path.parents:
             raise InputFileError(f"{directory}: model file {name} lies outside the directory")
-        fit, actions, _ = load_batch(path)
+        fit, actions, _ = load_model_file(path)
         out[name] = (fit, actions)
     return out
 
 
-def load_candidate_fits(model_dir: Path, rows: list[dict[str, Any]]
-                        ) -> dict[tuple[str, ...], tuple[gp.BatchFit, list[tuple[str, str]]]]:
-    """The fits of a candidate table by action subset (as `CandidateSet.fits`)."""
-    out = {}
-    for name in dict.fromkeys(r["model_file"] for r in rows):
-        fit, actions, pairs = load_batch(Path(model_dir) / name)
-        out[actions] = (fit, pairs)
-    return out
+def load_candidate_fits(model_dir: Path, rows: list[dict[str, Any]]) -> dict[str, LearnedModels]:
+    """The fits a candidate table's rows name, by file name (relative to `model_dir`)."""
+    return {name: fit for name, (fit, _) in load_batches(model_dir, (r["model_file"] for r in rows)).items()}
 
 
 def read_schema_document(directory: Path) -> C.SchemaDoc:
@@ -152,7 +212,7 @@ def load_schema(directory: Path) -> BodySchema:
     if not d.is_dir():
         raise InputFileError(f"{d}: no such directory; expected a schema (pipeline select, pipeline analytic)")
     doc = read_schema_document(d)
-    files = [e.model.file for e in doc.edges if isinstance(e.model, C.GPModelRef)]
+    files = [e.model.file for e in doc.edges if isinstance(e.model, C.ModelRef)]
     try:
         return BodySchema.from_document(doc, load_batches(d, files))
     except BodySchemaError as exc:

@@ -1,14 +1,34 @@
 """Every candidate local model (paper section 3.1) of a dataset, fitted and judged on held-out steps.
 
 Candidates are the unordered pairs {a, b} of body parts (fitted as Z_a->b with a before b in part
-order) times the action subsets of the excited joints up to a maximum complexity. All pairs of one
-action subset are fitted together by `pipeline.learn.gp.fit_batch`. Steps are split into training
-and held-out steps; validity and quality come from the held-out errors.
+order) times the action subsets of the excited joints up to a maximum complexity. Each candidate is
+fitted as every kind of local model (`CandidateKind`), and one kind is chosen for it:
+
+- ``gp``: Gaussian-process regression (the paper's; `pipeline.learn.gp.fit_batch`, all pairs of
+  one subset together);
+- ``kinematic``: a rigid link (no actions), a revolute or prismatic joint (one action) or a chain of
+  two (`pipeline.learn.kinematic.fit_subsets`: one kind per joint for every pair, robust
+  Gauss-Newton);
+- ``corrected``: the kinematic model with a GP on its residual (interpolates like a GP near the
+  data, extrapolates like the joints away from it); fitted only where the GP beats the joints.
+
+The choice within a candidate is by held-out error with a preference for the simpler kind (the
+order above, kinematic < corrected < gp): a kind wins unless a more complex one's held-out score
+``e_t / theta_t + e_r / theta_r`` is lower by more than ``prefer_simpler`` (10 %). This is
+cross-validation with a complexity penalty; a GP has no parameter count to put in a BIC.
+
+Held-out errors: every ``test_every``-th step is held out, or with ``folds`` >= 2 every step is
+held out once (k-fold) and the chosen models are then refitted on every row. With ``robust`` the
+held-out statistic is the 10 %-trimmed mean (the largest tenth of a candidate's errors left out:
+a detector's rare gross error must not fail a model), the joint fits use a soft-L1 loss with the
+noise estimate as its scale, and samples weigh by their observations' uncertainty.
 """
 from __future__ import annotations
 
+import enum
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -16,7 +36,26 @@ import numpy as np
 
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
-from pipeline.learn.dataset import Dataset, pair_vectors, split_steps
+from pipeline.learn import kinematic as kin
+from pipeline.learn.dataset import Dataset, pair_transforms, split_steps
+from pipeline.transforms import pose_errors, transform_from_vector, vector_from_transform
+
+#: held-out statistic of a 3D Gaussian error's norm, in units of its 3D RMS: the mean (paper) and
+#: the 10 %-trimmed mean (robust)
+MEAN_NORM_PER_RMS = 0.921
+TRIMMED_NORM_PER_RMS = 0.838
+TRIM = 0.1
+
+
+class CandidateKind(str, enum.Enum):
+    """The kind of a candidate local model, in the order of preference (simplest first)."""
+
+    KINEMATIC = "kinematic"
+    CORRECTED = "corrected"
+    GP = "gp"
+
+
+KIND_CHOICES = ("auto", "gp", "kinematic")
 
 
 @dataclass(frozen=True)
@@ -29,26 +68,59 @@ class FitParams:
     first_steps: int | None = None  # learn from the first N steps only (e.g. the healthy block of a log)
     min_samples: int = 4  # training samples a candidate needs to be valid
     excite_threshold: float = 1e-6  # a joint whose command spans less (rad) was never excited
+    kinds: str = "auto"  # "gp": the paper's Gaussian processes only; "kinematic": joint models only; "auto": both
+    folds: int = 0  # >= 2: select on k-fold held-out errors, then refit the chosen models on every row
+    robust: bool = True  # trimmed held-out errors, robust joint fits weighted by the observations' uncertainty
+    prefer_simpler: float = 0.1  # a simpler kind wins unless a more complex one is better by this fraction
 
     def __post_init__(self) -> None:
         if self.max_complexity < 0:
             raise ConfigError(f"max_complexity must be >= 0, got {self.max_complexity}")
-        if self.theta_t <= 0 or self.theta_r_deg <= 0:
-            raise ConfigError("thresholds theta_t and theta_r_deg must be positive")
+        if not (math.isfinite(self.theta_t) and self.theta_t > 0 and math.isfinite(self.theta_r_deg)
+                and self.theta_r_deg > 0):
+            raise ConfigError("thresholds theta_t and theta_r_deg must be finite and positive")
         if self.test_every < 2:
             raise ConfigError(f"test_every must be >= 2, got {self.test_every}")
+        if self.kinds not in KIND_CHOICES:
+            raise ConfigError(f"kinds must be one of {', '.join(KIND_CHOICES)}, got {self.kinds!r}")
+        if self.folds == 1 or self.folds < 0:
+            raise ConfigError(f"folds must be 0 (hold out every test_every-th step) or at least 2, got {self.folds}")
+        if self.max_complexity > 2 and self.kinds == "kinematic":
+            raise ConfigError("kinematic models are chains of at most two joints; use max_complexity <= 2 or "
+                              "kinds auto/gp")
+        if not 0 <= self.prefer_simpler < 10:
+            raise ConfigError(f"prefer_simpler must be a fraction >= 0, got {self.prefer_simpler}")
 
     @property
     def theta_r(self) -> float:
         return math.radians(self.theta_r_deg)
 
 
+@dataclass(frozen=True)
+class Errors:
+    """Held-out errors of ``m`` models: per model the statistic of its test samples (NaN if none)."""
+
+    translation: np.ndarray  # (m,) m
+    rotation: np.ndarray  # (m,) rad
+    eq6: np.ndarray  # (m,) the paper's Eq. 6 on the 12-vectors
+    n_samples: np.ndarray  # (m,) int
+
+    def score(self, theta_t: float, theta_r: float) -> np.ndarray:
+        return self.translation / theta_t + self.rotation / theta_r
+
+
 @dataclass
 class CandidateSet:
-    """The fitted candidates of one dataset: a table row per candidate and the models per subset."""
+    """The fitted candidates of one dataset: a table row per candidate and the models it chose among.
+
+    Every kind's models of one action subset are aligned with `pairs` (model ``k`` is pair ``k``)."""
 
     rows: list[dict[str, Any]] = field(default_factory=list)
     fits: dict[tuple[str, ...], tuple[gp.BatchFit, list[tuple[str, str]]]] = field(default_factory=dict)
+    kinematic: dict[tuple[str, ...], kin.KinematicFit] = field(default_factory=dict)
+    corrected: dict[tuple[str, ...], kin.CorrectedFit] = field(default_factory=dict)
+    joint_kinds: dict[str, str] = field(default_factory=dict)  # joint -> "revolute" / "prismatic"
+    pairs: list[tuple[str, str]] = field(default_factory=list)
     excited: tuple[str, ...] = ()
     not_excited: tuple[str, ...] = ()
     rare_parts: dict[str, int] = field(default_factory=dict)
@@ -57,13 +129,156 @@ class CandidateSet:
     sigma_estimate: dict[str, float] | None = None
     n_train: int = 0
     n_test: int = 0
+    folds: int = 0
 
 
+# --- held-out errors -----------------------------------------------------------------------------
+def sample_errors(predicted: np.ndarray, observed: np.ndarray, mask: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-sample translation (m), rotation (rad) and Eq. 6 errors ``(m, q)`` of predicted transforms
+    ``(m, q, 4, 4)`` against observed ones, NaN off `mask`."""
+    obs = np.where(mask[..., None, None], observed, predicted)
+    dt, dr = pose_errors(predicted, obs)
+    eq6 = np.sqrt(((vector_from_transform(predicted) - vector_from_transform(obs)) ** 2).sum(-1)) / 12
+    return tuple(np.where(mask, v, np.nan) for v in (dt, dr, eq6))  # type: ignore[return-value]
+
+
+def summarise(dt: np.ndarray, dr: np.ndarray, eq6: np.ndarray, *, robust: bool) -> Errors:
+    """The held-out statistic per model of per-sample errors ``(m, q)`` (NaN: no sample): the mean,
+    or with `robust` the mean of all but the largest `TRIM` fraction (translation and rotation each)."""
+    def stat(values: np.ndarray) -> np.ndarray:
+        out = np.full(values.shape[0], np.nan)
+        for i, row in enumerate(values):
+            v = np.sort(row[np.isfinite(row)])
+            if v.size:
+                keep = v.size - int(TRIM * v.size) if robust else v.size
+                out[i] = v[:keep].mean()
+        return out
+
+    return Errors(stat(dt), stat(dr), stat(eq6), np.isfinite(dt).sum(axis=1))
+
+
+def _combine(parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return tuple(np.concatenate([p[i] for p in parts], axis=1) for i in range(3))  # type: ignore[return-value]
+
+
+# --- fitting one split ---------------------------------------------------------------------------
+@dataclass
+class _Split:
+    """The models of one training split and their per-sample errors on its held-out rows."""
+
+    gp: dict[tuple[str, ...], gp.BatchFit]
+    gp_errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.ndarray]]
+    kinematic: dict[tuple[str, ...], kin.KinematicFit]
+    kin_errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.ndarray]]
+    joint_kinds: dict[str, str]
+    corrected: dict[tuple[str, ...], kin.CorrectedFit] = field(default_factory=dict)
+    cor_errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+
+def _weights(ds: Dataset, pairs: np.ndarray, rows: np.ndarray) -> np.ndarray | None:
+    """``(m, len(rows))`` sample weights of the pairs from their observations' position uncertainty:
+    the median variance over the variance of the pair's two observations (unknown: the median)."""
+    if ds.sigma is None:
+        return None
+    var = ds.sigma[pairs[:, 0]][:, rows, 0] ** 2 + ds.sigma[pairs[:, 1]][:, rows, 0] ** 2
+    finite = np.isfinite(var) & (var > 0)
+    if not finite.any():
+        return None
+    ref = float(np.median(var[finite]))
+    w = np.where(finite, ref / np.where(finite, var, ref), 1.0)
+    return np.clip(w, 0.05, 20.0)
+
+
+def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], pairs: np.ndarray,
+               train: np.ndarray, test: np.ndarray, grid: gp.GPGrid | None,
+               sigma: tuple[float, float] | None, *, correct: bool = False
+               ) -> tuple[_Split, tuple[np.ndarray, np.ndarray]]:
+    """Fit every kind on `train` rows and measure it on `test` rows (the corrections of every subset
+    with actions only with `correct`). `sigma`: per-axis relative-pose noise (m, rad) for the joint
+    fits (None: estimate it first)."""
+    z_train, m_train = pair_transforms(ds, pairs, train)
+    z_test, m_test = pair_transforms(ds, pairs, test)
+    y_train = vector_from_transform(z_train)
+    col = {j: k for k, j in enumerate(ds.joints)}
+    split = _Split({}, {}, {}, {}, {})
+    if params.kinds in ("auto", "gp"):
+        for subset in subsets:
+            cols = [col[j] for j in subset]
+            fit = gp.fit_batch(ds.actions[train][:, cols], y_train, mask=m_train, grid=grid)
+            split.gp[subset] = fit
+            if len(test):
+                pred = transform_from_vector(gp.predict_mean(fit, ds.actions[test][:, cols]))
+                split.gp_errors[subset] = sample_errors(pred, z_test, m_test)
+    if params.kinds in ("auto", "kinematic"):
+        if sigma is None:
+            sigma = _noise_from(split.gp_errors, subsets, pairs, len(ds.parts), params.robust)
+        weights = _weights(ds, pairs, train) if params.robust else None
+        result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in subsets],
+                                 sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
+                                 loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR)
+        split.joint_kinds = {ds.joints[c]: k.value for c, k in result.kinds.items()}
+        for subset in subsets:
+            kfit = result.fits[tuple(sorted(col[j] for j in subset))]
+            split.kinematic[subset] = kfit
+            cols = sorted(col[j] for j in subset)
+            if len(test):
+                pred = kin.predict(kfit, ds.actions[test][:, cols])
+                split.kin_errors[subset] = sample_errors(pred, z_test, m_test)
+            if correct and subset and params.kinds == "auto":
+                cor = kin.fit_correction(kfit, ds.actions[train][:, cols], z_train, mask=m_train, grid=grid)
+                split.corrected[subset] = cor
+                if len(test):
+                    pred = kin.predict_corrected(cor, ds.actions[test][:, cols])
+                    split.cor_errors[subset] = sample_errors(pred, z_test, m_test)
+    return split, (m_train, m_test)
+
+
+def _noise_from(errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.ndarray]],
+                subsets: list[tuple[str, ...]], pairs: np.ndarray, n_parts: int,
+                robust: bool) -> tuple[float, float]:
+    """Per-axis noise (m, rad) of a relative pose from the best candidate of every part (the noisiest
+    part's), for the joint fits' loss scale; a generous default without held-out errors."""
+    if not errors:
+        return 0.01, math.radians(1.0)
+    stats = {s: {CandidateKind.GP: summarise(*errors[s], robust=robust)} for s in subsets if s in errors}
+    best_t, best_r = _best_per_part(stats, pairs, n_parts)
+    finite = np.isfinite(best_t[1:])
+    if not finite.any():
+        return 0.01, math.radians(1.0)
+    per_rms = TRIMMED_NORM_PER_RMS if robust else MEAN_NORM_PER_RMS
+    # one observation's per-axis sigma, times sqrt 2 for a relative pose of two observations
+    to_axis = math.sqrt(2) / per_rms / math.sqrt(3)
+    return (max(float(np.max(best_t[1:][finite])) * to_axis, 1e-6),
+            max(float(np.max(best_r[1:][finite])) * to_axis, 1e-6))
+
+
+def _best_per_part(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
+                   n_parts: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per part, the smallest held-out error of any candidate of a pair holding it, as the error of one
+    observation: a pair of two observed parts carries the noise of two observations (divided by
+    sqrt 2), a pair with the camera (part 0, exact) that of one."""
+    best_t = np.full(n_parts, np.inf)
+    best_r = np.full(n_parts, np.inf)
+    scale = np.where((pairs == 0).any(axis=1), 1.0, 1.0 / math.sqrt(2))
+    for per in stats.values():
+        for errors in per.values():
+            for k, (a, b) in enumerate(pairs):
+                if np.isfinite(errors.translation[k]) and np.isfinite(errors.rotation[k]):
+                    for p in (a, b):
+                        best_t[p] = min(best_t[p], errors.translation[k] * scale[k])
+                        best_r[p] = min(best_r[p], errors.rotation[k] * scale[k])
+    return best_t, best_r
+
+
+# --- the candidate set ---------------------------------------------------------------------------
 def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = None,
                    rows: tuple[np.ndarray, np.ndarray] | None = None) -> CandidateSet:
-    """Fit and evaluate every candidate; `rows` gives explicit (train, test) step indices
-    (default: every `params.test_every`-th step is held out)."""
+    """Fit and evaluate every candidate (module docstring); `rows` gives explicit (train, test) step
+    indices (default: every `params.test_every`-th step held out, or `params.folds` folds)."""
     n = len(ds.steps)
+    if rows is not None and params.folds:
+        raise ConfigError("give explicit train/test rows or folds, not both")
     if rows is None:
         test = split_steps(n, params.test_every)
         train_rows, test_rows = np.flatnonzero(~test), np.flatnonzero(test)
@@ -71,75 +286,155 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
         train_rows, test_rows = (np.asarray(r, dtype=np.intp) for r in rows)
     span = np.ptp(ds.actions, axis=0) if n else np.zeros(len(ds.joints))
     excited = tuple(j for j, s in zip(ds.joints, span) if s > params.excite_threshold)
+    all_rows = np.arange(n)
+    counted = all_rows if params.folds else train_rows
     out = CandidateSet(excited=excited, not_excited=tuple(j for j in ds.joints if j not in excited),
-                       n_train=len(train_rows), n_test=len(test_rows))
-    counts = ds.seen[:, train_rows].sum(axis=1)
+                       n_train=len(counted) if not params.folds else n, n_test=n if params.folds else len(test_rows),
+                       folds=params.folds)
+    counts = ds.seen[:, counted].sum(axis=1)
     out.rare_parts = {p: int(c) for p, c in zip(ds.parts, counts) if c < params.min_samples}
     all_pairs = [(i, j) for i in range(len(ds.parts)) for j in range(i + 1, len(ds.parts))]
-    y_train, m_train = pair_vectors(ds, all_pairs, train_rows)
-    y_test, m_test = pair_vectors(ds, all_pairs, test_rows)
-    usable = m_train.sum(axis=1) >= 2
-    pairs = [p for p, u in zip(all_pairs, usable) if u]
-    y_train, m_train, y_test, m_test = y_train[usable], m_train[usable], y_test[usable], m_test[usable]
-    joint_col = {j: k for k, j in enumerate(ds.joints)}
+    both = np.array([[ds.seen[a, counted] & ds.seen[b, counted]] for a, b in all_pairs]).reshape(len(all_pairs), -1)
+    pairs = np.array([p for p, u in zip(all_pairs, both.sum(axis=1) >= 2) if u], dtype=np.intp).reshape(-1, 2)
+    out.pairs = [(ds.parts[a], ds.parts[b]) for a, b in pairs]
     subsets = [s for c in range(min(params.max_complexity, len(excited)) + 1) for s in itertools.combinations(excited, c)]
-    raw: list[tuple[tuple[str, ...], int, gp.HeldOutErrors, np.ndarray]] = []
+    if params.kinds == "kinematic":
+        subsets = [s for s in subsets if len(s) <= 2]
+
+    if params.folds:
+        fold_of = np.arange(n) % params.folds
+        held: list[_Split] = []
+        for f in range(params.folds):
+            split, _ = _fit_split(ds, params, subsets, pairs, np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f),
+                                  grid, None, correct=True)
+            held.append(split)
+        gp_err = {s: _combine([h.gp_errors[s] for h in held]) for s in held[0].gp_errors}
+        kin_err = {s: _combine([h.kin_errors[s] for h in held]) for s in held[0].kin_errors}
+        cor_err = {s: _combine([h.cor_errors[s] for h in held]) for s in held[0].cor_errors}
+        sigma = _noise_from(gp_err or kin_err, subsets, pairs, len(ds.parts), params.robust)
+        final, (m_fit, _) = _fit_split(ds, params, subsets, pairs, all_rows, np.zeros(0, dtype=np.intp), grid, sigma,
+                                       correct=True)
+        fit_rows = all_rows
+        out.corrected = dict(final.corrected)
+    else:
+        final, (m_fit, _) = _fit_split(ds, params, subsets, pairs, train_rows, test_rows, grid, None)
+        gp_err, kin_err, cor_err = final.gp_errors, final.kin_errors, {}
+        fit_rows = train_rows
+    out.fits = {s: (fit, out.pairs) for s, fit in final.gp.items()}
+    out.kinematic = dict(final.kinematic)
+    out.joint_kinds = dict(final.joint_kinds)
+
+    # per candidate: the errors of each kind, then the choice
+    z_fit = None
+    stats: dict[tuple[str, ...], dict[CandidateKind, Errors]] = {}
     for subset in subsets:
-        cols = [joint_col[j] for j in subset]
-        x_train = ds.actions[train_rows][:, cols]
-        x_test = ds.actions[test_rows][:, cols]
-        fit = gp.fit_batch(x_train, y_train, mask=m_train, grid=grid)
-        errors = gp.evaluate(fit, x_test, y_test, mask=m_test)
-        out.fits[subset] = (fit, [(ds.parts[a], ds.parts[b]) for a, b in pairs])
-        raw.append((subset, len(cols), errors, fit.n_rows))
+        per: dict[CandidateKind, Errors] = {}
+        if subset in gp_err:
+            per[CandidateKind.GP] = summarise(*gp_err[subset], robust=params.robust)
+        if subset in kin_err:
+            k_err = summarise(*kin_err[subset], robust=params.robust)
+            fit = out.kinematic[subset]
+            per[CandidateKind.KINEMATIC] = _unusable_is_nan(k_err, fit)
+        if subset in cor_err:
+            per[CandidateKind.CORRECTED] = _unusable_is_nan(summarise(*cor_err[subset], robust=params.robust),
+                                                            out.kinematic[subset])
+        stats[subset] = per
     theta_t, theta_r = params.theta_t, params.theta_r
-    auto_t, auto_r, out.sigma_estimate = _auto_thresholds(raw, pairs, ds.parts)
+    auto_t, auto_r, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, params.robust)
     if params.theta_auto:
         theta_t, theta_r = auto_t, auto_r
     out.theta_t, out.theta_r = theta_t, theta_r
-    for subset, complexity, errors, n_rows in raw:
-        valid = errors.is_valid(max_translation=theta_t, max_rotation=theta_r) & (n_rows >= params.min_samples)
+
+    # corrections where a GP beats the joints: fitted on the training rows, measured like the others
+    if params.kinds == "auto" and not params.folds:
+        z_fit, _ = pair_transforms(ds, pairs, fit_rows)
+        z_test, m_test = pair_transforms(ds, pairs, test_rows)
+        col = {j: k for k, j in enumerate(ds.joints)}
+        for subset in subsets:
+            per = stats[subset]
+            if not subset or CandidateKind.GP not in per or CandidateKind.KINEMATIC not in per:
+                continue
+            s_gp = per[CandidateKind.GP].score(theta_t, theta_r)
+            s_kin = per[CandidateKind.KINEMATIC].score(theta_t, theta_r)
+            with np.errstate(invalid="ignore"):
+                if not np.any(s_gp * (1 + params.prefer_simpler) < s_kin):
+                    continue
+            cols = sorted(col[j] for j in subset)
+            cor = kin.fit_correction(out.kinematic[subset], ds.actions[fit_rows][:, cols], z_fit, mask=m_fit, grid=grid)
+            out.corrected[subset] = cor
+            if len(test_rows):
+                pred = kin.predict_corrected(cor, ds.actions[test_rows][:, cols])
+                c_err = summarise(*sample_errors(pred, z_test, m_test), robust=params.robust)
+                per[CandidateKind.CORRECTED] = _unusable_is_nan(c_err, out.kinematic[subset])
+
+    n_rows_fit = m_fit.sum(axis=1)
+    for subset in subsets:
+        per = stats[subset]
+        complexity = len(subset)
+        scores = {kind: e.score(theta_t, theta_r) for kind, e in per.items()}
         for k, (a, b) in enumerate(pairs):
-            eq6 = float(errors.eq6[k])
+            kind = _choose(scores, k, params.prefer_simpler)
+            if kind is None:  # no kind has held-out samples: report the GP's (or the joints') NaN row
+                kind = CandidateKind.GP if CandidateKind.GP in per else CandidateKind.KINEMATIC
+            e = per[kind]
+            et, er, eq6 = float(e.translation[k]), float(e.rotation[k]), float(e.eq6[k])
+            usable = kind is CandidateKind.GP or bool(out.kinematic[subset].usable[k])
+            valid = bool(et < theta_t and er < theta_r and n_rows_fit[k] >= params.min_samples and usable)
             log_q = math.log(1.0 / eq6) - complexity * math.log(1.0 / theta_t) if eq6 > 0 else math.inf
             out.rows.append({
                 "part_a": ds.parts[a], "part_b": ds.parts[b], "actions": list(subset), "complexity": complexity,
-                "n_train": int(n_rows[k]), "n_test": int(errors.n_samples[k]),
-                "error_t": float(errors.translation[k]), "error_r": float(errors.rotation[k]), "error_eq6": eq6,
-                "valid": bool(valid[k]), "log_q": log_q, "model_subset": ",".join(subset), "model_index": k,
+                "kind": kind.value, "n_train": int(n_rows_fit[k]), "n_test": int(e.n_samples[k]),
+                "error_t": et, "error_r": er, "error_eq6": eq6, "valid": valid, "log_q": log_q,
+                "model_subset": ",".join(subset), "model_index": k,
+                "alternatives": {kd.value: [float(v.translation[k]), float(v.rotation[k])] for kd, v in per.items()},
             })
     return out
 
 
-def _auto_thresholds(raw: list[tuple[tuple[str, ...], int, gp.HeldOutErrors, np.ndarray]], pairs: list[tuple[int, int]],
-                     parts: tuple[str, ...]) -> tuple[float, float, dict[str, float]]:
+def _unusable_is_nan(errors: Errors, fit: kin.KinematicFit) -> Errors:
+    """A joint model that is not usable (it predicts its rigid mean) is no candidate of its subset."""
+    bad = ~fit.usable if fit.n_actions else np.zeros(fit.n_models, dtype=bool)
+    return Errors(np.where(bad, np.nan, errors.translation), np.where(bad, np.nan, errors.rotation),
+                  np.where(bad, np.nan, errors.eq6), errors.n_samples)
+
+
+def _choose(scores: dict[CandidateKind, np.ndarray], k: int, prefer_simpler: float) -> CandidateKind | None:
+    """The simplest kind whose score is within `prefer_simpler` of the best one (module docstring)."""
+    finite = {kind: float(s[k]) for kind, s in scores.items() if math.isfinite(float(s[k]))}
+    if not finite:
+        return None
+    best = min(finite.values())
+    for kind in CandidateKind:  # simplest first
+        if kind in finite and finite[kind] <= best * (1 + prefer_simpler):
+            return kind
+    return None
+
+
+def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
+                     parts: tuple[str, ...], robust: bool) -> tuple[float, float, dict[str, float]]:
     """theta = 3 sigma, with sigma from the best model of every part.
 
     Whatever else is true, the best candidate of each part explains its motion, so its held-out
     error is the observation noise of the relative pose; sigma is taken from the noisiest part.
     The held-out translational error is the mean norm of a 3D Gaussian error: 1.596 sigma per axis,
-    i.e. 0.921 of the 3D RMS. A relative pose of two observed parts carries sqrt(2) times the noise
-    of one; theta is 3 sigma of one observation (the paper's sensor model), sigma as a 3D RMS.
+    i.e. 0.921 of the 3D RMS (its 10 %-trimmed mean: 0.838, `robust`). A relative pose of two
+    observed parts carries sqrt(2) times the noise of one, a pair with the camera (exact) that of
+    one; theta is 3 sigma of one observation (the paper's sensor model), sigma as a 3D RMS.
+    ``mean_best_error_*`` reports the noisiest part's best error as that of a pair of observations. A noise-free data set (simulation without noise) is
+    floored at 0.1 mm and 0.01 degrees, so that a threshold is never zero.
     """
-    best_t = np.full(len(parts), np.inf)
-    best_r = np.full(len(parts), np.inf)
-    for _, _, errors, _ in raw:
-        for k, (a, b) in enumerate(pairs):
-            for p in (a, b):
-                if np.isfinite(errors.translation[k]):
-                    best_t[p] = min(best_t[p], errors.translation[k])
-                    best_r[p] = min(best_r[p], errors.rotation[k])
+    best_t, best_r = _best_per_part(stats, pairs, len(parts))
     finite = np.isfinite(best_t[1:])
     if not finite.any():
-        raise BodySchemaError("cannot estimate the observation noise: no candidate has held-out samples")
+        raise BodySchemaError("cannot estimate the observation noise: no candidate has held-out samples "
+                              "(too few steps, or no two parts seen together)")
     # the worst part's best model: noise differs between parts (marker size, distance, how a single
     # marker is seen), and one global threshold must admit every part's true model
     mean_t = float(np.max(best_t[1:][finite]))
     mean_r = float(np.max(best_r[1:][finite]))
-    # relative poses carry the noise of two observations: the sensor's own sigma is sqrt(2) smaller
-    sigma_t = mean_t / 0.921 / math.sqrt(2)
-    sigma_r = mean_r / 0.921 / math.sqrt(2)
+    per_rms = TRIMMED_NORM_PER_RMS if robust else MEAN_NORM_PER_RMS
+    # (the errors are already those of one observation: a relative pose of two carries sqrt 2 more)
+    sigma_t = max(mean_t / per_rms, 1e-4 / 3)
+    sigma_r = max(mean_r / per_rms, math.radians(0.01) / 3)
     return 3 * sigma_t, 3 * sigma_r, {"translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r,
-                                      "mean_best_error_t_m": mean_t, "mean_best_error_r_rad": mean_r}
-
-
+                                      "mean_best_error_t_m": mean_t * math.sqrt(2), "mean_best_error_r_rad": mean_r * math.sqrt(2)}

@@ -6,6 +6,7 @@ the identity at every step (`CAMERA`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -106,14 +107,18 @@ def split_steps(n: int, test_every: int) -> np.ndarray:
     return (np.arange(n) % test_every) == test_every - 1
 
 
-def pair_vectors(ds: Dataset, pairs: list[tuple[int, int]], rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Z_a->b = Y_a^-1 Y_b as 12-vectors ``(m, len(rows), 12)`` and where both were seen ``(m, len(rows))``."""
-    a = np.array([p[0] for p in pairs])
-    b = np.array([p[1] for p in pairs])
+def pair_transforms(ds: Dataset, pairs: Any, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Z_a->b = Y_a^-1 Y_b ``(m, len(rows), 4, 4)`` of the pairs of part indices (identity where not
+    both seen) and where both were seen ``(m, len(rows))``."""
+    pa_ = np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+    a, b = pa_[:, 0], pa_[:, 1]
     mask = ds.seen[a][:, rows] & ds.seen[b][:, rows]
     ya = np.where(mask[..., None, None], ds.poses[a][:, rows], np.eye(4))
     yb = np.where(mask[..., None, None], ds.poses[b][:, rows], np.eye(4))
-    z = invert(ya) @ yb
+    return invert(ya) @ yb, mask
+
+
+def pair_vectors(ds: Dataset, pairs: Any, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Z_a->b = Y_a^-1 Y_b as 12-vectors ``(m, len(rows), 12)`` and where both were seen ``(m, len(rows))``."""
+    z, mask = pair_transforms(ds, pairs, rows)
     return vector_from_transform(z), mask
-
-

@@ -56,8 +56,10 @@ DEFAULT_LENGTH_SCALES: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
 """Isotropic SE length scales (radians). Validity verdicts and held-out errors of a 7-DOF candidate
 set did not change with a grid twice as fine in both directions (benchmarks/bench_gp.py)."""
 
-DEFAULT_NOISE_RATIOS: tuple[float, ...] = (1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)
-"""Noise-to-signal variance ratios ``lambda``."""
+DEFAULT_NOISE_RATIOS: tuple[float, ...] = (1e-8, 1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+"""Noise-to-signal variance ratios ``lambda``. Sub-millimetre data (a calibration positioner's) wants
+about 1e-8: a grid that stops at 1e-6 pushes the length scale down and ruins extrapolation
+(benchmarks/bench_kinematic.py measures both)."""
 
 # A model whose mask drops more than this fraction of its cluster's rows gets its own
 # eigendecomposition: the Schur correction costs O(|D|^2 n) per grid point, the eigendecomposition

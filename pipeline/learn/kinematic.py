@@ -1798,8 +1798,10 @@ def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within
     models as revolute and as prismatic: revolute iff its summed `bic` is the lower one over the
     pairs that one of the kinds explains to within the noise (robust residual sigmas below
     ``within`` times the given ones: pairs moved by this joint alone). Pairs moved by other joints
-    too say little about the kind (both fit badly). Without such a pair, the summed robust costs
-    over all pairs decide."""
+    too say little about the kind (both fit badly). Without such a pair the joint is revolute: most
+    joints are, and a joint always seen together with others (a positioner's first axis behind a
+    full turn of its second) fits a single revolute and a single prismatic model equally badly, so
+    their costs do not decide (a prismatic joint shows itself on a pair that it moves alone)."""
     if revolute.kinds != (JointKind.REVOLUTE,) or prismatic.kinds != (JointKind.PRISMATIC,):
         raise KinematicInputError("decide_joint_kind needs a single-revolute and a single-prismatic fit")
     if revolute.n_models != prismatic.n_models:
@@ -1807,10 +1809,9 @@ def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within
                                   "fit the same pairs with both kinds")
 
     alone = _explains(revolute, within) | _explains(prismatic, within)
-    if alone.any():
-        diff = float(np.sum((bic(revolute) - bic(prismatic))[alone]))
-    else:
-        diff = float(np.nansum(revolute.fitted_cost - prismatic.fitted_cost))
+    if not alone.any():
+        return JointKind.REVOLUTE
+    diff = float(np.sum((bic(revolute) - bic(prismatic))[alone]))
     return JointKind.REVOLUTE if diff <= 0.0 else JointKind.PRISMATIC
 
 

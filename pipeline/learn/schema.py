@@ -16,6 +16,7 @@ import numpy as np
 from pipeline.errors import BodySchemaError
 from pipeline.io import contracts as C
 from pipeline.learn import gp
+from pipeline.learn import kinematic as kin
 from pipeline.learn.candidates import CandidateSet
 from pipeline.learn.dataset import CAMERA, Dataset, joint_ranges
 from pipeline.learn.structure import Tree, candidates_from_rows, select_tree
@@ -23,7 +24,9 @@ from pipeline.transforms import invert, matrix_from_pose, pose_from_matrix, tran
 
 
 class ModelKind(str, enum.Enum):
-    GP = "gp"  # a learned local model (pipeline.gp)
+    GP = "gp"  # a Gaussian process (pipeline.learn.gp)
+    KINEMATIC = "kinematic"  # a learned rigid link, joint or chain of joints (pipeline.learn.kinematic)
+    CORRECTED = "corrected"  # a kinematic model with a GP on its residual
     ANALYTIC = "analytic"  # a fixed transform chain (e.g. from a URDF): the engineered model
 
 
@@ -70,20 +73,48 @@ class SchemaEdge:
     kind: ModelKind
     inverted: bool  # the model predicts Z_child->parent; the tree uses its inverse
     gp_fit: gp.BatchFit | None = None
-    gp_index: int = -1
+    gp_index: int = -1  # the model's index in its fit (GP, kinematic or corrected)
     analytic: AnalyticModel | None = None
     info: Mapping[str, Any] | None = None  # errors, quality, provenance of the model
+    kinematic: kin.KinematicFit | None = None
+    corrected: kin.CorrectedFit | None = None
 
-    def predict(self, x: np.ndarray) -> np.ndarray:
-        """parent_from_child ``(k, 4, 4)`` at action inputs ``(k, len(actions))``."""
+    def model_predict(self, x: np.ndarray) -> np.ndarray:
+        """The model's own ``a_from_b`` ``(k, 4, 4)`` (as fitted, before any inversion)."""
+        x = np.asarray(x, dtype=np.float64).reshape(len(x), len(self.actions))
         if self.kind is ModelKind.GP:
             assert self.gp_fit is not None
             mean, _ = predict_mean(self.gp_fit, x, self.gp_index)
-            z = transform_from_vector(mean)
-        else:
-            assert self.analytic is not None
-            z = self.analytic.predict(x)
+            return transform_from_vector(mean)
+        if self.kind is ModelKind.KINEMATIC:
+            assert self.kinematic is not None
+            return kin.predict(self.kinematic, x, models=self.gp_index)[0]
+        if self.kind is ModelKind.CORRECTED:
+            assert self.corrected is not None
+            return kin.predict_corrected(self.corrected, x, models=self.gp_index)[0]
+        assert self.analytic is not None
+        return self.analytic.predict(x)
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """parent_from_child ``(k, 4, 4)`` at action inputs ``(k, len(actions))``."""
+        z = self.model_predict(x)
         return invert(z) if self.inverted else z
+
+    def translation_variance(self, x: np.ndarray) -> np.ndarray:
+        """``(k,)`` predictive variance (m^2 per axis) of the child's position relative to the parent
+        (an analytic edge: 0; an inverted edge: the same variance, the lever arm of rotation ignored)."""
+        x = np.asarray(x, dtype=np.float64).reshape(len(x), len(self.actions))
+        if self.kind is ModelKind.GP:
+            assert self.gp_fit is not None
+            return gp.predict(self.gp_fit, x, models=self.gp_index)[1][0]
+        if self.kind is ModelKind.KINEMATIC:
+            assert self.kinematic is not None
+            return kin.translation_variance(self.kinematic, x, models=self.gp_index)[0]
+        if self.kind is ModelKind.CORRECTED:
+            assert self.corrected is not None
+            base = kin.translation_variance(self.corrected.kinematic, x, models=self.gp_index)[0]
+            return base + gp.predict(self.corrected.correction, x, models=self.gp_index)[1][0]
+        return np.zeros(len(x))
 
 
 def predict_mean(fit: gp.BatchFit, x: np.ndarray, index: int) -> tuple[np.ndarray, None]:
@@ -172,16 +203,13 @@ class BodySchema:
 
     def translation_variance(self, actions: Mapping[str, float] | np.ndarray, part: str | None = None) -> np.ndarray:
         """Predictive variance (m^2, per translation axis) of a part's position, ``(k,)``: the sum of
-        the GP edges' latent variances along its path to the root (rotation errors' lever arms
-        are not propagated; analytic edges add none)."""
+        the edges' variances along its path to the root (a GP's latent variance, a joint model's
+        from its parameter covariance; rotation errors' lever arms are not propagated; analytic
+        edges add none)."""
         a = self._as_matrix(actions)
         total = np.zeros(len(a))
         for e in self.path(part or self.end_effector):
-            if e.kind is ModelKind.GP:
-                assert e.gp_fit is not None
-                x = a[:, [self._col[j] for j in e.actions]]
-                _, var = gp.predict(e.gp_fit, x, models=e.gp_index)
-                total += var[0]
+            total += e.translation_variance(a[:, [self._col[j] for j in e.actions]])
         return total
 
     def jacobian(self, actions: Mapping[str, float] | np.ndarray, part: str | None = None,
@@ -207,16 +235,16 @@ class BodySchema:
     # -- documents ----------------------------------------------------------------------------------
     @classmethod
     def from_document(cls, doc: C.SchemaDoc | Mapping[str, Any],
-                      models: Mapping[str, tuple[gp.BatchFit, tuple[str, ...]]] | None = None) -> BodySchema:
-        """A schema from its document (``schema.json``); `models`: the GP batches its edges name, by file
-        (`pipeline.io.schemas.load_schema` reads them)."""
+                      models: Mapping[str, tuple[LearnedModels, tuple[str, ...]]] | None = None) -> BodySchema:
+        """A schema from its document (``schema.json``); `models`: the fitted models its edges name, by
+        file, with their actions (`pipeline.io.schemas.load_schema` reads them)."""
         if not isinstance(doc, C.SchemaDoc):
             doc = C.SchemaDoc.model_validate(dict(doc))
         edges = []
         for e in doc.edges:
             model = e.model
             info = e.model_dump(exclude={"model"})
-            if isinstance(model, C.GPModelRef):
+            if isinstance(model, C.ModelRef):
                 if models is None or model.file not in models:
                     raise BodySchemaError(f"edge {e.parent} -> {e.child}: no model file {model.file!r} given")
                 fit, actions = models[model.file]
@@ -226,8 +254,8 @@ class BodySchema:
                 if model.index >= fit.n_models:
                     raise BodySchemaError(f"edge {e.parent} -> {e.child}: model {model.index} of {model.file}, which "
                                           f"holds {fit.n_models}")
-                edges.append(SchemaEdge(e.parent, e.child, tuple(e.actions), ModelKind.GP, model.inverted,
-                                        gp_fit=fit, gp_index=model.index, info=info))
+                edges.append(learned_edge(e.parent, e.child, tuple(e.actions), fit, model.index, model.inverted,
+                                          info, expected=ModelKind(model.kind)))
             else:
                 fixed = tuple(matrix_from_pose(f.t, f.q) for f in model.fixed)
                 axes = tuple(_unit(ax, f"edge {e.parent} -> {e.child}") for ax in model.axes)
@@ -237,6 +265,31 @@ class BodySchema:
         ranges = doc.joint_ranges
         return cls(doc.root, tuple(doc.joints), edges, end_effector=doc.end_effector, valid=doc.valid,
                    joint_ranges=None if ranges is None else dict(ranges))
+
+
+LearnedModels = gp.BatchFit | kin.KinematicFit | kin.CorrectedFit
+"""The fits of one action subset's learned local models (one file of a model directory)."""
+
+
+def kind_of(fit: LearnedModels) -> ModelKind:
+    if isinstance(fit, gp.BatchFit):
+        return ModelKind.GP
+    if isinstance(fit, kin.KinematicFit):
+        return ModelKind.KINEMATIC
+    return ModelKind.CORRECTED
+
+
+def learned_edge(parent: str, child: str, actions: tuple[str, ...], fit: LearnedModels, index: int, inverted: bool,
+                 info: Mapping[str, Any] | None = None, *, expected: ModelKind | None = None) -> SchemaEdge:
+    """A tree edge on model `index` of a learned fit of any kind."""
+    kind = kind_of(fit)
+    if expected is not None and kind is not expected:
+        raise BodySchemaError(f"edge {parent} -> {child}: its model file holds {kind.value} models, the schema says "
+                              f"{expected.value}")
+    return SchemaEdge(parent, child, actions, kind, inverted, info=info, gp_index=index,
+                      gp_fit=fit if isinstance(fit, gp.BatchFit) else None,
+                      kinematic=fit if isinstance(fit, kin.KinematicFit) else None,
+                      corrected=fit if isinstance(fit, kin.CorrectedFit) else None)
 
 
 def _unit(axis: Sequence[float], where: str) -> np.ndarray:
@@ -276,11 +329,21 @@ def schema_from_tree(tree: Tree, cs: CandidateSet, joints: Sequence[str], *,
     edges = []
     for e in tree.edges:
         row = cs.rows[e.candidate.index]
-        fit, _ = cs.fits[tuple(row["actions"])]
         info = {k: row[k] for k in ("error_t", "error_r", "error_eq6", "log_q", "complexity", "n_train", "n_test")}
-        edges.append(SchemaEdge(e.parent, e.child, tuple(row["actions"]), ModelKind.GP, e.inverted, gp_fit=fit,
-                                gp_index=int(row["model_index"]), info=info))
+        edges.append(learned_edge(e.parent, e.child, tuple(row["actions"]), candidate_fit(cs, row),
+                                  int(row["model_index"]), e.inverted, info))
     return BodySchema(tree.root, tuple(joints), edges, end_effector=end_effector, joint_ranges=joint_ranges)
+
+
+def candidate_fit(cs: CandidateSet, row: Mapping[str, Any]) -> LearnedModels:
+    """The fit (all pairs of the row's action subset) holding a candidate row's chosen model."""
+    subset = tuple(row["actions"])
+    kind = row.get("kind", "gp")
+    if kind == "kinematic":
+        return cs.kinematic[subset]
+    if kind == "corrected":
+        return cs.corrected[subset]
+    return cs.fits[subset][0]
 
 
 def schema_from_candidates(cs: CandidateSet, ds: Dataset, *, end_effector: str | None = None) -> BodySchema:
@@ -289,3 +352,61 @@ def schema_from_candidates(cs: CandidateSet, ds: Dataset, *, end_effector: str |
     tree = select_tree(candidates_from_rows(cs.rows), list(ds.parts), root=CAMERA, theta_t=cs.theta_t,
                        theta_r=cs.theta_r)
     return schema_from_tree(tree, cs, ds.joints, joint_ranges=joint_ranges(ds), end_effector=end_effector)
+
+
+@dataclass(frozen=True)
+class SchemaRefinement:
+    """What `refine_schema` did: the refined schema and the errors before and after, per part."""
+
+    schema: BodySchema
+    report: Any  # pipeline.learn.refine.RefineReport
+    parts: tuple[str, ...]
+    refined_edges: tuple[str, ...]  # children of the edges that were refined
+
+
+def refine_schema(schema: BodySchema, ds: Dataset, rows: np.ndarray, *, sigma_t: float, sigma_r: float,
+                  robust: bool = True) -> SchemaRefinement:
+    """Refine every kinematic edge of `schema` jointly against every observation of every part on the
+    steps `rows` of `ds` (each observed pose predicted from the camera along the tree; robust loss,
+    observations weighted by their uncertainty). `sigma_t` (m) and `sigma_r` (rad): one observation's
+    per-axis noise. GP, corrected and analytic edges stay as they are (their predictions enter as
+    fixed transforms). An edge is then learned from the absolute observations of its child, not
+    from the difference of two noisy poses."""
+    from pipeline.learn import refine as R
+
+    index = {p: i for i, p in enumerate(ds.parts)}
+    missing = [p for p in schema.parts if p not in index]
+    if missing:
+        raise BodySchemaError(f"cannot refine: body part {missing[0]} of the schema is not in the data")
+    col = {j: k for k, j in enumerate(ds.joints)}
+    tree_edges = []
+    for e in schema.edges:
+        cols = tuple(col[j] for j in e.actions)
+        model: R.ParametricEdge | R.FixedEdge
+        if e.kind is ModelKind.KINEMATIC and e.kinematic is not None:
+            model = R.ParametricEdge(kin.select(e.kinematic, e.gp_index), 0, e.inverted)
+        else:
+            model = R.FixedEdge(e.predict)
+        tree_edges.append(R.TreeEdge(index[e.parent], index[e.child], cols, model))
+    weights = None
+    if robust and ds.sigma is not None:
+        var = ds.sigma[:, rows, 0] ** 2
+        finite = np.isfinite(var) & (var > 0)
+        if finite.any():
+            ref = float(np.median(var[finite]))
+            weights = np.clip(np.where(finite, ref / np.where(finite, var, ref), 1.0), 0.05, 20.0)
+    result = R.refine_tree(tree_edges, ds.actions[rows], ds.poses[:, rows], seen=ds.seen[:, rows],
+                           sigma_t=sigma_t, sigma_r=sigma_r, weights=weights,
+                           loss=kin.RobustLoss.SOFT_L1 if robust else kin.RobustLoss.LINEAR)
+    edges = []
+    refined = []
+    for e, t in zip(schema.edges, result.edges):
+        if isinstance(t.model, R.ParametricEdge) and e.kind is ModelKind.KINEMATIC:
+            edges.append(SchemaEdge(e.parent, e.child, e.actions, ModelKind.KINEMATIC, t.model.inverted,
+                                    gp_index=0, info=e.info, kinematic=t.model.fit))
+            refined.append(e.child)
+        else:
+            edges.append(e)
+    out = BodySchema(schema.root, schema.joints, edges, end_effector=schema.end_effector, valid=schema.valid,
+                     joint_ranges=schema.joint_ranges)
+    return SchemaRefinement(out, result.report, tuple(ds.parts), tuple(refined))

@@ -11,9 +11,10 @@ import numpy as np
 
 from pipeline.errors import BodySchemaError
 from pipeline.learn import gp
+from pipeline.learn import kinematic as kin
 from pipeline.learn.candidates import CandidateSet, FitParams, fit_candidates
 from pipeline.learn.dataset import CAMERA, Dataset
-from pipeline.learn.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge
+from pipeline.learn.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge, candidate_fit
 from pipeline.learn.structure import NoValidTreeError, Tree, candidates_from_rows, select_tree
 from pipeline.monitor.events import (
     EdgeRef,
@@ -27,7 +28,7 @@ from pipeline.monitor.events import (
     StepResult,
     StepStatus,
 )
-from pipeline.monitor.held import HeldModel, single_fit
+from pipeline.monitor.held import HeldModel, single_model
 from pipeline.monitor.params import MonitorParams
 from pipeline.monitor.repair import Repair, best_recall, candidate_queue
 from pipeline.monitor.windows import WindowJudge
@@ -86,6 +87,10 @@ class Monitor:
         self._learning = schema is None
         self._learn_at = self.params.learn_steps
         self._buffer: list[tuple[int, np.ndarray, dict[str, np.ndarray]]] = []
+        #: per joint the kind of joint it is ("revolute" unless learning decided "prismatic"), and the
+        #: per-axis noise (m, rad) of a relative pose, for new kinematic candidates
+        self._joint_kinds: dict[str, str] = {}
+        self._noise = (self._judge.theta_t / 3 * math.sqrt(2 / 3), self._judge.theta_r / 3 * math.sqrt(2 / 3))
         if schema is not None:
             self._start_from_schema(schema)
 
@@ -144,7 +149,8 @@ class Monitor:
         for parent, child, mid in self._edges:
             m = self._models[mid]
             edges.append(SchemaEdge(parent, child, m.actions, m.kind, inverted=m.a != parent, gp_fit=m.fit,
-                                    gp_index=0, analytic=m.analytic, info={"model_id": m.id}))
+                                    gp_index=0, analytic=m.analytic, info={"model_id": m.id}, kinematic=m.kinematic,
+                                    corrected=m.corrected))
         ranges = {j: (float(lo), float(hi)) for j, lo, hi in zip(self.joints, self._joint_lo, self._joint_hi)
                   if math.isfinite(lo) and math.isfinite(hi)}
         return BodySchema(CAMERA, self.joints, edges, end_effector=self.end_effector, valid=self._tree_valid(),
@@ -227,9 +233,13 @@ class Monitor:
         self._learning = False
         for e in schema.edges:
             a, b = (e.child, e.parent) if e.inverted else (e.parent, e.child)
-            if e.kind is ModelKind.GP:
-                assert e.gp_fit is not None
-                m = self._new_model(a, b, e.actions, "initial", -1, fit=single_fit(e.gp_fit, e.gp_index))
+            learned = e.gp_fit if e.kind is ModelKind.GP else e.kinematic if e.kind is ModelKind.KINEMATIC \
+                else e.corrected if e.kind is ModelKind.CORRECTED else None
+            if learned is not None:
+                g, k, c = single_model(learned, e.gp_index)
+                m = self._new_model(a, b, e.actions, "initial", -1, fit=g, kinematic=k, corrected=c)
+                if k is not None:
+                    self._joint_kinds.update({j: kd.value for j, kd in zip(e.actions, k.kinds)})
             else:
                 m = self._new_model(a, b, e.actions, "initial", -1, analytic=e.analytic)
             m.prior_valid = m.in_history = True
@@ -263,7 +273,8 @@ class Monitor:
                 if p in o:
                     poses[i, k], seen[i, k] = o[p], True
         fit_params = FitParams(max_complexity=self.params.max_complexity, theta_t=self.params.theta_t,
-                               theta_r_deg=self.params.theta_r_deg, theta_auto=self.params.theta_auto)
+                               theta_r_deg=self.params.theta_r_deg, theta_auto=self.params.theta_auto,
+                               kinds="gp" if self.params.model_kinds == "gp" else "auto")
         keep = [i for i in range(len(parts)) if i == 0 or seen[i].sum() >= 2 * fit_params.min_samples]
         parts = tuple(parts[i] for i in keep)
         ds = Dataset(steps, self.joints, np.array([x for _, x, _ in self._buffer]), parts, poses[keep], seen[keep])
@@ -282,11 +293,15 @@ class Monitor:
         self.initial_learning = InitialLearning(ds, cs, tree)
         if self.params.theta_auto:  # from now on the windows are judged against the estimated noise
             self._judge = WindowJudge(self.params, cs.theta_t, cs.theta_r)
+        self._joint_kinds.update(cs.joint_kinds)
+        if cs.sigma_estimate is not None:  # one observation's 3D RMS -> a relative pose's per-axis sigma
+            self._noise = (cs.sigma_estimate["translation_rms_3d_m"] * math.sqrt(2 / 3),
+                           cs.sigma_estimate["rotation_rms_3d_rad"] * math.sqrt(2 / 3))
         for e in tree.edges:
             row = cs.rows[e.candidate.index]
-            fit, _ = cs.fits[tuple(row["actions"])]
+            g_fit, k_fit, c_fit = single_model(candidate_fit(cs, row), int(row["model_index"]))
             m = self._new_model(row["part_a"], row["part_b"], tuple(row["actions"]), "initial", step,
-                                fit=single_fit(fit, int(row["model_index"])))
+                                fit=g_fit, kinematic=k_fit, corrected=c_fit)
             m.interval = (int(steps[0]), int(steps[-1]))
             m.prior_valid = m.in_history = True
             self._tree.append(m.id)
@@ -332,7 +347,8 @@ class Monitor:
 
     def _refining(self, m: HeldModel, error: tuple[float, float] | None) -> bool:
         p = self.params
-        return (p.refine_to > 0 and m.origin == "new" and m.fit is not None and len(m.train_steps) < p.refine_to
+        return (p.refine_to > 0 and m.origin == "new" and (m.fit is not None or m.kinematic is not None)
+                and len(m.train_steps) < p.refine_to
                 and error is not None and self._judge.sample_valid(error)
                 and m.id in self._tree and self._judge.window_verdict(m) is True)
 
@@ -428,13 +444,18 @@ class Monitor:
             self._models.pop(rep.candidate, None)
 
     def _new_model(self, a: str, b: str, actions: Sequence[str], origin: str, step: int, *,
-                   fit: gp.BatchFit | None = None, analytic: AnalyticModel | None = None) -> HeldModel:
+                   fit: gp.BatchFit | None = None, analytic: AnalyticModel | None = None,
+                   kinematic: kin.KinematicFit | None = None, corrected: kin.CorrectedFit | None = None) -> HeldModel:
         unknown = [j for j in actions if j not in self._col]
         if unknown:
             raise BodySchemaError(f"model {a}-{b} uses unknown action {unknown[0]!r}")
+        # a new candidate learns a joint model (for subsets a chain can explain), else a GP
+        learns = ModelKind.KINEMATIC if self.params.model_kinds == "auto" and len(actions) <= 2 else ModelKind.GP
         m = HeldModel(self._next_id, a, b, tuple(actions), origin, step,
                       np.array([self._col[j] for j in actions], dtype=np.intp),
-                      deque(maxlen=self.params.d_test), fit=fit, analytic=analytic)
+                      deque(maxlen=self.params.d_test), fit=fit, analytic=analytic, kinematic=kinematic,
+                      corrected=corrected, learns=learns,
+                      joint_kinds=tuple(self._joint_kinds.get(j, "revolute") for j in actions), noise=self._noise)
         self._next_id += 1
         self._models[m.id] = m
         return m

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.learn import gp
+from pipeline.learn import kinematic as kin
 from pipeline.learn.schema import AnalyticModel, ModelKind
 from pipeline.transforms import transform_from_vector, vector_from_transform
 
@@ -30,6 +31,11 @@ class HeldModel:
     window: deque[tuple[int, float, float]]
     fit: gp.BatchFit | None = None  # a single model (m = 1)
     analytic: AnalyticModel | None = None
+    kinematic: kin.KinematicFit | None = None  # a single model (m = 1)
+    corrected: kin.CorrectedFit | None = None  # a single model (m = 1)
+    learns: ModelKind = ModelKind.GP  # what `refit` fits: a GP or a kinematic model
+    joint_kinds: tuple[str, ...] = ()  # kinematic: "revolute"/"prismatic" per action
+    noise: tuple[float, float] = (0.01, 0.02)  # kinematic: per-axis noise (m, rad) of a relative pose
     training: bool = False
     prior_valid: bool = False
     in_history: bool = False
@@ -40,17 +46,27 @@ class HeldModel:
 
     @property
     def kind(self) -> ModelKind:
-        return ModelKind.ANALYTIC if self.analytic is not None else ModelKind.GP
+        if self.analytic is not None:
+            return ModelKind.ANALYTIC
+        if self.corrected is not None:
+            return ModelKind.CORRECTED
+        if self.kinematic is not None:
+            return ModelKind.KINEMATIC
+        return ModelKind.GP if self.fit is not None else self.learns
 
     @property
     def can_predict(self) -> bool:
-        return self.analytic is not None or self.fit is not None
+        return any(m is not None for m in (self.analytic, self.fit, self.kinematic, self.corrected))
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """a_from_b ``(4, 4)`` at the full action vector ``x (J,)``."""
         inputs = x[self.cols][None, :]
         if self.analytic is not None:
             return self.analytic.predict(inputs)[0]
+        if self.corrected is not None:
+            return kin.predict_corrected(self.corrected, inputs)[0, 0]
+        if self.kinematic is not None:
+            return kin.predict(self.kinematic, inputs)[0, 0]
         assert self.fit is not None
         return transform_from_vector(gp.predict_mean(self.fit, inputs)[0, 0])
 
@@ -65,8 +81,15 @@ class HeldModel:
         self.interval = (self.train_steps[0], step)
 
     def refit(self) -> None:
-        """Fit the GP again on every training sample."""
+        """Fit the model again on every training sample (a GP, or a kinematic model warm-started from
+        its last fit)."""
         inputs = np.array(self.train_x).reshape(len(self.train_x), len(self.actions))
+        if self.learns is ModelKind.KINEMATIC:
+            z = transform_from_vector(np.array(self.train_y))[None]
+            warm = self.kinematic if self.kinematic is not None and bool(self.kinematic.usable[0]) else None
+            self.kinematic = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0],
+                                               sigma_r=self.noise[1], init=warm)
+            return
         self.fit = gp.fit_batch(inputs, np.array(self.train_y)[None])
 
 
@@ -88,3 +111,13 @@ def single_fit(fit: gp.BatchFit, index: int) -> gp.BatchFit:
                        length_scale=fit.length_scale[k], noise_ratio=fit.noise_ratio[k], amplitude=fit.amplitude[k],
                        noise_variance=fit.noise_variance[k], log_marginal_likelihood=fit.log_marginal_likelihood[k],
                        lml_grid=lml, grid=fit.grid)
+
+
+def single_model(fit: gp.BatchFit | kin.KinematicFit | kin.CorrectedFit, index: int
+                 ) -> tuple[gp.BatchFit | None, kin.KinematicFit | None, kin.CorrectedFit | None]:
+    """Model `index` of a learned fit as a fit of one, in the slot of its kind (gp, kinematic, corrected)."""
+    if isinstance(fit, gp.BatchFit):
+        return single_fit(fit, index), None, None
+    if isinstance(fit, kin.KinematicFit):
+        return None, kin.select(fit, index), None
+    return None, None, kin.CorrectedFit(kin.select(fit.kinematic, index), single_fit(fit.correction, index))

@@ -25,6 +25,10 @@ class MonitorParams:
     trim: float = 0.0  # fraction of a window's largest errors left out of its mean (0: the paper's mean)
     refine_to: int = 0  # > d_train: a new model keeps learning while valid in the tree, up to this many samples
     refine_every: int = 5  # refit a refining model every this many added samples
+    #: the kinds of local models: "auto" (the schema learned from scratch chooses among joint models and
+    #: GPs; new candidates during a repair are joint models, which need fewer samples), or "gp" (the
+    #: paper's Gaussian processes throughout)
+    model_kinds: str = "auto"
 
     def __post_init__(self) -> None:
         for name in ("d_train", "d_test", "min_test", "recovered_hold"):
@@ -47,6 +51,8 @@ class MonitorParams:
             raise ConfigError(f"refine_to must be 0 (off) or above d_train ({self.d_train}), got {self.refine_to}")
         if self.refine_every < 1:
             raise ConfigError(f"refine_every must be >= 1, got {self.refine_every}")
+        if self.model_kinds not in ("auto", "gp"):
+            raise ConfigError(f"model_kinds must be auto or gp, got {self.model_kinds!r}")
         if self.learn_steps < 10:
             raise ConfigError(f"learn_steps must be >= 10 to learn a schema, got {self.learn_steps}")
 

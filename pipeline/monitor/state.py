@@ -13,8 +13,9 @@ import numpy as np
 from pipeline.errors import BodySchemaError
 from pipeline.io import contracts as C
 from pipeline.learn import gp
+from pipeline.learn import kinematic as kin
 from pipeline.learn.dataset import CAMERA
-from pipeline.learn.schema import AnalyticModel
+from pipeline.learn.schema import AnalyticModel, ModelKind
 from pipeline.monitor.core import Monitor
 from pipeline.monitor.events import Event
 from pipeline.monitor.held import HeldModel
@@ -37,6 +38,15 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
                 arrays[f"{key}.{name}"] = np.asarray(getattr(m.fit, name))
             arrays[f"{key}.grid_length_scales"] = np.array(m.fit.grid.length_scales)
             arrays[f"{key}.grid_noise_ratios"] = np.array(m.fit.grid.noise_ratios)
+        learned = m.corrected.kinematic if m.corrected is not None else m.kinematic
+        if learned is not None:
+            arrays.update({f"{key}.kin.{k}": v for k, v in kin.to_arrays(learned).items()})
+        if m.corrected is not None:
+            g = m.corrected.correction
+            for name in FIT_ARRAYS:
+                arrays[f"{key}.cor.{name}"] = np.asarray(getattr(g, name))
+            arrays[f"{key}.cor.grid_length_scales"] = np.array(g.grid.length_scales)
+            arrays[f"{key}.cor.grid_noise_ratios"] = np.array(g.grid.noise_ratios)
         if m.analytic is not None:
             arrays[f"{key}.fixed"] = np.array(m.analytic.fixed)
             arrays[f"{key}.axes"] = np.array(m.analytic.axes).reshape(len(m.analytic.axes), 3)
@@ -50,7 +60,10 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
             id=m.id, a=m.a, b=m.b, actions=list(m.actions), origin=m.origin, created_step=m.created_step,
             has_fit=m.fit is not None, has_analytic=m.analytic is not None, training=m.training,
             prior_valid=m.prior_valid, in_history=m.in_history, interval=m.interval,
-            window=[(int(s), float(t), float(r)) for s, t, r in m.window]))
+            window=[(int(s), float(t), float(r)) for s, t, r in m.window],
+            has_kinematic=m.kinematic is not None, has_corrected=m.corrected is not None,
+            learns="kinematic" if m.learns is ModelKind.KINEMATIC else "gp",
+            joint_kinds=list(m.joint_kinds), noise=(float(m.noise[0]), float(m.noise[1]))))  # type: ignore[arg-type]
     if mon._buffer:
         arrays["buffer.steps"] = np.array([s for s, _, _ in mon._buffer], dtype=np.int64)
         arrays["buffer.actions"] = np.array([x for _, x, _ in mon._buffer])
@@ -69,7 +82,8 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
         repairs=[C.RepairDoc(failing=r.failing, a=r.a, b=r.b, queue=[list(s) for s in r.queue], position=r.position,
                              candidate=r.candidate, tried=r.tried) for r in mon._repairs.values()],
         events=[C.EventDoc.model_validate(e.to_dict()) for e in mon._log.events], open_event=mon._log.open,
-        invalid_run=mon._invalid_run, invalid_since=mon._invalid_since, valid_since=mon._valid_since)
+        invalid_run=mon._invalid_run, invalid_since=mon._invalid_since, valid_since=mon._valid_since,
+        joint_kinds=dict(mon._joint_kinds), noise=(float(mon._noise[0]), float(mon._noise[1])))  # type: ignore[arg-type]
     return doc, arrays
 
 
@@ -102,9 +116,14 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
         key = f"m{md.id}"
         fit = None
         if md.has_fit:
-            grid = gp.GPGrid(tuple(arrays[f"{key}.grid_length_scales"].tolist()),
-                             tuple(arrays[f"{key}.grid_noise_ratios"].tolist()))
-            fit = gp.BatchFit(**{name: arrays[f"{key}.{name}"] for name in FIT_ARRAYS}, grid=grid)
+            fit = _gp(arrays, f"{key}.")
+        kinematic = corrected = None
+        if md.has_kinematic or md.has_corrected:
+            base = kin.from_arrays({k[len(key) + 5:]: v for k, v in arrays.items() if k.startswith(f"{key}.kin.")})
+            if md.has_corrected:
+                corrected = kin.CorrectedFit(base, _gp(arrays, f"{key}.cor."))
+            else:
+                kinematic = base
         analytic = None
         if md.has_analytic:
             prismatic = arrays.get(f"{key}.prismatic")
@@ -114,7 +133,9 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
                       np.array([mon._col[j] for j in md.actions], dtype=np.intp),
                       deque(((int(s), float(e_t), float(e_r)) for s, e_t, e_r in md.window), maxlen=params.d_test), fit=fit, analytic=analytic,
                       training=md.training, prior_valid=md.prior_valid, in_history=md.in_history,
-                      interval=md.interval)
+                      interval=md.interval, kinematic=kinematic, corrected=corrected,
+                      learns=ModelKind.KINEMATIC if md.learns == "kinematic" else ModelKind.GP,
+                      joint_kinds=tuple(md.joint_kinds), noise=(float(md.noise[0]), float(md.noise[1])))
         if f"{key}.train_steps" in arrays:
             m.train_steps = [int(s) for s in arrays[f"{key}.train_steps"]]
             m.train_x = list(arrays[f"{key}.train_x"])
@@ -131,4 +152,13 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
     mon._log.events = [Event.from_dict(e.model_dump()) for e in doc.events]
     mon._log.open = doc.open_event
     mon._invalid_run, mon._invalid_since, mon._valid_since = doc.invalid_run, doc.invalid_since, doc.valid_since
+    mon._joint_kinds = dict(doc.joint_kinds)
+    if doc.noise is not None:
+        mon._noise = (float(doc.noise[0]), float(doc.noise[1]))
     return mon
+
+
+def _gp(arrays: Mapping[str, np.ndarray], prefix: str) -> gp.BatchFit:
+    grid = gp.GPGrid(tuple(arrays[f"{prefix}grid_length_scales"].tolist()),
+                     tuple(arrays[f"{prefix}grid_noise_ratios"].tolist()))
+    return gp.BatchFit(**{name: arrays[f"{prefix}{name}"] for name in FIT_ARRAYS}, grid=grid)

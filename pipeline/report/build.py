@@ -29,7 +29,9 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.learn import gp
+from pipeline.learn import kinematic as kin
 from pipeline.learn.dataset import Dataset, pair_vectors, split_steps
+from pipeline.learn.schema import LearnedModels
 from pipeline.report.benchmarks import PAPER, Benchmark
 from pipeline.report.figures import (
     EdgeStyle,
@@ -304,14 +306,22 @@ def local_models_section(run: Run, fitted: Fitted | None) -> Safe:
         caption = (f"{what}: Z {row['part_a']} -> {row['part_b']} as a function of {', '.join(row['actions'])}, "
                    f"held-out error {mm(row['error_t'])} / {deg(row['error_r'])} ({verdict}); "
                    f"{row['n_train']} training and {row['n_test']} held-out samples. "
-                   "Lines: the GP's predicted translation of the relative pose; band: ±2 standard deviations of a "
-                   "new observation (the component's leave-one-out noise, widened where the GP is uncertain: its "
-                   "12 outputs share one variance); dots: training observations; circles: held-out ones."
+                   + _model_words(row.get("kind") or "gp") +
+                   " Lines: the model's predicted translation of the relative pose; band: ±2 standard deviations of "
+                   "a new observation (" + ("the component's leave-one-out noise, widened where the GP is uncertain: "
+                                            "its 12 outputs share one variance" if (row.get("kind") or "gp") == "gp"
+                                            else "the model's parameter uncertainty plus its residual noise") +
+                   "); dots: training observations; circles: held-out ones."
                    + (f" {curve.held_fixed}" if curve.held_fixed else ""))
         body.append(figure(local_model_svg(f"local-{name}", curve, colour=colour), caption))
     body.append(p(f"Fitted on steps 0-{fitted.n_steps - 1} of the extraction (every "
                   f"{fitted.test_every}th held out): the candidates the first schema was chosen among.", class_="note"))
     return section("local-models", "Local models (Figs. 8 and 9)", *body)
+
+
+def _model_words(kind: str) -> str:
+    return {"gp": "A Gaussian process.", "kinematic": "A kinematic joint model (axis, position and scale learned).",
+            "corrected": "A kinematic joint model with a Gaussian process on its residual."}.get(kind, kind)
 
 
 def timeline_section(run: Run) -> Safe:
@@ -402,7 +412,7 @@ class Fitted:
 
     ds: Dataset  # the steps the candidates were fitted on
     rows: list[dict[str, Any]]  # candidates.parquet
-    fits: dict[tuple[str, ...], tuple[gp.BatchFit, list[tuple[str, str]]]]  # the models by action subset
+    fits: dict[str, LearnedModels]  # the models by file name (the rows' model_file)
     n_steps: int
     test_every: int
 
@@ -446,7 +456,7 @@ class Fitted:
 
     def curve(self, row: dict[str, Any]) -> LocalModelCurve:
         ds = self.ds
-        fit, _ = self.fits[tuple(row["actions"])]
+        fit = self.fits[row["model_file"]]
         k = int(row["model_index"])
         cols = [ds.joints.index(j) for j in row["actions"]]
         test = split_steps(len(ds.steps), self.test_every)
@@ -455,19 +465,29 @@ class Fitted:
         lo, hi = x_all[:, 0].min(), x_all[:, 0].max()
         grid = np.tile(np.median(x_all, axis=0), (160, 1))
         grid[:, 0] = np.linspace(lo, hi, 160)
-        # The GP shares one variance among its 12 outputs (rotation entries and metres): each
-        # component's band is its own leave-one-out noise, widened where the model is uncertain.
-        mean, latent = gp.predict(fit, grid, models=k)
-        noise = np.nanmean(gp.loo_residuals(fit)[k][:, 9:12] ** 2, axis=0)  # (3,) m^2
-        widen = 1.0 + np.maximum(latent[0], 0.0) / max(float(fit.noise_variance[k]), 1e-300)
-        sd = np.sqrt(widen[:, None] * noise[None, :])
+        if isinstance(fit, gp.BatchFit):
+            # The GP shares one variance among its 12 outputs (rotation entries and metres): each
+            # component's band is its own leave-one-out noise, widened where the model is uncertain.
+            mean, latent = gp.predict(fit, grid, models=k)
+            translation = mean[0, :, 9:12]
+            noise = np.nanmean(gp.loo_residuals(fit)[k][:, 9:12] ** 2, axis=0)  # (3,) m^2
+            widen = 1.0 + np.maximum(latent[0], 0.0) / max(float(fit.noise_variance[k]), 1e-300)
+            sd = np.sqrt(widen[:, None] * noise[None, :])
+        else:
+            # a joint model: its parameter uncertainty (delta method) plus its residual noise, per axis
+            base = fit.kinematic if isinstance(fit, kin.CorrectedFit) else fit
+            pred = kin.predict_corrected(fit, grid, models=k) if isinstance(fit, kin.CorrectedFit) \
+                else kin.predict(fit, grid, models=k)
+            translation = pred[0, :, :3, 3]
+            var = kin.translation_variance(base, grid, models=k, include_noise=True)[0]
+            sd = np.repeat(np.sqrt(np.maximum(var, 0.0))[:, None], 3, axis=1)
         out = []
         for rows in (np.flatnonzero(~test), np.flatnonzero(test)):
             y, mask = pair_vectors(ds, [(a, b)], rows)
             out.append((x_all[rows][mask[0], 0], y[0][mask[0]][:, 9:12]))
         held = "" if len(cols) == 1 else (f"The other action ({', '.join(row['actions'][1:])}) is held at its median.")
         return LocalModelCurve(f"Z {row['part_a']} -> {row['part_b']} | {', '.join(row['actions'])}", row["actions"][0],
-                               grid[:, 0], mean[0, :, 9:12], sd, out[0][0], out[0][1],
+                               grid[:, 0], translation, sd, out[0][0], out[0][1],
                                out[1][0], out[1][1], held)
 
 

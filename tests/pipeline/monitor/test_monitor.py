@@ -267,7 +267,8 @@ def test_analytic_start_detects_a_blocked_joint_and_learns_a_replacement() -> No
     # the analytic camera edge stays; the repaired schema predicts the blocked arm whatever the command
     edges = monitor.tree_edges()
     assert edges[0].model_id == 0 and monitor.model_info(0)["kind"] == "analytic"
-    assert monitor.model_info(edges[1].model_id)["kind"] == "gp"
+    # a repair learns a joint model (the accuracy issue: fewer samples than a GP); model_kinds="gp" the paper's GP
+    assert monitor.model_info(edges[1].model_id)["kind"] == "kinematic"
     predicted = monitor.current_schema().predict({"j0": -1.2})["p2"]
     assert np.linalg.norm(predicted[:3, 3] - (cam_from_p1 @ _rz(blocked_at) @ link)[:3, 3]) < 0.02
 
