@@ -83,6 +83,7 @@ stages:
         - datasets/models/${item}/candidates.parquet
         - datasets/models/${item}/fit.json
         - datasets/models/${item}/models
+        - datasets/extracted/${item}
         - pipeline/__init__.py
         - pipeline/errors.py
         - pipeline/transforms.py
@@ -98,6 +99,7 @@ stages:
         - select
       outs:
         - datasets/models/${item}/schema.json
+        - datasets/models/${item}/refined
 
   # From scratch (the monitor learns its schema from the first detect.learn_steps steps of the
   # extraction), not from select's schema: see docs/explanation.md.
@@ -130,6 +132,7 @@ stages:
         - datasets/extracted/${item}
         - datasets/models/${item}/fit.json
         - datasets/models/${item}/models
+        - datasets/models/${item}/refined
         - datasets/models/${item}/schema.json
         - reports/${item}/events.json
         - reports/${item}/timeline.parquet

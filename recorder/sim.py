@@ -22,6 +22,10 @@ TIME_STEP = 1.0 / 240.0
 MAX_SETTLE_STEPS = 1200  # 5 s of simulated time
 SETTLE_VELOCITY = 2e-3  # rad/s (or m/s): below this on every joint, the arm has settled
 JAM_TOLERANCE = 0.05  # rad: a settled joint this far from its target is caught on something
+#: PyBullet's position-control gain. At 0.2 the loaded elbow of sturm6 settled 0.4 deg (std) off its
+#: command, about 4 mm at the tool, more than the camera's noise; at 1.0 it settles to 0.08 deg, like a
+#: servo holding its encoder position (measured on 60 steps, seed 0)
+POSITION_GAIN = 1.0
 FACING_COS = np.cos(np.radians(75.0))  # markers seen more obliquely than this are not observable
 
 
@@ -242,7 +246,7 @@ class Simulation:
         # hidden joints are the structure itself and a blocked joint is seized: both hold rigidly
         forces = [1e5 if n not in targets or n in self.blocked else self.effort.get(n, 100.0) for n in names]
         pb.setJointMotorControlArray(self.body, idx, pb.POSITION_CONTROL, targetPositions=[goal[n] for n in names],
-                                     forces=forces, positionGains=[0.2] * len(idx), velocityGains=[1.0] * len(idx),
+                                     forces=forces, positionGains=[POSITION_GAIN] * len(idx), velocityGains=[1.0] * len(idx),
                                      physicsClientId=c)
         steps = 0
         while steps < MAX_SETTLE_STEPS:

@@ -27,7 +27,8 @@ CANDIDATES_FILE = "candidates.parquet"
 FIT_FILE = "fit.json"
 SCHEMA_FILE = "schema.json"
 MODELS_DIR = "models"
-FILES = (CANDIDATES_FILE, FIT_FILE, SCHEMA_FILE, MODELS_DIR)
+REFINED_DIR = "refined"  # the refined models select writes
+FILES = (CANDIDATES_FILE, FIT_FILE, SCHEMA_FILE, MODELS_DIR, REFINED_DIR)
 
 _ARRAYS = ("inputs", "mask", "target_mean", "weights", "length_scale", "noise_ratio", "amplitude", "noise_variance",
            "log_marginal_likelihood")
@@ -147,7 +148,8 @@ def write_candidates(out_dir: Path, cs: CandidateSet) -> list[dict[str, Any]]:
             save_kinematic(out / name, cs.corrected[subset], actions=subset, pairs=cs.pairs)
     rows = []
     for r in cs.rows:
-        alts = r.get("alternatives", {})
+        # the kinds that made a usable model with held-out errors (NaN would make equal tables unequal)
+        alts = {k: v for k, v in r.get("alternatives", {}).items() if all(np.isfinite(x) for x in v)}
         rows.append(dict(r, kind=r.get("kind", "gp"), model_file=files[(r.get("kind", "gp"), r["model_subset"])],
                          alt_kinds=list(alts), alt_error_t=[v[0] for v in alts.values()],
                          alt_error_r=[v[1] for v in alts.values()]))

@@ -79,7 +79,11 @@ def _analytic_document(header: C.LogHeader) -> C.SchemaDoc:
     parts = gt["parts"]
     order = sorted(parts, key=lambda p: len(parts[p]["joints_to_root"]))
     world_from_cam = matrix_from_pose(gt["world_from_camera"]["t"], gt["world_from_camera"]["q"])
-    root_link = next(iter({p["link"] for p in parts.values() if not p["joints_to_root"]}), None)
+    # the world is the URDF's root link (the one no joint has as its child)
+    children = set(joints)
+    parents = {v[0] for v in joints.values()}
+    roots = sorted(parents - children)
+    root_link = roots[0] if roots else next(iter({p["link"] for p in parts.values() if not p["joints_to_root"]}), None)
     edges = []
     placed: list[str] = []
     for part in order:

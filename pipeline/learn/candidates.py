@@ -19,8 +19,8 @@ cross-validation with a complexity penalty; a GP has no parameter count to put i
 
 Held-out errors: every ``test_every``-th step is held out, or with ``folds`` >= 2 every step is
 held out once (k-fold) and the chosen models are then refitted on every row. With ``robust`` the
-held-out statistic is the 10 %-trimmed mean (the largest tenth of a candidate's errors left out:
-a detector's rare gross error must not fail a model), the joint fits use a soft-L1 loss with the
+held-out statistic is a robust estimate of the mean from the 10 %-trimmed mean (the largest tenth of
+a candidate's errors left out: a detector's rare gross error must not fail a model), the joint fits use a soft-L1 loss with the
 noise estimate as its scale, and samples weigh by their observations' uncertainty.
 """
 from __future__ import annotations
@@ -72,6 +72,9 @@ class FitParams:
     folds: int = 0  # >= 2: select on k-fold held-out errors, then refit the chosen models on every row
     robust: bool = True  # trimmed held-out errors, robust joint fits weighted by the observations' uncertainty
     prefer_simpler: float = 0.1  # a simpler kind wins unless a more complex one is better by this fraction
+    #: > 1: a candidate is not valid when one with one more action for the same pair is valid and this
+    #: many times better in held-out score (a simpler model must not pass for a joint it misses); 0: off
+    dominance: float = 1.5
 
     def __post_init__(self) -> None:
         if self.max_complexity < 0:
@@ -90,6 +93,8 @@ class FitParams:
                               "kinds auto/gp")
         if not 0 <= self.prefer_simpler < 10:
             raise ConfigError(f"prefer_simpler must be a fraction >= 0, got {self.prefer_simpler}")
+        if self.dominance and self.dominance <= 1:
+            raise ConfigError(f"dominance must be 0 (off) or above 1, got {self.dominance}")
 
     @property
     def theta_r(self) -> float:
@@ -145,14 +150,18 @@ def sample_errors(predicted: np.ndarray, observed: np.ndarray, mask: np.ndarray
 
 def summarise(dt: np.ndarray, dr: np.ndarray, eq6: np.ndarray, *, robust: bool) -> Errors:
     """The held-out statistic per model of per-sample errors ``(m, q)`` (NaN: no sample): the mean,
-    or with `robust` the mean of all but the largest `TRIM` fraction (translation and rotation each)."""
+    or with `robust` a robust estimate of it: the mean of all but the largest `TRIM` fraction, scaled
+    by the ratio of mean to trimmed mean of a 3D Gaussian error's norm (so that thresholds meant for
+    a mean error, the paper's, keep their meaning; a detector's rare gross error does not count)."""
+    scale = MEAN_NORM_PER_RMS / TRIMMED_NORM_PER_RMS if robust else 1.0
+
     def stat(values: np.ndarray) -> np.ndarray:
         out = np.full(values.shape[0], np.nan)
         for i, row in enumerate(values):
             v = np.sort(row[np.isfinite(row)])
             if v.size:
                 keep = v.size - int(TRIM * v.size) if robust else v.size
-                out[i] = v[:keep].mean()
+                out[i] = v[:keep].mean() * scale
         return out
 
     return Errors(stat(dt), stat(dr), stat(eq6), np.isfinite(dt).sum(axis=1))
@@ -246,9 +255,8 @@ def _noise_from(errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.n
     finite = np.isfinite(best_t[1:])
     if not finite.any():
         return 0.01, math.radians(1.0)
-    per_rms = TRIMMED_NORM_PER_RMS if robust else MEAN_NORM_PER_RMS
     # one observation's per-axis sigma, times sqrt 2 for a relative pose of two observations
-    to_axis = math.sqrt(2) / per_rms / math.sqrt(3)
+    to_axis = math.sqrt(2) / MEAN_NORM_PER_RMS / math.sqrt(3)
     return (max(float(np.max(best_t[1:][finite])) * to_axis, 1e-6),
             max(float(np.max(best_r[1:][finite])) * to_axis, 1e-6))
 
@@ -388,7 +396,24 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
                 "model_subset": ",".join(subset), "model_index": k,
                 "alternatives": {kd.value: [float(v.translation[k]), float(v.rotation[k])] for kd, v in per.items()},
             })
+    if params.dominance:
+        _dominated(out.rows, theta_t, theta_r, params.dominance)
     return out
+
+
+def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio: float) -> None:
+    """Mark candidates not valid that a valid candidate of the same pair with one more action beats by
+    `ratio` in held-out score (`FitParams.dominance`): the simpler one misses a joint."""
+    by_pair: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        by_pair.setdefault((r["part_a"], r["part_b"]), []).append(r)
+    for group in by_pair.values():
+        valid = [(r, set(r["actions"]), r["error_t"] / theta_t + r["error_r"] / theta_r) for r in group if r["valid"]]
+        for r, acts, s in valid:
+            for _, other_acts, other_s in valid:
+                if len(other_acts) == len(acts) + 1 and acts < other_acts and other_s * ratio < s:
+                    r["valid"] = False
+                    break
 
 
 def _unusable_is_nan(errors: Errors, fit: kin.KinematicFit) -> Errors:
@@ -416,8 +441,8 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
 
     Whatever else is true, the best candidate of each part explains its motion, so its held-out
     error is the observation noise of the relative pose; sigma is taken from the noisiest part.
-    The held-out translational error is the mean norm of a 3D Gaussian error: 1.596 sigma per axis,
-    i.e. 0.921 of the 3D RMS (its 10 %-trimmed mean: 0.838, `robust`). A relative pose of two
+    The held-out translational error is the mean norm of a 3D Gaussian error (or its robust
+    estimate, `summarise`): 1.596 sigma per axis, i.e. 0.921 of the 3D RMS. A relative pose of two
     observed parts carries sqrt(2) times the noise of one, a pair with the camera (exact) that of
     one; theta is 3 sigma of one observation (the paper's sensor model), sigma as a 3D RMS.
     ``mean_best_error_*`` reports the noisiest part's best error as that of a pair of observations. A noise-free data set (simulation without noise) is
@@ -432,9 +457,8 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     # marker is seen), and one global threshold must admit every part's true model
     mean_t = float(np.max(best_t[1:][finite]))
     mean_r = float(np.max(best_r[1:][finite]))
-    per_rms = TRIMMED_NORM_PER_RMS if robust else MEAN_NORM_PER_RMS
     # (the errors are already those of one observation: a relative pose of two carries sqrt 2 more)
-    sigma_t = max(mean_t / per_rms, 1e-4 / 3)
-    sigma_r = max(mean_r / per_rms, math.radians(0.01) / 3)
+    sigma_t = max(mean_t / MEAN_NORM_PER_RMS, 1e-4 / 3)
+    sigma_r = max(mean_r / MEAN_NORM_PER_RMS, math.radians(0.01) / 3)
     return 3 * sigma_t, 3 * sigma_r, {"translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r,
                                       "mean_best_error_t_m": mean_t * math.sqrt(2), "mean_best_error_r_rad": mean_r * math.sqrt(2)}

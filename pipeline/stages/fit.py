@@ -12,7 +12,7 @@ from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
 from pipeline.io.files import check_run_directory, write_document
-from pipeline.io.schemas import FILES, FIT_FILE, MODELS_DIR, SCHEMA_FILE, write_candidates
+from pipeline.io.schemas import FILES, FIT_FILE, MODELS_DIR, REFINED_DIR, SCHEMA_FILE, write_candidates
 from pipeline.learn.candidates import FitParams, fit_candidates
 from pipeline.learn.dataset import first_steps, joint_ranges
 
@@ -60,6 +60,7 @@ def run_fit(extract_dir: Path, out_dir: Path, params: FitParams, *, force: bool 
                                      visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts)}))
     # the old models and the schema chosen among them go: they are derived from the old candidates
     shutil.rmtree(out / MODELS_DIR, ignore_errors=True)
+    shutil.rmtree(out / REFINED_DIR, ignore_errors=True)
     (out / SCHEMA_FILE).unlink(missing_ok=True)
     write_candidates(out, cs)
     write_document(out / FIT_FILE, info)

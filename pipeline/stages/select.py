@@ -14,7 +14,7 @@ from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
 from pipeline.io.files import write_document
 from pipeline.io.schemas import (
-    MODELS_DIR,
+    REFINED_DIR,
     SCHEMA_FILE,
     load_batches,
     read_candidate_rows,
@@ -27,7 +27,7 @@ from pipeline.learn.schema import BodySchema, LearnedModels, ModelKind, describe
 from pipeline.learn.structure import Tree, candidates_from_rows, select_tree
 from pipeline.transforms import CAMERA_FRAME
 
-REFINED_PREFIX = f"{MODELS_DIR}/refined_"
+REFINED_PREFIX = f"{REFINED_DIR}/edge_"
 
 
 @dataclass(frozen=True)
@@ -131,8 +131,11 @@ def run_select(model_dir: Path, params: SelectParams = SelectParams()) -> C.Sche
     schema = BodySchema.from_document(doc, models)
     if params.end_effector is not None and params.end_effector not in schema.parts:
         raise InputFileError(f"--part {params.end_effector!r} is not a body part ({', '.join(schema.parts)})")
-    for old in model_dir.glob(f"{REFINED_PREFIX}*.npz"):
-        old.unlink()
+    refined_dir = model_dir / REFINED_DIR  # always there (an empty directory when nothing is refined)
+    if refined_dir.exists() and refined_dir.is_dir():
+        for old in refined_dir.glob("*.npz"):
+            old.unlink()
+    refined_dir.mkdir(parents=True, exist_ok=True)
     if params.refine:
         doc = _refine(doc, schema, fit_info, model_dir)
     doc = doc.model_copy(update={

@@ -46,3 +46,31 @@ def test_analytic_needs_the_ground_truth_attachments(tmp_path: Path) -> None:
     strip_ground_truth(log, stripped)
     res = CliRunner().invoke(cli, ["analytic", str(stripped), "-o", str(tmp_path / "an")], standalone_mode=False)
     assert "an analytic schema needs the robot's URDF" in str(res.exception)
+
+
+def test_a_prismatic_urdf_joint_slides_instead_of_turning() -> None:
+    """The engineered model of a URDF with a prismatic joint (it used to be taken as revolute: the
+    error was the slide distance)."""
+    import json
+
+    from pipeline.io import contracts as C
+    from pipeline.learn.analytic import analytic_document
+    from pipeline.learn.schema import BodySchema
+
+    urdf = """<robot name="slider">
+      <link name="base"/><link name="carriage"/><link name="arm"/>
+      <joint name="slide" type="prismatic"><parent link="base"/><child link="carriage"/>
+        <origin xyz="0.1 0 0.2" rpy="0 0 0"/><axis xyz="1 0 0"/><limit lower="-0.3" upper="0.3"/></joint>
+      <joint name="turn" type="revolute"><parent link="carriage"/><child link="arm"/>
+        <origin xyz="0 0 0.1" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3"/></joint>
+    </robot>"""
+    part = {"t": [0.2, 0.0, 0.0], "q": [0.0, 0.0, 0.0, 1.0]}
+    truth = {"commanded_joints": ["slide", "turn"], "world_from_camera": {"t": [0.0, 0.0, 0.0], "q": [0, 0, 0, 1]},
+             "parts": {"tip": {"link": "arm", "joints_to_root": ["slide", "turn"], "link_from_part": part}}}
+    header = C.LogHeader(attachments={C.ATTACHMENT_URDF: urdf.encode(),
+                                      C.ATTACHMENT_GROUND_TRUTH: json.dumps(truth).encode()})
+    schema = BodySchema.from_document(analytic_document(header))
+    for slide, turn in ((0.0, 0.0), (0.25, 0.0), (-0.2, np.pi / 2)):
+        pose = schema.predict({"slide": slide, "turn": turn})["tip"]
+        expected = np.array([0.1 + slide + 0.2 * np.cos(turn), 0.2 * np.sin(turn), 0.3])
+        np.testing.assert_allclose(pose[:3, 3], expected, atol=1e-12)
