@@ -31,6 +31,8 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, Kernel, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as Constant
 
+from pipeline.learn.candidates import FitParams, fit_candidates
+from pipeline.learn.dataset import Dataset
 from pipeline.learn.gp import (
     GPGrid,
     HeldOutErrors,
@@ -112,6 +114,45 @@ def make_candidates(*, samples: int, test_samples: int, noise_t: float, noise_r:
     return Candidates(subsets=subsets, pairs=list(itertools.combinations(range(N_PARTS + 1), 2)),
                       q_train=q_train, q_test=q_test, y_train=y_train, y_test=y_test,
                       mask_train=mask_train, mask_test=mask_test)
+
+
+def make_dataset(*, samples: int, test_samples: int, noise_t: float, noise_r: float, missing: float,
+                 rng: np.random.Generator) -> tuple[Dataset, np.ndarray, np.ndarray]:
+    """The same kind of arm (a random serial 7-joint chain, 10 parts on its links, a fixed camera)
+    observed part by part with noise: the `Dataset` that `fit_candidates` learns from, and its
+    training and held-out rows."""
+    axes = Rotation.random(N_JOINTS, random_state=rng).apply([0.0, 0.0, 1.0])
+    link_offsets = [_transform(Rotation.random(random_state=rng).as_matrix() if j % 2 else np.eye(3),
+                               rng.uniform(-0.05, 0.05, 3) + [0.0, 0.0, rng.uniform(0.1, 0.3)])
+                    for j in range(N_JOINTS)]
+    part_links = np.concatenate([np.arange(N_JOINTS + 1), rng.integers(1, N_JOINTS + 1, N_PARTS - N_JOINTS - 1)])
+    part_offsets = [_transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-0.08, 0.08, 3))
+                    for _ in range(N_PARTS)]
+    cam_from_world = invert(_transform(Rotation.from_euler("zyx", [np.pi / 2, 0.3, -np.pi / 2]).as_matrix(),
+                                       [1.5, 0.2, 0.8]))
+    limits = rng.uniform(0.8, 2.5, N_JOINTS)
+    n = samples + test_samples
+    q = rng.uniform(-limits, limits, (n, N_JOINTS))
+    world_from_link = np.empty((n, N_JOINTS + 1, 4, 4))
+    world_from_link[:, 0] = np.eye(4)
+    for j in range(N_JOINTS):
+        turn = np.zeros((n, 4, 4))
+        turn[:, :3, :3] = Rotation.from_rotvec(q[:, j, None] * axes[j]).as_matrix()
+        turn[:, 3, 3] = 1.0
+        world_from_link[:, j + 1] = world_from_link[:, j] @ link_offsets[j] @ turn
+    poses = np.empty((N_PARTS + 1, n, 4, 4))
+    poses[0] = np.eye(4)
+    for i in range(N_PARTS):
+        noise = np.zeros((n, 4, 4))
+        noise[:, :3, :3] = Rotation.from_rotvec(rng.normal(0.0, noise_r, (n, 3))).as_matrix()
+        noise[:, :3, 3] = rng.normal(0.0, noise_t, (n, 3))
+        noise[:, 3, 3] = 1.0
+        poses[i + 1] = cam_from_world @ world_from_link[:, part_links[i]] @ part_offsets[i] @ noise
+    seen = np.vstack([np.ones(n, dtype=bool), rng.random((N_PARTS, n)) >= missing])
+    poses[~seen] = np.nan
+    ds = Dataset(np.arange(n), tuple(f"j{j}" for j in range(N_JOINTS)), q, ("camera_optical",
+                 *(f"p{i}" for i in range(N_PARTS))), poses, seen)
+    return ds, np.arange(samples), np.arange(samples, n)
 
 
 def _transform(rotation: np.ndarray, translation: object) -> np.ndarray:
@@ -259,6 +300,23 @@ def main() -> None:
                for f in ("translation", "rotation", "eq6"))
     print(f"\nagreement at equal fixed hyperparameters (scikit-learn optimizer=None, {fixed_s:.1f} s on {models.size} "
           f"models): max abs diff of held-out errors (translation m, rotation rad, Eq. 6) {diff:.1e}")
+
+    # (c) what `pipeline fit` runs: every candidate as every kind (GP, joint models, corrections) on an
+    # arm of the same shape observed part by part
+    ds, train, test = make_dataset(samples=args.samples, test_samples=args.test_samples, noise_t=args.noise_t,
+                                   noise_r=args.noise_r, missing=args.missing, rng=np.random.default_rng(args.seed))
+    params = FitParams(theta_t=3 * args.noise_t * 3 ** 0.5, theta_r_deg=float(np.degrees(3 * args.noise_r * 3 ** 0.5)))
+    fit_candidates(ds, params, rows=(train, test))  # warm-up
+    product = []
+    for _ in range(max(1, args.repeat)):
+        start = time.perf_counter()
+        cs = fit_candidates(ds, params, rows=(train, test))
+        product.append(time.perf_counter() - start)
+    kinds = {}
+    for r in cs.rows:
+        kinds[r["kind"]] = kinds.get(r["kind"], 0) + 1
+    print(f"\n(c) fit_candidates, every kind ({len(cs.rows)} candidates chosen as {kinds}): {min(product):.3f} s; "
+          f"time ratio naive / (c): {naive_total / min(product):.0f}x ({label}); the target is >= 100x")
 
     gp = models >= n_pairs  # subset 0 (rigid) is the same mean in both paths
     valid_ours = ours.is_valid(max_translation=theta_t, max_rotation=theta_r)[gp]

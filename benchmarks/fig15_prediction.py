@@ -34,7 +34,7 @@ from pipeline.io.benchmarks import write_benchmark
 from pipeline.learn.analytic import analytic_document
 from pipeline.learn.candidates import FitParams, fit_candidates
 from pipeline.learn.dataset import dataset_from_tables
-from pipeline.learn.schema import BodySchema, schema_from_candidates
+from pipeline.learn.schema import BodySchema, refine_schema, schema_from_candidates
 from pipeline.stages.extract import extract
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
@@ -52,8 +52,15 @@ SAMPLES = (4, 5, 7, 10, 15, 20, 30, 50, 100)
 N_TEST = 15
 
 
-def schema_from(ds, params: FitParams, train: np.ndarray, test: np.ndarray, tmp: Path) -> BodySchema:  # type: ignore[no-untyped-def]
-    return schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds, tmp)
+def schema_from(ds, params: FitParams, train: np.ndarray, test: np.ndarray) -> BodySchema:  # type: ignore[no-untyped-def]
+    """What `pipeline fit` and `pipeline select` make of the training steps (refined, with joint models)."""
+    cs = fit_candidates(ds, params, rows=(train, test))
+    schema = schema_from_candidates(cs, ds)
+    if params.kinds == "gp" or cs.sigma_estimate is None:
+        return schema
+    per_axis = 1.0 / np.sqrt(3)
+    return refine_schema(schema, ds, train, sigma_t=cs.sigma_estimate["translation_rms_3d_m"] * per_axis,
+                         sigma_r=cs.sigma_estimate["rotation_rms_3d_rad"] * per_axis).schema
 
 
 def main() -> None:
@@ -89,7 +96,7 @@ def main() -> None:
             noise += [float(np.linalg.norm(ds.poses[k, i, :3, 3] - truth[i][ee][:3, 3])) for i in test if ds.seen[k, i]]
             for n in SAMPLES:
                 try:
-                    schema = schema_from(ds, params, np.arange(n), test, tmp / f"m{seed}_{n}")
+                    schema = schema_from(ds, params, np.arange(n), test)
                 except BodySchemaError:
                     continue
                 found[n] += 1
