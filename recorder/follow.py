@@ -244,7 +244,9 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
     stale = 0  # commanded steps steered with the last valid tree while the current one had none
     last_valid = current()
     for w, target in enumerate(traj.points):
-        aim = target.copy()
+        aim, start = target.copy(), command
+        # the aim (and the command that reached it) with the smallest observed miss so far
+        best_aim, best_start, best_miss = aim, start, np.inf
         for attempt in range(settings.corrections + 1):
             schema = current()
             fresh = schema.valid
@@ -253,7 +255,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
             else:  # mid-repair while following: steer with the last valid tree, and say so
                 schema = last_valid
                 stale += 1
-            result = solve_ik(schema, aim, part=traj.part, frame=traj.frame, start=command, params=settings.ik)
+            result = solve_ik(schema, aim, part=traj.part, frame=traj.frame, start=start, params=settings.ik)
             command = result.actions
             obs, truth = take_step(command)
             t_ns = sim.t_ns
@@ -271,7 +273,12 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
                 errors.append(float(np.linalg.norm(reached[:3, 3] - target)))
                 converged += int(result.converged)
             elif seen_pose is not None:
-                aim = aim + (target - seen_pose[:3, 3])
+                miss = target - seen_pose[:3, 3]
+                if float(np.linalg.norm(miss)) < best_miss:  # re-aim by the miss seen
+                    best_aim, best_start, best_miss = aim, command, float(np.linalg.norm(miss))
+                    aim, start = aim + miss, command
+                else:  # the last re-aim made it worse (out of reach, or IK took another branch): go back
+                    aim, start = best_aim, best_start
     writer.flush()
     return FollowSummary(path=writer.path, steps=step, adapt_steps=babbled, waypoints=len(traj.points),
                          events=events_out, errors_m=errors, converged=converged, stale_steps=stale)
