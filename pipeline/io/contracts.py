@@ -73,20 +73,41 @@ class LogMessage:
     message: Any
 
 
+@dataclass(frozen=True)
+class LogGap:
+    """Where a log reader had to skip messages (a damaged chunk, an undecodable message), in stream
+    order: `lost` counts the messages per topic where the file still tells, None where it does not."""
+
+    lost: dict[str, int] | None
+    reason: str
+
+
 @dataclass
 class LogHeader:
     """What a log says about itself before its first message."""
 
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
+    damaged: dict[str, str] = field(default_factory=dict)  # attachment name -> what is wrong ("": unknown name)
 
     def recording(self) -> dict[str, str]:
         return self.metadata.get(METADATA_RECORDING, {})
 
+    def attachment(self, name: str) -> bytes | None:
+        """An attachment's bytes (None if the log has none of that name); a damaged one is a
+        `LogFormatError` naming it."""
+        data = self.attachments.get(name)
+        if data is None and name in self.damaged:
+            raise LogFormatError(f"the log's {name} attachment is {self.damaged[name]}")
+        if data is None and "" in self.damaged:
+            raise LogFormatError(f"the log has no {name} attachment that could be read: the records before its first "
+                                 "chunk are damaged (it may have been one of them)")
+        return data
+
     def json_attachment(self, name: str) -> Any | None:
         """A JSON attachment decoded (None if the log has none of that name); a damaged one is a
         `LogFormatError` naming it."""
-        data = self.attachments.get(name)
+        data = self.attachment(name)
         if data is None:
             return None
         try:
@@ -245,6 +266,29 @@ class ErrorVsTruth(Part):
     rotation_deg: ErrorStats
 
 
+class DamageDoc(Part):
+    """What extract could not read from a damaged log, and what it dropped as invalid (all zero for
+    an intact log; `pipeline extract --strict` fails instead of skipping anything)."""
+
+    total: int = 0  # chunks + records + messages skipped, + 1 if the data section's CRC does not match
+    chunks_skipped: int = 0
+    records_skipped: int = 0  # other records (attachments, metadata, indexes, records inside a chunk)
+    messages_skipped: int = 0  # undecodable messages of the topics read
+    bytes_skipped: int = 0
+    data_crc: Literal["ok", "mismatch", "absent", "unchecked"] = "absent"  # unchecked: damage came first
+    summary_section: str = "absent"  # "used", "absent", or "ignored: why" (then the file was scanned)
+    topics: dict[str, int] = Field(default_factory=dict)  # messages lost per topic, where the file still tells
+    unknown_losses: int = 0  # skipped spans whose content the file no longer tells
+    steps_lost: int | None = 0  # frames lost to damage (None: unknown, later steps are renumbered)
+    invalid: dict[str, int] = Field(default_factory=dict)  # valid messages with invalid content, by kind
+    reasons: list[str] = Field(default_factory=list)  # the first few, one line each
+
+    @property
+    def skipped(self) -> int:
+        """Everything `--strict` refuses: damage and invalid content."""
+        return self.total + sum(self.invalid.values())
+
+
 class ExtractSummary(Document):
     """``summary.json`` beside extract's tables (also written by `import-measurements`)."""
 
@@ -261,6 +305,7 @@ class ExtractSummary(Document):
     frames_without_command: int = 0
     undecodable_images: int = 0
     non_finite_poses_dropped: int = 0
+    damage: DamageDoc = Field(default_factory=DamageDoc)
     joints: list[str]
     parts: list[str]
     detection_rate: dict[str, float]

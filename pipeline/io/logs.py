@@ -6,21 +6,24 @@ the stages that read them agree by construction.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Iterator
+import stat
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Schema
+from mcap.well_known import SchemaEncoding
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
-from mcap_ros2.writer import Writer as Ros2Writer
 
 from pipeline.errors import LogFormatError, OutputError
-from pipeline.io.contracts import LogHeader, LogMessage
+from pipeline.io import mcap_records as R
+from pipeline.io.contracts import LogGap, LogHeader, LogMessage
 
 
 def stamp_from_ns(t_ns: int) -> dict[str, int]:
@@ -69,29 +72,41 @@ class LogWriter:
             self._stream: IO[bytes] = open(self.path, "wb")
         except OSError as exc:
             raise OutputError(f"cannot write {self.path}: {exc.strerror or exc}") from None
-        self._ros = Ros2Writer(self._stream, chunk_size=64 * 1024 * 1024, compression=CompressionType.ZSTD)
-        self._mcap: McapWriter = self._ros._writer
-        self._schemas: dict[str, Schema] = {}
+        # data CRCs too: with them a damaged attachment, metadata record or chunk header is found as well
+        self._mcap = McapWriter(self._stream, chunk_size=64 * 1024 * 1024, compression=CompressionType.ZSTD,
+                                enable_crcs=True, enable_data_crcs=True)
+        self._mcap.start(profile="ros2", library="bodyschema recorder")
+        self._schemas: dict[str, tuple[int, Callable[[Any], bytes]]] = {}
+        self._channels: dict[str, int] = {}
         self._started_messages = False
         self._closed = False
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         if self._started_messages:
             raise RuntimeError("metadata must be written before the first message")
-        self._ros.add_metadata(name, {k: str(v) for k, v in data.items()})
+        self._mcap.add_metadata(name, {k: str(v) for k, v in data.items()})
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
         if self._started_messages:
             raise RuntimeError("attachments must be written before the first message")
-        self._ros.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
+        self._mcap.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
 
     def write(self, topic: str, typename: str, message: dict[str, Any], t_ns: int) -> None:
+        from mcap_ros2._dynamic import serialize_dynamic  # what mcap_ros2's own writer uses
+
         schema = self._schemas.get(typename)
         if schema is None:
-            schema = self._ros.register_msgdef(typename, msgdef(typename))
+            text = msgdef(typename)
+            schema_id = self._mcap.register_schema(typename, SchemaEncoding.ROS2, text.encode())
+            schema = (schema_id, serialize_dynamic(typename, text)[typename])
             self._schemas[typename] = schema
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._mcap.register_channel(topic=topic, message_encoding="cdr", schema_id=schema[0])
+            self._channels[topic] = channel
         self._started_messages = True
-        self._ros.write_message(topic, schema, message, log_time=int(t_ns), publish_time=int(t_ns))
+        self._mcap.add_message(channel_id=channel, log_time=int(t_ns), publish_time=int(t_ns), sequence=0,
+                               data=schema[1](message))
 
     def flush(self) -> None:
         """Close the current chunk and push it to the file."""
@@ -99,9 +114,11 @@ class LogWriter:
 
     def close(self) -> None:
         if not self._closed:
-            self._ros.finish()
-            self._stream.close()
             self._closed = True
+            try:
+                self._mcap.finish()
+            finally:
+                self._stream.close()
 
     def __enter__(self) -> LogWriter:
         return self
@@ -111,123 +128,247 @@ class LogWriter:
 
 
 # --- reading ----------------------------------------------------------------------------------
+@dataclass
+class LogDamage:
+    """What a pass over a log could not read (all zero for an intact log); see `DamageDoc`."""
+
+    chunks_skipped: int = 0
+    records_skipped: int = 0
+    messages_skipped: int = 0  # undecodable messages of the topics read (CDR, unknown channel)
+    bytes_skipped: int = 0
+    truncated: bool = False
+    data_crc: str = "absent"
+    summary_section: str = "absent"
+    topics: Counter[str] = field(default_factory=Counter)  # messages lost per topic, where known
+    unknown_losses: int = 0  # skipped spans whose messages the file no longer tells
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def total(self) -> int:
+        return self.chunks_skipped + self.records_skipped + self.messages_skipped + int(self.data_crc == "mismatch")
+
+    def note(self, reason: str) -> None:
+        if len(self.reasons) < 20:
+            self.reasons.append(reason)
+
+
 class LogReader:
     """Streams an MCAP log: header (metadata, attachments) and decoded messages.
 
-    Reads files that were cut off (a recording killed mid-way): everything up to the last
-    complete chunk is returned and `truncated` is set.  Memory stays flat: one chunk at a time.
+    The file is not trusted (`pipeline.io.mcap_records`): a damaged chunk, record or message is
+    skipped and counted in `damage` (of the last pass), never a traceback, an allocation the file
+    asks for, or wrong data (CRCs are checked). A file cut off (a recording killed mid-way) reads
+    up to its last complete chunk and sets `truncated`. Memory stays flat: one chunk at a time.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        if not self.path.is_file():
-            raise LogFormatError(f"{self.path}: no such file")
-        with open(self.path, "rb") as f:
+        _check_regular(self.path)
+        with self._open() as f:
             magic = f.read(8)
-        if magic != b"\x89MCAP0\r\n":
+        if magic != R.MAGIC:
             raise LogFormatError(f"{self.path} is not an MCAP file (bad magic bytes)")
         self.truncated = False
-        self._decoders = DecoderFactory()
+        self.damage = LogDamage()
+        self._summary: tuple[R.Summary | None, str] | None = None
 
-    def _records(self) -> Iterator[Any]:
-        self.truncated = False
-        with open(self.path, "rb") as f:
-            reader = StreamReader(f, skip_magic=False)
-            try:
-                yield from reader.records
-            except (McapError, EOFError, ValueError, OSError):
-                # a partial record at the end: everything before it was complete
-                self.truncated = True
+    def _open(self) -> IO[bytes]:
+        try:
+            return open(self.path, "rb")
+        except OSError as exc:
+            raise LogFormatError(f"cannot read {self.path}: {exc.strerror or exc}") from None
+
+    def summary(self) -> R.Summary | None:
+        """The summary section if it is consistent (else None; `damage.summary_section` says why)."""
+        if self._summary is None:
+            with self._open() as f:
+                self._summary = R._summary(R._Source(f))
+        return self._summary[0]
+
+    def _pass(self, f: IO[bytes]) -> R.Scan:
+        summary = self.summary()
+        assert self._summary is not None
+        self.damage = LogDamage(summary_section=self._summary[1])
+        return R.Scan(f, summary)
+
+    def _finish(self, scan: R.Scan, channels: dict[int, R.ChannelRecord]) -> None:
+        d, s = self.damage, scan.damage
+        d.chunks_skipped += s.chunks_skipped
+        d.records_skipped += s.records_skipped
+        d.bytes_skipped += s.bytes_skipped
+        d.truncated = s.truncated
+        d.data_crc = s.data_crc
+        d.unknown_losses += s.unknown_losses
+        for cid, n in s.lost.items():
+            d.topics[channels[cid].topic if cid in channels else f"(channel {cid})"] += n
+        d.reasons[:0] = s.reasons
+        self.truncated = s.truncated
 
     def header(self) -> LogHeader:
-        """Metadata and attachments (written before the first message by our recorder)."""
+        """Metadata and attachments (written before the first chunk by our recorder); an attachment
+        that is damaged is left out and named in ``damaged``."""
         out = LogHeader()
-        for record in self._records():
-            if isinstance(record, Metadata):
-                out.metadata[record.name] = dict(record.metadata)
-            elif isinstance(record, Attachment):
-                out.attachments[record.name] = bytes(record.data)
-            elif isinstance(record, (Message, Chunk)):
-                break
+        with self._open() as f:
+            scan = self._pass(f)
+            for rec in scan.records(until_first_chunk=True):
+                if isinstance(rec, R.MetadataRecord):
+                    out.metadata.setdefault(rec.name, dict(rec.metadata))
+                elif isinstance(rec, R.AttachmentRecord):
+                    out.attachments.setdefault(rec.name, rec.data)
+            self._finish(scan, {})
+        summary = self.summary()
+        named = {a.name for a in summary.attachments} if summary is not None else set()
+        for name in sorted(named - set(out.attachments)):
+            out.damaged[name] = "damaged (it could not be read back)"
+        for name in scan.damaged_attachments:
+            out.damaged.setdefault(name, "damaged (its CRC does not match)")
+        if scan.damage.total and not out.damaged:
+            out.damaged[""] = "the records before the first chunk are damaged"
         return out
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
+    def stream(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage | LogGap]:
+        """The messages of `topics` (all if None) in file order, and a `LogGap` wherever messages
+        were lost (a damaged chunk, an undecodable message); `damage` counts them."""
         wanted = None if topics is None else set(topics)
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        decoders: dict[int, Any] = {}
-        for record in self._records():
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                channel = channels.get(record.channel_id)
-                if channel is None or (wanted is not None and channel.topic not in wanted):
-                    continue
-                schema = schemas[channel.schema_id]
-                decode = decoders.get(channel.id)
-                if decode is None:
-                    decode = self._decoders.decoder_for(channel.message_encoding, schema)
-                    if decode is None:
-                        raise LogFormatError(
-                            f"{self.path}: cannot decode topic {channel.topic} "
-                            f"(encoding {channel.message_encoding!r}, schema {schema.name!r})"
-                        )
-                    decoders[channel.id] = decode
-                yield LogMessage(channel.topic, schema.name, record.log_time, decode(record.data))
+        summary = self.summary()
+        schemas: dict[int, R.SchemaRecord] = dict(summary.schemas) if summary is not None else {}
+        channels: dict[int, R.ChannelRecord] = dict(summary.channels) if summary is not None else {}
+        decoders: dict[int, Callable[[bytes], Any]] = {}
+        factory = DecoderFactory()
+        with self._open() as f:
+            scan = self._pass(f)
+            try:
+                for rec in scan.records():
+                    if isinstance(rec, R.MessageRecord):
+                        channel = channels.get(rec.channel_id)
+                        if channel is None:
+                            self._skip_message(f"(channel {rec.channel_id})", "a message on a channel the log never "
+                                                                              "declared")
+                            yield LogGap(None, "a message on an undeclared channel")
+                            continue
+                        if wanted is not None and channel.topic not in wanted:
+                            continue
+                        decode = decoders.get(channel.id)
+                        if decode is None:
+                            decode = self._decoder(factory, channel, schemas.get(channel.schema_id))
+                            decoders[channel.id] = decode
+                        try:
+                            message = decode(rec.data)
+                        except Exception as exc:  # a third-party decoder on untrusted bytes: any error is damage
+                            self._skip_message(channel.topic, f"a message does not decode ({type(exc).__name__})")
+                            yield LogGap({channel.topic: 1}, "an undecodable message")
+                            continue
+                        yield LogMessage(channel.topic, schemas[channel.schema_id].name, rec.log_time, message)
+                    elif isinstance(rec, R.SchemaRecord):
+                        schemas.setdefault(rec.id, rec)
+                    elif isinstance(rec, R.ChannelRecord):
+                        channels.setdefault(rec.id, rec)
+                    elif isinstance(rec, R.Skipped):
+                        lost = None if rec.lost is None else {
+                            channels[c].topic if c in channels else f"(channel {c})": n for c, n in rec.lost.items()}
+                        if lost is None or wanted is None or wanted & set(lost) or any(
+                                t.startswith("(channel") for t in lost):
+                            yield LogGap(lost, rec.reason)
+            finally:
+                self._finish(scan, channels)
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
+        """The decoded messages of `topics` (all if None) in file order; what was lost is in `damage`."""
+        for m in self.stream(topics):
+            if isinstance(m, LogMessage):
+                yield m
+
+    def _skip_message(self, topic: str, reason: str) -> None:
+        self.damage.messages_skipped += 1
+        self.damage.topics[topic] += 1
+        self.damage.note(f"{topic}: {reason}")
+
+    def _decoder(self, factory: DecoderFactory, channel: R.ChannelRecord,
+                 schema: R.SchemaRecord | None) -> Callable[[bytes], Any]:
+        if schema is None:
+            raise LogFormatError(f"{self.path}: topic {channel.topic} names schema {channel.schema_id}, which the log "
+                                 "does not hold (a damaged file?)")
+        try:
+            decode = factory.decoder_for(channel.message_encoding,
+                                         Schema(id=schema.id, name=schema.name, encoding=schema.encoding,
+                                                data=schema.data))
+        except Exception as exc:  # mcap_ros2's message-definition parser raises NameError, InvalidResourceName, ...
+            raise LogFormatError(f"{self.path}: the message definition of topic {channel.topic} "
+                                 f"({schema.name[:60]}) does not parse ({type(exc).__name__}: "
+                                 f"{str(exc).splitlines()[0][:80] if str(exc) else ''})") from None
+        if decode is None:
+            raise LogFormatError(f"{self.path}: cannot decode topic {channel.topic} "
+                                 f"(encoding {channel.message_encoding!r}, schema {schema.name!r})")
+        return cast(Callable[[bytes], Any], decode)
 
     def topics(self) -> dict[str, tuple[str, int]]:
-        """Topic -> (type, message count): from the summary section of a complete file, else by
+        """Topic -> (type, message count): from the summary section where it is consistent, else by
         reading the whole file (a truncated one has no summary)."""
-        summary = self._summary()
+        summary = self.summary()
         if summary is not None and summary.statistics is not None:
             counts = summary.statistics.channel_message_counts
             return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "",
                               int(counts.get(cid, 0))) for cid, c in summary.channels.items()}
         return self._scan_topics()
 
-    def _summary(self) -> Any:
-        from mcap.reader import make_reader
-
-        try:
-            with open(self.path, "rb") as f:
-                return make_reader(f).get_summary()
-        except (McapError, EOFError, ValueError, OSError, AssertionError):
-            return None
-
     def _scan_topics(self) -> dict[str, tuple[str, int]]:
         schemas: dict[int, str] = {}
-        channels: dict[int, tuple[str, str]] = {}
-        counts: dict[str, int] = {}
-        for record in self._records():
-            if isinstance(record, Schema):
-                schemas[record.id] = record.name
-            elif isinstance(record, Channel):
-                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
-                counts.setdefault(record.topic, 0)
-            elif isinstance(record, Message) and record.channel_id in channels:
-                counts[channels[record.channel_id][0]] += 1
-        return {topic: (typ, counts[topic]) for topic, typ in channels.values()}
+        channels: dict[int, R.ChannelRecord] = {}
+        counts: Counter[str] = Counter()
+        with self._open() as f:
+            scan = self._pass(f)
+            for rec in scan.records():
+                if isinstance(rec, R.SchemaRecord):
+                    schemas.setdefault(rec.id, rec.name)
+                elif isinstance(rec, R.ChannelRecord):
+                    channels.setdefault(rec.id, rec)
+                elif isinstance(rec, R.MessageRecord) and rec.channel_id in channels:
+                    counts[channels[rec.channel_id].topic] += 1
+            self._finish(scan, channels)
+        return {c.topic: (schemas.get(c.schema_id, ""), counts[c.topic]) for c in channels.values()}
+
+
+def _check_regular(path: Path) -> None:
+    """A log must be a regular file (a FIFO or a device would never end)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise LogFormatError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise LogFormatError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(mode):
+        raise LogFormatError(f"{path} is not a regular file (a pipe or a device?); expected a log")
 
 
 class BagReader:
     """ROS 1 ``.bag`` files and ROS 2 bag directories, through rosbags' AnyReader.
 
-    Same interface as `LogReader`; bags carry no attachments or recording metadata.
+    Same interface as `LogReader`; bags carry no attachments or recording metadata. rosbags reads
+    the container; an error it raises while opening is one line, one while reading ends the pass
+    (counted in `damage` like a cut file) and an undecodable message is skipped and counted.
     """
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         self.truncated = False
+        self.damage = LogDamage()
 
-    def _open(self) -> Any:
+    @contextmanager
+    def _open(self) -> Iterator[Any]:
         from rosbags.highlevel import AnyReader
 
         try:
-            return AnyReader([self.path])
-        except Exception as exc:  # rosbags raises its own error types per format
-            raise LogFormatError(f"{self.path}: cannot open as a bag: {exc}") from None
+            reader = AnyReader([self.path])
+            reader.open()
+        except Exception as exc:  # rosbags raises its own error types per format, and OSError
+            raise LogFormatError(f"{self.path}: cannot open as a bag: {str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__}") from None
+        try:
+            yield reader
+        finally:
+            try:
+                reader.close()
+            except Exception:  # closing a damaged bag may fail again; nothing is left to do
+                pass
 
     def header(self) -> LogHeader:
         return LogHeader()
@@ -237,15 +378,40 @@ class BagReader:
             out: dict[str, tuple[str, int]] = {}
             for c in reader.connections:
                 typ, n = out.get(c.topic, (c.msgtype, 0))
-                out[c.topic] = (typ, n + c.msgcount)
+                out[c.topic] = (typ, n + int(c.msgcount or 0))
             return out
 
-    def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
+    def stream(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage | LogGap]:
         wanted = None if topics is None else set(topics)
+        self.damage = LogDamage()
+        self.truncated = False
         with self._open() as reader:
             conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
-            for conn, t_ns, raw in reader.messages(connections=conns):
-                yield LogMessage(conn.topic, conn.msgtype, int(t_ns), reader.deserialize(raw, conn.msgtype))
+            it = iter(reader.messages(connections=conns))
+            while True:
+                try:
+                    conn, t_ns, raw = next(it)
+                except StopIteration:
+                    break
+                except Exception as exc:  # a damaged bag: what was read so far stands
+                    self.truncated = self.damage.truncated = True
+                    self.damage.note(f"the bag cannot be read further ({type(exc).__name__})")
+                    yield LogGap(None, "the bag cannot be read further")
+                    break
+                try:
+                    message = reader.deserialize(raw, conn.msgtype)
+                except Exception as exc:  # rosbags' deserialisers on untrusted bytes
+                    self.damage.messages_skipped += 1
+                    self.damage.topics[conn.topic] += 1
+                    self.damage.note(f"{conn.topic}: a message does not decode ({type(exc).__name__})")
+                    yield LogGap({conn.topic: 1}, "an undecodable message")
+                    continue
+                yield LogMessage(conn.topic, conn.msgtype, int(t_ns), message)
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
+        for m in self.stream(topics):
+            if isinstance(m, LogMessage):
+                yield m
 
 
 def open_log(path: str | os.PathLike[str]) -> LogReader | BagReader:
@@ -255,10 +421,12 @@ def open_log(path: str | os.PathLike[str]) -> LogReader | BagReader:
         if not (p / "metadata.yaml").is_file():
             raise LogFormatError(f"{p} is a directory but not a ROS 2 bag (no metadata.yaml)")
         return BagReader(p)
-    if not p.is_file():
-        raise LogFormatError(f"{p}: no such file")
-    with open(p, "rb") as f:
-        head = f.read(13)
+    _check_regular(p)
+    try:
+        with open(p, "rb") as f:
+            head = f.read(13)
+    except OSError as exc:
+        raise LogFormatError(f"cannot read {p}: {exc.strerror or exc}") from None
     if head.startswith(b"\x89MCAP0\r\n"):
         return LogReader(p)
     if head.startswith(b"#ROSBAG V2.0"):

@@ -20,13 +20,7 @@ import pyarrow as pa
 
 from pipeline.errors import ConfigError, LogFormatError
 from pipeline.io import contracts as C
-from pipeline.transforms import (
-    pose_errors,
-    pose_from_matrix,
-    pose_from_ros,
-    poses_from_tf,
-    transform_from_ros,
-)
+from pipeline.transforms import CAMERA_FRAME, matrix_from_pose, pose_errors, pose_from_matrix
 
 
 @dataclass(frozen=True)
@@ -62,6 +56,15 @@ class ExtractCounts:
     undecodable_images: int = 0
     non_finite_poses: int = 0
     per_part: dict[str, int] = field(default_factory=dict)
+    steps_lost: int = 0  # frames lost to damage or dropped as invalid (their step numbers stay unused)
+    steps_lost_unknown: bool = False  # a gap whose frames the log no longer tells: later steps are renumbered
+    invalid: dict[str, int] = field(default_factory=dict)  # messages dropped for invalid content, by kind
+    reasons: list[str] = field(default_factory=list)
+
+    def drop(self, kind: str, why: str) -> None:
+        self.invalid[kind] = self.invalid.get(kind, 0) + 1
+        if len(self.reasons) < 20:
+            self.reasons.append(why)
 
 
 @dataclass
@@ -112,15 +115,104 @@ def _expect_type(log: str, topics: Mapping[str, tuple[str, int]], topic: str, ki
         raise LogFormatError(f"topic {topic} in {log} has type {typename}; {option} expects " + " or ".join(kinds))
 
 
-def _grouped(messages: Iterable[C.LogMessage]) -> Iterator[list[C.LogMessage]]:
+def _grouped(messages: Iterable[C.LogMessage | C.LogGap]) -> Iterator[list[C.LogMessage] | C.LogGap]:
+    """Runs of messages with one timestamp, and the gaps between them as they come."""
     group: list[C.LogMessage] = []
     for m in messages:
+        if isinstance(m, C.LogGap):
+            if group:
+                yield group
+                group = []
+            yield m
+            continue
         if group and m.log_time_ns != group[0].log_time_ns:
             yield group
             group = []
         group.append(m)
     if group:
         yield group
+
+
+class Invalid(Exception):
+    """A message that decoded but whose content cannot be used (the message says why)."""
+
+
+#: a pose farther than this from the camera is not a body part's (and overflows the models' arithmetic)
+MAX_POSE_DISTANCE_M = 1e3
+
+
+def command_of(msg: Any) -> tuple[list[str], np.ndarray]:
+    """Joint names and requested positions of a ``JointState`` command; `Invalid` if unusable."""
+    try:
+        names = [str(n) for n in msg.name]
+        positions = np.array(list(msg.position), dtype=np.float64)
+    except (AttributeError, TypeError, ValueError):
+        raise Invalid("the command is not a JointState with names and positions") from None
+    if positions.ndim != 1 or len(positions) != len(names):
+        raise Invalid(f"the command names {len(names)} joints but gives {positions.size} positions")
+    if not np.all(np.isfinite(positions)):
+        k = int(np.flatnonzero(~np.isfinite(positions))[0])
+        raise Invalid(f"the command's position of {names[k][:40]} is {positions[k]}")
+    return names, positions
+
+
+def intrinsics_of(msg: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(3, 3)`` camera matrix and distortion coefficients (None: none) of a ``CameraInfo``;
+    `Invalid` if they are not finite or the matrix is not a camera's."""
+    try:
+        k = np.array(list(msg.k), dtype=np.float64)
+        d = np.array(list(msg.d), dtype=np.float64)
+    except (AttributeError, TypeError, ValueError):
+        raise Invalid("the camera info has no k and d arrays") from None
+    if k.shape != (9,) or d.ndim != 1:
+        raise Invalid(f"the camera info's k has {k.size} values, expected 9")
+    K = k.reshape(3, 3)
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(d))):
+        raise Invalid("the camera info's k or d is not finite")
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1 and np.allclose(K[1:, 0], 0) and K[2, 1] == 0
+            and abs(K[0, 2]) < 1e6 and abs(K[1, 2]) < 1e6 and K[0, 0] < 1e7 and K[1, 1] < 1e7):
+        raise Invalid(f"the camera info's k is not a camera matrix (fx, fy > 0, last row 0 0 1): {k.tolist()}")
+    if d.size not in (0, 4, 5, 8, 12, 14):
+        raise Invalid(f"the camera info has {d.size} distortion coefficients (OpenCV takes 4, 5, 8, 12 or 14)")
+    return K, (d if d.size and np.any(d != 0) else None)
+
+
+def checked_pose(cam_from_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation and quaternion of a transform; `Invalid` unless its rotation is a rotation and
+    its translation lies within `MAX_POSE_DISTANCE_M`."""
+    m = np.asarray(cam_from_part, dtype=np.float64)
+    r = m[:3, :3]
+    if not np.isfinite(m).all():
+        raise Invalid("a pose is not finite")
+    if np.linalg.norm(m[:3, 3]) > MAX_POSE_DISTANCE_M:
+        raise Invalid(f"a pose lies {np.linalg.norm(m[:3, 3]):.3g} m from the camera")
+    if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
+        raise Invalid("a pose's rotation is not a rotation matrix")
+    return pose_from_matrix(m)
+
+
+def pose_fields(t: Any, q: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Translation ``(3,)`` and unit quaternion ``(4,)`` (x, y, z, w; w >= 0) from message fields;
+    NaN arrays if they are not finite (the part was not seen); `Invalid` for a quaternion that is
+    not unit length (to 1e-3), a pose beyond `MAX_POSE_DISTANCE_M` or values that are not numbers."""
+    try:
+        tv = np.array([float(v) for v in t], dtype=np.float64)
+        qv = np.array([float(v) for v in q], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise Invalid("a pose holds values that are not numbers") from None
+    if not (np.isfinite(tv).all() and np.isfinite(qv).all()):
+        return np.full(3, np.nan), np.full(4, np.nan)
+    norm = math.sqrt(float(qv @ qv))
+    if abs(norm - 1.0) > 1e-3:
+        raise Invalid(f"a pose's quaternion has norm {norm:.3g}, expected 1")
+    if math.sqrt(float(tv @ tv)) > MAX_POSE_DISTANCE_M:
+        raise Invalid(f"a pose lies {math.sqrt(float(tv @ tv)):.3g} m from the camera")
+    qv /= norm
+    return tv, (-qv if qv[3] < 0 else qv)
+
+
+def _xyz(msg: Any, keys: str) -> list[Any]:
+    return [getattr(msg, k) for k in keys]
 
 
 class _MarkerRows:
@@ -136,13 +228,18 @@ class _MarkerRows:
         return pa.table({f.name: pa.array(self.rows[f.name], type=f.type) for f in C.MARKERS}, schema=C.MARKERS)
 
 
-def extract_messages(messages: Iterable[C.LogMessage], plan: ExtractPlan, params: ExtractParams, *, log: str,
-                     layout: Mapping[str, Any] | None = None, part_order: Iterable[str] = (),
+def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, params: ExtractParams, *,
+                     log: str, layout: Mapping[str, Any] | None = None, part_order: Iterable[str] = (),
                      progress: Callable[[int], None] | None = None) -> Extraction:
     """The tables from a stream of the plan's messages in log order.
 
     `layout`: the decoded fiducial layout (``fiducials.json``) for image logs; `part_order`: the
-    log's own order of the parts (others follow by name)."""
+    log's own order of the parts (others follow by name). A `LogGap` in the stream (messages the
+    reader lost) keeps the step numbers of the log where it says how many frames it lost, and no
+    frame after it is paired with a command sent before it. A message whose content is invalid (a
+    command that is not finite or has fewer positions than names, camera intrinsics that are not a
+    camera's, a pose that is not one, a frame that does not decode or goes back in time) is dropped
+    and counted in ``counts.invalid``."""
     detector = None
     if plan.use_images:
         from pipeline.perception.markers import ImageDetector, layout_from_json
@@ -167,101 +264,175 @@ def extract_messages(messages: Iterable[C.LogMessage], plan: ExtractPlan, params
     rows: dict[str, list[Any]] = {f.name: [] for f in C.OBSERVATIONS}
     markers = _MarkerRows() if detector is not None else None
     action_rows: list[tuple[int, int, np.ndarray]] = []
-    truth_errors: list[tuple[float, float]] = []
+    truth_pairs: list[tuple[np.ndarray, ...]] = []  # observed t, q and true t, q
     truth_events: list[dict[str, Any]] | None = None
     counts = ExtractCounts()
+    next_step = 0  # the log's step number of the next frame (frames lost to damage keep theirs)
+    last_frame_ns: int | None = None
+    last_command_ns: int | None = None
     for group in _grouped(messages):
-        truth: dict[str, np.ndarray] | None = None
+        if isinstance(group, C.LogGap):
+            lost = group.lost
+            if lost is None:
+                counts.steps_lost_unknown = True
+                commands.clear()
+            else:
+                n = int(lost.get(plan.frame_topic, 0))
+                next_step += n
+                counts.steps_lost += n
+                if params.command_topic in lost or any(t.startswith("(channel") for t in lost):
+                    commands.clear()
+            continue
+        truth: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         frames = []
         for m in group:
             if m.topic == params.command_topic:
-                names = list(m.message.name)
+                try:
+                    names, positions = command_of(m.message)
+                except Invalid as exc:
+                    counts.drop("command", f"{params.command_topic} at t={m.log_time_ns}: {exc}")
+                    commands.clear()  # never pair a frame with an older command in its place
+                    continue
                 if joints is None:
                     bad = [n for n in names if n in C.RESERVED_COLUMNS]
                     if bad:
                         raise LogFormatError(f"{log}: joint named {bad[0]!r} clashes with a reserved column "
                                              f"({', '.join(C.RESERVED_COLUMNS)})")
+                    twice = sorted({n for n in names if names.count(n) > 1})
+                    if twice:
+                        raise LogFormatError(f"{log}: the command at t={m.log_time_ns} names joint {twice[0]!r} "
+                                             "more than once")
+                    if not names or any(not n.strip() for n in names):
+                        raise LogFormatError(f"{log}: the command at t={m.log_time_ns} has an empty joint name "
+                                             "(or none)")
                     joints = names
                 elif names != joints:
-                    raise LogFormatError(f"{log}: the command at t={m.log_time_ns} names joints {names}, "
-                                         f"earlier commands {joints}")
-                commands.append((m.log_time_ns, np.array(m.message.position, dtype=np.float64)))
+                    raise LogFormatError(f"{log}: the command at t={m.log_time_ns} names joints {names[:8]}, "
+                                         f"earlier commands {joints[:8]}")
+                if last_command_ns is not None and m.log_time_ns < last_command_ns:
+                    counts.drop("timestamp", f"{params.command_topic} at t={m.log_time_ns} goes back in time")
+                    continue
+                last_command_ns = m.log_time_ns
+                commands.append((m.log_time_ns, positions))
             elif detector is not None and m.topic == params.camera_info_topic:
-                k_matrix = np.array(m.message.k, dtype=np.float64).reshape(3, 3)
-                d = np.array(m.message.d, dtype=np.float64)
-                dist = d if d.size and np.any(d != 0) else None
+                try:
+                    k_matrix, dist = intrinsics_of(m.message)
+                except Invalid as exc:
+                    counts.drop("camera_info", f"{params.camera_info_topic} at t={m.log_time_ns}: {exc}")
             elif m.topic == C.TOPIC_GROUND_TRUTH:
-                truth = poses_from_tf(m.message)
+                try:
+                    truth = {name: (t, q) for name, t, q, _, _ in _tf_poses(m.message)[0] if np.isfinite(t).all()}
+                except Invalid as exc:
+                    counts.drop("ground_truth", f"{C.TOPIC_GROUND_TRUTH} at t={m.log_time_ns}: {exc}")
             elif m.topic == C.TOPIC_EVENTS:
                 try:
                     event = json.loads(m.message.data)
-                except (json.JSONDecodeError, TypeError, AttributeError):
-                    raise LogFormatError(f"{log}: a {C.TOPIC_EVENTS} message is not a JSON record") from None
+                except (json.JSONDecodeError, TypeError, AttributeError, RecursionError):
+                    counts.drop("event", f"a {C.TOPIC_EVENTS} message at t={m.log_time_ns} is not a JSON record")
+                    continue
                 if isinstance(event, dict) and isinstance(event.get("step"), int):
                     truth_events = [*(truth_events or []), event]
             elif m.topic == plan.frame_topic:
                 frames.append(m)
         for m in frames:
             counts.frames += 1
+            if last_frame_ns is not None and m.log_time_ns <= last_frame_ns:
+                counts.drop("timestamp", f"a frame at t={m.log_time_ns} does not come after the previous one "
+                                         f"(t={last_frame_ns})")
+                continue
+            last_frame_ns = m.log_time_ns
             # the latest command sent at least settle_ns before the frame
             while len(commands) > 1 and commands[1][0] <= m.log_time_ns - settle_ns:
                 commands.popleft()
             if not commands or commands[0][0] > m.log_time_ns - settle_ns:
                 counts.frames_without_command += 1
                 continue
-            step = counts.steps
+            step = next_step
+            next_step += 1
             if detector is not None:
                 if k_matrix is None:
-                    raise LogFormatError(f"{log}: a frame at t={m.log_time_ns} comes before any "
-                                         f"{params.camera_info_topic} message")
-                from pipeline.perception.images import gray_from_message
+                    counts.drop("frame_without_intrinsics", f"a frame at t={m.log_time_ns} comes before any valid "
+                                                            f"{params.camera_info_topic} message")
+                    counts.steps_lost += 1
+                    continue
+                from pipeline.perception.images import ImageTooLarge, gray_from_message
 
-                gray = gray_from_message(m)
+                try:
+                    gray = gray_from_message(m)
+                except ImageTooLarge as exc:
+                    gray = None
+                    counts.drop("image", f"the frame at t={m.log_time_ns}: {exc}")
                 if gray is None:
                     counts.undecodable_images += 1
+                    counts.steps_lost += 1
                     continue
                 found = detector.detect_frame(gray, k_matrix, dist)
                 assert markers is not None
                 for det in found.markers:
                     spec = detector.layout.part_of(det.marker_id)
                     markers.add(step, det.marker_id, spec.name if spec is not None else "", det.corners)
-                poses = [(o.part, o.cam_from_part, o.n_markers, o.reprojection_px) for o in found.parts]
+                poses = []
+                for o in found.parts:
+                    if not np.all(np.isfinite(o.cam_from_part)):
+                        poses.append((o.part, np.full(3, np.nan), np.full(4, np.nan), o.n_markers, o.reprojection_px))
+                        continue
+                    try:
+                        poses.append((o.part, *checked_pose(o.cam_from_part), o.n_markers, o.reprojection_px))
+                    except Invalid as exc:
+                        counts.drop("pose", f"the frame at t={m.log_time_ns}: {o.part}: {exc}")
             else:
-                poses = _given_poses(m)
+                try:
+                    poses, problems = _given_poses(m)
+                except Invalid as exc:
+                    counts.drop("frame", f"{m.topic} at t={m.log_time_ns}: {exc}")
+                    counts.steps_lost += 1
+                    continue
+                for why in problems:
+                    counts.drop("pose", f"{m.topic} at t={m.log_time_ns}: {why}")
             counts.steps += 1
             action_rows.append((step, m.log_time_ns, commands[0][1]))
-            for part, cam_from_part, n_markers, reproj in poses:
-                if not np.all(np.isfinite(cam_from_part)):
+            seen_now: set[str] = set()
+            for part, t, q, n_markers, reproj in poses:
+                if not np.isfinite(t).all():
                     counts.non_finite_poses += 1
                     continue
-                t, q = pose_from_matrix(cam_from_part)
+                if part in seen_now:
+                    counts.drop("pose", f"{m.topic} at t={m.log_time_ns}: part {part[:40]!r} is given twice")
+                    continue
+                seen_now.add(part)
                 for key, value in zip(("step", "t_ns", "part", "tx", "ty", "tz", "qx", "qy", "qz", "qw",
                                        "n_markers", "reprojection_px"),
                                       (step, m.log_time_ns, part, *t, *q, n_markers, reproj)):
                     rows[key].append(value)
                 counts.per_part[part] = counts.per_part.get(part, 0) + 1
                 if truth is not None and part in truth:
-                    dt, dr = pose_errors(cam_from_part, truth[part])
-                    truth_errors.append((float(dt), float(dr)))
+                    truth_pairs.append((t, q, *truth[part]))
             if progress is not None:
                 progress(1)
+    dropped_times = counts.invalid.get("timestamp", 0)
+    if dropped_times and dropped_times >= counts.steps:
+        raise LogFormatError(f"{log}: the log's timestamps do not increase ({dropped_times} messages repeat or go "
+                             f"back in time, {counts.steps} steps left); its clock cannot pair frames with commands")
     if joints is None or counts.steps == 0:
-        raise LogFormatError(f"{log}: no frame could be paired with a command (frames {counts.frames}); "
+        why = f"; {sum(counts.invalid.values())} messages were invalid ({'; '.join(counts.reasons[:2])})" \
+            if counts.invalid else ""
+        raise LogFormatError(f"{log}: no frame could be paired with a command (frames {counts.frames}){why}; "
                              "check --settle-ms")
     if not rows["part"]:
         raise LogFormatError(f"{log}: no marker was ever seen in {counts.steps} steps")
     observations = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.OBSERVATIONS},
                             schema=C.OBSERVATIONS)
-    values = np.array([a[2] for a in action_rows])
+    values = np.array([a[2] for a in action_rows]).reshape(len(action_rows), len(joints))
     columns = {"step": pa.array([a[0] for a in action_rows], pa.int64()),
                "t_ns": pa.array([a[1] for a in action_rows], pa.int64())}
     columns.update({j: pa.array(values[:, i], pa.float64()) for i, j in enumerate(joints)})
     actions = pa.table(columns, schema=C.actions_schema(joints))
-    order = list(part_order)
+    order = list(dict.fromkeys(str(p) for p in part_order))
     parts = order + sorted(p for p in counts.per_part if p not in order)
     truth_stats = None
-    if truth_errors:
-        e = np.array(truth_errors)
+    if truth_pairs:
+        obs_t, obs_q, true_t, true_q = (np.array(v) for v in zip(*truth_pairs))
+        e = np.stack(pose_errors(matrix_from_pose(obs_t, obs_q), matrix_from_pose(true_t, true_q)), axis=1)
         truth_stats = C.ErrorVsTruth(
             translation_mm=C.ErrorStats(median=float(np.median(e[:, 0]) * 1e3),
                                         p95=float(np.percentile(e[:, 0], 95) * 1e3)),
@@ -271,23 +442,68 @@ def extract_messages(messages: Iterable[C.LogMessage], plan: ExtractPlan, params
                       "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events)
 
 
-def _given_poses(m: C.LogMessage) -> list[tuple[str, np.ndarray, int, float]]:
+def _part_name(name: Any) -> str:
+    part = str(name)
+    if not part.strip() or part == CAMERA_FRAME:
+        raise Invalid(f"a pose names part {part[:40]!r} (empty, or the camera's own frame)")
+    return part
+
+
+Pose = tuple[str, np.ndarray, np.ndarray, int, float]  # part, translation, quaternion, markers, reprojection px
+
+
+def _tf_poses(msg: Any) -> tuple[list[Pose], list[str]]:
+    """The (part, t, q) of a ``TFMessage``'s transforms, and why the others are invalid."""
+    out: list[Pose] = []
+    problems: list[str] = []
+    try:
+        transforms = list(msg.transforms)
+    except (AttributeError, TypeError):
+        raise Invalid("the message is not a TFMessage") from None
+    for t in transforms:
+        try:
+            tr = t.transform
+            out.append((_part_name(t.child_frame_id),
+                        *pose_fields(_xyz(tr.translation, "xyz"), _xyz(tr.rotation, "xyzw")), 0, math.nan))
+        except AttributeError:
+            problems.append("a transform lacks its fields")
+        except Invalid as exc:
+            problems.append(str(exc))
+    return out, problems
+
+
+def _given_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
     """Part poses a log carries already: TFMessage (parts named by child frame), PoseArray
-    (``<topic>/<index>``) or PoseStamped (the topic's last name)."""
+    (``<topic>/<index>``) or PoseStamped (the topic's last name); and why others were invalid."""
     if m.typename.endswith("TFMessage"):
-        return [(t.child_frame_id, transform_from_ros(t.transform), 0, math.nan) for t in m.message.transforms]
-    if m.typename.endswith("PoseArray"):
-        return [(f"{m.topic.rstrip('/').split('/')[-1]}/{i}", pose_from_ros(p), 0, math.nan)
-                for i, p in enumerate(m.message.poses)]
-    if m.typename.endswith("PoseStamped"):
-        return [(m.topic.rstrip("/").split("/")[-1], pose_from_ros(m.message.pose), 0, math.nan)]
+        return _tf_poses(m.message)
+    out: list[Pose] = []
+    problems: list[str] = []
+    if m.typename.endswith("PoseArray") or m.typename.endswith("PoseStamped"):
+        name = m.topic.rstrip("/").split("/")[-1]
+        try:
+            poses = list(m.message.poses) if m.typename.endswith("PoseArray") else [m.message.pose]
+        except (AttributeError, TypeError):
+            raise Invalid(f"the message is not a {m.typename}") from None
+        for i, p in enumerate(poses):
+            try:
+                out.append((f"{name}/{i}" if m.typename.endswith("PoseArray") else _part_name(name),
+                            *pose_fields(_xyz(p.position, "xyz"), _xyz(p.orientation, "xyzw")), 0, math.nan))
+            except AttributeError:
+                problems.append("a pose lacks its fields")
+            except Invalid as exc:
+                problems.append(str(exc))
+        return out, problems
     raise LogFormatError(f"topic {m.topic} has type {m.typename}; expected tf2_msgs/TFMessage, "
                          "geometry_msgs/PoseArray or geometry_msgs/PoseStamped")
 
 
 def layout_part_order(header: C.LogHeader) -> list[str]:
     """The parts in the log's own order (its fiducial layout), if it has one."""
-    layout = header.json_attachment(C.ATTACHMENT_FIDUCIALS)
+    try:
+        layout = header.json_attachment(C.ATTACHMENT_FIDUCIALS)
+    except LogFormatError:
+        return []  # the order is cosmetic for a log that carries poses; an image log needs the layout and says so
     if isinstance(layout, dict) and isinstance(layout.get("parts"), list):
         return [str(p["name"]) for p in layout["parts"] if isinstance(p, dict) and "name" in p]
     return []

@@ -1,30 +1,91 @@
 """Camera frames from log messages: ``sensor_msgs/CompressedImage`` (PNG, JPEG) and raw ``sensor_msgs/Image``."""
 from __future__ import annotations
 
+import struct
 from typing import Any
 
 import cv2
 import numpy as np
 
+from pipeline.errors import InputFileError
 from pipeline.io.contracts import LogMessage
 
 _RAW_CHANNELS = {"mono8": 1, "8UC1": 1, "rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "8UC3": 3}
 
+#: a frame with more pixels than this is not decoded (a decompression bomb fits in a few kB)
+MAX_IMAGE_PIXELS = 64 * 1024 * 1024
+MIN_IMAGE_SIDE = 8
+
+
+class ImageTooLarge(InputFileError):
+    """A compressed frame whose header declares more than `MAX_IMAGE_PIXELS`."""
+
+
+def compressed_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG's or JPEG's header, without decoding it; None if it is
+    neither (or its header is damaged)."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", data[16:24])
+        return int(w), int(h)
+    if data[:2] == b"\xff\xd8":
+        pos = 2
+        while pos + 4 <= len(data):
+            if data[pos] != 0xFF:
+                return None
+            marker = data[pos + 1]
+            if marker == 0xFF:  # fill byte
+                pos += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                pos += 2
+                continue
+            (length,) = struct.unpack(">H", data[pos + 2:pos + 4])
+            if length < 2:
+                return None
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+                if pos + 9 > len(data):
+                    return None
+                h, w = struct.unpack(">HH", data[pos + 5:pos + 9])
+                return int(w), int(h)
+            pos += 2 + length
+    return None
+
+
+def _checked(data: bytes) -> np.ndarray | None:
+    size = compressed_size(data)
+    if size is None:
+        return None
+    w, h = size
+    if w * h > MAX_IMAGE_PIXELS:
+        raise ImageTooLarge(f"a frame declares {w}x{h} pixels, more than the cap of {MAX_IMAGE_PIXELS >> 20} M")
+    if min(w, h) < MIN_IMAGE_SIDE:
+        return None
+    return np.frombuffer(data, np.uint8)
+
 
 def decode_gray(data: bytes) -> np.ndarray | None:
-    """``(h, w)`` uint8 grey image from compressed image bytes (PNG, JPEG); None if undecodable."""
+    """``(h, w)`` uint8 grey image from compressed image bytes (PNG, JPEG); None if undecodable;
+    `ImageTooLarge` if its header declares more than `MAX_IMAGE_PIXELS` (checked before decoding)."""
+    buf = _checked(data)
+    if buf is None:
+        return None
     try:
-        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
     except cv2.error:
         return None
+    return img if img is not None and img.size else None
 
 
 def decode_bgr(data: bytes) -> np.ndarray | None:
-    """``(h, w, 3)`` uint8 BGR image from compressed image bytes; None if undecodable."""
+    """``(h, w, 3)`` uint8 BGR image from compressed image bytes; None if undecodable (see `decode_gray`)."""
+    buf = _checked(data)
+    if buf is None:
+        return None
     try:
-        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
     except cv2.error:
         return None
+    return img if img is not None and img.size else None
 
 
 def gray_from_raw(msg: Any) -> np.ndarray | None:
@@ -32,8 +93,11 @@ def gray_from_raw(msg: Any) -> np.ndarray | None:
     channels = _RAW_CHANNELS.get(msg.encoding)
     if channels is None:
         return None
+    w, h, step = int(msg.width), int(msg.height), int(msg.step)
+    if w * h > MAX_IMAGE_PIXELS or min(w, h) < MIN_IMAGE_SIDE:
+        return None
     data = np.frombuffer(bytes(msg.data), np.uint8)
-    if data.size < msg.step * msg.height or msg.step < msg.width * channels:
+    if data.size < step * h or step < w * channels:
         return None
     img = data[: msg.step * msg.height].reshape(msg.height, msg.step)[:, : msg.width * channels]
     img = img.reshape(msg.height, msg.width, channels)
@@ -46,14 +110,20 @@ def gray_from_raw(msg: Any) -> np.ndarray | None:
 
 def gray_from_message(m: LogMessage) -> np.ndarray | None:
     """The grey frame of an image message (compressed or raw); None if it cannot be decoded."""
-    if m.typename.endswith("CompressedImage"):
-        return decode_gray(bytes(m.message.data))
-    return gray_from_raw(m.message)
+    try:
+        if m.typename.endswith("CompressedImage"):
+            return decode_gray(bytes(m.message.data))
+        return gray_from_raw(m.message)
+    except (AttributeError, TypeError, ValueError):  # a message without an image's fields
+        return None
 
 
 def bgr_from_message(m: LogMessage) -> np.ndarray | None:
     """The colour frame of an image message (a raw grey frame is expanded); None if undecodable."""
-    if m.typename.endswith("CompressedImage"):
-        return decode_bgr(bytes(m.message.data))
-    gray = gray_from_raw(m.message)
+    try:
+        if m.typename.endswith("CompressedImage"):
+            return decode_bgr(bytes(m.message.data))
+        gray = gray_from_raw(m.message)
+    except (AttributeError, TypeError, ValueError):
+        return None
     return None if gray is None else cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)

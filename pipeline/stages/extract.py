@@ -4,18 +4,69 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
+from typing import Literal, cast
 
 from pipeline.errors import LogFormatError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import ExtractResult, check_output_directory, write_extracted
 from pipeline.io.files import file_digest, read_json
-from pipeline.io.logs import open_log
-from pipeline.perception.extraction import ExtractParams, extract_messages, layout_part_order, plan_extraction
+from pipeline.io.logs import LogDamage, open_log
+from pipeline.perception.extraction import (
+    ExtractCounts,
+    ExtractParams,
+    extract_messages,
+    layout_part_order,
+    plan_extraction,
+)
+
+
+DataCrc = Literal["ok", "mismatch", "absent", "unchecked"]
+
+
+def damage_doc(damage: LogDamage, counts: ExtractCounts | None = None) -> C.DamageDoc:
+    """The reader's damage and the extraction's drops as the summary's ``damage`` block."""
+    invalid = dict(sorted((counts.invalid if counts else {}).items()))
+    return C.DamageDoc(
+        total=damage.total, chunks_skipped=damage.chunks_skipped, records_skipped=damage.records_skipped,
+        messages_skipped=damage.messages_skipped, bytes_skipped=damage.bytes_skipped,
+        data_crc=cast(DataCrc, damage.data_crc),
+        summary_section=damage.summary_section, topics=dict(sorted(damage.topics.items())),
+        unknown_losses=damage.unknown_losses,
+        steps_lost=None if counts is None or counts.steps_lost_unknown else counts.steps_lost,
+        invalid=invalid, reasons=[*damage.reasons, *(counts.reasons if counts else [])][:20])
+
+
+def describe_damage(log: Path | str, d: C.DamageDoc, truncated: bool) -> str:
+    """One line saying what was skipped (for stderr and for --strict's error)."""
+    parts = []
+    if d.chunks_skipped:
+        parts.append(f"{d.chunks_skipped} damaged chunk(s) skipped")
+    if d.records_skipped:
+        parts.append(f"{d.records_skipped} damaged record(s) skipped")
+    if d.messages_skipped:
+        parts.append(f"{d.messages_skipped} undecodable message(s) skipped")
+    if d.data_crc == "mismatch":
+        parts.append("the data section's CRC does not match")
+    if truncated:
+        parts.append("the file is cut off (read up to its last complete chunk)")
+    if d.invalid:
+        parts.append("dropped as invalid: " + ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in d.invalid.items()))
+    if not parts:
+        return ""
+    lost = ", ".join(f"{t} {n}" for t, n in list(d.topics.items())[:6])
+    steps = "an unknown number of steps lost (later steps renumbered)" if d.steps_lost is None else \
+        f"{d.steps_lost} step(s) lost"
+    first = f"; first: {d.reasons[0]}" if d.reasons else ""
+    return (f"{log}: {'; '.join(parts)}; {steps}" + (f" (messages lost: {lost})" if lost else "") + first)
 
 
 def extract(log: Path, params: ExtractParams | None = None,
-            progress: Callable[[int], None] | None = None) -> ExtractResult:
-    """The tables of a log (MCAP, ROS 1 bag or ROS 2 bag directory), not yet written."""
+            progress: Callable[[int], None] | None = None, *, strict: bool = False) -> ExtractResult:
+    """The tables of a log (MCAP, ROS 1 bag or ROS 2 bag directory), not yet written.
+
+    A damaged log gives the tables of what could be read, and the summary's ``damage`` block says
+    what was skipped; with `strict`, any damage, a cut file or an invalid message is a
+    `LogFormatError` instead."""
     log = Path(log)
     params = params or ExtractParams()
     reader = open_log(log)
@@ -23,33 +74,45 @@ def extract(log: Path, params: ExtractParams | None = None,
     topics = reader.topics()
     if not topics:
         raise LogFormatError(f"{log} holds no complete messages" + (" (it is truncated before its first complete "
-                                                                    "chunk)" if reader.truncated else ""))
+                                                                    "chunk)" if reader.truncated else "")
+                             + (f" ({reader.damage.reasons[0]})" if reader.damage.reasons else ""))
     plan = plan_extraction(topics, params, log=str(log))
     layout = None
     if plan.use_images:
         layout = (read_json(Path(params.layout_file), missing=f"layout {params.layout_file}: no such file")
                   if params.layout_file else header.json_attachment(C.ATTACHMENT_FIDUCIALS))
-    ex = extract_messages(reader.messages(plan.topics), plan, params, log=str(log), layout=layout,
-                          part_order=layout_part_order(header), progress=progress)
+    try:
+        ex = extract_messages(reader.stream(plan.topics), plan, params, log=str(log), layout=layout,
+                              part_order=layout_part_order(header), progress=progress)
+    except LogFormatError as exc:
+        if reader.damage.total or reader.truncated:
+            d = damage_doc(reader.damage)
+            raise LogFormatError(f"{exc} (the log is damaged: {describe_damage(log, d, reader.truncated)})") from None
+        raise
     counts = ex.counts
+    damage = damage_doc(reader.damage, counts)
+    truncated = reader.truncated
+    if strict and (damage.skipped or truncated):
+        raise LogFormatError(f"--strict: {describe_damage(log, damage, truncated)}")
     summary = C.ExtractSummary(
         provenance=C.Provenance(stage="extract", input=str(log), input_sha256=file_digest(log), params=asdict(params)),
-        source=ex.source, frames_read=counts.frames, steps=counts.steps, truncated=reader.truncated,
+        source=ex.source, frames_read=counts.frames, steps=counts.steps, truncated=truncated,
         frames_without_command=counts.frames_without_command, undecodable_images=counts.undecodable_images,
-        non_finite_poses_dropped=counts.non_finite_poses, joints=ex.joints, parts=ex.parts,
+        non_finite_poses_dropped=counts.non_finite_poses, damage=damage, joints=ex.joints, parts=ex.parts,
         detection_rate={p: counts.per_part.get(p, 0) / counts.steps for p in ex.parts},
         error_vs_ground_truth=ex.error_vs_ground_truth, ground_truth_events=ex.ground_truth_events)
     return ExtractResult(ex.observations, ex.actions, summary, ex.markers)
 
 
 def run_extract(log: Path, out_dir: Path, params: ExtractParams | None = None, *, force: bool = False,
-                progress: Callable[[int], None] | None = None) -> ExtractResult:
+                progress: Callable[[int], None] | None = None, strict: bool = False) -> ExtractResult:
     """Extract `log` into `out_dir` (see `pipeline.io.extracted.check_output_directory` for when it
     may be replaced)."""
     log = Path(log)
     if not log.exists():
         raise LogFormatError(f"{log}: no such file")
     check_output_directory(Path(out_dir), input_sha256=file_digest(log), force=force)
-    result = extract(log, params, progress)
+    result = extract(log, params, progress, strict=strict)
     write_extracted(result, Path(out_dir))
     return result
+
