@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-quick setup bench clean
+.PHONY: demo test test-quick fuzz setup bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +27,11 @@ test: $(STAMP)
 	$(BIN)/pytest -q
 
 test-quick: $(STAMP)
-	$(BIN)/pytest -q -m "not sim and not slow"
+	$(BIN)/pytest -q -m "not sim and not slow and not fuzz"
+
+# the long fuzz run (20,000 damaged logs; its last figures are in docs/reference/logs.md)
+fuzz: $(STAMP)
+	$(BIN)/python -m tests.pipeline.io.fuzz --mutants 20000
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_recorder.py

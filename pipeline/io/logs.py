@@ -22,6 +22,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2.decoder import DecoderFactory
 
 from pipeline.errors import LogFormatError, OutputError
+from pipeline.io import cdr
 from pipeline.io import mcap_records as R
 from pipeline.io.contracts import LogGap, LogHeader, LogMessage
 
@@ -288,6 +289,10 @@ class LogReader:
         if schema is None:
             raise LogFormatError(f"{self.path}: topic {channel.topic} names schema {channel.schema_id}, which the log "
                                  "does not hold (a damaged file?)")
+        if channel.message_encoding == "cdr" and schema.encoding == SchemaEncoding.ROS2:
+            fast = cdr.decoder_for(schema.name, schema.data)
+            if fast is not None:
+                return fast
         try:
             decode = factory.decoder_for(channel.message_encoding,
                                          Schema(id=schema.id, name=schema.name, encoding=schema.encoding,

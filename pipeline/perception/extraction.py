@@ -177,7 +177,7 @@ def intrinsics_of(msg: Any) -> tuple[np.ndarray, np.ndarray | None]:
     return K, (d if d.size and np.any(d != 0) else None)
 
 
-def checked_pose(cam_from_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def checked_pose(cam_from_part: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Translation and quaternion of a transform; `Invalid` unless its rotation is a rotation and
     its translation lies within `MAX_POSE_DISTANCE_M`."""
     m = np.asarray(cam_from_part, dtype=np.float64)
@@ -188,27 +188,35 @@ def checked_pose(cam_from_part: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise Invalid(f"a pose lies {np.linalg.norm(m[:3, 3]):.3g} m from the camera")
     if not (np.allclose(r.T @ r, np.eye(3), atol=1e-6) and np.linalg.det(r) > 0):
         raise Invalid("a pose's rotation is not a rotation matrix")
-    return pose_from_matrix(m)
+    t, q = pose_from_matrix(m)
+    return tuple(float(v) for v in t), tuple(float(v) for v in q)
 
 
-def pose_fields(t: Any, q: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Translation ``(3,)`` and unit quaternion ``(4,)`` (x, y, z, w; w >= 0) from message fields;
-    NaN arrays if they are not finite (the part was not seen); `Invalid` for a quaternion that is
-    not unit length (to 1e-3), a pose beyond `MAX_POSE_DISTANCE_M` or values that are not numbers."""
+def pose_fields(t: Any, q: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Translation ``(x, y, z)`` and unit quaternion ``(x, y, z, w)`` (w >= 0) from message fields;
+    NaNs if they are not finite (the part was not seen); `Invalid` for a quaternion that is not unit
+    length (to 1e-3), a pose beyond `MAX_POSE_DISTANCE_M` or values that are not numbers."""
     try:
-        tv = np.array([float(v) for v in t], dtype=np.float64)
-        qv = np.array([float(v) for v in q], dtype=np.float64)
+        tv = tuple(float(v) for v in t)
+        qv = tuple(float(v) for v in q)
     except (TypeError, ValueError):
         raise Invalid("a pose holds values that are not numbers") from None
-    if not (np.isfinite(tv).all() and np.isfinite(qv).all()):
-        return np.full(3, np.nan), np.full(4, np.nan)
-    norm = math.sqrt(float(qv @ qv))
+    if len(tv) != 3 or len(qv) != 4:
+        raise Invalid("a pose does not have 3 coordinates and 4 quaternion components")
+    if not all(map(math.isfinite, tv + qv)):
+        return _NAN3, _NAN4
+    norm = math.sqrt(sum(v * v for v in qv))
     if abs(norm - 1.0) > 1e-3:
         raise Invalid(f"a pose's quaternion has norm {norm:.3g}, expected 1")
-    if math.sqrt(float(tv @ tv)) > MAX_POSE_DISTANCE_M:
-        raise Invalid(f"a pose lies {math.sqrt(float(tv @ tv)):.3g} m from the camera")
-    qv /= norm
-    return tv, (-qv if qv[3] < 0 else qv)
+    distance = math.sqrt(sum(v * v for v in tv))
+    if distance > MAX_POSE_DISTANCE_M:
+        raise Invalid(f"a pose lies {distance:.3g} m from the camera")
+    sign = -1.0 if qv[3] < 0 else 1.0
+    return tv, tuple(sign * v / norm for v in qv)
+
+
+_NAN3: tuple[float, ...] = (math.nan,) * 3
+_NAN4: tuple[float, ...] = (math.nan,) * 4
 
 
 def _xyz(msg: Any, keys: str) -> list[Any]:
@@ -264,7 +272,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     rows: dict[str, list[Any]] = {f.name: [] for f in C.OBSERVATIONS}
     markers = _MarkerRows() if detector is not None else None
     action_rows: list[tuple[int, int, np.ndarray]] = []
-    truth_pairs: list[tuple[np.ndarray, ...]] = []  # observed t, q and true t, q
+    truth_pairs: list[tuple[tuple[float, ...], ...]] = []  # observed t, q and true t, q
     truth_events: list[dict[str, Any]] | None = None
     counts = ExtractCounts()
     next_step = 0  # the log's step number of the next frame (frames lost to damage keep theirs)
@@ -283,7 +291,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                 if params.command_topic in lost or any(t.startswith("(channel") for t in lost):
                     commands.clear()
             continue
-        truth: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+        truth: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] | None = None
         frames = []
         for m in group:
             if m.topic == params.command_topic:
@@ -321,7 +329,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                     counts.drop("camera_info", f"{params.camera_info_topic} at t={m.log_time_ns}: {exc}")
             elif m.topic == C.TOPIC_GROUND_TRUTH:
                 try:
-                    truth = {name: (t, q) for name, t, q, _, _ in _tf_poses(m.message)[0] if np.isfinite(t).all()}
+                    truth = {name: (t, q) for name, t, q, _, _ in _tf_poses(m.message)[0] if math.isfinite(t[0])}
                 except Invalid as exc:
                     counts.drop("ground_truth", f"{C.TOPIC_GROUND_TRUTH} at t={m.log_time_ns}: {exc}")
             elif m.topic == C.TOPIC_EVENTS:
@@ -371,10 +379,10 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                 for det in found.markers:
                     spec = detector.layout.part_of(det.marker_id)
                     markers.add(step, det.marker_id, spec.name if spec is not None else "", det.corners)
-                poses = []
+                poses: list[Pose] = []
                 for o in found.parts:
                     if not np.all(np.isfinite(o.cam_from_part)):
-                        poses.append((o.part, np.full(3, np.nan), np.full(4, np.nan), o.n_markers, o.reprojection_px))
+                        poses.append((o.part, _NAN3, _NAN4, o.n_markers, o.reprojection_px))
                         continue
                     try:
                         poses.append((o.part, *checked_pose(o.cam_from_part), o.n_markers, o.reprojection_px))
@@ -393,7 +401,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
             action_rows.append((step, m.log_time_ns, commands[0][1]))
             seen_now: set[str] = set()
             for part, t, q, n_markers, reproj in poses:
-                if not np.isfinite(t).all():
+                if not math.isfinite(t[0]):
                     counts.non_finite_poses += 1
                     continue
                 if part in seen_now:
@@ -449,7 +457,7 @@ def _part_name(name: Any) -> str:
     return part
 
 
-Pose = tuple[str, np.ndarray, np.ndarray, int, float]  # part, translation, quaternion, markers, reprojection px
+Pose = tuple[str, tuple[float, ...], tuple[float, ...], int, float]  # part, t, q, markers, reprojection px
 
 
 def _tf_poses(msg: Any) -> tuple[list[Pose], list[str]]:

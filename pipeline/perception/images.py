@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import struct
+import zlib
 from typing import Any
 
 import cv2
@@ -51,7 +52,25 @@ def compressed_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
+def _png_intact(data: bytes) -> bool:
+    """Whether every chunk of a PNG has its length within the file and a matching CRC (libpng would
+    otherwise print its complaint on stderr before failing)."""
+    pos = 8
+    while pos + 12 <= len(data):
+        (n,) = struct.unpack_from(">I", data, pos)
+        if n > len(data) - pos - 12:
+            return False
+        if zlib.crc32(data[pos + 4:pos + 8 + n]) != struct.unpack_from(">I", data, pos + 8 + n)[0]:
+            return False
+        if data[pos + 4:pos + 8] == b"IEND":
+            return True
+        pos += 12 + n
+    return False
+
+
 def _checked(data: bytes) -> np.ndarray | None:
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and not _png_intact(data):
+        return None
     size = compressed_size(data)
     if size is None:
         return None
