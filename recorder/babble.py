@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import enum
 import json
-import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -18,6 +17,7 @@ from pipeline import __version__
 from pipeline.errors import ConfigError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
+from pipeline.io.files import work_directory
 from pipeline.transforms import CAMERA_FRAME, matrix_from_rotvec, pose_from_matrix, transform_to_ros
 
 from .arms import ArmModel, validate_camera
@@ -88,8 +88,8 @@ def record(arm: ArmModel, scenario: Scenario, settings: RecordSettings, out: Pat
 def simulated_log(arm: ArmModel, out: Path, *, render: bool, force: bool) -> Iterator[tuple[Simulation, L.LogWriter]]:
     """A simulation of `arm` and a log writer to `out`; on an error the half-written log is removed."""
     validate_camera(arm.camera, f"arm {arm.name}")
-    with tempfile.TemporaryDirectory(prefix="recorder-") as tmp:
-        sim = Simulation(arm, Path(tmp), render=render)
+    with work_directory("recorder-") as tmp_dir:
+        sim = Simulation(arm, tmp_dir, render=render)
         try:
             writer = L.LogWriter(out, force=force)
             try:

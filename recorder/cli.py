@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import sys
-import tempfile
 from pathlib import Path
 
 import click
@@ -12,6 +11,7 @@ import numpy as np
 from pipeline import __version__
 from pipeline.cli.common import run
 from pipeline.errors import ConfigError, OutputError
+from pipeline.io.files import work_directory
 
 from .arms import builtin_arm_description, builtin_arm_names, load_arm
 from .babble import (
@@ -71,8 +71,8 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
                    camera_target: tuple[float, ...] | None, output: Path, force: bool, as_json: bool) -> None:
     _check_output(output, force)
     settings = _settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion)
-    with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
-        model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))
+    with work_directory("recorder-arm-") as tmp_dir:
+        model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir)
         model = _override_camera(model, width, height, camera_eye, camera_target)
         scen = load_scenario(scenario, model)
         late = [e.step for e in scen.events if e.step >= steps]
@@ -141,8 +141,8 @@ def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors:
 
     if output.exists() and not force:
         raise OutputError(f"{output} exists; pass --force to overwrite it")
-    with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
-        traj = make_trajectory(load_arm(arm, fiducials=fiducials, workdir=Path(tmp)), waypoints, seed,
+    with work_directory("recorder-arm-") as tmp_dir:
+        traj = make_trajectory(load_arm(arm, fiducials=fiducials, workdir=tmp_dir), waypoints, seed,
                                anchors=anchors, part=part)
     write_json(output, traj.to_json())
     click.echo(f"wrote {output}: {len(traj.points)} waypoints for {traj.part} in {traj.frame}", err=True)
@@ -211,8 +211,8 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
         raise ConfigError("--state-out saves an adapting monitor; add --adapt")
     fs = FollowSettings(record=settings, adapt_steps=adapt_steps, max_adapt_steps=max(max_adapt_steps, adapt_steps),
                         corrections=corrections)
-    with tempfile.TemporaryDirectory(prefix="recorder-arm-") as tmp:
-        arm_model = load_arm(arm, fiducials=fiducials, workdir=Path(tmp))
+    with work_directory("recorder-arm-") as tmp_dir:
+        arm_model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir)
         scen = load_scenario(scenario, arm_model)
         total = adapt_steps + len(traj.points) * (corrections + 1)
         with click.progressbar(length=total, label=f"following with {arm_model.name}", file=sys.stderr) as bar:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import json
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -31,6 +30,7 @@ from pipeline.control.ik import IKParams, solve_ik
 from pipeline.errors import BodySchemaError, ConfigError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
+from pipeline.io.files import work_directory
 from pipeline.learn.schema import BodySchema
 from pipeline.learn.structure import NoValidTreeError
 from pipeline.monitor import Monitor
@@ -116,8 +116,8 @@ def make_trajectory(arm: ArmModel, n: int, seed: int, *, anchors: int = 6, part:
         raise ConfigError(f"no part {part!r} on arm {arm.name} (parts: {', '.join(parts)})")
     rng = np.random.default_rng([seed, 7])
     joints = arm.commanded_joints
-    with tempfile.TemporaryDirectory(prefix="recorder-") as tmp:
-        sim = Simulation(arm, Path(tmp), render=False)
+    with work_directory("recorder-") as tmp_dir:
+        sim = Simulation(arm, tmp_dir, render=False)
         try:
             configs = [choose_command(sim, rng, joints, 300)[0] for _ in range(anchors)]
             q = np.array([[c[j] for j in joints] for c in configs])

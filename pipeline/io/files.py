@@ -36,7 +36,8 @@ def atomic_write(path: Path, write: Callable[[str], Any]) -> None:
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        remove_stale(path.parent, f".{path.name}.")
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
     os.close(fd)
@@ -52,32 +53,119 @@ def atomic_write(path: Path, write: Callable[[str], Any]) -> None:
         raise
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process of that id exists (ours or another user's)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale(directory: Path, prefix: str) -> None:
+    """Remove ``<prefix><pid>.*`` entries of `directory` that we own and whose process is gone: the
+    temporaries of a run that was killed (SIGKILL leaves no chance to clean up)."""
+    try:
+        entries = list(Path(directory).iterdir())
+    except OSError:
+        return
+    for p in entries:
+        rest = p.name[len(prefix):] if p.name.startswith(prefix) else ""
+        pid = rest.split(".", 1)[0].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid() or pid_alive(int(pid)):
+            continue
+        try:
+            if p.lstat().st_uid != os.getuid():
+                continue
+        except OSError:
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
+@contextmanager
+def work_directory(prefix: str) -> Iterator[Path]:
+    """A temporary directory ``<tmp>/<prefix><pid>.XXXX`` removed at the end; those left by runs
+    that were killed (SIGKILL) are removed by the next run."""
+    base = Path(tempfile.gettempdir())
+    remove_stale(base, prefix)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}.", dir=base))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the system
+    cannot (then the caller renames twice)."""
+    import ctypes
+    import errno
+
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 @contextmanager
 def replaced_directory(target: Path) -> Iterator[Path]:
     """A fresh temporary directory beside `target`; on success it replaces `target` as a whole
-    (the old set of files or the new one, never a mix), on failure it is removed."""
+    (the old set of files or the new one, never a mix, even if the process is killed: the two are
+    exchanged in one step where the system can, and a run killed between two renames is repaired
+    by the next), on failure it is removed. Temporaries of killed runs are removed by the next."""
     target = Path(target)
+    prefix = f".{target.name}."
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+        old_dirs = sorted(target.parent.glob(f"{glob_escape(prefix)}old-*"))
+        for old in old_dirs:
+            pid = old.name.rsplit("-", 1)[-1]
+            if not pid.isdigit() or pid_alive(int(pid)):
+                continue
+            if not target.exists():  # killed between the two renames: the old set comes back
+                os.replace(old, target)
+            else:  # killed before it removed the old set
+                shutil.rmtree(old, ignore_errors=True)
+        remove_stale(target.parent, prefix)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}.", suffix=".tmp", dir=target.parent))
     except OSError as exc:
         raise OutputError(f"cannot write {target}: {exc.strerror or exc}") from None
     try:
         yield tmp
         tmp.chmod(0o755)
-        old = None
-        if target.exists():
-            old = target.parent / f".{target.name}.old-{os.getpid()}"
-            os.replace(target, old)
-        os.replace(tmp, target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        if target.exists() and target.is_dir() and _exchange(tmp, target):
+            shutil.rmtree(tmp, ignore_errors=True)  # now the old set
+        else:
+            moved: Path | None = None
+            if target.exists():
+                moved = target.parent / f"{prefix}old-{os.getpid()}"
+                os.replace(target, moved)
+            os.replace(tmp, target)
+            if moved is not None:
+                shutil.rmtree(moved, ignore_errors=True)
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         raise OutputError(f"cannot write {target}: {exc.strerror or exc}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def glob_escape(text: str) -> str:
+    return "".join(f"[{c}]" if c in "*?[" else c for c in text)
 
 
 def write_table(path: Path, table: pa.Table, schema: pa.Schema) -> None:

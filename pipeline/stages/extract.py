@@ -19,7 +19,6 @@ from pipeline.perception.extraction import (
     plan_extraction,
 )
 
-
 DataCrc = Literal["ok", "mismatch", "absent", "unchecked"]
 
 
