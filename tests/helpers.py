@@ -3,6 +3,7 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -59,3 +60,28 @@ def strip_ground_truth(src: Path, dst: Path) -> None:
             elif isinstance(rec, Message) and rec.channel_id in channel_ids:
                 writer.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time)
         writer.finish()
+
+
+def run_main(args: list[str], *, program: str = "pipeline") -> Any:
+    """Run a program's entry point (`pipeline.cli.main.main` or `recorder.cli.main`: our errors become
+    one line on stderr and exit code 1) under CliRunner's captured streams; returns its Result."""
+    import sys
+
+    import click
+    from click.testing import CliRunner
+
+    @click.command(context_settings={"ignore_unknown_options": True})
+    @click.argument("argv", nargs=-1, type=click.UNPROCESSED)
+    def entry(argv: tuple[str, ...]) -> None:
+        if program == "pipeline":
+            from pipeline.cli.main import main
+        else:
+            from recorder.cli import main
+        saved = sys.argv
+        sys.argv = [program, *argv]
+        try:
+            main()
+        finally:
+            sys.argv = saved
+
+    return CliRunner().invoke(entry, args)

@@ -51,6 +51,11 @@ force_option = click.option("--force", is_flag=True,
                                  "replaced; other files never are).")
 
 
+strict_option = click.option("--strict", is_flag=True,
+                             help="Fail on a damaged or cut log (or invalid messages) instead of skipping what cannot "
+                                  "be read and saying so.")
+
+
 def output_option(*, required: bool = False, help: str = "Output directory.") -> Callable[[F], F]:
     return click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path),
                         required=required, default=None, help=help)

@@ -13,6 +13,7 @@ from pipeline.cli.common import (
     force_option,
     json_option,
     params_option,
+    strict_option,
 )
 from pipeline.cli.fit import THETA_KEYS, check_theta, theta_options
 from pipeline.monitor import MonitorParams
@@ -49,15 +50,16 @@ D = defaults_from(MonitorParams)
 @click.option("--report/--no-report", default=True, show_default=True,
               help="Write report.html into the output directory (`pipeline report` makes it separately).")
 @params_option("detect", keys={**THETA_KEYS}, known=lambda: sorted(D))
+@strict_option
 @force_option
 @json_option
 @click.pass_context
 def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path | None, initial: Path | None,
                    state: Path | None, d_train: int, d_test: int, theta: str, theta_t: float, theta_r_deg: float,
                    learn_steps: int, speculate: bool, trim: float, cache_root: Path, jobs: int,
-                   fail_on_detection: bool, report: bool, params_file: Path | None, force: bool,
+                   fail_on_detection: bool, report: bool, params_file: Path | None, strict: bool, force: bool,
                    as_json: bool) -> None:
-    from pipeline.stages.detect import describe, run_detect
+    from pipeline.stages.detect import describe, extraction_warnings, run_detect
 
     check_theta(ctx, theta)
     if state is not None and len(sources) > 1:
@@ -79,7 +81,7 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
 
     def one(source: Path):  # type: ignore[no-untyped-def]
         s = run_detect(source, target(source), params, cache_root=cache_root, initial=initial, state=state,
-                       force=force)
+                       force=force, strict=strict)
         if report:
             from pipeline.stages.report import write_report
 
@@ -93,6 +95,8 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
     else:
         summaries = [one(s) for s in sources]
     for source, s in zip(sources, summaries):
+        for line in extraction_warnings(s):
+            click.echo(f"pipeline: warning: {line}", err=True)
         for line in describe(s):
             click.echo(line, err=True)
         click.echo(f"  wrote {target(source)}/events.json, timeline.parquet, trees.json, summary.json"

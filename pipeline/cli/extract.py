@@ -13,6 +13,7 @@ from pipeline.cli.common import (
     json_option,
     params_option,
     progress,
+    strict_option,
 )
 from pipeline.perception.extraction import ExtractParams
 
@@ -33,13 +34,14 @@ D = defaults_from(ExtractParams)
 @click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
 @click.option("--dictionary", default=None, help="ArUco dictionary to use instead of the layout's (e.g. DICT_4X4_50).")
 @params_option("extract", known=lambda: sorted(D))
+@strict_option
 @force_option
 @json_option
 def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
                     observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
-                    params_file: Path | None, force: bool, as_json: bool) -> None:
+                    params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
     from pipeline.io.logs import open_log
-    from pipeline.stages.extract import run_extract
+    from pipeline.stages.extract import run_extract, warn_damage
 
     out_dir = out_dir or Path("datasets/extracted") / log.stem
     params = ExtractParams(image_topic=image_topic, camera_info_topic=camera_info_topic, command_topic=command_topic,
@@ -48,10 +50,12 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
     topics = open_log(log).topics()
     frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
     with progress(frames, f"extracting {log.name}") as bar:
-        result = run_extract(log, out_dir, params, force=force, progress=bar.update)
+        result = run_extract(log, out_dir, params, force=force, progress=bar.update, strict=strict)
     s = result.summary
     if s.truncated:
         click.echo(f"pipeline: warning: {log} is truncated; kept its {s.steps} complete steps", err=True)
+    for line in warn_damage(log, s):
+        click.echo(f"pipeline: warning: {line}", err=True)
     rates = ", ".join(f"{p} {r:.0%}" for p, r in s.detection_rate.items())
     click.echo(f"wrote {out_dir}/observations.parquet ({result.observations.num_rows} rows), actions.parquet "
                f"({s.steps} steps, {len(s.joints)} joints), summary.json; detection per part: {rates}", err=True)

@@ -5,22 +5,32 @@ from pathlib import Path
 
 import click
 
-from pipeline.cli.common import emit_json, json_option
+from pipeline.cli.common import emit_json, json_option, strict_option
 from pipeline.io import contracts as C
 
 
-@click.command("inspect", help="Summarise a log: topics, message counts, recording metadata.")
+@click.command("inspect", help="Summarise a log: topics, message counts, recording metadata (--strict: read every "
+                               "chunk and check its CRC).")
 @click.argument("log", type=click.Path(path_type=Path))
+@strict_option
 @json_option
-def inspect_command(log: Path, as_json: bool) -> None:
+def inspect_command(log: Path, strict: bool, as_json: bool) -> None:
+    from pipeline.errors import LogFormatError
     from pipeline.io.logs import open_log
+    from pipeline.stages.extract import damage_doc, describe_damage
 
     reader = open_log(log)
     header = reader.header()
-    topics = reader.topics()
+    header_damage = reader.damage
+    topics = reader.scan_topics() if strict else reader.topics()  # strict: every chunk read and checked
+    damage = damage_doc(reader.damage if reader.damage.total or not header_damage.total else header_damage)
     summary = {"log": str(log), "truncated": reader.truncated, "recording": header.recording(),
-               "attachments": sorted(header.attachments),
+               "attachments": sorted(header.attachments), "damaged_attachments": header.damaged,
+               "damage": damage.model_dump(mode="json"),
                "topics": {t: {"type": typ, "messages": n} for t, (typ, n) in sorted(topics.items())}}
+    problem = describe_damage(log, damage, reader.truncated)
+    if strict and problem:
+        raise LogFormatError(f"--strict: {problem}")
     if as_json:
         emit_json(summary)
         return
@@ -38,3 +48,10 @@ def inspect_command(log: Path, as_json: bool) -> None:
         click.echo(f"  (only {commands} of the {rec['steps']} steps recorded are in the file: it ends early)")
     if reader.truncated:
         click.echo("  (the file is truncated: read up to its last complete chunk)")
+    if damage.total:
+        click.echo(f"  (damaged: {problem.split(': ', 1)[1]})")
+    for name, why in sorted(header.damaged.items()):
+        if name:
+            click.echo(f"  (attachment {name} is {why})")
+    if damage.summary_section.startswith("ignored"):
+        click.echo(f"  (its summary section was {damage.summary_section}; the file was read through instead)")

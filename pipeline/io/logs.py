@@ -5,11 +5,12 @@ the stages that read them agree by construction.
 """
 from __future__ import annotations
 
+import io
 import os
 import stat
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, redirect_stderr
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -218,11 +219,11 @@ class LogReader:
                     out.attachments.setdefault(rec.name, rec.data)
             self._finish(scan, {})
         summary = self.summary()
-        named = {a.name for a in summary.attachments} if summary is not None else set()
-        for name in sorted(named - set(out.attachments)):
-            out.damaged[name] = "damaged (it could not be read back)"
         for name in scan.damaged_attachments:
             out.damaged.setdefault(name, "damaged (its CRC does not match)")
+        named = {a.name for a in summary.attachments} if summary is not None else set()
+        for name in sorted(named - set(out.attachments)):
+            out.damaged.setdefault(name, "damaged (it could not be read back)")
         if scan.damage.total and not out.damaged:
             out.damaged[""] = "the records before the first chunk are damaged"
         return out
@@ -294,9 +295,10 @@ class LogReader:
             if fast is not None:
                 return fast
         try:
-            decode = factory.decoder_for(channel.message_encoding,
-                                         Schema(id=schema.id, name=schema.name, encoding=schema.encoding,
-                                                data=schema.data))
+            with redirect_stderr(io.StringIO()):  # its parser prints its complaint before raising
+                decode = factory.decoder_for(channel.message_encoding,
+                                             Schema(id=schema.id, name=schema.name, encoding=schema.encoding,
+                                                    data=schema.data))
         except Exception as exc:  # mcap_ros2's message-definition parser raises NameError, InvalidResourceName, ...
             raise LogFormatError(f"{self.path}: the message definition of topic {channel.topic} "
                                  f"({schema.name[:60]}) does not parse ({type(exc).__name__}: "
@@ -314,9 +316,10 @@ class LogReader:
             counts = summary.statistics.channel_message_counts
             return {c.topic: (summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "",
                               int(counts.get(cid, 0))) for cid, c in summary.channels.items()}
-        return self._scan_topics()
+        return self.scan_topics()
 
-    def _scan_topics(self) -> dict[str, tuple[str, int]]:
+    def scan_topics(self) -> dict[str, tuple[str, int]]:
+        """Topic -> (type, message count) by reading every chunk (each one checked; see `damage`)."""
         schemas: dict[int, str] = {}
         channels: dict[int, R.ChannelRecord] = {}
         counts: Counter[str] = Counter()
@@ -385,6 +388,15 @@ class BagReader:
                 typ, n = out.get(c.topic, (c.msgtype, 0))
                 out[c.topic] = (typ, n + int(c.msgcount or 0))
             return out
+
+    def scan_topics(self) -> dict[str, tuple[str, int]]:
+        """Topic -> (type, message count) by reading and decoding every message (see `damage`)."""
+        out: dict[str, tuple[str, int]] = {}
+        for m in self.stream():
+            if isinstance(m, LogMessage):
+                typ, n = out.get(m.topic, (m.typename, 0))
+                out[m.topic] = (typ, n + 1)
+        return out
 
     def stream(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage | LogGap]:
         wanted = None if topics is None else set(topics)

@@ -408,7 +408,7 @@ class _Source:
         self.size = os.fstat(stream.fileno()).st_size
 
     def read(self, offset: int, n: int) -> bytes:
-        if offset >= self.size or n <= 0:
+        if offset < 0 or offset >= self.size or n <= 0:
             return b""
         self.stream.seek(offset)
         return self.stream.read(min(n, self.size - offset))
@@ -494,12 +494,9 @@ def _summary(src: _Source) -> tuple[Summary | None, str]:
     if statistics is not None and any(cid not in channels for cid in statistics.channel_message_counts):
         return None, "ignored: its statistics count a channel it does not have"
     end = 8
-    for ci in sorted(chunks, key=lambda c: c.chunk_start_offset):
+    for ci in sorted(chunks, key=lambda c: c.chunk_start_offset):  # where the data still agrees is checked on use
         if ci.chunk_start_offset < end or ci.chunk_start_offset + ci.chunk_length > footer.summary_start:
             return None, "ignored: its chunk index overlaps or points outside the data section"
-        head = src.read(ci.chunk_start_offset, 9)
-        if len(head) != 9 or head[0] != OP_CHUNK or struct.unpack_from("<Q", head, 1)[0] + 9 != ci.chunk_length:
-            return None, f"ignored: its chunk index points at byte {ci.chunk_start_offset}, where no such chunk starts"
         end = ci.chunk_start_offset + ci.chunk_length
     chunks.sort(key=lambda c: c.chunk_start_offset)
     return Summary(schemas, channels, statistics, chunks, attachments), "used"

@@ -278,6 +278,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     next_step = 0  # the log's step number of the next frame (frames lost to damage keep theirs)
     last_frame_ns: int | None = None
     last_command_ns: int | None = None
+    command_dropped = False  # the latest command was invalid (its frames are lost steps)
     for group in _grouped(messages):
         if isinstance(group, C.LogGap):
             lost = group.lost
@@ -300,6 +301,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                 except Invalid as exc:
                     counts.drop("command", f"{params.command_topic} at t={m.log_time_ns}: {exc}")
                     commands.clear()  # never pair a frame with an older command in its place
+                    command_dropped = True
                     continue
                 if joints is None:
                     bad = [n for n in names if n in C.RESERVED_COLUMNS]
@@ -322,6 +324,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                     continue
                 last_command_ns = m.log_time_ns
                 commands.append((m.log_time_ns, positions))
+                command_dropped = False
             elif detector is not None and m.topic == params.camera_info_topic:
                 try:
                     k_matrix, dist = intrinsics_of(m.message)
@@ -353,7 +356,11 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
             while len(commands) > 1 and commands[1][0] <= m.log_time_ns - settle_ns:
                 commands.popleft()
             if not commands or commands[0][0] > m.log_time_ns - settle_ns:
-                counts.frames_without_command += 1
+                if command_dropped:  # its command was invalid: a step of the log without a usable action
+                    next_step += 1
+                    counts.steps_lost += 1
+                else:
+                    counts.frames_without_command += 1
                 continue
             step = next_step
             next_step += 1
@@ -363,18 +370,26 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                                                             f"{params.camera_info_topic} message")
                     counts.steps_lost += 1
                     continue
+                import cv2
+
                 from pipeline.perception.images import ImageTooLarge, gray_from_message
 
+                why = "does not decode"
                 try:
                     gray = gray_from_message(m)
                 except ImageTooLarge as exc:
-                    gray = None
-                    counts.drop("image", f"the frame at t={m.log_time_ns}: {exc}")
+                    gray, why = None, str(exc)
                 if gray is None:
+                    counts.drop("image", f"the frame at t={m.log_time_ns} {why}")
                     counts.undecodable_images += 1
                     counts.steps_lost += 1
                     continue
-                found = detector.detect_frame(gray, k_matrix, dist)
+                try:
+                    found = detector.detect_frame(gray, k_matrix, dist)
+                except cv2.error as exc:  # OpenCV on a frame or intrinsics it cannot use
+                    counts.drop("image", f"the frame at t={m.log_time_ns}: OpenCV: {str(exc).strip()[-80:]}")
+                    counts.steps_lost += 1
+                    continue
                 assert markers is not None
                 for det in found.markers:
                     spec = detector.layout.part_of(det.marker_id)
@@ -424,8 +439,8 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     if joints is None or counts.steps == 0:
         why = f"; {sum(counts.invalid.values())} messages were invalid ({'; '.join(counts.reasons[:2])})" \
             if counts.invalid else ""
-        raise LogFormatError(f"{log}: no frame could be paired with a command (frames {counts.frames}){why}; "
-                             "check --settle-ms")
+        raise LogFormatError(f"{log}: no frame could be paired with a command (frames {counts.frames}){why}"
+                             + ("" if counts.invalid.get("command") else "; check --settle-ms"))
     if not rows["part"]:
         raise LogFormatError(f"{log}: no marker was ever seen in {counts.steps} steps")
     observations = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.OBSERVATIONS},

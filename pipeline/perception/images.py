@@ -76,7 +76,7 @@ def _checked(data: bytes) -> np.ndarray | None:
         return None
     w, h = size
     if w * h > MAX_IMAGE_PIXELS:
-        raise ImageTooLarge(f"a frame declares {w}x{h} pixels, more than the cap of {MAX_IMAGE_PIXELS >> 20} M")
+        raise ImageTooLarge(f"declares {w}x{h} pixels, more than the cap of {MAX_IMAGE_PIXELS >> 20} M")
     if min(w, h) < MIN_IMAGE_SIDE:
         return None
     return np.frombuffer(data, np.uint8)

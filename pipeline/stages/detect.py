@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from pipeline.errors import InputFileError
+from pipeline.errors import InputFileError, LogFormatError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import SUMMARY, read_extracted, read_summary
 from pipeline.io.files import check_run_directory, file_digest, write_document, write_table
@@ -56,13 +56,16 @@ def is_extraction(path: Path) -> bool:
     return Path(path).is_dir() and (Path(path) / SUMMARY).is_file() and not (Path(path) / "metadata.yaml").exists()
 
 
-def resolve_source(source: Path, cache_root: Path) -> Source:
-    """An extraction directory as given, or a log's extraction from the cache (made if missing)."""
+def resolve_source(source: Path, cache_root: Path, *, strict: bool = False) -> Source:
+    """An extraction directory as given, or a log's extraction from the cache (made if missing);
+    with `strict`, one made from a damaged or cut log is refused."""
     source = Path(source)
     if not source.exists():
         raise InputFileError(f"{source}: no such file or directory; give a log or an extraction directory")
     if is_extraction(source):
         summary = read_summary(source)
+        if strict:
+            _refuse_damaged(source, summary)
         log = Path(summary.provenance.input)
         if not log.is_absolute() and not log.exists():
             log = source / ".." / log
@@ -70,12 +73,22 @@ def resolve_source(source: Path, cache_root: Path) -> Source:
     digest = file_digest(source)
     out = Path(cache_root) / f"{source.stem if source.is_file() else source.name}-{digest[:12]}"
     try:
-        if read_summary(out).provenance.input_sha256 == digest:
-            return Source(out, source, True)
+        cached: C.ExtractSummary | None = read_summary(out)
     except InputFileError:
-        pass
-    run_extract(source, out, force=True)
+        cached = None
+    if cached is not None and cached.provenance.input_sha256 == digest:
+        if strict:
+            _refuse_damaged(source, cached)
+        return Source(out, source, True)
+    run_extract(source, out, force=True, strict=strict)
     return Source(out, source, False)
+
+
+def _refuse_damaged(source: Path, summary: C.ExtractSummary) -> None:
+    from pipeline.stages.extract import describe_damage
+
+    if summary.damage.skipped or summary.truncated:
+        raise LogFormatError(f"--strict: {describe_damage(source, summary.damage, summary.truncated)}")
 
 
 def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step: int) -> C.GroundTruthEval:
@@ -110,10 +123,11 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
 def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root: Path,
                initial: Path | None = None, state: Path | None = None, force: bool = False,
                on_event: Callable[[Event], None] | None = None,
-               progress: Callable[[int], None] | None = None) -> C.DetectSummary:
-    """Replay `source` (an extraction or a log) into `out_dir`; returns the run's summary."""
+               progress: Callable[[int], None] | None = None, strict: bool = False) -> C.DetectSummary:
+    """Replay `source` (an extraction or a log) into `out_dir`; returns the run's summary. With
+    `strict`, a log that is damaged or cut (or an extraction made from one) is refused."""
     out_dir = Path(out_dir)
-    src = resolve_source(Path(source), Path(cache_root))
+    src = resolve_source(Path(source), Path(cache_root), strict=strict)
     ds, ex_summary = read_extracted(src.extraction)
     digest = extraction_digest(ex_summary) or ex_summary.provenance.input_sha256
     check_run_directory(out_dir, own=RUN_FILES, document=SUMMARY_FILE, cls=C.DetectSummary, input_sha256=digest,
@@ -241,6 +255,21 @@ def describe_event(e: C.EventDoc) -> str:
     rec = e.recovered_step if e.recovered_step is not None else "not yet"
     return (f"{e.kind} ({e.trigger}) detected at step {e.detected_step}: {where}; replaced {reps or 'nothing yet'}; "
             f"valid again from step {rec}")
+
+
+def extraction_warnings(summary: C.DetectSummary) -> list[str]:
+    """The warnings of the extraction a run replayed (a damaged or cut log), as extract gives them."""
+    from pipeline.stages.extract import warn_damage
+
+    try:
+        ex = read_summary(Path(summary.inputs.extraction))
+    except InputFileError:
+        return []
+    out = warn_damage(summary.inputs.log or summary.inputs.extraction, ex)
+    if ex.truncated and not ex.damage.total:
+        out.insert(0, f"{summary.inputs.log or summary.inputs.extraction} is truncated; its {ex.steps} complete steps "
+                      "were replayed")
+    return out
 
 
 def describe(summary: C.DetectSummary) -> list[str]:

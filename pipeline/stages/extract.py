@@ -59,6 +59,19 @@ def describe_damage(log: Path | str, d: C.DamageDoc, truncated: bool) -> str:
     return (f"{log}: {'; '.join(parts)}; {steps}" + (f" (messages lost: {lost})" if lost else "") + first)
 
 
+def warn_damage(log: Path | str, s: C.ExtractSummary) -> list[str]:
+    """The warnings an extraction's summary calls for (damage, invalid messages, an ignored summary
+    section), one line each."""
+    out = []
+    d = s.damage
+    if d.skipped or (s.truncated and d.total):
+        out.append(describe_damage(log, d, s.truncated) + f"; kept {s.steps} steps (summary.json: damage); "
+                   "pass --strict to fail instead")
+    if d.summary_section.startswith("ignored"):
+        out.append(f"{log}: its summary section was {d.summary_section}; the file was read through instead")
+    return out
+
+
 def extract(log: Path, params: ExtractParams | None = None,
             progress: Callable[[int], None] | None = None, *, strict: bool = False) -> ExtractResult:
     """The tables of a log (MCAP, ROS 1 bag or ROS 2 bag directory), not yet written.
@@ -72,9 +85,11 @@ def extract(log: Path, params: ExtractParams | None = None,
     header = reader.header()
     topics = reader.topics()
     if not topics:
+        if reader.damage.total:
+            raise LogFormatError(f"no message of {log} can be read: "
+                                 + describe_damage(log, damage_doc(reader.damage), reader.truncated).split(": ", 1)[1])
         raise LogFormatError(f"{log} holds no complete messages" + (" (it is truncated before its first complete "
-                                                                    "chunk)" if reader.truncated else "")
-                             + (f" ({reader.damage.reasons[0]})" if reader.damage.reasons else ""))
+                                                                    "chunk)" if reader.truncated else ""))
     plan = plan_extraction(topics, params, log=str(log))
     layout = None
     if plan.use_images:

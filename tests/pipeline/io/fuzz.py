@@ -246,8 +246,12 @@ def mutant(data: bytes, seed: int, index: int) -> tuple[str, bytes, bool]:
     names = list(MUTATIONS)
     ops = [names[int(rng.integers(len(names)))] for _ in range(1 if rng.random() < 0.8 else 2)]
     out, consistent = data, False
-    for op in ops:
-        out, c = MUTATIONS[op](out, rng)
+    for k, op in enumerate(ops):
+        try:
+            out, c = MUTATIONS[op](out, rng)
+        except Exception:  # a second operation on a file the first one broke (no chunk left, ...)
+            ops[k] = "bit_flips"
+            out, c = bit_flips(out, rng)
         consistent = consistent or c
     return "+".join(ops), out, consistent
 
