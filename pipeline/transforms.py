@@ -16,6 +16,9 @@ from scipy.spatial.transform import Rotation
 # OpenGL cameras look down -Z with +Y up; OpenCV's optical frame looks down +Z with +Y down.
 CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
+#: a pose farther than this from the camera is not a body part's (and overflows the models' arithmetic)
+MAX_POSE_DISTANCE_M = 1e3
+
 CAMERA_FRAME = "camera_optical"
 """The camera's optical frame (OpenCV convention): the root of every body schema, a virtual body part
 whose pose is the identity at every step."""

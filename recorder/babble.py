@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from pipeline import __version__
+from pipeline.checks import check_fields
 from pipeline.errors import ConfigError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
@@ -52,6 +53,7 @@ class RecordSettings:
     teleport: bool = False  # place joints at their targets, then settle (no simulated path)
 
     def __post_init__(self) -> None:
+        check_fields(self, "record setting")
         if self.steps < 1:
             raise ConfigError(f"--steps must be at least 1, got {self.steps}")
         if self.seed < 0:

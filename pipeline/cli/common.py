@@ -143,8 +143,9 @@ def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[A
             try:
                 converted = convert(raw) if convert else raw
                 defaults[name] = params[name].type_cast_value(ctx, converted)
-            except (click.BadParameter, TypeError, ValueError) as exc:
-                what = exc.format_message() if isinstance(exc, click.BadParameter) else str(exc)
+            except (click.BadParameter, TypeError, ValueError, AttributeError) as exc:
+                what = exc.format_message() if isinstance(exc, click.BadParameter) else \
+                    f"{raw!r} is not a valid {params[name].type.name}"
                 raise ConfigError(f"{value}: {stage}.{key}: {what}") from None
         ctx.default_map = defaults
         return value

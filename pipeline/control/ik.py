@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline.checks import check_fields
 from pipeline.errors import BodySchemaError
 from pipeline.transforms import invert
 
@@ -39,6 +40,7 @@ class IKParams:
     fd_step: float = 1e-4  # rad: central-difference step of the Jacobian
 
     def __post_init__(self) -> None:
+        check_fields(self, "IK parameter")
         if not (self.tol_t > 0 and self.tol_r > 0 and self.max_iterations > 0 and self.restarts >= 0):
             raise BodySchemaError("IK tolerances and the iteration count must be positive, restarts >= 0")
 

@@ -77,6 +77,9 @@ def read_extracted_tables(directory: Path) -> tuple[pa.Table, pa.Table, C.Extrac
     summary = read_summary(d)
     obs = read_table(d / OBSERVATIONS_FILE, C.OBSERVATIONS)
     actions = read_table(d / ACTIONS_FILE, C.ACTIONS_HEAD)
+    for f in actions.schema:
+        if f.name not in C.RESERVED_COLUMNS and not f.type.equals(pa.float64()):
+            raise InputFileError(f"{d / ACTIONS_FILE}: joint column {f.name} is {f.type}, expected double")
     if summary.tables:
         now = digests(d, [n for n in summary.tables if (d / n).is_file()])
         changed = sorted(n for n, h in summary.tables.items() if now.get(n) != h)

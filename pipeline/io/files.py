@@ -256,6 +256,10 @@ def parse_document(cls: type[D], data: Any, source: str) -> D:
     if fmt is not None and fmt != cls.FORMAT:
         raise InputFileError(f"{source} is not a {cls.WHAT} (its format is {str(fmt)[:40]!r}, expected "
                              f"{cls.FORMAT!r}, written by {cls.WRITER})")
+    version = data.get("format_version")
+    if version is not None and version != cls.VERSION:
+        raise InputFileError(f"{source}: format_version is {str(version)[:20]}, this pipeline reads version "
+                             f"{cls.VERSION} of a {cls.WHAT}; rerun {cls.WRITER}")
     try:
         return cls.model_validate(data)
     except ValidationError as exc:

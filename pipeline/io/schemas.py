@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -105,6 +106,13 @@ def read_candidate_rows(model_dir: Path) -> list[dict[str, Any]]:
             C.check_relative_file(r["model_file"])
         except ValueError as exc:
             raise InputFileError(f"{path}: row {k}: {exc}") from None
+        errors = [r[c] for c in ("error_t", "error_r")]
+        if r["valid"] and not all(e is not None and math.isfinite(e) and e >= 0 for e in errors):
+            raise InputFileError(f"{path}: row {k} ({r['part_a']}-{r['part_b']}) is valid but its errors are not "
+                                 f"finite non-negative numbers ({errors[0]}, {errors[1]})")
+        if r["model_index"] < 0 or (r["complexity"] is not None and r["complexity"] != len(r["actions"])):
+            raise InputFileError(f"{path}: row {k}: model_index {r['model_index']} or complexity {r['complexity']} "
+                                 f"does not fit its {len(r['actions'])} actions")
     return rows
 
 

@@ -14,9 +14,15 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.checks import check_fields
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn.dataset import Dataset, pair_vectors, split_steps
+
+
+#: `--theta auto` below these (1 micrometre, 1 microradian) means noise-free observations: no threshold
+MIN_AUTO_THETA_T = 1e-6
+MIN_AUTO_THETA_R = 1e-6
 
 
 @dataclass(frozen=True)
@@ -31,6 +37,7 @@ class FitParams:
     excite_threshold: float = 1e-6  # a joint whose command spans less (rad) was never excited
 
     def __post_init__(self) -> None:
+        check_fields(self, "fit parameter")
         if self.max_complexity < 0:
             raise ConfigError(f"max_complexity must be >= 0, got {self.max_complexity}")
         if self.theta_t <= 0 or self.theta_r_deg <= 0:
@@ -95,6 +102,12 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     theta_t, theta_r = params.theta_t, params.theta_r
     auto_t, auto_r, out.sigma_estimate = _auto_thresholds(raw, pairs, ds.parts)
     if params.theta_auto:
+        if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
+            raise ConfigError(
+                f"--theta auto cannot set thresholds: the best models' held-out errors ({auto_t / 3 * 1e3:.3g} mm, "
+                f"{math.degrees(auto_r / 3):.3g} deg as sigma) say the observations carry no noise (a synthetic log "
+                "recorded without --noise?); give the thresholds (--theta params --theta-t M --theta-r-deg D) or "
+                "record with noise")
         theta_t, theta_r = auto_t, auto_r
     out.theta_t, out.theta_r = theta_t, theta_r
     for subset, complexity, errors, n_rows in raw:

@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.errors import BodySchemaError, ConfigError
-from pipeline.transforms import CAMERA_FRAME, invert, matrix_from_pose, vector_from_transform
+from pipeline.transforms import CAMERA_FRAME, MAX_POSE_DISTANCE_M, invert, matrix_from_pose, vector_from_transform
 
 CAMERA = CAMERA_FRAME
 
@@ -64,11 +64,18 @@ def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: l
         raise BodySchemaError(f"{source}: observation at step {missing} has no row in the actions table")
     t = obs[["tx", "ty", "tz"]].to_numpy(np.float64)
     q = obs[["qx", "qy", "qz", "qw"]].to_numpy(np.float64)
-    bad = ~(np.isfinite(t).all(axis=1) & np.isfinite(q).all(axis=1)) | (np.linalg.norm(q, axis=1) < 1e-9)
+    norm = np.linalg.norm(q, axis=1)
+    bad = ~(np.isfinite(t).all(axis=1) & np.isfinite(q).all(axis=1)) | ~(np.abs(norm - 1.0) <= 1e-6)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
         raise BodySchemaError(f"{source}: the pose of {obs['part'].iloc[k]} at step {obs['step'].iloc[k]} is not "
-                              "finite or has a zero quaternion")
+                              f"finite or has a zero or non-unit quaternion (norm {norm[k]:.3g})")
+    far = np.linalg.norm(t, axis=1) > MAX_POSE_DISTANCE_M
+    if far.any():
+        k = int(np.flatnonzero(far)[0])
+        raise BodySchemaError(f"{source}: the pose of {obs['part'].iloc[k]} at step {obs['step'].iloc[k]} lies "
+                              f"{np.linalg.norm(t[k]):.3g} m from the camera (more than {MAX_POSE_DISTANCE_M:.0f} m: "
+                              "not a body part's)")
     mats = matrix_from_pose(t, q).reshape(-1, 4, 4)
     pidx = obs["part"].map({p: i for i, p in enumerate(parts)}).to_numpy()
     r = rows.to_numpy(np.int64)

@@ -92,6 +92,28 @@ def predict_mean(fit: gp.BatchFit, x: np.ndarray, index: int) -> tuple[np.ndarra
     return mean[0], None
 
 
+def _check_tree(root: str, edges: list[SchemaEdge]) -> None:
+    """The edges must form a tree hanging from `root`: each part the child of one edge, every parent
+    reached from the root (no cycle, no edge from a part outside the tree)."""
+    children: dict[str, list[str]] = {}
+    seen_child: set[str] = set()
+    for e in edges:
+        if e.child == root or e.child in seen_child:
+            raise BodySchemaError(f"part {e.child!r} is the child of more than one edge (or the root): the schema's "
+                                  "edges do not form a tree")
+        seen_child.add(e.child)
+        children.setdefault(e.parent, []).append(e.child)
+    reached, frontier = {root}, [root]
+    while frontier:
+        frontier = [c for p in frontier for c in children.get(p, []) if c not in reached]
+        reached.update(frontier)
+    orphans = sorted(seen_child - reached)
+    if orphans:
+        parent = next(e.parent for e in edges if e.child == orphans[0])
+        raise BodySchemaError(f"edge {parent} -> {orphans[0]} does not hang from the root {root!r}: the schema's edges "
+                              "do not form a tree")
+
+
 class BodySchema:
     """A tree of local models rooted at `root` (the camera by default)."""
 
@@ -104,6 +126,7 @@ class BodySchema:
         self.valid = valid
         self._by_child = {e.child: e for e in self.edges}
         self.parts = (root, *(e.child for e in self.edges))
+        _check_tree(root, self.edges)
         for e in self.edges:
             missing = [a for a in e.actions if a not in self.joints]
             if missing:

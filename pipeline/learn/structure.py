@@ -7,6 +7,7 @@ the paper's Eq. 8). Ties are broken by part and action names, so the result is d
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -78,7 +79,8 @@ def candidates_from_rows(rows: Sequence[Mapping[str, Any]]) -> list[Candidate]:
 
 
 def sort_key(c: Candidate, theta_t: float, theta_r: float) -> tuple[int, float, str, str, tuple[str, ...]]:
-    return (c.complexity, c.error_t / theta_t + c.error_r / theta_r, min(c.a, c.b), max(c.a, c.b), c.actions)
+    return (c.complexity, _ratio(c.error_t, theta_t) + _ratio(c.error_r, theta_r), min(c.a, c.b), max(c.a, c.b),
+            c.actions)
 
 
 class _UnionFind:
@@ -142,21 +144,57 @@ def _orient(chosen: list[Candidate], root: str) -> tuple[TreeEdge, ...]:
 
 
 def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: float, theta_r: float) -> str:
+    """Why no tree spans the parts: the groups the valid models connect, and the missing link, the
+    best invalid model that would join the smallest group to the rest, with the threshold it missed."""
+    if not candidates:
+        return "no valid spanning tree: there are no candidate models (too few steps, or no part seen twice?)"
+    valid = [c for c in candidates if c.valid]
     uf = _UnionFind(parts)
-    for c in candidates:
-        if c.valid and c.a in uf.parent and c.b in uf.parent:
+    for c in valid:
+        if c.a in uf.parent and c.b in uf.parent:
             uf.union(c.a, c.b)
     groups: dict[str, list[str]] = {}
     for p in parts:
         groups.setdefault(uf.find(p), []).append(p)
     isolated = [g for g in groups.values() if len(g) < len(parts)]
-    smallest = min(isolated, key=len) if isolated else list(parts)
-    best = min((c for c in candidates if set(smallest) & {c.a, c.b}),
-               key=lambda c: c.error_t / theta_t + c.error_r / theta_r, default=None)
-    msg = (f"no valid spanning tree: the valid local models leave {len(groups)} groups of parts unconnected "
-           f"(e.g. {', '.join(smallest)}); ")
+    smallest = set(min(isolated, key=len) if isolated else parts)
+
+    def score(c: Candidate) -> float:
+        return _ratio(c.error_t, theta_t) + _ratio(c.error_r, theta_r)
+
+    links = [c for c in candidates if not c.valid and ((c.a in smallest) != (c.b in smallest))
+             and c.a in uf.parent and c.b in uf.parent]
+    best = min(links, key=lambda c: (score(c), c.complexity, c.a, c.b, c.actions), default=None)
+    if not valid:
+        msg = f"no valid spanning tree: none of the {len(candidates)} candidate models is valid; "
+    else:
+        msg = (f"no valid spanning tree: the valid local models leave {len(groups)} groups of parts unconnected "
+               f"({'; '.join(', '.join(g) for g in groups.values())}); ")
     if best is not None:
-        msg += (f"the best model there, {best.a}-{best.b} on [{', '.join(best.actions)}], has errors "
-                f"{best.error_t * 1e3:.0f} mm / {best.error_r * 57.2958:.1f} deg against thresholds "
-                f"{theta_t * 1e3:.0f} mm / {theta_r * 57.2958:.1f} deg; ")
+        missed = [w for w, ok in (("translation", best.error_t <= theta_t), ("rotation", best.error_r <= theta_r))
+                  if not ok]
+        why = f"it misses the {' and the '.join(missed)} threshold" if missed else "too few training samples"
+        msg += (f"the missing link is {best.a}-{best.b}: its best model, on [{', '.join(best.actions)}], has errors "
+                f"{_mm(best.error_t)} / {_deg(best.error_r)} ({why}) against thresholds {_mm(theta_t)} / "
+                f"{_deg(theta_r)}; ")
     return msg + "revisit the thresholds (--theta), the maximum complexity, or the log's visibility"
+
+
+def _ratio(error: float, theta: float) -> float:
+    if not math.isfinite(error):
+        return math.inf
+    return error / theta if theta > 0 else (0.0 if error == 0 else math.inf)
+
+
+def _mm(m: float) -> str:
+    """Millimetres, with the digits a sub-millimetre value needs."""
+    if not math.isfinite(m):
+        return "no held-out error"
+    return f"{m * 1e3:.0f} mm" if m >= 1e-3 else f"{m * 1e3:.2g} mm"
+
+
+def _deg(rad: float) -> str:
+    if not math.isfinite(rad):
+        return "no held-out error"
+    d = math.degrees(rad)
+    return f"{d:.1f} deg" if d >= 0.1 else f"{d:.2g} deg"

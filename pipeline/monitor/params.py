@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pipeline.checks import check_fields
 from pipeline.errors import ConfigError
 
 
@@ -27,6 +28,7 @@ class MonitorParams:
     refine_every: int = 5  # refit a refining model every this many added samples
 
     def __post_init__(self) -> None:
+        check_fields(self, "detect parameter")
         for name in ("d_train", "d_test", "min_test", "recovered_hold"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"monitor parameter {name} must be >= 1, got {getattr(self, name)}")

@@ -18,9 +18,16 @@ from typing import Any, Literal
 import numpy as np
 import pyarrow as pa
 
+from pipeline.checks import check_fields
 from pipeline.errors import ConfigError, LogFormatError
 from pipeline.io import contracts as C
-from pipeline.transforms import CAMERA_FRAME, matrix_from_pose, pose_errors, pose_from_matrix
+from pipeline.transforms import (
+    CAMERA_FRAME,
+    MAX_POSE_DISTANCE_M,
+    matrix_from_pose,
+    pose_errors,
+    pose_from_matrix,
+)
 
 
 @dataclass(frozen=True)
@@ -34,6 +41,7 @@ class ExtractParams:
     dictionary: str | None = None  # override the layout's ArUco dictionary
 
     def __post_init__(self) -> None:
+        check_fields(self, "extract parameter")
         if not (isinstance(self.settle_ms, (int, float)) and math.isfinite(self.settle_ms) and self.settle_ms >= 0):
             raise ConfigError(f"--settle-ms must be a finite, non-negative number of milliseconds, got "
                               f"{self.settle_ms!r}")
@@ -135,10 +143,6 @@ def _grouped(messages: Iterable[C.LogMessage | C.LogGap]) -> Iterator[list[C.Log
 
 class Invalid(Exception):
     """A message that decoded but whose content cannot be used (the message says why)."""
-
-
-#: a pose farther than this from the camera is not a body part's (and overflows the models' arithmetic)
-MAX_POSE_DISTANCE_M = 1e3
 
 
 def command_of(msg: Any) -> tuple[list[str], np.ndarray]:

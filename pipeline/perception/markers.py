@@ -52,6 +52,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.checks import check_fields
 from pipeline.errors import ConfigError
 from pipeline.transforms import invert, matrix_from_pose, rotation_angle
 
@@ -265,6 +266,7 @@ class PerceptionParams:
     reject_conflicts: bool = True
 
     def __post_init__(self) -> None:
+        check_fields(self, "perception parameter")
         if not isinstance(self.refinement, CornerRefinement):
             try:
                 object.__setattr__(self, "refinement", CornerRefinement(self.refinement))

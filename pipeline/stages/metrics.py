@@ -132,7 +132,10 @@ def ground_truth_poses(log: Path, part: str, t_ns: np.ndarray) -> np.ndarray | N
             continue
         for tf in m.message.transforms:
             if tf.child_frame_id == part:
-                out[k] = transform_from_ros(tf.transform)
+                try:
+                    out[k] = transform_from_ros(tf.transform)
+                except ValueError:  # a zero or non-finite quaternion: no ground truth at this step
+                    pass
     return out
 
 

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pipeline.checks import check_fields
 from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.files import write_document
@@ -20,6 +21,9 @@ class SelectParams:
 
     root: str = CAMERA_FRAME
     end_effector: str | None = None
+
+    def __post_init__(self) -> None:
+        check_fields(self, "select parameter")
 
 
 def schema_document(tree: Tree, rows: list[dict[str, Any]], fit_info: C.FitInfo, *,

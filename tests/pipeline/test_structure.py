@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from pipeline.learn.structure import Candidate, NoValidTreeError, select_tree
@@ -60,3 +62,26 @@ def test_no_valid_tree_says_what_to_revisit() -> None:
     cands = [c("r", "p", (), 0.01), c("p", "q", ("j",), 0.3)]
     with pytest.raises(NoValidTreeError, match=r"q.*300 mm.*thresholds 150 mm.*revisit the thresholds"):
         select_tree(cands, ["r", "p", "q"], root="r", theta_t=TT, theta_r=TR)
+
+
+def test_no_valid_tree_names_the_missing_link_not_a_valid_model() -> None:
+    """Issue 14: the message blamed wrist-tool (valid) while forearm-wrist missed its threshold by 0.1 deg."""
+    parts = ["cam", "forearm", "wrist", "tool"]
+    cands = [c("cam", "forearm", (), 0.01), c("wrist", "tool", (), 0.001),
+             Candidate("forearm", "wrist", ("j5",), 0.02, TR + math.radians(0.1), False),
+             c("cam", "wrist", (), 0.4)]
+    with pytest.raises(NoValidTreeError) as info:
+        select_tree(cands, parts, root="cam", theta_t=TT, theta_r=TR)
+    text = str(info.value)
+    assert "the missing link is forearm-wrist" in text and "misses the rotation threshold" in text
+    assert "45.1 deg" in text and "45.0 deg" in text and "wrist-tool" not in text.split("missing link")[1]
+
+
+def test_no_valid_candidate_at_all_and_zero_thresholds_give_a_message_not_zerodivision() -> None:
+    """Issue 14: ZeroDivisionError in structure._explain when no candidate is valid."""
+    cands = [Candidate("r", "p", (), 0.2, 0.1, False), Candidate("p", "q", ("j",), 0.3, 0.0, False)]
+    for theta_t, theta_r in ((TT, TR), (0.0, 0.0)):
+        with pytest.raises(NoValidTreeError, match="none of the 2 candidate models is valid; the missing link is"):
+            select_tree(cands, ["r", "p", "q"], root="r", theta_t=theta_t, theta_r=theta_r)
+    with pytest.raises(NoValidTreeError, match="there are no candidate models"):
+        select_tree([], ["r", "p"], root="r", theta_t=TT, theta_r=TR)

@@ -69,9 +69,11 @@ def as_dict(value: Any) -> Any:
     return value
 
 
-def rewrite_log(src: Path, dst: Path, change: Callable[[str, dict[str, Any], int], dict[str, Any] | None]) -> None:
+def rewrite_log(src: Path, dst: Path, change: Callable[[str, dict[str, Any], int], dict[str, Any] | None], *,
+                attachments: dict[str, bytes] | None = None) -> None:
     """Copy a log message by message through the recorder's writer: ``change(topic, message, t_ns)``
-    returns the message to write (None drops it). Metadata and attachments are kept."""
+    returns the message to write (None drops it). Metadata and attachments are kept (`attachments`
+    replaces those it names)."""
     from pipeline.io import logs as L
 
     reader = L.LogReader(src)
@@ -79,7 +81,7 @@ def rewrite_log(src: Path, dst: Path, change: Callable[[str, dict[str, Any], int
     with L.LogWriter(dst) as w:
         for name, data in header.metadata.items():
             w.add_metadata(name, data)
-        for name, blob in header.attachments.items():
+        for name, blob in {**header.attachments, **(attachments or {})}.items():
             w.add_attachment(name, blob)
         for m in reader.messages():
             msg = change(m.topic, as_dict(m.message), m.log_time_ns)
