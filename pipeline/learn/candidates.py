@@ -19,7 +19,6 @@ from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn.dataset import Dataset, pair_vectors, split_steps
 
-
 #: `--theta auto` below these (1 micrometre, 1 microradian) means noise-free observations: no threshold
 MIN_AUTO_THETA_T = 1e-6
 MIN_AUTO_THETA_R = 1e-6

@@ -11,7 +11,13 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.errors import BodySchemaError, ConfigError
-from pipeline.transforms import CAMERA_FRAME, MAX_POSE_DISTANCE_M, invert, matrix_from_pose, vector_from_transform
+from pipeline.transforms import (
+    CAMERA_FRAME,
+    MAX_POSE_DISTANCE_M,
+    invert,
+    matrix_from_pose,
+    vector_from_transform,
+)
 
 CAMERA = CAMERA_FRAME
 
