@@ -157,7 +157,7 @@ def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: flo
     for p in parts:
         groups.setdefault(uf.find(p), []).append(p)
     isolated = [g for g in groups.values() if len(g) < len(parts)]
-    smallest = set(min(isolated, key=lambda g: len(g)) if isolated else parts)
+    smallest: set[str] = set(min(isolated, key=len)) if isolated else set(parts)
 
     def score(c: Candidate) -> float:
         return _ratio(c.error_t, theta_t) + _ratio(c.error_r, theta_r)
