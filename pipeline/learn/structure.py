@@ -156,8 +156,9 @@ def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: flo
     groups: dict[str, list[str]] = {}
     for p in parts:
         groups.setdefault(uf.find(p), []).append(p)
-    isolated = [g for g in groups.values() if len(g) < len(parts)]
-    smallest: set[str] = set(min(isolated, key=len)) if isolated else set(parts)
+    isolated: list[list[str]] = [g for g in groups.values() if len(g) < len(parts)]
+    group: list[str] = min(isolated, key=len) if isolated else list(parts)
+    smallest = set(group)
 
     def score(c: Candidate) -> float:
         return _ratio(c.error_t, theta_t) + _ratio(c.error_r, theta_r)
