@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import ConfigError, InputFileError
+from pipeline.io.files import safe_file_name
 from pipeline.transforms import matrix_from_xyz_rpy
 
 from .yamlio import Section, load_yaml
@@ -197,7 +198,7 @@ def _load_spec_arm(path: Path, workdir: Path) -> ArmModel:
     camera = _parse_camera(spec.get("camera"), f"{path}.camera")
     ET.indent(robot)
     urdf_text = ET.tostring(robot, encoding="unicode") + "\n"
-    urdf_path = workdir / f"{name}.urdf"
+    urdf_path = workdir / safe_file_name(name, ".urdf")  # the name is the spec's: never a path
     urdf_path.write_text(urdf_text)
     return ArmModel(name, urdf_path, urdf_text, tuple(commanded), bends, stretches, tuple(links), fiducials,
                     camera, path.read_text(), "spec", limits)

@@ -71,6 +71,7 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
                    camera_target: tuple[float, ...] | None, output: Path, force: bool, as_json: bool) -> None:
     _check_output(output, force)
     settings = _settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion)
+    _warn_noise_free(settings, noise_preset)
     with work_directory("recorder-arm-") as tmp_dir:
         model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir)
         model = _override_camera(model, width, height, camera_eye, camera_target)
@@ -105,6 +106,14 @@ def _check_output(output: Path, force: bool) -> None:
         raise OutputError(f"{output} exists; pass --force to overwrite it")
     if output.suffix != ".mcap":
         raise ConfigError(f"output {output} should end in .mcap")
+
+
+def _warn_noise_free(settings: RecordSettings, noise_preset: str | None) -> None:
+    if settings.observe is ObserveMode.SYNTHETIC and settings.noise_mm == 0 and settings.noise_deg == 0 \
+            and noise_preset != "none":
+        click.echo("recorder: warning: --observe synthetic without --noise, --noise-mm or --noise-deg records exact "
+                   "poses: `pipeline fit --theta auto` cannot estimate thresholds from them (pass --noise paper, or "
+                   "--noise none to mean it)", err=True)
 
 
 def _settings(steps: int, seed: int, observe: str, noise_preset: str | None, noise_mm: float | None,
@@ -198,6 +207,7 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
 
     _check_output(output, force)
     settings = _settings(1, seed, observe, noise_preset, noise_mm, noise_deg, dropout, "png", motion)
+    _warn_noise_free(settings, noise_preset)
     traj = load_trajectory(trajectory_file, part)
     is_state = (schema_dir / STATE_JSON).is_file()
     adapting = adapt if adapt is not None else (is_state or adapt_steps > 0)

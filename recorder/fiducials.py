@@ -12,6 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.io.files import safe_file_name
 from pipeline.transforms import pose_from_matrix
 
 from .arms import ARUCO_DICTIONARY, QUIET_CELLS, FiducialKind, FiducialSpec
@@ -76,7 +77,7 @@ def visual_mesh(fid: FiducialSpec, workdir: Path) -> tuple[dict[str, Any], Path]
     atlas = np.full((tile, tile * (cols + 1)), 255, np.uint8)  # last tile stays white (cube bottom)
     for k, t in enumerate(tiles):
         atlas[:, k * tile:(k + 1) * tile] = t
-    texture = workdir / f"fiducial_{fid.part}.png"
+    texture = workdir / safe_file_name(f"fiducial_{fid.part}", ".png")  # part names are the spec's: never paths
     cv2.imwrite(str(texture), cv2.cvtColor(atlas, cv2.COLOR_GRAY2BGR))
     half = fid.face_size / 2
     frames = part_from_markers(fid)

@@ -76,11 +76,10 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
     info = run_fit(extract_dir, out_dir, params, force=force)
     click.echo(f"fitted {info.n_candidates} candidates ({info.n_valid} valid) over {len(info.parts)} parts and "
                f"{len(info.joints)} joints in {info.fit_seconds:.2f} s; thresholds "
-               f"{info.theta_t_m * 1e3:.1f} mm / {math.degrees(info.theta_r_rad):.2f} deg ({info.theta_source})",
-               err=True)
+               f"{_mm(info.theta_t_m)} / {_deg(info.theta_r_rad)} ({info.theta_source})", err=True)
     n = info.noise_estimate
-    click.echo(f"  estimated noise (3D RMS of relative poses): {n.translation_rms_3d_m * 1e3:.1f} mm, "
-               f"{math.degrees(n.rotation_rms_3d_rad):.2f} deg", err=True)
+    click.echo(f"  estimated noise (3D RMS of relative poses): {_mm(n.translation_rms_3d_m)}, "
+               f"{_deg(n.rotation_rms_3d_rad)}", err=True)
     if info.theta_source == "params" and info.theta_t_m > 2 * 3 * n.translation_rms_3d_m:
         click.echo(f"pipeline: warning: the threshold {info.theta_t_m * 1e3:.0f} mm is over twice 3 sigma of the "
                    f"estimated noise ({3 * n.translation_rms_3d_m * 1e3:.0f} mm): wrong, simpler models may pass as "
@@ -89,6 +88,16 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
         click.echo(f"  never excited (constant command): {', '.join(info.diagnostics.joints_not_excited)}", err=True)
     if as_json:
         emit_json(info)
+
+
+def _mm(m: float) -> str:
+    """Millimetres with one decimal, or the digits a smaller value needs."""
+    return f"{m * 1e3:.1f} mm" if m >= 1e-3 or m == 0 else f"{m * 1e3:.2g} mm"
+
+
+def _deg(rad: float) -> str:
+    d = math.degrees(rad)
+    return f"{d:.2f} deg" if d >= 0.01 or d == 0 else f"{d:.2g} deg"
 
 
 S = defaults_from(SelectParams)

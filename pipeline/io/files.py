@@ -187,6 +187,19 @@ def write_document(path: Path, doc: Document) -> None:
     write_text(path, doc.model_dump_json(indent=1) + "\n")
 
 
+def safe_file_name(name: str, suffix: str = "") -> str:
+    """A file name made from a name that comes from a spec, a log or a schema: letters, digits,
+    ``_``, ``-`` and inner dots kept, anything else (separators, ``..``, a leading dot) replaced, and
+    a short hash of the name added when it had to change, so that two names never share a file. The
+    result never leaves the directory it is joined to."""
+    import re
+
+    clean = re.sub(r"[^A-Za-z0-9_.-]", "_", name).strip(".")[:100] or "unnamed"
+    if clean != name:
+        clean = f"{clean}-{hashlib.sha256(name.encode('utf-8', 'surrogatepass')).hexdigest()[:8]}"
+    return clean + suffix
+
+
 def regular_file(path: Path, what: str = "file") -> Path:
     """`path` if it is a regular file; else a one-line error (FIFOs and devices never end)."""
     try:

@@ -19,9 +19,10 @@ from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn.dataset import Dataset, pair_vectors, split_steps
 
-#: `--theta auto` below these (1 micrometre, 1 microradian) means noise-free observations: no threshold
-MIN_AUTO_THETA_T = 1e-6
-MIN_AUTO_THETA_R = 1e-6
+#: `--theta auto` below these (0.1 mm, 0.01 deg) means observations without noise (the models' own
+#: interpolation error is all that is left): no threshold can be estimated from them
+MIN_AUTO_THETA_T = 1e-4
+MIN_AUTO_THETA_R = math.radians(0.01)
 
 
 @dataclass(frozen=True)
@@ -103,10 +104,11 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     if params.theta_auto:
         if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
             raise ConfigError(
-                f"--theta auto cannot set thresholds: the best models' held-out errors ({auto_t / 3 * 1e3:.3g} mm, "
-                f"{math.degrees(auto_r / 3):.3g} deg as sigma) say the observations carry no noise (a synthetic log "
-                "recorded without --noise?); give the thresholds (--theta params --theta-t M --theta-r-deg D) or "
-                "record with noise")
+                f"--theta auto cannot set thresholds: 3 sigma of the estimated noise is {auto_t * 1e3:.2g} mm / "
+                f"{math.degrees(auto_r):.2g} deg, below {MIN_AUTO_THETA_T * 1e3:.1f} mm / "
+                f"{math.degrees(MIN_AUTO_THETA_R):.2f} deg: the observations carry no noise (a synthetic log recorded "
+                "without --noise?); give the thresholds (--theta params --theta-t M --theta-r-deg D) or record with "
+                "noise")
         theta_t, theta_r = auto_t, auto_r
     out.theta_t, out.theta_r = theta_t, theta_r
     for subset, complexity, errors, n_rows in raw:

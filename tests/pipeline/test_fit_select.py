@@ -154,3 +154,23 @@ def test_jacobian_of_a_known_arm() -> None:
     np.testing.assert_allclose(jac[1], dy, atol=1e-6)
     np.testing.assert_allclose(jac[5], [1.0, 1.0], atol=1e-6)  # both rotate about z
     assert schema.actions_between("upper", "hand") == {"a2"}
+
+
+def test_theta_auto_on_noise_free_observations_is_a_clear_error(tmp_path: Path) -> None:
+    """Issue 14: `--observe synthetic` without `--noise` recorded exact poses and `fit --theta auto` set
+    zero thresholds silently (then a traceback: fit.json requires positive thresholds)."""
+    from tests.helpers import run_main
+
+    log = tmp_path / "exact.mcap"
+    res = run_main(["record", "--arm", "sturm2", "--steps", "40", "--seed", "3", "--observe", "synthetic",
+                    "--motion", "teleport", "-o", str(log)], program="recorder")
+    assert res.exit_code == 0 and "records exact poses" in res.stderr
+    assert "records exact poses" not in run_main(
+        ["record", "--arm", "sturm2", "--steps", "2", "--observe", "synthetic", "--noise", "none", "--motion",
+         "teleport", "-o", str(tmp_path / "meant.mcap")], program="recorder").stderr
+    assert run_main(["extract", str(log), "-o", str(tmp_path / "ex")]).exit_code == 0
+    res = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m"), "--theta", "auto"])
+    assert res.exit_code == 1 and res.stderr.count("\n") == 1, res.stderr
+    assert "--theta auto cannot set thresholds" in res.stderr and "carry no noise" in res.stderr
+    res = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m2")])
+    assert res.exit_code == 0 and "0 mm / 0.0 deg" not in res.stderr

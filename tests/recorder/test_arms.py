@@ -116,3 +116,30 @@ def test_broken_urdf_is_an_input_error(tmp_path: Path, arm_workdir: Path) -> Non
     placement.write_text("fiducials: []\n")
     with pytest.raises(InputFileError, match="not a loadable URDF"):
         load_arm(str(urdf), fiducials=str(placement), workdir=arm_workdir)
+
+
+def _snapshot(root: Path) -> set[Path]:
+    return {p for p in root.rglob("*")}
+
+
+@pytest.mark.parametrize("name", ["../x/ARM", "../../ARM", "/tmp/hostile-ARM", "..", ".hidden", "a\\b", "a\x00b"])
+def test_a_hostile_arm_name_never_becomes_a_path_outside_the_work_directory(tmp_path: Path, name: str) -> None:
+    """Issue 14 (security): an arm spec's name became the URDF's file name unchecked."""
+    import json
+
+    sturm2 = (Path(__file__).resolve().parents[2] / "recorder" / "builtin_arms" / "sturm2.yaml").read_text()
+    spec = tmp_path / "spec" / "arm.yaml"
+    spec.parent.mkdir()
+    hostile = sturm2.replace("name: sturm2", f"name: {json.dumps(name)}", 1)
+    hostile = hostile.replace("{part: trunk,", f"{{part: {json.dumps('../../' + name)},", 1)
+    spec.write_text(hostile)
+    work = tmp_path / "work"
+    work.mkdir()
+    before = _snapshot(tmp_path) | {Path("/tmp/hostile-ARM.urdf")}
+    arm = load_arm(str(spec), fiducials=None, workdir=work)
+    assert arm.name == name and arm.urdf_path.parent == work and arm.urdf_path.is_file()
+    sim = Simulation(arm, work, render=True)  # writes the fiducials' textures, named by part
+    sim.close()
+    new = _snapshot(tmp_path) - before
+    assert new and all(p.parent == work for p in new), sorted(map(str, new))
+    assert not Path("/tmp/hostile-ARM.urdf").exists() and not (tmp_path / "x").exists()

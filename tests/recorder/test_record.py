@@ -134,9 +134,12 @@ def test_deformation_moves_the_parts_beyond_it(tmp_path: Path) -> None:
 
 def test_killed_recording_reads_to_last_complete_chunk(tmp_path: Path) -> None:
     out = tmp_path / "killed.mcap"
+    tmp = tmp_path / "tmp"  # the recorder's work directories go here (TMPDIR)
+    tmp.mkdir()
+    env = {**os.environ, "TMPDIR": str(tmp)}
     proc = subprocess.Popen([sys.executable, "-m", "recorder.cli", "record", "--arm", "sturm2", "--steps", "5000",
                              "--observe", "synthetic", "--motion", "teleport", "-o", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     try:
         deadline = time.time() + 60
         while time.time() < deadline and (not out.exists() or out.stat().st_size < 40_000):
@@ -154,7 +157,23 @@ def test_killed_recording_reads_to_last_complete_chunk(tmp_path: Path) -> None:
     assert set(counts) == TOPICS_SYNTHETIC
     n = set(counts.values())
     assert len(n) == 1, f"chunks hold whole steps, yet topics have different counts: {counts}"
-    assert 10 <= n.pop() < 5000
+    steps = n.pop()
+    assert 10 <= steps < 5000
+    assert reader.damage.total == 0  # cut, not damaged
+    # inspect and extract read it up to its last complete chunk
+    from tests.helpers import run_main
+
+    res = run_main(["inspect", str(out)])
+    assert res.exit_code == 0 and "truncated: read up to its last complete chunk" in res.stdout
+    res = run_main(["extract", str(out), "-o", str(tmp_path / "ex")])
+    assert res.exit_code == 0 and f"truncated; kept its {steps} complete steps" in res.stderr
+    # SIGKILL left the work directories behind; the next run removes them (not those of live runs)
+    left = sorted(p.name for p in tmp.iterdir())
+    assert left and all(name.startswith(("recorder-", "recorder-arm-")) for name in left), left
+    code = subprocess.run([sys.executable, "-m", "recorder.cli", "record", "--arm", "sturm2", "--steps", "2",
+                           "--observe", "synthetic", "--noise", "paper", "--motion", "teleport", "-o",
+                           str(tmp_path / "next.mcap")], env=env, capture_output=True).returncode
+    assert code == 0 and list(tmp.iterdir()) == []
 
 
 def _run(args: list[str]) -> tuple[int, str]:
