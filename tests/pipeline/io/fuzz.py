@@ -325,10 +325,12 @@ class Report:
 
 
 def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, seed: int, workdir: Path,
-               jobs: int = 2, timeout_s: float = 20.0, memory_budget: int = 1 << 30,
+               jobs: int = 2, cpu_limit_s: int = 20, wall_limit_s: float = 300.0, memory_budget: int = 1 << 30,
                progress: Callable[[int], None] | None = None) -> Report:
     """Extract every mutant of `plan` ((log name, mutant index) pairs) in forked children, `jobs` at
-    a time, each limited to `timeout_s` and to its parent's address space plus `memory_budget`."""
+    a time, each limited to `cpu_limit_s` of CPU time (a hang: its CPU time, not the wall clock, so
+    that a busy machine is not a hang), `wall_limit_s` of wall time (a hang that waits rather than
+    computes) and its parent's address space plus `memory_budget` (a blow-up)."""
     from pipeline.stages.extract import extract
 
     workdir.mkdir(parents=True, exist_ok=True)
@@ -349,7 +351,9 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
         index, name, ops, consistent, res, t0 = running.pop(pid)
         seconds = time.monotonic() - t0
         if status is None:
-            kind, detail = "hang", f"no result after {timeout_s:.0f} s"
+            kind, detail = "hang", f"no result after {wall_limit_s:.0f} s of wall time"
+        elif os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGXCPU:
+            kind, detail = "hang", f"more than {cpu_limit_s} s of CPU time"
         elif os.WIFSIGNALED(status):
             kind, detail = "blowup", f"killed by signal {os.WTERMSIG(status)}"
         elif not res.exists():
@@ -387,6 +391,7 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
                 code = 0
                 try:
                     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+                    resource.setrlimit(resource.RLIMIT_CPU, (cpu_limit_s, cpu_limit_s + 5))
                     _extract_in_child(path, res)
                 except BaseException:
                     code = 3
@@ -397,7 +402,7 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
             done, status = os.waitpid(pid, os.WNOHANG)
             if done:
                 reap(pid, status)
-            elif time.monotonic() - running[pid][5] > timeout_s:
+            elif time.monotonic() - running[pid][5] > wall_limit_s:
                 os.kill(pid, signal.SIGKILL)
                 os.waitpid(pid, 0)
                 reap(pid, None)
@@ -432,7 +437,7 @@ def corpus_plan(n: int, shares: dict[str, float]) -> list[tuple[str, int]]:
     return plan
 
 
-SHARES = {"fast60": 0.6, "fast150": 0.25, "rendered30": 0.15}
+SHARES = {"fast60": 0.75, "fast150": 0.20, "rendered30": 0.05}  # a rendered mutant costs ten fast ones
 
 
 def main(argv: list[str] | None = None) -> int:

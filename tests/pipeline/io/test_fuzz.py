@@ -10,7 +10,6 @@ import pytest
 from tests.pipeline.io import fuzz as F
 
 MUTANTS = 2000
-SHARES = {"fast60": 0.72, "fast150": 0.20, "rendered30": 0.08}
 
 
 @pytest.fixture(scope="session")
@@ -22,7 +21,7 @@ def fuzz_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, bytes]:
 @pytest.mark.slow
 def test_no_mutant_gives_a_traceback_a_hang_a_blowup_or_a_silent_change(
         fuzz_logs: dict[str, bytes], tmp_path: Path) -> None:
-    report = F.run_corpus(fuzz_logs, F.corpus_plan(MUTANTS, SHARES), seed=2026, workdir=tmp_path)
+    report = F.run_corpus(fuzz_logs, F.corpus_plan(MUTANTS, F.SHARES), seed=2026, workdir=tmp_path)
     figures = report.figures()
     print("fuzz figures:", figures)
     failures = report.failures()
