@@ -15,7 +15,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.checks import check_fields
-from pipeline.errors import ConfigError
+from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
 from pipeline.io.files import work_directory
@@ -98,7 +98,10 @@ def simulated_log(arm: ArmModel, out: Path, *, render: bool, force: bool) -> Ite
                 yield sim, writer
             except Exception:
                 # an error is not a crash: leave no log that looks complete but is not
-                writer.close()
+                try:
+                    writer.close()
+                except BodySchemaError:  # closing a log whose disk is full fails the same way
+                    pass
                 out.unlink(missing_ok=True)
                 raise
             finally:

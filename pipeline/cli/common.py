@@ -8,6 +8,7 @@ one line on stderr; ``--json`` prints the command's result on stdout.
 """
 from __future__ import annotations
 
+import errno
 import json
 import math
 import sys
@@ -21,6 +22,12 @@ import yaml
 from pipeline.errors import BodySchemaError, ConfigError
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+#: OS errors that say something about the machine (a full disk, a read-only or unwritable place, a
+#: failing device), not about our code: one line like any bad input, wherever they escape from
+_ENVIRONMENT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO,
+                       errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG, errno.ELOOP, errno.EMFILE, errno.ENFILE}
 
 
 def run(group: click.Group, prog_name: str) -> None:
@@ -39,6 +46,12 @@ def run(group: click.Group, prog_name: str) -> None:
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
     except BrokenPipeError:
+        sys.exit(1)
+    except OSError as exc:
+        if exc.errno not in _ENVIRONMENT_ERRNOS:
+            raise  # anything else is our bug: keep its traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        click.echo(f"{prog_name}: error: {where}{exc.strerror or exc}", err=True)
         sys.exit(1)
     except KeyboardInterrupt:
         click.echo(f"{prog_name}: interrupted", err=True)

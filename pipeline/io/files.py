@@ -144,7 +144,10 @@ def replaced_directory(target: Path) -> Iterator[Path]:
     except OSError as exc:
         raise OutputError(f"cannot write {target}: {exc.strerror or exc}") from None
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OutputError as exc:  # name the files as the user knows them, not by the temporary directory
+            raise OutputError(str(exc).replace(str(tmp), str(target))) from None
         tmp.chmod(0o755)
         if target.exists() and target.is_dir() and _exchange(tmp, target):
             shutil.rmtree(tmp, ignore_errors=True)  # now the old set

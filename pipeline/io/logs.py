@@ -77,7 +77,9 @@ class LogWriter:
         # data CRCs too: with them a damaged attachment, metadata record or chunk header is found as well
         self._mcap = McapWriter(self._stream, chunk_size=64 * 1024 * 1024, compression=CompressionType.ZSTD,
                                 enable_crcs=True, enable_data_crcs=True)
-        self._mcap.start(profile="ros2", library="bodyschema recorder")
+        self._failed = False
+        with self._writing():
+            self._mcap.start(profile="ros2", library="bodyschema recorder")
         self._schemas: dict[str, tuple[int, Callable[[Any], bytes]]] = {}
         self._channels: dict[str, int] = {}
         self._started_messages = False
@@ -86,12 +88,14 @@ class LogWriter:
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         if self._started_messages:
             raise RuntimeError("metadata must be written before the first message")
-        self._mcap.add_metadata(name, {k: str(v) for k, v in data.items()})
+        with self._writing():
+            self._mcap.add_metadata(name, {k: str(v) for k, v in data.items()})
 
     def add_attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream") -> None:
         if self._started_messages:
             raise RuntimeError("attachments must be written before the first message")
-        self._mcap.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
+        with self._writing():
+            self._mcap.add_attachment(create_time=0, log_time=0, name=name, media_type=media_type, data=data)
 
     def write(self, topic: str, typename: str, message: dict[str, Any], t_ns: int) -> None:
         from mcap_ros2._dynamic import serialize_dynamic  # what mcap_ros2's own writer uses
@@ -107,20 +111,36 @@ class LogWriter:
             channel = self._mcap.register_channel(topic=topic, message_encoding="cdr", schema_id=schema[0])
             self._channels[topic] = channel
         self._started_messages = True
-        self._mcap.add_message(channel_id=channel, log_time=int(t_ns), publish_time=int(t_ns), sequence=0,
-                               data=schema[1](message))
+        with self._writing():
+            self._mcap.add_message(channel_id=channel, log_time=int(t_ns), publish_time=int(t_ns), sequence=0,
+                                   data=schema[1](message))
 
     def flush(self) -> None:
         """Close the current chunk and push it to the file."""
-        self._mcap.flush()
+        with self._writing():
+            self._mcap.flush()
 
     def close(self) -> None:
         if not self._closed:
             self._closed = True
             try:
-                self._mcap.finish()
+                if not self._failed:  # after a failed write the file is lost anyway: no summary to add
+                    with self._writing():
+                        self._mcap.finish()
             finally:
-                self._stream.close()
+                try:
+                    self._stream.close()
+                except OSError:  # the write that failed has been reported; closing may fail the same way
+                    pass
+
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """A full disk (or any failing write) is one `OutputError` naming the log."""
+        try:
+            yield
+        except OSError as exc:
+            self._failed = True
+            raise OutputError(f"cannot write {self.path}: {exc.strerror or exc}") from None
 
     def __enter__(self) -> LogWriter:
         return self

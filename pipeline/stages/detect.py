@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from pipeline.errors import InputFileError, LogFormatError
+from pipeline.errors import InputFileError, LogFormatError, OutputError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import SUMMARY, read_extracted, read_summary
 from pipeline.io.files import check_run_directory, file_digest, write_document, write_table
@@ -202,7 +202,10 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts) if i > 0}, ground_truth=evaluation,
         learned_on_steps=None if learned is None else (int(learned.dataset.steps[0]) - offset,
                                                        int(learned.dataset.steps[-1]) - offset))
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot write {out_dir}: {exc.strerror or exc}") from None
     shutil.rmtree(out_dir / MODELS_DIR, ignore_errors=True)
     (out_dir / CANDIDATES_FILE).unlink(missing_ok=True)
     if learned is not None:
