@@ -121,19 +121,25 @@ def read_fit_info(model_dir: Path) -> C.FitInfo:
                          missing=f"{model_dir} has no {FIT_FILE}; run `pipeline fit` into it first")
 
 
+def model_path(directory: Path, name: str) -> Path:
+    """The model file `name` of a document in `directory`; an `InputFileError` if it would leave the
+    directory (``..``, an absolute name, or a symbolic link out of it): nothing outside is read."""
+    try:
+        C.check_relative_file(name)
+    except ValueError as exc:
+        raise InputFileError(f"{directory}: {exc}") from None
+    root = Path(directory).resolve()
+    path = (root / name).resolve()
+    if root not in path.parents:
+        raise InputFileError(f"{directory}: model file {name} lies outside the directory")
+    return path
+
+
 def load_batches(directory: Path, files: Iterable[str]) -> dict[str, tuple[gp.BatchFit, tuple[str, ...]]]:
     """The model batches named (relative to `directory`, which they must not leave)."""
     out = {}
-    root = Path(directory).resolve()
     for name in dict.fromkeys(files):
-        try:
-            C.check_relative_file(name)
-        except ValueError as exc:
-            raise InputFileError(f"{directory}: {exc}") from None
-        path = (root / name).resolve()
-        if root not in path.parents:
-            raise InputFileError(f"{directory}: model file {name} lies outside the directory")
-        fit, actions, _ = load_batch(path)
+        fit, actions, _ = load_batch(model_path(directory, name))
         out[name] = (fit, actions)
     return out
 
@@ -143,7 +149,7 @@ def load_candidate_fits(model_dir: Path, rows: list[dict[str, Any]]
     """The fits of a candidate table by action subset (as `CandidateSet.fits`)."""
     out = {}
     for name in dict.fromkeys(r["model_file"] for r in rows):
-        fit, actions, pairs = load_batch(Path(model_dir) / name)
+        fit, actions, pairs = load_batch(model_path(model_dir, name))
         out[actions] = (fit, pairs)
     return out
 

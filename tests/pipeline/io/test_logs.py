@@ -436,3 +436,13 @@ def test_every_error_is_ours(small_log: Path, tmp_path: Path) -> None:
                 assert out.stderr.startswith("pipeline: error: ") and out.stderr.count("\n") == 1, out.stderr
             codes.add(out.exit_code)
     assert codes == {0, 1}
+
+
+def test_a_hostile_layout_gives_a_part_order_never_a_keyerror() -> None:
+    """Was: 1 KeyError in extract.py (part order)."""
+    from pipeline.perception.extraction import layout_part_order
+
+    for layout in (b'{"parts": [{"name": "a"}, {"name": "a"}, {"nom": "b"}, 7, {"name": 3}]}', b'{"parts": 5}',
+                   b"[1, 2]", b"\xff", b'{"parts": [' * 5000):
+        order = layout_part_order(C.LogHeader(attachments={C.ATTACHMENT_FIDUCIALS: layout}))
+        assert order in ([], ["a", "a", "3"])
