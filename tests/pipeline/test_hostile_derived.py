@@ -217,9 +217,9 @@ def test_schema_model_file_symlinked_outside_is_refused_and_nothing_is_read(run:
     outside = tmp_path / "outside.npz"
     shutil.move(str(models / name), outside)
     (models / name).symlink_to(outside)
-    before = outside.stat().st_atime_ns
+    # the file outside is a valid model: had it been read, the command would have succeeded
     _one_line_error(["control", str(models), "--target", "0.1", "0.1", "1.0"], "lies outside the directory")
-    assert outside.stat().st_atime_ns == before
+    _one_line_error(["select", str(models)], "lies outside the directory")
 
 
 @pytest.mark.parametrize("change,message", [

@@ -444,3 +444,87 @@ def test_params_are_hashable_and_replaceable() -> None:
     p = dataclasses.replace(PerceptionParams(), refinement=CornerRefinement.APRILTAG)
     assert p.offset_px == (0.445, 0.445) and hash(p) == hash(dataclasses.replace(p))
     assert dataclasses.replace(p, corner_offset_px=(0.1, 0.2)).offset_px == (0.1, 0.2)
+
+
+# --- hostile image logs (issue 14) -----------------------------------------------------------------
+def _image_log(path: Path, frames: list[bytes], infos: list[list[float]], d: list[float] | None = None) -> Path:
+    """A hand-made image log: one flat marker part, a command, a camera info (K as given) and the
+    frame bytes per step."""
+    import json
+
+    with L.LogWriter(path) as w:
+        layout = {"dictionary": "DICT_4X4_50", "parts": [flat_part("plate", 7, 0.075)]}
+        w.add_attachment(C.ATTACHMENT_FIDUCIALS, json.dumps(layout).encode())
+        for k, (frame, k_values) in enumerate(zip(frames, infos)):
+            t = 1_000_000_000 * (k + 1)
+            w.write(C.TOPIC_COMMAND, C.TYPE_JOINT_STATE, {"header": L.header(t), "name": ["j"], "position": [0.1 * k],
+                                                          "velocity": [], "effort": []}, t)
+            w.write(C.TOPIC_CAMERA_INFO, C.TYPE_CAMERA_INFO, {
+                "header": L.header(t, "camera_optical"), "height": H, "width": W, "distortion_model": "plumb_bob",
+                "d": d or [0.0] * 5, "k": k_values, "r": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], "p": [0.0] * 12,
+                "binning_x": 0, "binning_y": 0,
+                "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}, t)
+            w.write(C.TOPIC_IMAGE, C.TYPE_COMPRESSED_IMAGE, {"header": L.header(t, "camera_optical"),
+                                                             "format": "png", "data": frame}, t)
+    return path
+
+
+def _png(pose: np.ndarray) -> bytes:
+    ok, png = cv2.imencode(".png", render([(7, 0.075, pose)]))
+    assert ok
+    return png.tobytes()
+
+
+GOOD_K = K.reshape(9).tolist()
+
+
+@pytest.mark.parametrize("bad_k", [[0.0] * 9, [float("nan")] * 9, [433.0, 0, 320, 0, 0.0, 239, 0, 0, 1],
+                                   [433.0, 0, 320, 0, 433.0, 239, 0, 0, 0.0], [1e300, 0, 320, 0, 1e300, 239, 0, 0, 1]])
+def test_camera_intrinsics_that_are_not_a_camera_are_dropped(tmp_path: Path, bad_k: list[float]) -> None:
+    """Was: camera intrinsics zero or NaN gave cv2.error in perception (and LinAlgError in extract)."""
+    from pipeline.stages.extract import extract
+
+    frame = _png(marker_pose(0.5, 20.0))
+    log = _image_log(tmp_path / "k.mcap", [frame] * 4, [bad_k, GOOD_K, bad_k, GOOD_K])
+    result = extract(log)
+    d = result.summary.damage
+    assert d.invalid == {"camera_info": 2, "frame_without_intrinsics": 1} and d.steps_lost == 1
+    assert result.actions.column("step").to_pylist() == [1, 2, 3]  # step 2 uses the last valid intrinsics
+    assert result.observations.column("part").to_pylist() == ["plate"] * 3
+
+
+def test_an_undecodable_frame_keeps_the_step_numbers_and_is_counted(tmp_path: Path) -> None:
+    """Was: an undecodable camera frame was dropped, later steps renumbered, visible only in summary.json."""
+    from pipeline.stages.extract import extract
+    from tests.helpers import run_main
+
+    frame = _png(marker_pose(0.5, 20.0))
+    broken = frame[:60] + bytes(200) + frame[260:]  # a PNG whose chunk CRCs no longer match
+    log = _image_log(tmp_path / "u.mcap", [frame, broken, b"GIF89a not a frame", frame], [GOOD_K] * 4)
+    result = extract(log)
+    assert result.actions.column("step").to_pylist() == [0, 3]
+    assert result.summary.undecodable_images == 2 and result.summary.damage.invalid == {"image": 2}
+    res = run_main(["extract", str(log), "-o", str(tmp_path / "x")])
+    assert res.exit_code == 0 and "dropped as invalid: 2 image; 2 step(s) lost" in res.stderr
+    assert "libpng" not in res.stderr  # the frame was refused before libpng saw it
+
+
+def test_a_decompression_bomb_is_refused_from_its_header() -> None:
+    import struct
+    import zlib
+
+    from pipeline.perception.images import MAX_IMAGE_PIXELS, ImageTooLarge, compressed_size, decode_gray
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    side = 100_000  # 10 G pixels in a few hundred bytes: zeros compress to nothing
+    ihdr = struct.pack(">IIBBBBB", side, side, 8, 0, 0, 0, 0)
+    bomb = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(bytes(side + 1) * 64)) + \
+        chunk(b"IEND", b"")
+    assert compressed_size(bomb) == (side, side) and side * side > MAX_IMAGE_PIXELS
+    with pytest.raises(ImageTooLarge, match="declares 100000x100000 pixels"):
+        decode_gray(bomb)
+    ok, jpeg = cv2.imencode(".jpg", np.full((48, 64), 128, np.uint8))
+    assert ok and compressed_size(jpeg.tobytes()) == (64, 48)
+    assert compressed_size(b"\xff\xd8\xff") is None and compressed_size(b"") is None
