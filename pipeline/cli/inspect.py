@@ -28,7 +28,7 @@ def inspect_command(log: Path, strict: bool, as_json: bool) -> None:
                "attachments": sorted(header.attachments), "damaged_attachments": header.damaged,
                "damage": damage.model_dump(mode="json"),
                "topics": {t: {"type": typ, "messages": n} for t, (typ, n) in sorted(topics.items())}}
-    problem = describe_damage(log, damage, reader.truncated)
+    problem = describe_damage(log, damage, reader.truncated, steps=False)
     if strict and problem:
         raise LogFormatError(f"--strict: {problem}")
     if as_json:

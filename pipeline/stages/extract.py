@@ -35,8 +35,9 @@ def damage_doc(damage: LogDamage, counts: ExtractCounts | None = None) -> C.Dama
         invalid=invalid, reasons=[*damage.reasons, *(counts.reasons if counts else [])][:20])
 
 
-def describe_damage(log: Path | str, d: C.DamageDoc, truncated: bool) -> str:
-    """One line saying what was skipped (for stderr and for --strict's error)."""
+def describe_damage(log: Path | str, d: C.DamageDoc, truncated: bool, *, steps: bool = True) -> str:
+    """One line saying what was skipped (for stderr and for --strict's error); `steps`: say how many
+    steps were lost (an extraction's damage; a log read without extracting has no steps)."""
     parts = []
     if d.chunks_skipped:
         parts.append(f"{d.chunks_skipped} damaged chunk(s) skipped")
@@ -53,10 +54,10 @@ def describe_damage(log: Path | str, d: C.DamageDoc, truncated: bool) -> str:
     if not parts:
         return ""
     lost = ", ".join(f"{t} {n}" for t, n in list(d.topics.items())[:6])
-    steps = "an unknown number of steps lost (later steps renumbered)" if d.steps_lost is None else \
-        f"{d.steps_lost} step(s) lost"
+    lost_steps = "" if not steps else "; an unknown number of steps lost (later steps renumbered)" \
+        if d.steps_lost is None else f"; {d.steps_lost} step(s) lost"
     first = f"; first: {d.reasons[0]}" if d.reasons else ""
-    return (f"{log}: {'; '.join(parts)}; {steps}" + (f" (messages lost: {lost})" if lost else "") + first)
+    return (f"{log}: {'; '.join(parts)}{lost_steps}" + (f" (messages lost: {lost})" if lost else "") + first)
 
 
 def warn_damage(log: Path | str, s: C.ExtractSummary) -> list[str]:
@@ -86,8 +87,8 @@ def extract(log: Path, params: ExtractParams | None = None,
     topics = reader.topics()
     if not topics:
         if reader.damage.total:
-            raise LogFormatError(f"no message of {log} can be read: "
-                                 + describe_damage(log, damage_doc(reader.damage), reader.truncated).split(": ", 1)[1])
+            raise LogFormatError(f"no message of {log} can be read: " + describe_damage(
+                log, damage_doc(reader.damage), reader.truncated, steps=False).split(": ", 1)[1])
         raise LogFormatError(f"{log} holds no complete messages" + (" (it is truncated before its first complete "
                                                                     "chunk)" if reader.truncated else ""))
     plan = plan_extraction(topics, params, log=str(log))
@@ -101,7 +102,8 @@ def extract(log: Path, params: ExtractParams | None = None,
     except LogFormatError as exc:
         if reader.damage.total or reader.truncated:
             d = damage_doc(reader.damage)
-            raise LogFormatError(f"{exc} (the log is damaged: {describe_damage(log, d, reader.truncated)})") from None
+            raise LogFormatError(f"{exc} (the log is damaged: {describe_damage(log, d, reader.truncated, steps=False)})"
+                                 ) from None
         raise
     counts = ex.counts
     damage = damage_doc(reader.damage, counts)
