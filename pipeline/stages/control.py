@@ -44,5 +44,8 @@ def control_error(log: Path) -> dict[str, Any]:
             except (json.JSONDecodeError, AttributeError, TypeError):
                 raise LogFormatError(f"{log}: a {C.TOPIC_WAYPOINTS} message is not a JSON record") from None
         else:
-            truth[m.log_time_ns] = poses_from_tf(m.message)
+            try:
+                truth[m.log_time_ns] = poses_from_tf(m.message)
+            except (ValueError, AttributeError, TypeError):  # a zero or non-finite quaternion: no truth there
+                continue
     return control_errors(records, truth, source=str(log))

@@ -19,7 +19,8 @@ from pipeline.io.logs import open_log
 from pipeline.io.schemas import load_candidate_fits, read_candidate_rows
 from pipeline.learn.candidates import FitParams
 from pipeline.learn.dataset import first_steps
-from pipeline.perception.images import bgr_from_message
+from pipeline.perception.extraction import Invalid, intrinsics_of
+from pipeline.perception.images import ImageTooLarge, bgr_from_message
 from pipeline.report.benchmarks import Benchmark, benchmark_from_document
 from pipeline.report.build import Fitted, Run, _frame_caption, build_report, frame_steps
 from pipeline.report.frames import annotate_frame
@@ -127,14 +128,18 @@ def camera_frames(run: Run) -> list[tuple[int, str, Safe]]:
     found: dict[int, tuple[int, str, Safe]] = {}
     for m in open_log(run.log).messages([image_topic, info_topic]):
         if m.topic == info_topic:
-            K = np.array(m.message.k, dtype=np.float64).reshape(3, 3)
-            d = np.array(m.message.d, dtype=np.float64)
-            dist = d if d.size and np.any(d != 0) else None
+            try:
+                K, dist = intrinsics_of(m.message)
+            except Invalid:  # counted by extract; the frames drawn use the last valid intrinsics
+                pass
             continue
         s = wanted.get(m.log_time_ns)
         if s is None or K is None:
             continue
-        bgr = bgr_from_message(m)
+        try:
+            bgr = bgr_from_message(m)
+        except ImageTooLarge:  # extract dropped it too
+            bgr = None
         if bgr is None:
             continue
         k = row_of[s]
