@@ -322,9 +322,10 @@ def decompress(chunk: ChunkRecord) -> bytes:
         out = _unlz4(chunk.data, size)
     else:
         raise Bad(f"chunk has unknown compression {chunk.compression[:20]!r}")
-    if len(out) != size:
-        raise Bad(f"chunk decompresses to {'more than ' if len(out) > size else ''}{min(len(out), size + 1) - (len(out) > size)} "
-                  f"bytes, it declares {size}")
+    if len(out) > size:
+        raise Bad(f"chunk decompresses to more than the {size} bytes it declares")
+    if len(out) < size:
+        raise Bad(f"chunk decompresses to {len(out)} bytes, it declares {size}")
     if chunk.uncompressed_crc and zlib.crc32(out) != chunk.uncompressed_crc:
         raise Bad("chunk CRC mismatch")
     return out
@@ -540,6 +541,8 @@ class Scan:
             end: int | None = None
             if len(head) < 9:
                 problem = "the file ends inside a record header"
+            elif op == OP_CHUNK and until_first_chunk:
+                break  # the first chunk: what it holds (and whether it is damaged) is not the header's
             else:
                 end = pos + 9 + struct.unpack_from("<Q", head, 1)[0]
                 length = end - pos - 9
@@ -549,8 +552,6 @@ class Scan:
                     problem = f"a record (opcode 0x{op:02x}) says it is {length} bytes, more than the cap"
                 elif end > size:
                     problem = f"a record (opcode 0x{op:02x}) says it is {length} bytes, {size - pos - 9} are left"
-                elif op == OP_CHUNK and until_first_chunk:
-                    break
                 else:
                     content = src.read(pos + 9, length)
                     try:

@@ -108,7 +108,7 @@ def test_decompression_is_bounded_by_the_declared_size() -> None:
 
     bomb = zstandard.compress(bytes(50_000_000))  # 50 MB of zeros in a few kB
     chunk = R.ChunkRecord(uncompressed_size=1000, uncompressed_crc=0, compression="zstd", data=bomb)
-    with pytest.raises(R.Bad, match="more than 1000"):
+    with pytest.raises(R.Bad, match="more than the 1000 bytes it declares"):
         R.decompress(chunk)
 
 
