@@ -204,7 +204,7 @@ class LogReader:
         """The summary section if it is consistent (else None; `damage.summary_section` says why)."""
         if self._summary is None:
             with self._open() as f:
-                self._summary = R._summary(R._Source(f))
+                self._summary = R.summary_of(f)
         return self._summary[0]
 
     def _pass(self, f: IO[bytes]) -> R.Scan:

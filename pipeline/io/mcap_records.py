@@ -438,11 +438,12 @@ class Summary:
 def read_summary(path: Path) -> tuple[Summary | None, str]:
     """The summary section if it is consistent, and "used", "absent" or why it was ignored."""
     with open(path, "rb") as stream:
-        src = _Source(stream)
-        return _summary(src)
+        return summary_of(stream)
 
 
-def _summary(src: _Source) -> tuple[Summary | None, str]:
+def summary_of(stream: IO[bytes]) -> tuple[Summary | None, str]:
+    """`read_summary` of an open file."""
+    src = _Source(stream)
     size = src.size
     tail = src.read(size - 8 - _FOOTER_BYTES, 8 + _FOOTER_BYTES) if size >= 16 + _FOOTER_BYTES else b""
     if len(tail) != 8 + _FOOTER_BYTES or tail[-8:] != MAGIC or tail[0] != OP_FOOTER:
