@@ -446,3 +446,42 @@ def test_a_hostile_layout_gives_a_part_order_never_a_keyerror() -> None:
                    b"[1, 2]", b"\xff", b'{"parts": [' * 5000):
         order = layout_part_order(C.LogHeader(attachments={C.ATTACHMENT_FIDUCIALS: layout}))
         assert order in ([], ["a", "a", "3"])
+
+
+@pytest.mark.parametrize("kind", ["ros2", "ros1"])
+def test_damaged_bags_are_one_line_or_read_as_far_as_they_go(tmp_path: Path, kind: str) -> None:
+    """rosbags reads the container: a damaged one is one line, or read up to the damage and said."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from tests.pipeline.test_extract import _bag_messages
+
+    store = get_typestore(Stores.ROS2_HUMBLE if kind == "ros2" else Stores.ROS1_NOETIC)
+    if kind == "ros2":
+        from rosbags.rosbag2 import Writer
+
+        path, writer = tmp_path / "bag2", Writer(tmp_path / "bag2", version=8)
+    else:
+        from rosbags.rosbag1 import Writer as Writer1
+
+        path, writer = tmp_path / "run.bag", Writer1(tmp_path / "run.bag")
+    with writer:
+        c_cmd = writer.add_connection("/cmd", "sensor_msgs/msg/JointState", typestore=store)
+        c_obs = writer.add_connection("/markers", "geometry_msgs/msg/PoseArray", typestore=store)
+        ser = store.serialize_cdr if kind == "ros2" else store.serialize_ros1
+        for t, cmd, arr in _bag_messages(store, 40):
+            writer.write(c_cmd, t, ser(cmd, "sensor_msgs/msg/JointState"))
+            writer.write(c_obs, t, ser(arr, "geometry_msgs/msg/PoseArray"))
+    data_file = next(p for p in path.iterdir() if p.suffix in (".mcap", ".db3")) if kind == "ros2" else path
+    original = data_file.read_bytes()
+    outcomes = set()
+    for k, at in enumerate(range(200, len(original) - 10, max(1, len(original) // 25))):
+        data_file.write_bytes(original[:at] + bytes(64) + original[at + 64:])
+        res = run_main(["extract", str(path), "-o", str(tmp_path / f"x{k}"), "--command-topic", "/cmd",
+                        "--observed-topic", "/markers"])
+        assert res.exit_code in (0, 1) and "Traceback" not in res.stderr, res.stderr
+        if res.exit_code == 1:
+            assert res.stderr.startswith("pipeline: error: ") and res.stderr.count("\n") == 1, res.stderr
+        outcomes.add(res.exit_code)
+        res = run_main(["inspect", str(path)])
+        assert res.exit_code in (0, 1) and "Traceback" not in res.stderr, res.stderr
+    assert outcomes == {0, 1}  # read around the damage, or refused in one line
