@@ -6,8 +6,10 @@ record's or a chunk's length field, a field inside a chunk's header, a field or 
 chunk's records (recompressed, its CRC kept or recomputed), zeroed and duplicated ranges, cuts.
 The outcome of one mutant (`Outcome.kind`):
 
-- ``identical``: extract succeeded and the tables equal the original's;
+- ``identical``: extract succeeded and the tables equal the original's (damage reported or not);
 - ``damaged``: it succeeded with other tables and its summary reports damage (or a cut file);
+- ``hostile``: a ``consistent`` mutant (below) that succeeded with other tables and no damage: a
+  different, valid file, not a damaged one;
 - ``error``: a one-line error of the project's own (`BodySchemaError`);
 - ``silent``: it succeeded with other tables and reported nothing (a silent change: a failure);
 - ``traceback``, ``hang``, ``blowup`` (MemoryError, or killed by the address-space limit): failures.
@@ -279,7 +281,7 @@ def _extract_in_child(path: Path, out: Path) -> None:
         s = r.summary
         result = {"status": "ok", "digest": table_digest([r.observations, r.actions, r.markers]),
                   "damage": s.damage.total, "truncated": s.truncated, "skipped": s.damage.skipped,
-                  "steps": s.steps}
+                  "chunks_skipped": s.damage.chunks_skipped, "steps": s.steps}
     except BodySchemaError as exc:
         text = str(exc)
         result = {"status": "error", "message": text[:300], "lines": len(text.splitlines())}
@@ -305,6 +307,7 @@ class Outcome:
     kind: str
     detail: str = ""
     seconds: float = 0.0
+    chunks_skipped: int = 0
 
 
 @dataclass
@@ -319,9 +322,12 @@ class Report:
 
     def figures(self) -> dict[str, int]:
         c = self.counts()
-        return {"mutants": len(self.outcomes), "successes": c["identical"] + c["damaged"],
+        ok = [o for o in self.outcomes if o.kind in ("identical", "damaged", "hostile")]
+        return {"mutants": len(self.outcomes), "successes": len(ok),
                 "identical successes": c["identical"], "successes reporting damage": c["damaged"],
-                "clean errors": c["error"], **{k: c[k] for k in FAILURES}}
+                "skipped-chunk successes": sum(1 for o in ok if o.chunks_skipped > 0),
+                "self-consistent hostile successes": c["hostile"], "clean errors": c["error"],
+                **{k: c[k] for k in FAILURES}}
 
 
 def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, seed: int, workdir: Path,
@@ -350,6 +356,7 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
     def reap(pid: int, status: int | None) -> None:
         index, name, ops, consistent, res, t0 = running.pop(pid)
         seconds = time.monotonic() - t0
+        chunks = 0
         if status is None:
             kind, detail = "hang", f"no result after {wall_limit_s:.0f} s of wall time"
         elif os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGXCPU:
@@ -360,12 +367,14 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
             kind, detail = "traceback", "the child exited without a result"
         else:
             r = json.loads(res.read_text())
+            chunks = int(r.get("chunks_skipped", 0))
             if r["status"] == "ok":
-                same = r["digest"] == reference[name]
-                if same:
+                if r["digest"] == reference[name]:
                     kind, detail = "identical", ""
-                elif r["damage"] or r["truncated"] or consistent:
+                elif r["damage"] or r["truncated"]:
                     kind, detail = "damaged", f"damage {r['damage']}, truncated {r['truncated']}"
+                elif consistent:
+                    kind, detail = "hostile", "a self-consistent file with other content"
                 else:
                     kind, detail = "silent", "the tables differ and no damage was reported"
             elif r["status"] == "error":
@@ -375,7 +384,8 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
                 kind, detail = r["status"], r.get("traceback", "")
         res.unlink(missing_ok=True)
         (workdir / f"m{index}-{name}.mcap").unlink(missing_ok=True)
-        report.outcomes.append(Outcome(index, name, ops, kind, detail, seconds))
+        report.outcomes.append(Outcome(index, name, ops, kind, detail, seconds,
+                                       chunks if kind in ("identical", "damaged", "hostile") else 0))
         if progress is not None:
             progress(1)
 
