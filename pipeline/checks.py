@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 import numbers
 import types
@@ -18,10 +19,15 @@ def _allowed(hint: Any) -> tuple[type, ...]:
     if origin in (typing.Union, types.UnionType):
         out: tuple[type, ...] = ()
         for arg in typing.get_args(hint):
-            out += _allowed(arg)
+            known = _allowed(arg)
+            if not known:
+                return ()  # a member this check does not know: the whole field is left to the class
+            out += known
         return out
     if hint is type(None):
         return (type(None),)
+    if isinstance(hint, type) and issubclass(hint, enum.Enum):
+        return ()  # the class converts its own enums (from their values) and says what it takes
     if isinstance(hint, type):
         return (hint,)
     return ()  # a type this check does not know (a tuple, a mapping): left to the class

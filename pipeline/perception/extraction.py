@@ -41,10 +41,10 @@ class ExtractParams:
     dictionary: str | None = None  # override the layout's ArUco dictionary
 
     def __post_init__(self) -> None:
-        check_fields(self, "extract parameter")
         if not (isinstance(self.settle_ms, (int, float)) and math.isfinite(self.settle_ms) and self.settle_ms >= 0):
             raise ConfigError(f"--settle-ms must be a finite, non-negative number of milliseconds, got "
                               f"{self.settle_ms!r}")
+        check_fields(self, "extract parameter")
 
 
 @dataclass(frozen=True)
