@@ -324,6 +324,18 @@ def digests(directory: Path, names: Iterable[str]) -> dict[str, str]:
     return {n: file_digest(Path(directory) / n) for n in names}
 
 
+def check_writable(path: Path) -> None:
+    """That `path` can be written (its directory made, and writable): checked before a stage's work,
+    so that an unwritable place fails at once rather than after it."""
+    parent = Path(path).parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputError(f"cannot write {path}: {parent} is not writable")
+
+
 def check_run_directory(out: Path, *, own: Iterable[str], document: str, cls: type[Document],
                         input_sha256: str | None, force: bool, what: str) -> None:
     """Whether a stage may write its outputs into `out`.
@@ -334,9 +346,11 @@ def check_run_directory(out: Path, *, own: Iterable[str], document: str, cls: ty
     other files is never written into."""
     out = Path(out)
     if not out.exists():
+        check_writable(out)
         return
     if not out.is_dir():
         raise OutputError(f"{out} exists and is not a directory")
+    check_writable(out / "x")
     names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
     if not names:
         return

@@ -132,6 +132,12 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     digest = extraction_digest(ex_summary) or ex_summary.provenance.input_sha256
     check_run_directory(out_dir, own=RUN_FILES, document=SUMMARY_FILE, cls=C.DetectSummary, input_sha256=digest,
                         force=force, what="a detect run")
+    try:  # before the replay: an unwritable place fails at once, not after the work
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if not os.access(out_dir, os.W_OK):
+            raise PermissionError(13, "Permission denied")
+    except OSError as exc:
+        raise OutputError(f"cannot write {out_dir}: {exc.strerror or exc}") from None
     restored = state is not None and has_state(state)
     need = params.d_test + params.recovered_hold + (0 if initial or restored else params.learn_steps)
     if len(ds.steps) < need:
@@ -202,10 +208,6 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts) if i > 0}, ground_truth=evaluation,
         learned_on_steps=None if learned is None else (int(learned.dataset.steps[0]) - offset,
                                                        int(learned.dataset.steps[-1]) - offset))
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputError(f"cannot write {out_dir}: {exc.strerror or exc}") from None
     shutil.rmtree(out_dir / MODELS_DIR, ignore_errors=True)
     (out_dir / CANDIDATES_FILE).unlink(missing_ok=True)
     if learned is not None:

@@ -14,7 +14,7 @@ import numpy as np
 from pipeline.errors import BodySchemaError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted, read_markers, read_summary
-from pipeline.io.files import atomic_write, read_document, read_table
+from pipeline.io.files import atomic_write, check_writable, read_document, read_table
 from pipeline.io.logs import open_log
 from pipeline.io.schemas import load_candidate_fits, read_candidate_rows
 from pipeline.learn.candidates import FitParams
@@ -171,6 +171,7 @@ class ReportInfo:
 def write_report(run_dir: Path, out: Path, *, benchmarks: Path | None = None) -> ReportInfo:
     """Build the report of a run directory and write it atomically to `out`."""
     t0 = time.perf_counter()
+    check_writable(Path(out))
     run = load_run(Path(run_dir))
     results: Sequence[Benchmark] | None = None if benchmarks is None else load_benchmarks(Path(benchmarks))
     text = build_report(run, benchmarks=results, fitted=load_fitted(run), frames=camera_frames(run))

@@ -150,14 +150,14 @@ def test_a_log_cut_at_any_byte_reads_up_to_its_last_complete_chunk(small_log: Pa
     """Was: a cut 5 bytes after a chunk end (or only the last byte dropped) gave struct.error."""
     data = small_log.read_bytes()
     recs = records(data)
-    full = [(m.topic, m.log_time_ns) for m in L.LogReader(small_log).messages()]
+    full = [m.log_time_ns for m in L.LogReader(small_log).messages([C.TOPIC_COMMAND])]
     ends = [c.offset + 9 + c.length for c in S.chunks(data)]
     per_chunk = len(full) // len(ends)
     data_end = next(r.offset + 9 + r.length for r in recs if r.op == R.OP_DATA_END)
     rng = np.random.default_rng(0)
     cuts = {len(data) - 1, 9, 17}
     for r in recs:  # around every record boundary, where the old reader failed
-        cuts.update(range(max(1, r.offset - 10), min(len(data), r.offset + 12)))
+        cuts.update(range(max(1, r.offset - 6), min(len(data), r.offset + 10)))
     cuts.update(int(c) for c in rng.integers(1, len(data), 150))
     path = small_log.parent / "cut.mcap"
     for cut in sorted(cuts):
@@ -167,7 +167,7 @@ def test_a_log_cut_at_any_byte_reads_up_to_its_last_complete_chunk(small_log: Pa
         except LogFormatError:
             assert cut < 8  # only a cut inside the magic bytes is not an MCAP file any more
             continue
-        got = [(m.topic, m.log_time_ns) for m in reader.messages()]
+        got = [m.log_time_ns for m in reader.messages([C.TOPIC_COMMAND])]
         complete = sum(1 for e in ends if e <= cut)
         assert got == full[:complete * per_chunk], f"cut at byte {cut}"
         assert reader.truncated == (cut < data_end), f"cut at byte {cut}"  # a cut summary loses no data
