@@ -8,6 +8,7 @@ one line on stderr; ``--json`` prints the command's result on stdout.
 """
 from __future__ import annotations
 
+import errno
 import json
 import math
 import sys
@@ -21,6 +22,12 @@ import yaml
 from pipeline.errors import BodySchemaError, ConfigError
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+
+#: OS errors that say something about the machine (a full disk, a read-only or unwritable place, a
+#: failing device), not about our code: one line like any bad input, wherever they escape from
+_ENVIRONMENT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO,
+                       errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG, errno.ELOOP, errno.EMFILE, errno.ENFILE}
 
 
 def run(group: click.Group, prog_name: str) -> None:
@@ -40,6 +47,12 @@ def run(group: click.Group, prog_name: str) -> None:
         sys.exit(exc.exit_code)
     except BrokenPipeError:
         sys.exit(1)
+    except OSError as exc:
+        if exc.errno not in _ENVIRONMENT_ERRNOS:
+            raise  # anything else is our bug: keep its traceback
+        where = f"{exc.filename}: " if exc.filename else ""
+        click.echo(f"{prog_name}: error: {where}{exc.strerror or exc}", err=True)
+        sys.exit(1)
     except KeyboardInterrupt:
         click.echo(f"{prog_name}: interrupted", err=True)
         sys.exit(130)
@@ -49,6 +62,11 @@ json_option = click.option("--json", "as_json", is_flag=True, help="Print the re
 force_option = click.option("--force", is_flag=True,
                             help="Replace outputs made from other inputs (outputs of the same inputs are always "
                                  "replaced; other files never are).")
+
+
+strict_option = click.option("--strict", is_flag=True,
+                             help="Fail on a damaged or cut log (or invalid messages) instead of skipping what cannot "
+                                  "be read and saying so.")
 
 
 def output_option(*, required: bool = False, help: str = "Output directory.") -> Callable[[F], F]:
@@ -138,8 +156,9 @@ def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[A
             try:
                 converted = convert(raw) if convert else raw
                 defaults[name] = params[name].type_cast_value(ctx, converted)
-            except (click.BadParameter, TypeError, ValueError) as exc:
-                what = exc.format_message() if isinstance(exc, click.BadParameter) else str(exc)
+            except (click.BadParameter, TypeError, ValueError, AttributeError) as exc:
+                what = exc.format_message() if isinstance(exc, click.BadParameter) else \
+                    f"{raw!r} is not a valid {params[name].type.name}"
                 raise ConfigError(f"{value}: {stage}.{key}: {what}") from None
         ctx.default_map = defaults
         return value

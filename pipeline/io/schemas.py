@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -172,6 +173,13 @@ def read_candidate_rows(model_dir: Path) -> list[dict[str, Any]]:
             C.check_relative_file(r["model_file"])
         except ValueError as exc:
             raise InputFileError(f"{path}: row {k}: {exc}") from None
+        errors = [r[c] for c in ("error_t", "error_r")]
+        if r["valid"] and not all(e is not None and math.isfinite(e) and e >= 0 for e in errors):
+            raise InputFileError(f"{path}: row {k} ({r['part_a']}-{r['part_b']}) is valid but its errors are not "
+                                 f"finite non-negative numbers ({errors[0]}, {errors[1]})")
+        if r["model_index"] < 0 or (r["complexity"] is not None and r["complexity"] != len(r["actions"])):
+            raise InputFileError(f"{path}: row {k}: model_index {r['model_index']} or complexity {r['complexity']} "
+                                 f"does not fit its {len(r['actions'])} actions")
     return rows
 
 
@@ -180,19 +188,25 @@ def read_fit_info(model_dir: Path) -> C.FitInfo:
                          missing=f"{model_dir} has no {FIT_FILE}; run `pipeline fit` into it first")
 
 
+def model_path(directory: Path, name: str) -> Path:
+    """The model file `name` of a document in `directory`; an `InputFileError` if it would leave the
+    directory (``..``, an absolute name, or a symbolic link out of it): nothing outside is read."""
+    try:
+        C.check_relative_file(name)
+    except ValueError as exc:
+        raise InputFileError(f"{directory}: {exc}") from None
+    root = Path(directory).resolve()
+    path = (root / name).resolve()
+    if root not in path.parents:
+        raise InputFileError(f"{directory}: model file {name} lies outside the directory")
+    return path
+
+
 def load_batches(directory: Path, files: Iterable[str]) -> dict[str, tuple[LearnedModels, tuple[str, ...]]]:
     """The model files named (relative to `directory`, which they must not leave), by name."""
     out = {}
-    root = Path(directory).resolve()
     for name in dict.fromkeys(files):
-        try:
-            C.check_relative_file(name)
-        except ValueError as exc:
-            raise InputFileError(f"{directory}: {exc}") from None
-        path = (root / name).resolve()
-        if root not in path.parents:
-            raise InputFileError(f"{directory}: model file {name} lies outside the directory")
-        fit, actions, _ = load_model_file(path)
+        fit, actions, _ = load_model_file(model_path(directory, name))
         out[name] = (fit, actions)
     return out
 

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.checks import check_fields
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
@@ -57,6 +58,11 @@ class CandidateKind(str, enum.Enum):
 
 KIND_CHOICES = ("auto", "gp", "kinematic")
 
+#: `--theta auto` below these (0.1 mm, 0.01 deg) means observations without noise (the models' own
+#: interpolation error is all that is left): no threshold can be estimated from them
+MIN_AUTO_THETA_T = 1e-4
+MIN_AUTO_THETA_R = math.radians(0.01)
+
 
 @dataclass(frozen=True)
 class FitParams:
@@ -77,6 +83,7 @@ class FitParams:
     dominance: float = 1.5
 
     def __post_init__(self) -> None:
+        check_fields(self, "fit parameter")
         if self.max_complexity < 0:
             raise ConfigError(f"max_complexity must be >= 0, got {self.max_complexity}")
         if not (math.isfinite(self.theta_t) and self.theta_t > 0 and math.isfinite(self.theta_r_deg)
@@ -350,6 +357,13 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     theta_t, theta_r = params.theta_t, params.theta_r
     auto_t, auto_r, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, params.robust)
     if params.theta_auto:
+        if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
+            raise ConfigError(
+                f"--theta auto cannot set thresholds: 3 sigma of the estimated noise is {auto_t * 1e3:.2g} mm / "
+                f"{math.degrees(auto_r):.2g} deg, below {MIN_AUTO_THETA_T * 1e3:.1f} mm / "
+                f"{math.degrees(MIN_AUTO_THETA_R):.2f} deg: the observations carry no noise (a synthetic log recorded "
+                "without --noise?); give the thresholds (--theta params --theta-t M --theta-r-deg D) or record with "
+                "noise")
         theta_t, theta_r = auto_t, auto_r
     out.theta_t, out.theta_r = theta_t, theta_r
 
@@ -445,8 +459,9 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     estimate, `summarise`): 1.596 sigma per axis, i.e. 0.921 of the 3D RMS. A relative pose of two
     observed parts carries sqrt(2) times the noise of one, a pair with the camera (exact) that of
     one; theta is 3 sigma of one observation (the paper's sensor model), sigma as a 3D RMS.
-    ``mean_best_error_*`` reports the noisiest part's best error as that of a pair of observations. A noise-free data set (simulation without noise) is
-    floored at 0.1 mm and 0.01 degrees, so that a threshold is never zero.
+    ``mean_best_error_*`` reports the noisiest part's best error as that of a pair of observations. A
+    noise-free data set (simulation without noise) gives thresholds below `MIN_AUTO_THETA_T` /
+    `MIN_AUTO_THETA_R`, which `fit_candidates` refuses.
     """
     best_t, best_r = _best_per_part(stats, pairs, len(parts))
     finite = np.isfinite(best_t[1:])
@@ -458,7 +473,7 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     mean_t = float(np.max(best_t[1:][finite]))
     mean_r = float(np.max(best_r[1:][finite]))
     # (the errors are already those of one observation: a relative pose of two carries sqrt 2 more)
-    sigma_t = max(mean_t / MEAN_NORM_PER_RMS, 1e-4 / 3)
-    sigma_r = max(mean_r / MEAN_NORM_PER_RMS, math.radians(0.01) / 3)
+    sigma_t = mean_t / MEAN_NORM_PER_RMS
+    sigma_r = mean_r / MEAN_NORM_PER_RMS
     return 3 * sigma_t, 3 * sigma_r, {"translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r,
                                       "mean_best_error_t_m": mean_t * math.sqrt(2), "mean_best_error_r_rad": mean_r * math.sqrt(2)}

@@ -14,12 +14,13 @@ import numpy as np
 from pipeline.errors import BodySchemaError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted, read_markers, read_summary
-from pipeline.io.files import atomic_write, read_document, read_table
+from pipeline.io.files import atomic_write, check_writable, read_document, read_table
 from pipeline.io.logs import open_log
 from pipeline.io.schemas import load_candidate_fits, read_candidate_rows
 from pipeline.learn.candidates import FitParams
 from pipeline.learn.dataset import first_steps
-from pipeline.perception.images import bgr_from_message
+from pipeline.perception.extraction import Invalid, intrinsics_of
+from pipeline.perception.images import ImageTooLarge, bgr_from_message
 from pipeline.report.benchmarks import Benchmark, benchmark_from_document
 from pipeline.report.build import Fitted, Run, _frame_caption, build_report, frame_steps
 from pipeline.report.frames import annotate_frame
@@ -127,14 +128,18 @@ def camera_frames(run: Run) -> list[tuple[int, str, Safe]]:
     found: dict[int, tuple[int, str, Safe]] = {}
     for m in open_log(run.log).messages([image_topic, info_topic]):
         if m.topic == info_topic:
-            K = np.array(m.message.k, dtype=np.float64).reshape(3, 3)
-            d = np.array(m.message.d, dtype=np.float64)
-            dist = d if d.size and np.any(d != 0) else None
+            try:
+                K, dist = intrinsics_of(m.message)
+            except Invalid:  # counted by extract; the frames drawn use the last valid intrinsics
+                pass
             continue
         s = wanted.get(m.log_time_ns)
         if s is None or K is None:
             continue
-        bgr = bgr_from_message(m)
+        try:
+            bgr = bgr_from_message(m)
+        except ImageTooLarge:  # extract dropped it too
+            bgr = None
         if bgr is None:
             continue
         k = row_of[s]
@@ -166,7 +171,8 @@ class ReportInfo:
 def write_report(run_dir: Path, out: Path, *, benchmarks: Path | None = None) -> ReportInfo:
     """Build the report of a run directory and write it atomically to `out`."""
     t0 = time.perf_counter()
-    run = load_run(Path(run_dir))
+    run = load_run(Path(run_dir))  # first: a missing run directory is not made by the check below
+    check_writable(Path(out))
     results: Sequence[Benchmark] | None = None if benchmarks is None else load_benchmarks(Path(benchmarks))
     text = build_report(run, benchmarks=results, fitted=load_fitted(run), frames=camera_frames(run))
     data = text.encode("utf-8")

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.checks import check_fields
 from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
@@ -39,6 +40,9 @@ class SelectParams:
     end_effector: str | None = None
     refine: bool = True
 
+    def __post_init__(self) -> None:
+        check_fields(self, "select parameter")
+
 
 def joint_docs(fit: LearnedModels, index: int, actions: tuple[str, ...]) -> list[C.JointDoc] | None:
     """The joints of a kinematic (or corrected) model for schema.json."""
@@ -60,6 +64,9 @@ def schema_document(tree: Tree, rows: list[dict[str, Any]], fit_info: C.FitInfo,
         joints = None
         if models is not None and kind != "gp":
             fit, actions = models[r["model_file"]]
+            if r["model_index"] >= fit.n_models:
+                raise InputFileError(f"candidate {r['part_a']} - {r['part_b']}: model {r['model_index']} of "
+                                     f"{r['model_file']}, which holds {fit.n_models}")
             joints = joint_docs(fit, int(r["model_index"]), actions)
         edges.append(C.SchemaEdgeDoc(
             parent=e.parent, child=e.child, actions=list(e.candidate.actions), error_t=r["error_t"],
