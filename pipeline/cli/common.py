@@ -179,3 +179,28 @@ class _NoBar:
 
     def update(self, n: int) -> None:
         return None
+
+
+class ReplayBar:
+    """`run_detect`'s progress callback: a bar of the steps replayed with the events so far, on
+    stderr when it is a terminal (nothing otherwise); made at the first step, once the length is known."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self._bar: Any = None
+        self._done = 0
+
+    def __call__(self, done: int, total: int, events: int) -> None:
+        if not sys.stderr.isatty():
+            return
+        if self._bar is None:
+            self._bar = click.progressbar(length=max(total, 1), label=self.label, file=sys.stderr,
+                                          item_show_func=lambda n: None if n is None else f"{n} event(s)")
+            self._bar.__enter__()
+        self._bar.update(done - self._done, events)
+        self._done = done
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.__exit__(None, None, None)
+            self._bar = None

@@ -2,12 +2,15 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from pipeline.cli.common import (
     FiniteFloat,
+    ReplayBar,
     defaults_from,
     emit_json,
     force_option,
@@ -16,6 +19,11 @@ from pipeline.cli.common import (
 )
 from pipeline.cli.fit import THETA_KEYS, check_theta, theta_options
 from pipeline.monitor import MonitorParams
+
+if TYPE_CHECKING:
+    from pipeline.io import contracts as C
+    from pipeline.stages.engine import Engine
+    from pipeline.stages.fleet import TaskOutcome
 
 D = defaults_from(MonitorParams)
 
@@ -44,7 +52,15 @@ D = defaults_from(MonitorParams)
 @click.option("--cache", "cache_root", type=click.Path(file_okay=False, path_type=Path),
               default=Path("datasets/extracted"), show_default=True,
               help="Where the extractions of logs given as input are kept and reused.")
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Inputs processed in parallel.")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Inputs processed in parallel on this machine (default 1).")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run one task per input on a Dask cluster: a scheduler address (tcp://HOST:8786) or local:N "
+                   "for a local cluster of N worker processes. Workers need only this package installed and "
+                   "the inputs under the same paths.")
+@click.option("--annotations", is_flag=True,
+              help="Also write annotations.mcap into each output directory: the learned tree's predicted parts "
+                   "(/tf, predicted/<part>), the events and markers on failing edges, for Foxglove.")
 @click.option("--fail-on-detection", is_flag=True, help="Exit 1 when any change was detected.")
 @click.option("--report/--no-report", default=True, show_default=True,
               help="Write report.html into the output directory (`pipeline report` makes it separately).")
@@ -54,14 +70,25 @@ D = defaults_from(MonitorParams)
 @click.pass_context
 def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path | None, initial: Path | None,
                    state: Path | None, d_train: int, d_test: int, theta: str, theta_t: float, theta_r_deg: float,
-                   learn_steps: int, speculate: bool, trim: float, cache_root: Path, jobs: int,
-                   fail_on_detection: bool, report: bool, params_file: Path | None, force: bool,
-                   as_json: bool) -> None:
-    from pipeline.stages.detect import describe, run_detect
+                   learn_steps: int, speculate: bool, trim: float, cache_root: Path, jobs: int | None,
+                   scheduler: str | None, annotations: bool, fail_on_detection: bool, report: bool,
+                   params_file: Path | None, force: bool, as_json: bool) -> None:
+    from pipeline.errors import ConfigError
+    from pipeline.stages.detect import run_detect
+    from pipeline.stages.engine import Engine
 
     check_theta(ctx, theta)
     if state is not None and len(sources) > 1:
         raise click.UsageError("--state carries one robot's memory from log to log: give one input at a time")
+    if jobs is not None and scheduler is not None:
+        raise click.UsageError("--jobs runs the inputs on this machine and --scheduler on a Dask cluster: give one "
+                               "of them")
+    if state is not None and scheduler is not None:
+        raise click.UsageError("--state is a directory of this machine: run it without --scheduler")
+    try:
+        engine = Engine.from_options(jobs=jobs, scheduler=scheduler)
+    except ConfigError as exc:
+        raise click.BadParameter(str(exc).split(": ", 1)[-1], param_hint="--scheduler") from None
     if state is not None and initial is not None:
         raise click.UsageError("--state restores a monitor (or starts it from scratch); --initial starts from a "
                                "schema: give one of them")
@@ -77,31 +104,76 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
             return Path("reports") / name
         return out_dir / name if len(sources) > 1 else out_dir
 
-    def one(source: Path):  # type: ignore[no-untyped-def]
-        s = run_detect(source, target(source), params, cache_root=cache_root, initial=initial, state=state,
-                       force=force)
+    if len(sources) == 1 and not engine.parallel:
+        source = sources[0]
+        bar = ReplayBar(f"replaying {source.name}")
+        try:
+            summary = run_detect(source, target(source), params, cache_root=cache_root, initial=initial, state=state,
+                                 force=force, progress=bar, annotations=annotations)
+        finally:
+            bar.close()
         if report:
             from pipeline.stages.report import write_report
 
             write_report(target(source), target(source) / "report.html")
-        return s
+        _print_run(summary, target(source), report, annotations)
+        if as_json:
+            emit_json(summary)
+        if fail_on_detection and summary.n_events:
+            sys.exit(1)
+        return
+    outcomes = _run_fleet(sources, target, engine, params, cache_root=cache_root, initial=initial, force=force,
+                          report=report, annotations=annotations)
+    fleet_dir = out_dir if out_dir is not None else Path("reports")
+    from pipeline.stages.fleet import FLEET_FILE, memory_per_worker, write_fleet
 
-    if jobs > 1 and len(sources) > 1:
-        from joblib import Parallel, delayed
-
-        summaries = Parallel(n_jobs=jobs)(delayed(one)(s) for s in sources)
-    else:
-        summaries = [one(s) for s in sources]
-    for source, s in zip(sources, summaries):
-        for line in describe(s):
-            click.echo(line, err=True)
-        click.echo(f"  wrote {target(source)}/events.json, timeline.parquet, trees.json, summary.json"
-                   + (", report.html" if report else ""), err=True)
-    if len(sources) > 1:
-        click.echo(f"{'input':40s} {'steps':>6s} {'events':>6s} {'valid tree':>10s}", err=True)
-        for source, s in zip(sources, summaries):
-            click.echo(f"{str(source)[-40:]:40s} {s.steps:6d} {s.n_events:6d} {s.valid_tree_fraction:10.0%}", err=True)
+    for o in outcomes:
+        if o.summary is not None:
+            _print_run(o.summary, o.out_dir, report, annotations)
+    write_fleet(fleet_dir / FLEET_FILE, outcomes)
+    click.echo(f"{'input':40s} {'arm':8s} {'steps':>6s} {'events':>6s} {'valid tree':>10s}  status", err=True)
+    for o in outcomes:
+        s = o.summary
+        figures = (f"{s.steps:6d} {s.n_events:6d} {s.valid_tree_fraction:10.0%}" if s is not None
+                   else f"{'-':>6s} {'-':>6s} {'-':>10s}")
+        click.echo(f"{str(o.source)[-40:]:40s} {(o.arm or '-')[:8]:8s} {figures}  "
+                   + ("ok" if o.ok else f"failed: {o.error}"), err=True)
+    memory = memory_per_worker(outcomes)
+    click.echo(f"ran on {engine.describe()}; peak memory per worker: "
+               + ", ".join(f"{w} {mb:.0f} MB" for w, mb in memory.items()), err=True)
+    failed = [o for o in outcomes if not o.ok]
+    click.echo(f"wrote {fleet_dir / FLEET_FILE}: {len(outcomes) - len(failed)} ok, {len(failed)} failed", err=True)
     if as_json:
-        emit_json(summaries[0] if len(summaries) == 1 else [s.model_dump(mode="json") for s in summaries])
-    if fail_on_detection and any(s.n_events for s in summaries):
+        emit_json([o.summary.model_dump(mode="json") if o.summary is not None
+                   else {"input": str(o.source), "status": "failed", "error": o.error} for o in outcomes])
+    if failed or (fail_on_detection and any(o.summary.n_events for o in outcomes if o.summary is not None)):
         sys.exit(1)
+
+
+def _print_run(summary: C.DetectSummary, out: Path, report: bool, annotations: bool) -> None:
+    from pipeline.stages.detect import describe
+
+    for line in describe(summary):
+        click.echo(line, err=True)
+    click.echo(f"  wrote {out}/events.json, timeline.parquet, trees.json, summary.json"
+               + (", report.html" if report else "") + (", annotations.mcap" if annotations else ""), err=True)
+
+
+def _run_fleet(sources: tuple[Path, ...], target: Callable[[Path], Path], engine: Engine, params: MonitorParams, *,
+               cache_root: Path, initial: Path | None, force: bool, report: bool,
+               annotations: bool) -> list[TaskOutcome]:
+    """One task per input on `engine`; a line on stderr as each finishes."""
+    from pipeline.stages.fleet import DetectTask, run_detect_task
+
+    tasks = [DetectTask(s, target(s), params, cache_root, initial=initial, force=force, report=report,
+                        annotations=annotations) for s in sources]
+    n = len(tasks)
+    finished = 0
+
+    def done(k: int, o: TaskOutcome) -> None:
+        nonlocal finished
+        finished += 1
+        what = f"{o.summary.steps} steps, {o.summary.n_events} event(s)" if o.summary is not None else f"failed: {o.error}"
+        click.echo(f"[{finished}/{n}] {sources[k]}: {what} ({o.seconds:.1f} s on {o.worker})", err=True)
+
+    return engine.map(run_detect_task, tasks, on_done=done)

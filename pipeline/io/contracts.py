@@ -39,6 +39,10 @@ TOPIC_OBSERVED = "/fiducials/observed"
 TOPIC_EVENTS = "/scenario/events"
 TOPIC_WAYPOINTS = "/control/waypoints"  # following logs: one JSON record per commanded step (recorder follow)
 TOPIC_TARGET = "/control/target"  # following logs: the waypoint as a PoseStamped, for viewers
+# for viewers (Foxglove's 3D panel): the arm's link frames from its URDF and the measured joint states
+TOPIC_TF = "/tf"
+TOPIC_TF_STATIC = "/tf_static"
+TOPIC_ROBOT_DESCRIPTION = "/robot_description"
 
 TYPE_COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 TYPE_IMAGE = "sensor_msgs/msg/Image"
@@ -48,9 +52,23 @@ TYPE_TF = "tf2_msgs/msg/TFMessage"
 TYPE_STRING = "std_msgs/msg/String"
 TYPE_POSE_ARRAY = "geometry_msgs/msg/PoseArray"
 TYPE_POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+TYPE_MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
+TYPE_ROS_LOG = "rcl_interfaces/msg/Log"
 
 #: topics that carry ground truth: the learning stages never read them.
-GROUND_TRUTH_TOPICS = (TOPIC_JOINT_STATE, TOPIC_GROUND_TRUTH, TOPIC_EVENTS)
+GROUND_TRUTH_TOPICS = (TOPIC_JOINT_STATE, TOPIC_GROUND_TRUTH, TOPIC_EVENTS, TOPIC_TF, TOPIC_TF_STATIC,
+                       TOPIC_ROBOT_DESCRIPTION)
+#: the world frame of ``/tf`` and ``/tf_static``: the URDF's root link hangs from it, and so does the camera
+WORLD_FRAME = "world"
+
+# --- annotations (``pipeline detect --annotations``): the results, time-aligned with the input log --
+ANNOTATIONS_FILE = "annotations.mcap"
+#: the learned tree's prediction of every body part, as frames ``predicted/<part>`` under ``camera_optical``
+PREDICTED_FRAME_PREFIX = "predicted/"
+TOPIC_DETECT_EVENTS = "/detect/events"  # std_msgs/String: one JSON EventDoc per event change
+TOPIC_DETECT_LOG = "/detect/log"  # rcl_interfaces/Log: the same in words, for Foxglove's Log panel
+TOPIC_DETECT_MARKERS = "/detect/markers"  # visualization_msgs/MarkerArray: the tree's edges, failing ones red
+TOPIC_DETECT_STATUS = "/detect/status"  # std_msgs/String: JSON per step (tree valid, errors), for plots
 
 #: MCAP metadata record describing the recording (string values; JSON where structured).
 METADATA_RECORDING = "recording"
@@ -178,9 +196,32 @@ MARKERS = pa.schema([
              metadata={"doc": "the four corners u0, v0, ..., u3, v3 (px), ArUco order"}),
 ])
 
+#: ``fleet.parquet`` (detect with several inputs): one row per input, written at the end of the run;
+#: a log that failed has status ``failed`` and its error, and nulls where it has no figure.
+FLEET = pa.schema([
+    pa.field("input", pa.string(), metadata={"doc": "the log (or extraction) as given"}),
+    pa.field("output", pa.string(), metadata={"doc": "its run directory"}),
+    pa.field("arm", pa.string(), metadata={"doc": "the arm named by the log's recording metadata (null: unknown)"}),
+    pa.field("status", pa.string(), metadata={"doc": "ok or failed"}),
+    pa.field("error", pa.string(), metadata={"doc": "the one-line error of a failed input (null: ok)"}),
+    pa.field("steps", pa.int64(), metadata={"doc": "steps replayed"}),
+    pa.field("detections", pa.int32(), metadata={"doc": "events detected"}),
+    pa.field("detected_steps", pa.list_(pa.int64()), metadata={"doc": "detected_step of each event"}),
+    pa.field("delays", pa.list_(pa.int64()),
+             metadata={"doc": "detection delay (steps) of each ground-truth event that was detected"}),
+    pa.field("false_detections", pa.int32(), metadata={"doc": "detections before the first ground-truth event"}),
+    pa.field("valid_tree_fraction", pa.float64(), metadata={"doc": "fraction of steps with a valid tree"}),
+    pa.field("end_effector_error_median_m", pa.float64(),
+             metadata={"doc": "median end-effector prediction error over the log (m)"}),
+    pa.field("seconds", pa.float64(), metadata={"doc": "wall-clock time of the task"}),
+    pa.field("peak_rss_mb", pa.float64(),
+             metadata={"doc": "peak resident memory of the worker process after the task (MB)"}),
+    pa.field("worker", pa.string(), metadata={"doc": "where the task ran (host:pid, or a Dask worker address)"}),
+])
+
 TABLES: dict[str, pa.Schema] = {"observations.parquet": OBSERVATIONS, "actions.parquet": ACTIONS_HEAD,
                                 "candidates.parquet": CANDIDATES, "timeline.parquet": TIMELINE,
-                                "markers.parquet": MARKERS}
+                                "markers.parquet": MARKERS, "fleet.parquet": FLEET}
 
 
 # --- documents ---------------------------------------------------------------------------------

@@ -25,13 +25,15 @@ import pyarrow as pa
 
 from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
-from pipeline.io.extracted import SUMMARY, read_extracted, read_summary
+from pipeline.io.annotations import AnnotationWriter, TreeEdgeState
+from pipeline.io.extracted import SUMMARY, read_extracted, read_summary, step_times
 from pipeline.io.files import check_run_directory, file_digest, write_document, write_table
 from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
 from pipeline.io.state import has_state, load_monitor, save_monitor
-from pipeline.monitor import Event, Monitor, MonitorParams, dataset_steps
+from pipeline.monitor import Event, Monitor, MonitorParams, StepResult, dataset_steps
 from pipeline.stages.extract import run_extract
 from pipeline.stages.fit import extraction_digest
+from pipeline.transforms import CAMERA_FRAME
 
 EVENTS_FILE = C.EventsDoc.FILE
 TIMELINE_FILE = "timeline.parquet"
@@ -39,8 +41,9 @@ TREES_FILE = C.TreesDoc.FILE
 SUMMARY_FILE = C.DetectSummary.FILE
 REPORT_FILE = "report.html"
 #: what a run directory holds: detect's files, then the report's and the metrics stage's
+ANNOTATIONS_FILE = C.ANNOTATIONS_FILE
 RUN_FILES = (EVENTS_FILE, TIMELINE_FILE, TREES_FILE, SUMMARY_FILE, CANDIDATES_FILE, MODELS_DIR, REPORT_FILE,
-             "metrics.json", "plots", "monitor.json", "monitor.npz")
+             "metrics.json", "plots", "monitor.json", "monitor.npz", ANNOTATIONS_FILE)
 
 
 @dataclass(frozen=True)
@@ -110,8 +113,12 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
 def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root: Path,
                initial: Path | None = None, state: Path | None = None, force: bool = False,
                on_event: Callable[[Event], None] | None = None,
-               progress: Callable[[int], None] | None = None) -> C.DetectSummary:
-    """Replay `source` (an extraction or a log) into `out_dir`; returns the run's summary."""
+               progress: Callable[[int, int, int], None] | None = None,
+               annotations: bool = False) -> C.DetectSummary:
+    """Replay `source` (an extraction or a log) into `out_dir`; returns the run's summary.
+
+    `progress(steps done, steps in all, events so far)` is called after every step; `annotations`
+    also writes ``annotations.mcap`` (`pipeline.io.annotations`), time-aligned with the log."""
     out_dir = Path(out_dir)
     src = resolve_source(Path(source), Path(cache_root))
     ds, ex_summary = read_extracted(src.extraction)
@@ -139,25 +146,43 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     offset = 0 if monitor.last_step is None else monitor.last_step + 1 - int(ds.steps.min())
     known = len(monitor.events)
     trees: dict[int, C.TreeDoc] = {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    notes = None
+    if annotations:
+        times = dict(zip(np.asarray(ds.steps).tolist(), step_times(src.extraction).tolist()))
+        notes = AnnotationWriter(out_dir / ANNOTATIONS_FILE)
+    n_steps = len(ds.steps)
     t0 = time.perf_counter()
-    for step, actions, observations in dataset_steps(ds):
-        result = monitor.update(step + offset, actions, observations)
-        s = result.status
-        if on_event is not None:
-            for e in result.events:
-                on_event(shifted(e, -offset))
-        if s.tree_id is not None and s.tree_id not in trees:
-            trees[s.tree_id] = _tree_doc(monitor, s.tree_id, s.step, offset)
-        for name, value in (("step", s.step - offset), ("learning", s.learning), ("tree_valid", s.tree_valid),
-                            ("tree_id", -1 if s.tree_id is None else s.tree_id), ("invalid_run", s.invalid_run),
-                            ("n_models", s.n_models), ("n_training", s.n_training),
-                            ("end_effector_error_t", s.end_effector_error_t),
-                            ("end_effector_error_r", s.end_effector_error_r)):
-            rows[name].append(value)
-        rows["edges"].append([{"label": e.edge.label, "error_t": e.error_t, "error_r": e.error_r,
-                               "window_t": e.window_t, "window_r": e.window_r, "valid": e.valid} for e in s.edges])
-        if progress is not None:
-            progress(1)
+    try:
+        for done, (step, actions, observations) in enumerate(dataset_steps(ds), start=1):
+            result = monitor.update(step + offset, actions, observations)
+            s = result.status
+            if on_event is not None:
+                for e in result.events:
+                    on_event(shifted(e, -offset))
+            if notes is not None:
+                _annotate(notes, monitor, int(times[step]), step, actions, result, offset)
+            if s.tree_id is not None and s.tree_id not in trees:
+                trees[s.tree_id] = _tree_doc(monitor, s.tree_id, s.step, offset)
+            for name, value in (("step", s.step - offset), ("learning", s.learning), ("tree_valid", s.tree_valid),
+                                ("tree_id", -1 if s.tree_id is None else s.tree_id), ("invalid_run", s.invalid_run),
+                                ("n_models", s.n_models), ("n_training", s.n_training),
+                                ("end_effector_error_t", s.end_effector_error_t),
+                                ("end_effector_error_r", s.end_effector_error_r)):
+                rows[name].append(value)
+            rows["edges"].append([{"label": e.edge.label, "error_t": e.error_t, "error_r": e.error_r,
+                                   "window_t": e.window_t, "window_r": e.window_r, "valid": e.valid}
+                                  for e in s.edges])
+            if progress is not None:
+                progress(done, n_steps, len(monitor.events) - known)
+    except BaseException:
+        if notes is not None:
+            notes.abort()
+        raise
+    if notes is not None:
+        notes.close()
+    else:
+        (out_dir / ANNOTATIONS_FILE).unlink(missing_ok=True)  # not this run's
     seconds = time.perf_counter() - t0
     timeline = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.TIMELINE}, schema=C.TIMELINE)
     events = [shifted(e, -offset) for e in monitor.events[known:]]
@@ -205,6 +230,24 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     if state is not None:
         save_monitor(monitor, state)
     return summary
+
+
+def _annotate(notes: AnnotationWriter, monitor: Monitor, t_ns: int, step: int, actions: dict[str, float],
+              result: StepResult, offset: int) -> None:
+    """One step of ``annotations.mcap``: the tree's prediction of every part from the step's actions,
+    its edges' verdicts, the status and the events that changed (in this log's steps)."""
+    s = result.status
+    predicted: dict[str, np.ndarray] = {}
+    if not s.learning:
+        predicted = {p: m for p, m in monitor.current_schema().predict(actions).items() if p != CAMERA_FRAME}
+    edges = [TreeEdgeState(e.edge.label, e.edge.parent, e.edge.child, e.valid) for e in s.edges]
+    notes.step(t_ns, step, predicted, edges, {
+        "learning": s.learning, "tree_valid": s.tree_valid, "tree_id": s.tree_id, "invalid_run": s.invalid_run,
+        "end_effector": s.end_effector, "end_effector_error_t": s.end_effector_error_t,
+        "end_effector_error_r": s.end_effector_error_r, "n_models": s.n_models})
+    for e in result.events:
+        doc = C.EventDoc.model_validate(shifted(e, -offset).to_dict())
+        notes.event(t_ns, doc, describe_event(doc))
 
 
 def _tree_doc(monitor: Monitor, tree_id: int, step: int, offset: int) -> C.TreeDoc:
