@@ -18,7 +18,7 @@ from pipeline import __version__
 from pipeline.errors import ConfigError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
-from pipeline.transforms import CAMERA_FRAME, matrix_from_rotvec, pose_from_matrix, transform_to_ros
+from pipeline.transforms import CAMERA_FRAME, invert, matrix_from_rotvec, pose_from_matrix, transform_to_ros
 
 from .arms import ArmModel, validate_camera
 from .fiducials import layout
@@ -171,6 +171,7 @@ def write_step(writer: L.LogWriter, sim: Simulation, settings: RecordSettings, r
                  _joint_state(t_ns, joints, sim.joint_positions(joints).tolist()), t_ns)
     writer.write(C.TOPIC_GROUND_TRUTH, C.TYPE_TF, _tf_message(t_ns, parts, cam_from_parts), t_ns)
     writer.write(C.TOPIC_CAMERA_INFO, C.TYPE_CAMERA_INFO, camera_info(t_ns, sim.camera), t_ns)
+    writer.write(C.TOPIC_TF, C.TYPE_TF, link_transforms(sim, t_ns, static=False), t_ns)
     if settings.observe is ObserveMode.CAMERA:
         rgb = sim.render()
         writer.write(C.TOPIC_IMAGE, C.TYPE_COMPRESSED_IMAGE,
@@ -296,6 +297,28 @@ def _compressed_image(t_ns: int, rgb: np.ndarray, fmt: str, quality: int) -> dic
     return {"header": L.header(t_ns, CAMERA_FRAME), "format": fmt, "data": buf.tobytes()}
 
 
+def link_transforms(sim: Simulation, t_ns: int, *, static: bool) -> dict[str, Any]:
+    """``tf2_msgs/TFMessage`` of the arm's URDF joints, parent link -> child link, from the simulated
+    link frames (the URDF's kinematics at the measured joint states): with `static` the fixed joints
+    and ``world`` -> the root link, else the moving joints and ``world`` -> ``camera_optical`` (the
+    camera moves when a scenario bumps it)."""
+    world_from = sim.world_from_links()
+    names = sim.link_names()
+
+    def tf(parent: str, child: str, parent_from_child: np.ndarray) -> dict[str, Any]:
+        return {"header": L.header(t_ns, parent), "child_frame_id": child,
+                "transform": transform_to_ros(parent_from_child)}
+
+    if static:
+        out = [tf(C.WORLD_FRAME, names[-1], world_from[-1])]
+    else:
+        out = [tf(C.WORLD_FRAME, CAMERA_FRAME, sim.camera.world_from_cam)]
+    for j in sim.joint_tree:
+        if j.fixed == static:
+            out.append(tf(names[j.parent], names[j.child], invert(world_from[j.parent]) @ world_from[j.child]))
+    return {"transforms": out}
+
+
 # --- header: metadata and attachments --------------------------------------------------------
 def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: Scenario,
                   settings: RecordSettings, extra: dict[str, str] | None = None) -> None:
@@ -332,6 +355,9 @@ def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: 
         "schedule": [{"step": e.step, "action": e.action.value, "repeat": e.repeat, **e.fault.describe()}
                      for e in scenario.events],
     }, indent=1).encode(), "application/json")
+    # for viewers: Foxglove's 3D panel draws the URDF from /robot_description on the /tf tree
+    writer.write(C.TOPIC_ROBOT_DESCRIPTION, C.TYPE_STRING, {"data": arm.urdf_text}, sim.t_ns)
+    writer.write(C.TOPIC_TF_STATIC, C.TYPE_TF, link_transforms(sim, sim.t_ns, static=True), sim.t_ns)
     writer.flush()
 
 

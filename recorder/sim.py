@@ -76,6 +76,16 @@ def camera_bump(translation_m: tuple[float, ...], rotation_deg: tuple[float, ...
     return matrix_from_rotvec(np.radians(rotation_deg), translation_m)
 
 
+@dataclass(frozen=True)
+class JointLink:
+    """A URDF joint: the PyBullet indices of its parent and child links (-1: the base link)."""
+
+    name: str
+    parent: int
+    child: int
+    fixed: bool
+
+
 class Simulation:
     """One PyBullet world with the arm, its checker twin, the fiducials and the camera."""
 
@@ -97,6 +107,7 @@ class Simulation:
             raise InputFileError(f"PyBullet cannot load the URDF {arm.urdf_path} (check its syntax and mesh paths)") from None
         self.joint_index: dict[str, int] = {}
         self.link_index: dict[str, int] = {}
+        self.joint_tree: list[JointLink] = []  # every URDF joint, in PyBullet's (parent-first) order
         self.limits: dict[str, tuple[float, float]] = {}
         self.effort: dict[str, float] = {}
         base_name = pb.getBodyInfo(self.body, physicsClientId=c)[0].decode()
@@ -106,6 +117,7 @@ class Simulation:
             name, link = info[1].decode(), info[12].decode()
             self.joint_index[name] = i
             self.link_index[link] = i
+            self.joint_tree.append(JointLink(name, int(info[16]), i, info[2] == pb.JOINT_FIXED))
             self.limits[name] = (float(info[8]), float(info[9]))
             self.effort[name] = float(info[10]) if info[10] > 0 else 100.0
         for j in arm.commanded_joints:
@@ -284,12 +296,24 @@ class Simulation:
 
     @staticmethod
     def _world_from_link(body: int, link: int, c: int) -> np.ndarray:
+        """The URDF frame of a link (-1: the base) in the world. PyBullet gives the base's inertial
+        frame; its URDF frame is that less the inertial offset (not zero on e.g. kuka_iiwa)."""
         if link == -1:
             pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=c)
-        else:
-            state = pb.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=c)
-            pos, orn = state[4], state[5]
-        return matrix_from_pose(pos, orn)
+            inertial_pos, inertial_orn = pb.getDynamicsInfo(body, -1, physicsClientId=c)[3:5]
+            return matrix_from_pose(pos, orn) @ invert(matrix_from_pose(inertial_pos, inertial_orn))
+        state = pb.getLinkState(body, link, computeForwardKinematics=True, physicsClientId=c)
+        return matrix_from_pose(state[4], state[5])
+
+    def world_from_links(self) -> dict[int, np.ndarray]:
+        """The URDF frame of every link of the simulated arm in the world, by PyBullet link index
+        (-1: the base link)."""
+        links = [-1, *(j.child for j in self.joint_tree)]
+        return {i: self._world_from_link(self.body, i, self.client) for i in links}
+
+    def link_names(self) -> dict[int, str]:
+        """PyBullet link index -> URDF link name."""
+        return {i: name for name, i in self.link_index.items()}
 
     def _world_from_parts(self, body: int, client: int) -> list[np.ndarray]:
         out = []

@@ -20,7 +20,10 @@ from pipeline.transforms import invert, poses_from_tf, rotation_angle
 from recorder.cli import cli
 from tests.helpers import record_log
 
-TOPICS_SYNTHETIC = {C.TOPIC_COMMAND, C.TOPIC_JOINT_STATE, C.TOPIC_GROUND_TRUTH, C.TOPIC_CAMERA_INFO, C.TOPIC_OBSERVED}
+TOPICS_SYNTHETIC = {C.TOPIC_COMMAND, C.TOPIC_JOINT_STATE, C.TOPIC_GROUND_TRUTH, C.TOPIC_CAMERA_INFO, C.TOPIC_OBSERVED,
+                    C.TOPIC_TF}
+#: written once, before the first step, for viewers
+TOPICS_ONCE = {C.TOPIC_TF_STATIC, C.TOPIC_ROBOT_DESCRIPTION}
 
 
 @pytest.fixture(scope="module")
@@ -34,12 +37,16 @@ def test_log_reads_with_mcap_ros2(fast_log: Path) -> None:
     counts: dict[str, int] = {}
     stamps: dict[int, set[str]] = {}
     for m in read_ros2_messages(str(fast_log)):
+        if m.channel.topic in TOPICS_ONCE:
+            assert m.channel.topic not in counts and m.log_time_ns == 0
+            counts[m.channel.topic] = 1
+            continue
         counts[m.channel.topic] = counts.get(m.channel.topic, 0) + 1
         stamps.setdefault(m.log_time_ns, set()).add(m.channel.topic)
         if hasattr(m.ros_msg, "header"):
             assert L.ns_from_stamp(m.ros_msg.header.stamp) == m.log_time_ns
-    assert set(counts) == TOPICS_SYNTHETIC
-    assert all(n == 25 for n in counts.values())
+    assert set(counts) == TOPICS_SYNTHETIC | TOPICS_ONCE
+    assert all(n == 25 for t, n in counts.items() if t not in TOPICS_ONCE)
     # one timestamp per step, shared by every topic of that step
     assert len(stamps) == 25 and all(topics == TOPICS_SYNTHETIC for topics in stamps.values())
 
@@ -149,7 +156,8 @@ def test_killed_recording_reads_to_last_complete_chunk(tmp_path: Path) -> None:
     assert reader.header().recording()["steps"] == "5000"
     counts: dict[str, int] = {}
     for m in reader.messages():
-        counts[m.topic] = counts.get(m.topic, 0) + 1
+        if m.topic not in TOPICS_ONCE:
+            counts[m.topic] = counts.get(m.topic, 0) + 1
     assert reader.truncated
     assert set(counts) == TOPICS_SYNTHETIC
     n = set(counts.values())
