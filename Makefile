@@ -24,6 +24,7 @@ test: $(STAMP)
 	$(BIN)/ruff check pipeline recorder tests benchmarks
 	$(BIN)/mypy
 	.ci/install-browser
+	.ci/install-foxglove-check
 	$(BIN)/pytest -q
 
 test-quick: $(STAMP)
