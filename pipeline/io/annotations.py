@@ -13,7 +13,9 @@ the two files play back together. ROS 2 (CDR) messages of standard types, like t
   changes (a replacement, the recovery);
 - ``/detect/log`` (``rcl_interfaces/msg/Log``): the same in words, for Foxglove's Log panel;
 - ``/detect/status`` (``std_msgs/msg/String``): per step a JSON object (tree valid, tree id,
-  end-effector error), for the Plot panel.
+  end-effector error);
+- ``/detect/end_effector_error`` (``std_msgs/msg/Float64``): per step the tree's end-effector
+  prediction error (m, NaN where the end-effector was not seen), for the Plot panel.
 
 The file is written to a temporary name beside its place and renamed when complete.
 """
@@ -86,6 +88,8 @@ class AnnotationWriter:
                     t_ns)
         clean = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in status.items()}
         w.write(C.TOPIC_DETECT_STATUS, C.TYPE_STRING, {"data": json.dumps({"step": step, **clean})}, t_ns)
+        ee = status.get("end_effector_error_t")
+        w.write(C.TOPIC_DETECT_EE_ERROR, C.TYPE_FLOAT64, {"data": float("nan") if ee is None else float(ee)}, t_ns)
         self._steps += 1
         if self._steps % self._chunk_steps == 0:
             w.flush()

@@ -68,7 +68,9 @@ PREDICTED_FRAME_PREFIX = "predicted/"
 TOPIC_DETECT_EVENTS = "/detect/events"  # std_msgs/String: one JSON EventDoc per event change
 TOPIC_DETECT_LOG = "/detect/log"  # rcl_interfaces/Log: the same in words, for Foxglove's Log panel
 TOPIC_DETECT_MARKERS = "/detect/markers"  # visualization_msgs/MarkerArray: the tree's edges, failing ones red
-TOPIC_DETECT_STATUS = "/detect/status"  # std_msgs/String: JSON per step (tree valid, errors), for plots
+TOPIC_DETECT_STATUS = "/detect/status"  # std_msgs/String: JSON per step (tree valid, tree id, errors)
+TOPIC_DETECT_EE_ERROR = "/detect/end_effector_error"  # std_msgs/Float64 (m, NaN where unseen), for the Plot panel
+TYPE_FLOAT64 = "std_msgs/msg/Float64"
 
 #: MCAP metadata record describing the recording (string values; JSON where structured).
 METADATA_RECORDING = "recording"

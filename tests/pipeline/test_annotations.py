@@ -144,3 +144,30 @@ def test_foxglove_decodes_a_rendered_log(tmp_path: Path) -> None:
     (result,) = foxglove_check(log)
     assert result["topics"][C.TOPIC_IMAGE]["count"] == 3
     assert {t: v["count"] for t, v in result["topics"].items()} == python_counts(log)
+
+
+def layout_topics(value: object) -> set[str]:
+    """Every topic a Foxglove layout names (keys of `topics`, image/calibration/log topics, message paths)."""
+    out: set[str] = set()
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if k == "topics" and isinstance(v, dict):
+                out.update(v)
+            elif k in ("imageTopic", "calibrationTopic", "topicToRender", "topicPath", "value") and isinstance(v, str):
+                out.add(v.split(".", 1)[0])
+            else:
+                out |= layout_topics(v)
+    elif isinstance(value, list):
+        for v in value:
+            out |= layout_topics(v)
+    return out
+
+
+def test_the_foxglove_layout_names_only_topics_we_write(annotated: tuple[Path, Path]) -> None:
+    log, run = annotated
+    layout = json.loads((ROOT / "docs" / "foxglove" / "bodyschema.json").read_text())
+    assert set(layout["configById"]) >= {"3D!arm", "Image!camera", "Log!events", "Plot!error"}
+    written = set(by_topic(log)) | set(by_topic(run / C.ANNOTATIONS_FILE)) | {C.TOPIC_TARGET, C.TOPIC_IMAGE}
+    named = layout_topics(layout["configById"])
+    assert {C.TOPIC_ROBOT_DESCRIPTION, C.TOPIC_DETECT_LOG, C.TOPIC_DETECT_MARKERS} <= named
+    assert named <= written, f"the layout names topics nobody writes: {sorted(named - written)}"
