@@ -8,12 +8,14 @@ it took (the smallest N tried that gave it).
 
     python benchmarks/bench_structure.py [--seeds 20] [--arms sturm2,sturm4,sturm6,sturm7,kuka_iiwa]
                                          [--modes synthetic,camera] [--steps 200]
+                                         [--jobs N | --scheduler ADDRESS|local:N]   (one task per seed)
 """
 from __future__ import annotations
 
 import argparse
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,7 @@ from pipeline.learn.candidates import FitParams, fit_candidates
 from pipeline.learn.dataset import dataset_from_tables
 from pipeline.learn.evaluate import structure_mismatches
 from pipeline.learn.schema import schema_from_candidates
+from pipeline.stages.engine import add_engine_arguments, engine_from_arguments
 from pipeline.stages.extract import extract
 from recorder.arms import load_arm
 from recorder.babble import (
@@ -45,10 +48,45 @@ def exact_structure(ds, n: int, truth: dict, tmp: Path, theta_auto: bool) -> boo
     test = rows_all[rows_all % params.test_every == params.test_every - 1]
     train = rows_all[rows_all % params.test_every != params.test_every - 1]
     try:
-        schema = schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds, tmp)
+        schema = schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds)
     except BodySchemaError:
         return False
     return not structure_mismatches(schema, truth)
+
+
+@dataclass(frozen=True)
+class SeedJob:
+    """One log of the sweep (a task of the engine): the first prefix that gives the exact structure."""
+
+    arm: str
+    mode: str
+    seed: int
+    steps: int
+    prefixes: tuple[int, ...]
+
+
+def run_seed(job: SeedJob) -> tuple[bool, int | None, float]:
+    """(exact at the full length, the smallest prefix with the exact structure, seconds)."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        arm = load_arm(job.arm, fiducials=None, workdir=tmp)
+        scen = load_scenario("babble", arm)
+        log = tmp / f"{job.seed}.mcap"
+        synthetic = job.mode == "synthetic"
+        settings = RecordSettings(
+            steps=job.steps, seed=job.seed, observe=ObserveMode.SYNTHETIC if synthetic else ObserveMode.CAMERA,
+            noise_mm=PAPER_NOISE_MM_PER_AXIS if synthetic else 0.0,
+            noise_deg=PAPER_NOISE_DEG_PER_AXIS if synthetic else 0.0,
+            dropout=0.1 if synthetic else 0.0, teleport=True)
+        record(arm, scen, settings, log)
+        truth = L.LogReader(log).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
+        result = extract(log)
+        ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+        auto = not synthetic  # paper thresholds for paper noise; rendered frames: 3 sigma from the data
+        first = next((n for n in job.prefixes if exact_structure(ds, n, truth, tmp / f"m{job.seed}_{n}", auto)), None)
+        exact = first == job.steps or (first is not None and exact_structure(ds, job.steps, truth, tmp / "full", auto))
+    return exact, first, time.perf_counter() - t0
 
 
 def main() -> None:
@@ -57,41 +95,21 @@ def main() -> None:
     ap.add_argument("--arms", default="sturm2,sturm4,sturm6,sturm7,kuka_iiwa")
     ap.add_argument("--modes", default="synthetic,camera")
     ap.add_argument("--steps", type=int, default=200)
+    add_engine_arguments(ap)
     args = ap.parse_args()
-    prefixes = [n for n in (25, 50, 100, 150, 200, 300, 400) if n < args.steps] + [args.steps]
-    print(f"structure from scratch, {args.seeds} seeds, prefixes {prefixes} steps; synthetic = paper noise "
+    engine = engine_from_arguments(args)
+    prefixes = tuple([n for n in (25, 50, 100, 150, 200, 300, 400) if n < args.steps] + [args.steps])
+    print(f"structure from scratch, {args.seeds} seeds, prefixes {list(prefixes)} steps; synthetic = paper noise "
           f"({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS, 10 % dropout) with the paper's thresholds; "
-          "camera = rendered frames with --theta auto")
+          f"camera = rendered frames with --theta auto; on {engine.describe()}")
     print(f"{'arm':10s} {'mode':9s} {'exact':>6s} {'median steps':>13s} {'worst':>6s} {'s/seed':>7s}")
     for arm_name in args.arms.split(","):
         for mode in args.modes.split(","):
-            t0 = time.perf_counter()
-            needed: list[int] = []
-            exact = 0
-            with tempfile.TemporaryDirectory() as tmp_s:
-                tmp = Path(tmp_s)
-                arm = load_arm(arm_name, fiducials=None, workdir=tmp)
-                scen = load_scenario("babble", arm)
-                for seed in range(args.seeds):
-                    log = tmp / f"{seed}.mcap"
-                    synthetic = mode == "synthetic"
-                    settings = RecordSettings(
-                        steps=args.steps, seed=seed, observe=ObserveMode.SYNTHETIC if synthetic else ObserveMode.CAMERA,
-                        noise_mm=PAPER_NOISE_MM_PER_AXIS if synthetic else 0.0,
-                        noise_deg=PAPER_NOISE_DEG_PER_AXIS if synthetic else 0.0,
-                        dropout=0.1 if synthetic else 0.0, teleport=True)
-                    record(arm, scen, settings, log)
-                    truth = L.LogReader(log).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
-                    result = extract(log)
-                    ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
-                    auto = not synthetic  # paper thresholds for paper noise; rendered frames: 3 sigma from the data
-                    first = next((n for n in prefixes if exact_structure(ds, n, truth, tmp / f"m{seed}_{n}", auto)), None)
-                    if first == args.steps or (first is not None
-                                               and exact_structure(ds, args.steps, truth, tmp / "full", auto)):
-                        exact += 1
-                    if first is not None:
-                        needed.append(first)
-            per_seed = (time.perf_counter() - t0) / args.seeds
+            jobs = [SeedJob(arm_name, mode, seed, args.steps, prefixes) for seed in range(args.seeds)]
+            results = engine.map(run_seed, jobs)
+            exact = sum(r[0] for r in results)
+            needed = [r[1] for r in results if r[1] is not None]
+            per_seed = sum(r[2] for r in results) / args.seeds  # task time, whatever ran in parallel
             med = f"{int(np.median(needed))}" if needed else "-"
             worst = f"{max(needed)}" if needed else "-"
             print(f"{arm_name:10s} {mode:9s} {exact / args.seeds:6.0%} {med:>13s} {worst:>6s} {per_seed:7.1f}", flush=True)

@@ -12,12 +12,18 @@ False detections are counted on fault-free babble logs of 1,000 steps. `--json F
 the table (our rows beside the paper's) as a benchmark result for `pipeline report --benchmarks`.
 
     python benchmarks/table1_detect.py [--seeds 20] [--babble-seeds 5] [--arm sturm6] [--json FILE]
+                                       [--jobs N | --scheduler ADDRESS|local:N]
+
+Each log (scenario and seed) is one task: ``--scheduler local:2`` runs them on a Dask LocalCluster,
+``--scheduler tcp://HOST:8786`` on a cluster (the workers need this package installed).
 """
 from __future__ import annotations
 
 import argparse
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +35,7 @@ from pipeline.learn.dataset import dataset_from_tables
 from pipeline.learn.schema import BodySchema
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
 from pipeline.stages.detect import match_events
+from pipeline.stages.engine import add_engine_arguments, engine_from_arguments
 from pipeline.stages.extract import extract
 from pipeline.transforms import poses_from_tf
 from recorder.arms import load_arm
@@ -47,11 +54,8 @@ PAPER = {"blocked-joint": ("91.9 %", "16.50 +- 1.20", "0.45 +- 0.86", "0.65 +- 1
          "deformed-limb": ("79.0 %", "20.20 +- 1.96", "11.10 +- 0.83", "12.10 +- 1.64", "about 47 mm (1.07 x noise)")}
 
 
-CAMERA = False  # set by --mode camera
-
-
-def settings(steps: int, seed: int) -> RecordSettings:
-    if CAMERA:
+def settings(steps: int, seed: int, camera: bool) -> RecordSettings:
+    if camera:
         return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.CAMERA, teleport=True)
     return RecordSettings(steps=steps, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_MM_PER_AXIS,
                           noise_deg=PAPER_NOISE_DEG_PER_AXIS, dropout=0.1, teleport=True)
@@ -65,9 +69,42 @@ def replay(ds, params: MonitorParams, schema: BodySchema | None):  # type: ignor
     return monitor.events, np.array(ee)
 
 
-def rows_to_run(paper: MonitorParams, ours: MonitorParams, engineered: BodySchema):  # type: ignore[no-untyped-def]
-    out = [] if CAMERA else [("paper protocol", paper, engineered)]
-    return out + [("ours (scratch, spec.)", ours, None)]
+@dataclass(frozen=True)
+class SeedJob:
+    """One log of the sweep: record it, extract it, replay it for every row (a task of the engine)."""
+
+    arm: str
+    scenario: str
+    steps: int
+    seed: int
+    camera: bool
+    paper: MonitorParams
+    ours: MonitorParams
+
+
+def rows_to_run(job: SeedJob, engineered: BodySchema):  # type: ignore[no-untyped-def]
+    out = [] if job.camera else [("paper protocol", job.paper, engineered)]
+    return out + [("ours (scratch, spec.)", job.ours, None)]
+
+
+def run_seed(job: SeedJob) -> dict[str, Any]:
+    """Per row: the matched ground-truth events and end-effector errors; and the observation noise."""
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        arm = load_arm(job.arm, fiducials=None, workdir=tmp)
+        log = tmp / f"{job.scenario}-{job.seed}.mcap"
+        record(arm, load_scenario(job.scenario, arm), settings(job.steps, job.seed, job.camera), log)
+        engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
+        result = extract(log)
+        ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+        truth = result.summary.ground_truth_events or []
+        out: dict[str, Any] = {"noise_mm": observation_noise(log, ds, engineered.end_effector) * 1e3, "rows": {}}
+        for name, params, schema in rows_to_run(job, engineered):
+            events, ee = replay(ds, params, schema)
+            matched = [r.model_dump() for r in match_events(events, truth, int(ds.steps[-1])).matched] if truth else []
+            out["rows"][name] = {"events": len(events), "matched": matched, "ee": ee,
+                                 "visibility": float(ds.seen[1:].mean())}
+        return out
 
 
 def observation_noise(log: Path, ds, part: str) -> float:  # type: ignore[no-untyped-def]
@@ -99,72 +136,63 @@ def main() -> None:
                          "(its thresholds belong to its noise) is left out")
     ap.add_argument("--json", dest="json_path", type=Path, default=None,
                     help="also write the table as a benchmark result (JSON) for `pipeline report --benchmarks`")
+    add_engine_arguments(ap)
     args = ap.parse_args()
-    global CAMERA
-    CAMERA = args.mode == "camera"
+    engine = engine_from_arguments(args)
+    camera = args.mode == "camera"
     paper_params = MonitorParams()
-    ours = MonitorParams(speculate=True, d_test=args.ours_d_test, theta_auto=CAMERA, trim=0.2 if CAMERA else 0.0)
-    with tempfile.TemporaryDirectory() as tmp_s:
-        tmp = Path(tmp_s)
-        arm = load_arm(args.arm, fiducials=None, workdir=tmp)
-        healthy = tmp / "healthy.mcap"
-        record(arm, load_scenario("babble", arm), settings(3, 1000), healthy)
-        engineered = BodySchema.from_document(analytic_document(LogReader(healthy).header()), tmp)
-        mode = "rendered camera" if CAMERA else "fast mode at the paper's noise"
-        print(f"Table 1 on {args.arm}, {mode}, {args.seeds} seeds; recovery times in steps "
-              "(mean +- std); engineered start = the analytic schema from the URDF")
-        header = f"{'scenario':14s} {'row':22s} {'visibility':>10s} {'delay':>14s} {'after failure':>16s} " \
-                 f"{'after repair':>16s} {'same failure':>16s} {'EE err after rec.':>17s}"
-        print(header)
-        table: list[list[str]] = []
-        for scenario in ("blocked-joint", "deformed-limb"):
-            rows = {"paper protocol": ([], [], [], [], [], []), "ours (scratch, spec.)": ([], [], [], [], [], [])}
-            noise: list[float] = []
-            for seed in range(args.seeds):
-                log = tmp / f"{scenario}-{seed}.mcap"
-                record(arm, load_scenario(scenario, arm), settings(400, seed), log)
-                result = extract(log)
-                ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
-                truth = result.summary.ground_truth_events or []
-                noise.append(observation_noise(log, ds, engineered.end_effector) * 1e3)
-                for name, params, schema in rows_to_run(paper_params, ours, engineered):
-                    events, ee = replay(ds, params, schema)
-                    m = [r.model_dump() for r in match_events(events, truth, int(ds.steps[-1])).matched]
-                    vis, delay, fail, rep, again, err = rows[name]
-                    vis.append(float(ds.seen[1:].mean()))
-                    delay.append(m[0]["delay"])
-                    fail.append(m[0]["recovery_time"])
-                    rep.append(m[1]["recovery_time"])
-                    again.append(m[2]["recovery_time"])
-                    rec = m[0]["recovered_step"]
-                    err.append(float(np.nanmedian(ee[rec:200])) * 1e3 if rec is not None and rec < 200 else None)
-            rms = float(np.mean(noise))
-            for name, (vis, delay, fail, rep, again, err) in rows.items():
-                if not vis:
-                    continue
-                e = [x for x in err if x is not None]
-                cell = f"{fmt(err)} mm ({np.mean(e) / rms:.2f} x noise)" if e else "-"
-                print(f"{scenario:14s} {name:22s} {np.mean(vis):10.1%} {fmt(delay):>14s} {fmt(fail):>16s} "
-                      f"{fmt(rep):>16s} {fmt(again):>16s} {cell:>30s}")
-                table.append([scenario, f"{name}, {args.seeds} seeds", f"{np.mean(vis):.1%}", fmt(delay), fmt(fail),
-                              fmt(rep), fmt(again), cell])
-            print(f"{scenario:14s} our observation noise of the end-effector: {rms:.1f} mm RMS (3D)")
-            p = PAPER[scenario]
-            print(f"{scenario:14s} {'paper (Table 1)':22s} {p[0]:>10s} {'-':>14s} {p[1]:>16s} {p[2]:>16s} {p[3]:>16s} "
-                  f"{p[4]:>17s}")
-            table.append([scenario, "paper (Table 1)", p[0], "-", p[1], p[2], p[3], p[4]])
-        false = {"paper protocol": 0, "ours (scratch, spec.)": 0}
-        for seed in range(args.babble_seeds):
-            log = tmp / f"babble-{seed}.mcap"
-            record(arm, load_scenario("babble", arm), settings(1000, 500 + seed), log)
-            result = extract(log)
-            ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
-            for name, params, schema in rows_to_run(paper_params, ours, engineered):
-                events, _ = replay(ds, params, schema)
-                false[name] += len(events)
-        false_line = (f"false detections on fault-free babble ({args.babble_seeds} logs x 1,000 steps): "
-                      + ", ".join(f"{k}: {v}" for k, v in false.items()))
-        print(false_line)
+    ours = MonitorParams(speculate=True, d_test=args.ours_d_test, theta_auto=camera, trim=0.2 if camera else 0.0)
+    mode = "rendered camera" if camera else "fast mode at the paper's noise"
+    print(f"Table 1 on {args.arm}, {mode}, {args.seeds} seeds; recovery times in steps "
+          f"(mean +- std); engineered start = the analytic schema from the URDF; on {engine.describe()}")
+    jobs = [SeedJob(args.arm, scenario, 400, seed, camera, paper_params, ours)
+            for scenario in ("blocked-joint", "deformed-limb") for seed in range(args.seeds)]
+    jobs += [SeedJob(args.arm, "babble", 1000, 500 + seed, camera, paper_params, ours)
+             for seed in range(args.babble_seeds)]
+    results = engine.map(run_seed, jobs)
+    header = f"{'scenario':14s} {'row':22s} {'visibility':>10s} {'delay':>14s} {'after failure':>16s} " \
+             f"{'after repair':>16s} {'same failure':>16s} {'EE err after rec.':>17s}"
+    print(header)
+    table: list[list[str]] = []
+    for scenario in ("blocked-joint", "deformed-limb"):
+        rows: dict[str, tuple[list[Any], ...]] = {}
+        noise: list[float] = []
+        for job, res in zip(jobs, results):
+            if job.scenario != scenario:
+                continue
+            noise.append(res["noise_mm"])
+            for name, r in res["rows"].items():
+                vis, delay, fail, rep, again, err = rows.setdefault(name, ([], [], [], [], [], []))
+                m = r["matched"]
+                vis.append(r["visibility"])
+                delay.append(m[0]["delay"])
+                fail.append(m[0]["recovery_time"])
+                rep.append(m[1]["recovery_time"])
+                again.append(m[2]["recovery_time"])
+                rec = m[0]["recovered_step"]
+                ee = r["ee"]
+                err.append(float(np.nanmedian(ee[rec:200])) * 1e3 if rec is not None and rec < 200 else None)
+        rms = float(np.mean(noise))
+        for name, (vis, delay, fail, rep, again, err) in rows.items():
+            e = [x for x in err if x is not None]
+            cell = f"{fmt(err)} mm ({np.mean(e) / rms:.2f} x noise)" if e else "-"
+            print(f"{scenario:14s} {name:22s} {np.mean(vis):10.1%} {fmt(delay):>14s} {fmt(fail):>16s} "
+                  f"{fmt(rep):>16s} {fmt(again):>16s} {cell:>30s}")
+            table.append([scenario, f"{name}, {args.seeds} seeds", f"{np.mean(vis):.1%}", fmt(delay), fmt(fail),
+                          fmt(rep), fmt(again), cell])
+        print(f"{scenario:14s} our observation noise of the end-effector: {rms:.1f} mm RMS (3D)")
+        p = PAPER[scenario]
+        print(f"{scenario:14s} {'paper (Table 1)':22s} {p[0]:>10s} {'-':>14s} {p[1]:>16s} {p[2]:>16s} {p[3]:>16s} "
+              f"{p[4]:>17s}")
+        table.append([scenario, "paper (Table 1)", p[0], "-", p[1], p[2], p[3], p[4]])
+    false: dict[str, int] = {}
+    for job, res in zip(jobs, results):
+        if job.scenario == "babble":
+            for name, r in res["rows"].items():
+                false[name] = false.get(name, 0) + r["events"]
+    false_line = (f"false detections on fault-free babble ({args.babble_seeds} logs x 1,000 steps): "
+                  + ", ".join(f"{k}: {v}" for k, v in false.items()))
+    print(false_line)
     if args.json_path is not None:
         write_result(args, table, [
             f"{args.arm}, {mode}; recovery times in steps (mean +- std over seeds); engineered start = the analytic "

@@ -24,6 +24,7 @@ Errors are mean +- 2 std over all waypoints of all runs, and in brackets 2 std o
 errors (the paper's "two standard deviations of the errors obtained on 20 runs" reads either way).
 
     python benchmarks/table2_control.py [--runs 20] [--mode synthetic|camera] [--json FILE]
+                                        [--jobs N | --scheduler ADDRESS|local:N]   (one task per run)
 """
 from __future__ import annotations
 
@@ -31,8 +32,9 @@ import argparse
 import sys
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +46,7 @@ from pipeline.learn.dataset import dataset_from_tables
 from pipeline.learn.schema import BodySchema, schema_from_candidates
 from pipeline.learn.structure import NoValidTreeError
 from pipeline.monitor import Monitor, MonitorParams
+from pipeline.stages.engine import add_engine_arguments, engine_from_arguments
 from pipeline.stages.extract import extract
 from recorder.arms import load_arm
 from recorder.babble import (
@@ -81,6 +84,64 @@ def stat(errors: list[list[float]]) -> str:
     return f"{e.mean():.2f} +- {2 * e.std():.2f} [{2 * runs.std():.2f}]"
 
 
+@dataclass(frozen=True)
+class RunJob:
+    """One run of the table (a task of the engine): learn, then follow for every row."""
+
+    run: int
+    mode: str
+    learn_steps: int
+    adapt_steps: int
+    corrections: int
+    refine_to: int
+
+
+def run_one(job: RunJob) -> dict[str, Any]:
+    """Per (start, row): the waypoint errors (m) of this run; and the follows left out or stale."""
+    camera = job.mode == "camera"
+    fit_params = FitParams(theta_auto=camera)
+    monitor_params = MonitorParams()
+    refining = MonitorParams(refine_to=job.refine_to)
+    errors: dict[tuple[str, str], list[float]] = {}
+    unrecovered = {"learned": 0, "engineered": 0}
+    stale = {"learned": 0, "engineered": 0}
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        arm = load_arm("sturm4", fiducials=None, workdir=tmp)
+        (tmp / "bent.yaml").write_text(BENT_NOW)
+        healthy, bent = load_scenario("babble", arm), load_scenario(str(tmp / "bent.yaml"), arm)
+        run = job.run
+        log = tmp / f"learn-{run}.mcap"
+        record(arm, healthy, settings(job.mode, job.learn_steps, run), log)
+        ex = extract(log)
+        ds = dataset_from_tables(ex.observations, ex.actions, ex.summary.parts)
+        cs = fit_candidates(ds, fit_params)
+        learned = schema_from_candidates(cs, ds)
+        if camera:  # the paper's 150 mm / 45 deg belong to its 44 mm noise: judge by 3 sigma of ours
+            monitor_params = MonitorParams(theta_t=cs.theta_t, theta_r_deg=float(np.degrees(cs.theta_r)), trim=0.2)
+            refining = replace(monitor_params, refine_to=job.refine_to)
+        engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
+        traj = make_trajectory(arm, 30, run)
+        for start, schema in (("learned", learned), ("engineered", engineered)):
+            for key, _, kind in ROWS:
+                if start == "engineered" and key == "c+":
+                    continue
+                rs = settings(job.mode, 1, 1000 + run)
+                adaptive = kind.startswith("adaptive")
+                fs = FollowSettings(record=rs, adapt_steps=job.adapt_steps if adaptive else 0,
+                                    corrections=job.corrections if key == "c+" else 0)
+                model = Monitor(schema, params=monitor_params if key == "c" else refining) if adaptive else schema
+                try:
+                    out = follow(arm, healthy if key == "a" else bent, model, traj, fs,
+                                 tmp / f"f-{run}-{start}-{key}.mcap")
+                except NoValidTreeError:  # an arm the monitor could not repair in time is a result
+                    unrecovered[start] += 1
+                    continue
+                errors[(start, key)] = list(out.errors_m)
+                stale[start] += out.stale_steps
+    return {"errors": errors, "unrecovered": unrecovered, "stale": stale}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=20)
@@ -91,52 +152,27 @@ def main() -> None:
     ap.add_argument("--corrections", type=int, default=2, help="visual re-aiming steps per waypoint in row (c+)")
     ap.add_argument("--refine-to", type=int, default=100, help="training samples a new model grows to in (c'), (c+)")
     ap.add_argument("--json", type=Path, default=None, help="also write the table as JSON (the report's format)")
+    add_engine_arguments(ap)
     args = ap.parse_args()
     camera = args.mode == "camera"
-    fit_params = FitParams(theta_auto=camera)
-    monitor_params = MonitorParams()
-    refining = MonitorParams(refine_to=args.refine_to)
+    engine = engine_from_arguments(args)
+    t0 = time.perf_counter()
+    jobs = [RunJob(run, args.mode, args.learn_steps, args.adapt_steps, args.corrections, args.refine_to)
+            for run in range(args.runs)]
+
+    def done(k: int, _result: dict[str, Any]) -> None:
+        print(f"  run {k + 1}/{args.runs} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+
+    results = engine.map(run_one, jobs, on_done=done)
     errors: dict[tuple[str, str], list[list[float]]] = {(s, r[0]): [] for s in ("learned", "engineered") for r in ROWS}
     unrecovered = {"learned": 0, "engineered": 0}
     stale = {"learned": 0, "engineered": 0}
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp_s:
-        tmp = Path(tmp_s)
-        arm = load_arm("sturm4", fiducials=None, workdir=tmp)
-        (tmp / "bent.yaml").write_text(BENT_NOW)
-        healthy, bent = load_scenario("babble", arm), load_scenario(str(tmp / "bent.yaml"), arm)
-        for run in range(args.runs):
-            log = tmp / f"learn-{run}.mcap"
-            record(arm, healthy, settings(args.mode, args.learn_steps, run), log)
-            ex = extract(log)
-            ds = dataset_from_tables(ex.observations, ex.actions, ex.summary.parts)
-            cs = fit_candidates(ds, fit_params)
-            learned = schema_from_candidates(cs, ds)
-            if camera:  # the paper's 150 mm / 45 deg belong to its 44 mm noise: judge by 3 sigma of ours
-                monitor_params = MonitorParams(theta_t=cs.theta_t, theta_r_deg=float(np.degrees(cs.theta_r)),
-                                               trim=0.2)
-                refining = replace(monitor_params, refine_to=args.refine_to)
-            engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
-            traj = make_trajectory(arm, 30, run)
-            for start, schema in (("learned", learned), ("engineered", engineered)):
-                for key, _, kind in ROWS:
-                    if start == "engineered" and key == "c+":
-                        continue
-                    rs = settings(args.mode, 1, 1000 + run)
-                    adaptive = kind.startswith("adaptive")
-                    fs = FollowSettings(record=rs, adapt_steps=args.adapt_steps if adaptive else 0,
-                                        corrections=args.corrections if key == "c+" else 0)
-                    model = (Monitor(schema, params=monitor_params if key == "c" else refining) if adaptive
-                             else schema)
-                    try:
-                        out = follow(arm, healthy if key == "a" else bent, model, traj, fs,
-                                     tmp / f"f-{run}-{start}-{key}.mcap")
-                    except NoValidTreeError:  # an arm the monitor could not repair in time is a result
-                        unrecovered[start] += 1
-                        continue
-                    errors[(start, key)].append(out.errors_m)
-                    stale[start] += out.stale_steps
-            print(f"  run {run + 1}/{args.runs} done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+    for res in results:
+        for (start, key), e in res["errors"].items():
+            errors[(start, key)].append(e)
+        for start in unrecovered:
+            unrecovered[start] += res["unrecovered"][start]
+            stale[start] += res["stale"][start]
     mode = "rendered camera" if camera else "fast mode at the paper's noise (44 mm / 15 deg RMS)"
     title = (f"Table 2 on sturm4 (middle limb bent by 45 deg), {mode}: control error in mm, mean +- 2 std over "
              f"{args.runs} runs x 30 waypoints [2 std of the run means]; schema learned from {args.learn_steps} "

@@ -43,7 +43,8 @@ REPORT_FILE = "report.html"
 #: what a run directory holds: detect's files, then the report's and the metrics stage's
 ANNOTATIONS_FILE = C.ANNOTATIONS_FILE
 RUN_FILES = (EVENTS_FILE, TIMELINE_FILE, TREES_FILE, SUMMARY_FILE, CANDIDATES_FILE, MODELS_DIR, REPORT_FILE,
-             "metrics.json", "plots", "monitor.json", "monitor.npz", ANNOTATIONS_FILE)
+             "metrics.json", "plots", "monitor.json", "monitor.npz", ANNOTATIONS_FILE,
+             "fleet.parquet")  # a fleet of one input writes its fleet.parquet into its run directory
 
 
 @dataclass(frozen=True)

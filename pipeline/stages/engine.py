@@ -118,7 +118,7 @@ def _map_dask(engine: Engine, task: Callable[[T], R], items: Sequence[T],
             # single-threaded worker processes: the monitor's small factorisations gain nothing from
             # threads, and the GIL would serialise them anyway
             cluster = LocalCluster(n_workers=engine.local_workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=40)
+                                   dashboard_address=":0", silence_logs=40)  # any free port: no clash
             client = Client(cluster)
         else:
             try:
@@ -155,3 +155,19 @@ def worker_name() -> str:
         return str(get_worker().address)
     except (ImportError, ValueError):
         return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def add_engine_arguments(parser: Any) -> None:
+    """``--jobs N`` and ``--scheduler ADDRESS|local:N`` (exclusive) on an `argparse` parser, for the
+    benchmark scripts' seed sweeps; `engine_from_arguments` reads them back."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--jobs", type=int, default=None, help="seeds run in parallel on this machine (default 1)")
+    group.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="run one task per seed on a Dask cluster: tcp://HOST:8786, or local:N")
+
+
+def engine_from_arguments(args: Any) -> Engine:
+    try:
+        return Engine.from_options(jobs=args.jobs, scheduler=args.scheduler)
+    except ConfigError as exc:
+        raise SystemExit(f"error: {exc}") from None
