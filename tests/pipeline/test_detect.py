@@ -98,3 +98,31 @@ def test_several_logs_in_parallel(blocked_log: Path, tmp_path: Path) -> None:
     assert [s["steps"] for s in summaries] == [230, 130]
     assert (tmp_path / "r" / "blocked" / "events.json").is_file() and (tmp_path / "r" / "babble" / "events.json").is_file()
     assert "valid tree" in res.stderr  # the summary table over all logs
+
+
+def test_progress_bar_on_a_terminal(blocked_log: Path, tmp_path: Path) -> None:
+    """On a TTY, detect shows the steps replayed and the events so far (run under a real pseudo-terminal)."""
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    primary, secondary = pty.openpty()
+    cmd = [str(Path(sys.executable).parent / "pipeline"), "detect", str(blocked_log), "-o", str(tmp_path / "r"),
+           "--cache", str(tmp_path / "c"), "--no-report", *ARGS]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=secondary)
+    os.close(secondary)
+    chunks = []
+    while True:
+        try:
+            data = os.read(primary, 65536)
+        except OSError:  # the terminal closed: the command exited
+            break
+        if not data:
+            break
+        chunks.append(data)
+    assert proc.wait(timeout=300) == 0
+    os.close(primary)
+    screen = b"".join(chunks).decode(errors="replace")
+    assert "replaying blocked.mcap" in screen and "100%" in screen
+    assert "0 event(s)" in screen and "1 event(s)" in screen  # the count goes up when the block is detected
