@@ -104,7 +104,7 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
             return Path("reports") / name
         return out_dir / name if len(sources) > 1 else out_dir
 
-    if len(sources) == 1 and not engine.parallel:
+    if len(sources) == 1 and engine.kind != "dask":  # one log here: errors stop it, a progress bar shows it
         source = sources[0]
         bar = ReplayBar(f"replaying {source.name}")
         try:

@@ -4,8 +4,8 @@ single-threaded worker processes started for the run).
 
 A task is a picklable callable applied to one item; results come back in the items' order, whatever
 the order they finished in. Tasks should not raise for bad input (`pipeline.stages.fleet` turns a bad
-log into a row of its own); an exception that escapes one is re-raised here, after the others were
-left to finish. Dask workers need only this package installed (and the input files reachable under
+log into a row of its own): an exception that escapes a task (a bug, a worker that died) is
+re-raised here and ends the map. Dask workers need only this package installed (and the input files reachable under
 the same paths): the task functions are imported on the worker by name, never shipped as code.
 """
 from __future__ import annotations
