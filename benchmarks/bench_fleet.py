@@ -9,10 +9,12 @@ whether a task's memory grows with the log's length, a second, fresh cluster run
 logs of `--long-steps` steps and its workers' peaks are printed beside the short logs'.
 
     python benchmarks/bench_fleet.py [--logs 40] [--steps 200] [--long-logs 2] [--long-steps 2000] [--json FILE]
+                                     [--keep-logs DIR]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -44,9 +46,11 @@ def record_one(job: tuple[str, str, int, int, str]) -> str:
 
 def record_logs(directory: Path, arm: str, n: int, steps: int, seed0: int) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
-    jobs = [(arm, "blocked-joint" if k % 2 else "babble", steps, seed0 + k, str(directory / f"log{k:03d}.mcap"))
-            for k in range(n)]
-    return [Path(p) for p in Engine.from_options(jobs=2).map(record_one, jobs)]
+    jobs = [(arm, "blocked-joint" if k % 2 else "babble", steps, seed0 + k,
+             str(directory / f"{arm}-{steps}-{seed0 + k:04d}.mcap")) for k in range(n)]
+    missing = [j for j in jobs if not Path(j[4]).is_file()]
+    Engine.from_options(jobs=2).map(record_one, missing)
+    return [Path(j[4]) for j in jobs]
 
 
 def detect(logs: list[Path], out: Path, engine: list[str]) -> tuple[float, list[dict]]:
@@ -59,6 +63,11 @@ def detect(logs: list[Path], out: Path, engine: list[str]) -> tuple[float, list[
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd[:3])} ... {' '.join(engine)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return seconds, pq.read_table(out / "fleet.parquet").to_pylist()
+
+
+def concurrency(rows: list[dict], wall_s: float) -> float:
+    """Task-seconds per wall-clock second: how many tasks were in flight on average."""
+    return sum(r["seconds"] for r in rows) / wall_s
 
 
 def per_worker(rows: list[dict]) -> dict[str, float]:
@@ -77,30 +86,38 @@ def main() -> None:
     ap.add_argument("--long-logs", type=int, default=2, help="logs of the memory check (0: skip it)")
     ap.add_argument("--long-steps", type=int, default=2000)
     ap.add_argument("--json", dest="json_path", type=Path, default=None)
+    ap.add_argument("--keep-logs", type=Path, default=None,
+                    help="record the logs into this directory, reusing those already there (same settings)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
         t0 = time.perf_counter()
-        logs = record_logs(tmp / "logs", args.arm, args.logs, args.steps, 0)
+        logs = record_logs(args.keep_logs or tmp / "logs", args.arm, args.logs, args.steps, 0)
         print(f"recorded {len(logs)} logs of {args.steps} steps ({args.arm}, fast mode, teleport) in "
               f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)
+        load_before = os.getloadavg()[0]
         serial_s, serial_rows = detect(logs, tmp / "jobs1", ["--jobs", "1"])
         dask_s, dask_rows = detect(logs, tmp / "dask", ["--scheduler", f"local:{args.workers}"])
+        load_after = os.getloadavg()[0]
         same = [(a["detected_steps"], a["status"]) for a in serial_rows] == [(b["detected_steps"], b["status"])
                                                                                for b in dask_rows]
         short_mem = per_worker(dask_rows)
         long_mem: dict[str, float] = {}
         if args.long_logs:
-            long_logs = record_logs(tmp / "long", args.arm, args.long_logs, args.long_steps, 1000)
+            long_logs = record_logs((args.keep_logs or tmp) / "long", args.arm, args.long_logs, args.long_steps, 1000)
             _, long_rows = detect(long_logs, tmp / "dask-long", ["--scheduler", f"local:{args.workers}"])
             long_mem = per_worker(long_rows)
     speedup = serial_s / dask_s
     steps = sum(r["steps"] or 0 for r in serial_rows)
     print(f"{args.logs} logs x {args.steps} steps ({args.arm}), extract + detect per log, one process vs "
           f"a LocalCluster of {args.workers} workers, same run:")
-    print(f"  --jobs 1              {serial_s:7.1f} s  ({steps / serial_s:6.0f} steps/s)")
+    print(f"  --jobs 1              {serial_s:7.1f} s  ({steps / serial_s:6.0f} steps/s)  "
+          f"tasks in flight {concurrency(serial_rows, serial_s):.2f}")
     print(f"  --scheduler local:{args.workers}   {dask_s:7.1f} s  ({steps / dask_s:6.0f} steps/s)  "
-          f"speed-up {speedup:.2f}x (cluster start-up included)")
+          f"tasks in flight {concurrency(dask_rows, dask_s):.2f}  speed-up {speedup:.2f}x (cluster start-up "
+          "included)")
+    print(f"  1-minute load average of the machine ({os.cpu_count()} cores) before and after: {load_before:.1f}, "
+          f"{load_after:.1f} (other processes share the cores: the speed-up is bounded by the cores left)")
     print(f"  same detections in both: {same}")
     print(f"  peak memory per worker, {args.steps}-step logs: "
           + ", ".join(f"{mb:.0f} MB" for mb in short_mem.values())
@@ -114,7 +131,10 @@ def main() -> None:
                 [f"--scheduler local:{args.workers}", round(dask_s, 1), round(steps / dask_s), round(speedup, 2),
                  round(max(short_mem.values()))]]
         notes = [f"{args.logs} fast-mode logs of {args.steps} steps ({args.arm}), extraction and detection per log; "
-                 "wall-clock of the whole command, cluster start-up included", f"same detections: {same}"]
+                 "wall-clock of the whole command, cluster start-up included", f"same detections: {same}",
+                 f"tasks in flight: {concurrency(serial_rows, serial_s):.2f} (--jobs 1), "
+                 f"{concurrency(dask_rows, dask_s):.2f} (Dask)",
+                 f"load average before and after: {load_before:.1f}, {load_after:.1f} on {os.cpu_count()} cores"]
         if long_mem:
             notes.append(f"peak memory per worker on {args.long_steps}-step logs: "
                          + ", ".join(f"{mb:.0f} MB" for mb in long_mem.values()))
