@@ -33,5 +33,13 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_recorder.py
 	$(BIN)/python benchmarks/bench_extract.py
 
+# docs: regenerate the generated pages (file contracts, CLI reference, results page from docs/results/*.json)
+.PHONY: docs
+docs: $(STAMP)
+	$(BIN)/python -c "from pipeline.io.contracts import contracts_markdown; print(contracts_markdown(), end='')" > docs/reference/contracts.md.tmp
+	mv docs/reference/contracts.md.tmp docs/reference/contracts.md
+	$(BIN)/python docs/make_cli_reference.py
+	$(BIN)/python benchmarks/make_results_page.py
+
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -45,7 +45,7 @@ def exact_structure(ds, n: int, truth: dict, tmp: Path, theta_auto: bool) -> boo
     test = rows_all[rows_all % params.test_every == params.test_every - 1]
     train = rows_all[rows_all % params.test_every != params.test_every - 1]
     try:
-        schema = schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds, tmp)
+        schema = schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds)
     except BodySchemaError:
         return False
     return not structure_mismatches(schema, truth)

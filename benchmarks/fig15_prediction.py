@@ -53,7 +53,7 @@ N_TEST = 15
 
 
 def schema_from(ds, params: FitParams, train: np.ndarray, test: np.ndarray, tmp: Path) -> BodySchema:  # type: ignore[no-untyped-def]
-    return schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds, tmp)
+    return schema_from_candidates(fit_candidates(ds, params, rows=(train, test)), ds)
 
 
 def main() -> None:
