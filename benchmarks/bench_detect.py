@@ -6,7 +6,7 @@ The baseline, in the same process, is what the monitor avoids: refitting everyth
 (all candidate local models on the latest |D_train| steps, then the spanning tree), timed on
 `--baseline-steps` steps and reported per step.
 
-    python benchmarks/bench_detect.py [--steps 400] [--baseline-steps 20]
+    python benchmarks/bench_detect.py [--steps 400] [--baseline-steps 20] [--json FILE]
 """
 from __future__ import annotations
 
@@ -41,6 +41,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--baseline-steps", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as a benchmark result (JSON)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
@@ -56,6 +57,7 @@ def main() -> None:
         steps = list(dataset_steps(ds))
         params = MonitorParams()
         rates = {}
+        rows = []
         for name, make in (("from scratch", lambda: Monitor(params=params, parts=list(ds.parts))),
                            ("from the engineered schema", lambda: Monitor(engineered, params=params))):
             monitor = make()
@@ -64,6 +66,8 @@ def main() -> None:
                 monitor.update(step, actions, obs)
             seconds = time.perf_counter() - t0
             rates[name] = len(steps) / seconds
+            rows.append([f"monitor, {name}", f"{rates[name]:.0f}", f"{seconds:.2f}", len(monitor.events),
+                         monitor.n_models])
             print(f"monitor, {name}: {len(steps)} steps in {seconds:.2f} s = {rates[name]:.0f} steps/s, "
                   f"{len(monitor.events)} event(s), {monitor.n_models} models held")
         fit = FitParams(theta_t=params.theta_t, theta_r_deg=params.theta_r_deg)
@@ -83,6 +87,21 @@ def main() -> None:
               f"({per_step:.2f} s per step, timed on {args.baseline_steps} steps)")
         for name, rate in rates.items():
             print(f"  monitor {name} is {rate * per_step:.0f}x faster than the baseline")
+    if args.json:
+        import os
+
+        from pipeline.io.benchmarks import write_benchmark
+
+        rows = [[*r, f"{rates[r[0].removeprefix('monitor, ')] * per_step:.0f}x"] for r in rows]
+        rows.append(["baseline: refit every candidate and the tree every step", f"{1 / per_step:.1f}",
+                     f"{per_step:.2f} per step", "", "", "1x"])
+        write_benchmark(
+            args.json, name="bench_detect", title="Speed of the monitor: replay with detection and adaptation",
+            script="benchmarks/bench_detect.py",
+            columns=["replay", "steps/s", "seconds", "events", "models held", "faster than the baseline"], rows=rows,
+            notes=[f"a {args.steps}-step sturm6 blocked-joint log, fast mode at the paper's noise, one process; the "
+                   f"baseline timed on {args.baseline_steps} steps in the same process",
+                   f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"])
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ simulated motion, and the per-part marker visibility of the rendered log (plain 
 detection; the paper: markers visible 86.8 % of the time in its blocked-joint runs, Table 1: 91.9 % and
 79.0 %).
 
-    python benchmarks/bench_recorder.py [--arm sturm6] [--steps 100]
+    python benchmarks/bench_recorder.py [--arm sturm6] [--steps 100] [--json FILE]
 """
 from __future__ import annotations
 
@@ -34,6 +34,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--arm", default="sturm6")
     ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as a benchmark result (JSON)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
@@ -50,6 +51,24 @@ def main() -> None:
           "   [paper, Table 1: 91.9 % / 79.0 %]")
     for part, rate in vis.rate.items():
         print(f"    {part:12s} {rate:6.1%}")
+    if args.json:
+        import os
+
+        from pipeline.io.benchmarks import write_benchmark
+
+        parts = ", ".join(f"{part} {rate:.1%}" for part, rate in vis.rate.items())
+        write_benchmark(
+            args.json, name="bench_recorder", title=f"Recorder throughput and marker visibility ({args.arm})",
+            script="benchmarks/bench_recorder.py", columns=["what", "figure"],
+            rows=[["rendered steps (camera, PNG, driven)", f"{rendered:.1f} steps/s, {size_kb:.1f} kB per step"],
+                  ["fast mode (synthetic, driven)", f"{fast_drive:.1f} steps/s ({fast_drive / rendered:.1f}x rendered)"],
+                  ["fast mode (synthetic, --motion teleport)",
+                   f"{fast_teleport:.1f} steps/s ({fast_teleport / rendered:.1f}x rendered)"],
+                  [f"marker visibility (plain OpenCV ArUco defaults), {vis.frames} frames",
+                   f"{vis.mean_rate:.1%} of part-frames ({parts})"]],
+            notes=[f"{args.steps} steps per run, one process; load average during the run: {os.getloadavg()[0]:.1f} "
+                   f"on {os.cpu_count()} cores",
+                   "the paper: markers visible 86.8 % of the time in its blocked-joint runs; Table 1: 91.9 % and 79.0 %"])
 
 
 if __name__ == "__main__":

@@ -140,12 +140,12 @@ def cli_reference() -> str:
     for prog, group in programs:
         ctx = click.Context(group, info_name=prog)
         commands = _commands(group, ctx)
-        contexts.append((prog, group, ctx, commands))
+        contexts.append((prog, group, commands))
         for name, cmd, sub in commands:
             out.append(f"| [`{prog} {name}`](#{prog}-{name}) | {_params_block(cmd, sub)} | "
                        f"{'yes' if _has(cmd, sub, '--force') else ''} | {'yes' if _has(cmd, sub, '--json') else ''} |")
     out.append("")
-    for prog, group, ctx, commands in contexts:
+    for prog, group, commands in contexts:
         out += [f"## `{prog}`", "", _prose(group.help), "", "```",
                 f"{prog} [--version] [--help] COMMAND [ARGS]...", "```", ""]
         for name, cmd, sub in commands:
