@@ -40,9 +40,12 @@ Both programs follow the same rules (`pipeline/cli/common.py` defines the shared
 - **`--force`.** A pipeline stage that writes a directory (`extract`, `import-measurements`, `fit`,
   `detect`) replaces outputs made from the *same* input without asking (they are derived data),
   replaces outputs made from *another* input only with `--force`, and never writes into a directory
-  that holds files it did not make. The recorder's outputs are logs and trajectories, never derived
-  data: an existing file is replaced only with `--force`. Every file is written under a temporary
-  name and renamed, so an interrupted command leaves the old output or the new one, never half of one.
+  that holds files it did not make. The commands without `--force` (`select`, `analytic`, `metrics`,
+  `report`, `benchmark-skipped`) write the files they name and replace what was there. Pipeline
+  outputs are written under a temporary name and renamed, so an interrupted command leaves the old
+  output or the new one, never half of one. The recorder's outputs are logs and trajectories, never
+  derived data: an existing file is replaced only with `--force`. It writes a log in place, chunk by
+  chunk, so a killed recording stays readable up to its last complete chunk.
 - **`--json`** prints the command's result as JSON on stdout; the human-readable summary and the
   progress bar go to stderr, so `pipeline fit ... --json | jq .n_valid` works.
 
