@@ -100,7 +100,10 @@ def results_page(directory: Path = RESULTS) -> str:
     from pipeline.io.benchmarks import read_benchmarks
     from pipeline.report.benchmarks import PAPER
 
-    results = read_benchmarks(Path(directory))
+    # the paper's experiments first, in the paper's order, then the others by file name
+    order = {name: k for k, name in enumerate(FULL_RUN)}
+    results = sorted(read_benchmarks(Path(directory)),
+                     key=lambda r: (order.get(_paper_key(r[1].name) or "", len(order)), r[0].name))
     out = [INTRO.rstrip("\n"), ""]
     if results:
         out += ["| result | command | file |", "|---|---|---|"]
