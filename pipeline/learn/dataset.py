@@ -6,6 +6,7 @@ the identity at every step (`CAMERA`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -26,6 +27,9 @@ class Dataset:
     parts: tuple[str, ...]  # camera first, then the log's part order
     poses: np.ndarray  # (P, n, 4, 4), NaN where unseen
     seen: np.ndarray  # (P, n) bool
+    #: (P, n, 2) 1-sigma uncertainty of each observation, position (m) and orientation (rad); NaN where
+    #: unknown (the camera's own "observation" is exact: 0); None: unknown everywhere
+    sigma: np.ndarray | None = None
 
     def part_index(self, name: str) -> int:
         return self.parts.index(name)
@@ -76,7 +80,13 @@ def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: l
         raise BodySchemaError(f"{source}: a body part is observed twice at one step (repeated rows)")
     poses[pidx, r] = mats
     seen[pidx, r] = True
-    return Dataset(steps, joints, values, parts, poses, seen)
+    sigma = None
+    if "sigma_t_m" in obs.columns and "sigma_r_rad" in obs.columns:
+        sigma = np.full((len(parts), n, 2), np.nan)
+        sigma[0] = 0.0
+        sigma[pidx, r, 0] = obs["sigma_t_m"].to_numpy(np.float64)
+        sigma[pidx, r, 1] = obs["sigma_r_rad"].to_numpy(np.float64)
+    return Dataset(steps, joints, values, parts, poses, seen, sigma)
 
 
 def joint_ranges(ds: Dataset) -> dict[str, tuple[float, float]]:
@@ -88,7 +98,8 @@ def first_steps(ds: Dataset, n: int) -> Dataset:
     """The dataset restricted to its first `n` steps."""
     if n < 1:
         raise ConfigError(f"first_steps must be at least 1, got {n}")
-    return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n])
+    return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n],
+                   None if ds.sigma is None else ds.sigma[:, :n])
 
 
 def split_steps(n: int, test_every: int) -> np.ndarray:
@@ -96,14 +107,18 @@ def split_steps(n: int, test_every: int) -> np.ndarray:
     return (np.arange(n) % test_every) == test_every - 1
 
 
-def pair_vectors(ds: Dataset, pairs: list[tuple[int, int]], rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Z_a->b = Y_a^-1 Y_b as 12-vectors ``(m, len(rows), 12)`` and where both were seen ``(m, len(rows))``."""
-    a = np.array([p[0] for p in pairs])
-    b = np.array([p[1] for p in pairs])
+def pair_transforms(ds: Dataset, pairs: Any, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Z_a->b = Y_a^-1 Y_b ``(m, len(rows), 4, 4)`` of the pairs of part indices (identity where not
+    both seen) and where both were seen ``(m, len(rows))``."""
+    pa_ = np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+    a, b = pa_[:, 0], pa_[:, 1]
     mask = ds.seen[a][:, rows] & ds.seen[b][:, rows]
     ya = np.where(mask[..., None, None], ds.poses[a][:, rows], np.eye(4))
     yb = np.where(mask[..., None, None], ds.poses[b][:, rows], np.eye(4))
-    z = invert(ya) @ yb
+    return invert(ya) @ yb, mask
+
+
+def pair_vectors(ds: Dataset, pairs: Any, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Z_a->b = Y_a^-1 Y_b as 12-vectors ``(m, len(rows), 12)`` and where both were seen ``(m, len(rows))``."""
+    z, mask = pair_transforms(ds, pairs, rows)
     return vector_from_transform(z), mask
-
-
