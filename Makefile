@@ -30,13 +30,22 @@ test: $(STAMP)
 test-quick: $(STAMP)
 	$(BIN)/pytest -q -m "not sim and not slow and not fuzz"
 
-# the long fuzz run (20,000 damaged logs; its last figures are in docs/reference/logs.md)
+# the long fuzz run (20,000 damaged logs; its figures go to the results page, docs/results.md)
 fuzz: $(STAMP)
-	$(BIN)/python -m tests.pipeline.io.fuzz --mutants 20000
+	$(BIN)/python -m tests.pipeline.io.fuzz --mutants 20000 --json docs/results/fuzz.json
+	$(BIN)/python benchmarks/make_results_page.py
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_recorder.py
 	$(BIN)/python benchmarks/bench_extract.py
+
+# docs: regenerate the generated pages (file contracts, CLI reference, results page from docs/results/*.json)
+.PHONY: docs
+docs: $(STAMP)
+	$(BIN)/python -c "from pipeline.io.contracts import contracts_markdown; print(contracts_markdown(), end='')" > docs/reference/contracts.md.tmp
+	mv docs/reference/contracts.md.tmp docs/reference/contracts.md
+	$(BIN)/python docs/make_cli_reference.py
+	$(BIN)/python benchmarks/make_results_page.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

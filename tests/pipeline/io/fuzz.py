@@ -482,9 +482,20 @@ def main(argv: list[str] | None = None) -> int:
     print("  commonest clean errors: " + "; ".join(f"{v}x {k}" for k, v in errors.most_common(5)))
     for o in report.failures()[:20]:
         print(f"  FAILURE {o.kind} {o.log} #{o.index} ({o.ops}): {o.detail[-400:]}")
-    if args.json is not None:
-        args.json.write_text(json.dumps({"figures": figures, "seconds": seconds, "seed": args.seed,
-                                         "failures": [o.__dict__ for o in report.failures()]}, indent=1))
+    if args.json is not None:  # a benchmark result (docs/results/fuzz.json for the results page)
+        from pipeline.io.benchmarks import write_benchmark
+
+        failures = report.failures()
+        write_benchmark(
+            args.json, name="fuzz", title="Mutation fuzzer: damaged logs through `pipeline extract`",
+            script="-m tests.pipeline.io.fuzz", columns=["outcome", "mutants"],
+            rows=[[k, v] for k, v in figures.items()],
+            notes=[f"{len(plan)} mutants of {', '.join(originals)} (seed {args.seed}) in {seconds:.0f} s on "
+                   f"{args.jobs} process(es); a failure is a traceback, a hang, a memory blow-up or a success "
+                   "whose tables differ from the original's without a damage count",
+                   "by first operation: " + ", ".join(f"{k} {v}" for k, v in sorted(by_op.items())),
+                   *[f"failure: {o.kind} {o.log} #{o.index} ({o.ops}): {o.detail[-200:]}" for o in failures[:10]]],
+            figures={"mutants": len(plan), "failures": len(failures), "seconds": round(seconds, 1)})
     return 1 if report.failures() else 0
 
 
