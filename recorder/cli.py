@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -58,6 +59,9 @@ def scenarios_command() -> None:
 @click.option("--motion", type=click.Choice(["drive", "teleport"]), default="drive", show_default=True,
               help="drive: position control to each target; teleport: place the joints there, then settle (fast).")
 @click.option("--image-format", type=click.Choice(["png", "jpeg"]), default="png", show_default=True)
+@click.option("--chunk-steps", type=click.IntRange(min=1), default=10, show_default=True,
+              help="Close an MCAP chunk every this many steps: what a recording killed mid-way keeps, and how far "
+                   "a reader following the log (`pipeline detect --follow`) lags behind.")
 @click.option("--width", type=int, default=None, help="Override the camera image width (pixels).")
 @click.option("--height", type=int, default=None, help="Override the camera image height (pixels).")
 @click.option("--camera-eye", type=float, nargs=3, default=None, help="Override the camera position X Y Z (m).")
@@ -67,10 +71,12 @@ def scenarios_command() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the recording summary as JSON on stdout.")
 def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, seed: int, observe: str,
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
-                   motion: str, image_format: str, width: int | None, height: int | None, camera_eye: tuple[float, ...] | None,
-                   camera_target: tuple[float, ...] | None, output: Path, force: bool, as_json: bool) -> None:
+                   motion: str, image_format: str, chunk_steps: int, width: int | None, height: int | None,
+                   camera_eye: tuple[float, ...] | None, camera_target: tuple[float, ...] | None, output: Path,
+                   force: bool, as_json: bool) -> None:
     _check_output(output, force)
-    settings = _settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion)
+    settings = replace(_settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion),
+                       chunk_steps=chunk_steps)
     _warn_noise_free(settings, noise_preset)
     with work_directory("recorder-arm-") as tmp_dir:
         model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir)

@@ -62,6 +62,11 @@ D = defaults_from(MonitorParams)
 @click.option("--annotations", is_flag=True,
               help="Also write annotations.mcap into each output directory: the learned tree's predicted parts "
                    "(/tf, predicted/<part>), the events and markers on failing edges, for Foxglove.")
+@click.option("--follow", is_flag=True,
+              help="Watch a log while it is written: read its chunks as they are completed, print each event when "
+                   "it happens (a JSON line each with --json), and stop when the log is finished.")
+@click.option("--idle-timeout", type=FiniteFloat(non_negative=True), default=30.0, show_default=True,
+              help="With --follow: stop when the log has not grown for this many seconds.")
 @click.option("--fail-on-detection", is_flag=True, help="Exit 1 when any change was detected.")
 @click.option("--report/--no-report", default=True, show_default=True,
               help="Write report.html into the output directory (`pipeline report` makes it separately).")
@@ -73,7 +78,8 @@ D = defaults_from(MonitorParams)
 def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path | None, initial: Path | None,
                    state: Path | None, d_train: int, d_test: int, theta: str, theta_t: float, theta_r_deg: float,
                    learn_steps: int, speculate: bool, trim: float, cache_root: Path, jobs: int | None,
-                   scheduler: str | None, annotations: bool, fail_on_detection: bool, report: bool,
+                   scheduler: str | None, annotations: bool, follow: bool, idle_timeout: float,
+                   fail_on_detection: bool, report: bool,
                    params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
     from pipeline.errors import ConfigError
     from pipeline.stages.detect import run_detect
@@ -106,6 +112,13 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
             return Path("reports") / name
         return out_dir / name if len(sources) > 1 else out_dir
 
+    if follow:
+        if len(sources) != 1 or jobs is not None or scheduler is not None or state is not None or annotations:
+            raise click.UsageError("--follow watches one log as it is written: give one input, without --jobs, "
+                                   "--scheduler, --state or --annotations")
+        _follow(sources[0], target(sources[0]), params, cache_root=cache_root, initial=initial, force=force,
+                idle_timeout=idle_timeout, report=report, as_json=as_json, fail_on_detection=fail_on_detection)
+        return
     if len(sources) == 1 and engine.kind != "dask":  # one log here: errors stop it, a progress bar shows it
         source = sources[0]
         bar = ReplayBar(f"replaying {source.name}")
@@ -149,6 +162,44 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
         emit_json([o.summary.model_dump(mode="json") if o.summary is not None
                    else {"input": str(o.source), "status": "failed", "error": o.error} for o in outcomes])
     if failed or (fail_on_detection and any(o.summary.n_events for o in outcomes if o.summary is not None)):
+        sys.exit(1)
+
+
+def _follow(source: Path, out: Path, params: MonitorParams, *, cache_root: Path, initial: Path | None, force: bool,
+            idle_timeout: float, report: bool, as_json: bool, fail_on_detection: bool) -> None:
+    import json
+
+    from pipeline.io.contracts import EventDoc
+    from pipeline.stages.detect import describe_event
+    from pipeline.stages.follow import LiveEvent, run_follow
+
+    if source.is_dir():
+        raise click.BadParameter(f"{source} is a directory; --follow reads an MCAP log as it is written",
+                                 param_hint="SOURCES")
+
+    def said(ev: LiveEvent) -> None:
+        doc = EventDoc.model_validate(ev.event.to_dict())
+        if as_json:
+            click.echo(json.dumps({"step": ev.step, "seconds": round(ev.seconds, 3),
+                                   "event": doc.model_dump(mode="json")}), nl=True)
+        else:
+            click.echo(f"step {ev.step} ({ev.seconds:.1f} s): {describe_event(doc)}")
+        sys.stdout.flush()
+
+    click.echo(f"following {source} (stops when the log is finished, or idle for {idle_timeout:g} s)", err=True)
+    result = run_follow(source, out, params, cache_root=cache_root, initial=initial, force=force,
+                        idle_timeout_s=idle_timeout, on_event=said)
+    if not result.finished:
+        click.echo(f"pipeline: warning: {source} was not finished: it did not grow for {idle_timeout:g} s; "
+                   f"{result.steps_live} steps were read", err=True)
+    if report:
+        from pipeline.stages.report import write_report
+
+        write_report(out, out / "report.html")
+    _print_run(result.summary, out, report, False)
+    if as_json:
+        click.echo(json.dumps({"summary": result.summary.model_dump(mode="json")}))
+    if fail_on_detection and result.summary.n_events:
         sys.exit(1)
 
 

@@ -116,9 +116,10 @@ class LogWriter:
                                    data=schema[1](message))
 
     def flush(self) -> None:
-        """Close the current chunk and push it to the file."""
+        """Close the current chunk and push it to the file (where a reader following the log sees it)."""
         with self._writing():
             self._mcap.flush()
+            self._stream.flush()
 
     def close(self) -> None:
         if not self._closed:
@@ -172,6 +173,32 @@ class LogDamage:
     def note(self, reason: str) -> None:
         if len(self.reasons) < 20:
             self.reasons.append(reason)
+
+
+def decoder_for(path: Path, factory: DecoderFactory, channel: R.ChannelRecord,
+                schema: R.SchemaRecord | None) -> Callable[[bytes], Any]:
+    """The decoder of a channel's messages (ours for the contract's standard types, else mcap_ros2's);
+    a definition that does not parse is a `LogFormatError` naming the log `path`."""
+    if schema is None:
+        raise LogFormatError(f"{path}: topic {channel.topic} names schema {channel.schema_id}, which the log "
+                             "does not hold (a damaged file?)")
+    if channel.message_encoding == "cdr" and schema.encoding == SchemaEncoding.ROS2:
+        fast = cdr.decoder_for(schema.name, schema.data)
+        if fast is not None:
+            return fast
+    try:
+        with redirect_stderr(io.StringIO()):  # its parser prints its complaint before raising
+            decode = factory.decoder_for(channel.message_encoding,
+                                         Schema(id=schema.id, name=schema.name, encoding=schema.encoding,
+                                                data=schema.data))
+    except Exception as exc:  # mcap_ros2's message-definition parser raises NameError, InvalidResourceName, ...
+        raise LogFormatError(f"{path}: the message definition of topic {channel.topic} "
+                             f"({schema.name[:60]}) does not parse ({type(exc).__name__}: "
+                             f"{str(exc).splitlines()[0][:80] if str(exc) else ''})") from None
+    if decode is None:
+        raise LogFormatError(f"{path}: cannot decode topic {channel.topic} "
+                             f"(encoding {channel.message_encoding!r}, schema {schema.name!r})")
+    return cast(Callable[[bytes], Any], decode)
 
 
 class LogReader:
@@ -307,26 +334,7 @@ class LogReader:
 
     def _decoder(self, factory: DecoderFactory, channel: R.ChannelRecord,
                  schema: R.SchemaRecord | None) -> Callable[[bytes], Any]:
-        if schema is None:
-            raise LogFormatError(f"{self.path}: topic {channel.topic} names schema {channel.schema_id}, which the log "
-                                 "does not hold (a damaged file?)")
-        if channel.message_encoding == "cdr" and schema.encoding == SchemaEncoding.ROS2:
-            fast = cdr.decoder_for(schema.name, schema.data)
-            if fast is not None:
-                return fast
-        try:
-            with redirect_stderr(io.StringIO()):  # its parser prints its complaint before raising
-                decode = factory.decoder_for(channel.message_encoding,
-                                             Schema(id=schema.id, name=schema.name, encoding=schema.encoding,
-                                                    data=schema.data))
-        except Exception as exc:  # mcap_ros2's message-definition parser raises NameError, InvalidResourceName, ...
-            raise LogFormatError(f"{self.path}: the message definition of topic {channel.topic} "
-                                 f"({schema.name[:60]}) does not parse ({type(exc).__name__}: "
-                                 f"{str(exc).splitlines()[0][:80] if str(exc) else ''})") from None
-        if decode is None:
-            raise LogFormatError(f"{self.path}: cannot decode topic {channel.topic} "
-                                 f"(encoding {channel.message_encoding!r}, schema {schema.name!r})")
-        return cast(Callable[[bytes], Any], decode)
+        return decoder_for(self.path, factory, channel, schema)
 
     def topics(self) -> dict[str, tuple[str, int]]:
         """Topic -> (type, message count): from the summary section where it is consistent, else by

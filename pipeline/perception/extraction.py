@@ -240,10 +240,23 @@ class _MarkerRows:
         return pa.table({f.name: pa.array(self.rows[f.name], type=f.type) for f in C.MARKERS}, schema=C.MARKERS)
 
 
+@dataclass(frozen=True)
+class StepSeen:
+    """One step as the extraction pairs it: the command's joint values and the parts' poses seen
+    (camera from part, translation and quaternion xyzw)."""
+
+    step: int
+    t_ns: int
+    actions: dict[str, float]
+    poses: dict[str, tuple[tuple[float, ...], tuple[float, ...]]]
+
+
 def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, params: ExtractParams, *,
                      log: str, layout: Mapping[str, Any] | None = None, part_order: Iterable[str] = (),
-                     progress: Callable[[int], None] | None = None) -> Extraction:
-    """The tables from a stream of the plan's messages in log order.
+                     progress: Callable[[int], None] | None = None,
+                     on_step: Callable[[StepSeen], None] | None = None) -> Extraction:
+    """The tables from a stream of the plan's messages in log order; `on_step` sees each step as
+    soon as it is paired (for a reader following a log while it is written).
 
     `layout`: the decoded fiducial layout (``fiducials.json``) for image logs; `part_order`: the
     log's own order of the parts (others follow by name). A `LogGap` in the stream (messages the
@@ -419,7 +432,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                     counts.drop("pose", f"{m.topic} at t={m.log_time_ns}: {why}")
             counts.steps += 1
             action_rows.append((step, m.log_time_ns, commands[0][1]))
-            seen_now: set[str] = set()
+            seen_now: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
             for part, t, q, n_markers, reproj, sigma_t, sigma_r in poses:
                 if not math.isfinite(t[0]):
                     counts.non_finite_poses += 1
@@ -427,7 +440,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                 if part in seen_now:
                     counts.drop("pose", f"{m.topic} at t={m.log_time_ns}: part {part[:40]!r} is given twice")
                     continue
-                seen_now.add(part)
+                seen_now[part] = (t, q)
                 for key, value in zip(("step", "t_ns", "part", "tx", "ty", "tz", "qx", "qy", "qz", "qw",
                                        "n_markers", "reprojection_px", "sigma_t_m", "sigma_r_rad"),
                                       (step, m.log_time_ns, part, *t, *q, n_markers, reproj, sigma_t, sigma_r)):
@@ -435,6 +448,9 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                 counts.per_part[part] = counts.per_part.get(part, 0) + 1
                 if truth is not None and part in truth:
                     truth_pairs.append((t, q, *truth[part]))
+            if on_step is not None:
+                assert joints is not None
+                on_step(StepSeen(step, m.log_time_ns, dict(zip(joints, map(float, commands[0][1]))), seen_now))
             if progress is not None:
                 progress(1)
     dropped_times = counts.invalid.get("timestamp", 0)

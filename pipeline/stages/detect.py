@@ -75,7 +75,7 @@ def resolve_source(source: Path, cache_root: Path, *, strict: bool = False) -> S
             log = source / ".." / log
         return Source(source, log if log.exists() else None, True)
     digest = file_digest(source)
-    out = Path(cache_root) / f"{source.stem if source.is_file() else source.name}-{digest[:12]}"
+    out = cache_directory(source, cache_root, digest)
     try:
         cached: C.ExtractSummary | None = read_summary(out)
     except InputFileError:
@@ -86,6 +86,11 @@ def resolve_source(source: Path, cache_root: Path, *, strict: bool = False) -> S
         return Source(out, source, True)
     run_extract(source, out, force=True, strict=strict)
     return Source(out, source, False)
+
+
+def cache_directory(log: Path, cache_root: Path, digest: str) -> Path:
+    """Where the extraction of `log` (whose content has sha256 `digest`) is kept for reuse."""
+    return Path(cache_root) / f"{log.stem if log.is_file() else log.name}-{digest[:12]}"
 
 
 def _refuse_damaged(source: Path, summary: C.ExtractSummary) -> None:

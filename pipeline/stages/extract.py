@@ -13,6 +13,7 @@ from pipeline.io.files import file_digest, read_json
 from pipeline.io.logs import LogDamage, open_log
 from pipeline.perception.extraction import (
     ExtractCounts,
+    Extraction,
     ExtractParams,
     extract_messages,
     layout_part_order,
@@ -105,9 +106,15 @@ def extract(log: Path, params: ExtractParams | None = None,
             raise LogFormatError(f"{exc} (the log is damaged: {describe_damage(log, d, reader.truncated, steps=False)})"
                                  ) from None
         raise
+    return extract_result(log, params, ex, reader.damage, reader.truncated, strict=strict)
+
+
+def extract_result(log: Path, params: ExtractParams, ex: Extraction, damage_read: LogDamage, truncated: bool, *,
+                   strict: bool = False) -> ExtractResult:
+    """The `ExtractResult` of an extraction of `log`, with its summary (what the reader lost in
+    `damage_read`; with `strict` any damage or a cut file is a `LogFormatError`)."""
     counts = ex.counts
-    damage = damage_doc(reader.damage, counts)
-    truncated = reader.truncated
+    damage = damage_doc(damage_read, counts)
     if strict and (damage.skipped or truncated):
         raise LogFormatError(f"--strict: {describe_damage(log, damage, truncated)}")
     summary = C.ExtractSummary(
