@@ -33,13 +33,15 @@ D = defaults_from(ExtractParams)
               help="Pair each frame with the latest command sent at least this long before it.")
 @click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
 @click.option("--dictionary", default=None, help="ArUco dictionary to use instead of the layout's (e.g. DICT_4X4_50).")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Worker processes decoding and detecting camera frames (the same tables for any number).")
 @params_option("extract", known=lambda: sorted(D))
 @strict_option
 @force_option
 @json_option
 def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
                     observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
-                    params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
+                    jobs: int, params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
     from pipeline.io.logs import open_log
     from pipeline.stages.extract import run_extract, warn_damage
 
@@ -50,7 +52,7 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
     topics = open_log(log).topics()
     frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
     with progress(frames, f"extracting {log.name}") as bar:
-        result = run_extract(log, out_dir, params, force=force, progress=bar.update, strict=strict)
+        result = run_extract(log, out_dir, params, force=force, progress=bar.update, strict=strict, jobs=jobs)
     s = result.summary
     if s.truncated:
         click.echo(f"pipeline: warning: {log} is truncated; kept its {s.steps} complete steps", err=True)

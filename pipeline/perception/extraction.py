@@ -254,9 +254,11 @@ class StepSeen:
 def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, params: ExtractParams, *,
                      log: str, layout: Mapping[str, Any] | None = None, part_order: Iterable[str] = (),
                      progress: Callable[[int], None] | None = None,
-                     on_step: Callable[[StepSeen], None] | None = None) -> Extraction:
+                     on_step: Callable[[StepSeen], None] | None = None, jobs: int = 1) -> Extraction:
     """The tables from a stream of the plan's messages in log order; `on_step` sees each step as
-    soon as it is paired (for a reader following a log while it is written).
+    soon as it is paired (for a reader following a log while it is written). With `jobs` > 1 the
+    frames of an image log are decoded and detected in that many worker processes ahead of the loop
+    (`pipeline.perception.frames.FramePool`; the same tables).
 
     `layout`: the decoded fiducial layout (``fiducials.json``) for image logs; `part_order`: the
     log's own order of the parts (others follow by name). A `LogGap` in the stream (messages the
@@ -281,6 +283,25 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
             layout = {**layout, "dictionary": params.dictionary}
         detector = ImageDetector(layout_from_json(layout, source=params.layout_file or f"{log} "
                                                   f"({C.ATTACHMENT_FIDUCIALS})"))
+    pool = None
+    if detector is not None and jobs > 1:
+        from pipeline.perception.frames import FramePool
+
+        assert layout is not None
+        pool = FramePool(layout, params.layout_file or f"{log} ({C.ATTACHMENT_FIDUCIALS})", jobs=jobs,
+                         frame_topic=plan.frame_topic, camera_info_topic=params.camera_info_topic)
+        messages = pool.feed(messages)
+    try:
+        return _extract(messages, plan, params, log=log, detector=detector, part_order=part_order, progress=progress,
+                        on_step=on_step, pool=pool)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, params: ExtractParams, *, log: str,
+             detector: Any, part_order: Iterable[str], progress: Callable[[int], None] | None,
+             on_step: Callable[[StepSeen], None] | None, pool: Any) -> Extraction:
     settle_ns = int(round(params.settle_ms * 1e6))
     joints: list[str] | None = None
     commands: deque[tuple[int, np.ndarray]] = deque()
@@ -363,6 +384,7 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
             elif m.topic == plan.frame_topic:
                 frames.append(m)
         for m in frames:
+            work = pool.take(m) if pool is not None else None  # taken at once: a frame skipped below leaves none
             counts.frames += 1
             if last_frame_ns is not None and m.log_time_ns <= last_frame_ns:
                 counts.drop("timestamp", f"a frame at t={m.log_time_ns} does not come after the previous one "
@@ -387,26 +409,20 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                                                             f"{params.camera_info_topic} message")
                     counts.steps_lost += 1
                     continue
-                import cv2
+                from pipeline.perception.frames import frame_outcome, payload_of
 
-                from pipeline.perception.images import ImageTooLarge, gray_from_message
-
-                why = "does not decode"
-                try:
-                    gray = gray_from_message(m)
-                except ImageTooLarge as exc:
-                    gray, why = None, str(exc)
-                if gray is None:
-                    counts.drop("image", f"the frame at t={m.log_time_ns} {why}")
+                kind, value = work.result() if work is not None else frame_outcome(detector, payload_of(m), k_matrix,
+                                                                                   dist)
+                if kind == "image":
+                    counts.drop("image", f"the frame at t={m.log_time_ns} {value}")
                     counts.undecodable_images += 1
                     counts.steps_lost += 1
                     continue
-                try:
-                    found = detector.detect_frame(gray, k_matrix, dist)
-                except cv2.error as exc:  # OpenCV on a frame or intrinsics it cannot use
-                    counts.drop("image", f"the frame at t={m.log_time_ns}: OpenCV: {str(exc).strip()[-80:]}")
+                if kind == "opencv":
+                    counts.drop("image", f"the frame at t={m.log_time_ns}: OpenCV: {value}")
                     counts.steps_lost += 1
                     continue
+                found = value
                 assert markers is not None
                 for det in found.markers:
                     spec = detector.layout.part_of(det.marker_id)

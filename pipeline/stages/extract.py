@@ -75,12 +75,13 @@ def warn_damage(log: Path | str, s: C.ExtractSummary) -> list[str]:
 
 
 def extract(log: Path, params: ExtractParams | None = None,
-            progress: Callable[[int], None] | None = None, *, strict: bool = False) -> ExtractResult:
+            progress: Callable[[int], None] | None = None, *, strict: bool = False, jobs: int = 1) -> ExtractResult:
     """The tables of a log (MCAP, ROS 1 bag or ROS 2 bag directory), not yet written.
 
     A damaged log gives the tables of what could be read, and the summary's ``damage`` block says
     what was skipped; with `strict`, any damage, a cut file or an invalid message is a
-    `LogFormatError` instead."""
+    `LogFormatError` instead. `jobs`: worker processes decoding and detecting the frames of an
+    image log (the same tables whatever the number)."""
     log = Path(log)
     params = params or ExtractParams()
     reader = open_log(log)
@@ -99,7 +100,7 @@ def extract(log: Path, params: ExtractParams | None = None,
                   if params.layout_file else header.json_attachment(C.ATTACHMENT_FIDUCIALS))
     try:
         ex = extract_messages(reader.stream(plan.topics), plan, params, log=str(log), layout=layout,
-                              part_order=layout_part_order(header), progress=progress)
+                              part_order=layout_part_order(header), progress=progress, jobs=jobs)
     except LogFormatError as exc:
         if reader.damage.total or reader.truncated:
             d = damage_doc(reader.damage)
@@ -128,14 +129,14 @@ def extract_result(log: Path, params: ExtractParams, ex: Extraction, damage_read
 
 
 def run_extract(log: Path, out_dir: Path, params: ExtractParams | None = None, *, force: bool = False,
-                progress: Callable[[int], None] | None = None, strict: bool = False) -> ExtractResult:
+                progress: Callable[[int], None] | None = None, strict: bool = False, jobs: int = 1) -> ExtractResult:
     """Extract `log` into `out_dir` (see `pipeline.io.extracted.check_output_directory` for when it
     may be replaced)."""
     log = Path(log)
     if not log.exists():
         raise LogFormatError(f"{log}: no such file")
     check_output_directory(Path(out_dir), input_sha256=file_digest(log), force=force)
-    result = extract(log, params, progress, strict=strict)
+    result = extract(log, params, progress, strict=strict, jobs=jobs)
     write_extracted(result, Path(out_dir))
     return result
 

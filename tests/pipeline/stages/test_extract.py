@@ -270,6 +270,11 @@ def test_raw_images_give_the_same_poses_as_png(tmp_path: Path) -> None:
                     "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}, m.log_time_ns)
     png = extract(png_log).observations.to_pandas()
     raw = extract(raw_log, ExtractParams(image_topic="/camera/image_raw")).observations.to_pandas()
+    # frames detected in worker processes, ahead of the loop: the same tables, raw or compressed
+    for path, params in ((png_log, ExtractParams()), (raw_log, ExtractParams(image_topic="/camera/image_raw"))):
+        one, two = extract(path, params), extract(path, params, jobs=2)
+        assert two.observations.equals(one.observations) and two.actions.equals(one.actions)
+        assert two.markers is not None and one.markers is not None and two.markers.equals(one.markers)
     assert len(png) > 10
     # the same parts at the same steps; poses equal to well under a millimetre (the two grey
     # conversions round differently)
