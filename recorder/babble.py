@@ -23,7 +23,7 @@ from pipeline.transforms import CAMERA_FRAME, invert, matrix_from_rotvec, pose_f
 
 from .arms import ArmModel, validate_camera
 from .fiducials import layout
-from .scenarios import Action, FaultKind, Scenario, ScheduledEvent
+from .scenarios import Action, Fault, FaultKind, Scenario, ScheduledEvent
 from .sim import CameraModel, Simulation, camera_bump
 
 #: the paper's marker noise (44 mm, 15 degrees) read as the RMS of the 3D error; per axis it is /sqrt(3)
@@ -222,43 +222,55 @@ def choose_command(sim: Simulation, rng: np.random.Generator, joints: tuple[str,
 
 def apply_event(sim: Simulation, arm: ArmModel, ev: ScheduledEvent, blocked_angles: dict[str, float],
                  base_camera: CameraModel) -> dict[str, Any]:
-    fault = ev.fault
-    out = fault.describe()
+    """Make a scheduled fault (or its repair) happen in the simulation; returns its JSON record."""
+    out = ev.fault.describe()
     out["action"] = ev.action.value
     out["repeat"] = ev.repeat
-    if fault.kind is FaultKind.BLOCK_JOINT:
-        assert fault.joint is not None
-        if ev.action is Action.FAULT:
-            if fault.fault_id not in blocked_angles:
-                blocked_angles[fault.fault_id] = (np.radians(fault.angle_deg) if fault.angle_deg is not None
-                                                  else float(sim.joint_positions((fault.joint,))[0]))
-            sim.blocked[fault.joint] = blocked_angles[fault.fault_id]
-            out["angle_rad"] = blocked_angles[fault.fault_id]
-        else:
-            sim.blocked.pop(fault.joint, None)
-    elif fault.kind is FaultKind.DEFORM_LINK:
-        assert fault.link is not None
-        on = ev.action is Action.FAULT
-        bend = np.radians(fault.bend_deg) if on else 0.0
-        stretch = fault.stretch_m if on else 0.0
-        if fault.link in arm.bend_joints:
-            sim.set_hidden({arm.bend_joints[fault.link]: bend, arm.stretch_joints[fault.link]: stretch}, snap=True)
-            out["mechanism"] = "hidden-joints"
-        else:  # a URDF arm: the fiducials on that link are re-attached (a displaced tool or marker)
-            for fid in arm.fiducials:
-                if fid.link == fault.link:
-                    if on:
-                        moved = matrix_from_rotvec(np.array([bend, 0.0, 0.0]), (0.0, 0.0, stretch))
-                        sim.fiducial_offsets[fid.part] = moved @ fid.link_from_part
-                    else:
-                        sim.fiducial_offsets.pop(fid.part, None)
-            out["mechanism"] = "fiducials-reattached"
+    on = ev.action is Action.FAULT
+    if ev.fault.kind is FaultKind.BLOCK_JOINT:
+        out.update(_block_joint(sim, ev.fault, on, blocked_angles))
+    elif ev.fault.kind is FaultKind.DEFORM_LINK:
+        out.update(_deform_link(sim, arm, ev.fault, on))
     else:
-        sim.camera = (base_camera.moved(camera_bump(fault.translation_m, fault.rotation_deg))
-                      if ev.action is Action.FAULT else base_camera)
-        t, q = pose_from_matrix(sim.camera.world_from_cam)
-        out["world_from_camera"] = {"t": t.tolist(), "q": q.tolist()}
+        out.update(_move_camera(sim, ev.fault, on, base_camera))
     return out
+
+
+def _block_joint(sim: Simulation, fault: Fault, on: bool, blocked_angles: dict[str, float]) -> dict[str, Any]:
+    """Seize the joint at its angle (the same angle when the same fault comes again), or free it."""
+    assert fault.joint is not None
+    if not on:
+        sim.blocked.pop(fault.joint, None)
+        return {}
+    if fault.fault_id not in blocked_angles:
+        blocked_angles[fault.fault_id] = (np.radians(fault.angle_deg) if fault.angle_deg is not None
+                                          else float(sim.joint_positions((fault.joint,))[0]))
+    sim.blocked[fault.joint] = blocked_angles[fault.fault_id]
+    return {"angle_rad": blocked_angles[fault.fault_id]}
+
+
+def _deform_link(sim: Simulation, arm: ArmModel, fault: Fault, on: bool) -> dict[str, Any]:
+    """Bend or stretch a link by its hidden joints (built-in arms), or re-attach the fiducials on it
+    (a URDF arm: a displaced tool or marker); undone when `on` is False."""
+    assert fault.link is not None
+    bend = np.radians(fault.bend_deg) if on else 0.0
+    stretch = fault.stretch_m if on else 0.0
+    if fault.link in arm.bend_joints:
+        sim.set_hidden({arm.bend_joints[fault.link]: bend, arm.stretch_joints[fault.link]: stretch}, snap=True)
+        return {"mechanism": "hidden-joints"}
+    for fid in (f for f in arm.fiducials if f.link == fault.link):
+        if on:
+            sim.fiducial_offsets[fid.part] = matrix_from_rotvec(np.array([bend, 0.0, 0.0]), (0.0, 0.0, stretch)) \
+                @ fid.link_from_part
+        else:
+            sim.fiducial_offsets.pop(fid.part, None)
+    return {"mechanism": "fiducials-reattached"}
+
+
+def _move_camera(sim: Simulation, fault: Fault, on: bool, base_camera: CameraModel) -> dict[str, Any]:
+    sim.camera = base_camera.moved(camera_bump(fault.translation_m, fault.rotation_deg)) if on else base_camera
+    t, q = pose_from_matrix(sim.camera.world_from_cam)
+    return {"world_from_camera": {"t": t.tolist(), "q": q.tolist()}}
 
 
 def _noisy(m: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_r: float) -> np.ndarray:
