@@ -14,11 +14,15 @@ stages:
       deps:
         - recorder
         - pipeline/__init__.py
+        - pipeline/checks.py
         - pipeline/errors.py
         - pipeline/transforms.py
         - pipeline/io/__init__.py
+        - pipeline/io/cdr.py
         - pipeline/io/contracts.py
+        - pipeline/io/files.py
         - pipeline/io/logs.py
+        - pipeline/io/mcap_records.py
         - pipeline/cli/__init__.py
         - pipeline/cli/common.py
       params:
@@ -33,6 +37,7 @@ stages:
       deps:
         - datasets/logs/${item}.mcap
         - pipeline/__init__.py
+        - pipeline/checks.py
         - pipeline/errors.py
         - pipeline/transforms.py
         - pipeline/io
@@ -57,6 +62,7 @@ stages:
       deps:
         - datasets/extracted/${item}
         - pipeline/__init__.py
+        - pipeline/checks.py
         - pipeline/errors.py
         - pipeline/transforms.py
         - pipeline/io
@@ -85,6 +91,7 @@ stages:
         - datasets/models/${item}/models
         - datasets/extracted/${item}
         - pipeline/__init__.py
+        - pipeline/checks.py
         - pipeline/errors.py
         - pipeline/transforms.py
         - pipeline/io

@@ -213,7 +213,6 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
 
     _check_output(output, force)
     settings = _settings(1, seed, observe, noise_preset, noise_mm, noise_deg, dropout, "png", motion)
-    _warn_noise_free(settings, noise_preset)
     traj = load_trajectory(trajectory_file, part)
     is_state = (schema_dir / STATE_JSON).is_file()
     adapting = adapt if adapt is not None else (is_state or adapt_steps > 0)
@@ -225,6 +224,8 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
         model = load_control_schema(schema_dir)
     if state_out is not None and not isinstance(model, Monitor):
         raise ConfigError("--state-out saves an adapting monitor; add --adapt")
+    if adapting:  # the monitor learns from what it observes: exact poses are worth a warning
+        _warn_noise_free(settings, noise_preset)
     fs = FollowSettings(record=settings, adapt_steps=adapt_steps, max_adapt_steps=max(max_adapt_steps, adapt_steps),
                         corrections=corrections)
     with work_directory("recorder-arm-") as tmp_dir:

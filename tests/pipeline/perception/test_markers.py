@@ -268,7 +268,7 @@ def test_flip_ambiguity_resolved_by_the_cubes_other_faces() -> None:
     the neighbouring (undetected) face picks the right one; it never picks a wrong one; and with the
     default parameters a pose is right or absent."""
     layout = layout_from_json(cube_layout_json())
-    loose = PerceptionParams(max_flip_ratio=1.0, face_evidence_veto=np.inf)  # keep coin tosses, to see them
+    loose = PerceptionParams(max_flip_ratio=1.0, face_evidence_veto=1e9)  # keep coin tosses, to see them
     flipped_blind = fixed = decided = kept = 0
     for truth, gray, corners in _cube_flip_cases(30):
         detections = [MarkerDetection(0, corners)]
