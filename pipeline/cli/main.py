@@ -25,6 +25,7 @@ COMMANDS = {
     "analytic": "pipeline.cli.control:analytic_command",
     "control": "pipeline.cli.control:control_command",
     "control-error": "pipeline.cli.control:control_error_command",
+    "calibrate": "pipeline.cli.calibrate:calibrate_command",
 }
 
 

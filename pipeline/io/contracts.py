@@ -510,7 +510,7 @@ class SchemaDoc(Document):
 
     FORMAT: ClassVar[str] = "bodyschema.schema"
     FILE: ClassVar[str] = "schema.json"
-    WRITER: ClassVar[str] = "`pipeline select` or `pipeline analytic`"
+    WRITER: ClassVar[str] = "`pipeline select`, `pipeline analytic` or `pipeline calibrate`"
     WHAT: ClassVar[str] = "body schema"
 
     root: str
@@ -525,6 +525,72 @@ class SchemaDoc(Document):
     diagnostics: FitDiagnostics | None = None
     refinement: RefinementDoc | None = None
     provenance: Provenance | None = None
+
+
+class PoseErrorsDoc(Part):
+    """Errors of predicted against observed poses: translation (m) and geodesic rotation (rad)."""
+
+    n: int
+    translation_median: float | None
+    translation_p95: float | None
+    rotation_median: float | None
+    rotation_p95: float | None
+
+
+class HeldOutDoc(Part):
+    """K-fold held-out errors (step k in fold k mod folds), pooled over the folds: the nominal model
+    (camera and parts fitted, joints as the URDF says) and the calibrated one."""
+
+    folds: int
+    nominal: PoseErrorsDoc
+    calibrated: PoseErrorsDoc
+    per_part: dict[str, tuple[PoseErrorsDoc, PoseErrorsDoc]] = Field(default_factory=dict)  # (nominal, calibrated)
+
+
+class JointCorrectionDoc(Part):
+    """One refined joint: its origin (parent_from_joint at position 0) before and after, and the
+    correction ``nominal_origin^-1 · calibrated_origin`` as translation (mm) and rotation vector (deg)."""
+
+    joint: str
+    nominal_origin: PoseDoc
+    calibrated_origin: PoseDoc
+    translation_mm: tuple[float, float, float]
+    rotation_deg: tuple[float, float, float]
+
+
+class CalibrationDoc(Document):
+    """``calibration.json`` (calibrate): what was refined from which nominal URDF, the noise, the
+    errors, the camera and the parts' placements; ``schema.json`` and ``calibrated.urdf`` beside it."""
+
+    FORMAT: ClassVar[str] = "bodyschema.calibration"
+    FILE: ClassVar[str] = "calibration.json"
+    WRITER: ClassVar[str] = "`pipeline calibrate`"
+    WHAT: ClassVar[str] = "calibration"
+
+    provenance: Provenance
+    robot: str
+    urdf: str
+    urdf_sha256: str
+    parametrisation: Literal["full joint origins"] = "full joint origins"
+    parts: dict[str, str]  # part -> link
+    joints: list[str]  # the joints whose origins were refined
+    held_at_zero: list[str] = Field(default_factory=list)  # movable joints on the chains without values: at 0
+    loss: Literal["soft_l1", "huber", "linear"]
+    f_scale: float
+    sigma_t_m: float
+    sigma_r_rad: float
+    noise_estimated: bool
+    prior_t_m: float
+    prior_r_rad: float
+    n_observations: int
+    n_parameters: int
+    evaluations: int
+    converged: bool
+    fit: PoseErrorsDoc
+    heldout: HeldOutDoc | None = None
+    cam_from_root: PoseDoc
+    link_from_part: dict[str, PoseDoc]
+    corrections: list[JointCorrectionDoc]
 
 
 class EdgeRefDoc(Part):
@@ -816,7 +882,7 @@ class MonitorState(Document):
 
 
 DOCUMENTS: tuple[type[Document], ...] = (ExtractSummary, FitInfo, SchemaDoc, EventsDoc, TreesDoc, DetectSummary,
-                                         MetricsDoc, MonitorState, BenchmarkResult)
+                                         MetricsDoc, MonitorState, BenchmarkResult, CalibrationDoc)
 
 
 def check_relative_file(name: str) -> str:

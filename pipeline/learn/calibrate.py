@@ -40,10 +40,12 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import BodySchemaError, ConfigError
+from pipeline.io import contracts as C
 from pipeline.learn.dataset import Dataset
 from pipeline.learn.gp import single_blas_thread
 from pipeline.learn.robot import RobotTree
-from pipeline.transforms import invert, matrix_from_rotvec, pose_errors, project_to_rotation
+from pipeline.learn.schema import analytic_model_doc
+from pipeline.transforms import CAMERA_FRAME, invert, pose_errors, project_to_rotation
 
 _CHI3_MEDIAN = 1.5382
 
@@ -105,6 +107,7 @@ class Calibration:
     part_links: dict[str, str]  # part -> link
     link_from_part: dict[str, np.ndarray]  # part -> (4, 4)
     joints: tuple[str, ...]  # the joints whose origins were refined (the commanded joints on the parts' chains)
+    held: tuple[str, ...]  # movable joints on the chains the measurements give no value for: held at 0
     corrections: dict[str, np.ndarray]  # joint -> (6,) xi: rho (m), phi (rad), in the nominal joint frame
     sigma_t: float  # the noise the fit was weighted by (given or estimated)
     sigma_r: float
@@ -141,6 +144,7 @@ class _Problem:
     parts: tuple[str, ...]  # observed parts (no camera)
     links: tuple[str, ...]  # each part's link
     joints: tuple[str, ...]  # refined joints
+    held: tuple[str, ...]  # movable joints on the chains without measured values: at 0
     positions: dict[str, np.ndarray]  # joint -> (n,) commanded positions
     rows: tuple[np.ndarray, ...]  # per part: the rows (steps) where it is seen
     observed: tuple[np.ndarray, ...]  # per part: (k, 4, 4) cam_from_part
@@ -186,7 +190,7 @@ def _predictions(p: np.ndarray, prob: _Problem, refine_joints: bool) -> list[np.
         for j in prob.tree.chain(link):
             origin = origins[j.name][:, None] if j.name in origins else j.origin
             pose = pose @ origin
-            if j.type.movable:
+            if j.type.movable and j.name in prob.positions:
                 pose = pose @ j.motion(prob.positions[j.name][rows])[None]
         out.append(pose @ x[:, None])
     return out
@@ -260,20 +264,22 @@ def hand_eye(observed: Sequence[np.ndarray], chains: Sequence[np.ndarray]) -> tu
 
 
 # --- fitting ----------------------------------------------------------------------------------
-def refined_joints(tree: RobotTree, part_links: Mapping[str, str], commanded: Sequence[str]) -> tuple[str, ...]:
-    """The movable joints on the parts' chains, parents first; each must be commanded."""
+def refined_joints(tree: RobotTree, part_links: Mapping[str, str], commanded: Sequence[str]
+                   ) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The commanded joints on the parts' chains (refined), and the movable joints on them that the
+    measurements give no value for (held at position 0, not refined), both parents first."""
     on_chain: set[str] = set()
-    for part, link in part_links.items():
+    held: set[str] = set()
+    for link in part_links.values():
         tree.check_link(link)
         for j in tree.chain(link):
-            if not j.type.movable:
-                continue
-            if j.name not in commanded:
-                raise BodySchemaError(f"joint {j.name} moves link {link} (part {part}), but the measurements give no "
-                                      f"value for it (they have: {', '.join(commanded)}); name the joints after the "
-                                      "URDF's")
-            on_chain.add(j.name)
-    return tuple(j for j in tree.movable_joints if j in on_chain)
+            if j.type.movable:
+                (on_chain if j.name in commanded else held).add(j.name)
+    if not on_chain:
+        raise BodySchemaError(f"no commanded joint moves the observed parts (links {', '.join(part_links.values())}); "
+                              f"the measurements' joints are {', '.join(commanded)}: name them after the URDF's")
+    order = tree.movable_joints
+    return tuple(j for j in order if j in on_chain), tuple(j for j in order if j in held)
 
 
 def _problem(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], rows: np.ndarray | None) -> _Problem:
@@ -283,7 +289,7 @@ def _problem(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], rows: 
         raise BodySchemaError(f"no observations of part {missing[0]!r} (the data has: {', '.join(ds.parts[1:])})")
     if not parts:
         raise BodySchemaError("no observed part is placed on a link; pass --part LINK=PART")
-    joints = refined_joints(tree, {p: part_links[p] for p in parts}, ds.joints)
+    joints, held = refined_joints(tree, {p: part_links[p] for p in parts}, ds.joints)
     use = np.ones(len(ds.steps), dtype=bool) if rows is None else np.isin(np.arange(len(ds.steps)), rows)
     col = {j: k for k, j in enumerate(ds.joints)}
     positions = {j: ds.actions[:, col[j]] for j in ds.joints if j in tree.by_name}
@@ -297,7 +303,7 @@ def _problem(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], rows: 
         observed.append(ds.poses[i, r])
         chains.append(tree.link_from_link(tree.root, part_links[p], {j: v[r] for j, v in positions.items()}, len(r)))
     cam0, x0 = hand_eye(observed, chains)
-    return _Problem(tree, parts, tuple(part_links[p] for p in parts), joints, positions, tuple(seen_rows),
+    return _Problem(tree, parts, tuple(part_links[p] for p in parts), joints, held, positions, tuple(seen_rows),
                     tuple(observed), cam0, tuple(x0))
 
 
@@ -363,7 +369,7 @@ def _result(prob: _Problem, p: np.ndarray, sigma: tuple[float, float], params: C
     corrections = {j: p[base + 6 * k: base + 6 * k + 6].copy() for k, j in enumerate(prob.joints)}
     dt, dr = _errors(p, prob, True)
     return Calibration(prob.tree.with_origins(origins), prob.tree, cam, dict(zip(prob.parts, prob.links)),
-                       dict(zip(prob.parts, xs)), prob.joints, corrections, sigma[0], sigma[1],
+                       dict(zip(prob.parts, xs)), prob.joints, prob.held, corrections, sigma[0], sigma[1],
                        params.sigma_t is None or params.sigma_r is None, int(sum(len(r) for r in prob.rows)),
                        prob.n_params, evals, ok, PoseErrorStats.of(dt, dr))
 
@@ -405,3 +411,44 @@ def heldout_errors(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], 
                 for p, v in pooled.items()}
     every = [stats([a for v in pooled.values() for a in v[k]]) for k in range(4)]
     return FoldErrors(folds, PoseErrorStats.of(every[0], every[1]), PoseErrorStats.of(every[2], every[3]), per_part)
+
+
+# --- the body schema ----------------------------------------------------------------------------
+def schema_document(cal: Calibration, joints: Sequence[str],
+                    joint_ranges: Mapping[str, tuple[float, float]] | None = None) -> C.SchemaDoc:
+    """The calibrated robot as a body schema of analytic edges (what `pipeline analytic` writes):
+    each part hangs from the placed part whose link is its nearest ancestor (or the same link),
+    else from the camera; an edge is the fixed chain of the joints between them."""
+    tree = cal.tree
+    order = sorted(cal.part_links, key=lambda p: len(tree.chain(cal.part_links[p])))
+    edges = []
+    placed: list[str] = []
+    for part in order:
+        link = cal.part_links[part]
+        parent, chain, start = CAMERA_FRAME, tree.chain(link), cal.cam_from_root
+        best = -1
+        for other in placed:
+            other_link = cal.part_links[other]
+            if not tree.is_ancestor(other_link, link):
+                continue
+            depth = len(tree.chain(other_link))
+            if depth > best:
+                best, parent = depth, other
+                chain, start = tree.chain(link, other_link), invert(cal.link_from_part[other])
+        fixed = [start]
+        axes, actions, types = [], [], []
+        for j in chain:
+            fixed[-1] = fixed[-1] @ j.origin
+            if j.type.movable:
+                axes.append(j.axis)
+                actions.append(j.name)
+                types.append(j.type.kind)
+                fixed.append(np.eye(4))
+        fixed[-1] = fixed[-1] @ cal.link_from_part[part]
+        model = analytic_model_doc(fixed, axes, types)
+        edges.append(C.SchemaEdgeDoc(parent=parent, child=part, actions=actions, model=model))
+        placed.append(part)
+    structure = [f"{e.child} moves with {' and '.join(e.actions)} relative to {e.parent}" if e.actions
+                 else f"{e.child} is rigidly attached to {e.parent}" for e in edges]
+    return C.SchemaDoc(root=CAMERA_FRAME, joints=list(joints), valid=True, layer=None, edges=edges,
+                       structure=structure, joint_ranges=dict(joint_ranges) if joint_ranges else None)
