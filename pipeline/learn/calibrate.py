@@ -439,7 +439,7 @@ def schema_document(cal: Calibration, joints: Sequence[str],
         axes, actions, types = [], [], []
         for j in chain:
             fixed[-1] = fixed[-1] @ j.origin
-            if j.type.movable:
+            if j.name in cal.joints:  # a held joint stays at position 0: no motion
                 axes.append(j.axis)
                 actions.append(j.name)
                 types.append(j.type.kind)
