@@ -177,7 +177,7 @@ def bench_panda(n_poses: int, work: Path, seed: int = 0) -> dict:
 
 def bench_positioner(path: Path, work: Path) -> dict:
     t0 = time.perf_counter()
-    out = pipeline("calibrate", str(path), "--urdf", str(POSITIONER_URDF), "--part", "target_link=target",
+    out = pipeline("calibrate", str(path), "--urdf", str(POSITIONER_URDF), "--part", "table=target",
                    "-o", str(work / "positioner"))
     return {"seconds": time.perf_counter() - t0, "result": out}
 

@@ -103,3 +103,34 @@ def calibrate_command(measurements: Path, urdf: Path, parts: tuple[tuple[str, st
                f"{r.schema.end_effector})", err=True)
     if as_json:
         emit_json(d)
+
+
+@click.command("export-urdf", help="Write a body schema (pipeline select, analytic or calibrate) as a URDF: parts "
+                                   "become links, edges revolute/prismatic/fixed joints, the camera frame the root "
+                                   "link; an edge only a GP explains is approximated by its best joint model and "
+                                   "flagged (or refused with --strict).")
+@click.argument("schema_dir", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=True, path_type=Path), required=True,
+              help="The URDF file to write.")
+@click.option("--name", default=None, help="The robot's name (default: the schema directory's).")
+@click.option("--strict", is_flag=True, help="Refuse a schema with an edge a URDF cannot say exactly.")
+@force_option
+@json_option
+def export_urdf_command(schema_dir: Path, output: Path, name: str | None, strict: bool, force: bool,
+                        as_json: bool) -> None:
+    from pipeline.stages.export_urdf import run_export_urdf
+
+    r = run_export_urdf(schema_dir, output, name=name, strict=strict, force=force)
+    for a in r.approximations:
+        click.echo(f"pipeline: warning: {a.describe()} (flagged in the file)", err=True)
+    movable = [j for j in r.robot.joints if j.type.movable]
+    click.echo(f"wrote {output}: {len(r.robot.links)} links, {len(movable)} movable and "
+               f"{len(r.robot.joints) - len(movable)} fixed joints, root {r.robot.root}", err=True)
+    if as_json:
+        emit_json({"output": str(output), "robot": r.robot.name, "root": r.robot.root, "links": list(r.robot.links),
+                   "joints": [{"name": j.name, "type": j.type.value, "parent": j.parent, "child": j.child,
+                               "mimic": j.mimic} for j in r.robot.joints],
+                   "approximated": [{"parent": a.parent, "child": a.child, "reason": a.reason,
+                                     "translation_median_m": a.translation_median,
+                                     "translation_max_m": a.translation_max, "rotation_median_rad": a.rotation_median,
+                                     "rotation_max_rad": a.rotation_max} for a in r.approximations]})

@@ -26,6 +26,7 @@ COMMANDS = {
     "control": "pipeline.cli.control:control_command",
     "control-error": "pipeline.cli.control:control_error_command",
     "calibrate": "pipeline.cli.calibrate:calibrate_command",
+    "export-urdf": "pipeline.cli.calibrate:export_urdf_command",
 }
 
 

@@ -87,9 +87,10 @@ def parse_urdf(text: str, *, source: str = "the URDF") -> RobotTree:
         if kind in (JointType.REVOLUTE, JointType.PRISMATIC) and limit is not None:
             lo, hi = (_numbers(limit, key, "0", where, 1)[0] for key in ("lower", "upper"))
             limits = (lo, hi) if lo < hi else None
+        mimic = el.find("mimic")
         joints.append(RobotJoint(name, kind, str(parent.get("link")), str(child.get("link")),
                                  matrix_from_xyz_rpy(xyz, rpy), axis / norm if norm > 0 else np.array([1.0, 0, 0]),
-                                 limits))
+                                 limits, mimic=None if mimic is None else mimic.get("joint")))
     try:
         return RobotTree(root.get("name") or "robot", links, tuple(joints))
     except BodySchemaError as exc:
@@ -182,5 +183,7 @@ def write_urdf_text(tree: RobotTree, *, comments: Sequence[JointComment] = (), h
         if j.type in (JointType.REVOLUTE, JointType.PRISMATIC):
             lo, hi = j.limits or ((-math.pi, math.pi) if j.type is JointType.REVOLUTE else (-1.0, 1.0))
             ET.SubElement(el, "limit", lower=f"{lo:.12g}", upper=f"{hi:.12g}", effort="100", velocity="1")
+        if j.mimic:
+            ET.SubElement(el, "mimic", joint=j.mimic, multiplier="1", offset="0")
     ET.indent(root)
     return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"

@@ -44,6 +44,7 @@ class RobotJoint:
     origin: np.ndarray  # (4, 4) parent_from_joint at position 0
     axis: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))  # (3,) unit, joint frame
     limits: tuple[float, float] | None = None  # (lower, upper) rad or m; None: none given (or continuous)
+    mimic: str | None = None  # the joint whose position this one follows (multiplier 1, offset 0)
 
     def motion(self, q: np.ndarray) -> np.ndarray:
         """``(n, 4, 4)`` joint_from_child at positions ``q (n,)``."""
@@ -165,8 +166,9 @@ class RobotTree:
         out = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
         for j in self.chain(link, ancestor):
             out = out @ j.origin
-            if j.type.movable and j.name in positions:
-                out = out @ j.motion(np.broadcast_to(np.asarray(positions[j.name], dtype=np.float64), (n,)))
+            source = j.mimic or j.name
+            if j.type.movable and source in positions:
+                out = out @ j.motion(np.broadcast_to(np.asarray(positions[source], dtype=np.float64), (n,)))
         return out
 
     def forward(self, positions: Mapping[str, np.ndarray], links: Sequence[str] | None = None) -> dict[str, np.ndarray]:
