@@ -86,12 +86,31 @@ def builtin_arm_description(name: str) -> str:
     return str(data.get("description", "")).strip().splitlines()[0] if isinstance(data, dict) else ""
 
 
-def load_arm(arm: str, *, fiducials: str | None, workdir: Path) -> ArmModel:
-    """Resolve ``--arm`` (a built-in name, a spec file, or a URDF with ``--fiducials``).
+#: words that mark a gripper joint (in the joint's or its child link's name, any case): not babbled by default
+GRIPPER_WORDS = ("finger", "gripper", "grasp", "jaw", "claw")
+#: ``--fiducials auto``: place marker cubes on the links automatically (`recorder.placement`)
+AUTO_FIDUCIALS = "auto"
+
+
+def is_gripper_joint(joint: str, child_link: str) -> bool:
+    """The documented rule: a joint whose name or child link's name holds one of `GRIPPER_WORDS`
+    opens and closes a gripper; it is not babbled unless named (``--joints``, ``commanded_joints``)."""
+    text = f"{joint} {child_link}".lower()
+    return any(w in text for w in GRIPPER_WORDS)
+
+
+def load_arm(arm: str, *, fiducials: str | None, workdir: Path, joints: tuple[str, ...] | None = None) -> ArmModel:
+    """Resolve ``--arm`` (a built-in name, a spec file, or a URDF with ``--fiducials``: a placement
+    file or ``auto``; ``pybullet_data:REL`` names a model shipped with PyBullet).
 
     Generated URDFs are written into `workdir` (a temporary directory owned by the caller).
+    `joints`: the joints to babble (a URDF arm's; default: every movable joint but the gripper's).
     """
+    if arm.startswith("pybullet_data:"):
+        arm = str(_resolve_urdf(arm, Path(".")))
     path = Path(arm)
+    if joints is not None and path.suffix != ".urdf" and not (path.exists() and "urdf" in _placement_keys(path)):
+        raise ConfigError("--joints is for URDF arms; a spec file commands all its joints")
     if arm in builtin_arm_names() and not path.exists():
         path = Path(str(resources.files("recorder") / "builtin_arms" / f"{arm}.yaml"))
     elif not path.exists():
@@ -100,14 +119,23 @@ def load_arm(arm: str, *, fiducials: str | None, workdir: Path) -> ArmModel:
         raise ConfigError(f"unknown arm {arm!r}; built-in arms: {', '.join(builtin_arm_names())} (or a spec/URDF path)")
     if path.suffix == ".urdf":
         if fiducials is None:
-            raise ConfigError(f"arm {arm} is a URDF: pass --fiducials PLACEMENT.yaml to say where the markers sit")
-        return _load_urdf_arm(path, Path(fiducials))
+            raise ConfigError(f"arm {arm} is a URDF: pass --fiducials PLACEMENT.yaml to say where the markers sit "
+                              "(or --fiducials auto)")
+        return _load_urdf_arm(path, None if fiducials == AUTO_FIDUCIALS else Path(fiducials), joints)
     if fiducials is not None:
         raise ConfigError("--fiducials is only for URDF arms; a spec file places its own fiducials")
     raw = load_yaml(path)
     if isinstance(raw, dict) and "urdf" in raw:  # a placement that names its URDF
-        return _load_urdf_arm(_resolve_urdf(str(raw["urdf"]), path), path)
+        return _load_urdf_arm(_resolve_urdf(str(raw["urdf"]), path), path, joints)
     return _load_spec_arm(path, workdir)
+
+
+def _placement_keys(path: Path) -> set[str]:
+    try:
+        raw = load_yaml(path)
+    except (ConfigError, InputFileError):
+        return set()
+    return set(raw) if isinstance(raw, dict) else set()
 
 
 def _resolve_urdf(ref: str, placement: Path) -> Path:
@@ -334,7 +362,8 @@ def _parse_camera(raw: object, where: str) -> CameraSpec:
 _PLACEMENT_KEYS = ("name", "description", "urdf", "commanded_joints", "fiducials", "camera")
 
 
-def _load_urdf_arm(urdf: Path, placement_path: Path) -> ArmModel:
+def _load_urdf_arm(urdf: Path, placement_path: Path | None, joints: tuple[str, ...] | None = None) -> ArmModel:
+    """A URDF arm with a placement file, or (`placement_path` None) with fiducials placed automatically."""
     if not urdf.is_file():
         raise InputFileError(f"URDF {urdf} does not exist")
     try:
@@ -342,23 +371,32 @@ def _load_urdf_arm(urdf: Path, placement_path: Path) -> ArmModel:
         root = ET.fromstring(urdf_text)
     except OSError as exc:
         raise InputFileError(f"cannot read {urdf}: {exc.strerror or exc}") from None
-    except ET.ParseError as exc:
+    except (ET.ParseError, UnicodeDecodeError) as exc:
         raise InputFileError(f"{urdf} is not a loadable URDF: {exc}") from None
     if root.tag != "robot":
         raise InputFileError(f"{urdf} is not a URDF (root element <{root.tag}>, expected <robot>)")
     links = {el.get("name", "") for el in root.findall("link")}
-    movable = [el.get("name", "") for el in root.findall("joint") if el.get("type") in ("revolute", "prismatic", "continuous")]
-    spec = Section(load_yaml(placement_path), str(placement_path), _PLACEMENT_KEYS)
+    movable_el = [el for el in root.findall("joint") if el.get("type") in ("revolute", "prismatic", "continuous")]
+    movable = [el.get("name", "") for el in movable_el]
+    where = str(placement_path) if placement_path is not None else f"{urdf} (--fiducials auto)"
+    spec = Section(load_yaml(placement_path) if placement_path is not None else {}, where, _PLACEMENT_KEYS)
     if not movable:
         raise InputFileError(f"{urdf} has no movable (revolute, prismatic or continuous) joint to babble with")
-    commanded = spec.get("commanded_joints", movable)
+    arm_joints = [el.get("name", "") for el in movable_el if not is_gripper_joint(el.get("name", ""), _child(el))]
+    commanded = list(joints) if joints is not None else spec.get("commanded_joints", arm_joints or movable)
+    what = "--joints" if joints is not None else f"{where}.commanded_joints"
     if not isinstance(commanded, list) or not commanded:
-        raise ConfigError(f"{placement_path}.commanded_joints: expected a non-empty list of joint names")
+        raise ConfigError(f"{what}: expected a non-empty list of joint names")
     for j in commanded:
         if j not in movable:
-            raise ConfigError(f"{placement_path}.commanded_joints: no movable joint {j!r} in {urdf} (it has: {', '.join(movable)})")
-    fiducials = _parse_fiducials(spec.sections("fiducials", _FIDUCIAL_KEYS), links, where=str(placement_path))
-    camera = _parse_camera(spec.get("camera"), f"{placement_path}.camera")
+            raise ConfigError(f"{what}: no movable joint {j!r} in {urdf} (it has: {', '.join(movable)})")
+    camera = _parse_camera(spec.get("camera"), f"{where}.camera")
+    if placement_path is not None:
+        fiducials = _parse_fiducials(spec.sections("fiducials", _FIDUCIAL_KEYS), links, where=where)
+    else:
+        from .placement import auto_fiducials
+
+        fiducials = auto_fiducials(urdf, tuple(commanded), camera)
     chain_links = [el.find("child").get("name", "") for el in root.findall("joint")  # type: ignore[union-attr]
                    if el.get("name") in commanded]
     name = spec.string("name", root.get("name") or urdf.stem)
@@ -370,5 +408,28 @@ def _load_urdf_arm(urdf: Path, placement_path: Path) -> ArmModel:
                 limits[el.get("name", "")] = (float(limit.get("lower", "0")), float(limit.get("upper", "0")))
             except ValueError:
                 raise InputFileError(f"{urdf}: joint {el.get('name')} has a non-numeric limit") from None
+    source = placement_path.read_text() if placement_path is not None else placement_yaml(urdf, tuple(commanded),
+                                                                                          fiducials)
     return ArmModel(name, urdf.resolve(), urdf_text, tuple(commanded), {}, {}, tuple(chain_links), fiducials,
-                    camera, placement_path.read_text(), "urdf", limits)
+                    camera, source, "urdf", limits)
+
+
+def _child(joint: ET.Element) -> str:
+    child = joint.find("child")
+    return "" if child is None else child.get("link", "")
+
+
+def placement_yaml(urdf: Path, commanded: tuple[str, ...], fiducials: tuple[FiducialSpec, ...]) -> str:
+    """A placement file (the form `--fiducials FILE` reads) for these joints and fiducials."""
+    import yaml
+
+    from pipeline.transforms import xyz_rpy_from_matrix
+
+    items = []
+    for f in fiducials:
+        xyz, rpy = xyz_rpy_from_matrix(f.link_from_part)
+        items.append({"part": f.part, "link": f.link, "kind": f.kind.value, "marker_size": round(f.marker_size, 4),
+                      "xyz": [round(float(v), 4) for v in xyz], "rpy_deg": [round(float(np.degrees(v)), 2) for v in rpy],
+                      "ids": list(f.ids)})
+    return yaml.safe_dump({"urdf": str(urdf), "commanded_joints": list(commanded), "fiducials": items},
+                          sort_keys=False)

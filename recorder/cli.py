@@ -44,7 +44,10 @@ def scenarios_command() -> None:
 
 @cli.command("record", help="Record a babbling log: random joint targets, faults on schedule, a camera watching.")
 @click.option("--arm", default="sturm6", show_default=True, help="Built-in arm name, arm spec YAML, or URDF path.")
-@click.option("--fiducials", "fiducials", default=None, help="Fiducial placement YAML (required with a URDF arm).")
+@click.option("--fiducials", "fiducials", default=None,
+              help="Fiducial placement YAML, or 'auto' (required with a URDF arm; see `recorder placement`).")
+@click.option("--joints", default=None,
+              help="URDF arm: comma-separated joints to babble (default: every movable joint but a gripper's).")
 @click.option("--scenario", default="babble", show_default=True, help="Built-in scenario name or scenario YAML.")
 @click.option("--steps", default=400, show_default=True, type=int, help="Babbling steps to record.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same log).")
@@ -65,7 +68,7 @@ def scenarios_command() -> None:
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .mcap file.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @click.option("--json", "as_json", is_flag=True, help="Print the recording summary as JSON on stdout.")
-def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, seed: int, observe: str,
+def record_command(arm: str, fiducials: str | None, joints: str | None, scenario: str, steps: int, seed: int, observe: str,
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
                    motion: str, image_format: str, width: int | None, height: int | None, camera_eye: tuple[float, ...] | None,
                    camera_target: tuple[float, ...] | None, output: Path, force: bool, as_json: bool) -> None:
@@ -73,7 +76,7 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
     settings = _settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion)
     _warn_noise_free(settings, noise_preset)
     with work_directory("recorder-arm-") as tmp_dir:
-        model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir)
+        model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir, joints=_joint_list(joints))
         model = _override_camera(model, width, height, camera_eye, camera_target)
         scen = load_scenario(scenario, model)
         late = [e.step for e in scen.events if e.step >= steps]
@@ -99,6 +102,44 @@ def record_command(arm: str, fiducials: str | None, scenario: str, steps: int, s
                                "in_view_rate": summary.in_view_rate, "observed_rate": summary.observed_rate,
                                "rejected_commands": summary.rejected_commands, "unjammed": summary.unjammed,
                                "events": summary.events}, indent=1))
+
+
+def _joint_list(joints: str | None) -> tuple[str, ...] | None:
+    if joints is None:
+        return None
+    names = tuple(j.strip() for j in joints.split(",") if j.strip())
+    if not names:
+        raise ConfigError("--joints: expected comma-separated joint names")
+    return names
+
+
+@cli.command("placement", help="Print and check a fiducial placement on a URDF arm: the parts' links and frames, the "
+                               "commanded joints between neighbouring parts, each part's visibility over random "
+                               "configurations; the placement YAML on stdout (--fiducials auto places it).")
+@click.argument("urdf")
+@click.option("--fiducials", "fiducials", default="auto", show_default=True, help="A placement YAML, or 'auto'.")
+@click.option("--joints", default=None, help="Comma-separated joints to babble (default: all but a gripper's).")
+@click.option("--configurations", default=200, show_default=True, type=click.IntRange(min=1),
+              help="Random collision-free configurations to test visibility over.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--json", "as_json", is_flag=True, help="Print the check as JSON on stdout (instead of the YAML).")
+def placement_command(urdf: str, fiducials: str, joints: str | None, configurations: int, seed: int,
+                      as_json: bool) -> None:
+    from .placement import check_placement
+
+    with work_directory("recorder-arm-") as tmp_dir:
+        model = load_arm(urdf, fiducials=fiducials, workdir=tmp_dir, joints=_joint_list(joints))
+        report = check_placement(model, tmp_dir, configurations=configurations, seed=seed)
+    for p in report["parts"]:
+        click.echo(f"{p['part']:24s} on {p['link']:20s} cube {p['marker_size'] * 1e3:.0f} mm, visible in "
+                   f"{p['visible']:.0%}, from its parent {p['parent']} over {len(p['joints_from_parent'])} joint(s) "
+                   f"{', '.join(p['joints_from_parent'])}", err=True)
+    for w in report["warnings"]:
+        click.echo(f"recorder: warning: {w}", err=True)
+    if as_json:
+        click.echo(json.dumps(report, indent=1))
+    else:
+        click.echo(model.source_text if model.source_kind == "urdf" else "", nl=False)
 
 
 def _check_output(output: Path, force: bool) -> None:

@@ -167,7 +167,13 @@ class Simulation:
         c = self.check_client
         links = [i for i in range(-1, pb.getNumJoints(self.checker, physicsClientId=c))
                  if pb.getCollisionShapeData(self.checker, i, physicsClientId=c)]
-        self._collision_links = [i for i in links if i >= 0]
+        # links joined to the base by fixed joints only are the mount: the arm stands on the floor
+        # with them (xarm6's link_base hangs from a geometry-less `world` link and touches it)
+        mount = {-1}
+        for j in self.joint_tree:
+            if j.fixed and j.parent in mount:
+                mount.add(j.child)
+        self._collision_links = [i for i in links if i not in mount]
         self._set_checker({j: 0.0 for j in self.arm.commanded_joints})
         pairs = []
         for a_i, a in enumerate(links):
