@@ -127,7 +127,7 @@ def auto_fiducials(urdf: Path, commanded: tuple[str, ...], camera: CameraSpec, *
         robot.set(home)
         boxes = {link: _link_box(robot, link) for link in links}
         configs = random_configurations(robot.limits, commanded, configurations, seed)
-        candidates = {link: [] for link in links}
+        candidates: dict[str, list[tuple[float, np.ndarray]]] = {link: [] for link in links}
         for link, (centre, extent) in boxes.items():
             face = float(np.clip(0.8 * np.median(extent), MIN_FACE, MAX_FACE))
             for axis in range(3):

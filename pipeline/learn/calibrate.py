@@ -353,9 +353,10 @@ def _fit(prob: _Problem, params: CalibrationParams, refine_joints: bool, sigma: 
 
 
 def calibrate(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], *,
-              params: CalibrationParams = CalibrationParams()) -> Calibration:
+              params: CalibrationParams | None = None) -> Calibration:
     """Refine `tree`'s commanded joint origins, the camera and the parts' placements against every
     observation of `ds` (cam_from_part of each part at each step). `part_links`: part -> link."""
+    params = params or CalibrationParams()
     prob = _problem(tree, ds, part_links, None)
     p, sigma, evals, ok = _fit(prob, params, True, None)
     return _result(prob, p, sigma, params, evals, ok)
@@ -375,11 +376,12 @@ def _result(prob: _Problem, p: np.ndarray, sigma: tuple[float, float], params: C
 
 
 def heldout_errors(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], *, folds: int = 5,
-                   params: CalibrationParams = CalibrationParams(),
+                   params: CalibrationParams | None = None,
                    noise: tuple[float, float] | None = None) -> FoldErrors:
     """K-fold held-out errors (step ``k`` in fold ``k mod folds``) of the nominal model (camera and
     parts fitted on the training steps, the joints as the URDF says) and of the calibrated one.
     `noise`: the (sigma_t, sigma_r) to weight by (e.g. the full calibration's), else estimated per fold."""
+    params = params or CalibrationParams()
     if folds < 2 or folds > len(ds.steps):
         raise ConfigError(f"--folds must be between 2 and the number of steps ({len(ds.steps)}), got {folds}")
     everything = _problem(tree, ds, part_links, None)

@@ -110,8 +110,9 @@ def _digest(*paths: Path) -> str:
 
 
 def run_calibrate(source: Path, urdf: Path, out_dir: Path, *, parts: Sequence[tuple[str, str]] = (),
-                  joint_names: Sequence[str] | None = None, params: K.CalibrationParams = K.CalibrationParams(),
+                  joint_names: Sequence[str] | None = None, params: K.CalibrationParams | None = None,
                   folds: int = 5, force: bool = False) -> CalibrateResult:
+    params = params or K.CalibrationParams()
     tree, urdf_text = read_urdf(urdf)
     yaml_part = parts[0][1] if len(parts) == 1 else "target"
     ds = load_measurements(source, tree, part=yaml_part, joint_names=joint_names)

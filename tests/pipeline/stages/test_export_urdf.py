@@ -107,7 +107,7 @@ def test_a_learned_schema_exports_and_flags_what_it_approximates(tmp_path: Path)
         check_export(tmp_path / "m", tmp_path / "robot.urdf")
     else:
         for child in flagged:
-            assert f"edge " in out.stderr and child in out.stderr
+            assert "edge " in out.stderr and child in out.stderr
         strict = run_main(["export-urdf", str(tmp_path / "m"), "-o", str(tmp_path / "s.urdf"), "--strict"])
         assert strict.exit_code == 1 and strict.stderr.startswith("pipeline: error: --strict")
 
