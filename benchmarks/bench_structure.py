@@ -7,6 +7,8 @@ the fraction of seeds with the exact structure at the full length and the median
 it took (the smallest N tried that gave it).
 
     python benchmarks/bench_structure.py [--seeds 20] [--arms sturm2,sturm4,sturm6,sturm7,kuka_iiwa]
+                                         (also URDF arms, e.g. pybullet_data:franka_panda/panda.urdf, with
+                                         markers placed by --fiducials auto)
                                          [--modes synthetic,camera] [--steps 200]
                                          [--jobs N | --scheduler ADDRESS|local:N]   (one task per seed)
 """
@@ -70,7 +72,8 @@ def run_seed(job: SeedJob) -> tuple[bool, int | None, float]:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
-        arm = load_arm(job.arm, fiducials=None, workdir=tmp)
+        urdf = job.arm.endswith(".urdf") or job.arm.startswith("pybullet_data:")
+        arm = load_arm(job.arm, fiducials="auto" if urdf else None, workdir=tmp)  # a URDF arm: markers placed auto
         scen = load_scenario("babble", arm)
         log = tmp / f"{job.seed}.mcap"
         synthetic = job.mode == "synthetic"
