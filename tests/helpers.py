@@ -62,6 +62,35 @@ def strip_ground_truth(src: Path, dst: Path) -> None:
         writer.finish()
 
 
+def copy_log(src: Path, dst: Path, *, drop_attachments: tuple[str, ...] = ()) -> None:
+    """Copy a log record by record (no re-encoding), without the attachments named."""
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        writer = Writer(f_out)
+        writer.start(profile="ros2", library="test")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        schemas: dict[int, Schema] = {}
+        for rec in StreamReader(f_in).records:
+            if isinstance(rec, Attachment) and rec.name not in drop_attachments:
+                writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            elif isinstance(rec, Metadata):
+                writer.add_metadata(rec.name, rec.metadata)
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                s = schemas[rec.schema_id]
+                if s.id not in schema_ids:
+                    schema_ids[s.id] = writer.register_schema(s.name, s.encoding, s.data)
+                channel_ids[rec.id] = writer.register_channel(rec.topic, rec.message_encoding, schema_ids[s.id])
+            elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                writer.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time)
+        writer.finish()
+
+
 def run_main(args: list[str], *, program: str = "pipeline") -> Any:
     """Run a program's entry point (`pipeline.cli.main.main` or `recorder.cli.main`: our errors become
     one line on stderr and exit code 1) under CliRunner's captured streams; returns its Result."""

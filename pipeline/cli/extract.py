@@ -15,7 +15,7 @@ from pipeline.cli.common import (
     progress,
     strict_option,
 )
-from pipeline.perception.extraction import ExtractParams
+from pipeline.perception.extraction import DEFAULT_DICTIONARY, ExtractParams
 
 D = defaults_from(ExtractParams)
 
@@ -32,21 +32,38 @@ D = defaults_from(ExtractParams)
 @click.option("--settle-ms", default=D["settle_ms"], show_default=True, type=FiniteFloat(non_negative=True),
               help="Pair each frame with the latest command sent at least this long before it.")
 @click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
-@click.option("--dictionary", default=None, help="ArUco dictionary to use instead of the layout's (e.g. DICT_4X4_50).")
+@click.option("--dictionary", default=None,
+              help="Marker dictionary instead of the layout's: an OpenCV name (DICT_4X4_50, DICT_APRILTAG_36h11, ...) "
+                   f"or an AprilTag family (tag36h11); with --marker-size the default is {DEFAULT_DICTIONARY}.")
+@click.option("--marker-size", type=FiniteFloat(positive=True), default=None,
+              help="Side of the markers' black square (m): without a layout, every marker id seen becomes a part "
+                   "of its own, posed in the marker's frame (named marker_<id>).")
+@click.option("--marker-names", "marker_names_file", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="With --marker-size: a YAML of 'id: name' (or 'id: {name: NAME, size: M}') naming (and sizing) "
+                   "markers.")
+@click.option("--min-visibility", type=click.FloatRange(0.0, 1.0), default=D["min_visibility"], show_default=True,
+              help="A part found in the log (a marker id with --marker-size, a tag id) seen in fewer than this "
+                   "fraction of the steps is left out and reported.")
 @params_option("extract", known=lambda: sorted(D))
 @strict_option
 @force_option
 @json_option
 def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
                     observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
+                    marker_size: float | None, marker_names_file: str | None, min_visibility: float,
                     params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
     from pipeline.io.logs import open_log
     from pipeline.stages.extract import run_extract, warn_damage
 
+    if marker_size is not None and layout_file is not None:
+        raise click.UsageError("--marker-size makes every marker a part of its own; do not give --layout as well")
+    if marker_names_file is not None and marker_size is None:
+        raise click.UsageError("--marker-names names the parts of marker mode; give --marker-size as well")
     out_dir = out_dir or Path("datasets/extracted") / log.stem
     params = ExtractParams(image_topic=image_topic, camera_info_topic=camera_info_topic, command_topic=command_topic,
                            observed_topic=observed_topic, settle_ms=settle_ms, layout_file=layout_file,
-                           dictionary=dictionary)
+                           dictionary=dictionary, marker_size=marker_size, marker_names_file=marker_names_file,
+                           min_visibility=min_visibility)
     topics = open_log(log).topics()
     frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
     with progress(frames, f"extracting {log.name}") as bar:
@@ -56,6 +73,11 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
         click.echo(f"pipeline: warning: {log} is truncated; kept its {s.steps} complete steps", err=True)
     for line in warn_damage(log, s):
         click.echo(f"pipeline: warning: {line}", err=True)
+    if s.parts_left_out:
+        rare = ", ".join(f"{p} ({r:.0%})" for p, r in list(s.parts_left_out.items())[:8])
+        more = f" and {len(s.parts_left_out) - 8} more" if len(s.parts_left_out) > 8 else ""
+        click.echo(f"pipeline: warning: left out {len(s.parts_left_out)} part(s) seen in fewer than "
+                   f"{min_visibility:.0%} of the steps: {rare}{more} (--min-visibility)", err=True)
     rates = ", ".join(f"{p} {r:.0%}" for p, r in s.detection_rate.items())
     click.echo(f"wrote {out_dir}/observations.parquet ({result.observations.num_rows} rows), actions.parquet "
                f"({s.steps} steps, {len(s.joints)} joints), summary.json; detection per part: {rates}", err=True)

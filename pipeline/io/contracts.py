@@ -365,6 +365,9 @@ class ExtractSummary(Document):
     joints: list[str]
     parts: list[str]
     detection_rate: dict[str, float]
+    #: parts found in the log (marker or tag ids) but seen in fewer than ``min_visibility`` of the steps,
+    #: left out of the tables: part -> fraction of steps seen
+    parts_left_out: dict[str, float] = Field(default_factory=dict)
     error_vs_ground_truth: ErrorVsTruth | None = None
     ground_truth_events: list[dict[str, Any]] | None = None  # the log's scenario events (evaluation only)
     tables: dict[str, str] = Field(default_factory=dict)  # file name -> sha256: the set belongs together

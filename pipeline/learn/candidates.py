@@ -411,23 +411,31 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
                 "alternatives": {kd.value: [float(v.translation[k]), float(v.rotation[k])] for kd, v in per.items()},
             })
     if params.dominance:
-        _dominated(out.rows, theta_t, theta_r, params.dominance)
+        _dominated(out.rows, theta_t, theta_r, params.dominance, params.min_samples)
     return out
 
 
-def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio: float) -> None:
+def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio: float, min_test: int) -> None:
     """Mark candidates not valid that a valid candidate of the same pair with one more action beats by
-    `ratio` in held-out score (`FitParams.dominance`): the simpler one misses a joint."""
+    `ratio` in held-out score (`FitParams.dominance`): the simpler one misses a joint. Only candidates
+    with at least `min_test` held-out samples are compared: on one or two samples (a pair of parts
+    seen together rarely) a ratio of errors is noise, and the simpler model keeps its verdict."""
     by_pair: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         by_pair.setdefault((r["part_a"], r["part_b"]), []).append(r)
     for group in by_pair.values():
-        valid = [(r, set(r["actions"]), r["error_t"] / theta_t + r["error_r"] / theta_r) for r in group if r["valid"]]
+        valid = [(r, set(r["actions"]), r["error_t"] / theta_t + _rotation_ratio(r["error_r"], theta_r))
+                 for r in group if r["valid"] and r["n_test"] >= min_test]
         for r, acts, s in valid:
             for _, other_acts, other_s in valid:
                 if len(other_acts) == len(acts) + 1 and acts < other_acts and other_s * ratio < s:
                     r["valid"] = False
                     break
+
+
+def _rotation_ratio(error_r: float, theta_r: float) -> float:
+    """A candidate's rotational share of its score; 0 for a translation-only one (error NaN)."""
+    return 0.0 if math.isnan(error_r) else error_r / theta_r
 
 
 def _unusable_is_nan(errors: Errors, fit: kin.KinematicFit) -> Errors:

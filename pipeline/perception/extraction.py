@@ -13,7 +13,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -29,6 +29,9 @@ from pipeline.transforms import (
     pose_from_matrix,
 )
 
+if TYPE_CHECKING:
+    from pipeline.perception.markers import FiducialLayout
+
 
 @dataclass(frozen=True)
 class ExtractParams:
@@ -38,13 +41,33 @@ class ExtractParams:
     observed_topic: str = C.TOPIC_OBSERVED
     settle_ms: float = 0.0
     layout_file: str | None = None  # a fiducials.json for logs that carry none
-    dictionary: str | None = None  # override the layout's ArUco dictionary
+    dictionary: str | None = None  # override the layout's ArUco dictionary (marker mode: DEFAULT_DICTIONARY)
+    #: m: every marker id seen is a part of its own, posed in the marker's frame (no layout needed)
+    marker_size: float | None = None
+    marker_names_file: str | None = None  # marker mode: a YAML of ``id: name`` (or ``id: {name, size}``)
+    #: a part found in the log rather than named by a layout (a marker id, a tag id) that is seen in
+    #: fewer than this fraction of the steps is left out (and reported): a face seen now and then, or
+    #: a misread id, adds a part with too few samples to judge its models by
+    min_visibility: float = 0.2
 
     def __post_init__(self) -> None:
         if not (isinstance(self.settle_ms, (int, float)) and math.isfinite(self.settle_ms) and self.settle_ms >= 0):
             raise ConfigError(f"--settle-ms must be a finite, non-negative number of milliseconds, got "
                               f"{self.settle_ms!r}")
+        if self.marker_size is not None and not (isinstance(self.marker_size, (int, float))
+                                                 and math.isfinite(self.marker_size) and self.marker_size > 0):
+            raise ConfigError(f"--marker-size must be a positive number of metres, got {self.marker_size!r}")
+        if not (isinstance(self.min_visibility, (int, float)) and 0 <= self.min_visibility <= 1):
+            raise ConfigError(f"--min-visibility must be a fraction of the steps in [0, 1], got {self.min_visibility!r}")
+        if self.marker_names_file is not None and self.marker_size is None:
+            raise ConfigError("--marker-names names the parts of marker mode; give --marker-size as well")
+        if self.marker_size is not None and self.layout_file is not None:
+            raise ConfigError("--marker-size makes every marker a part of its own; do not give --layout as well")
         check_fields(self, "extract parameter")
+
+
+#: marker mode's dictionary when none is given (the recorder's)
+DEFAULT_DICTIONARY = "DICT_4X4_50"
 
 
 @dataclass(frozen=True)
@@ -54,6 +77,8 @@ class ExtractPlan:
     use_images: bool
     frame_topic: str
     topics: tuple[str, ...]  # the topics to stream
+    #: the parts are found in the log (marker ids, tag ids), not named by a layout: rare ones are left out
+    discovers_parts: bool = False
 
 
 @dataclass
@@ -88,6 +113,8 @@ class Extraction:
     counts: ExtractCounts
     error_vs_ground_truth: C.ErrorVsTruth | None
     ground_truth_events: list[dict[str, Any]] | None  # the recorder's scenario events (evaluation only)
+    #: parts found in the log but seen too rarely (below ``min_visibility``): part -> fraction of steps
+    left_out: dict[str, float] = field(default_factory=dict)
 
 
 def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams, *, log: str) -> ExtractPlan:
@@ -97,10 +124,15 @@ def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams
     if params.command_topic not in topics:
         raise LogFormatError(f"no topic {params.command_topic} in {log}; it has {', '.join(sorted(topics)) or 'none'}; "
                              "pass --command-topic")
-    use_images = params.observed_topic not in topics
+    use_images = params.observed_topic not in topics or params.marker_size is not None
     if use_images and params.image_topic not in topics:
+        if params.marker_size is not None:
+            raise LogFormatError(f"no topic {params.image_topic} in {log} to find markers in; it has "
+                                 f"{', '.join(sorted(topics))}; pass --image-topic")
+        tags = sorted(t for t, (typ, _) in topics.items() if typ.split("/")[-1] in OBSERVED_KINDS)
+        hint = f" ({', '.join(tags[:4])} carry poses)" if tags else ""
         raise LogFormatError(f"no topic {params.image_topic} or {params.observed_topic} in {log}; it has "
-                             f"{', '.join(sorted(topics))}; pass --image-topic or --observed-topic")
+                             f"{', '.join(sorted(topics))}; pass --image-topic or --observed-topic{hint}")
     _expect_type(log, topics, params.command_topic, ("JointState",), "--command-topic")
     wanted = [params.command_topic, C.TOPIC_GROUND_TRUTH, C.TOPIC_EVENTS]
     if use_images:
@@ -111,9 +143,20 @@ def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams
         _expect_type(log, topics, params.camera_info_topic, ("CameraInfo",), "--camera-info-topic")
         wanted += [params.image_topic, params.camera_info_topic]
     else:
-        _expect_type(log, topics, params.observed_topic, ("TFMessage", "PoseArray", "PoseStamped"), "--observed-topic")
+        _expect_type(log, topics, params.observed_topic, OBSERVED_KINDS, "--observed-topic")
         wanted.append(params.observed_topic)
-    return ExtractPlan(use_images, params.image_topic if use_images else params.observed_topic, tuple(wanted))
+    discovers = params.marker_size is not None if use_images else \
+        topics[params.observed_topic][0].split("/")[-1] == TAG_ARRAY
+    return ExtractPlan(use_images, params.image_topic if use_images else params.observed_topic, tuple(wanted),
+                       discovers)
+
+
+#: the last name of a tag detector's message type (apriltag_ros, isaac_ros_apriltag_interfaces)
+TAG_ARRAY = "AprilTagDetectionArray"
+#: message types (their last name) that carry part poses (or positions) already
+OBSERVED_KINDS = ("TFMessage", "PoseArray", "PoseStamped", "PointStamped", TAG_ARRAY)
+#: part name of a detected tag (a bundle of several ids: ``tag_<id>_<id>...``)
+TAG_PART_PREFIX = "tag_"
 
 
 def _expect_type(log: str, topics: Mapping[str, tuple[str, int]], topic: str, kinds: tuple[str, ...],
@@ -241,12 +284,15 @@ class _MarkerRows:
 
 
 def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, params: ExtractParams, *,
-                     log: str, layout: Mapping[str, Any] | None = None, part_order: Iterable[str] = (),
+                     log: str, layout: Mapping[str, Any] | FiducialLayout | None = None, part_order: Iterable[str] = (),
                      progress: Callable[[int], None] | None = None) -> Extraction:
     """The tables from a stream of the plan's messages in log order.
 
-    `layout`: the decoded fiducial layout (``fiducials.json``) for image logs; `part_order`: the
-    log's own order of the parts (others follow by name). A `LogGap` in the stream (messages the
+    `layout`: the decoded fiducial layout (``fiducials.json``) for image logs, or a `FiducialLayout`
+    (marker mode: `pipeline.perception.markers.marker_parts_layout`); `part_order`: the log's own
+    order of the parts (others follow by name). Where the plan finds its parts in the log (marker
+    ids, tag ids) a part seen in fewer than ``params.min_visibility`` of the steps is left out
+    (`Extraction.left_out`), and parts never seen are not listed. A `LogGap` in the stream (messages the
     reader lost) keeps the step numbers of the log where it says how many frames it lost, and no
     frame after it is paired with a command sent before it. A message whose content is invalid (a
     command that is not finite or has fewer positions than names, camera intrinsics that are not a
@@ -254,18 +300,19 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     and counted in ``counts.invalid``."""
     detector = None
     if plan.use_images:
-        from pipeline.perception.markers import ImageDetector, layout_from_json
-
+        from pipeline.perception.markers import FiducialLayout, ImageDetector, layout_from_json
+    if plan.use_images and isinstance(layout, FiducialLayout):
+        detector = ImageDetector(layout)
+    elif plan.use_images:
         if layout is None:
             raise LogFormatError(f"{log} has no {C.ATTACHMENT_FIDUCIALS} attachment describing its markers; "
-                                 "pass --layout FIDUCIALS.json")
+                                 "pass --layout FIDUCIALS.json, or --marker-size M to make every marker a part "
+                                 "of its own")
         if params.dictionary:
-            import cv2
+            from pipeline.perception.markers import resolve_dictionary
 
-            if not params.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, params.dictionary):
-                raise ConfigError(f"--dictionary {params.dictionary!r} is not an OpenCV ArUco dictionary "
-                                  "(e.g. DICT_4X4_50, DICT_6X6_250)")
-            layout = {**layout, "dictionary": params.dictionary}
+            layout = {**layout, "dictionary": resolve_dictionary(params.dictionary)} if isinstance(layout, Mapping) \
+                else layout
         detector = ImageDetector(layout_from_json(layout, source=params.layout_file or f"{log} "
                                                   f"({C.ATTACHMENT_FIDUCIALS})"))
     settle_ns = int(round(params.settle_ms * 1e6))
@@ -448,6 +495,19 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
                              + ("" if counts.invalid.get("command") else "; check --settle-ms"))
     if not rows["part"]:
         raise LogFormatError(f"{log}: no marker was ever seen in {counts.steps} steps")
+    left_out: dict[str, float] = {}
+    if plan.discovers_parts:
+        left_out = {p: n / counts.steps for p, n in counts.per_part.items() if n < params.min_visibility * counts.steps}
+        if len(left_out) == len(counts.per_part):
+            best = max(left_out, key=lambda p: (left_out[p], p))
+            raise LogFormatError(f"{log}: no part is seen in at least {params.min_visibility:.0%} of the {counts.steps} "
+                                 f"steps (the most often seen, {best}, in {left_out[best]:.0%}); lower "
+                                 "--min-visibility or record the markers in view")
+        if left_out:
+            keep = [p not in left_out for p in rows["part"]]
+            rows = {k: [v for v, ok in zip(values, keep) if ok] for k, values in rows.items()}
+            for p in left_out:
+                del counts.per_part[p]
     observations = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.OBSERVATIONS},
                             schema=C.OBSERVATIONS)
     values = np.array([a[2] for a in action_rows]).reshape(len(action_rows), len(joints))
@@ -456,7 +516,9 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     columns.update({j: pa.array(values[:, i], pa.float64()) for i, j in enumerate(joints)})
     actions = pa.table(columns, schema=C.actions_schema(joints))
     order = list(dict.fromkeys(str(p) for p in part_order))
-    parts = order + sorted(p for p in counts.per_part if p not in order)
+    if plan.discovers_parts:
+        order = [p for p in order if p in counts.per_part]
+    parts = order + sorted((p for p in counts.per_part if p not in order), key=_natural)
     truth_stats = None
     if truth_pairs:
         obs_t, obs_q, true_t, true_q = (np.array(v) for v in zip(*truth_pairs))
@@ -467,7 +529,15 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
             rotation_deg=C.ErrorStats(median=float(np.degrees(np.median(e[:, 1]))),
                                       p95=float(np.degrees(np.percentile(e[:, 1], 95)))))
     return Extraction(observations, actions, None if markers is None else markers.table(),
-                      "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events)
+                      "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events,
+                      dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))))
+
+
+def _natural(name: str) -> tuple[Any, ...]:
+    """Sort key that puts ``tag_2`` before ``tag_10``."""
+    import re
+
+    return tuple((0, int(t)) if t.isdigit() else (1, t) for t in re.split(r"(\d+)", name))
 
 
 def _part_name(name: Any) -> str:

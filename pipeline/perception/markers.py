@@ -43,6 +43,7 @@ marker keeps an error of up to half a pixel per edge (sturm2's base markers: 23 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
@@ -186,6 +187,119 @@ def layout_from_json(data: Any, *, source: str = "fiducials.json") -> FiducialLa
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         raise fail("parts", f"part names must be distinct, {dup} appear more than once")
+    return FiducialLayout(dictionary, tuple(parts), index)
+
+
+# --- markers as parts (no layout) ---------------------------------------------------------------
+#: AprilTag families as the ROS detectors (apriltag_ros, isaac_ros) name them, and OpenCV's dictionaries
+APRILTAG_FAMILIES = {"16h5": "DICT_APRILTAG_16h5", "25h9": "DICT_APRILTAG_25h9", "36h10": "DICT_APRILTAG_36h10",
+                     "36h11": "DICT_APRILTAG_36h11"}
+#: the part name of a marker that the names file does not name
+MARKER_PART_PREFIX = "marker_"
+
+
+def resolve_dictionary(name: str, *, option: str = "--dictionary") -> str:
+    """OpenCV's predefined dictionary for `name`: an OpenCV name (``DICT_4X4_50``,
+    ``DICT_APRILTAG_36h11``) or an AprilTag family as the ROS detectors write it (``tag36h11``,
+    ``36h11``); a `ConfigError` naming `option` otherwise."""
+    text = str(name).strip()
+    family = text.lower().removeprefix("tag").removeprefix("_")
+    if family in APRILTAG_FAMILIES:
+        return APRILTAG_FAMILIES[family]
+    if text.startswith("DICT_") and hasattr(cv2.aruco, text) and isinstance(getattr(cv2.aruco, text), int):
+        return text
+    known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and not n.endswith(("H5", "H9", "H10", "H11",
+                                                                                          "H12")))
+    raise ConfigError(f"{option} {name!r} is not an OpenCV marker dictionary; expected one of {', '.join(known)} "
+                      "(or an AprilTag family such as tag36h11)")
+
+
+def dictionary_size(dictionary: str) -> int:
+    """How many marker ids an OpenCV predefined dictionary holds (ids are 0 .. size - 1)."""
+    return int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)).bytesList.shape[0])
+
+
+@dataclass(frozen=True)
+class MarkerNames:
+    """What a marker-names file says: a part name and a marker size (m) per marker id, where given."""
+
+    names: Mapping[int, str] = field(default_factory=dict)
+    sizes: Mapping[int, float] = field(default_factory=dict)
+
+
+def marker_names_from_yaml(data: Any, *, source: str) -> MarkerNames:
+    """`MarkerNames` from a decoded names file: a mapping ``id: name`` or ``id: {name: NAME, size: M}``
+    (either key may be left out). A `ConfigError` names `source` and the entry for an id that is not
+    a non-negative integer, an empty or repeated name, the camera frame's name, or a size that is not
+    a positive number of metres."""
+    from pipeline.transforms import CAMERA_FRAME
+
+    if data is None:
+        return MarkerNames()
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{source}: expected a mapping of marker id to part name (e.g. '7: gripper'), got "
+                          f"{type(data).__name__}")
+    names: dict[int, str] = {}
+    sizes: dict[int, float] = {}
+    for key, value in data.items():
+        if isinstance(key, bool) or not isinstance(key, (int, str)) or not str(key).strip().isdigit():
+            raise ConfigError(f"{source}: key {key!r} is not a marker id (a non-negative integer)")
+        marker_id = int(str(key).strip())
+        name: Any = value
+        if isinstance(value, Mapping):
+            unknown = sorted(str(k) for k in value if k not in ("name", "size"))
+            if unknown:
+                raise ConfigError(f"{source}: marker {marker_id}: unknown key {unknown[0]!r} (known: name, size)")
+            name = value.get("name")
+            if "size" in value:
+                size = value["size"]
+                if isinstance(size, bool) or not isinstance(size, (int, float)) or not math.isfinite(size) \
+                        or size <= 0:
+                    raise ConfigError(f"{source}: marker {marker_id}: size must be a positive number of metres, "
+                                      f"got {size!r}")
+                sizes[marker_id] = float(size)
+        if name is None:
+            continue
+        if not isinstance(name, (str, int)) or isinstance(name, bool) or not str(name).strip():
+            raise ConfigError(f"{source}: marker {marker_id}: expected a part name, got {name!r}")
+        name = str(name).strip()
+        if name == CAMERA_FRAME:
+            raise ConfigError(f"{source}: marker {marker_id}: {name!r} is the camera's frame, not a part")
+        names[marker_id] = name
+    taken: dict[str, int] = {}
+    for marker_id, name in sorted(names.items()):
+        if name in taken:
+            raise ConfigError(f"{source}: markers {taken[name]} and {marker_id} are both named {name!r}; "
+                              "one marker is one part")
+        taken[name] = marker_id
+    return MarkerNames(names, sizes)
+
+
+def marker_parts_layout(dictionary: str, size: float, names: MarkerNames | None = None, *,
+                        source: str = "the marker names") -> FiducialLayout:
+    """A layout in which every marker id of `dictionary` is a part of its own (kind ``marker``), posed
+    in the marker's own frame (`square_corners`): named ``marker_<id>`` unless `names` names it, of
+    side `size` (m) unless `names` gives its size. An id of `names` beyond the dictionary, or a name
+    that another marker's default name already is, is a `ConfigError`."""
+    if not (isinstance(size, (int, float)) and math.isfinite(size) and size > 0):
+        raise ConfigError(f"--marker-size must be a positive number of metres, got {size!r}")
+    names = names or MarkerNames()
+    n = dictionary_size(dictionary)
+    beyond = sorted(i for i in {*names.names, *names.sizes} if i >= n)
+    if beyond:
+        raise ConfigError(f"{source}: marker id {beyond[0]} is not in {dictionary} (ids 0..{n - 1})")
+    default_names = {f"{MARKER_PART_PREFIX}{i}": i for i in range(n) if i not in names.names}
+    clash = sorted(name for name in names.names.values() if name in default_names)
+    if clash:
+        raise ConfigError(f"{source}: {clash[0]!r} is the default name of marker {default_names[clash[0]]}; "
+                          "choose another name")
+    parts = []
+    index = {}
+    for i in range(n):
+        side = names.sizes.get(i, float(size))
+        marker = MarkerSpec(i, side, np.eye(4), square_corners(side))
+        parts.append(PartSpec(names.names.get(i, f"{MARKER_PART_PREFIX}{i}"), PartKind.MARKER, (marker,)))
+        index[i] = (i, 0)
     return FiducialLayout(dictionary, tuple(parts), index)
 
 

@@ -4,19 +4,28 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Literal, cast
+from typing import Any, Literal, cast
 
-from pipeline.errors import LogFormatError
+import yaml
+
+from pipeline.errors import ConfigError, LogFormatError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import ExtractResult, check_output_directory, write_extracted
-from pipeline.io.files import file_digest, read_json
+from pipeline.io.files import file_digest, read_bytes, read_json
 from pipeline.io.logs import LogDamage, open_log
 from pipeline.perception.extraction import (
+    DEFAULT_DICTIONARY,
     ExtractCounts,
     ExtractParams,
     extract_messages,
     layout_part_order,
     plan_extraction,
+)
+from pipeline.perception.markers import (
+    FiducialLayout,
+    marker_names_from_yaml,
+    marker_parts_layout,
+    resolve_dictionary,
 )
 
 DataCrc = Literal["ok", "mismatch", "absent", "unchecked"]
@@ -73,6 +82,23 @@ def warn_damage(log: Path | str, s: C.ExtractSummary) -> list[str]:
     return out
 
 
+def marker_layout(params: ExtractParams) -> FiducialLayout:
+    """Marker mode's layout: every id of the dictionary a part, named and sized by the names file."""
+    dictionary = resolve_dictionary(params.dictionary or DEFAULT_DICTIONARY)
+    names = None
+    if params.marker_names_file:
+        path = Path(params.marker_names_file)
+        try:
+            data = yaml.safe_load(read_bytes(path, what="marker names file").decode("utf-8"))
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path} is not a text (YAML) file") from None
+        except (yaml.YAMLError, RecursionError):
+            raise ConfigError(f"{path} is not valid YAML (expected lines 'id: name')") from None
+        names = marker_names_from_yaml(data, source=str(path))
+    assert params.marker_size is not None
+    return marker_parts_layout(dictionary, params.marker_size, names, source=params.marker_names_file or "")
+
+
 def extract(log: Path, params: ExtractParams | None = None,
             progress: Callable[[int], None] | None = None, *, strict: bool = False) -> ExtractResult:
     """The tables of a log (MCAP, ROS 1 bag or ROS 2 bag directory), not yet written.
@@ -92,13 +118,17 @@ def extract(log: Path, params: ExtractParams | None = None,
         raise LogFormatError(f"{log} holds no complete messages" + (" (it is truncated before its first complete "
                                                                     "chunk)" if reader.truncated else ""))
     plan = plan_extraction(topics, params, log=str(log))
-    layout = None
-    if plan.use_images:
+    layout: Any = None
+    part_order = layout_part_order(header)
+    if plan.use_images and params.marker_size is not None:
+        layout = marker_layout(params)
+        part_order = list(layout.part_names)
+    elif plan.use_images:
         layout = (read_json(Path(params.layout_file), missing=f"layout {params.layout_file}: no such file")
                   if params.layout_file else header.json_attachment(C.ATTACHMENT_FIDUCIALS))
     try:
         ex = extract_messages(reader.stream(plan.topics), plan, params, log=str(log), layout=layout,
-                              part_order=layout_part_order(header), progress=progress)
+                              part_order=part_order, progress=progress)
     except LogFormatError as exc:
         if reader.damage.total or reader.truncated:
             d = damage_doc(reader.damage)
@@ -115,7 +145,7 @@ def extract(log: Path, params: ExtractParams | None = None,
         source=ex.source, frames_read=counts.frames, steps=counts.steps, truncated=truncated,
         frames_without_command=counts.frames_without_command, undecodable_images=counts.undecodable_images,
         non_finite_poses_dropped=counts.non_finite_poses, damage=damage, joints=ex.joints, parts=ex.parts,
-        detection_rate={p: counts.per_part.get(p, 0) / counts.steps for p in ex.parts},
+        detection_rate={p: counts.per_part.get(p, 0) / counts.steps for p in ex.parts}, parts_left_out=ex.left_out,
         error_vs_ground_truth=ex.error_vs_ground_truth, ground_truth_events=ex.ground_truth_events)
     return ExtractResult(ex.observations, ex.actions, summary, ex.markers)
 

@@ -20,8 +20,12 @@ from pipeline.perception.markers import (
     PoseMethod,
     detect_markers,
     detect_parts,
+    dictionary_size,
     estimate_part_poses,
     layout_from_json,
+    marker_names_from_yaml,
+    marker_parts_layout,
+    resolve_dictionary,
     square_corners,
 )
 from pipeline.transforms import (
@@ -64,13 +68,19 @@ def flat_part(name: str, marker_id: int, size: float) -> dict:
             "markers": [{"id": marker_id, "size": size, "part_from_marker": {"t": [0, 0, 0], "q": [0, 0, 0, 1]}}]}
 
 
-def marker_texture(marker_id: int, px_per_cell: int = 24) -> np.ndarray:
-    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50)
-    img = cv2.aruco.generateImageMarker(dictionary, marker_id, 6 * px_per_cell)
+def cells_across(dictionary: str) -> int:
+    """Cells across a marker's black square: its bits and a one-cell black border on each side."""
+    return int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)).markerSize) + 2
+
+
+def marker_texture(marker_id: int, px_per_cell: int = 24, dictionary: str = "DICT_4X4_50") -> np.ndarray:
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    img = cv2.aruco.generateImageMarker(d, marker_id, cells_across(dictionary) * px_per_cell)
     return cv2.copyMakeBorder(img, px_per_cell, px_per_cell, px_per_cell, px_per_cell, cv2.BORDER_CONSTANT, value=255)
 
 
-def render(faces: list[tuple[int, float, np.ndarray]], background: int = 110) -> np.ndarray:
+def render(faces: list[tuple[int, float, np.ndarray]], background: int = 110, dictionary: str = "DICT_4X4_50"
+           ) -> np.ndarray:
     """Grey frame showing each (marker id, size, cam_from_marker) facing the camera, with a one-cell
     white quiet zone; rendered at 4x and area-averaged down (anti-aliased edges, pixel centres at
     integer coordinates in both)."""
@@ -80,9 +90,10 @@ def render(faces: list[tuple[int, float, np.ndarray]], background: int = 110) ->
     for marker_id, size, cam_from_marker in faces:
         if cam_from_marker[:3, 2] @ cam_from_marker[:3, 3] >= 0:
             continue  # back-facing
-        tex = marker_texture(marker_id)
+        tex = marker_texture(marker_id, dictionary=dictionary)
         n = tex.shape[0]
-        extent = size * 8 / 6
+        cells = cells_across(dictionary)
+        extent = size * (cells + 2) / cells
         # texture pixel (x, y) -> marker plane: pixel centres at integers, the texture spans the face
         tex_to_plane = np.array([[extent / n, 0, -extent / 2 + extent / (2 * n)],
                                  [0, -extent / n, extent / 2 - extent / (2 * n)], [0, 0, 1]])
@@ -529,3 +540,47 @@ def test_a_decompression_bomb_is_refused_from_its_header() -> None:
     ok, jpeg = cv2.imencode(".jpg", np.full((48, 64), 128, np.uint8))
     assert ok and compressed_size(jpeg.tobytes()) == (64, 48)
     assert compressed_size(b"\xff\xd8\xff") is None and compressed_size(b"") is None
+
+
+# --- markers as parts (no layout) ---------------------------------------------------------------
+def test_apriltag_markers_are_parts_of_their_own() -> None:
+    """Three AprilTag 36h11 tags, drawn as OpenCV generates them, each found as a part in its own frame."""
+    dictionary = resolve_dictionary("tag36h11")
+    assert dictionary == "DICT_APRILTAG_36h11" == resolve_dictionary("DICT_APRILTAG_36h11")
+    names = marker_names_from_yaml({5: "gripper", 300: {"size": 0.06}}, source="names.yaml")
+    layout = marker_parts_layout(dictionary, 0.08, names)
+    assert len(layout.parts) == dictionary_size(dictionary) == 587
+    truths = {5: marker_pose(0.7, 20.0, offset=(-0.12, 0.0)), 42: marker_pose(0.8, 35.0, offset=(0.1, 0.08)),
+              300: marker_pose(0.6, 10.0, axis=(1.0, 0.2, 0.0), offset=(0.06, -0.1))}
+    sizes = {5: 0.08, 42: 0.08, 300: 0.06}
+    gray = render([(i, sizes[i], T) for i, T in truths.items()], dictionary=dictionary)
+    found = {o.part: o for o in ImageDetector(layout).detect(gray, K)}
+    assert set(found) == {"gripper", "marker_42", "marker_300"}
+    for marker_id, name in ((5, "gripper"), (42, "marker_42"), (300, "marker_300")):
+        t_err, r_err = errors(found[name].cam_from_part, truths[marker_id])
+        assert found[name].marker_ids == (marker_id,) and t_err < 3.0 and r_err < 1.5, (name, t_err, r_err)
+    # the same image read as 4x4 ArUco markers finds nothing, and a wrong size scales the distance
+    assert ImageDetector(marker_parts_layout("DICT_4X4_50", 0.08)).detect(gray, K) == []
+    wrong = {o.part: o for o in ImageDetector(marker_parts_layout(dictionary, 0.08)).detect(gray, K)}
+    assert np.linalg.norm(wrong["marker_300"].cam_from_part[:3, 3]) > 1.2 * np.linalg.norm(truths[300][:3, 3])
+
+
+def test_marker_names_and_dictionaries_are_checked() -> None:
+    with pytest.raises(ConfigError, match=r"--dictionary 'DICT_9X9_1' is not an OpenCV marker dictionary"):
+        resolve_dictionary("DICT_9X9_1")
+    with pytest.raises(ConfigError, match=r"n.yaml: key 'x' is not a marker id"):
+        marker_names_from_yaml({"x": "a"}, source="n.yaml")
+    with pytest.raises(ConfigError, match=r"markers 1 and 2 are both named 'a'"):
+        marker_names_from_yaml({1: "a", 2: "a"}, source="n.yaml")
+    with pytest.raises(ConfigError, match=r"marker 3: size must be a positive number of metres, got nan"):
+        marker_names_from_yaml({3: {"size": float("nan")}}, source="n.yaml")
+    with pytest.raises(ConfigError, match=r"marker 3: unknown key 'colour'"):
+        marker_names_from_yaml({3: {"colour": "red"}}, source="n.yaml")
+    with pytest.raises(ConfigError, match=r"camera's frame"):
+        marker_names_from_yaml({3: "camera_optical"}, source="n.yaml")
+    with pytest.raises(ConfigError, match=r"expected a mapping of marker id to part name"):
+        marker_names_from_yaml(["a"], source="n.yaml")
+    with pytest.raises(ConfigError, match=r"n.yaml: marker id 50 is not in DICT_4X4_50 \(ids 0..49\)"):
+        marker_parts_layout("DICT_4X4_50", 0.05, marker_names_from_yaml({50: "a"}, source="n.yaml"), source="n.yaml")
+    with pytest.raises(ConfigError, match=r"'marker_4' is the default name of marker 4"):
+        marker_parts_layout("DICT_4X4_50", 0.05, marker_names_from_yaml({3: "marker_4"}, source="n.yaml"))

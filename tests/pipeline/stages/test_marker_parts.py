@@ -1,0 +1,86 @@
+"""Markers as parts: a rendered log without its fiducial layout, every marker id a part of its own;
+the structure joins the markers of one link rigidly and puts exactly the right joints between links."""
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from pipeline.io.schemas import load_schema
+from pipeline.transforms import CAMERA_FRAME
+from recorder.babble import ObserveMode
+from tests.helpers import copy_log, load, record_log, run_main
+
+
+def joint_mismatches(edges: list[tuple[str, str, tuple[str, ...]]], link_of: dict[str, int],
+                     joints: tuple[str, ...]) -> list[str]:
+    """The tree edges whose actions are not exactly the joints between their parts' links (a serial
+    arm: link k follows joint k - 1; the camera is on link 0 with the base)."""
+    out = []
+    for parent, child, actions in edges:
+        a, b = sorted((link_of[parent], link_of[child]))
+        if set(actions) != set(joints[a:b]):
+            out.append(f"{parent}-{child}: {sorted(actions)}, expected {sorted(joints[a:b])}")
+    return out
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_markers_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_workdir: Path) -> None:
+    full = tmp_path / "full.mcap"
+    record_log(full, arm="sturm6", steps=120, seed=2, observe=ObserveMode.CAMERA, teleport=True)
+    log = tmp_path / "log.mcap"
+    copy_log(full, log, drop_attachments=("fiducials.json",))
+    model = load("sturm6", arm_workdir)
+    joints = model.commanded_joints
+    assert len(model.fiducials) == len(joints) + 1  # one marker cube per link, base first
+    # the researcher knows the marker sizes: 90 mm, the last three cubes' 75 mm, and names one marker
+    names = tmp_path / "names.yaml"
+    small = [i for f in model.fiducials if f.marker_size != 0.09 for i in f.ids]
+    names.write_text("".join(f"{i}: {{size: 0.075}}\n" for i in small) + "3: base_side\n")
+    name_of = {i: f"marker_{i}" for f in model.fiducials for i in f.ids} | {3: "base_side"}
+    link_of = {name_of[i]: k for k, f in enumerate(model.fiducials) for i in f.ids} | {CAMERA_FRAME: 0}
+
+    # without a layout the log cannot be read as before: one line that says what to pass
+    out = run_main(["extract", str(log), "-o", str(tmp_path / "no")])
+    assert out.exit_code == 1 and "no fiducials.json attachment" in out.output and "--marker-size" in out.output
+
+    ex = tmp_path / "ex"
+    out = run_main(["extract", str(log), "-o", str(ex), "--marker-size", "0.09", "--marker-names", str(names),
+                    "--json"])
+    assert out.exit_code == 0, out.output
+    summary = json.loads(out.stdout)
+    parts = summary["parts"]
+    assert summary["source"] == "images" and set(parts) <= set(link_of) and len(parts) >= 12
+    assert len({link_of[p] for p in parts}) == len(model.fiducials)  # every link is seen through some marker
+    assert all(rate >= 0.2 for rate in summary["detection_rate"].values())
+    assert all(rate < 0.2 for rate in summary["parts_left_out"].values())
+    assert not set(summary["parts_left_out"]) & set(parts)
+
+    m = tmp_path / "m"
+    # the structure needs one joint per edge: layer 1 (complexity 2 finds the same at three times the cost)
+    out = run_main(["fit", str(ex), "-o", str(m), "--theta", "auto", "--max-complexity", "1"])
+    assert out.exit_code == 0, out.output
+    out = run_main(["select", str(m), "--json"])
+    assert out.exit_code == 0, out.output
+    doc = json.loads(out.stdout)
+    assert doc["layer"] == 1 and len(doc["edges"]) == len(parts)
+    edges = [(e["parent"], e["child"], tuple(e["actions"])) for e in doc["edges"]]
+    assert joint_mismatches(edges, link_of, joints) == []
+    # every marker's path to the camera carries exactly the joints of its link
+    schema = load_schema(m)
+    assert all(schema.actions_to_root(p) == set(joints[:link_of[p]]) for p in parts)
+    # markers of one link seen together are rigid to each other along the tree (directly, or through
+    # rigid edges); opposite faces of a cube never are in view together, so they may hang apart
+    obs = pd.read_parquet(ex / "observations.parquet")
+    steps = {p: set(g["step"]) for p, g in obs.groupby("part")}
+    together = [(a, b) for a, b in itertools.combinations(parts, 2)
+                if link_of[a] == link_of[b] and len(steps[a] & steps[b]) >= 10]
+    assert len(together) >= 8
+    assert [(a, b) for a, b in together if schema.actions_between(a, b)] == []
+    # the check can fail: the same tree judged against a wrong assignment of markers to links
+    shifted = {p: (k + 1) % len(model.fiducials) if k == 3 else k for p, k in link_of.items()}
+    assert joint_mismatches(edges, shifted, joints)
