@@ -83,9 +83,10 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
                f"({s.steps} steps, {len(s.joints)} joints), summary.json; detection per part: {rates}", err=True)
     if s.error_vs_ground_truth is not None:
         e = s.error_vs_ground_truth
+        rotation = "" if e.rotation_deg is None else (f", rotation median {e.rotation_deg.median:.2f} deg "
+                                                      f"(p95 {e.rotation_deg.p95:.2f})")
         click.echo(f"  against ground truth: translation median {e.translation_mm.median:.1f} mm "
-                   f"(p95 {e.translation_mm.p95:.1f}), rotation median {e.rotation_deg.median:.2f} deg "
-                   f"(p95 {e.rotation_deg.p95:.2f})", err=True)
+                   f"(p95 {e.translation_mm.p95:.1f}){rotation}", err=True)
     if as_json:
         emit_json(s)
 

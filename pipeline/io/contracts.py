@@ -319,7 +319,7 @@ class ErrorVsTruth(Part):
     """Observations against the log's ground truth (evaluation only)."""
 
     translation_mm: ErrorStats
-    rotation_deg: ErrorStats
+    rotation_deg: ErrorStats | None = None  # None: no observation had an orientation
 
 
 class DamageDoc(Part):

@@ -428,9 +428,13 @@ def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio
                  for r in group if r["valid"] and r["n_test"] >= min_test]
         for r, acts, s in valid:
             for _, other_acts, other_s in valid:
-                if len(other_acts) == len(acts) + 1 and acts < other_acts and other_s * ratio < s:
+                if len(other_acts) == len(acts) + 1 and acts < other_acts and other_s * ratio < s and s > _SCORE_FLOOR:
                     r["valid"] = False
                     break
+
+
+#: held-out scores below this (errors a millionth of the thresholds) are round-off: noise-free data
+_SCORE_FLOOR = 1e-6
 
 
 def _rotation_ratio(error_r: float, theta_r: float) -> float:

@@ -241,8 +241,10 @@ def checked_pose(cam_from_part: np.ndarray) -> tuple[tuple[float, ...], tuple[fl
 
 def pose_fields(t: Any, q: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Translation ``(x, y, z)`` and unit quaternion ``(x, y, z, w)`` (w >= 0) from message fields;
-    NaNs if they are not finite (the part was not seen); `Invalid` for a quaternion that is not unit
-    length (to 1e-3), a pose beyond `MAX_POSE_DISTANCE_M` or values that are not numbers."""
+    NaNs if the translation is not finite (the part was not seen); a finite translation with an
+    all-NaN quaternion is a position without orientation (the quaternion stays NaN); `Invalid` for a
+    quaternion that is partly NaN, infinite or not unit length (to 1e-3), a pose beyond
+    `MAX_POSE_DISTANCE_M` or values that are not numbers."""
     try:
         tv = tuple(float(v) for v in t)
         qv = tuple(float(v) for v in q)
@@ -250,8 +252,16 @@ def pose_fields(t: Any, q: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
         raise Invalid("a pose holds values that are not numbers") from None
     if len(tv) != 3 or len(qv) != 4:
         raise Invalid("a pose does not have 3 coordinates and 4 quaternion components")
-    if not all(map(math.isfinite, tv + qv)):
+    if not all(map(math.isfinite, tv)):
         return _NAN3, _NAN4
+    if all(map(math.isnan, qv)):
+        distance = math.sqrt(sum(v * v for v in tv))
+        if distance > MAX_POSE_DISTANCE_M:
+            raise Invalid(f"a position lies {distance:.3g} m from the camera")
+        return tv, _NAN4
+    if not all(map(math.isfinite, qv)):
+        raise Invalid(f"a pose's quaternion {qv} is partly not finite (all four NaN: a position without "
+                      "orientation)")
     norm = math.sqrt(sum(v * v for v in qv))
     if abs(norm - 1.0) > 1e-3:
         raise Invalid(f"a pose's quaternion has norm {norm:.3g}, expected 1")
@@ -522,12 +532,14 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     truth_stats = None
     if truth_pairs:
         obs_t, obs_q, true_t, true_q = (np.array(v) for v in zip(*truth_pairs))
-        e = np.stack(pose_errors(matrix_from_pose(obs_t, obs_q), matrix_from_pose(true_t, true_q)), axis=1)
+        oriented = np.isfinite(obs_q).all(axis=1)
+        e_t = np.linalg.norm(obs_t - true_t, axis=1)
+        e_r = pose_errors(matrix_from_pose(obs_t[oriented], obs_q[oriented]),
+                          matrix_from_pose(true_t[oriented], true_q[oriented]))[1] if oriented.any() else None
         truth_stats = C.ErrorVsTruth(
-            translation_mm=C.ErrorStats(median=float(np.median(e[:, 0]) * 1e3),
-                                        p95=float(np.percentile(e[:, 0], 95) * 1e3)),
-            rotation_deg=C.ErrorStats(median=float(np.degrees(np.median(e[:, 1]))),
-                                      p95=float(np.degrees(np.percentile(e[:, 1], 95)))))
+            translation_mm=C.ErrorStats(median=float(np.median(e_t) * 1e3), p95=float(np.percentile(e_t, 95) * 1e3)),
+            rotation_deg=None if e_r is None else C.ErrorStats(median=float(np.degrees(np.median(e_r))),
+                                                               p95=float(np.degrees(np.percentile(e_r, 95)))))
     return Extraction(observations, actions, None if markers is None else markers.table(),
                       "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events,
                       dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))))
@@ -572,13 +584,72 @@ def _tf_poses(msg: Any) -> tuple[list[Pose], list[str]]:
     return out, problems
 
 
-def _given_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
-    """Part poses a log carries already: TFMessage (parts named by child frame), PoseArray
-    (``<topic>/<index>``) or PoseStamped (the topic's last name); and why others were invalid."""
-    if m.typename.endswith("TFMessage"):
-        return _tf_poses(m.message)
+def _inner_pose(value: Any) -> Any:
+    """The ``geometry_msgs/Pose`` inside a PoseWithCovarianceStamped, PoseWithCovariance, PoseStamped
+    or Pose (the field layouts of the tag detectors)."""
+    for _ in range(3):
+        if hasattr(value, "position") and hasattr(value, "orientation"):
+            return value
+        value = getattr(value, "pose", None)
+    raise AttributeError("no pose")
+
+
+def _tag_ids(value: Any) -> list[int]:
+    """A detection's id: one int (isaac_ros) or a list of them (apriltag_ros, a bundle if several)."""
+    ids = np.asarray(value).ravel()
+    if ids.size == 0 or (ids.dtype.kind not in "iu" and not (ids.dtype.kind == "f" and np.all(ids == np.round(ids)))):
+        raise Invalid(f"a tag detection's id is {value!r}, expected an integer or a list of them")
+    return [int(i) for i in ids]
+
+
+def _tag_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
+    """The tags of an ``AprilTagDetectionArray`` (apriltag_ros for ROS 1 and 2: ``id`` list, ``size``
+    list, ``pose`` a PoseWithCovarianceStamped; isaac_ros: ``family``, ``id``, ``pose``), one part
+    per tag id, ``tag_<id>`` (a bundle of several ids ``tag_<id>_<id>...``), posed in the camera frame
+    the detector reports them in. A detector message without poses (apriltag_msgs: corners only) is
+    a `LogFormatError`: such a log needs its images."""
+    try:
+        detections = list(m.message.detections)
+    except (AttributeError, TypeError):
+        raise Invalid(f"the message is not a {m.typename} (no detections)") from None
     out: list[Pose] = []
     problems: list[str] = []
+    for d in detections:
+        if not hasattr(d, "pose"):
+            raise LogFormatError(f"topic {m.topic} ({m.typename}) carries tag detections without poses (corners "
+                                 "only); extract the images instead (--image-topic), with --marker-size and "
+                                 "--dictionary for the tag family")
+        try:
+            ids = _tag_ids(d.id)
+            p = _inner_pose(d.pose)
+            out.append((TAG_PART_PREFIX + "_".join(str(i) for i in ids),
+                        *pose_fields(_xyz(p.position, "xyz"), _xyz(p.orientation, "xyzw")), 0, math.nan, math.nan,
+                        math.nan))
+        except AttributeError:
+            problems.append("a tag detection lacks its id or pose fields")
+        except Invalid as exc:
+            problems.append(str(exc))
+    return out, problems
+
+
+def _given_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
+    """Part poses a log carries already: TFMessage (parts named by child frame), PoseArray
+    (``<topic>/<index>``), PoseStamped or PointStamped (the topic's last name; a point is a position
+    without orientation) or a tag detector's AprilTagDetectionArray (`_tag_poses`); and why others
+    were invalid."""
+    if m.typename.endswith("TFMessage"):
+        return _tf_poses(m.message)
+    if m.typename.endswith(TAG_ARRAY):
+        return _tag_poses(m)
+    out: list[Pose] = []
+    problems: list[str] = []
+    if m.typename.endswith("PointStamped"):
+        try:
+            point = m.message.point
+            return [(_part_name(m.topic.rstrip("/").split("/")[-1]), *pose_fields(_xyz(point, "xyz"), _NAN4), 0,
+                     math.nan, math.nan, math.nan)], []
+        except AttributeError:
+            raise Invalid(f"the message is not a {m.typename}") from None
     if m.typename.endswith("PoseArray") or m.typename.endswith("PoseStamped"):
         name = m.topic.rstrip("/").split("/")[-1]
         try:
@@ -596,7 +667,7 @@ def _given_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
                 problems.append(str(exc))
         return out, problems
     raise LogFormatError(f"topic {m.topic} has type {m.typename}; expected tf2_msgs/TFMessage, "
-                         "geometry_msgs/PoseArray or geometry_msgs/PoseStamped")
+                         "geometry_msgs/PoseArray, PoseStamped or PointStamped, or an AprilTagDetectionArray")
 
 
 def layout_part_order(header: C.LogHeader) -> list[str]:

@@ -194,8 +194,10 @@ def log_section(run: Run, frames: Sequence[tuple[int, str, Any]]) -> Safe:
     if err:
         facts.append(("observations against ground truth",
                       f"translation median {err['translation_mm']['median']:.1f} mm (p95 "
-                      f"{err['translation_mm']['p95']:.1f}), rotation median {err['rotation_deg']['median']:.2f} deg "
-                      f"(p95 {err['rotation_deg']['p95']:.2f})"))
+                      f"{err['translation_mm']['p95']:.1f})" + (
+                          "; positions only" if not err.get("rotation_deg") else
+                          f", rotation median {err['rotation_deg']['median']:.2f} deg "
+                          f"(p95 {err['rotation_deg']['p95']:.2f})")))
     if rec.get("motion"):
         facts.append(("motion", rec["motion"]))
     joints = ex.get("joints") or (run.trees or {}).get("joints") or []
