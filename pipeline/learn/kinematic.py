@@ -200,10 +200,18 @@ class KinematicFit:
     """Given per-axis rotation noise (rad)."""
     loss: RobustLoss
     f_scale: float
+    translation_only: np.ndarray | None = None
+    """``(m,)`` bool: the model predicts ``b``'s origin only (``b``'s orientation was not observed;
+    its predicted rotation is the identity); None: no model is."""
 
     @property
     def n_models(self) -> int:
         return int(self.home.shape[0])
+
+    @property
+    def position_only(self) -> np.ndarray:
+        """``(m,)`` bool `translation_only`, all False where it is None."""
+        return np.zeros(self.n_models, dtype=bool) if self.translation_only is None else self.translation_only
 
     @property
     def n_actions(self) -> int:
@@ -484,10 +492,13 @@ def _retract(state: _State, delta: np.ndarray) -> _State:
     return _State(home_rot, home_trans, frame_rot, frame_origin, state.scale + joint[..., 4])
 
 
-def _inactive_slots(revolute: np.ndarray) -> np.ndarray:
-    """``(m, 6 + 5k)`` bool: slots that are not parameters (the ``rho`` slots of prismatic joints)."""
+def _inactive_slots(revolute: np.ndarray, translation_only: np.ndarray | None = None) -> np.ndarray:
+    """``(m, 6 + 5k)`` bool: slots that are not parameters (the ``rho`` slots of prismatic joints;
+    the home rotation of a translation-only model, which moves no origin)."""
     m, k = revolute.shape
     out = np.zeros((m, HOME_SLOTS + JOINT_SLOTS * k), dtype=bool)
+    if translation_only is not None:
+        out[:, 3:HOME_SLOTS] = translation_only[:, None]
     for i in range(k):
         out[:, HOME_SLOTS + JOINT_SLOTS * i] = ~revolute[:, i]
         out[:, HOME_SLOTS + JOINT_SLOTS * i + 1] = ~revolute[:, i]
@@ -670,9 +681,20 @@ class _Data:
     revolute: np.ndarray
     target: np.ndarray
     weight: np.ndarray
+    translation_only: np.ndarray = None  # type: ignore[assignment]  # (m,) bool: the rotation residual does not count
+
+    def __post_init__(self) -> None:
+        if self.translation_only is None:
+            self.translation_only = np.zeros(self.weight.shape[0], dtype=bool)
 
     def take(self, idx: np.ndarray) -> _Data:
-        return _Data(self.theta[idx], self.revolute[idx], self.target[idx], self.weight[idx])
+        return _Data(self.theta[idx], self.revolute[idx], self.target[idx], self.weight[idx],
+                     self.translation_only[idx])
+
+    @property
+    def residuals_per_row(self) -> np.ndarray:
+        """``(m,)`` residual components of a sample: 6, or 3 for a translation-only model."""
+        return np.where(self.translation_only, 3, 6)
 
 
 @dataclass
@@ -696,6 +718,8 @@ def _evaluate(state: _State, data: _Data, obj: _Objective) -> _Evaluation:
     sq = residual * residual
     chord2 = (_ROTATION_ENTRIES @ sq) * (2.0 * obj.sigma_r**2)
     angle = 2.0 * np.arcsin(np.minimum(np.sqrt(chord2 / 8.0), 1.0))
+    if data.translation_only.any():
+        angle = np.where(data.translation_only[:, None], 0.0, angle)
     z2 = _TRANSLATION_ENTRIES @ sq + angle**2 / obj.sigma_r**2
     rows, _ = obj.rho(z2)
     return _Evaluation((data.weight * rows).sum(1), beta, residual, z2, angle)
@@ -722,6 +746,9 @@ def _normal_equations(state: _State, data: _Data, obj: _Objective, ev: _Evaluati
     kappa = np.where(ev.angle > 1e-6, np.minimum(safe / np.sin(safe), 10.0), 1.0)
     res = ev.residual.copy()
     res[:, _ROTATION_ROWS] *= kappa[:, None, :]
+    tonly = data.translation_only
+    if tonly.any():  # a translation-only model: its rotation entries carry no residual and no slope
+        res[tonly[:, None] & (_ROTATION_ENTRIES > 0)[None, :]] = 0.0
     beta = ev.beta
     nb = beta.shape[1]
     if k:
@@ -733,6 +760,8 @@ def _normal_equations(state: _State, data: _Data, obj: _Objective, ev: _Evaluati
     moments = left @ np.swapaxes(aug, 1, 2)  # (m, (1+k) B, (1+k) B): blocks M_ij
     grad_moments = left @ np.swapaxes(res, 1, 2)  # (m, (1+k) B, 12): blocks sum w theta_i beta^T res
     slope = coef.slope
+    if tonly.any():
+        slope = np.where(tonly[:, None, None, None] & (_ROTATION_ENTRIES > 0)[None, None, :, None], 0.0, slope)
     pg = slope.shape[-1]
     slope_t = np.swapaxes(slope.reshape(m, nb * 12, pg), 1, 2)
     spread = (moments[:, :nb, :nb] @ slope.reshape(m, nb, 12 * pg)).reshape(m, nb * 12, pg)
@@ -743,6 +772,8 @@ def _normal_equations(state: _State, data: _Data, obj: _Objective, ev: _Evaluati
     grad[:, :pg] = (slope_t @ grad_moments[:, :nb].reshape(m, nb * 12, 1))[..., 0]
     if k:
         scale_values = _scale_values(coef.value, data.revolute)  # (m, k, B, 12)
+        if tonly.any():
+            scale_values = np.where(tonly[:, None, None, None] & (_ROTATION_ENTRIES > 0), 0.0, scale_values)
         blocks = moments.reshape(m, 1 + k, nb, 1 + k, nb)
         for i in range(k):
             # M_0i V_i -> cross terms with the geometric slots; V_j^T M_ji V_i -> scale block
@@ -754,7 +785,7 @@ def _normal_equations(state: _State, data: _Data, obj: _Objective, ev: _Evaluati
     perm = _slot_permutation(k)
     hess = hess[:, perm][:, :, perm]
     grad = grad[:, perm]
-    inactive = _inactive_slots(data.revolute)
+    inactive = _inactive_slots(data.revolute, tonly)
     if inactive.any():
         hess = np.where(inactive[:, :, None] | inactive[:, None, :], 0.0, hess)
         grad = np.where(inactive, 0.0, grad)
@@ -814,7 +845,9 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
         ev = evaluations[j] if reuse else _evaluate(state.take(chunk), data.take(chunk), obj)
         hess[chunk], grad[chunk], chi2[chunk] = _normal_equations(state.take(chunk), data.take(chunk), obj, ev)
     del evaluations
-    inactive = _inactive_slots(data.revolute)
+    inactive = _inactive_slots(data.revolute, data.translation_only)
+    per_row = data.residuals_per_row
+    n_slots = p - inactive.sum(1)
     damping = np.full(m, 1e-3)
     converged = np.zeros(m, dtype=bool)
     iterations = np.zeros(m, dtype=np.int64)
@@ -836,7 +869,7 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
                 step = np.stack([np.linalg.lstsq(a, -b, rcond=None)[0] for a, b in zip(system, g)])
             # decrease the quadratic model predicts: -(g.step + step.H.step / 2)
             predicted = -np.einsum("mp,mp->m", g, step) - 0.5 * np.einsum("mp,mpq,mq->m", step, h, step)
-            factor = _variance_factor(chi2[chunk], rows[chunk], p)
+            factor = _variance_factor(chi2[chunk], rows[chunk] * per_row[chunk], n_slots[chunk])
             misfit_steps[chunk] += factor > _MISFIT_FACTOR
             finished = ((predicted <= _stop_limit(cost[chunk], factor, tolerance)) & (damping[chunk] <= 1e-2)) | \
                 (misfit_steps[chunk] > _MISFIT_ITERATIONS)
@@ -861,8 +894,8 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
                 keep(accepted, trial_ev.take(pick))
                 # after a negligible step the normal equations are those of the previous point
                 # (they serve the covariance only): do not recompute them
-                small = decrease <= _stop_limit(cost[accepted], _variance_factor(chi2[accepted], rows[accepted], p),
-                                                tolerance)
+                small = decrease <= _stop_limit(cost[accepted], _variance_factor(
+                    chi2[accepted], rows[accepted] * per_row[accepted], n_slots[accepted]), tolerance)
                 done[accepted[small]] = True
                 more = np.flatnonzero(~small)
                 if more.size:
@@ -873,9 +906,10 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
     return _Solution(state, cost, hess, chi2, converged, iterations, z2, angle, distance)
 
 
-def _variance_factor(chi2: np.ndarray, rows: np.ndarray, n_slots: int) -> np.ndarray:
-    """IRLS ``chi^2`` per degree of freedom: 1 for residuals at the given noise."""
-    return chi2 / np.maximum(6 * rows - n_slots, 1)
+def _variance_factor(chi2: np.ndarray, residuals: np.ndarray, n_slots: np.ndarray | int) -> np.ndarray:
+    """IRLS ``chi^2`` per degree of freedom (``residuals`` components less the active slots): 1 for
+    residuals at the given noise."""
+    return chi2 / np.maximum(residuals - n_slots, 1)
 
 
 def _stop_limit(cost: np.ndarray, factor: np.ndarray, tolerance: float) -> np.ndarray:
@@ -1164,6 +1198,77 @@ def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nda
     return out
 
 
+def _circle_axis(trans: np.ndarray, weight: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis ``(m, 3)`` (frame a) and scale ``(m,)`` of one revolute joint from the positions ``trans
+    (m, 3, n)`` of ``b``'s origin alone: they lie on a circle about the axis, whose direction is the
+    normal of their plane (the least-variance direction) and whose centre a linear (Kasa) circle fit
+    in that plane gives; the angles about the centre, unwrapped in the order of the command, are a
+    line whose slope is the scale."""
+    m, _, n = trans.shape
+    total = np.maximum(weight.sum(1), 1e-300)
+    mean = (trans @ weight[..., None])[..., 0] / total[:, None]
+    d = trans - mean[..., None]
+    _, vecs = np.linalg.eigh((d * weight[:, None, :]) @ np.swapaxes(d, 1, 2))
+    x, y = vecs[..., 2], vecs[..., 1]
+    u, v = np.einsum("min,mi->mn", d, x), np.einsum("min,mi->mn", d, y)
+    design = np.stack([u, v, np.ones_like(u)], axis=1)  # 2 c . p + (r^2 - |c|^2) = |p|^2
+    dw = design * weight[:, None, :]
+    normal = dw @ np.swapaxes(design, 1, 2) + 1e-12 * np.eye(3)
+    rhs = dw @ (u * u + v * v)[..., None]
+    c = np.linalg.solve(normal, rhs)[..., 0] / np.array([2.0, 2.0, 1.0])
+    angle = np.arctan2(v - c[:, 1:2], u - c[:, 0:1])
+    axis = _cross(x, y)  # the angles above turn about it
+    slope, _ = _angle_line(angle, theta, weight)
+    flip = np.where(slope < 0, -1.0, 1.0)
+    return axis * flip[:, None], np.maximum(np.abs(slope), 1e-6)
+
+
+def _harmonic_axes(trans: np.ndarray, weight: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``(m, k, 3)`` axis estimates of revolute joints (unit scale assumed) from positions alone: a
+    weighted regression of ``trans (m, 3, n)`` on ``(1, cos theta_i, sin theta_i)`` of every column
+    ``theta (m, k, n)``; a rotation by ``theta`` about ``u`` moves a point by ``cos theta v + sin theta
+    u x v``, so the two coefficient vectors ``a, b`` of column ``i`` give ``u ~ a x b`` (exact for the
+    joint next to ``a``, an average over the others' motion for the rest: a start, not a fit)."""
+    m, k, n = theta.shape
+    features = np.concatenate([np.ones((m, 1, n)), np.cos(theta), np.sin(theta)], axis=1)  # (m, 1 + 2k, n)
+    fw = features * weight[:, None, :]
+    gram = fw @ np.swapaxes(features, 1, 2)
+    gram = gram + 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] * np.eye(1 + 2 * k)
+    coef = np.linalg.solve(gram, fw @ np.swapaxes(trans, 1, 2))  # (m, 1 + 2k, 3)
+    axes = _cross(coef[:, 1:1 + k], coef[:, 1 + k:])
+    norm = np.linalg.norm(axes, axis=-1, keepdims=True)
+    return np.where(norm > 1e-12, axes / np.maximum(norm, 1e-300), np.array([0.0, 0.0, 1.0]))
+
+
+def _translation_start(kinds: tuple[JointKind, ...], theta: np.ndarray, trans: np.ndarray, weight: np.ndarray,
+                       order: np.ndarray) -> _State:
+    """A start in chain `order` for translation-only models, from ``b``'s positions ``trans (m, 3, n)``
+    and displacements ``theta (m, k, n)`` per action column: one revolute joint by its circle
+    (`_circle_axis`), several by `_harmonic_axes` (unit scales); prismatic joints and every point
+    and offset by `_init_translation`'s linear solve. The home rotation is the identity (not a
+    parameter)."""
+    m, k, _ = theta.shape
+    th = np.ascontiguousarray(theta[:, order]) if k else theta
+    revolute = np.broadcast_to(np.array([kinds[int(c)] is JointKind.REVOLUTE for c in order], dtype=bool), (m, k))
+    axes = np.zeros((m, k, 3))
+    scales = np.ones((m, k))
+    if k == 1 and revolute[0, 0]:
+        axis, scale = _circle_axis(trans, weight, th[:, 0])
+        axes[:, 0], scales[:, 0] = axis, scale
+    elif k and revolute[0].any():
+        cols = np.flatnonzero(revolute[0])
+        axes[:, cols] = _harmonic_axes(trans, weight, th[:, cols])
+    return _init_translation(np.tile(np.eye(3), (m, 1, 1)), axes, np.ascontiguousarray(revolute), scales, th, trans,
+                             weight)
+
+
+def _merge_states(a: _State, b: _State, use_b: np.ndarray) -> _State:
+    """State ``b`` where ``use_b (m,)``, else ``a``."""
+    pick = [np.where(use_b.reshape(-1, *([1] * (getattr(a, f).ndim - 1))), getattr(b, f), getattr(a, f))
+            for f in ("home_rot", "home_trans", "frame_rot", "frame_origin", "scale")]
+    return _State(*pick)
+
+
 # ---------------------------------------------------------------------------------------------
 # the fit
 
@@ -1171,7 +1276,7 @@ def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nda
 def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: float, sigma_r: float,
                   mask: Any = None, weights: Any = None, loss: RobustLoss | str = RobustLoss.SOFT_L1,
                   f_scale: float = 2.0, min_rows: int | None = None, init: KinematicFit | None = None,
-                  max_iterations: int = 50, tolerance: float = 1e-4) -> KinematicFit:
+                  max_iterations: int = 50, tolerance: float = 1e-4, translation_only: Any = False) -> KinematicFit:
     """Fit ``m`` kinematic local models of one kind tuple by robust Levenberg-Marquardt.
 
     ``X``: ``(n, k)`` commands of the action subset at the training steps, shared by all models,
@@ -1185,6 +1290,11 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     (default: ``ceil(n_params / 6) + 1``, i.e. more residuals than parameters plus one sample).
     ``init``: a previous fit of the same kinds (``m`` or 1 models) to start from; its chain
     order and reference are kept (the online monitor's refit after one more sample).
+    ``translation_only``: True, or ``(m,)`` flags, for models of a part whose orientation was not
+    observed: only ``b``'s origin counts (3 residuals per sample), the home rotation is not a
+    parameter, the rotations of ``Z`` are ignored (may be NaN) and the model predicts the identity
+    rotation. Their starts come from the positions: one revolute joint from the circle its origin
+    runs on, several from a harmonic regression that assumes commands in radians.
 
     Initialisation: rigid, the chordal mean rotation and the mean translation; revolute, the axis
     from the relative rotations to their chordal mean, the scale by regressing their unwrapped
@@ -1199,24 +1309,53 @@ def fit_kinematic(X: Any, Z: Any, *, kinds: Sequence[JointKind | str], sigma_t: 
     """
     kind_tuple = _parse_kinds(kinds)
     obj = _objective(sigma_t, sigma_r, loss, f_scale)
-    x, z, mask_arr, base_weight = _validate(X, Z, mask, weights, len(kind_tuple))
+    z_in, tonly = _translation_targets(Z, translation_only)
+    x, z, mask_arr, base_weight = _validate(X, z_in, mask, weights, len(kind_tuple))
     if max_iterations < 0 or not (tolerance > 0):
         raise KinematicInputError(f"max_iterations must be >= 0 and tolerance > 0; got {max_iterations}, {tolerance}")
     return _fit(x, z, mask_arr, base_weight, kind_tuple, obj, min_rows=min_rows, init=init,
-                max_iterations=max_iterations, tolerance=tolerance)
+                max_iterations=max_iterations, tolerance=tolerance, translation_only=tonly)
+
+
+def _translation_targets(Z: Any, translation_only: Any) -> tuple[Any, np.ndarray | None]:
+    """``Z`` with the rotations of translation-only models set to the identity (they may be NaN: not
+    observed), and the per-model flags ``(m,)`` (None: no model is translation-only)."""
+    flags = np.asarray(translation_only, dtype=bool)
+    if not flags.any():
+        return Z, None
+    try:
+        z = np.array(Z, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise KinematicInputError(f"Z must be a numeric array ({exc})") from None
+    if z.ndim != 4 or z.shape[2:] != (4, 4):
+        raise KinematicInputError(f"Z must be (m, n, 4, 4) transforms a_from_b; got shape {z.shape}")
+    tonly = np.broadcast_to(flags, (z.shape[0],)).copy() if flags.ndim <= 1 and flags.size in (1, z.shape[0]) \
+        else None
+    if tonly is None:
+        raise KinematicInputError(f"translation_only must be a bool or ({z.shape[0]},) flags; got shape {flags.shape}")
+    z[tonly, :, :3, :3] = np.eye(3)
+    return z, tonly
 
 
 def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.ndarray, kind_tuple: tuple[JointKind, ...],
          obj: _Objective, *, min_rows: int | None, init: KinematicFit | None, max_iterations: int, tolerance: float,
-         preset: Sequence[str] | None = None, rigid_fit: KinematicFit | None = None) -> KinematicFit:
+         preset: Sequence[str] | None = None, rigid_fit: KinematicFit | None = None,
+         translation_only: np.ndarray | None = None) -> KinematicFit:
     """`fit_kinematic` on validated arrays (``x (m, n, k)``); ``preset``: reasons that mark models
     not usable before fitting (they get their rigid mean only); ``rigid_fit``: the rigid models of
-    the same ``m`` pairs and rows, to take a fallback from instead of fitting it again."""
+    the same ``m`` pairs and rows, to take a fallback from instead of fitting it again;
+    ``translation_only (m,)``: models fitted to ``b``'s origin alone (`fit_kinematic`)."""
     k = len(kind_tuple)
     m, n = mask_arr.shape
     p = n_params(kind_tuple)
-    need = math.ceil(p / 6) + 1 if min_rows is None else int(min_rows)
-    # [R | t] entries row-major with samples last (m, 12, n); unseen rows become the identity
+    tonly = np.zeros(m, dtype=bool) if translation_only is None else np.asarray(translation_only, dtype=bool)
+    per_row = np.where(tonly, 3, 6)
+    p_model = p - 3 * tonly  # a translation-only model has no home rotation
+    need = np.ceil(p_model / per_row).astype(int) + 1 if min_rows is None else np.full(m, int(min_rows))
+    # [R | t] entries row-major with samples last (m, 12, n); unseen rows (and a translation-only
+    # model's rotations) become the identity
+    z = np.where(tonly[:, None, None, None] & (np.arange(4) < 3)[:, None] & (np.arange(4) < 3)[None, :],
+                 np.eye(4), z) if tonly.any() else z
     observed = np.ascontiguousarray(np.swapaxes(np.where(mask_arr[..., None, None], z, np.eye(4))[..., :3, :]
                                                 .reshape(m, n, 12), 1, 2))
     rot_obs = np.ascontiguousarray(observed[:, _ROTATION_ROWS])
@@ -1226,7 +1365,7 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
     n_rows = used.sum(1)
     reasons = [""] * m if preset is None else list(preset)
     for i in np.flatnonzero(n_rows < need):
-        reasons[i] = f"{n_rows[i]} rows, a {p}-parameter model needs at least {need}"
+        reasons[i] = f"{n_rows[i]} rows, a {p_model[i]}-parameter model needs at least {need[i]}"
     if k:
         lo = np.where(used[..., None], x, np.inf).min(1)
         hi = np.where(used[..., None], x, -np.inf).max(1)
@@ -1259,8 +1398,15 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
             if init is not None:
                 starts = [(_warm_state(init, m).take(idx), None)]
             else:
-                starts = list(_initial_states(kind_tuple, np.ascontiguousarray(np.swapaxes(theta_cols[idx], 1, 2)),
-                                              rot_obs[idx], trans_obs[idx], base_weight[idx]))
+                th_idx = np.ascontiguousarray(np.swapaxes(theta_cols[idx], 1, 2))
+                starts = list(_initial_states(kind_tuple, th_idx, rot_obs[idx], trans_obs[idx], base_weight[idx]))
+                if tonly[idx].any():  # rotations say nothing there: start those from the translations
+                    merged: list[tuple[_State, np.ndarray | None]] = []
+                    for state0, order0 in starts:
+                        assert order0 is not None
+                        merged.append((_merge_states(state0, _translation_start(
+                            kind_tuple, th_idx, trans_obs[idx], base_weight[idx], order0), tonly[idx]), order0))
+                    starts = merged
             states, orders, owners = [], [], []
             for start, start_order in starts:
                 states.append(start)
@@ -1274,7 +1420,7 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
             owner = np.concatenate(owners)
             theta = np.take_along_axis(theta_cols[owner], batch_order[:, None, :], axis=2)
             data = _Data(np.ascontiguousarray(np.swapaxes(theta, 1, 2)), revolute_cols[batch_order], target[owner],
-                         base_weight[owner])
+                         base_weight[owner], tonly[owner])
             sol = _levenberg_marquardt(batch, data, obj, max_iterations=max_iterations, tolerance=tolerance,
                                        owner=owner if len(starts) > 1 else None)
             best = _best_per_owner(owner, sol.cost, m)
@@ -1286,9 +1432,9 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
             z2[idx], angle[idx], distance[idx] = sol.z2[keep], sol.angle[keep], sol.distance[keep]
         fitted_cost = cost.copy()
         revolute = revolute_cols[order] if k else np.zeros((m, 0), dtype=bool)
-        dof = np.maximum(6 * n_rows - p, 1)
+        dof = np.maximum(per_row * n_rows - p_model, 1)
         factor = irls_chi2 / dof
-        covariance, rank_ok = _covariance(hessian, factor, _inactive_slots(revolute))
+        covariance, rank_ok = _covariance(hessian, factor, _inactive_slots(revolute, tonly))
         joint_reasons = _joint_degeneracy(covariance, state.scale, order) if k else [""] * m
         diverged = ~np.isfinite(cost) | ~np.isfinite(state.scale).all(1)
         for i in idx:
@@ -1311,11 +1457,12 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
             rigid = _levenberg_marquardt(
                 _init_rigid(rot_obs[fallback], trans_obs[fallback], base_weight[fallback]),
                 _Data(np.zeros((fallback.size, 0, n)), np.zeros((fallback.size, 0), dtype=bool), target[fallback],
-                      base_weight[fallback]), obj, max_iterations=max_iterations, tolerance=tolerance)
+                      base_weight[fallback], tonly[fallback]), obj, max_iterations=max_iterations, tolerance=tolerance)
             state.home_rot[fallback] = rigid.state.home_rot
             state.home_trans[fallback] = rigid.state.home_trans
-            rigid_cov, _ = _covariance(rigid.hessian, rigid.irls_chi2 / np.maximum(6 * n_rows[fallback] - 6, 1),
-                                       np.zeros((fallback.size, HOME_SLOTS), dtype=bool))
+            rigid_cov, _ = _covariance(rigid.hessian, rigid.irls_chi2 / np.maximum(
+                per_row[fallback] * n_rows[fallback] - p_model[fallback] + (p - HOME_SLOTS), 1),
+                _inactive_slots(np.zeros((fallback.size, 0), dtype=bool), tonly[fallback]))
             covariance[fallback] = 0.0
             covariance[fallback, :HOME_SLOTS, :HOME_SLOTS] = rigid_cov
             cost[fallback], converged[fallback], iterations[fallback] = rigid.cost, rigid.converged, rigid.iterations
@@ -1331,7 +1478,7 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
         sig_t[fallback] = rigid_fit.residual_sigma_t[fallback]
         sig_r[fallback] = rigid_fit.residual_sigma_r[fallback]
     log_lik = -cost - 0.5 * n_rows * (3 * math.log(2 * math.pi * obj.sigma_t**2)
-                                      + 3 * math.log(2 * math.pi * obj.sigma_r**2))
+                                      + np.where(tonly, 0.0, 3 * math.log(2 * math.pi * obj.sigma_r**2)))
     frames = _homogeneous(state.frame_rot, state.frame_origin)
     return KinematicFit(kinds=kind_tuple, order=order, reference=reference, home=_homogeneous(state.home_rot,
                                                                                              state.home_trans),
@@ -1339,7 +1486,7 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
                         usable=~unusable, reasons=tuple(reasons), converged=converged, iterations=iterations,
                         n_rows=n_rows, cost=cost, fitted_cost=fitted_cost, chi2=chi2, log_likelihood=log_lik, residual_sigma_t=sig_t,
                         residual_sigma_r=sig_r, sigma_t=obj.sigma_t, sigma_r=obj.sigma_r, loss=obj.loss,
-                        f_scale=obj.f_scale)
+                        f_scale=obj.f_scale, translation_only=tonly if tonly.any() else None)
 
 
 @dataclass(frozen=True)
@@ -1357,7 +1504,7 @@ class SubsetFits:
 def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma_t: float, sigma_r: float,
                 mask: Any = None, weights: Any = None, loss: RobustLoss | str = RobustLoss.SOFT_L1,
                 f_scale: float = 2.0, kinds: Mapping[int, JointKind | str] | None = None, relevance: float = 10.0,
-                max_iterations: int = 50, tolerance: float = 1e-4) -> SubsetFits:
+                max_iterations: int = 50, tolerance: float = 1e-4, translation_only: Any = False) -> SubsetFits:
     """Fit the models of every action subset (sizes 0, 1, 2) of ``m`` candidate pairs, batched.
 
     ``actions (n, J)``: all commands; ``Z (m, n, 4, 4)``, ``mask``, ``weights``, ``loss``, ``sigma_*``
@@ -1377,7 +1524,8 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
       towards "moves" costs time, not models.
 
     The two-action models of all subsets of one kind tuple are fitted in one batch (commands per
-    model). Raises `KinematicInputError` for a subset of more than two actions."""
+    model). ``translation_only``: as in `fit_kinematic` (per pair). Raises `KinematicInputError` for a
+    subset of more than two actions."""
     obj = _objective(sigma_t, sigma_r, loss, f_scale)
     try:
         a = np.asarray(actions, dtype=np.float64)
@@ -1394,8 +1542,10 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
         if len(cols) > 2:
             raise KinematicInputError(f"subset {cols} has {len(cols)} actions; fit_subsets fits subsets of at most 2")
         wanted.append(cols)
-    _, z, mask_arr, base_weight = _validate(a[:, :0], Z, mask, weights, 0)
+    z_in, tonly_in = _translation_targets(Z, translation_only)
+    _, z, mask_arr, base_weight = _validate(a[:, :0], z_in, mask, weights, 0)
     m, n = mask_arr.shape
+    tonly = np.zeros(m, dtype=bool) if tonly_in is None else tonly_in
     settings = {"min_rows": None, "init": None, "max_iterations": max_iterations, "tolerance": tolerance}
 
     rigid: KinematicFit | None = None
@@ -1405,7 +1555,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
         x = np.stack([a[:, list(c)] for c in cols_per_model]) if kind_tuple else np.zeros((len(model_of), n, 0))
         fallback = None if rigid is None else select(rigid, model_of)
         return _fit(x, z[model_of], mask_arr[model_of], base_weight[model_of], kind_tuple, obj, preset=preset,
-                    rigid_fit=fallback, **settings)  # type: ignore[arg-type]
+                    rigid_fit=fallback, translation_only=tonly[model_of], **settings)  # type: ignore[arg-type]
 
     everyone = np.arange(m)
     rigid = batch([()] * m, everyone, ())
@@ -1431,7 +1581,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
                 decided[j] = decide_joint_kind(options[JointKind.REVOLUTE], options[JointKind.PRISMATIC])
             singles[j] = options[decided[j]]
             explained[j] = _explains(singles[j], 3.0)
-        moves = _motion_statistics(a, z, base_weight, obj) > relevance
+        moves = _motion_statistics(a, z, base_weight, obj, tonly) > relevance
         moves[[j for j in range(n_joints) if j not in decided]] = False
     # a pair that one joint explains to within the noise is moved by that joint alone
     alone = explained.any(0)
@@ -1457,7 +1607,8 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     return SubsetFits(fits={cols: out[cols] for cols in dict.fromkeys(wanted)}, kinds=decided, moves=moves)
 
 
-def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, obj: _Objective) -> np.ndarray:
+def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, obj: _Objective,
+                       translation_only: np.ndarray | None = None) -> np.ndarray:
     """``(J, m)`` evidence that command ``j`` moves pair ``i``: the largest over the 12 whitened
     entries of ``Z (m, n, 4, 4)`` of the partial F statistic of ``j``'s first-order features
     ``(cos q_j, sin q_j, q_j)`` in a weighted linear regression on those of all commands (3 and
@@ -1483,7 +1634,10 @@ def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, o
         block = np.array([1 + j, 1 + n_cmd + j, 1 + 2 * n_cmd + j])
         c = coef[:, block]  # (m, 3, 12)
         wald = np.einsum("mfo,mfg,mgo->mo", c, np.linalg.inv(inverse[:, block][:, :, block]), c)
-        out[j] = np.max((wald / 3.0) / (rss / dof[:, None]), axis=1)
+        f_stat = (wald / 3.0) / (rss / dof[:, None])
+        if translation_only is not None and translation_only.any():  # constant rotation entries: round-off
+            f_stat = np.where(translation_only[:, None] & (_ROTATION_ENTRIES > 0), 0.0, f_stat)
+        out[j] = np.max(f_stat, axis=1)
     return np.where((weight > 0).sum(1) > width, out, np.inf)  # too few rows to tell: assume it moves
 
 
@@ -1724,6 +1878,9 @@ def predict(fit: KinematicFit, X_new: Any, *, models: int | Sequence[int] | np.n
     out = np.zeros((*pose.shape[:2], 4, 4))
     out[..., :3, :] = pose
     out[..., 3, 3] = 1.0
+    tonly = fit.position_only[idx]
+    if tonly.any():
+        out[tonly, :, :3, :3] = np.eye(3)
     return out
 
 
@@ -1883,8 +2040,22 @@ def select(fit: KinematicFit, index: int | Sequence[int] | np.ndarray) -> Kinema
     """The models ``index`` of ``fit`` as a fit of their own (an int gives ``m = 1``)."""
     idx = _model_indices(fit, index)
     arrays = {name: getattr(fit, name)[idx] for name in _PER_MODEL}
+    tonly = None if fit.translation_only is None else fit.translation_only[idx]
     return KinematicFit(kinds=fit.kinds, reasons=tuple(fit.reasons[i] for i in idx), n_params=fit.n_params,
-                        sigma_t=fit.sigma_t, sigma_r=fit.sigma_r, loss=fit.loss, f_scale=fit.f_scale, **arrays)
+                        sigma_t=fit.sigma_t, sigma_r=fit.sigma_r, loss=fit.loss, f_scale=fit.f_scale,
+                        translation_only=tonly if tonly is not None and tonly.any() else None, **arrays)
+
+
+def concatenate(fits: Sequence[KinematicFit]) -> KinematicFit:
+    """The models of several fits of one kind tuple, in order, as one fit (the first one's sigmas)."""
+    first = fits[0]
+    if any(f.kinds != first.kinds for f in fits):
+        raise KinematicInputError("only fits of the same kinds can be joined")
+    arrays = {name: np.concatenate([getattr(f, name) for f in fits]) for name in _PER_MODEL}
+    tonly = np.concatenate([f.position_only for f in fits])
+    return KinematicFit(kinds=first.kinds, reasons=tuple(r for f in fits for r in f.reasons), n_params=first.n_params,
+                        sigma_t=first.sigma_t, sigma_r=first.sigma_r, loss=first.loss, f_scale=first.f_scale,
+                        translation_only=tonly if tonly.any() else None, **arrays)
 
 
 _PER_MODEL = ("order", "reference", "home", "joint_frames", "scales", "covariance", "usable", "converged",
@@ -1900,6 +2071,8 @@ def to_arrays(fit: KinematicFit) -> dict[str, np.ndarray]:
     out["n_params"] = np.array(fit.n_params)
     out["sigmas"] = np.array([fit.sigma_t, fit.sigma_r, fit.f_scale])
     out["loss"] = np.array(fit.loss.value)
+    if fit.translation_only is not None:
+        out["translation_only"] = np.asarray(fit.translation_only, dtype=bool)
     return out
 
 
@@ -1924,9 +2097,15 @@ def from_arrays(arrays: Mapping[str, np.ndarray]) -> KinematicFit:
     values["order"] = values["order"].astype(np.intp)
     values["usable"] = values["usable"].astype(bool)
     values["converged"] = values["converged"].astype(bool)
+    tonly = None
+    if "translation_only" in arrays:
+        tonly = np.asarray(arrays["translation_only"]).astype(bool)
+        if tonly.shape != (m,):
+            raise KinematicInputError(f"not a kinematic fit: translation_only has shape {tonly.shape}, expected ({m},)")
     return KinematicFit(kinds=kinds, reasons=tuple(str(r) for r in np.asarray(arrays["reasons"]).reshape(m)),
                         n_params=int(arrays["n_params"]), sigma_t=sigma_t, sigma_r=sigma_r,
-                        loss=RobustLoss(str(arrays["loss"])), f_scale=f_scale, **values)
+                        loss=RobustLoss(str(arrays["loss"])), f_scale=f_scale,
+                        translation_only=tonly if tonly is not None and tonly.any() else None, **values)
 
 
 def describe(fit: KinematicFit, index: int) -> dict[str, Any]:

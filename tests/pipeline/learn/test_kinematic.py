@@ -370,8 +370,10 @@ def test_the_analytic_jacobian_matches_finite_differences(kinds: tuple[str, ...]
     np.testing.assert_allclose(jac, numeric, atol=1e-7)
 
 
+@pytest.mark.parametrize("translation_only", [False, True])
 @pytest.mark.parametrize("kinds", [("revolute",), ("revolute", "prismatic"), ("revolute", "revolute")])
-def test_the_moment_normal_equations_equal_the_per_sample_jacobians(kinds: tuple[str, ...]) -> None:
+def test_the_moment_normal_equations_equal_the_per_sample_jacobians(kinds: tuple[str, ...],
+                                                                    translation_only: bool) -> None:
     m, n = 3, 25
     state, revolute, theta = random_state(kinds, m, n, seed=2)
     rng = np.random.default_rng(3)
@@ -379,8 +381,58 @@ def test_the_moment_normal_equations_equal_the_per_sample_jacobians(kinds: tuple
     fwd = K._forward(state, revolute, theta)
     target = np.swapaxes(fwd.pose.reshape(m, n, 12) * np.tile(K._output_whitening(obj), 3), 1, 2).copy()
     weight = rng.random((m, n))
-    data = K._Data(np.ascontiguousarray(np.swapaxes(theta, 1, 2)), revolute, target, weight)
+    data = K._Data(np.ascontiguousarray(np.swapaxes(theta, 1, 2)), revolute, target, weight,
+                   np.full(m, translation_only))
     hess, _, _ = K._normal_equations(state, data, obj, K._evaluate(state, data, obj))
     jac = K._jacobian(fwd, revolute, theta) * np.array([1 / 0.002] * 3 + [1 / 0.01] * 3)[:, None]
+    if translation_only:  # the origin's residual only, and the home rotation is no parameter
+        jac = jac[:, :, :3]
+        inactive = K._inactive_slots(revolute, np.full(m, True))
+        jac = np.where(inactive[:, None, None, :], 0.0, jac)
     direct = np.einsum("mn,mnrp,mnrq->mpq", weight, jac, jac)
     np.testing.assert_allclose(hess, direct, rtol=1e-9, atol=1e-9 * np.abs(direct).max())
+
+
+@pytest.mark.parametrize(("kinds", "scales"), [
+    ((), ()), (("revolute",), (1.3,)), (("prismatic",), (0.15,)), (("revolute", "revolute"), (1.0, 1.0)),
+    (("revolute", "prismatic"), (1.0, 0.15)), (("prismatic", "revolute"), (0.15, 1.0))])
+def test_translation_only_models_predict_the_origin_from_positions_alone(kinds: tuple[str, ...],
+                                                                         scales: tuple[float, ...]) -> None:
+    """Part b's orientation unobserved (NaN rotations): the models fit its origin; the held-out origin
+    error is at the noise and the predicted rotation is the identity."""
+    rng = np.random.default_rng(41 + len(kinds))
+    chains = [random_chain(rng, kinds, scales=scales) for _ in range(4)]
+    q = rng.uniform(-1.4, 1.4, (100, len(kinds)))
+    z = np.stack([add_noise(c(q), rng, SIGMA_T, SIGMA_R) for c in chains])
+    z[:, :, :3, :3] = np.nan
+    train, test = np.arange(80), np.arange(80, 100)
+    fit = K.fit_kinematic(q[train], z[:, train], kinds=kinds, sigma_t=SIGMA_T, sigma_r=SIGMA_R, translation_only=True)
+    assert fit.usable.all(), fit.reasons
+    assert fit.position_only.all() and fit.n_models == 4
+    pred = K.predict(fit, q[test])
+    truth = np.stack([c(q[test]) for c in chains])
+    error = np.linalg.norm(pred[..., :3, 3] - truth[..., :3, 3], axis=-1)
+    assert np.median(error) < 2.5 * SIGMA_T, np.median(error, axis=1)
+    np.testing.assert_array_equal(pred[..., :3, :3], np.broadcast_to(np.eye(3), pred[..., :3, :3].shape))
+    # the flag survives storage and selection
+    buf = io.BytesIO()
+    np.savez(buf, **K.to_arrays(fit))
+    buf.seek(0)
+    back = K.from_arrays(dict(np.load(buf)))
+    assert back.position_only.all() and K.select(back, [1, 2]).position_only.all()
+    np.testing.assert_allclose(K.predict(back, q[test], models=1), pred[1:2])
+
+
+def test_fit_subsets_mixes_oriented_and_translation_only_pairs() -> None:
+    rng = np.random.default_rng(5)
+    link = random_chain(rng, ("revolute",), scales=(1.0,))
+    q = rng.uniform(-1.2, 1.2, (90, 2))
+    z = np.stack([add_noise(link(q[:, [0]]), rng, SIGMA_T, SIGMA_R) for _ in range(2)])
+    z[1, :, :3, :3] = np.nan  # the same joint, the second pair seen as positions only
+    out = K.fit_subsets(q, z, subsets=[(), (0,), (1,), (0, 1)], sigma_t=SIGMA_T, sigma_r=SIGMA_R,
+                        translation_only=[False, True])
+    assert out.kinds[0] is JointKind.REVOLUTE
+    assert out.moves[0].all() and not out.moves[1].any()
+    fit = out.fits[(0,)]
+    assert fit.usable.all() and fit.position_only.tolist() == [False, True]
+    assert (fit.residual_sigma_t < 1.5 * SIGMA_T).all()
