@@ -92,27 +92,56 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
 
 
 @click.command("import-measurements",
-               help="Import real measurements (industrial_calibration YAML: joints + camera-to-target pose) as an "
-                    "extraction.")
+               help="Import real measurements as an extraction: industrial_calibration YAML (joints + camera-to-target "
+                    "pose) or a plain CSV (joint columns, then x, y, z per marker: positions without orientation, "
+                    "one part per marker).")
 @click.argument("measurements", type=click.Path(path_type=Path))
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
-@click.option("--part", default="target", show_default=True, help="Name of the observed body part.")
-@click.option("--joint-names", default=None, help="Comma-separated joint names (default joint_1, joint_2, ...).")
+@click.option("--format", "file_format", type=click.Choice(["auto", "yaml", "csv"]), default="auto", show_default=True,
+              help="auto: csv for a .csv (or .txt) file, yaml otherwise.")
+@click.option("--part", default="target", show_default=True, help="YAML: name of the observed body part.")
+@click.option("--joint-names", default=None,
+              help="Comma-separated joint names (default: a CSV header's, else joint_1, joint_2, ...).")
+@click.option("--joints", "n_joints", type=click.IntRange(min=1), default=None,
+              help="CSV: number of joint columns before the x, y, z columns (default: from the header).")
+@click.option("--parts", default=None,
+              help="CSV: comma-separated marker (part) names, one per x, y, z triple (default: a header's "
+                   "<name>_x prefixes, else marker_1, marker_2, ...).")
+@click.option("--time-column", default=None,
+              help="CSV: the column (header name or 1-based number) holding the time in seconds (default: none, "
+                   "the row number).")
+@click.option("--unit", type=click.Choice(["m", "cm", "mm"]), default="m", show_default=True,  # importers.CSV_UNITS
+              help="CSV: the unit of the positions.")
+@click.option("--delimiter", default=",", show_default=True, help="CSV: the field separator (one character).")
 @force_option
 @json_option
-def import_measurements_command(measurements: Path, out_dir: Path, part: str, joint_names: str | None, force: bool,
-                                as_json: bool) -> None:
+def import_measurements_command(measurements: Path, out_dir: Path, file_format: str, part: str,
+                                joint_names: str | None, n_joints: int | None, parts: str | None,
+                                time_column: str | None, unit: str, delimiter: str, force: bool, as_json: bool) -> None:
     from pipeline.io.extracted import check_output_directory, write_extracted
     from pipeline.io.files import file_digest
-    from pipeline.io.importers import import_measurements
+    from pipeline.io.importers import import_csv, import_measurements
 
+    if file_format == "auto":
+        file_format = "csv" if measurements.suffix.lower() in (".csv", ".txt", ".tsv") else "yaml"
+    csv_only = [o for o, v in (("--joints", n_joints), ("--parts", parts), ("--time-column", time_column))
+                if v is not None] + (["--unit"] if unit != "m" else []) + (["--delimiter"] if delimiter != "," else [])
+    if file_format == "yaml" and csv_only:
+        raise click.UsageError(f"{csv_only[0]} is an option of the CSV form; this file is read as YAML "
+                               "(pass --format csv)")
+    if len(delimiter) != 1:
+        raise click.BadParameter(f"{delimiter!r} is not one character", param_hint="--delimiter")
     names = [n.strip() for n in joint_names.split(",")] if joint_names else None
-    result = import_measurements(measurements, part=part, joint_names=names)
+    if file_format == "csv":
+        result = import_csv(measurements, joints=n_joints, parts=[p.strip() for p in parts.split(",")] if parts else None,
+                            joint_names=names, time_column=time_column, unit=unit,
+                            delimiter="\t" if measurements.suffix.lower() == ".tsv" and delimiter == "," else delimiter)
+    else:
+        result = import_measurements(measurements, part=part, joint_names=names)
     check_output_directory(out_dir, input_sha256=file_digest(measurements), force=force)
     write_extracted(result, out_dir)
+    observed = ", ".join(f"'{p}'" for p in result.summary.parts[:8])
     click.echo(f"wrote {out_dir}: {result.summary.steps} steps of {len(result.summary.joints)} joints "
-               f"observing '{part}'", err=True)
+               f"observing {observed}", err=True)
     if as_json:
         emit_json(result.summary)
-
-

@@ -86,8 +86,11 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
                f"{len(info.joints)} joints in {info.fit_seconds:.2f} s; thresholds "
                f"{_mm(info.theta_t_m)} / {_deg(info.theta_r_rad)} ({info.theta_source})", err=True)
     n = info.noise_estimate
-    click.echo(f"  estimated noise (3D RMS of relative poses): {_mm(n.translation_rms_3d_m)}, "
-               f"{_deg(n.rotation_rms_3d_rad)}", err=True)
+    rotation = "no orientation observed" if n.rotation_rms_3d_rad is None else _deg(n.rotation_rms_3d_rad)
+    click.echo(f"  estimated noise (3D RMS of relative poses): {_mm(n.translation_rms_3d_m)}, {rotation}", err=True)
+    if info.position_only:
+        click.echo(f"  seen as positions only (translation-only models, leaves of the tree): "
+                   f"{', '.join(info.position_only)}", err=True)
     if info.theta_source == "params" and info.theta_t_m > 2 * 3 * n.translation_rms_3d_m:
         click.echo(f"pipeline: warning: the threshold {info.theta_t_m * 1e3:.0f} mm is over twice 3 sigma of the "
                    f"estimated noise ({3 * n.translation_rms_3d_m * 1e3:.0f} mm): wrong, simpler models may pass as "

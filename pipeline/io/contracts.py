@@ -140,7 +140,10 @@ class LogHeader:
 RESERVED_COLUMNS = ("step", "t_ns")
 
 #: ``observations.parquet`` (extract): one row per (step, observed body part); the pose is
-#: cam_from_part in ``camera_optical``. A part not seen at a step has no row.
+#: cam_from_part in ``camera_optical``. A part not seen at a step has no row. The translation is
+#: always finite; the quaternion is a unit quaternion or all NaN (a position without orientation:
+#: a part with such a row is a position-only part, whose models predict its origin alone and which
+#: hangs as a leaf of the body schema from a part whose orientation is observed).
 OBSERVATIONS = pa.schema([
     pa.field("step", pa.int64(), metadata={"doc": "step index (0-based, in log order)"}),
     pa.field("t_ns", pa.int64(), metadata={"doc": "log time of the frame (ns)"}),
@@ -148,7 +151,9 @@ OBSERVATIONS = pa.schema([
     pa.field("tx", pa.float64(), metadata={"doc": "translation x (m)"}),
     pa.field("ty", pa.float64(), metadata={"doc": "translation y (m)"}),
     pa.field("tz", pa.float64(), metadata={"doc": "translation z (m)"}),
-    pa.field("qx", pa.float64(), metadata={"doc": "quaternion x"}),
+    pa.field("qx", pa.float64(),
+             metadata={"doc": "quaternion x; all four NaN: the orientation is not observed (a position only, e.g. a "
+                              "motion-capture marker); the part is then learned from its positions alone"}),
     pa.field("qy", pa.float64(), metadata={"doc": "quaternion y"}),
     pa.field("qz", pa.float64(), metadata={"doc": "quaternion z"}),
     pa.field("qw", pa.float64(), metadata={"doc": "quaternion w (>= 0)"}),
@@ -196,10 +201,13 @@ CANDIDATES = pa.schema([
     pa.field("alt_kinds", pa.list_(pa.string()), metadata={"doc": "every kind fitted for this candidate"}),
     pa.field("alt_error_t", pa.list_(pa.float64()), metadata={"doc": "their held-out translational errors (m)"}),
     pa.field("alt_error_r", pa.list_(pa.float64()), metadata={"doc": "their held-out rotational errors (rad)"}),
+    pa.field("translation_only", pa.bool_(),
+             metadata={"doc": "part_b is seen as positions only: the model predicts its origin in part_a's frame, "
+                              "error_r is NaN and validity judges the translation alone"}),
 ])
-#: the columns a candidates table needs (older tables lack the kinds)
+#: the columns a candidates table needs (older tables lack the kinds and the translation-only flag)
 CANDIDATES_REQUIRED = pa.schema([f for f in CANDIDATES if f.name not in ("kind", "alt_kinds", "alt_error_t",
-                                                                          "alt_error_r")])
+                                                                          "alt_error_r", "translation_only")])
 
 #: one tree edge's status in a timeline row
 TIMELINE_EDGE = pa.struct([
@@ -374,12 +382,13 @@ class ExtractSummary(Document):
 
 
 class NoiseEstimate(Part):
-    """The observation noise estimated from the best candidate of every part (`--theta auto`)."""
+    """The observation noise estimated from the best candidate of every part (`--theta auto`); the
+    rotation is None when no part's orientation is observed (positions only)."""
 
     translation_rms_3d_m: float
-    rotation_rms_3d_rad: float
+    rotation_rms_3d_rad: float | None
     mean_best_error_t_m: float
-    mean_best_error_r_rad: float
+    mean_best_error_r_rad: float | None
 
 
 class FitDiagnostics(Part):
@@ -410,6 +419,7 @@ class FitInfo(Document):
     n_valid: int
     fit_seconds: float
     diagnostics: FitDiagnostics = Field(default_factory=FitDiagnostics)
+    position_only: list[str] = Field(default_factory=list)  # parts seen as positions only (leaves of the tree)
 
 
 class Thresholds(Part):
@@ -506,6 +516,7 @@ class SchemaEdgeDoc(Part):
     n_train: int | None = None
     n_test: int | None = None
     refined: RefinedErrors | None = None  # the child's errors against its observations, before and after
+    translation_only: bool = False  # the child is seen as positions only: the model predicts its origin alone
 
 
 class SchemaDoc(Document):

@@ -149,8 +149,10 @@ def write_candidates(out_dir: Path, cs: CandidateSet) -> list[dict[str, Any]]:
             save_kinematic(out / name, cs.corrected[subset], actions=subset, pairs=cs.pairs)
     rows = []
     for r in cs.rows:
-        # the kinds that made a usable model with held-out errors (NaN would make equal tables unequal)
-        alts = {k: v for k, v in r.get("alternatives", {}).items() if all(np.isfinite(x) for x in v)}
+        # the kinds that made a usable model with held-out errors (NaN would make equal tables unequal;
+        # a translation-only model has no rotation error: NaN there)
+        alts = {k: v for k, v in r.get("alternatives", {}).items()
+                if np.isfinite(v[0]) and (np.isfinite(v[1]) or r.get("translation_only"))}
         rows.append(dict(r, kind=r.get("kind", "gp"), model_file=files[(r.get("kind", "gp"), r["model_subset"])],
                          alt_kinds=list(alts), alt_error_t=[v[0] for v in alts.values()],
                          alt_error_r=[v[1] for v in alts.values()]))
@@ -174,7 +176,9 @@ def read_candidate_rows(model_dir: Path) -> list[dict[str, Any]]:
         except ValueError as exc:
             raise InputFileError(f"{path}: row {k}: {exc}") from None
         errors = [r[c] for c in ("error_t", "error_r")]
-        if r["valid"] and not all(e is not None and math.isfinite(e) and e >= 0 for e in errors):
+        r["translation_only"] = bool(r.get("translation_only") or False)
+        checked = errors[:1] if r["translation_only"] else errors
+        if r["valid"] and not all(e is not None and math.isfinite(e) and e >= 0 for e in checked):
             raise InputFileError(f"{path}: row {k} ({r['part_a']}-{r['part_b']}) is valid but its errors are not "
                                  f"finite non-negative numbers ({errors[0]}, {errors[1]})")
         if r["model_index"] < 0 or (r["complexity"] is not None and r["complexity"] != len(r["actions"])):

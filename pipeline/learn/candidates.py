@@ -38,7 +38,7 @@ from pipeline.checks import check_fields
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
-from pipeline.learn.dataset import Dataset, pair_transforms, split_steps
+from pipeline.learn.dataset import Dataset, pair_transforms, split_steps, translation_only_pairs
 from pipeline.transforms import pose_errors, transform_from_vector, vector_from_transform
 
 #: held-out statistic of a 3D Gaussian error's norm, in units of its 3D RMS: the mean (paper) and
@@ -118,7 +118,10 @@ class Errors:
     n_samples: np.ndarray  # (m,) int
 
     def score(self, theta_t: float, theta_r: float) -> np.ndarray:
-        return self.translation / theta_t + self.rotation / theta_r
+        """``e_t / theta_t + e_r / theta_r``; a translation-only model (rotation NaN, translation
+        finite) scores its translation alone."""
+        rotation = np.where(np.isnan(self.rotation) & np.isfinite(self.translation), 0.0, self.rotation)
+        return self.translation / theta_t + rotation / theta_r
 
 
 @dataclass
@@ -136,22 +139,26 @@ class CandidateSet:
     excited: tuple[str, ...] = ()
     not_excited: tuple[str, ...] = ()
     rare_parts: dict[str, int] = field(default_factory=dict)
+    position_only: tuple[str, ...] = ()  # parts whose orientation is not observed: translation-only candidates
     theta_t: float = 0.0
     theta_r: float = 0.0
-    sigma_estimate: dict[str, float] | None = None
+    sigma_estimate: dict[str, float | None] | None = None
     n_train: int = 0
     n_test: int = 0
     folds: int = 0
 
 
 # --- held-out errors -----------------------------------------------------------------------------
-def sample_errors(predicted: np.ndarray, observed: np.ndarray, mask: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_errors(predicted: np.ndarray, observed: np.ndarray, mask: np.ndarray,
+                  translation_only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-sample translation (m), rotation (rad) and Eq. 6 errors ``(m, q)`` of predicted transforms
-    ``(m, q, 4, 4)`` against observed ones, NaN off `mask`."""
+    ``(m, q, 4, 4)`` against observed ones, NaN off `mask`; ``translation_only (m,)``: models whose
+    rotation error is NaN (not observed) and whose Eq. 6 error counts the translation alone."""
     obs = np.where(mask[..., None, None], observed, predicted)
     dt, dr = pose_errors(predicted, obs)
     eq6 = np.sqrt(((vector_from_transform(predicted) - vector_from_transform(obs)) ** 2).sum(-1)) / 12
+    if translation_only is not None and translation_only.any():
+        dr = np.where(translation_only[:, None], np.nan, dr)
     return tuple(np.where(mask, v, np.nan) for v in (dt, dr, eq6))  # type: ignore[return-value]
 
 
@@ -215,6 +222,7 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
     fits (None: estimate it first)."""
     z_train, m_train = pair_transforms(ds, pairs, train)
     z_test, m_test = pair_transforms(ds, pairs, test)
+    tonly = translation_only_pairs(ds, pairs)
     y_train = vector_from_transform(z_train)
     col = {j: k for k, j in enumerate(ds.joints)}
     split = _Split({}, {}, {}, {}, {})
@@ -225,14 +233,15 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
             split.gp[subset] = fit
             if len(test):
                 pred = transform_from_vector(gp.predict_mean(fit, ds.actions[test][:, cols]))
-                split.gp_errors[subset] = sample_errors(pred, z_test, m_test)
+                split.gp_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
     if params.kinds in ("auto", "kinematic"):
         if sigma is None:
             sigma = _noise_from(split.gp_errors, subsets, pairs, len(ds.parts), params.robust)
         weights = _weights(ds, pairs, train) if params.robust else None
         result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in subsets],
                                  sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
-                                 loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR)
+                                 loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR,
+                                 translation_only=tonly)
         split.joint_kinds = {ds.joints[c]: k.value for c, k in result.kinds.items()}
         for subset in subsets:
             kfit = result.fits[tuple(sorted(col[j] for j in subset))]
@@ -240,13 +249,13 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
             cols = sorted(col[j] for j in subset)
             if len(test):
                 pred = kin.predict(kfit, ds.actions[test][:, cols])
-                split.kin_errors[subset] = sample_errors(pred, z_test, m_test)
+                split.kin_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
             if correct and subset and params.kinds == "auto":
                 cor = kin.fit_correction(kfit, ds.actions[train][:, cols], z_train, mask=m_train, grid=grid)
                 split.corrected[subset] = cor
                 if len(test):
                     pred = kin.predict_corrected(cor, ds.actions[test][:, cols])
-                    split.cor_errors[subset] = sample_errors(pred, z_test, m_test)
+                    split.cor_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
     return split, (m_train, m_test)
 
 
@@ -259,13 +268,11 @@ def _noise_from(errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.n
         return 0.01, math.radians(1.0)
     stats = {s: {CandidateKind.GP: summarise(*errors[s], robust=robust)} for s in subsets if s in errors}
     best_t, best_r = _best_per_part(stats, pairs, n_parts)
-    finite = np.isfinite(best_t[1:])
-    if not finite.any():
-        return 0.01, math.radians(1.0)
+    finite_t, finite_r = np.isfinite(best_t[1:]), np.isfinite(best_r[1:])
     # one observation's per-axis sigma, times sqrt 2 for a relative pose of two observations
     to_axis = math.sqrt(2) / MEAN_NORM_PER_RMS / math.sqrt(3)
-    return (max(float(np.max(best_t[1:][finite])) * to_axis, 1e-6),
-            max(float(np.max(best_r[1:][finite])) * to_axis, 1e-6))
+    return (max(float(np.max(best_t[1:][finite_t])) * to_axis, 1e-6) if finite_t.any() else 0.01,
+            max(float(np.max(best_r[1:][finite_r])) * to_axis, 1e-6) if finite_r.any() else math.radians(1.0))
 
 
 def _best_per_part(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
@@ -279,9 +286,11 @@ def _best_per_part(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pa
     for per in stats.values():
         for errors in per.values():
             for k, (a, b) in enumerate(pairs):
-                if np.isfinite(errors.translation[k]) and np.isfinite(errors.rotation[k]):
+                if np.isfinite(errors.translation[k]):
                     for p in (a, b):
                         best_t[p] = min(best_t[p], errors.translation[k] * scale[k])
+                if np.isfinite(errors.rotation[k]):  # NaN: a translation-only model (b's orientation unseen)
+                    for p in (a, b):
                         best_r[p] = min(best_r[p], errors.rotation[k] * scale[k])
     return best_t, best_r
 
@@ -310,8 +319,13 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     out.rare_parts = {p: int(c) for p, c in zip(ds.parts, counts) if c < params.min_samples}
     all_pairs = [(i, j) for i in range(len(ds.parts)) for j in range(i + 1, len(ds.parts))]
     both = np.array([[ds.seen[a, counted] & ds.seen[b, counted]] for a, b in all_pairs]).reshape(len(all_pairs), -1)
-    pairs = np.array([p for p, u in zip(all_pairs, both.sum(axis=1) >= 2) if u], dtype=np.intp).reshape(-1, 2)
+    oriented = ds.oriented
+    # a pair is fitted in the frame of a part whose orientation is observed: two position-only parts
+    # are no candidate, and one is always the second part of its pair (a translation-only model)
+    pairs = np.array([(a, b) if oriented[a] else (b, a) for (a, b), u in zip(all_pairs, both.sum(axis=1) >= 2)
+                      if u and (oriented[a] or oriented[b])], dtype=np.intp).reshape(-1, 2)
     out.pairs = [(ds.parts[a], ds.parts[b]) for a, b in pairs]
+    out.position_only = tuple(ds.position_only_parts)
     subsets = [s for c in range(min(params.max_complexity, len(excited)) + 1) for s in itertools.combinations(excited, c)]
     if params.kinds == "kinematic":
         subsets = [s for s in subsets if len(s) <= 2]
@@ -355,7 +369,8 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
                                                             out.kinematic[subset])
         stats[subset] = per
     theta_t, theta_r = params.theta_t, params.theta_r
-    auto_t, auto_r, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, params.robust)
+    auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, params.robust)
+    auto_r = theta_r if auto_r_or_none is None else auto_r_or_none  # no orientation observed: nothing to judge
     if params.theta_auto:
         if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
             raise ConfigError(
@@ -386,10 +401,12 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
             out.corrected[subset] = cor
             if len(test_rows):
                 pred = kin.predict_corrected(cor, ds.actions[test_rows][:, cols])
-                c_err = summarise(*sample_errors(pred, z_test, m_test), robust=params.robust)
+                c_err = summarise(*sample_errors(pred, z_test, m_test, translation_only_pairs(ds, pairs)),
+                                  robust=params.robust)
                 per[CandidateKind.CORRECTED] = _unusable_is_nan(c_err, out.kinematic[subset])
 
     n_rows_fit = m_fit.sum(axis=1)
+    tonly = translation_only_pairs(ds, pairs)
     for subset in subsets:
         per = stats[subset]
         complexity = len(subset)
@@ -401,13 +418,14 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
             e = per[kind]
             et, er, eq6 = float(e.translation[k]), float(e.rotation[k]), float(e.eq6[k])
             usable = kind is CandidateKind.GP or bool(out.kinematic[subset].usable[k])
-            valid = bool(et < theta_t and er < theta_r and n_rows_fit[k] >= params.min_samples and usable)
+            valid = bool(et < theta_t and (er < theta_r or tonly[k]) and n_rows_fit[k] >= params.min_samples
+                         and usable)
             log_q = math.log(1.0 / eq6) - complexity * math.log(1.0 / theta_t) if eq6 > 0 else math.inf
             out.rows.append({
                 "part_a": ds.parts[a], "part_b": ds.parts[b], "actions": list(subset), "complexity": complexity,
                 "kind": kind.value, "n_train": int(n_rows_fit[k]), "n_test": int(e.n_samples[k]),
                 "error_t": et, "error_r": er, "error_eq6": eq6, "valid": valid, "log_q": log_q,
-                "model_subset": ",".join(subset), "model_index": k,
+                "model_subset": ",".join(subset), "model_index": k, "translation_only": bool(tonly[k]),
                 "alternatives": {kd.value: [float(v.translation[k]), float(v.rotation[k])] for kd, v in per.items()},
             })
     if params.dominance:
@@ -462,7 +480,7 @@ def _choose(scores: dict[CandidateKind, np.ndarray], k: int, prefer_simpler: flo
 
 
 def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
-                     parts: tuple[str, ...], robust: bool) -> tuple[float, float, dict[str, float]]:
+                     parts: tuple[str, ...], robust: bool) -> tuple[float, float | None, dict[str, float | None]]:
     """theta = 3 sigma, with sigma from the best model of every part.
 
     Whatever else is true, the best candidate of each part explains its motion, so its held-out
@@ -473,7 +491,8 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     one; theta is 3 sigma of one observation (the paper's sensor model), sigma as a 3D RMS.
     ``mean_best_error_*`` reports the noisiest part's best error as that of a pair of observations. A
     noise-free data set (simulation without noise) gives thresholds below `MIN_AUTO_THETA_T` /
-    `MIN_AUTO_THETA_R`, which `fit_candidates` refuses.
+    `MIN_AUTO_THETA_R`, which `fit_candidates` refuses. The rotation is estimated from the parts
+    whose orientation is observed (None without any: the rotation threshold then judges nothing).
     """
     best_t, best_r = _best_per_part(stats, pairs, len(parts))
     finite = np.isfinite(best_t[1:])
@@ -483,9 +502,11 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     # the worst part's best model: noise differs between parts (marker size, distance, how a single
     # marker is seen), and one global threshold must admit every part's true model
     mean_t = float(np.max(best_t[1:][finite]))
-    mean_r = float(np.max(best_r[1:][finite]))
+    finite_r = np.isfinite(best_r[1:])
+    mean_r = float(np.max(best_r[1:][finite_r])) if finite_r.any() else None
     # (the errors are already those of one observation: a relative pose of two carries sqrt 2 more)
     sigma_t = mean_t / MEAN_NORM_PER_RMS
-    sigma_r = mean_r / MEAN_NORM_PER_RMS
-    return 3 * sigma_t, 3 * sigma_r, {"translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r,
-                                      "mean_best_error_t_m": mean_t * math.sqrt(2), "mean_best_error_r_rad": mean_r * math.sqrt(2)}
+    sigma_r = None if mean_r is None else mean_r / MEAN_NORM_PER_RMS
+    return 3 * sigma_t, None if sigma_r is None else 3 * sigma_r, {
+        "translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r, "mean_best_error_t_m": mean_t * math.sqrt(2),
+        "mean_best_error_r_rad": None if mean_r is None else mean_r * math.sqrt(2)}

@@ -1,7 +1,9 @@
 """The learning data: observed poses of every body part aligned on the steps, with the actions.
 
 Body parts are the observed parts plus the camera, a virtual part ``camera_optical`` whose pose is
-the identity at every step (`CAMERA`).
+the identity at every step (`CAMERA`). A part observed as positions only (an all-NaN quaternion in
+any of its rows: a motion-capture marker, a point) is a position-only part: its rotation is NaN at
+every step and only its origin is learned from (`pair_transforms`).
 """
 from __future__ import annotations
 
@@ -36,9 +38,20 @@ class Dataset:
     #: (P, n, 2) 1-sigma uncertainty of each observation, position (m) and orientation (rad); NaN where
     #: unknown (the camera's own "observation" is exact: 0); None: unknown everywhere
     sigma: np.ndarray | None = None
+    #: (P,) bool: the part's orientation is not observed (its rotations are NaN); None: every part's is
+    position_only: np.ndarray | None = None
 
     def part_index(self, name: str) -> int:
         return self.parts.index(name)
+
+    @property
+    def oriented(self) -> np.ndarray:
+        """``(P,)`` bool: the part's orientation is observed (the camera's always is)."""
+        return np.ones(len(self.parts), dtype=bool) if self.position_only is None else ~self.position_only
+
+    @property
+    def position_only_parts(self) -> list[str]:
+        return [p for p, o in zip(self.parts, self.oriented) if not o]
 
 
 def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: list[str] | None = None, *,
@@ -75,19 +88,25 @@ def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: l
     t = obs[["tx", "ty", "tz"]].to_numpy(np.float64)
     q = obs[["qx", "qy", "qz", "qw"]].to_numpy(np.float64)
     norm = np.linalg.norm(q, axis=1)
-    bad = ~(np.isfinite(t).all(axis=1) & np.isfinite(q).all(axis=1)) | ~(np.abs(norm - 1.0) <= 1e-6)
+    unoriented = np.isnan(q).all(axis=1)  # a position without orientation
+    bad = ~(np.isfinite(t).all(axis=1) & (np.isfinite(q).all(axis=1) | unoriented)) | \
+        ~((np.abs(norm - 1.0) <= 1e-6) | unoriented)
     if bad.any():
         k = int(np.flatnonzero(bad)[0])
         raise BodySchemaError(f"{source}: the pose of {obs['part'].iloc[k]} at step {obs['step'].iloc[k]} is not "
-                              f"finite or has a zero or non-unit quaternion (norm {norm[k]:.3g})")
+                              f"finite or has a zero or non-unit quaternion (norm {norm[k]:.3g}; a position without "
+                              "orientation has all four quaternion components NaN)")
     far = np.linalg.norm(t, axis=1) > MAX_POSE_DISTANCE_M
     if far.any():
         k = int(np.flatnonzero(far)[0])
         raise BodySchemaError(f"{source}: the pose of {obs['part'].iloc[k]} at step {obs['step'].iloc[k]} lies "
                               f"{np.linalg.norm(t[k]):.3g} m from the camera (more than {MAX_POSE_DISTANCE_M:.0f} m: "
                               "not a body part's)")
-    mats = matrix_from_pose(t, q).reshape(-1, 4, 4)
+    mats = matrix_from_pose(t, np.where(unoriented[:, None], [0.0, 0.0, 0.0, 1.0], q)).reshape(-1, 4, 4)
     pidx = obs["part"].map({p: i for i, p in enumerate(parts)}).to_numpy()
+    position_only = np.zeros(len(parts), dtype=bool)
+    position_only[np.unique(pidx[unoriented])] = True
+    mats[position_only[pidx], :3, :3] = np.nan  # the whole part: never half a pose
     r = rows.to_numpy(np.int64)
     if len(np.unique(pidx * n + r)) != len(r):
         raise BodySchemaError(f"{source}: a body part is observed twice at one step (repeated rows)")
@@ -99,7 +118,9 @@ def dataset_from_tables(observations: pa.Table, actions: pa.Table, part_order: l
         sigma[0] = 0.0
         sigma[pidx, r, 0] = obs["sigma_t_m"].to_numpy(np.float64)
         sigma[pidx, r, 1] = obs["sigma_r_rad"].to_numpy(np.float64)
-    return Dataset(steps, joints, values, parts, poses, seen, sigma)
+    if sigma is not None and position_only.any():
+        sigma[position_only, :, 1] = np.nan
+    return Dataset(steps, joints, values, parts, poses, seen, sigma, position_only if position_only.any() else None)
 
 
 def joint_ranges(ds: Dataset) -> dict[str, tuple[float, float]]:
@@ -112,7 +133,7 @@ def first_steps(ds: Dataset, n: int) -> Dataset:
     if n < 1:
         raise ConfigError(f"first_steps must be at least 1, got {n}")
     return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n],
-                   None if ds.sigma is None else ds.sigma[:, :n])
+                   None if ds.sigma is None else ds.sigma[:, :n], ds.position_only)
 
 
 def split_steps(n: int, test_every: int) -> np.ndarray:
@@ -122,13 +143,31 @@ def split_steps(n: int, test_every: int) -> np.ndarray:
 
 def pair_transforms(ds: Dataset, pairs: Any, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Z_a->b = Y_a^-1 Y_b ``(m, len(rows), 4, 4)`` of the pairs of part indices (identity where not
-    both seen) and where both were seen ``(m, len(rows))``."""
+    both seen) and where both were seen ``(m, len(rows))``. A position-only `b` has the identity
+    rotation (its origin in frame a is exact); a position-only `a` is an error (nothing is known
+    in its frame: pair it the other way round, `translation_only_pairs`)."""
     pa_ = np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
     a, b = pa_[:, 0], pa_[:, 1]
+    if not ds.oriented[a].all():
+        bad = ds.parts[int(a[~ds.oriented[a]][0])]
+        raise BodySchemaError(f"part {bad} has no observed orientation: a relative pose cannot be taken in its frame")
     mask = ds.seen[a][:, rows] & ds.seen[b][:, rows]
     ya = np.where(mask[..., None, None], ds.poses[a][:, rows], np.eye(4))
     yb = np.where(mask[..., None, None], ds.poses[b][:, rows], np.eye(4))
+    unoriented = ~ds.oriented[b]
+    if unoriented.any():
+        yb = yb.copy()
+        yb[unoriented, :, :3, :3] = np.eye(3)
+        z = invert(ya) @ yb
+        z[unoriented, :, :3, :3] = np.eye(3)
+        return z, mask
     return invert(ya) @ yb, mask
+
+
+def translation_only_pairs(ds: Dataset, pairs: Any) -> np.ndarray:
+    """``(m,)`` bool: the pair's second part is position-only (its model predicts an origin only)."""
+    pa_ = np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+    return ~ds.oriented[pa_[:, 1]]
 
 
 def pair_vectors(ds: Dataset, pairs: Any, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -338,10 +338,11 @@ def describe_tree(tree: Tree) -> list[str]:
     """The tree in words, one line per edge."""
     out = []
     for e in tree.edges:
+        child = f"{e.child} (its position)" if e.candidate.translation_only else e.child
         if e.candidate.actions:
-            out.append(f"{e.child} moves with {' and '.join(e.candidate.actions)} relative to {e.parent}")
+            out.append(f"{child} moves with {' and '.join(e.candidate.actions)} relative to {e.parent}")
         else:
-            out.append(f"{e.child} is rigidly attached to {e.parent}")
+            out.append(f"{child} is rigidly attached to {e.parent}")
     return out
 
 

@@ -4,6 +4,11 @@ Search by complexity layers: the first layer k at which the valid models of comp
 connect every body part, and within it a minimum spanning tree (Kruskal) on the key
 (complexity, e_t / theta_t + e_r / theta_r), so a simpler valid model always wins (the intent of
 the paper's Eq. 8). Ties are broken by part and action names, so the result is deterministic.
+
+Parts seen as positions only (`leaves`) have no frame of their own to hang anything from: the tree
+spans the other parts (Kruskal as above), and each position-only part hangs as a leaf from the part
+of its best valid translation-only model (which is fitted in that part's frame); no better tree with
+leaves there exists, since a leaf's edge does not interact with the rest of the tree.
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ class Candidate:
     error_r: float  # held-out rotational error, radians
     valid: bool
     index: int = -1  # position in the candidate table
+    translation_only: bool = False  # b is seen as positions only: the model predicts b's origin in a
 
     @property
     def complexity(self) -> int:
@@ -74,13 +80,18 @@ class NoValidTreeError(BodySchemaError):
 def candidates_from_rows(rows: Sequence[Mapping[str, Any]]) -> list[Candidate]:
     """Candidates from the rows of a candidate table (``part_a``, ``part_b``, ``actions``, ``error_t``,
     ``error_r``, ``valid``), indexed by row."""
-    return [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i)
+    return [Candidate(r["part_a"], r["part_b"], tuple(r["actions"]), r["error_t"], r["error_r"], r["valid"], i,
+                      bool(r.get("translation_only") or False))
             for i, r in enumerate(rows)]
 
 
+def score(c: Candidate, theta_t: float, theta_r: float) -> float:
+    """``e_t / theta_t + e_r / theta_r`` (the translation alone for a translation-only model)."""
+    return _ratio(c.error_t, theta_t) + (0.0 if c.translation_only else _ratio(c.error_r, theta_r))
+
+
 def sort_key(c: Candidate, theta_t: float, theta_r: float) -> tuple[int, float, str, str, tuple[str, ...]]:
-    return (c.complexity, _ratio(c.error_t, theta_t) + _ratio(c.error_r, theta_r), min(c.a, c.b), max(c.a, c.b),
-            c.actions)
+    return (c.complexity, score(c, theta_t, theta_r), min(c.a, c.b), max(c.a, c.b), c.actions)
 
 
 class _UnionFind:
@@ -102,23 +113,35 @@ class _UnionFind:
 
 
 def select_tree(candidates: Sequence[Candidate], parts: Sequence[str], *, root: str, theta_t: float,
-                theta_r: float, max_layer: int | None = None) -> Tree:
-    """The spanning tree of the first complexity layer whose valid models connect all `parts`."""
+                theta_r: float, max_layer: int | None = None, leaves: Sequence[str] = ()) -> Tree:
+    """The spanning tree of the first complexity layer whose valid models connect all `parts`;
+    `leaves`: parts seen as positions only, which hang from the part their model is fitted in."""
     if root not in parts:
         raise BodySchemaError(f"root part {root!r} is not among the parts ({', '.join(parts)})")
+    hanging = set(leaves) & set(parts)
+    if root in hanging:
+        raise BodySchemaError(f"root part {root!r} is seen as positions only: nothing can hang from it; choose "
+                              "a part whose orientation is observed (the camera, by default)")
+    if len(parts) < 2:
+        raise BodySchemaError(f"nothing to connect: the only body part is {parts[0]!r}")
+    trunk = [p for p in parts if p not in hanging]
     valid = sorted((c for c in candidates if c.valid), key=lambda c: sort_key(c, theta_t, theta_r))
     top = max((c.complexity for c in candidates), default=0) if max_layer is None else max_layer
     for layer in range(top + 1):
-        uf = _UnionFind(parts)
+        uf = _UnionFind(trunk)
         chosen: list[Candidate] = []
+        hung: dict[str, Candidate] = {}
         for c in valid:
             if c.complexity > layer:
                 break
-            if c.a in uf.parent and c.b in uf.parent and uf.union(c.a, c.b):
+            if c.b in hanging:
+                if c.a in uf.parent and c.b not in hung:
+                    hung[c.b] = c  # the best one: `valid` is sorted
+            elif c.a in uf.parent and c.b in uf.parent and uf.union(c.a, c.b):
                 chosen.append(c)
-        if len(chosen) == len(parts) - 1:
-            return Tree(root, layer, _orient(chosen, root))
-    raise NoValidTreeError(_explain(candidates, parts, theta_t, theta_r))
+        if len(chosen) == len(trunk) - 1 and len(hung) == len(hanging):
+            return Tree(root, layer, _orient(chosen + [hung[p] for p in sorted(hung)], root))
+    raise NoValidTreeError(_explain(candidates, parts, theta_t, theta_r, hanging))
 
 
 def _orient(chosen: list[Candidate], root: str) -> tuple[TreeEdge, ...]:
@@ -143,16 +166,21 @@ def _orient(chosen: list[Candidate], root: str) -> tuple[TreeEdge, ...]:
     return tuple(edges)
 
 
-def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: float, theta_r: float) -> str:
+def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: float, theta_r: float,
+             hanging: set[str] | None = None) -> str:
     """Why no tree spans the parts: the groups the valid models connect, and the missing link, the
     best invalid model that would join the smallest group to the rest, with the threshold it missed."""
     if not candidates:
         return "no valid spanning tree: there are no candidate models (too few steps, or no part seen twice?)"
+    hanging = hanging or set()
     valid = [c for c in candidates if c.valid]
     uf = _UnionFind(parts)
-    for c in valid:
-        if c.a in uf.parent and c.b in uf.parent:
+    joined: set[str] = set()
+    for c in valid:  # a position-only part joins the group of one parent, never links two groups
+        if c.a in uf.parent and c.b in uf.parent and c.b not in joined:
             uf.union(c.a, c.b)
+            if c.b in hanging:
+                joined.add(c.b)
     groups: dict[str, list[str]] = {}
     for p in parts:
         groups.setdefault(uf.find(p), []).append(p)
@@ -160,24 +188,24 @@ def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: flo
     group: list[str] = min(isolated, key=len) if isolated else list(parts)
     smallest = set(group)
 
-    def score(c: Candidate) -> float:
-        return _ratio(c.error_t, theta_t) + _ratio(c.error_r, theta_r)
+    def score_of(c: Candidate) -> float:
+        return score(c, theta_t, theta_r)
 
     links = [c for c in candidates if not c.valid and ((c.a in smallest) != (c.b in smallest))
              and c.a in uf.parent and c.b in uf.parent]
-    best = min(links, key=lambda c: (score(c), c.complexity, c.a, c.b, c.actions), default=None)
+    best = min(links, key=lambda c: (score_of(c), c.complexity, c.a, c.b, c.actions), default=None)
     if not valid:
         msg = f"no valid spanning tree: none of the {len(candidates)} candidate models is valid; "
     else:
         msg = (f"no valid spanning tree: the valid local models leave {len(groups)} groups of parts unconnected "
                f"({'; '.join(', '.join(g) for g in groups.values())}); ")
     if best is not None:
-        missed = [w for w, ok in (("translation", best.error_t <= theta_t), ("rotation", best.error_r <= theta_r))
-                  if not ok]
+        missed = [w for w, ok in (("translation", best.error_t <= theta_t),
+                                  ("rotation", best.translation_only or best.error_r <= theta_r)) if not ok]
         why = f"it misses the {' and the '.join(missed)} threshold" if missed else "too few training samples"
+        errors = _mm(best.error_t) if best.translation_only else f"{_mm(best.error_t)} / {_deg(best.error_r)}"
         msg += (f"the missing link is {best.a}-{best.b}: its best model, on [{', '.join(best.actions)}], has errors "
-                f"{_mm(best.error_t)} / {_deg(best.error_r)} ({why}) against thresholds {_mm(theta_t)} / "
-                f"{_deg(theta_r)}; ")
+                f"{errors} ({why}) against thresholds {_mm(theta_t)} / {_deg(theta_r)}; ")
     return msg + "revisit the thresholds (--theta), the maximum complexity, or the log's visibility"
 
 

@@ -294,9 +294,10 @@ class Monitor:
         if self.params.theta_auto:  # from now on the windows are judged against the estimated noise
             self._judge = WindowJudge(self.params, cs.theta_t, cs.theta_r)
         self._joint_kinds.update(cs.joint_kinds)
-        if cs.sigma_estimate is not None:  # one observation's 3D RMS -> a relative pose's per-axis sigma
-            self._noise = (cs.sigma_estimate["translation_rms_3d_m"] * math.sqrt(2 / 3),
-                           cs.sigma_estimate["rotation_rms_3d_rad"] * math.sqrt(2 / 3))
+        noise_t = None if cs.sigma_estimate is None else cs.sigma_estimate["translation_rms_3d_m"]
+        noise_r = None if cs.sigma_estimate is None else cs.sigma_estimate["rotation_rms_3d_rad"]
+        if noise_t is not None and noise_r is not None:  # one observation's 3D RMS -> a relative pose's per-axis sigma
+            self._noise = (noise_t * math.sqrt(2 / 3), noise_r * math.sqrt(2 / 3))
         for e in tree.edges:
             row = cs.rows[e.candidate.index]
             g_fit, k_fit, c_fit = single_model(candidate_fit(cs, row), int(row["model_index"]))

@@ -137,6 +137,10 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     out_dir = Path(out_dir)
     src = resolve_source(Path(source), Path(cache_root), strict=strict)
     ds, ex_summary = read_extracted(src.extraction)
+    if ds.position_only is not None:
+        raise InputFileError(f"{source}: {', '.join(ds.position_only_parts[:4])} "
+                             f"{'is' if len(ds.position_only_parts) == 1 else 'are'} seen as positions only; detect "
+                             "monitors 6D observations (fit and select learn from positions, detect does not yet)")
     digest = extraction_digest(ex_summary) or ex_summary.provenance.input_sha256
     check_run_directory(out_dir, own=RUN_FILES, document=SUMMARY_FILE, cls=C.DetectSummary, input_sha256=digest,
                         force=force, what="a detect run")

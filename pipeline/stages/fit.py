@@ -53,9 +53,9 @@ def run_fit(extract_dir: Path, out_dir: Path, params: FitParams, *, force: bool 
                                 upstream=[summary.provenance]),
         parts=list(ds.parts), joints=list(ds.joints), joint_ranges=joint_ranges(ds),
         theta_t_m=cs.theta_t, theta_r_rad=cs.theta_r, theta_source="auto" if params.theta_auto else "params",
-        noise_estimate=C.NoiseEstimate(**cs.sigma_estimate), n_steps=len(ds.steps), n_train=cs.n_train,
+        noise_estimate=C.NoiseEstimate.model_validate(cs.sigma_estimate), n_steps=len(ds.steps), n_train=cs.n_train,
         n_test=cs.n_test, n_candidates=len(cs.rows), n_valid=int(sum(r["valid"] for r in cs.rows)),
-        fit_seconds=seconds,
+        fit_seconds=seconds, position_only=list(cs.position_only),
         diagnostics=C.FitDiagnostics(joints_not_excited=list(cs.not_excited),
                                      visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts)}))
     # the old models and the schema chosen among them go: they are derived from the old candidates

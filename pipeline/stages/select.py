@@ -71,7 +71,7 @@ def schema_document(tree: Tree, rows: list[dict[str, Any]], fit_info: C.FitInfo,
         edges.append(C.SchemaEdgeDoc(
             parent=e.parent, child=e.child, actions=list(e.candidate.actions), error_t=r["error_t"],
             error_r=r["error_r"], error_eq6=r["error_eq6"], log_q=r["log_q"], complexity=r["complexity"],
-            n_train=r["n_train"], n_test=r["n_test"],
+            n_train=r["n_train"], n_test=r["n_test"], translation_only=bool(r.get("translation_only")),
             model=C.ModelRef(kind=kind, file=r["model_file"], index=r["model_index"], inverted=e.inverted,  # type: ignore[arg-type]
                              fitted_as=(r["part_a"], r["part_b"]), joints=joints)))
     return C.SchemaDoc(root=tree.root, layer=tree.layer, joints=fit_info.joints, valid=True,
@@ -89,6 +89,8 @@ def _refine(doc: C.SchemaDoc, schema: BodySchema, fit_info: C.FitInfo, model_dir
     if not extraction.is_dir():
         return doc
     ds, _ = read_extracted(extraction)
+    if ds.position_only is not None:
+        return doc  # whole-tree refinement fits 6D observations; positions alone are not refined (yet)
     fp = fit_info.provenance.params
     if fp.get("first_steps"):
         ds = first_steps(ds, int(fp["first_steps"]))
@@ -96,6 +98,7 @@ def _refine(doc: C.SchemaDoc, schema: BodySchema, fit_info: C.FitInfo, model_dir
     rows = np.arange(n) if fp.get("folds") else np.flatnonzero(~split_steps(n, int(fp.get("test_every", 5))))
     per_axis = 1.0 / math.sqrt(3)
     noise = fit_info.noise_estimate
+    assert noise.rotation_rms_3d_rad is not None  # every part's orientation is observed here
     result = refine_schema(schema, ds, rows, sigma_t=noise.translation_rms_3d_m * per_axis,
                            sigma_r=noise.rotation_rms_3d_rad * per_axis, robust=bool(fp.get("robust", True)))
     rep = result.report
@@ -132,7 +135,7 @@ def run_select(model_dir: Path, params: SelectParams = SelectParams()) -> C.Sche
     rows = read_candidate_rows(model_dir)
     fit_info = read_fit_info(model_dir)
     tree = select_tree(candidates_from_rows(rows), fit_info.parts, root=params.root, theta_t=fit_info.theta_t_m,
-                       theta_r=fit_info.theta_r_rad)
+                       theta_r=fit_info.theta_r_rad, leaves=fit_info.position_only)
     models = load_batches(model_dir, [rows[e.candidate.index]["model_file"] for e in tree.edges])
     doc = schema_document(tree, rows, fit_info, end_effector=params.end_effector, models=models)
     schema = BodySchema.from_document(doc, models)
