@@ -70,7 +70,7 @@ def schema_document(tree: Tree, rows: list[dict[str, Any]], fit_info: C.FitInfo,
             joints = joint_docs(fit, int(r["model_index"]), actions)
         edges.append(C.SchemaEdgeDoc(
             parent=e.parent, child=e.child, actions=list(e.candidate.actions), error_t=r["error_t"],
-            error_r=r["error_r"], error_eq6=r["error_eq6"], log_q=r["log_q"], complexity=r["complexity"],
+            error_r=None if r.get("translation_only") else r["error_r"], error_eq6=r["error_eq6"], log_q=r["log_q"], complexity=r["complexity"],
             n_train=r["n_train"], n_test=r["n_test"], translation_only=bool(r.get("translation_only")),
             model=C.ModelRef(kind=kind, file=r["model_file"], index=r["model_index"], inverted=e.inverted,  # type: ignore[arg-type]
                              fitted_as=(r["part_a"], r["part_b"]), joints=joints)))
