@@ -95,6 +95,10 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
         click.echo(f"pipeline: warning: the threshold {info.theta_t_m * 1e3:.0f} mm is over twice 3 sigma of the "
                    f"estimated noise ({3 * n.translation_rms_3d_m * 1e3:.0f} mm): wrong, simpler models may pass as "
                    "valid; consider --theta auto", err=True)
+    for part, movers in info.diagnostics.needs_more_actions.items():
+        from pipeline.learn.structure import more_actions_hint
+
+        click.echo(f"pipeline: warning: {more_actions_hint(part, movers, max_complexity)}", err=True)
     if info.diagnostics.joints_not_excited:
         click.echo(f"  never excited (constant command): {', '.join(info.diagnostics.joints_not_excited)}", err=True)
     if as_json:
@@ -128,6 +132,15 @@ def select_command(model_dir: Path, end_effector: str | None, root: str, params_
     doc = run_select(model_dir, SelectParams(root=root, end_effector=end_effector))
     click.echo(f"body schema: {len(doc.edges)} local models, complexity layer {doc.layer}, "
                f"end-effector {doc.end_effector}", err=True)
+    if doc.diagnostics is not None and doc.diagnostics.needs_more_actions:
+        from pipeline.learn.structure import more_actions_hint
+
+        top = max(len(e.actions) for e in doc.edges) if doc.edges else 0
+        for part, movers in doc.diagnostics.needs_more_actions.items():
+            edge = next((e for e in doc.edges if e.child == part), None)
+            used = f"; the tree's model of it uses [{', '.join(edge.actions)}] only" if edge is not None else ""
+            click.echo(f"pipeline: warning: the schema is likely wrong{used}: "
+                       f"{more_actions_hint(part, movers, max(top, doc.layer or 0))}", err=True)
     for line in doc.structure:
         click.echo(f"  {line}", err=True)
     if as_json:

@@ -394,6 +394,9 @@ class NoiseEstimate(Part):
 class FitDiagnostics(Part):
     joints_not_excited: list[str] = Field(default_factory=list)
     visibility: dict[str, float] = Field(default_factory=dict)
+    #: parts that every pair they form shows moved by more actions than max_complexity (from the data,
+    #: a linear test per action): part -> the fewest actions moving one of its pairs
+    needs_more_actions: dict[str, list[str]] = Field(default_factory=dict)
 
 
 class FitInfo(Document):

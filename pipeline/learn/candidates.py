@@ -95,9 +95,10 @@ class FitParams:
             raise ConfigError(f"kinds must be one of {', '.join(KIND_CHOICES)}, got {self.kinds!r}")
         if self.folds == 1 or self.folds < 0:
             raise ConfigError(f"folds must be 0 (hold out every test_every-th step) or at least 2, got {self.folds}")
-        if self.max_complexity > 2 and self.kinds == "kinematic":
-            raise ConfigError("kinematic models are chains of at most two joints; use max_complexity <= 2 or "
-                              "kinds auto/gp")
+        if self.max_complexity > kin.MAX_CHAIN_JOINTS and self.kinds == "kinematic":
+            raise ConfigError(f"kinematic models are chains of at most {kin.MAX_CHAIN_JOINTS} joints; use "
+                              f"--max-complexity {kin.MAX_CHAIN_JOINTS} or less, or --kinds auto (Gaussian processes "
+                              "for the larger action subsets)")
         if not 0 <= self.prefer_simpler < 10:
             raise ConfigError(f"prefer_simpler must be a fraction >= 0, got {self.prefer_simpler}")
         if self.dominance and self.dominance <= 1:
@@ -140,6 +141,9 @@ class CandidateSet:
     not_excited: tuple[str, ...] = ()
     rare_parts: dict[str, int] = field(default_factory=dict)
     position_only: tuple[str, ...] = ()  # parts whose orientation is not observed: translation-only candidates
+    #: parts that every pair they form shows moved by more actions than max_complexity: part -> the
+    #: fewest actions that move one of its pairs (`needs_more_actions`)
+    needs_more_actions: dict[str, tuple[str, ...]] = field(default_factory=dict)
     theta_t: float = 0.0
     theta_r: float = 0.0
     sigma_estimate: dict[str, float | None] | None = None
@@ -238,12 +242,13 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
         if sigma is None:
             sigma = _noise_from(split.gp_errors, subsets, pairs, len(ds.parts), params.robust)
         weights = _weights(ds, pairs, train) if params.robust else None
-        result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in subsets],
+        chains = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS]  # beyond: Gaussian processes alone
+        result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in chains],
                                  sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
                                  loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR,
                                  translation_only=tonly)
         split.joint_kinds = {ds.joints[c]: k.value for c, k in result.kinds.items()}
-        for subset in subsets:
+        for subset in chains:
             kfit = result.fits[tuple(sorted(col[j] for j in subset))]
             split.kinematic[subset] = kfit
             cols = sorted(col[j] for j in subset)
@@ -328,7 +333,7 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     out.position_only = tuple(ds.position_only_parts)
     subsets = [s for c in range(min(params.max_complexity, len(excited)) + 1) for s in itertools.combinations(excited, c)]
     if params.kinds == "kinematic":
-        subsets = [s for s in subsets if len(s) <= 2]
+        subsets = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS]
 
     if params.folds:
         fold_of = np.arange(n) % params.folds
@@ -373,12 +378,14 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     auto_r = theta_r if auto_r_or_none is None else auto_r_or_none  # no orientation observed: nothing to judge
     if params.theta_auto:
         if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
+            estimate = f"{auto_t * 1e3:.2g} mm" + ("" if auto_r_or_none is None else
+                                                   f" / {math.degrees(auto_r):.2g} deg")
+            floor = f"{MIN_AUTO_THETA_T * 1e3:.1f} mm" + ("" if auto_r_or_none is None else
+                                                          f" / {math.degrees(MIN_AUTO_THETA_R):.2f} deg")
             raise ConfigError(
-                f"--theta auto cannot set thresholds: 3 sigma of the estimated noise is {auto_t * 1e3:.2g} mm / "
-                f"{math.degrees(auto_r):.2g} deg, below {MIN_AUTO_THETA_T * 1e3:.1f} mm / "
-                f"{math.degrees(MIN_AUTO_THETA_R):.2f} deg: the observations carry no noise (a synthetic log recorded "
-                "without --noise?); give the thresholds (--theta params --theta-t M --theta-r-deg D) or record with "
-                "noise")
+                f"--theta auto cannot set thresholds: 3 sigma of the estimated noise is {estimate}, below {floor}: the "
+                "observations carry no noise (a synthetic log recorded without --noise?); give the thresholds "
+                "(--theta params --theta-t M --theta-r-deg D) or record with noise")
         theta_t, theta_r = auto_t, auto_r
     out.theta_t, out.theta_r = theta_t, theta_r
 
@@ -407,6 +414,7 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
 
     n_rows_fit = m_fit.sum(axis=1)
     tonly = translation_only_pairs(ds, pairs)
+    out.needs_more_actions = needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity)
     for subset in subsets:
         per = stats[subset]
         complexity = len(subset)
@@ -431,6 +439,28 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     if params.dominance:
         _dominated(out.rows, theta_t, theta_r, params.dominance, params.min_samples)
     return out
+
+
+def needs_more_actions(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str],
+                       max_complexity: int) -> dict[str, tuple[str, ...]]:
+    """Parts that no candidate of at most `max_complexity` actions can explain: every pair holding
+    the part is moved by more actions than that (`pipeline.learn.kinematic.moving_actions`, from the
+    data alone: with `--theta auto` a model that misses an action would otherwise set the noise
+    estimate, and so its own threshold). Part -> the fewest actions that move one of its pairs."""
+    if max_complexity >= len(excited) or not len(pairs):
+        return {}
+    col = {j: k for k, j in enumerate(ds.joints)}
+    cols = [col[j] for j in excited]
+    z, mask = pair_transforms(ds, pairs, rows)
+    moves = kin.moving_actions(ds.actions[rows][:, cols], z, mask=mask,
+                               translation_only=translation_only_pairs(ds, pairs))  # (len(excited), m)
+    fewest: dict[int, tuple[str, ...]] = {}
+    for k, (a, b) in enumerate(pairs):
+        movers = tuple(j for j, moved in zip(excited, moves[:, k]) if moved)
+        for p in (int(a), int(b)):
+            if p not in fewest or len(movers) < len(fewest[p]):
+                fewest[p] = movers
+    return {ds.parts[p]: m for p, m in sorted(fewest.items()) if p != 0 and len(m) > max_complexity}
 
 
 def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio: float, min_test: int) -> None:

@@ -88,6 +88,8 @@ from pipeline.transforms import (
     vector_from_transform,
 )
 
+MAX_CHAIN_JOINTS = 2
+"""The longest chain `fit_subsets` fits (its starts are derived for one and two joints)."""
 HOME_SLOTS = 6
 """Tangent slots of the home transform: body-frame translation (3, m), then rotation (3, rad)."""
 JOINT_SLOTS = 5
@@ -1639,6 +1641,29 @@ def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, o
             f_stat = np.where(translation_only[:, None] & (_ROTATION_ENTRIES > 0), 0.0, f_stat)
         out[j] = np.max(f_stat, axis=1)
     return np.where((weight > 0).sum(1) > width, out, np.inf)  # too few rows to tell: assume it moves
+
+
+def moving_actions(actions: Any, Z: Any, *, mask: Any = None, translation_only: Any = False,
+                   relevance: float = 10.0, floor: float = 1e-4) -> np.ndarray:
+    """``(J, m)`` bool: command ``j`` moves pair ``i``, from the data alone (no fit, no noise level):
+    the partial F statistic of ``j``'s first-order features in a linear regression of the pair's
+    ``[R | t]`` entries on those of every command (`_motion_statistics`) exceeds ``relevance``, and
+    the motion it explains is more than ``floor`` (m, or rad-like rotation entries; round-off of
+    noise-free data is not motion). ``actions (n, J)``, ``Z (m, n, 4, 4)``, ``mask (m, n)``,
+    ``translation_only (m,)`` as in `fit_subsets`."""
+    a = np.asarray(actions, dtype=np.float64)
+    z_in, tonly = _translation_targets(Z, translation_only)
+    _, z, mask_arr, weight = _validate(a[:, :0], z_in, mask, None, 0)
+    m, n = mask_arr.shape
+    if m == 0:
+        return np.zeros((a.shape[1], 0), dtype=bool)
+    unit = _Objective(1.0 / math.sqrt(2.0), 1.0, RobustLoss.LINEAR, 1.0)  # whitening 1 for every entry
+    f_stat = _motion_statistics(a, z, weight, unit, tonly)
+    y = np.swapaxes(np.where(weight[..., None, None] > 0, z, np.eye(4))[..., :3, :].reshape(m, n, 12), 1, 2)
+    spread = np.sqrt(np.maximum(np.einsum("mn,mon->mo", weight, (y - (y @ weight[..., None]) /
+                                                                 np.maximum(weight.sum(1), 1)[:, None, None]) ** 2)
+                                / np.maximum(weight.sum(1), 1)[:, None], 0.0)).max(axis=1)  # (m,)
+    return (f_stat > relevance) & (spread > floor)[None, :]
 
 
 def _best_per_owner(owner: np.ndarray, cost: np.ndarray, m: int) -> np.ndarray:

@@ -141,7 +141,7 @@ def select_tree(candidates: Sequence[Candidate], parts: Sequence[str], *, root: 
                 chosen.append(c)
         if len(chosen) == len(trunk) - 1 and len(hung) == len(hanging):
             return Tree(root, layer, _orient(chosen + [hung[p] for p in sorted(hung)], root))
-    raise NoValidTreeError(_explain(candidates, parts, theta_t, theta_r, hanging))
+    raise NoValidTreeError(_explain(candidates, parts, theta_t, theta_r, hanging, root=root))
 
 
 def _orient(chosen: list[Candidate], root: str) -> tuple[TreeEdge, ...]:
@@ -166,8 +166,68 @@ def _orient(chosen: list[Candidate], root: str) -> tuple[TreeEdge, ...]:
     return tuple(edges)
 
 
+def complexity_shortfall(candidates: Sequence[Candidate], theta_t: float, theta_r: float, *,
+                         root: str | None = None) -> dict[str, list[tuple[int, float, float]]]:
+    """Parts that seem to depend on more actions than the candidates' largest complexity ``K`` holds:
+    no valid candidate touches them, and the best held-out score of their candidates falls by a third
+    or more with every action added up to ``K``, each complexity's best on a superset of the last one's
+    actions (so an action more would likely help), and some action is in no candidate yet. Per part: ``(complexity, error_t, error_r)`` of the best candidate
+    of each complexity. One observed part behind many joints (a board on a 7-joint arm) is the case."""
+    top = max((c.complexity for c in candidates), default=0)
+    if top == 0 or top >= len({a for c in candidates for a in c.actions}):
+        return {}  # every action is in a candidate already: more cannot be allowed
+    touching: dict[str, list[Candidate]] = {}
+    for c in candidates:
+        touching.setdefault(c.a, []).append(c)
+        touching.setdefault(c.b, []).append(c)
+    out = {}
+    for part, cands in touching.items():
+        if part == root or any(c.valid for c in cands):
+            continue
+        best: dict[int, Candidate] = {}
+        for c in cands:
+            if math.isfinite(score(c, theta_t, theta_r)) and (
+                    c.complexity not in best or score(c, theta_t, theta_r) < score(best[c.complexity], theta_t, theta_r)):
+                best[c.complexity] = c
+        if len(best) != top + 1:
+            continue
+        chain = [best[k] for k in range(top + 1)]
+        # each action added at least a third better: still falling, not levelled out at the noise
+        falling = all(score(b, theta_t, theta_r) < _STILL_FALLING * score(a, theta_t, theta_r)
+                      for a, b in zip(chain, chain[1:]))
+        nested = all(set(a.actions) < set(b.actions) for a, b in zip(chain, chain[1:]))
+        if falling and nested:
+            out[part] = [(c.complexity, c.error_t, c.error_r) for c in chain]
+    return out
+
+
+def _fixes(needed: int) -> str:
+    gp = " (Gaussian processes: the kinematic chain models stop at two joints)" if needed > 2 else ""
+    return (f"fit again with --max-complexity {needed}{gp}, or observe a part between its joints (another marker), "
+            "or, with the arm's URDF, calibrate it instead of learning its structure (`pipeline calibrate --urdf`, "
+            "where available)")
+
+
+_STILL_FALLING = 2 / 3
+
+
+def shortfall_hint(part: str, trend: list[tuple[int, float, float]], theta_t: float) -> str:
+    """The shortfall of one part in words, with the fixes."""
+    top = trend[-1][0]
+    errors = ", ".join(f"{_mm(t)} ({k} action{'s' if k != 1 else ''})" for k, t, _ in trend)
+    return (f"{part} seems to depend on more actions than --max-complexity {top} allows: its best model gets better "
+            f"with every action added ({errors}; threshold {_mm(theta_t)}) and is still not valid; {_fixes(top + 1)}")
+
+
+def more_actions_hint(part: str, movers: Sequence[str], max_complexity: int) -> str:
+    """A part that every pair shows moved by more actions than the maximum complexity, in words."""
+    return (f"{part} is moved by {len(movers)} actions ({', '.join(movers)}) in every pair it forms, more than "
+            f"--max-complexity {max_complexity} allows: no candidate can be its model (and with --theta auto the "
+            f"misfit inflates the thresholds); {_fixes(len(movers))}")
+
+
 def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: float, theta_r: float,
-             hanging: set[str] | None = None) -> str:
+             hanging: set[str] | None = None, *, root: str | None = None) -> str:
     """Why no tree spans the parts: the groups the valid models connect, and the missing link, the
     best invalid model that would join the smallest group to the rest, with the threshold it missed."""
     if not candidates:
@@ -206,6 +266,10 @@ def _explain(candidates: Sequence[Candidate], parts: Sequence[str], theta_t: flo
         errors = _mm(best.error_t) if best.translation_only else f"{_mm(best.error_t)} / {_deg(best.error_r)}"
         msg += (f"the missing link is {best.a}-{best.b}: its best model, on [{', '.join(best.actions)}], has errors "
                 f"{errors} ({why}) against thresholds {_mm(theta_t)} / {_deg(theta_r)}; ")
+    shortfall = complexity_shortfall(candidates, theta_t, theta_r, root=root)
+    if shortfall:
+        part = next((p for p in group if p in shortfall), next(iter(shortfall)))
+        return msg + shortfall_hint(part, shortfall[part], theta_t)
     return msg + "revisit the thresholds (--theta), the maximum complexity, or the log's visibility"
 
 

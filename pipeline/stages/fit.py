@@ -57,6 +57,7 @@ def run_fit(extract_dir: Path, out_dir: Path, params: FitParams, *, force: bool 
         n_test=cs.n_test, n_candidates=len(cs.rows), n_valid=int(sum(r["valid"] for r in cs.rows)),
         fit_seconds=seconds, position_only=list(cs.position_only),
         diagnostics=C.FitDiagnostics(joints_not_excited=list(cs.not_excited),
+                                     needs_more_actions={p: list(a) for p, a in cs.needs_more_actions.items()},
                                      visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts)}))
     # the old models and the schema chosen among them go: they are derived from the old candidates
     shutil.rmtree(out / MODELS_DIR, ignore_errors=True)

@@ -99,8 +99,9 @@ def _refine(doc: C.SchemaDoc, schema: BodySchema, fit_info: C.FitInfo, model_dir
     per_axis = 1.0 / math.sqrt(3)
     noise = fit_info.noise_estimate
     assert noise.rotation_rms_3d_rad is not None  # every part's orientation is observed here
-    result = refine_schema(schema, ds, rows, sigma_t=noise.translation_rms_3d_m * per_axis,
-                           sigma_r=noise.rotation_rms_3d_rad * per_axis, robust=bool(fp.get("robust", True)))
+    # noise-free observations (a synthetic log without noise) estimate 0: the floor keeps the loss defined
+    result = refine_schema(schema, ds, rows, sigma_t=max(noise.translation_rms_3d_m * per_axis, 1e-6),
+                           sigma_r=max(noise.rotation_rms_3d_rad * per_axis, 1e-6), robust=bool(fp.get("robust", True)))
     rep = result.report
     index = {p: i for i, p in enumerate(result.parts)}
     edges = []

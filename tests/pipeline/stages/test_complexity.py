@@ -1,0 +1,102 @@
+"""One observed part behind more joints than --max-complexity allows: said, with the fix; and the
+complexity the data needs is allowed (Gaussian processes beyond the two-joint chains)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline.errors import ConfigError
+from pipeline.learn.candidates import FitParams
+from pipeline.transforms import CAMERA_FRAME
+from tests.helpers import run_main
+
+MEASUREMENTS = Path(__file__).resolve().parents[2] / "data" / "kinematic_calibration" / "measurements.yaml"
+
+
+@pytest.fixture(scope="module")
+def positioner(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The real two-axis positioner: one observed target behind two joints."""
+    out = tmp_path_factory.mktemp("positioner") / "ex"
+    assert run_main(["import-measurements", str(MEASUREMENTS), "-o", str(out)]).exit_code == 0
+    return out
+
+
+def test_too_small_a_complexity_is_said_with_the_fix(positioner: Path, tmp_path: Path) -> None:
+    # --theta auto: the one-joint misfit sets the noise estimate, so the wrong model passes as valid;
+    # the data show both joints move the target, and fit and select say so
+    out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m1"), "--theta", "auto", "--max-complexity", "1",
+                    "--json"])
+    assert out.exit_code == 0, out.output
+    info = json.loads(out.stdout)
+    assert info["diagnostics"]["needs_more_actions"] == {"target": ["joint_1", "joint_2"]}
+    assert info["theta_t_m"] > 0.1  # 3 sigma of a misfit, not of the camera's noise
+    assert "warning: target is moved by 2 actions (joint_1, joint_2)" in out.stderr
+    assert "fit again with --max-complexity 2" in out.stderr and "pipeline calibrate --urdf" in out.stderr
+    out = run_main(["select", str(tmp_path / "m1")])
+    assert out.exit_code == 0 and "the schema is likely wrong; the tree's model of it uses [joint_2] only" in out.stderr
+    # with fixed thresholds no one-joint model is valid: select fails in one line that names the cause
+    out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m1p"), "--theta-t", "0.005", "--theta-r-deg", "1",
+                    "--max-complexity", "1"])
+    assert out.exit_code == 0, out.output
+    out = run_main(["select", str(tmp_path / "m1p")])
+    assert out.exit_code == 1 and out.output.count("\n") == 1 and out.output.startswith("pipeline: error: ")
+    assert "target seems to depend on more actions than --max-complexity 1 allows" in out.output
+    assert "fit again with --max-complexity 2" in out.output
+    # the complexity the data need: no warning, both joints
+    out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m2"), "--theta", "auto", "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr, out.stderr
+    assert json.loads(out.stdout)["diagnostics"]["needs_more_actions"] == {}
+    out = run_main(["select", str(tmp_path / "m2"), "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr
+    (edge,) = json.loads(out.stdout)["edges"]
+    assert (edge["parent"], edge["child"], edge["actions"]) == (CAMERA_FRAME, "target", ["joint_1", "joint_2"])
+
+
+def three_joint_csv(path: Path, n: int = 300, noise: float = 0.002) -> None:
+    """A tip position behind three revolute joints (yaw, pitch, pitch), as a motion-capture CSV."""
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1.2, 1.2, (n, 3))
+    rows = ["j1,j2,j3,tip_x,tip_y,tip_z"]
+    for k in range(n):
+        pose = np.eye(4)
+        pose[:3, 3] = (0.0, 0.0, 1.2)
+        for axis, length, angle in (((0, 0, 1), 0.0, q[k, 0]), ((0, 1, 0), 0.3, q[k, 1]), ((0, 1, 0), 0.25, q[k, 2])):
+            offset = np.eye(4)
+            offset[0, 3] = length
+            joint = np.eye(4)
+            joint[:3, :3] = Rotation.from_rotvec(np.array(axis, dtype=float) * angle).as_matrix()
+            pose = pose @ offset @ joint
+        tip = (pose @ np.array([0.2, 0.0, 0.05, 1.0]))[:3] + rng.normal(0, noise, 3)
+        rows.append(",".join(f"{v:.6f}" for v in [*q[k], *tip]))
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_three_joints_behind_one_part_need_and_get_complexity_three(tmp_path: Path) -> None:
+    csv = tmp_path / "tip.csv"
+    three_joint_csv(csv)
+    assert run_main(["import-measurements", str(csv), "-o", str(tmp_path / "ex")]).exit_code == 0
+    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m2"), "--theta", "auto"])
+    assert out.exit_code == 0 and "fit again with --max-complexity 3 (Gaussian processes" in out.stderr
+    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m3"), "--theta", "auto", "--max-complexity",
+                    "3", "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr, out.output
+    info = json.loads(out.stdout)
+    # 2 mm per axis: a 3D RMS of 3.5 mm; the three-input GP is close to it (the misfit of two inputs was 136 mm)
+    assert info["noise_estimate"]["translation_rms_3d_m"] < 0.006
+    out = run_main(["select", str(tmp_path / "m3"), "--json"])
+    assert out.exit_code == 0, out.output
+    (edge,) = json.loads(out.stdout)["edges"]
+    assert edge["actions"] == ["j1", "j2", "j3"] and edge["model"]["kind"] == "gp" and edge["translation_only"]
+    # the kinematic chains stop at two joints: asking for three of them is one line
+    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "k"), "--kinds", "kinematic",
+                    "--max-complexity", "3"])
+    assert out.exit_code == 1 and "chains of at most 2 joints" in out.output and out.output.count("\n") == 1
+
+
+def test_fit_params_refuse_long_kinematic_chains() -> None:
+    with pytest.raises(ConfigError, match=r"chains of at most 2 joints; use --max-complexity 2 or less"):
+        FitParams(kinds="kinematic", max_complexity=3)
