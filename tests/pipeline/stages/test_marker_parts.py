@@ -6,6 +6,7 @@ import itertools
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -84,3 +85,74 @@ def test_markers_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_wor
     # the check can fail: the same tree judged against a wrong assignment of markers to links
     shifted = {p: (k + 1) % len(model.fiducials) if k == 3 else k for p, k in link_of.items()}
     assert joint_mismatches(edges, shifted, joints)
+
+
+def write_apriltag_log(path: Path, n: int = 6) -> None:
+    """A log of drawn AprilTag 36h11 frames: tag 5 still, tag 12 turning with the command, tag 40 in one frame."""
+    import cv2
+
+    from pipeline.io import contracts as C
+    from pipeline.io import logs as L
+    from pipeline.transforms import matrix_from_rotvec
+    from tests.pipeline.perception.test_markers import H, K, W, marker_pose, render
+
+    with L.LogWriter(path) as w:
+        for k in range(n):
+            t = (k + 1) * 10**9
+            q = 0.3 * k
+            w.write(C.TOPIC_COMMAND, C.TYPE_JOINT_STATE, {"header": L.header(t), "name": ["j"], "position": [q],
+                                                          "velocity": [], "effort": []}, t)
+            p = np.zeros((3, 4))
+            p[:, :3] = K
+            w.write(C.TOPIC_CAMERA_INFO, C.TYPE_CAMERA_INFO, {
+                "header": L.header(t, CAMERA_FRAME), "height": H, "width": W, "distortion_model": "plumb_bob",
+                "d": [0.0] * 5, "k": K.flatten().tolist(), "r": np.eye(3).flatten().tolist(), "p": p.flatten().tolist(),
+                "binning_x": 0, "binning_y": 0,
+                "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}, t)
+            turning = marker_pose(0.7, 0.0, offset=(0.1, 0.0)) @ matrix_from_rotvec(np.array([0.0, 0.0, q]))
+            faces = [(5, 0.08, marker_pose(0.75, 15.0, offset=(-0.12, 0.02))), (12, 0.08, turning)]
+            if k == 2:
+                faces.append((40, 0.08, marker_pose(0.8, 5.0, offset=(0.0, -0.12))))
+            ok, png = cv2.imencode(".png", render(faces, dictionary="DICT_APRILTAG_36h11"))
+            w.write(C.TOPIC_IMAGE, C.TYPE_COMPRESSED_IMAGE, {"header": L.header(t, CAMERA_FRAME), "format": "png",
+                                                             "data": png.tobytes()}, t)
+
+
+def test_apriltags_in_images_and_the_options_errors(tmp_path: Path) -> None:
+    log = tmp_path / "tags.mcap"
+    write_apriltag_log(log)
+    names = tmp_path / "names.yaml"
+    names.write_text("5: base_tag\n12: {name: arm_tag}\n")
+    out = run_main(["extract", str(log), "-o", str(tmp_path / "ex"), "--marker-size", "0.08", "--dictionary",
+                    "tag36h11", "--marker-names", str(names), "--json"])
+    assert out.exit_code == 0, out.output
+    summary = json.loads(out.stdout)
+    assert summary["parts"] == ["base_tag", "arm_tag"] and summary["detection_rate"] == {"base_tag": 1.0, "arm_tag": 1.0}
+    assert summary["parts_left_out"] == {"marker_40": pytest.approx(1 / 6)}
+    assert "left out 1 part(s) seen in fewer than 20% of the steps: marker_40 (17%)" in out.stderr
+    obs = pd.read_parquet(tmp_path / "ex" / "observations.parquet")
+    arm = obs[obs.part == "arm_tag"]
+    assert np.allclose(arm[["tx", "ty", "tz"]].to_numpy(), [0.1, 0.0, 0.7], atol=0.003)  # turning in place
+    # the ArUco default dictionary finds none of them: one line that says so
+    out = run_main(["extract", str(log), "-o", str(tmp_path / "x"), "--marker-size", "0.08"])
+    assert out.exit_code == 1 and "no marker was ever seen" in out.output and out.output.count("\n") == 1
+
+    def fails(args: list[str], code: int, match: str) -> None:
+        result = run_main(["extract", str(log), "-o", str(tmp_path / "y"), *args])
+        assert result.exit_code == code and match in result.output, result.output
+        assert "Traceback" not in result.output
+        if code == 1:
+            assert result.output.startswith("pipeline: error: ") and result.output.count("\n") == 1
+
+    fails(["--marker-size", "nan"], 2, "'nan' is not finite")
+    fails(["--marker-size", "-0.1"], 2, "must be > 0")
+    fails(["--marker-size", "0.08", "--layout", str(names)], 2, "do not give --layout as well")
+    fails(["--marker-names", str(names)], 2, "give --marker-size as well")
+    fails(["--marker-size", "0.08", "--min-visibility", "1.5"], 2, "--min-visibility")
+    fails(["--marker-size", "0.08", "--dictionary", "tag99"], 1, "--dictionary 'tag99' is not an OpenCV marker")
+    fails(["--marker-size", "0.08", "--marker-names", str(tmp_path / "none.yaml")], 1, "no such marker names file")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("5: [unclosed\n")
+    fails(["--marker-size", "0.08", "--marker-names", str(bad)], 1, "is not valid YAML")
+    bad.write_text("5: {name: a, size: .nan}\n")
+    fails(["--marker-size", "0.08", "--marker-names", str(bad)], 1, "size must be a positive number of metres")

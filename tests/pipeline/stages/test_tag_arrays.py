@@ -176,6 +176,11 @@ def test_detections_without_poses_are_refused(tmp_path: Path) -> None:
         det = {"family": "36h11", "id": 4, "hamming": 0, "goodness": 0.0, "decision_margin": 50.0}
         w.write_message("/tags", tags, {"header": header, "detections": [det]}, log_time=10**9, publish_time=10**9)
         w.finish()
+    rare = tmp_path / "rare.mcap"
+    write_mcap(rare, ISAAC_ROS, keys=("9",))
+    with pytest.raises(LogFormatError, match=r"no part is seen in at least 20% of the 40 steps \(the most often seen, "
+                                             r"tag_9, in 5%\); lower --min-visibility"):
+        extract(rare, ExtractParams(command_topic="/joint_command", observed_topic="/tag_detections"))
     with pytest.raises(LogFormatError, match=r"carries tag detections without poses.*--marker-size"):
         extract(log, ExtractParams(command_topic="/cmd", observed_topic="/tags"))
     out = run_main(["extract", str(log), "-o", str(tmp_path / "x"), "--command-topic", "/cmd",
