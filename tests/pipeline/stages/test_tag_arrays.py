@@ -88,18 +88,22 @@ def write_mcap(path: Path, style: tuple[str, str], *, keys: tuple[str, ...] = ("
         w.finish()
 
 
-def write_ros1_bag(path: Path) -> None:
-    from rosbags.rosbag1 import Writer
+def write_bag(path: Path, ros_version: int) -> None:
+    """A ROS 1 ``.bag`` or a ROS 2 bag directory (rosbags' writers, which store the definitions)."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import Writer as Writer2
 
-    store, array = typestore(APRILTAG_ROS, 1)
+    store, array = typestore(APRILTAG_ROS, ros_version)
     T = store.types
-    with Writer(path) as w:
+    serialize = store.serialize_ros1 if ros_version == 1 else store.serialize_cdr
+    with (Writer1(path) if ros_version == 1 else Writer2(path, version=8)) as w:
         c_cmd = w.add_connection("/joint_command", "sensor_msgs/msg/JointState", typestore=store)
         c_tag = w.add_connection("/tag_detections", array, typestore=store)
         for k in range(N):
             t = (k + 1) * 10**9
             q, poses = scene(k)
-            header = T["std_msgs/msg/Header"](seq=k, stamp=T["builtin_interfaces/msg/Time"](sec=k + 1, nanosec=0),
+            stamp = T["builtin_interfaces/msg/Time"](sec=k + 1, nanosec=0)
+            header = T["std_msgs/msg/Header"](**({"seq": k} if ros_version == 1 else {}), stamp=stamp,
                                               frame_id=CAMERA_FRAME)
             cmd = T["sensor_msgs/msg/JointState"](header=header, name=["j1"], position=np.array([q]),
                                                   velocity=np.zeros(0), effort=np.zeros(0))
@@ -112,15 +116,18 @@ def write_ros1_bag(path: Path) -> None:
                     header=header, pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=p, covariance=np.zeros(36)))
                 ids = np.array([int(i) for i in key.split("_")], dtype=np.int32)
                 dets.append(T[APRILTAG_ROS[0]](id=ids, size=np.full(len(ids), 0.05), pose=stamped))
-            w.write(c_cmd, t, store.serialize_ros1(cmd, "sensor_msgs/msg/JointState"))
-            w.write(c_tag, t, store.serialize_ros1(T[array](header=header, detections=dets), array))
+            w.write(c_cmd, t, serialize(cmd, "sensor_msgs/msg/JointState"))
+            w.write(c_tag, t, serialize(T[array](header=header, detections=dets), array))
 
 
-@pytest.mark.parametrize("kind", ["apriltag_ros-ros2", "isaac_ros-ros2", "apriltag_ros-ros1"])
+@pytest.mark.parametrize("kind", ["apriltag_ros-ros2", "isaac_ros-ros2", "apriltag_ros-ros1", "apriltag_ros-rosbag2"])
 def test_tag_detections_become_parts(tmp_path: Path, kind: str) -> None:
     if kind.endswith("ros1"):
         log = tmp_path / "tags.bag"
-        write_ros1_bag(log)
+        write_bag(log, 1)
+    elif kind.endswith("rosbag2"):
+        log = tmp_path / "tags"
+        write_bag(log, 2)
     else:
         log = tmp_path / "tags.mcap"
         write_mcap(log, APRILTAG_ROS if kind.startswith("apriltag") else ISAAC_ROS)
