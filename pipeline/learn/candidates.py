@@ -7,8 +7,8 @@ fitted as every kind of local model (`CandidateKind`), and one kind is chosen fo
 - ``gp``: Gaussian-process regression (the paper's; `pipeline.learn.gp.fit_batch`, all pairs of
   one subset together);
 - ``kinematic``: a rigid link (no actions), a revolute or prismatic joint (one action) or a chain of
-  two (`pipeline.learn.kinematic.fit_subsets`: one kind per joint for every pair, robust
-  Gauss-Newton);
+  up to `pipeline.learn.kinematic.MAX_CHAIN_JOINTS` (`pipeline.learn.kinematic.fit_subsets`: one
+  kind per joint for every pair, robust Gauss-Newton; larger subsets have Gaussian processes only);
 - ``corrected``: the kinematic model with a GP on its residual (interpolates like a GP near the
   data, extrapolates like the joints away from it); fitted only where the GP beats the joints.
 

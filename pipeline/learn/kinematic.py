@@ -54,7 +54,9 @@ Initialisation is from the data (`fit_kinematic` documents each kind). A chain's
 ``a`` to ``b`` is not known: both orders of a two-joint chain (and, for two revolute joints, two
 more starts) are fitted in the same batch, a start far behind its model's best leaves early, and
 the lowest robust cost is kept; two prismatic joints commute, so they get one order. Chains of
-more than two joints are not supported yet.
+three and four joints start from a harmonic regression of the rotations (or, for a part seen as
+positions, of its origin) on every joint's angle, in the command's order and its reverse
+(`_init_long_chain`); longer chains are not fitted (`MAX_CHAIN_JOINTS`).
 
 Degenerate input never raises: a model with too few rows, a constant action, or a joint whose
 axis or motion the data do not determine is marked not usable (`KinematicFit.usable`, with a
@@ -88,8 +90,11 @@ from pipeline.transforms import (
     vector_from_transform,
 )
 
-MAX_CHAIN_JOINTS = 2
-"""The longest chain `fit_subsets` fits (its starts are derived for one and two joints)."""
+MAX_CHAIN_JOINTS = 4
+"""The longest chain fitted. Starts: one and two joints from their geometry (`fit_kinematic`), three and
+four from a harmonic regression (`_init_long_chain`; random chains of 3 and 4 revolute joints are
+recovered to the noise in 4 to 5 iterations). Longer chains cost ``(1 + k)^2 9^k`` values per model
+in the moment normal equations (200 MB at six joints): calibrate those from a URDF instead."""
 HOME_SLOTS = 6
 """Tangent slots of the home transform: body-frame translation (3, m), then rotation (3, rad)."""
 JOINT_SLOTS = 5
@@ -104,6 +109,9 @@ _MAX_DAMPING = 1e10
 # A model whose residual variance factor exceeds this is a misfit; it gets this many iterations.
 _MISFIT_FACTOR = 9.0
 _MISFIT_ITERATIONS = 2
+# ...or this many for a chain of three or more joints: its start (`_init_long_chain`) is rougher, and
+# two iterations left a third of the five-joint chains of a test far from their minimum
+_MISFIT_ITERATIONS_LONG = 12
 # Per-sample values a chunk of the optimiser's batch may hold (about 4 MB of float64).
 _CHUNK_VALUES = 500_000
 _NOT_MOVED = "no first-order effect on it, or another joint explains it alone"
@@ -874,7 +882,7 @@ def _levenberg_marquardt(state: _State, data: _Data, obj: _Objective, *, max_ite
             factor = _variance_factor(chi2[chunk], rows[chunk] * per_row[chunk], n_slots[chunk])
             misfit_steps[chunk] += factor > _MISFIT_FACTOR
             finished = ((predicted <= _stop_limit(cost[chunk], factor, tolerance)) & (damping[chunk] <= 1e-2)) | \
-                (misfit_steps[chunk] > _MISFIT_ITERATIONS)
+                (misfit_steps[chunk] > (_MISFIT_ITERATIONS if k <= 2 else _MISFIT_ITERATIONS_LONG))
             done[chunk[finished]] = True
             go = np.flatnonzero(~finished)
             if not go.size:
@@ -1172,9 +1180,13 @@ def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nda
             state = _init_translation(_chordal_mean(rot, weight), np.zeros((m, 1, 3)), rev, np.ones((m, 1)), theta,
                                       trans, weight)
         return [(state, np.zeros(1, dtype=np.intp))]
-    if k != 2:
-        raise KinematicInputError(f"chains of {k} joints are not supported yet (k = 0, 1, 2); "
-                                  "fit sub-chains of at most two actions")
+    if k > MAX_CHAIN_JOINTS:
+        raise KinematicInputError(f"chains of {k} joints are not supported (at most {MAX_CHAIN_JOINTS}); "
+                                  f"fit sub-chains of at most {MAX_CHAIN_JOINTS} actions")
+    if k > 2:
+        # the command's order and its reverse (a serial arm's joints are usually published in chain order)
+        return [(_init_long_chain(kinds, theta, rot, trans, weight, order), order)
+                for order in (np.arange(k), np.arange(k)[::-1])]
     out = []
     if revolute_cols.all():
         starts = _init_revolute_pair(rot, weight, theta) + [_init_revolute_peeled(rot, weight, theta, first)
@@ -1262,6 +1274,47 @@ def _translation_start(kinds: tuple[JointKind, ...], theta: np.ndarray, trans: n
         axes[:, cols] = _harmonic_axes(trans, weight, th[:, cols])
     return _init_translation(np.tile(np.eye(3), (m, 1, 1)), axes, np.ascontiguousarray(revolute), scales, th, trans,
                              weight)
+
+
+def _init_long_chain(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.ndarray, trans: np.ndarray,
+                     weight: np.ndarray, order: np.ndarray) -> _State:
+    """A start for a chain of three or more joints in chain `order`, from rotations ``(m, 9, n)``: a
+    weighted regression of the rotation entries on ``(1, cos theta_c, sin theta_c)`` of every revolute
+    column (unit scales assumed). With the other joints averaged out, ``E[R | theta] = X Rot(u, theta) Y``
+    (``X`` the average of the joints before, ``Y`` of those after, times the home rotation): the cosine
+    and sine terms ``X (I - u u^T) Y`` and ``X [u]x Y`` share the left null vector ``X^-T u`` (``u``
+    itself for the first joint, close to it for the others: ``X`` is a rotation shrunk towards its
+    axis), and the skew part of their product ``[u]x`` gives the sign. The home rotation is the
+    chordal mean of the rotations with the joints turned back; points and offsets by
+    `_init_translation`. A start, not a fit."""
+    m, k, n = theta.shape
+    th = np.ascontiguousarray(theta[:, order])
+    revolute = np.broadcast_to(np.array([kinds[int(c)] is JointKind.REVOLUTE for c in order], dtype=bool), (m, k))
+    cols = np.flatnonzero(revolute[0])
+    axes = np.zeros((m, k, 3))
+    if cols.size:
+        r = cols.size
+        features = np.concatenate([np.ones((m, 1, n)), np.cos(th[:, cols]), np.sin(th[:, cols])], axis=1)
+        fw = features * weight[:, None, :]
+        gram = fw @ np.swapaxes(features, 1, 2)
+        gram = gram + 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] * np.eye(1 + 2 * r)
+        coef = np.linalg.solve(gram, fw @ np.swapaxes(rot, 1, 2)).reshape(m, 1 + 2 * r, 3, 3)
+        for j, c in enumerate(cols):
+            cos_term, sin_term = coef[:, 1 + j], coef[:, 1 + r + j]
+            left, _, _ = np.linalg.svd(np.concatenate([cos_term, sin_term], axis=2))
+            u = left[:, :, 2]
+            product = sin_term @ np.swapaxes(cos_term, 1, 2)
+            vee = 0.5 * np.stack([product[:, 2, 1] - product[:, 1, 2], product[:, 0, 2] - product[:, 2, 0],
+                                  product[:, 1, 0] - product[:, 0, 1]], axis=1)
+            sign = np.sign(np.einsum("mi,mi->m", u, vee))
+            axes[:, c] = u * np.where(sign == 0, 1.0, sign)[:, None]
+    turned = np.tile(np.eye(3), (m, n, 1, 1))
+    for i in range(k):
+        if revolute[0, i]:
+            turned = turned @ _rotation_about(axes[:, i], th[:, i])
+    total = np.einsum("mnji,mjkn,mn->mik", turned, rot.reshape(m, 3, 3, n), weight)
+    home_rot = project_to_rotation(total + 1e-300 * np.eye(3))
+    return _init_translation(home_rot, axes, np.ascontiguousarray(revolute), np.ones((m, k)), th, trans, weight)
 
 
 def _merge_states(a: _State, b: _State, use_b: np.ndarray) -> _State:
@@ -1507,7 +1560,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
                 mask: Any = None, weights: Any = None, loss: RobustLoss | str = RobustLoss.SOFT_L1,
                 f_scale: float = 2.0, kinds: Mapping[int, JointKind | str] | None = None, relevance: float = 10.0,
                 max_iterations: int = 50, tolerance: float = 1e-4, translation_only: Any = False) -> SubsetFits:
-    """Fit the models of every action subset (sizes 0, 1, 2) of ``m`` candidate pairs, batched.
+    """Fit the models of every action subset (sizes 0 to `MAX_CHAIN_JOINTS`) of ``m`` candidate pairs, batched.
 
     ``actions (n, J)``: all commands; ``Z (m, n, 4, 4)``, ``mask``, ``weights``, ``loss``, ``sigma_*``
     as in `fit_kinematic`; ``subsets``: tuples of action columns. The work is cut by two decisions:
@@ -1515,7 +1568,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     - each joint has one kind for every pair: its single-action models are fitted as revolute and
       as prismatic (all pairs and joints in one batch per kind) and `decide_joint_kind` picks the
       lower summed BIC, unless ``kinds`` gives it;
-    - a two-action model is fitted only for pairs that both its joints move (``moves``). A pair
+    - a model of two or more actions is fitted only for pairs that all its joints move (``moves``). A pair
       that a single-joint model explains to within the noise (robust residual sigmas below three
       times the given ones) is moved by that joint alone; otherwise a joint moves it if the F
       statistic of its first-order effect (`_motion_statistics`: a linear regression of the pair's
@@ -1525,7 +1578,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
       rigid mean: such a pair is explained by a smaller subset, a candidate of its own. Erring
       towards "moves" costs time, not models.
 
-    The two-action models of all subsets of one kind tuple are fitted in one batch (commands per
+    The chains of all subsets of one kind tuple are fitted in one batch (commands per
     model). ``translation_only``: as in `fit_kinematic` (per pair). Raises `KinematicInputError` for a
     subset of more than two actions."""
     obj = _objective(sigma_t, sigma_r, loss, f_scale)
@@ -1541,8 +1594,9 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
         cols = tuple(sorted(int(c) for c in subset))
         if len(set(cols)) != len(cols) or any(not 0 <= c < n_joints for c in cols):
             raise KinematicInputError(f"subset {tuple(subset)} must hold distinct action columns in 0..{n_joints - 1}")
-        if len(cols) > 2:
-            raise KinematicInputError(f"subset {cols} has {len(cols)} actions; fit_subsets fits subsets of at most 2")
+        if len(cols) > MAX_CHAIN_JOINTS:
+            raise KinematicInputError(f"subset {cols} has {len(cols)} actions; fit_subsets fits subsets of at most "
+                                      f"{MAX_CHAIN_JOINTS}")
         wanted.append(cols)
     z_in, tonly_in = _translation_targets(Z, translation_only)
     _, z, mask_arr, base_weight = _validate(a[:, :0], z_in, mask, weights, 0)
@@ -1589,7 +1643,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     alone = explained.any(0)
     moves[:, alone] = explained[:, alone]
     out: dict[tuple[int, ...], KinematicFit] = {}
-    pairs = [cols for cols in dict.fromkeys(wanted) if len(cols) == 2]
+    pairs = [cols for cols in dict.fromkeys(wanted) if len(cols) >= 2]
     for kind_tuple in dict.fromkeys(tuple(decided[c] for c in cols) for cols in pairs):
         group = [cols for cols in pairs if tuple(decided[c] for c in cols) == kind_tuple]
         preset = []

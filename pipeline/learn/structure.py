@@ -202,7 +202,10 @@ def complexity_shortfall(candidates: Sequence[Candidate], theta_t: float, theta_
 
 
 def _fixes(needed: int) -> str:
-    gp = " (Gaussian processes: the kinematic chain models stop at two joints)" if needed > 2 else ""
+    from pipeline.learn.kinematic import MAX_CHAIN_JOINTS
+
+    gp = (f" (Gaussian processes: the kinematic chain models stop at {MAX_CHAIN_JOINTS} joints)"
+          if needed > MAX_CHAIN_JOINTS else " (kinematic chains and Gaussian processes)")
     return (f"fit again with --max-complexity {needed}{gp}, or observe a part between its joints (another marker), "
             "or, with the arm's URDF, calibrate it instead of learning its structure (`pipeline calibrate --urdf`, "
             "where available)")

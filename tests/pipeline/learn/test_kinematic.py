@@ -155,10 +155,28 @@ def test_bad_arguments_raise_the_projects_error_with_a_message(kwargs: dict, mat
     assert issubclass(KinematicInputError, BodySchemaError)
 
 
-def test_a_chain_of_three_joints_is_refused_with_a_message() -> None:
-    with pytest.raises(KinematicInputError, match="chains of 3 joints are not supported"):
-        K.fit_kinematic(np.random.default_rng(0).normal(size=(20, 3)), np.tile(np.eye(4), (1, 20, 1, 1)),
-                        kinds=("revolute",) * 3, sigma_t=SIGMA_T, sigma_r=SIGMA_R)
+def test_a_chain_of_five_joints_is_refused_with_a_message() -> None:
+    with pytest.raises(KinematicInputError, match=r"chains of 5 joints are not supported \(at most 4\)"):
+        K.fit_kinematic(np.random.default_rng(0).normal(size=(20, 5)), np.tile(np.eye(4), (1, 20, 1, 1)),
+                        kinds=("revolute",) * 5, sigma_t=SIGMA_T, sigma_r=SIGMA_R)
+
+
+@pytest.mark.parametrize("translation_only", [False, True])
+@pytest.mark.parametrize("kinds", [("revolute",) * 3, ("revolute", "prismatic", "revolute"), ("revolute",) * 4])
+def test_chains_of_three_and_four_joints_are_recovered(kinds: tuple[str, ...], translation_only: bool) -> None:
+    """Random chains (unit scales, commands in radians), fitted from noisy samples: the held-out
+    origin within the noise, and for 6D observations the rotation too."""
+    rng = np.random.default_rng(len(kinds) + 10 * translation_only)
+    chains = [random_chain(rng, kinds, scales=[1.0 if kd == "revolute" else 0.2 for kd in kinds]) for _ in range(4)]
+    q = rng.uniform(-1.4, 1.4, (200, len(kinds)))
+    z = np.stack([add_noise(c(q), rng, SIGMA_T, SIGMA_R) for c in chains])
+    fit = K.fit_kinematic(q[:150], z[:, :150], kinds=kinds, sigma_t=SIGMA_T, sigma_r=SIGMA_R,
+                          translation_only=translation_only)
+    assert fit.usable.all(), fit.reasons
+    pred, truth = K.predict(fit, q[150:]), np.stack([c(q[150:]) for c in chains])
+    assert np.median(np.linalg.norm(pred[..., :3, 3] - truth[..., :3, 3], axis=-1), axis=1).max() < SIGMA_T
+    if not translation_only:
+        assert np.median(geodesic_angle(pred[..., :3, :3], truth[..., :3, :3]), axis=1).max() < SIGMA_R
 
 
 def test_arrays_round_trip_through_npz_and_predict_identically() -> None:
@@ -300,8 +318,13 @@ def test_fit_subsets_finds_kinds_movers_and_chains_of_a_serial_arm() -> None:
         assert fit.residual_sigma_t[i] < 1.5 * SIGMA_T
     # a chain whose joint does not move the pair is not fitted
     assert not out.fits[(1, 2)].usable[0] and "does not move" in out.fits[(1, 2)].reasons[0]
-    with pytest.raises(KinematicInputError, match="at most 2"):
-        K.fit_subsets(q, z, subsets=[(0, 1, 2)], sigma_t=SIGMA_T, sigma_r=SIGMA_R)
+    # the pair (0, 3) behind all three joints: a chain of three; (0, 1) is moved by the first alone
+    z3 = np.concatenate([z, add_noise(np.linalg.inv(link_pose[0]) @ link_pose[3], rng, SIGMA_T, SIGMA_R)[None]])
+    three = K.fit_subsets(q, z3, subsets=[(0, 1, 2)], sigma_t=SIGMA_T, sigma_r=SIGMA_R).fits[(0, 1, 2)]
+    assert three.usable[5] and three.residual_sigma_t[5] < 1.5 * SIGMA_T, three.reasons
+    assert not three.usable[0] and "does not move" in three.reasons[0]
+    with pytest.raises(KinematicInputError, match="at most 4"):
+        K.fit_subsets(np.hstack([q, q]), z, subsets=[(0, 1, 2, 3, 4)], sigma_t=SIGMA_T, sigma_r=SIGMA_R)
 
 
 def test_a_gp_correction_interpolates_systematic_errors_and_extrapolates_like_the_joint() -> None:

@@ -80,23 +80,24 @@ def test_three_joints_behind_one_part_need_and_get_complexity_three(tmp_path: Pa
     three_joint_csv(csv)
     assert run_main(["import-measurements", str(csv), "-o", str(tmp_path / "ex")]).exit_code == 0
     out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m2"), "--theta", "auto"])
-    assert out.exit_code == 0 and "fit again with --max-complexity 3 (Gaussian processes" in out.stderr
+    assert out.exit_code == 0 and "fit again with --max-complexity 3 (kinematic chains and" in out.stderr
     out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m3"), "--theta", "auto", "--max-complexity",
                     "3", "--json"])
     assert out.exit_code == 0 and "warning" not in out.stderr, out.output
     info = json.loads(out.stdout)
-    # 2 mm per axis: a 3D RMS of 3.5 mm; the three-input GP is close to it (the misfit of two inputs was 136 mm)
-    assert info["noise_estimate"]["translation_rms_3d_m"] < 0.006
+    # 2 mm per axis: a 3D RMS of 3.5 mm; the three-joint chain finds it (the misfit of two inputs was 136 mm)
+    assert 0.003 < info["noise_estimate"]["translation_rms_3d_m"] < 0.0045
     out = run_main(["select", str(tmp_path / "m3"), "--json"])
     assert out.exit_code == 0, out.output
     (edge,) = json.loads(out.stdout)["edges"]
-    assert edge["actions"] == ["j1", "j2", "j3"] and edge["model"]["kind"] == "gp" and edge["translation_only"]
-    # the kinematic chains stop at two joints: asking for three of them is one line
+    assert edge["actions"] == ["j1", "j2", "j3"] and edge["model"]["kind"] == "kinematic" and edge["translation_only"]
+    assert [j["kind"] for j in edge["model"]["joints"]] == ["revolute"] * 3
+    # the kinematic chains stop at four joints: asking for five of them is one line
     out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "k"), "--kinds", "kinematic",
-                    "--max-complexity", "3"])
-    assert out.exit_code == 1 and "chains of at most 2 joints" in out.output and out.output.count("\n") == 1
+                    "--max-complexity", "5"])
+    assert out.exit_code == 1 and "chains of at most 4 joints" in out.output and out.output.count("\n") == 1
 
 
 def test_fit_params_refuse_long_kinematic_chains() -> None:
-    with pytest.raises(ConfigError, match=r"chains of at most 2 joints; use --max-complexity 2 or less"):
-        FitParams(kinds="kinematic", max_complexity=3)
+    with pytest.raises(ConfigError, match=r"chains of at most 4 joints; use --max-complexity 4 or less"):
+        FitParams(kinds="kinematic", max_complexity=5)
