@@ -446,21 +446,27 @@ def needs_more_actions(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited
     """Parts that no candidate of at most `max_complexity` actions can explain: every pair holding
     the part is moved by more actions than that (`pipeline.learn.kinematic.moving_actions`, from the
     data alone: with `--theta auto` a model that misses an action would otherwise set the noise
-    estimate, and so its own threshold). Part -> the fewest actions that move one of its pairs."""
+    estimate, and so its own threshold). Part -> the fewest actions that move one of its pairs. A part
+    with a pair seen together too rarely to tell gets no verdict (that pair might be the simple one)."""
     if max_complexity >= len(excited) or not len(pairs):
         return {}
     col = {j: k for k, j in enumerate(ds.joints)}
     cols = [col[j] for j in excited]
     z, mask = pair_transforms(ds, pairs, rows)
-    moves = kin.moving_actions(ds.actions[rows][:, cols], z, mask=mask,
-                               translation_only=translation_only_pairs(ds, pairs))  # (len(excited), m)
+    moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z, mask=mask,
+                                        translation_only=translation_only_pairs(ds, pairs))  # (len(excited), m)
     fewest: dict[int, tuple[str, ...]] = {}
+    undecided: set[int] = set()
     for k, (a, b) in enumerate(pairs):
+        if not decided[k]:  # seen together too rarely to tell: no verdict on either part
+            undecided |= {int(a), int(b)}
+            continue
         movers = tuple(j for j, moved in zip(excited, moves[:, k]) if moved)
         for p in (int(a), int(b)):
             if p not in fewest or len(movers) < len(fewest[p]):
                 fewest[p] = movers
-    return {ds.parts[p]: m for p, m in sorted(fewest.items()) if p != 0 and len(m) > max_complexity}
+    return {ds.parts[p]: m for p, m in sorted(fewest.items())
+            if p != 0 and p not in undecided and len(m) > max_complexity}
 
 
 def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio: float, min_test: int) -> None:

@@ -1698,26 +1698,81 @@ def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, o
 
 
 def moving_actions(actions: Any, Z: Any, *, mask: Any = None, translation_only: Any = False,
-                   relevance: float = 10.0, floor: float = 1e-4) -> np.ndarray:
-    """``(J, m)`` bool: command ``j`` moves pair ``i``, from the data alone (no fit, no noise level):
-    the partial F statistic of ``j``'s first-order features in a linear regression of the pair's
-    ``[R | t]`` entries on those of every command (`_motion_statistics`) exceeds ``relevance``, and
-    the motion it explains is more than ``floor`` (m, or rad-like rotation entries; round-off of
-    noise-free data is not motion). ``actions (n, J)``, ``Z (m, n, 4, 4)``, ``mask (m, n)``,
-    ``translation_only (m,)`` as in `fit_subsets`."""
+                   relevance: float = 10.0, floor: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+    """``(J, m)`` bool: command ``j`` moves pair ``i``, and ``(m,)`` bool: the data decide it (a pair
+    with fewer rows than twice the first-order features is undecided), from the data alone (no fit,
+    no noise level):
+    the partial F statistic of every feature of ``j`` in a linear regression of the pair's ``[R | t]``
+    entries on ``(cos q, sin q, q)`` of every command and the products of the cosines and sines of
+    every two (`_interaction_statistics`; first order only, `_motion_statistics`, where the rows are
+    fewer than twice the features) exceeds ``relevance``, and the pair moves by more than ``floor``
+    (m, or rad-like rotation entries; round-off of noise-free data is not motion). The products
+    matter: the first-order features of a joint deep in a chain of wide motions explain little of
+    it (a hand behind four joints: F 14 to 16 for its inner joints, 140 to 220 with the products).
+    ``actions (n, J)``, ``Z (m, n, 4, 4)``, ``mask (m, n)``, ``translation_only (m,)`` as in
+    `fit_subsets`."""
     a = np.asarray(actions, dtype=np.float64)
     z_in, tonly = _translation_targets(Z, translation_only)
     _, z, mask_arr, weight = _validate(a[:, :0], z_in, mask, None, 0)
     m, n = mask_arr.shape
     if m == 0:
-        return np.zeros((a.shape[1], 0), dtype=bool)
+        return np.zeros((a.shape[1], 0), dtype=bool), np.zeros(0, dtype=bool)
     unit = _Objective(1.0 / math.sqrt(2.0), 1.0, RobustLoss.LINEAR, 1.0)  # whitening 1 for every entry
-    f_stat = _motion_statistics(a, z, weight, unit, tonly)
+    n_cmd = a.shape[1]
+    rows = (weight > 0).sum(1)
+    rich = rows >= 2 * (1 + 3 * n_cmd + 2 * n_cmd * (n_cmd - 1))
+    decided = rows >= 2 * (1 + 3 * n_cmd)
+    f_stat = np.zeros((n_cmd, m))
+    for use, statistic in ((rich, _interaction_statistics), (decided & ~rich, None)):
+        if use.any():
+            t = None if tonly is None else tonly[use]
+            f_stat[:, use] = statistic(a, z[use], weight[use], t) if statistic is not None else \
+                _motion_statistics(a, z[use], weight[use], unit, t)
     y = np.swapaxes(np.where(weight[..., None, None] > 0, z, np.eye(4))[..., :3, :].reshape(m, n, 12), 1, 2)
     spread = np.sqrt(np.maximum(np.einsum("mn,mon->mo", weight, (y - (y @ weight[..., None]) /
                                                                  np.maximum(weight.sum(1), 1)[:, None, None]) ** 2)
                                 / np.maximum(weight.sum(1), 1)[:, None], 0.0)).max(axis=1)  # (m,)
-    return (f_stat > relevance) & (spread > floor)[None, :]
+    return (f_stat > relevance) & (spread > floor)[None, :] & decided[None, :], decided
+
+
+def _interaction_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray,
+                            translation_only: np.ndarray | None) -> np.ndarray:
+    """``(J, m)`` largest over the 12 entries of ``Z (m, n, 4, 4)`` of the partial F statistic of
+    all features that involve command ``j`` (its ``cos, sin, q`` and its products ``cos cos, cos sin,
+    sin cos, sin sin`` with every other command) in a weighted linear regression on all of them."""
+    m, n = weight.shape
+    n_cmd = actions.shape[1]
+    y = np.swapaxes(np.where(weight[..., None, None] > 0, z, np.eye(4))[..., :3, :].reshape(m, n, 12), 1, 2)
+    cos, sin = np.cos(actions.T), np.sin(actions.T)
+    features: list[np.ndarray] = [np.ones(n)]
+    owners: list[tuple[int, ...]] = [()]
+    for j in range(n_cmd):
+        features += [cos[j], sin[j], actions[:, j]]
+        owners += [(j,)] * 3
+    for i in range(n_cmd):
+        for j in range(i + 1, n_cmd):
+            features += [cos[i] * cos[j], cos[i] * sin[j], sin[i] * cos[j], sin[i] * sin[j]]
+            owners += [(i, j)] * 4
+    f = np.array(features)
+    width = f.shape[0]
+    fw = f[None] * weight[:, None, :]
+    gram = fw @ f.T
+    gram = gram + 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / width * np.eye(width)
+    rhs = fw @ np.swapaxes(y, 1, 2)  # (m, F, 12)
+    inverse = np.linalg.inv(gram)
+    coef = inverse @ rhs
+    rss = np.maximum(np.einsum("mn,mon->mo", weight, y * y) - np.einsum("mfo,mfo->mo", rhs, coef), 1e-300)
+    dof = np.maximum((weight > 0).sum(1) - width, 1)
+    out = np.zeros((n_cmd, m))
+    for j in range(n_cmd):
+        block = np.array([k for k, o in enumerate(owners) if j in o])
+        c = coef[:, block]
+        wald = np.einsum("mfo,mfg,mgo->mo", c, np.linalg.inv(inverse[:, block][:, :, block]), c)
+        f_stat = (wald / block.size) / (rss / dof[:, None])
+        if translation_only is not None and translation_only.any():  # constant rotation entries: round-off
+            f_stat = np.where(translation_only[:, None] & (_ROTATION_ENTRIES > 0), 0.0, f_stat)
+        out[j] = np.max(f_stat, axis=1)
+    return out
 
 
 def _best_per_owner(owner: np.ndarray, cost: np.ndarray, m: int) -> np.ndarray:

@@ -101,3 +101,36 @@ def test_three_joints_behind_one_part_need_and_get_complexity_three(tmp_path: Pa
 def test_fit_params_refuse_long_kinematic_chains() -> None:
     with pytest.raises(ConfigError, match=r"chains of at most 4 joints; use --max-complexity 4 or less"):
         FitParams(kinds="kinematic", max_complexity=5)
+
+
+@pytest.mark.slow
+def test_a_hand_seen_alone_behind_four_joints_is_flagged(tmp_path: Path) -> None:
+    """A fast-mode 4-joint arm (wide babbling, +-2.6 rad): with every part observed nothing is flagged;
+    with the base and the hand alone the hand is, with all four joints."""
+    from pipeline.io import contracts as C
+    from pipeline.io import logs as L
+    from tests.helpers import record_log
+
+    full = tmp_path / "full.mcap"
+    record_log(full, arm="sturm4", steps=150, seed=1, noise_mm=2.0, noise_deg=1.0, teleport=True)
+    hand = tmp_path / "hand.mcap"
+    with L.LogWriter(hand) as w:
+        for m in L.LogReader(full).messages([C.TOPIC_COMMAND, C.TOPIC_OBSERVED]):
+            if m.topic == C.TOPIC_COMMAND:
+                w.write(m.topic, C.TYPE_JOINT_STATE, {"header": L.header(m.log_time_ns), "name": list(m.message.name),
+                                                      "position": list(m.message.position), "velocity": [],
+                                                      "effort": []}, m.log_time_ns)
+                continue
+            kept = [t for t in m.message.transforms if t.child_frame_id in ("base", "hand")]
+            w.write(m.topic, C.TYPE_TF, {"transforms": [
+                {"header": L.header(m.log_time_ns, CAMERA_FRAME), "child_frame_id": t.child_frame_id,
+                 "transform": {"translation": {k: getattr(t.transform.translation, k) for k in "xyz"},
+                               "rotation": {k: getattr(t.transform.rotation, k) for k in "xyzw"}}} for t in kept]},
+                m.log_time_ns)
+    for log, expected in ((full, {}), (hand, {"hand": ["base_yaw", "shoulder_pitch", "elbow_pitch", "wrist_pitch"]})):
+        ex, m = tmp_path / f"ex_{log.stem}", tmp_path / f"m_{log.stem}"
+        assert run_main(["extract", str(log), "-o", str(ex)]).exit_code == 0
+        out = run_main(["fit", str(ex), "-o", str(m), "--theta", "auto", "--json"])
+        assert out.exit_code == 0, out.output
+        assert json.loads(out.stdout)["diagnostics"]["needs_more_actions"] == expected
+        assert ("fit again with --max-complexity 4" in out.stderr) == bool(expected)
