@@ -85,3 +85,33 @@ def test_no_valid_candidate_at_all_and_zero_thresholds_give_a_message_not_zerodi
             select_tree(cands, ["r", "p", "q"], root="r", theta_t=theta_t, theta_r=theta_r)
     with pytest.raises(NoValidTreeError, match="there are no candidate models"):
         select_tree([], ["r", "p"], root="r", theta_t=TT, theta_r=TR)
+
+
+def point(a: str, b: str, actions: tuple[str, ...], et: float) -> Candidate:
+    """A translation-only candidate: b is seen as positions only (no rotation error)."""
+    return Candidate(a, b, actions, et, math.nan, valid=et < TT, translation_only=True)
+
+
+def test_position_only_parts_hang_as_leaves_from_their_best_model() -> None:
+    parts = ["cam", "base", "upper", "tip"]
+    cands = [c("cam", "base", (), 0.01), c("base", "upper", ("a1",), 0.02),
+             point("cam", "tip", ("a1", "a2"), 0.01), point("upper", "tip", ("a2",), 0.03),
+             point("base", "tip", ("a1",), 0.4)]
+    tree = select_tree(cands, parts, root="cam", theta_t=TT, theta_r=TR, leaves=["tip"])
+    got = {(e.parent, e.child, e.candidate.actions, e.inverted) for e in tree.edges}
+    assert got == {("cam", "base", (), False), ("base", "upper", ("a1",), False), ("upper", "tip", ("a2",), False)}
+    assert tree.layer == 1
+    # a point never carries another part: a model that would hang upper from the tip is not used
+    only = [c("cam", "base", (), 0.01), point("cam", "tip", ("a1",), 0.01), c("tip", "upper", (), 0.01)]
+    with pytest.raises(NoValidTreeError, match="no valid spanning tree"):
+        select_tree(only, parts, root="cam", theta_t=TT, theta_r=TR, leaves=["tip"])
+
+
+def test_roots_and_lone_parts_are_one_line_errors() -> None:
+    from pipeline.errors import BodySchemaError
+
+    with pytest.raises(BodySchemaError, match="root part 'tip' is seen as positions only"):
+        select_tree([point("cam", "tip", (), 0.01)], ["cam", "tip"], root="tip", theta_t=TT, theta_r=TR,
+                    leaves=["tip"])
+    with pytest.raises(BodySchemaError, match="nothing to connect: the only body part is 'cam'"):
+        select_tree([], ["cam"], root="cam", theta_t=TT, theta_r=TR)
