@@ -140,7 +140,10 @@ class LogHeader:
 RESERVED_COLUMNS = ("step", "t_ns")
 
 #: ``observations.parquet`` (extract): one row per (step, observed body part); the pose is
-#: cam_from_part in ``camera_optical``. A part not seen at a step has no row.
+#: cam_from_part in ``camera_optical``. A part not seen at a step has no row. The translation is
+#: always finite; the quaternion is a unit quaternion or all NaN (a position without orientation:
+#: a part with such a row is a position-only part, whose models predict its origin alone and which
+#: hangs as a leaf of the body schema from a part whose orientation is observed).
 OBSERVATIONS = pa.schema([
     pa.field("step", pa.int64(), metadata={"doc": "step index (0-based, in log order)"}),
     pa.field("t_ns", pa.int64(), metadata={"doc": "log time of the frame (ns)"}),
@@ -148,7 +151,9 @@ OBSERVATIONS = pa.schema([
     pa.field("tx", pa.float64(), metadata={"doc": "translation x (m)"}),
     pa.field("ty", pa.float64(), metadata={"doc": "translation y (m)"}),
     pa.field("tz", pa.float64(), metadata={"doc": "translation z (m)"}),
-    pa.field("qx", pa.float64(), metadata={"doc": "quaternion x"}),
+    pa.field("qx", pa.float64(),
+             metadata={"doc": "quaternion x; all four NaN: the orientation is not observed (a position only, e.g. a "
+                              "motion-capture marker); the part is then learned from its positions alone"}),
     pa.field("qy", pa.float64(), metadata={"doc": "quaternion y"}),
     pa.field("qz", pa.float64(), metadata={"doc": "quaternion z"}),
     pa.field("qw", pa.float64(), metadata={"doc": "quaternion w (>= 0)"}),
@@ -196,10 +201,13 @@ CANDIDATES = pa.schema([
     pa.field("alt_kinds", pa.list_(pa.string()), metadata={"doc": "every kind fitted for this candidate"}),
     pa.field("alt_error_t", pa.list_(pa.float64()), metadata={"doc": "their held-out translational errors (m)"}),
     pa.field("alt_error_r", pa.list_(pa.float64()), metadata={"doc": "their held-out rotational errors (rad)"}),
+    pa.field("translation_only", pa.bool_(),
+             metadata={"doc": "part_b is seen as positions only: the model predicts its origin in part_a's frame, "
+                              "error_r is NaN and validity judges the translation alone"}),
 ])
-#: the columns a candidates table needs (older tables lack the kinds)
+#: the columns a candidates table needs (older tables lack the kinds and the translation-only flag)
 CANDIDATES_REQUIRED = pa.schema([f for f in CANDIDATES if f.name not in ("kind", "alt_kinds", "alt_error_t",
-                                                                          "alt_error_r")])
+                                                                          "alt_error_r", "translation_only")])
 
 #: one tree edge's status in a timeline row
 TIMELINE_EDGE = pa.struct([
@@ -319,7 +327,7 @@ class ErrorVsTruth(Part):
     """Observations against the log's ground truth (evaluation only)."""
 
     translation_mm: ErrorStats
-    rotation_deg: ErrorStats
+    rotation_deg: ErrorStats | None = None  # None: no observation had an orientation
 
 
 class DamageDoc(Part):
@@ -365,23 +373,30 @@ class ExtractSummary(Document):
     joints: list[str]
     parts: list[str]
     detection_rate: dict[str, float]
+    #: parts found in the log (marker or tag ids) but seen in fewer than ``min_visibility`` of the steps,
+    #: left out of the tables: part -> fraction of steps seen
+    parts_left_out: dict[str, float] = Field(default_factory=dict)
     error_vs_ground_truth: ErrorVsTruth | None = None
     ground_truth_events: list[dict[str, Any]] | None = None  # the log's scenario events (evaluation only)
     tables: dict[str, str] = Field(default_factory=dict)  # file name -> sha256: the set belongs together
 
 
 class NoiseEstimate(Part):
-    """The observation noise estimated from the best candidate of every part (`--theta auto`)."""
+    """The observation noise estimated from the best candidate of every part (`--theta auto`); the
+    rotation is None when no part's orientation is observed (positions only)."""
 
     translation_rms_3d_m: float
-    rotation_rms_3d_rad: float
+    rotation_rms_3d_rad: float | None
     mean_best_error_t_m: float
-    mean_best_error_r_rad: float
+    mean_best_error_r_rad: float | None
 
 
 class FitDiagnostics(Part):
     joints_not_excited: list[str] = Field(default_factory=list)
     visibility: dict[str, float] = Field(default_factory=dict)
+    #: parts that every pair they form shows moved by more actions than max_complexity (from the data,
+    #: a linear test per action): part -> the fewest actions moving one of its pairs
+    needs_more_actions: dict[str, list[str]] = Field(default_factory=dict)
 
 
 class FitInfo(Document):
@@ -407,6 +422,7 @@ class FitInfo(Document):
     n_valid: int
     fit_seconds: float
     diagnostics: FitDiagnostics = Field(default_factory=FitDiagnostics)
+    position_only: list[str] = Field(default_factory=list)  # parts seen as positions only (leaves of the tree)
 
 
 class Thresholds(Part):
@@ -503,6 +519,7 @@ class SchemaEdgeDoc(Part):
     n_train: int | None = None
     n_test: int | None = None
     refined: RefinedErrors | None = None  # the child's errors against its observations, before and after
+    translation_only: bool = False  # the child is seen as positions only: the model predicts its origin alone
 
 
 class SchemaDoc(Document):

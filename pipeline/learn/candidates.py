@@ -7,8 +7,8 @@ fitted as every kind of local model (`CandidateKind`), and one kind is chosen fo
 - ``gp``: Gaussian-process regression (the paper's; `pipeline.learn.gp.fit_batch`, all pairs of
   one subset together);
 - ``kinematic``: a rigid link (no actions), a revolute or prismatic joint (one action) or a chain of
-  two (`pipeline.learn.kinematic.fit_subsets`: one kind per joint for every pair, robust
-  Gauss-Newton);
+  up to `pipeline.learn.kinematic.MAX_CHAIN_JOINTS` (`pipeline.learn.kinematic.fit_subsets`: one
+  kind per joint for every pair, robust Gauss-Newton; larger subsets have Gaussian processes only);
 - ``corrected``: the kinematic model with a GP on its residual (interpolates like a GP near the
   data, extrapolates like the joints away from it); fitted only where the GP beats the joints.
 
@@ -38,7 +38,7 @@ from pipeline.checks import check_fields
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
-from pipeline.learn.dataset import Dataset, pair_transforms, split_steps
+from pipeline.learn.dataset import Dataset, pair_transforms, split_steps, translation_only_pairs
 from pipeline.transforms import pose_errors, transform_from_vector, vector_from_transform
 
 #: held-out statistic of a 3D Gaussian error's norm, in units of its 3D RMS: the mean (paper) and
@@ -95,9 +95,10 @@ class FitParams:
             raise ConfigError(f"kinds must be one of {', '.join(KIND_CHOICES)}, got {self.kinds!r}")
         if self.folds == 1 or self.folds < 0:
             raise ConfigError(f"folds must be 0 (hold out every test_every-th step) or at least 2, got {self.folds}")
-        if self.max_complexity > 2 and self.kinds == "kinematic":
-            raise ConfigError("kinematic models are chains of at most two joints; use max_complexity <= 2 or "
-                              "kinds auto/gp")
+        if self.max_complexity > kin.MAX_CHAIN_JOINTS and self.kinds == "kinematic":
+            raise ConfigError(f"kinematic models are chains of at most {kin.MAX_CHAIN_JOINTS} joints; use "
+                              f"--max-complexity {kin.MAX_CHAIN_JOINTS} or less, or --kinds auto (Gaussian processes "
+                              "for the larger action subsets)")
         if not 0 <= self.prefer_simpler < 10:
             raise ConfigError(f"prefer_simpler must be a fraction >= 0, got {self.prefer_simpler}")
         if self.dominance and self.dominance <= 1:
@@ -118,7 +119,10 @@ class Errors:
     n_samples: np.ndarray  # (m,) int
 
     def score(self, theta_t: float, theta_r: float) -> np.ndarray:
-        return self.translation / theta_t + self.rotation / theta_r
+        """``e_t / theta_t + e_r / theta_r``; a translation-only model (rotation NaN, translation
+        finite) scores its translation alone."""
+        rotation = np.where(np.isnan(self.rotation) & np.isfinite(self.translation), 0.0, self.rotation)
+        return self.translation / theta_t + rotation / theta_r
 
 
 @dataclass
@@ -136,22 +140,29 @@ class CandidateSet:
     excited: tuple[str, ...] = ()
     not_excited: tuple[str, ...] = ()
     rare_parts: dict[str, int] = field(default_factory=dict)
+    position_only: tuple[str, ...] = ()  # parts whose orientation is not observed: translation-only candidates
+    #: parts that every pair they form shows moved by more actions than max_complexity: part -> the
+    #: fewest actions that move one of its pairs (`needs_more_actions`)
+    needs_more_actions: dict[str, tuple[str, ...]] = field(default_factory=dict)
     theta_t: float = 0.0
     theta_r: float = 0.0
-    sigma_estimate: dict[str, float] | None = None
+    sigma_estimate: dict[str, float | None] | None = None
     n_train: int = 0
     n_test: int = 0
     folds: int = 0
 
 
 # --- held-out errors -----------------------------------------------------------------------------
-def sample_errors(predicted: np.ndarray, observed: np.ndarray, mask: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_errors(predicted: np.ndarray, observed: np.ndarray, mask: np.ndarray,
+                  translation_only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-sample translation (m), rotation (rad) and Eq. 6 errors ``(m, q)`` of predicted transforms
-    ``(m, q, 4, 4)`` against observed ones, NaN off `mask`."""
+    ``(m, q, 4, 4)`` against observed ones, NaN off `mask`; ``translation_only (m,)``: models whose
+    rotation error is NaN (not observed) and whose Eq. 6 error counts the translation alone."""
     obs = np.where(mask[..., None, None], observed, predicted)
     dt, dr = pose_errors(predicted, obs)
     eq6 = np.sqrt(((vector_from_transform(predicted) - vector_from_transform(obs)) ** 2).sum(-1)) / 12
+    if translation_only is not None and translation_only.any():
+        dr = np.where(translation_only[:, None], np.nan, dr)
     return tuple(np.where(mask, v, np.nan) for v in (dt, dr, eq6))  # type: ignore[return-value]
 
 
@@ -215,6 +226,7 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
     fits (None: estimate it first)."""
     z_train, m_train = pair_transforms(ds, pairs, train)
     z_test, m_test = pair_transforms(ds, pairs, test)
+    tonly = translation_only_pairs(ds, pairs)
     y_train = vector_from_transform(z_train)
     col = {j: k for k, j in enumerate(ds.joints)}
     split = _Split({}, {}, {}, {}, {})
@@ -225,28 +237,30 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
             split.gp[subset] = fit
             if len(test):
                 pred = transform_from_vector(gp.predict_mean(fit, ds.actions[test][:, cols]))
-                split.gp_errors[subset] = sample_errors(pred, z_test, m_test)
+                split.gp_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
     if params.kinds in ("auto", "kinematic"):
         if sigma is None:
             sigma = _noise_from(split.gp_errors, subsets, pairs, len(ds.parts), params.robust)
         weights = _weights(ds, pairs, train) if params.robust else None
-        result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in subsets],
+        chains = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS]  # beyond: Gaussian processes alone
+        result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in chains],
                                  sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
-                                 loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR)
+                                 loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR,
+                                 translation_only=tonly)
         split.joint_kinds = {ds.joints[c]: k.value for c, k in result.kinds.items()}
-        for subset in subsets:
+        for subset in chains:
             kfit = result.fits[tuple(sorted(col[j] for j in subset))]
             split.kinematic[subset] = kfit
             cols = sorted(col[j] for j in subset)
             if len(test):
                 pred = kin.predict(kfit, ds.actions[test][:, cols])
-                split.kin_errors[subset] = sample_errors(pred, z_test, m_test)
+                split.kin_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
             if correct and subset and params.kinds == "auto":
                 cor = kin.fit_correction(kfit, ds.actions[train][:, cols], z_train, mask=m_train, grid=grid)
                 split.corrected[subset] = cor
                 if len(test):
                     pred = kin.predict_corrected(cor, ds.actions[test][:, cols])
-                    split.cor_errors[subset] = sample_errors(pred, z_test, m_test)
+                    split.cor_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
     return split, (m_train, m_test)
 
 
@@ -259,13 +273,11 @@ def _noise_from(errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.n
         return 0.01, math.radians(1.0)
     stats = {s: {CandidateKind.GP: summarise(*errors[s], robust=robust)} for s in subsets if s in errors}
     best_t, best_r = _best_per_part(stats, pairs, n_parts)
-    finite = np.isfinite(best_t[1:])
-    if not finite.any():
-        return 0.01, math.radians(1.0)
+    finite_t, finite_r = np.isfinite(best_t[1:]), np.isfinite(best_r[1:])
     # one observation's per-axis sigma, times sqrt 2 for a relative pose of two observations
     to_axis = math.sqrt(2) / MEAN_NORM_PER_RMS / math.sqrt(3)
-    return (max(float(np.max(best_t[1:][finite])) * to_axis, 1e-6),
-            max(float(np.max(best_r[1:][finite])) * to_axis, 1e-6))
+    return (max(float(np.max(best_t[1:][finite_t])) * to_axis, 1e-6) if finite_t.any() else 0.01,
+            max(float(np.max(best_r[1:][finite_r])) * to_axis, 1e-6) if finite_r.any() else math.radians(1.0))
 
 
 def _best_per_part(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
@@ -279,9 +291,11 @@ def _best_per_part(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pa
     for per in stats.values():
         for errors in per.values():
             for k, (a, b) in enumerate(pairs):
-                if np.isfinite(errors.translation[k]) and np.isfinite(errors.rotation[k]):
+                if np.isfinite(errors.translation[k]):
                     for p in (a, b):
                         best_t[p] = min(best_t[p], errors.translation[k] * scale[k])
+                if np.isfinite(errors.rotation[k]):  # NaN: a translation-only model (b's orientation unseen)
+                    for p in (a, b):
                         best_r[p] = min(best_r[p], errors.rotation[k] * scale[k])
     return best_t, best_r
 
@@ -310,11 +324,16 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     out.rare_parts = {p: int(c) for p, c in zip(ds.parts, counts) if c < params.min_samples}
     all_pairs = [(i, j) for i in range(len(ds.parts)) for j in range(i + 1, len(ds.parts))]
     both = np.array([[ds.seen[a, counted] & ds.seen[b, counted]] for a, b in all_pairs]).reshape(len(all_pairs), -1)
-    pairs = np.array([p for p, u in zip(all_pairs, both.sum(axis=1) >= 2) if u], dtype=np.intp).reshape(-1, 2)
+    oriented = ds.oriented
+    # a pair is fitted in the frame of a part whose orientation is observed: two position-only parts
+    # are no candidate, and one is always the second part of its pair (a translation-only model)
+    pairs = np.array([(a, b) if oriented[a] else (b, a) for (a, b), u in zip(all_pairs, both.sum(axis=1) >= 2)
+                      if u and (oriented[a] or oriented[b])], dtype=np.intp).reshape(-1, 2)
     out.pairs = [(ds.parts[a], ds.parts[b]) for a, b in pairs]
+    out.position_only = tuple(ds.position_only_parts)
     subsets = [s for c in range(min(params.max_complexity, len(excited)) + 1) for s in itertools.combinations(excited, c)]
     if params.kinds == "kinematic":
-        subsets = [s for s in subsets if len(s) <= 2]
+        subsets = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS]
 
     if params.folds:
         fold_of = np.arange(n) % params.folds
@@ -355,15 +374,18 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
                                                             out.kinematic[subset])
         stats[subset] = per
     theta_t, theta_r = params.theta_t, params.theta_r
-    auto_t, auto_r, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, params.robust)
+    auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, params.robust)
+    auto_r = theta_r if auto_r_or_none is None else auto_r_or_none  # no orientation observed: nothing to judge
     if params.theta_auto:
         if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
+            estimate = f"{auto_t * 1e3:.2g} mm" + ("" if auto_r_or_none is None else
+                                                   f" / {math.degrees(auto_r):.2g} deg")
+            floor = f"{MIN_AUTO_THETA_T * 1e3:.1f} mm" + ("" if auto_r_or_none is None else
+                                                          f" / {math.degrees(MIN_AUTO_THETA_R):.2f} deg")
             raise ConfigError(
-                f"--theta auto cannot set thresholds: 3 sigma of the estimated noise is {auto_t * 1e3:.2g} mm / "
-                f"{math.degrees(auto_r):.2g} deg, below {MIN_AUTO_THETA_T * 1e3:.1f} mm / "
-                f"{math.degrees(MIN_AUTO_THETA_R):.2f} deg: the observations carry no noise (a synthetic log recorded "
-                "without --noise?); give the thresholds (--theta params --theta-t M --theta-r-deg D) or record with "
-                "noise")
+                f"--theta auto cannot set thresholds: 3 sigma of the estimated noise is {estimate}, below {floor}: the "
+                "observations carry no noise (a synthetic log recorded without --noise?); give the thresholds "
+                "(--theta params --theta-t M --theta-r-deg D) or record with noise")
         theta_t, theta_r = auto_t, auto_r
     out.theta_t, out.theta_r = theta_t, theta_r
 
@@ -386,10 +408,13 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
             out.corrected[subset] = cor
             if len(test_rows):
                 pred = kin.predict_corrected(cor, ds.actions[test_rows][:, cols])
-                c_err = summarise(*sample_errors(pred, z_test, m_test), robust=params.robust)
+                c_err = summarise(*sample_errors(pred, z_test, m_test, translation_only_pairs(ds, pairs)),
+                                  robust=params.robust)
                 per[CandidateKind.CORRECTED] = _unusable_is_nan(c_err, out.kinematic[subset])
 
     n_rows_fit = m_fit.sum(axis=1)
+    tonly = translation_only_pairs(ds, pairs)
+    out.needs_more_actions = needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity)
     for subset in subsets:
         per = stats[subset]
         complexity = len(subset)
@@ -401,33 +426,74 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
             e = per[kind]
             et, er, eq6 = float(e.translation[k]), float(e.rotation[k]), float(e.eq6[k])
             usable = kind is CandidateKind.GP or bool(out.kinematic[subset].usable[k])
-            valid = bool(et < theta_t and er < theta_r and n_rows_fit[k] >= params.min_samples and usable)
+            valid = bool(et < theta_t and (er < theta_r or tonly[k]) and n_rows_fit[k] >= params.min_samples
+                         and usable)
             log_q = math.log(1.0 / eq6) - complexity * math.log(1.0 / theta_t) if eq6 > 0 else math.inf
             out.rows.append({
                 "part_a": ds.parts[a], "part_b": ds.parts[b], "actions": list(subset), "complexity": complexity,
                 "kind": kind.value, "n_train": int(n_rows_fit[k]), "n_test": int(e.n_samples[k]),
                 "error_t": et, "error_r": er, "error_eq6": eq6, "valid": valid, "log_q": log_q,
-                "model_subset": ",".join(subset), "model_index": k,
+                "model_subset": ",".join(subset), "model_index": k, "translation_only": bool(tonly[k]),
                 "alternatives": {kd.value: [float(v.translation[k]), float(v.rotation[k])] for kd, v in per.items()},
             })
     if params.dominance:
-        _dominated(out.rows, theta_t, theta_r, params.dominance)
+        _dominated(out.rows, theta_t, theta_r, params.dominance, params.min_samples)
     return out
 
 
-def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio: float) -> None:
+def needs_more_actions(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str],
+                       max_complexity: int) -> dict[str, tuple[str, ...]]:
+    """Parts that no candidate of at most `max_complexity` actions can explain: every pair holding
+    the part is moved by more actions than that (`pipeline.learn.kinematic.moving_actions`, from the
+    data alone: with `--theta auto` a model that misses an action would otherwise set the noise
+    estimate, and so its own threshold). Part -> the fewest actions that move one of its pairs. A part
+    with a pair seen together too rarely to tell gets no verdict (that pair might be the simple one)."""
+    if max_complexity >= len(excited) or not len(pairs):
+        return {}
+    col = {j: k for k, j in enumerate(ds.joints)}
+    cols = [col[j] for j in excited]
+    z, mask = pair_transforms(ds, pairs, rows)
+    moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z, mask=mask,
+                                        translation_only=translation_only_pairs(ds, pairs))  # (len(excited), m)
+    fewest: dict[int, tuple[str, ...]] = {}
+    undecided: set[int] = set()
+    for k, (a, b) in enumerate(pairs):
+        if not decided[k]:  # seen together too rarely to tell: no verdict on either part
+            undecided |= {int(a), int(b)}
+            continue
+        movers = tuple(j for j, moved in zip(excited, moves[:, k]) if moved)
+        for p in (int(a), int(b)):
+            if p not in fewest or len(movers) < len(fewest[p]):
+                fewest[p] = movers
+    return {ds.parts[p]: m for p, m in sorted(fewest.items())
+            if p != 0 and p not in undecided and len(m) > max_complexity}
+
+
+def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio: float, min_test: int) -> None:
     """Mark candidates not valid that a valid candidate of the same pair with one more action beats by
-    `ratio` in held-out score (`FitParams.dominance`): the simpler one misses a joint."""
+    `ratio` in held-out score (`FitParams.dominance`): the simpler one misses a joint. Only candidates
+    with at least `min_test` held-out samples are compared: on one or two samples (a pair of parts
+    seen together rarely) a ratio of errors is noise, and the simpler model keeps its verdict."""
     by_pair: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in rows:
         by_pair.setdefault((r["part_a"], r["part_b"]), []).append(r)
     for group in by_pair.values():
-        valid = [(r, set(r["actions"]), r["error_t"] / theta_t + r["error_r"] / theta_r) for r in group if r["valid"]]
+        valid = [(r, set(r["actions"]), r["error_t"] / theta_t + _rotation_ratio(r["error_r"], theta_r))
+                 for r in group if r["valid"] and r["n_test"] >= min_test]
         for r, acts, s in valid:
             for _, other_acts, other_s in valid:
-                if len(other_acts) == len(acts) + 1 and acts < other_acts and other_s * ratio < s:
+                if len(other_acts) == len(acts) + 1 and acts < other_acts and other_s * ratio < s and s > _SCORE_FLOOR:
                     r["valid"] = False
                     break
+
+
+#: held-out scores below this (errors a millionth of the thresholds) are round-off: noise-free data
+_SCORE_FLOOR = 1e-6
+
+
+def _rotation_ratio(error_r: float, theta_r: float) -> float:
+    """A candidate's rotational share of its score; 0 for a translation-only one (error NaN)."""
+    return 0.0 if math.isnan(error_r) else error_r / theta_r
 
 
 def _unusable_is_nan(errors: Errors, fit: kin.KinematicFit) -> Errors:
@@ -450,7 +516,7 @@ def _choose(scores: dict[CandidateKind, np.ndarray], k: int, prefer_simpler: flo
 
 
 def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
-                     parts: tuple[str, ...], robust: bool) -> tuple[float, float, dict[str, float]]:
+                     parts: tuple[str, ...], robust: bool) -> tuple[float, float | None, dict[str, float | None]]:
     """theta = 3 sigma, with sigma from the best model of every part.
 
     Whatever else is true, the best candidate of each part explains its motion, so its held-out
@@ -461,7 +527,8 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     one; theta is 3 sigma of one observation (the paper's sensor model), sigma as a 3D RMS.
     ``mean_best_error_*`` reports the noisiest part's best error as that of a pair of observations. A
     noise-free data set (simulation without noise) gives thresholds below `MIN_AUTO_THETA_T` /
-    `MIN_AUTO_THETA_R`, which `fit_candidates` refuses.
+    `MIN_AUTO_THETA_R`, which `fit_candidates` refuses. The rotation is estimated from the parts
+    whose orientation is observed (None without any: the rotation threshold then judges nothing).
     """
     best_t, best_r = _best_per_part(stats, pairs, len(parts))
     finite = np.isfinite(best_t[1:])
@@ -471,9 +538,11 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     # the worst part's best model: noise differs between parts (marker size, distance, how a single
     # marker is seen), and one global threshold must admit every part's true model
     mean_t = float(np.max(best_t[1:][finite]))
-    mean_r = float(np.max(best_r[1:][finite]))
+    finite_r = np.isfinite(best_r[1:])
+    mean_r = float(np.max(best_r[1:][finite_r])) if finite_r.any() else None
     # (the errors are already those of one observation: a relative pose of two carries sqrt 2 more)
     sigma_t = mean_t / MEAN_NORM_PER_RMS
-    sigma_r = mean_r / MEAN_NORM_PER_RMS
-    return 3 * sigma_t, 3 * sigma_r, {"translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r,
-                                      "mean_best_error_t_m": mean_t * math.sqrt(2), "mean_best_error_r_rad": mean_r * math.sqrt(2)}
+    sigma_r = None if mean_r is None else mean_r / MEAN_NORM_PER_RMS
+    return 3 * sigma_t, None if sigma_r is None else 3 * sigma_r, {
+        "translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r, "mean_best_error_t_m": mean_t * math.sqrt(2),
+        "mean_best_error_r_rad": None if mean_r is None else mean_r * math.sqrt(2)}

@@ -13,7 +13,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -29,6 +29,9 @@ from pipeline.transforms import (
     pose_from_matrix,
 )
 
+if TYPE_CHECKING:
+    from pipeline.perception.markers import FiducialLayout
+
 
 @dataclass(frozen=True)
 class ExtractParams:
@@ -38,13 +41,33 @@ class ExtractParams:
     observed_topic: str = C.TOPIC_OBSERVED
     settle_ms: float = 0.0
     layout_file: str | None = None  # a fiducials.json for logs that carry none
-    dictionary: str | None = None  # override the layout's ArUco dictionary
+    dictionary: str | None = None  # override the layout's ArUco dictionary (marker mode: DEFAULT_DICTIONARY)
+    #: m: every marker id seen is a part of its own, posed in the marker's frame (no layout needed)
+    marker_size: float | None = None
+    marker_names_file: str | None = None  # marker mode: a YAML of ``id: name`` (or ``id: {name, size}``)
+    #: a part found in the log rather than named by a layout (a marker id, a tag id) that is seen in
+    #: fewer than this fraction of the steps is left out (and reported): a face seen now and then, or
+    #: a misread id, adds a part with too few samples to judge its models by
+    min_visibility: float = 0.2
 
     def __post_init__(self) -> None:
         if not (isinstance(self.settle_ms, (int, float)) and math.isfinite(self.settle_ms) and self.settle_ms >= 0):
             raise ConfigError(f"--settle-ms must be a finite, non-negative number of milliseconds, got "
                               f"{self.settle_ms!r}")
+        if self.marker_size is not None and not (isinstance(self.marker_size, (int, float))
+                                                 and math.isfinite(self.marker_size) and self.marker_size > 0):
+            raise ConfigError(f"--marker-size must be a positive number of metres, got {self.marker_size!r}")
+        if not (isinstance(self.min_visibility, (int, float)) and 0 <= self.min_visibility <= 1):
+            raise ConfigError(f"--min-visibility must be a fraction of the steps in [0, 1], got {self.min_visibility!r}")
+        if self.marker_names_file is not None and self.marker_size is None:
+            raise ConfigError("--marker-names names the parts of marker mode; give --marker-size as well")
+        if self.marker_size is not None and self.layout_file is not None:
+            raise ConfigError("--marker-size makes every marker a part of its own; do not give --layout as well")
         check_fields(self, "extract parameter")
+
+
+#: marker mode's dictionary when none is given (the recorder's)
+DEFAULT_DICTIONARY = "DICT_4X4_50"
 
 
 @dataclass(frozen=True)
@@ -54,6 +77,8 @@ class ExtractPlan:
     use_images: bool
     frame_topic: str
     topics: tuple[str, ...]  # the topics to stream
+    #: the parts are found in the log (marker ids, tag ids), not named by a layout: rare ones are left out
+    discovers_parts: bool = False
 
 
 @dataclass
@@ -88,6 +113,8 @@ class Extraction:
     counts: ExtractCounts
     error_vs_ground_truth: C.ErrorVsTruth | None
     ground_truth_events: list[dict[str, Any]] | None  # the recorder's scenario events (evaluation only)
+    #: parts found in the log but seen too rarely (below ``min_visibility``): part -> fraction of steps
+    left_out: dict[str, float] = field(default_factory=dict)
 
 
 def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams, *, log: str) -> ExtractPlan:
@@ -97,10 +124,15 @@ def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams
     if params.command_topic not in topics:
         raise LogFormatError(f"no topic {params.command_topic} in {log}; it has {', '.join(sorted(topics)) or 'none'}; "
                              "pass --command-topic")
-    use_images = params.observed_topic not in topics
+    use_images = params.observed_topic not in topics or params.marker_size is not None
     if use_images and params.image_topic not in topics:
+        if params.marker_size is not None:
+            raise LogFormatError(f"no topic {params.image_topic} in {log} to find markers in; it has "
+                                 f"{', '.join(sorted(topics))}; pass --image-topic")
+        tags = sorted(t for t, (typ, _) in topics.items() if typ.split("/")[-1] in OBSERVED_KINDS)
+        hint = f" ({', '.join(tags[:4])} carry poses)" if tags else ""
         raise LogFormatError(f"no topic {params.image_topic} or {params.observed_topic} in {log}; it has "
-                             f"{', '.join(sorted(topics))}; pass --image-topic or --observed-topic")
+                             f"{', '.join(sorted(topics))}; pass --image-topic or --observed-topic{hint}")
     _expect_type(log, topics, params.command_topic, ("JointState",), "--command-topic")
     wanted = [params.command_topic, C.TOPIC_GROUND_TRUTH, C.TOPIC_EVENTS]
     if use_images:
@@ -111,9 +143,20 @@ def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams
         _expect_type(log, topics, params.camera_info_topic, ("CameraInfo",), "--camera-info-topic")
         wanted += [params.image_topic, params.camera_info_topic]
     else:
-        _expect_type(log, topics, params.observed_topic, ("TFMessage", "PoseArray", "PoseStamped"), "--observed-topic")
+        _expect_type(log, topics, params.observed_topic, OBSERVED_KINDS, "--observed-topic")
         wanted.append(params.observed_topic)
-    return ExtractPlan(use_images, params.image_topic if use_images else params.observed_topic, tuple(wanted))
+    discovers = params.marker_size is not None if use_images else \
+        topics[params.observed_topic][0].split("/")[-1] == TAG_ARRAY
+    return ExtractPlan(use_images, params.image_topic if use_images else params.observed_topic, tuple(wanted),
+                       discovers)
+
+
+#: the last name of a tag detector's message type (apriltag_ros, isaac_ros_apriltag_interfaces)
+TAG_ARRAY = "AprilTagDetectionArray"
+#: message types (their last name) that carry part poses (or positions) already
+OBSERVED_KINDS = ("TFMessage", "PoseArray", "PoseStamped", "PointStamped", TAG_ARRAY)
+#: part name of a detected tag (a bundle of several ids: ``tag_<id>_<id>...``)
+TAG_PART_PREFIX = "tag_"
 
 
 def _expect_type(log: str, topics: Mapping[str, tuple[str, int]], topic: str, kinds: tuple[str, ...],
@@ -198,8 +241,10 @@ def checked_pose(cam_from_part: np.ndarray) -> tuple[tuple[float, ...], tuple[fl
 
 def pose_fields(t: Any, q: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Translation ``(x, y, z)`` and unit quaternion ``(x, y, z, w)`` (w >= 0) from message fields;
-    NaNs if they are not finite (the part was not seen); `Invalid` for a quaternion that is not unit
-    length (to 1e-3), a pose beyond `MAX_POSE_DISTANCE_M` or values that are not numbers."""
+    NaNs if the translation is not finite (the part was not seen); a finite translation with an
+    all-NaN quaternion is a position without orientation (the quaternion stays NaN); `Invalid` for a
+    quaternion that is partly NaN, infinite or not unit length (to 1e-3), a pose beyond
+    `MAX_POSE_DISTANCE_M` or values that are not numbers."""
     try:
         tv = tuple(float(v) for v in t)
         qv = tuple(float(v) for v in q)
@@ -207,8 +252,16 @@ def pose_fields(t: Any, q: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
         raise Invalid("a pose holds values that are not numbers") from None
     if len(tv) != 3 or len(qv) != 4:
         raise Invalid("a pose does not have 3 coordinates and 4 quaternion components")
-    if not all(map(math.isfinite, tv + qv)):
+    if not all(map(math.isfinite, tv)):
         return _NAN3, _NAN4
+    if all(map(math.isnan, qv)):
+        distance = math.sqrt(sum(v * v for v in tv))
+        if distance > MAX_POSE_DISTANCE_M:
+            raise Invalid(f"a position lies {distance:.3g} m from the camera")
+        return tv, _NAN4
+    if not all(map(math.isfinite, qv)):
+        raise Invalid(f"a pose's quaternion {qv} is partly not finite (all four NaN: a position without "
+                      "orientation)")
     norm = math.sqrt(sum(v * v for v in qv))
     if abs(norm - 1.0) > 1e-3:
         raise Invalid(f"a pose's quaternion has norm {norm:.3g}, expected 1")
@@ -252,7 +305,7 @@ class StepSeen:
 
 
 def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, params: ExtractParams, *,
-                     log: str, layout: Mapping[str, Any] | None = None, part_order: Iterable[str] = (),
+                     log: str, layout: Mapping[str, Any] | FiducialLayout | None = None, part_order: Iterable[str] = (),
                      progress: Callable[[int], None] | None = None,
                      on_step: Callable[[StepSeen], None] | None = None, jobs: int = 1) -> Extraction:
     """The tables from a stream of the plan's messages in log order; `on_step` sees each step as
@@ -260,8 +313,11 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     frames of an image log are decoded and detected in that many worker processes ahead of the loop
     (`pipeline.perception.frames.FramePool`; the same tables).
 
-    `layout`: the decoded fiducial layout (``fiducials.json``) for image logs; `part_order`: the
-    log's own order of the parts (others follow by name). A `LogGap` in the stream (messages the
+    `layout`: the decoded fiducial layout (``fiducials.json``) for image logs, or a `FiducialLayout`
+    (marker mode: `pipeline.perception.markers.marker_parts_layout`); `part_order`: the log's own
+    order of the parts (others follow by name). Where the plan finds its parts in the log (marker
+    ids, tag ids) a part seen in fewer than ``params.min_visibility`` of the steps is left out
+    (`Extraction.left_out`), and parts never seen are not listed. A `LogGap` in the stream (messages the
     reader lost) keeps the step numbers of the log where it says how many frames it lost, and no
     frame after it is paired with a command sent before it. A message whose content is invalid (a
     command that is not finite or has fewer positions than names, camera intrinsics that are not a
@@ -269,27 +325,27 @@ def extract_messages(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractP
     and counted in ``counts.invalid``."""
     detector = None
     if plan.use_images:
-        from pipeline.perception.markers import ImageDetector, layout_from_json
-
+        from pipeline.perception.markers import FiducialLayout, ImageDetector, layout_from_json
+    if plan.use_images and isinstance(layout, FiducialLayout):
+        detector = ImageDetector(layout)
+    elif plan.use_images:
         if layout is None:
             raise LogFormatError(f"{log} has no {C.ATTACHMENT_FIDUCIALS} attachment describing its markers; "
-                                 "pass --layout FIDUCIALS.json")
+                                 "pass --layout FIDUCIALS.json, or --marker-size M to make every marker a part "
+                                 "of its own")
         if params.dictionary:
-            import cv2
+            from pipeline.perception.markers import resolve_dictionary
 
-            if not params.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, params.dictionary):
-                raise ConfigError(f"--dictionary {params.dictionary!r} is not an OpenCV ArUco dictionary "
-                                  "(e.g. DICT_4X4_50, DICT_6X6_250)")
-            layout = {**layout, "dictionary": params.dictionary}
+            layout = {**layout, "dictionary": resolve_dictionary(params.dictionary)} if isinstance(layout, Mapping) \
+                else layout
         detector = ImageDetector(layout_from_json(layout, source=params.layout_file or f"{log} "
                                                   f"({C.ATTACHMENT_FIDUCIALS})"))
     pool = None
     if detector is not None and jobs > 1:
         from pipeline.perception.frames import FramePool
 
-        assert layout is not None
-        pool = FramePool(layout, params.layout_file or f"{log} ({C.ATTACHMENT_FIDUCIALS})", jobs=jobs,
-                         frame_topic=plan.frame_topic, camera_info_topic=params.camera_info_topic)
+        pool = FramePool(detector.layout, jobs=jobs, frame_topic=plan.frame_topic,
+                         camera_info_topic=params.camera_info_topic)
         messages = pool.feed(messages)
     try:
         return _extract(messages, plan, params, log=log, detector=detector, part_order=part_order, progress=progress,
@@ -480,6 +536,19 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
                              + ("" if counts.invalid.get("command") else "; check --settle-ms"))
     if not rows["part"]:
         raise LogFormatError(f"{log}: no marker was ever seen in {counts.steps} steps")
+    left_out: dict[str, float] = {}
+    if plan.discovers_parts:
+        left_out = {p: n / counts.steps for p, n in counts.per_part.items() if n < params.min_visibility * counts.steps}
+        if len(left_out) == len(counts.per_part):
+            best = max(left_out, key=lambda p: (left_out[p], p))
+            raise LogFormatError(f"{log}: no part is seen in at least {params.min_visibility:.0%} of the {counts.steps} "
+                                 f"steps (the most often seen, {best}, in {left_out[best]:.0%}); lower "
+                                 "--min-visibility or record the markers in view")
+        if left_out:
+            keep = [p not in left_out for p in rows["part"]]
+            rows = {k: [v for v, ok in zip(values, keep) if ok] for k, values in rows.items()}
+            for p in left_out:
+                del counts.per_part[p]
     observations = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.OBSERVATIONS},
                             schema=C.OBSERVATIONS)
     values = np.array([a[2] for a in action_rows]).reshape(len(action_rows), len(joints))
@@ -488,18 +557,30 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
     columns.update({j: pa.array(values[:, i], pa.float64()) for i, j in enumerate(joints)})
     actions = pa.table(columns, schema=C.actions_schema(joints))
     order = list(dict.fromkeys(str(p) for p in part_order))
-    parts = order + sorted(p for p in counts.per_part if p not in order)
+    if plan.discovers_parts:
+        order = [p for p in order if p in counts.per_part]
+    parts = order + sorted((p for p in counts.per_part if p not in order), key=_natural)
     truth_stats = None
     if truth_pairs:
         obs_t, obs_q, true_t, true_q = (np.array(v) for v in zip(*truth_pairs))
-        e = np.stack(pose_errors(matrix_from_pose(obs_t, obs_q), matrix_from_pose(true_t, true_q)), axis=1)
+        oriented = np.isfinite(obs_q).all(axis=1)
+        e_t = np.linalg.norm(obs_t - true_t, axis=1)
+        e_r = pose_errors(matrix_from_pose(obs_t[oriented], obs_q[oriented]),
+                          matrix_from_pose(true_t[oriented], true_q[oriented]))[1] if oriented.any() else None
         truth_stats = C.ErrorVsTruth(
-            translation_mm=C.ErrorStats(median=float(np.median(e[:, 0]) * 1e3),
-                                        p95=float(np.percentile(e[:, 0], 95) * 1e3)),
-            rotation_deg=C.ErrorStats(median=float(np.degrees(np.median(e[:, 1]))),
-                                      p95=float(np.degrees(np.percentile(e[:, 1], 95)))))
+            translation_mm=C.ErrorStats(median=float(np.median(e_t) * 1e3), p95=float(np.percentile(e_t, 95) * 1e3)),
+            rotation_deg=None if e_r is None else C.ErrorStats(median=float(np.degrees(np.median(e_r))),
+                                                               p95=float(np.degrees(np.percentile(e_r, 95)))))
     return Extraction(observations, actions, None if markers is None else markers.table(),
-                      "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events)
+                      "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events,
+                      dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))))
+
+
+def _natural(name: str) -> tuple[Any, ...]:
+    """Sort key that puts ``tag_2`` before ``tag_10``."""
+    import re
+
+    return tuple((0, int(t)) if t.isdigit() else (1, t) for t in re.split(r"(\d+)", name))
 
 
 def _part_name(name: Any) -> str:
@@ -534,13 +615,72 @@ def _tf_poses(msg: Any) -> tuple[list[Pose], list[str]]:
     return out, problems
 
 
-def _given_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
-    """Part poses a log carries already: TFMessage (parts named by child frame), PoseArray
-    (``<topic>/<index>``) or PoseStamped (the topic's last name); and why others were invalid."""
-    if m.typename.endswith("TFMessage"):
-        return _tf_poses(m.message)
+def _inner_pose(value: Any) -> Any:
+    """The ``geometry_msgs/Pose`` inside a PoseWithCovarianceStamped, PoseWithCovariance, PoseStamped
+    or Pose (the field layouts of the tag detectors)."""
+    for _ in range(3):
+        if hasattr(value, "position") and hasattr(value, "orientation"):
+            return value
+        value = getattr(value, "pose", None)
+    raise AttributeError("no pose")
+
+
+def _tag_ids(value: Any) -> list[int]:
+    """A detection's id: one int (isaac_ros) or a list of them (apriltag_ros, a bundle if several)."""
+    ids = np.asarray(value).ravel()
+    if ids.size == 0 or (ids.dtype.kind not in "iu" and not (ids.dtype.kind == "f" and np.all(ids == np.round(ids)))):
+        raise Invalid(f"a tag detection's id is {value!r}, expected an integer or a list of them")
+    return [int(i) for i in ids]
+
+
+def _tag_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
+    """The tags of an ``AprilTagDetectionArray`` (apriltag_ros for ROS 1 and 2: ``id`` list, ``size``
+    list, ``pose`` a PoseWithCovarianceStamped; isaac_ros: ``family``, ``id``, ``pose``), one part
+    per tag id, ``tag_<id>`` (a bundle of several ids ``tag_<id>_<id>...``), posed in the camera frame
+    the detector reports them in. A detector message without poses (apriltag_msgs: corners only) is
+    a `LogFormatError`: such a log needs its images."""
+    try:
+        detections = list(m.message.detections)
+    except (AttributeError, TypeError):
+        raise Invalid(f"the message is not a {m.typename} (no detections)") from None
     out: list[Pose] = []
     problems: list[str] = []
+    for d in detections:
+        if not hasattr(d, "pose"):
+            raise LogFormatError(f"topic {m.topic} ({m.typename}) carries tag detections without poses (corners "
+                                 "only); extract the images instead (--image-topic), with --marker-size and "
+                                 "--dictionary for the tag family")
+        try:
+            ids = _tag_ids(d.id)
+            p = _inner_pose(d.pose)
+            out.append((TAG_PART_PREFIX + "_".join(str(i) for i in ids),
+                        *pose_fields(_xyz(p.position, "xyz"), _xyz(p.orientation, "xyzw")), 0, math.nan, math.nan,
+                        math.nan))
+        except AttributeError:
+            problems.append("a tag detection lacks its id or pose fields")
+        except Invalid as exc:
+            problems.append(str(exc))
+    return out, problems
+
+
+def _given_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
+    """Part poses a log carries already: TFMessage (parts named by child frame), PoseArray
+    (``<topic>/<index>``), PoseStamped or PointStamped (the topic's last name; a point is a position
+    without orientation) or a tag detector's AprilTagDetectionArray (`_tag_poses`); and why others
+    were invalid."""
+    if m.typename.endswith("TFMessage"):
+        return _tf_poses(m.message)
+    if m.typename.endswith(TAG_ARRAY):
+        return _tag_poses(m)
+    out: list[Pose] = []
+    problems: list[str] = []
+    if m.typename.endswith("PointStamped"):
+        try:
+            point = m.message.point
+            return [(_part_name(m.topic.rstrip("/").split("/")[-1]), *pose_fields(_xyz(point, "xyz"), _NAN4), 0,
+                     math.nan, math.nan, math.nan)], []
+        except AttributeError:
+            raise Invalid(f"the message is not a {m.typename}") from None
     if m.typename.endswith("PoseArray") or m.typename.endswith("PoseStamped"):
         name = m.topic.rstrip("/").split("/")[-1]
         try:
@@ -558,7 +698,7 @@ def _given_poses(m: C.LogMessage) -> tuple[list[Pose], list[str]]:
                 problems.append(str(exc))
         return out, problems
     raise LogFormatError(f"topic {m.topic} has type {m.typename}; expected tf2_msgs/TFMessage, "
-                         "geometry_msgs/PoseArray or geometry_msgs/PoseStamped")
+                         "geometry_msgs/PoseArray, PoseStamped or PointStamped, or an AprilTagDetectionArray")
 
 
 def layout_part_order(header: C.LogHeader) -> list[str]:

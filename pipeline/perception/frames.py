@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 from collections import deque
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
 
@@ -20,7 +20,7 @@ import numpy as np
 
 from pipeline.io import contracts as C
 from pipeline.perception.images import ImageTooLarge, decode_gray, gray_from_message
-from pipeline.perception.markers import FrameResult, ImageDetector, layout_from_json
+from pipeline.perception.markers import FiducialLayout, FrameResult, ImageDetector
 
 #: a frame as the work needs it: ("compressed", PNG/JPEG bytes) or ("gray", array) or ("bad", why)
 Payload = tuple[str, Any]
@@ -66,9 +66,9 @@ def frame_outcome(detector: ImageDetector, payload: Payload, k_matrix: np.ndarra
 _WORKER_DETECTOR: ImageDetector | None = None
 
 
-def _start_worker(layout: Mapping[str, Any], source: str) -> None:
+def _start_worker(layout: FiducialLayout) -> None:
     global _WORKER_DETECTOR
-    _WORKER_DETECTOR = ImageDetector(layout_from_json(layout, source=source))
+    _WORKER_DETECTOR = ImageDetector(layout)
 
 
 def _work(payload: Payload, k_matrix: np.ndarray, dist: np.ndarray | None) -> Outcome:
@@ -79,7 +79,7 @@ def _work(payload: Payload, k_matrix: np.ndarray, dist: np.ndarray | None) -> Ou
 class FramePool:
     """Frames of a stream decoded and detected in `jobs` worker processes, ahead of the loop."""
 
-    def __init__(self, layout: Mapping[str, Any], source: str, *, jobs: int, frame_topic: str, camera_info_topic: str,
+    def __init__(self, layout: FiducialLayout, *, jobs: int, frame_topic: str, camera_info_topic: str,
                  ahead: int | None = None) -> None:
         from pipeline.perception.extraction import Invalid, intrinsics_of
 
@@ -87,7 +87,7 @@ class FramePool:
         self.frame_topic, self.camera_info_topic = frame_topic, camera_info_topic
         self.ahead = ahead or 4 * jobs
         self._pool = ProcessPoolExecutor(jobs, mp_context=mp.get_context("fork"), initializer=_start_worker,
-                                         initargs=(dict(layout), source))
+                                         initargs=(layout,))
         self._futures: dict[int, Future[Outcome]] = {}
 
     def feed(self, messages: Iterable[C.LogMessage | C.LogGap]) -> Iterator[C.LogMessage | C.LogGap]:

@@ -155,10 +155,28 @@ def test_bad_arguments_raise_the_projects_error_with_a_message(kwargs: dict, mat
     assert issubclass(KinematicInputError, BodySchemaError)
 
 
-def test_a_chain_of_three_joints_is_refused_with_a_message() -> None:
-    with pytest.raises(KinematicInputError, match="chains of 3 joints are not supported"):
-        K.fit_kinematic(np.random.default_rng(0).normal(size=(20, 3)), np.tile(np.eye(4), (1, 20, 1, 1)),
-                        kinds=("revolute",) * 3, sigma_t=SIGMA_T, sigma_r=SIGMA_R)
+def test_a_chain_of_five_joints_is_refused_with_a_message() -> None:
+    with pytest.raises(KinematicInputError, match=r"chains of 5 joints are not supported \(at most 4\)"):
+        K.fit_kinematic(np.random.default_rng(0).normal(size=(20, 5)), np.tile(np.eye(4), (1, 20, 1, 1)),
+                        kinds=("revolute",) * 5, sigma_t=SIGMA_T, sigma_r=SIGMA_R)
+
+
+@pytest.mark.parametrize("translation_only", [False, True])
+@pytest.mark.parametrize("kinds", [("revolute",) * 3, ("revolute", "prismatic", "revolute"), ("revolute",) * 4])
+def test_chains_of_three_and_four_joints_are_recovered(kinds: tuple[str, ...], translation_only: bool) -> None:
+    """Random chains (unit scales, commands in radians), fitted from noisy samples: the held-out
+    origin within the noise, and for 6D observations the rotation too."""
+    rng = np.random.default_rng(len(kinds) + 10 * translation_only)
+    chains = [random_chain(rng, kinds, scales=[1.0 if kd == "revolute" else 0.2 for kd in kinds]) for _ in range(4)]
+    q = rng.uniform(-1.4, 1.4, (200, len(kinds)))
+    z = np.stack([add_noise(c(q), rng, SIGMA_T, SIGMA_R) for c in chains])
+    fit = K.fit_kinematic(q[:150], z[:, :150], kinds=kinds, sigma_t=SIGMA_T, sigma_r=SIGMA_R,
+                          translation_only=translation_only)
+    assert fit.usable.all(), fit.reasons
+    pred, truth = K.predict(fit, q[150:]), np.stack([c(q[150:]) for c in chains])
+    assert np.median(np.linalg.norm(pred[..., :3, 3] - truth[..., :3, 3], axis=-1), axis=1).max() < SIGMA_T
+    if not translation_only:
+        assert np.median(geodesic_angle(pred[..., :3, :3], truth[..., :3, :3]), axis=1).max() < SIGMA_R
 
 
 def test_arrays_round_trip_through_npz_and_predict_identically() -> None:
@@ -300,8 +318,13 @@ def test_fit_subsets_finds_kinds_movers_and_chains_of_a_serial_arm() -> None:
         assert fit.residual_sigma_t[i] < 1.5 * SIGMA_T
     # a chain whose joint does not move the pair is not fitted
     assert not out.fits[(1, 2)].usable[0] and "does not move" in out.fits[(1, 2)].reasons[0]
-    with pytest.raises(KinematicInputError, match="at most 2"):
-        K.fit_subsets(q, z, subsets=[(0, 1, 2)], sigma_t=SIGMA_T, sigma_r=SIGMA_R)
+    # the pair (0, 3) behind all three joints: a chain of three; (0, 1) is moved by the first alone
+    z3 = np.concatenate([z, add_noise(np.linalg.inv(link_pose[0]) @ link_pose[3], rng, SIGMA_T, SIGMA_R)[None]])
+    three = K.fit_subsets(q, z3, subsets=[(0, 1, 2)], sigma_t=SIGMA_T, sigma_r=SIGMA_R).fits[(0, 1, 2)]
+    assert three.usable[5] and three.residual_sigma_t[5] < 1.5 * SIGMA_T, three.reasons
+    assert not three.usable[0] and "does not move" in three.reasons[0]
+    with pytest.raises(KinematicInputError, match="at most 4"):
+        K.fit_subsets(np.hstack([q, q]), z, subsets=[(0, 1, 2, 3, 4)], sigma_t=SIGMA_T, sigma_r=SIGMA_R)
 
 
 def test_a_gp_correction_interpolates_systematic_errors_and_extrapolates_like_the_joint() -> None:
@@ -370,8 +393,10 @@ def test_the_analytic_jacobian_matches_finite_differences(kinds: tuple[str, ...]
     np.testing.assert_allclose(jac, numeric, atol=1e-7)
 
 
+@pytest.mark.parametrize("translation_only", [False, True])
 @pytest.mark.parametrize("kinds", [("revolute",), ("revolute", "prismatic"), ("revolute", "revolute")])
-def test_the_moment_normal_equations_equal_the_per_sample_jacobians(kinds: tuple[str, ...]) -> None:
+def test_the_moment_normal_equations_equal_the_per_sample_jacobians(kinds: tuple[str, ...],
+                                                                    translation_only: bool) -> None:
     m, n = 3, 25
     state, revolute, theta = random_state(kinds, m, n, seed=2)
     rng = np.random.default_rng(3)
@@ -379,8 +404,58 @@ def test_the_moment_normal_equations_equal_the_per_sample_jacobians(kinds: tuple
     fwd = K._forward(state, revolute, theta)
     target = np.swapaxes(fwd.pose.reshape(m, n, 12) * np.tile(K._output_whitening(obj), 3), 1, 2).copy()
     weight = rng.random((m, n))
-    data = K._Data(np.ascontiguousarray(np.swapaxes(theta, 1, 2)), revolute, target, weight)
+    data = K._Data(np.ascontiguousarray(np.swapaxes(theta, 1, 2)), revolute, target, weight,
+                   np.full(m, translation_only))
     hess, _, _ = K._normal_equations(state, data, obj, K._evaluate(state, data, obj))
     jac = K._jacobian(fwd, revolute, theta) * np.array([1 / 0.002] * 3 + [1 / 0.01] * 3)[:, None]
+    if translation_only:  # the origin's residual only, and the home rotation is no parameter
+        jac = jac[:, :, :3]
+        inactive = K._inactive_slots(revolute, np.full(m, True))
+        jac = np.where(inactive[:, None, None, :], 0.0, jac)
     direct = np.einsum("mn,mnrp,mnrq->mpq", weight, jac, jac)
     np.testing.assert_allclose(hess, direct, rtol=1e-9, atol=1e-9 * np.abs(direct).max())
+
+
+@pytest.mark.parametrize(("kinds", "scales"), [
+    ((), ()), (("revolute",), (1.3,)), (("prismatic",), (0.15,)), (("revolute", "revolute"), (1.0, 1.0)),
+    (("revolute", "prismatic"), (1.0, 0.15)), (("prismatic", "revolute"), (0.15, 1.0))])
+def test_translation_only_models_predict_the_origin_from_positions_alone(kinds: tuple[str, ...],
+                                                                         scales: tuple[float, ...]) -> None:
+    """Part b's orientation unobserved (NaN rotations): the models fit its origin; the held-out origin
+    error is at the noise and the predicted rotation is the identity."""
+    rng = np.random.default_rng(41 + len(kinds))
+    chains = [random_chain(rng, kinds, scales=scales) for _ in range(4)]
+    q = rng.uniform(-1.4, 1.4, (100, len(kinds)))
+    z = np.stack([add_noise(c(q), rng, SIGMA_T, SIGMA_R) for c in chains])
+    z[:, :, :3, :3] = np.nan
+    train, test = np.arange(80), np.arange(80, 100)
+    fit = K.fit_kinematic(q[train], z[:, train], kinds=kinds, sigma_t=SIGMA_T, sigma_r=SIGMA_R, translation_only=True)
+    assert fit.usable.all(), fit.reasons
+    assert fit.position_only.all() and fit.n_models == 4
+    pred = K.predict(fit, q[test])
+    truth = np.stack([c(q[test]) for c in chains])
+    error = np.linalg.norm(pred[..., :3, 3] - truth[..., :3, 3], axis=-1)
+    assert np.median(error) < 2.5 * SIGMA_T, np.median(error, axis=1)
+    np.testing.assert_array_equal(pred[..., :3, :3], np.broadcast_to(np.eye(3), pred[..., :3, :3].shape))
+    # the flag survives storage and selection
+    buf = io.BytesIO()
+    np.savez(buf, **K.to_arrays(fit))
+    buf.seek(0)
+    back = K.from_arrays(dict(np.load(buf)))
+    assert back.position_only.all() and K.select(back, [1, 2]).position_only.all()
+    np.testing.assert_allclose(K.predict(back, q[test], models=1), pred[1:2])
+
+
+def test_fit_subsets_mixes_oriented_and_translation_only_pairs() -> None:
+    rng = np.random.default_rng(5)
+    link = random_chain(rng, ("revolute",), scales=(1.0,))
+    q = rng.uniform(-1.2, 1.2, (90, 2))
+    z = np.stack([add_noise(link(q[:, [0]]), rng, SIGMA_T, SIGMA_R) for _ in range(2)])
+    z[1, :, :3, :3] = np.nan  # the same joint, the second pair seen as positions only
+    out = K.fit_subsets(q, z, subsets=[(), (0,), (1,), (0, 1)], sigma_t=SIGMA_T, sigma_r=SIGMA_R,
+                        translation_only=[False, True])
+    assert out.kinds[0] is JointKind.REVOLUTE
+    assert out.moves[0].all() and not out.moves[1].any()
+    fit = out.fits[(0,)]
+    assert fit.usable.all() and fit.position_only.tolist() == [False, True]
+    assert (fit.residual_sigma_t < 1.5 * SIGMA_T).all()
