@@ -478,13 +478,33 @@ def _dominated(rows: list[dict[str, Any]], theta_t: float, theta_r: float, ratio
     for r in rows:
         by_pair.setdefault((r["part_a"], r["part_b"]), []).append(r)
     for group in by_pair.values():
-        valid = [(r, set(r["actions"]), r["error_t"] / theta_t + _rotation_ratio(r["error_r"], theta_r))
+        valid = [(r, set(r["actions"]), np.array([r["error_t"] / theta_t, _rotation_ratio(r["error_r"], theta_r)]))
                  for r in group if r["valid"] and r["n_test"] >= min_test]
         for r, acts, s in valid:
             for _, other_acts, other_s in valid:
-                if len(other_acts) == len(acts) + 1 and acts < other_acts and other_s * ratio < s and s > _SCORE_FLOOR:
+                if len(other_acts) == len(acts) + 1 and acts < other_acts and _beats(other_s, s, ratio):
                     r["valid"] = False
                     break
+
+
+def _beats(better: np.ndarray, simpler: np.ndarray, ratio: float) -> bool:
+    """Whether held-out scores `better` (translation, rotation; in thresholds) beat `simpler`'s by
+    `ratio`: in their sum, or in one of them while the other is no more than `DOMINANCE_SLACK` worse
+    (a missing joint that moves a part's orientation more than its origin shows in rotation alone)."""
+    if float(simpler.sum()) <= _SCORE_FLOOR:
+        return False
+    if float(better.sum()) * ratio < float(simpler.sum()):
+        return True
+    for k in (0, 1):
+        other = 1 - k
+        if simpler[k] > _SCORE_FLOOR and better[k] * ratio < simpler[k] \
+                and better[other] <= simpler[other] * DOMINANCE_SLACK:
+            return True
+    return False
+
+
+#: how much worse in its other component a candidate that beats a simpler one in one component may be
+DOMINANCE_SLACK = 1.1
 
 
 #: held-out scores below this (errors a millionth of the thresholds) are round-off: noise-free data
