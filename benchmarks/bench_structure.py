@@ -65,6 +65,7 @@ class SeedJob:
     seed: int
     steps: int
     prefixes: tuple[int, ...]
+    noise: tuple[float, float] | None = None  # synthetic mode: (mm, deg) per axis instead of the paper's, fit --theta auto
 
 
 def run_seed(job: SeedJob) -> tuple[bool, int | None, float]:
@@ -79,14 +80,14 @@ def run_seed(job: SeedJob) -> tuple[bool, int | None, float]:
         synthetic = job.mode == "synthetic"
         settings = RecordSettings(
             steps=job.steps, seed=job.seed, observe=ObserveMode.SYNTHETIC if synthetic else ObserveMode.CAMERA,
-            noise_mm=PAPER_NOISE_MM_PER_AXIS if synthetic else 0.0,
-            noise_deg=PAPER_NOISE_DEG_PER_AXIS if synthetic else 0.0,
+            noise_mm=(job.noise[0] if job.noise else PAPER_NOISE_MM_PER_AXIS) if synthetic else 0.0,
+            noise_deg=(job.noise[1] if job.noise else PAPER_NOISE_DEG_PER_AXIS) if synthetic else 0.0,
             dropout=0.1 if synthetic else 0.0, teleport=True)
         record(arm, scen, settings, log)
         truth = L.LogReader(log).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
         result = extract(log)
         ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
-        auto = not synthetic  # paper thresholds for paper noise; rendered frames: 3 sigma from the data
+        auto = not synthetic or job.noise is not None  # paper thresholds for paper noise; else 3 sigma from the data
         first = next((n for n in job.prefixes if exact_structure(ds, n, truth, tmp / f"m{job.seed}_{n}", auto)), None)
         exact = first == job.steps or (first is not None and exact_structure(ds, job.steps, truth, tmp / "full", auto))
     return exact, first, time.perf_counter() - t0
@@ -98,17 +99,22 @@ def main() -> None:
     ap.add_argument("--arms", default="sturm2,sturm4,sturm6,sturm7,kuka_iiwa")
     ap.add_argument("--modes", default="synthetic,camera")
     ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--noise", type=float, nargs=2, default=None, metavar=("MM", "DEG"),
+                    help="synthetic mode: this noise per axis instead of the paper's, with --theta auto")
     add_engine_arguments(ap)
     args = ap.parse_args()
     engine = engine_from_arguments(args)
     prefixes = tuple([n for n in (25, 50, 100, 150, 200, 300, 400) if n < args.steps] + [args.steps])
     print(f"structure from scratch, {args.seeds} seeds, prefixes {list(prefixes)} steps; synthetic = paper noise "
           f"({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS, 10 % dropout) with the paper's thresholds; "
-          f"camera = rendered frames with --theta auto; on {engine.describe()}")
+          f"camera = rendered frames with --theta auto; on {engine.describe()}"
+          + (f"; synthetic noise here {args.noise[0]:g} mm / {args.noise[1]:g} deg per axis with --theta auto"
+             if args.noise else ""))
     print(f"{'arm':10s} {'mode':9s} {'exact':>6s} {'median steps':>13s} {'worst':>6s} {'s/seed':>7s}")
     for arm_name in args.arms.split(","):
         for mode in args.modes.split(","):
-            jobs = [SeedJob(arm_name, mode, seed, args.steps, prefixes) for seed in range(args.seeds)]
+            jobs = [SeedJob(arm_name, mode, seed, args.steps, prefixes, None if args.noise is None else tuple(args.noise))
+                    for seed in range(args.seeds)]
             results = engine.map(run_seed, jobs)
             exact = sum(r[0] for r in results)
             needed = [r[1] for r in results if r[1] is not None]
