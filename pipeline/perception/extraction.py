@@ -478,21 +478,17 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
                     counts.drop("image", f"the frame at t={m.log_time_ns}: OpenCV: {value}")
                     counts.steps_lost += 1
                     continue
-                found = value
+                found, checked = value
                 assert markers is not None
                 for det in found.markers:
                     spec = detector.layout.part_of(det.marker_id)
                     markers.add(step, det.marker_id, spec.name if spec is not None else "", det.corners)
                 poses: list[Pose] = []
-                for o in found.parts:
-                    if not np.all(np.isfinite(o.cam_from_part)):
-                        poses.append((o.part, _NAN3, _NAN4, o.n_markers, o.reprojection_px, o.sigma_t, o.sigma_r))
+                for o, pose in zip(found.parts, checked):
+                    if isinstance(pose, str):
+                        counts.drop("pose", f"the frame at t={m.log_time_ns}: {o.part}: {pose}")
                         continue
-                    try:
-                        poses.append((o.part, *checked_pose(o.cam_from_part), o.n_markers, o.reprojection_px,
-                                      o.sigma_t, o.sigma_r))
-                    except Invalid as exc:
-                        counts.drop("pose", f"the frame at t={m.log_time_ns}: {o.part}: {exc}")
+                    poses.append((o.part, *pose, o.n_markers, o.reprojection_px, o.sigma_t, o.sigma_r))
             else:
                 try:
                     poses, problems = _given_poses(m)

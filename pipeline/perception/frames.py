@@ -24,8 +24,11 @@ from pipeline.perception.markers import FiducialLayout, FrameResult, ImageDetect
 
 #: a frame as the work needs it: ("compressed", PNG/JPEG bytes) or ("gray", array) or ("bad", why)
 Payload = tuple[str, Any]
-#: ("ok", FrameResult), ("image", why it cannot be used) or ("opencv", OpenCV's complaint)
+#: ("ok", (FrameResult, each part's checked (t, q) or why it is invalid)), ("image", why the frame
+#: cannot be used) or ("opencv", OpenCV's complaint)
 Outcome = tuple[str, Any]
+_NAN3: tuple[float, ...] = (float("nan"),) * 3
+_NAN4: tuple[float, ...] = (float("nan"),) * 4
 
 
 def payload_of(m: C.LogMessage) -> Payload:
@@ -60,7 +63,18 @@ def frame_outcome(detector: ImageDetector, payload: Payload, k_matrix: np.ndarra
         found: FrameResult = detector.detect_frame(gray, k_matrix, dist)
     except cv2.error as exc:  # OpenCV on a frame or intrinsics it cannot use
         return "opencv", str(exc).strip()[-80:]
-    return "ok", found
+    from pipeline.perception.extraction import Invalid, checked_pose
+
+    checked: list[tuple[tuple[float, ...], tuple[float, ...]] | str] = []
+    for o in found.parts:  # checked here: in a worker process, this is work the extraction loop is spared
+        if not np.all(np.isfinite(o.cam_from_part)):
+            checked.append((_NAN3, _NAN4))  # not seen: counted as such by the loop
+            continue
+        try:
+            checked.append(checked_pose(o.cam_from_part))
+        except Invalid as exc:
+            checked.append(str(exc))
+    return "ok", (found, checked)
 
 
 _WORKER_DETECTOR: ImageDetector | None = None
