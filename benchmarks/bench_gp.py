@@ -64,9 +64,10 @@ class Candidates:
         return len(self.subsets) * len(self.pairs)
 
 
-def make_candidates(*, samples: int, test_samples: int, noise_t: float, noise_r: float, missing: float,
-                    rng: np.random.Generator) -> Candidates:
-    """Random serial 7-joint chain with 10 parts on its 8 links, seen by a fixed camera."""
+def random_arm(rng: np.random.Generator) -> tuple[Callable[[np.ndarray], np.ndarray], np.ndarray]:
+    """A random serial 7-joint chain with 10 parts on its 8 links, seen by a fixed camera: its
+    forward kinematics ``q (n, joints) -> cam_from_part (n, parts + 1, 4, 4)`` (the camera first)
+    and its joint limits."""
     axes = Rotation.random(N_JOINTS, random_state=rng).apply([0.0, 0.0, 1.0])
     link_offsets = [_transform(Rotation.random(random_state=rng).as_matrix() if j % 2 else np.eye(3),
                                rng.uniform(-0.05, 0.05, 3) + [0.0, 0.0, rng.uniform(0.1, 0.3)])
@@ -78,7 +79,7 @@ def make_candidates(*, samples: int, test_samples: int, noise_t: float, noise_r:
                                        [1.5, 0.2, 0.8]))
     limits = rng.uniform(0.8, 2.5, N_JOINTS)
 
-    def observe(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def cam_from_parts(q: np.ndarray) -> np.ndarray:
         n = len(q)
         world_from_link = np.empty((n, N_JOINTS + 1, 4, 4))
         world_from_link[:, 0] = np.eye(4)
@@ -91,6 +92,19 @@ def make_candidates(*, samples: int, test_samples: int, noise_t: float, noise_r:
         cam_from_part[:, 0] = np.eye(4)
         for i in range(N_PARTS):
             cam_from_part[:, i + 1] = cam_from_world @ world_from_link[:, part_links[i]] @ part_offsets[i]
+        return cam_from_part
+
+    return cam_from_parts, limits
+
+
+def make_candidates(*, samples: int, test_samples: int, noise_t: float, noise_r: float, missing: float,
+                    rng: np.random.Generator) -> Candidates:
+    """Random serial 7-joint chain with 10 parts on its 8 links, seen by a fixed camera (`random_arm`)."""
+    cam_from_parts, limits = random_arm(rng)
+
+    def observe(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = len(q)
+        cam_from_part = cam_from_parts(q)
         seen = np.column_stack([np.ones(n, dtype=bool), rng.random((n, N_PARTS)) >= missing])
         pairs = list(itertools.combinations(range(N_PARTS + 1), 2))
         y = np.empty((len(pairs), n, 12))
@@ -121,25 +135,10 @@ def make_dataset(*, samples: int, test_samples: int, noise_t: float, noise_r: fl
     """The same kind of arm (a random serial 7-joint chain, 10 parts on its links, a fixed camera)
     observed part by part with noise: the `Dataset` that `fit_candidates` learns from, and its
     training and held-out rows."""
-    axes = Rotation.random(N_JOINTS, random_state=rng).apply([0.0, 0.0, 1.0])
-    link_offsets = [_transform(Rotation.random(random_state=rng).as_matrix() if j % 2 else np.eye(3),
-                               rng.uniform(-0.05, 0.05, 3) + [0.0, 0.0, rng.uniform(0.1, 0.3)])
-                    for j in range(N_JOINTS)]
-    part_links = np.concatenate([np.arange(N_JOINTS + 1), rng.integers(1, N_JOINTS + 1, N_PARTS - N_JOINTS - 1)])
-    part_offsets = [_transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-0.08, 0.08, 3))
-                    for _ in range(N_PARTS)]
-    cam_from_world = invert(_transform(Rotation.from_euler("zyx", [np.pi / 2, 0.3, -np.pi / 2]).as_matrix(),
-                                       [1.5, 0.2, 0.8]))
-    limits = rng.uniform(0.8, 2.5, N_JOINTS)
+    cam_from_parts, limits = random_arm(rng)
     n = samples + test_samples
     q = rng.uniform(-limits, limits, (n, N_JOINTS))
-    world_from_link = np.empty((n, N_JOINTS + 1, 4, 4))
-    world_from_link[:, 0] = np.eye(4)
-    for j in range(N_JOINTS):
-        turn = np.zeros((n, 4, 4))
-        turn[:, :3, :3] = Rotation.from_rotvec(q[:, j, None] * axes[j]).as_matrix()
-        turn[:, 3, 3] = 1.0
-        world_from_link[:, j + 1] = world_from_link[:, j] @ link_offsets[j] @ turn
+    cam_from_part = cam_from_parts(q)
     poses = np.empty((N_PARTS + 1, n, 4, 4))
     poses[0] = np.eye(4)
     for i in range(N_PARTS):
@@ -147,7 +146,7 @@ def make_dataset(*, samples: int, test_samples: int, noise_t: float, noise_r: fl
         noise[:, :3, :3] = Rotation.from_rotvec(rng.normal(0.0, noise_r, (n, 3))).as_matrix()
         noise[:, :3, 3] = rng.normal(0.0, noise_t, (n, 3))
         noise[:, 3, 3] = 1.0
-        poses[i + 1] = cam_from_world @ world_from_link[:, part_links[i]] @ part_offsets[i] @ noise
+        poses[i + 1] = cam_from_part[:, i + 1] @ noise
     seen = np.vstack([np.ones(n, dtype=bool), rng.random((N_PARTS, n)) >= missing])
     poses[~seen] = np.nan
     ds = Dataset(np.arange(n), tuple(f"j{j}" for j in range(N_JOINTS)), q, ("camera_optical",
