@@ -27,8 +27,6 @@ Payload = tuple[str, Any]
 #: ("ok", (FrameResult, each part's checked (t, q) or why it is invalid)), ("image", why the frame
 #: cannot be used) or ("opencv", OpenCV's complaint)
 Outcome = tuple[str, Any]
-_NAN3: tuple[float, ...] = (float("nan"),) * 3
-_NAN4: tuple[float, ...] = (float("nan"),) * 4
 
 
 def payload_of(m: C.LogMessage) -> Payload:
@@ -63,7 +61,7 @@ def frame_outcome(detector: ImageDetector, payload: Payload, k_matrix: np.ndarra
         found: FrameResult = detector.detect_frame(gray, k_matrix, dist)
     except cv2.error as exc:  # OpenCV on a frame or intrinsics it cannot use
         return "opencv", str(exc).strip()[-80:]
-    from pipeline.perception.extraction import Invalid, checked_pose
+    from pipeline.perception.extraction import _NAN3, _NAN4, Invalid, checked_pose
 
     checked: list[tuple[tuple[float, ...], tuple[float, ...]] | str] = []
     for o in found.parts:  # checked here: in a worker process, this is work the extraction loop is spared
