@@ -72,6 +72,9 @@ class GrowingLog:
         except OSError as exc:
             raise LogFormatError(f"cannot read {self.path}: {exc.strerror or exc}") from None
         with f:
+            if not R.MAGIC.startswith(f.read(8)):  # what is there already is not the start of an MCAP file
+                raise LogFormatError(f"{self.path} is not an MCAP file (bad magic bytes)")
+            f.seek(0)
             if not self._wait_for(f, 8, since):
                 raise LogFormatError(f"{self.path}: nothing was written to it for {self.idle_timeout_s:g} s")
             if f.read(8) != R.MAGIC:
