@@ -1,12 +1,17 @@
 """False alarms on fault-free babbling, and how fast a camera move is repaired, on every built-in arm.
 
-For every arm and seed, two fast-mode logs at the paper's noise (teleported motion, 10 % dropout)
+For every arm and seed, in fast mode, two logs at the paper's noise (teleported motion, 10 % dropout)
 are recorded and replayed by `pipeline detect` as a user runs it (learned from scratch, the default
 parameters): `--steps` steps of fault-free babbling, where any detection is a false alarm, and the
 built-in `camera-moved` scenario, where the figure is the number of steps from the move to a
 valid tree again (the recovery time of the matched event; the issue's target is 40 steps).
+In camera mode (rendered frames through marker detection) only the fault-free log is recorded:
+there the figure is the false alarms.
 
     python benchmarks/bench_faults.py [--seeds 20] [--arms sturm2,sturm4,sturm6,sturm7,kuka_iiwa]
+                                      (also URDF arms, e.g. pybullet_data:xarm/xarm6_robot.urdf, with
+                                      markers placed by --fiducials auto)
+                                      [--modes synthetic,camera] [--camera-seeds K]
                                       [--steps 400] [--jobs N | --scheduler ADDRESS|local:N] [--json FILE]
 """
 from __future__ import annotations
@@ -35,6 +40,7 @@ class Job:
     arm: str
     seed: int
     steps: int
+    mode: str = "synthetic"
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -48,14 +54,19 @@ def run_job(job: Job) -> dict[str, Any]:
     )
     from recorder.scenarios import load_scenario
 
-    out: dict[str, Any] = {"arm": job.arm, "seed": job.seed}
+    out: dict[str, Any] = {"arm": job.arm, "seed": job.seed, "mode": job.mode}
+    synthetic = job.mode == "synthetic"
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(tmp_dir)
-        arm = load_arm(job.arm, fiducials=None, workdir=tmp)
-        settings = RecordSettings(steps=job.steps, seed=job.seed, observe=ObserveMode.SYNTHETIC,
-                                  noise_mm=PAPER_NOISE_MM_PER_AXIS, noise_deg=PAPER_NOISE_DEG_PER_AXIS, dropout=0.1,
-                                  teleport=True)
-        for scenario in ("babble", "camera-moved"):
+        urdf = job.arm.endswith(".urdf") or job.arm.startswith("pybullet_data:")
+        arm = load_arm(job.arm, fiducials="auto" if urdf else None, workdir=tmp)
+        if synthetic:
+            settings = RecordSettings(steps=job.steps, seed=job.seed, observe=ObserveMode.SYNTHETIC,
+                                      noise_mm=PAPER_NOISE_MM_PER_AXIS, noise_deg=PAPER_NOISE_DEG_PER_AXIS,
+                                      dropout=0.1, teleport=True)
+        else:
+            settings = RecordSettings(steps=job.steps, seed=job.seed, observe=ObserveMode.CAMERA, teleport=True)
+        for scenario in ("babble", "camera-moved") if synthetic else ("babble",):
             log = tmp / f"{scenario}.mcap"
             record(arm, load_scenario(scenario, arm), settings, log)
             s = run_detect(log, tmp / f"run-{scenario}", MonitorParams(), cache_root=tmp / "cache")
@@ -71,49 +82,72 @@ def run_job(job: Job) -> dict[str, Any]:
     return out
 
 
+def arm_label(arm: str) -> str:
+    """A short name for a table row: a URDF arm by its file's stem."""
+    return Path(arm.split(":", 1)[-1]).stem.removesuffix("_robot") if arm.endswith(".urdf") else arm
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--arms", default="sturm2,sturm4,sturm6,sturm7,kuka_iiwa")
+    ap.add_argument("--modes", default="synthetic", help="synthetic (fast mode, both logs), camera (rendered babble)")
+    ap.add_argument("--camera-seeds", type=int, default=None,
+                    help="seeds in camera mode (default: --seeds); rendering 400 steps takes minutes per log")
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--json", dest="json_path", type=Path, default=None)
     add_engine_arguments(ap)
     args = ap.parse_args()
     engine = engine_from_arguments(args)
     arms = args.arms.split(",")
-    jobs = [Job(a, s, args.steps) for a in arms for s in range(args.seeds)]
+    modes = args.modes.split(",")
+    unknown = set(modes) - {"synthetic", "camera"}
+    if unknown:
+        ap.error(f"--modes: unknown mode(s) {', '.join(sorted(unknown))}; expected synthetic and/or camera")
+    seeds = {"synthetic": args.seeds, "camera": args.camera_seeds if args.camera_seeds is not None else args.seeds}
+    jobs = [Job(a, s, args.steps, m) for m in modes for a in arms for s in range(seeds[m])]
     t0 = time.perf_counter()
     results = engine.map(run_job, jobs)
     rows, notes = [], []
-    print(f"{args.seeds} seeds x {args.steps} steps per arm, fast mode at the paper's noise, from scratch, on "
-          f"{engine.describe()} ({time.perf_counter() - t0:.0f} s)")
-    print(f"{'arm':10s} {'false alarms':>12s} {'camera detected':>16s} {'repair median':>14s} {'max':>5s} "
-          f"{'<= 40 steps':>11s}  previous")
-    for arm in arms:
-        mine = [r for r in results if r["arm"] == arm]
-        false = sum(r["false_alarms"] + r["camera_false"] for r in mine)
-        detected = sum(r["camera_detected"] for r in mine)
-        repairs = [r["camera_repair"] for r in mine if r["camera_repair"] is not None]
-        within = sum(1 for x in repairs if x <= 40)
-        med = float(np.median(repairs)) if repairs else float("nan")
-        worst = max(repairs) if repairs else None
-        prev = PREVIOUS["camera repair steps"].get(arm)
-        print(f"{arm:10s} {false:12d} {detected:>10d}/{len(mine):<5d} {med:14.1f} {worst if worst is not None else '-':>5} "
-              f"{within:>5d}/{len(mine):<5d}  {prev if prev is not None else '-'}")
-        where = [(r["seed"], r["false_alarm_steps"]) for r in mine if r["false_alarms"]]
-        if where:
-            print(f"  false alarms (seed, steps): {where}")
-        rows.append([arm, false, f"{detected}/{len(mine)}", med, worst, f"{within}/{len(mine)}",
-                     prev if prev is not None else "-"])
-    notes.append(f"{args.seeds} seeds x {args.steps} steps per arm; false alarms = detections on fault-free babble "
-                 "plus detections before the camera moves; repair = steps from the move to a valid tree again")
+    print(f"{', '.join(f'{seeds[m]} seeds ({m})' for m in modes)} x {args.steps} steps per arm at the paper's "
+          f"noise (camera mode: rendered), from scratch, on {engine.describe()} ({time.perf_counter() - t0:.0f} s)")
+    print(f"{'arm':10s} {'mode':10s} {'false alarms':>12s} {'camera detected':>16s} {'repair median':>14s} "
+          f"{'max':>5s} {'<= 40 steps':>11s}  previous")
+    for mode in modes:
+        for arm in arms:
+            label = arm_label(arm)
+            mine = [r for r in results if r["arm"] == arm and r["mode"] == mode]
+            false = sum(r["false_alarms"] + r.get("camera_false", 0) for r in mine)
+            prev = PREVIOUS["camera repair steps"].get(label)
+            if mode == "synthetic":
+                detected = sum(r["camera_detected"] for r in mine)
+                repairs = [r["camera_repair"] for r in mine if r["camera_repair"] is not None]
+                within = sum(1 for x in repairs if x <= 40)
+                med: float | str = float(np.median(repairs)) if repairs else float("nan")
+                worst: int | str = max(repairs) if repairs else "-"
+                cols = [f"{detected}/{len(mine)}", med, worst, f"{within}/{len(mine)}",
+                        prev if prev is not None else "-"]
+            else:
+                cols = ["-", "-", "-", "-", "-"]
+            print(f"{label:10s} {mode:10s} {false:12d} {cols[0]:>16s} {cols[1]!s:>14s} {cols[2]!s:>5s} "
+                  f"{cols[3]:>11s}  {cols[4]}")
+            where = [(r["seed"], r["false_alarm_steps"]) for r in mine if r["false_alarms"]]
+            if where:
+                print(f"  false alarms (seed, steps): {where}")
+            rows.append([label, mode, false, *cols])
+    notes.append(f"{', '.join(f'{seeds[m]} seeds in {m} mode' for m in modes)}, {args.steps} steps per log; "
+                 "false alarms = detections on fault-free babble plus (fast mode) detections before the camera "
+                 "moves; repair = steps from the move to a valid tree again; camera mode records only the "
+                 "fault-free log")
+    notes.append("the previous release: sturm6 59 and kuka_iiwa 41 steps to repair a camera move; one sturm6 seed "
+                 "reported a false body change 82 steps before the move")
     if args.json_path is not None:
-        write_benchmark(args.json_path, name="faults", title="False alarms and camera-move repair on every built-in arm",
+        write_benchmark(args.json_path, name="faults", title="False alarms and camera-move repair",
                         script="benchmarks/bench_faults.py",
-                        columns=["arm", "false alarms", "camera move detected", "repair steps (median)", "max",
+                        columns=["arm", "mode", "false alarms", "camera move detected", "repair steps (median)", "max",
                                  "repaired within 40 steps", "previous release (steps)"],
                         rows=rows, notes=notes,
-                        figures={"false_alarms": sum(r[1] for r in rows)})
+                        figures={"false_alarms": sum(r[2] for r in rows)})
 
 
 if __name__ == "__main__":

@@ -1570,7 +1570,10 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
       lower summed BIC, unless ``kinds`` gives it;
     - a model of two or more actions is fitted only for pairs that all its joints move (``moves``). A pair
       that a single-joint model explains to within the noise (robust residual sigmas below three
-      times the given ones) is moved by that joint alone; otherwise a joint moves it if the F
+      times the given ones) is moved by that joint alone, unless another joint's first-order effect
+      on what that joint's model leaves (the residual transforms) exceeds ``relevance``: at a high
+      noise three sigmas hide a joint (an xArm6's forearm behind its elbow at the paper's noise);
+      otherwise a joint moves it if the F
       statistic of its first-order effect (`_motion_statistics`: a linear regression of the pair's
       whitened 12-vector on ``(cos q, sin q, q)`` of every command, tested per command and entry)
       exceeds ``relevance``. The
@@ -1639,9 +1642,18 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
             explained[j] = _explains(singles[j], 3.0)
         moves = _motion_statistics(a, z, base_weight, obj, tonly) > relevance
         moves[[j for j in range(n_joints) if j not in decided]] = False
-    # a pair that one joint explains to within the noise is moved by that joint alone
+    # a pair that one joint explains to within the noise is moved by that joint alone, unless another
+    # joint explains what that joint's model leaves (at a high noise "within the noise" is loose)
     alone = explained.any(0)
-    moves[:, alone] = explained[:, alone]
+    if alone.any():
+        first = np.argmax(explained, axis=0)  # (m,) the first joint that explains each pair
+        strong = moves.copy()
+        for j in np.unique(first[alone]):
+            who = np.flatnonzero(alone & (first == j))
+            left = np.linalg.inv(predict(singles[j], a[:, [j]], models=who)) @ z[who]  # what j leaves
+            rest = _motion_statistics(a, left, base_weight[who], obj, tonly[who]) > relevance
+            strong[:, who] = (strong[:, who] & rest) | explained[:, who]
+        moves[:, alone] = strong[:, alone]
     out: dict[tuple[int, ...], KinematicFit] = {}
     pairs = [cols for cols in dict.fromkeys(wanted) if len(cols) >= 2]
     for kind_tuple in dict.fromkeys(tuple(decided[c] for c in cols) for cols in pairs):

@@ -194,10 +194,11 @@ def test_masks_give_the_same_result_as_fitting_the_masked_rows_alone() -> None:
         for k in range(6):
             rows = mask[k]
             alone = fit_batch(q[rows][:, cols], y[k][rows][None])
-            # exact to round-off; at noise ratios below 1e-6 (the grid reaches 1e-8 for sub-millimetre
-            # data) R + lambda I is ill-conditioned and the masked routes agree to 1e-6
+            # equal to round-off (1e-7: the factorisations' order differs between BLAS kernels, 1.3e-8 seen
+            # on one CPU); at noise ratios below 1e-6 (the grid reaches 1e-8 for sub-millimetre data)
+            # R + lambda I is ill-conditioned and the masked routes agree to 1e-6
             tiny = np.asarray(fit.grid.noise_ratios) < 1e-6
-            np.testing.assert_allclose(fit.lml_grid[k][:, ~tiny], alone.lml_grid[0][:, ~tiny], rtol=1e-8)
+            np.testing.assert_allclose(fit.lml_grid[k][:, ~tiny], alone.lml_grid[0][:, ~tiny], rtol=1e-7)
             np.testing.assert_allclose(fit.lml_grid[k][:, tiny], alone.lml_grid[0][:, tiny], rtol=1e-6)
             assert fit.length_scale[k] == alone.length_scale[0]
             assert fit.noise_ratio[k] == alone.noise_ratio[0]
