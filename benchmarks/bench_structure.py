@@ -11,6 +11,7 @@ it took (the smallest N tried that gave it).
                                          markers placed by --fiducials auto)
                                          [--modes synthetic,camera] [--steps 200]
                                          [--jobs N | --scheduler ADDRESS|local:N]   (one task per seed)
+                                         [--json FILE]
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import numpy as np
 from pipeline.errors import BodySchemaError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
+from pipeline.io.benchmarks import write_benchmark
 from pipeline.learn.candidates import FitParams, fit_candidates
 from pipeline.learn.dataset import dataset_from_tables
 from pipeline.learn.evaluate import structure_mismatches
@@ -42,6 +44,18 @@ from recorder.babble import (
     record,
 )
 from recorder.scenarios import load_scenario
+
+
+#: the paper (2-DOF arm, its noise): "the body schema converges robustly within the first 10 observations"
+PAPER = "2-DOF arm: converges within the first 10 observations"
+#: the previous releases' exact fraction at N=100 steps, paper noise, synthetic mode (issue 11, then the
+#: release before this change)
+PREVIOUS = {"panda": "70-90 %, then 90 %", "xarm6": "70-90 %, then 85 %"}
+
+
+def arm_label(arm: str) -> str:
+    """A short name for a table row: a URDF arm by its file's stem."""
+    return Path(arm.split(":", 1)[-1]).stem.removesuffix("_robot") if arm.endswith(".urdf") else arm
 
 
 def exact_structure(ds, n: int, truth: dict, tmp: Path, theta_auto: bool) -> bool:  # type: ignore[no-untyped-def]
@@ -99,6 +113,7 @@ def main() -> None:
     ap.add_argument("--arms", default="sturm2,sturm4,sturm6,sturm7,kuka_iiwa")
     ap.add_argument("--modes", default="synthetic,camera")
     ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--json", dest="json_path", type=Path, default=None)
     ap.add_argument("--noise", type=float, nargs=2, default=None, metavar=("MM", "DEG"),
                     help="synthetic mode: this noise per axis instead of the paper's, with --theta auto")
     add_engine_arguments(ap)
@@ -110,7 +125,8 @@ def main() -> None:
           f"camera = rendered frames with --theta auto; on {engine.describe()}"
           + (f"; synthetic noise here {args.noise[0]:g} mm / {args.noise[1]:g} deg per axis with --theta auto"
              if args.noise else ""))
-    print(f"{'arm':10s} {'mode':9s} {'exact':>6s} {'median steps':>13s} {'worst':>6s} {'s/seed':>7s}")
+    print(f"{'arm':10s} {'mode':9s} {'exact':>6s} {'median steps':>13s} {'worst':>6s} {'s/seed':>7s}  previous")
+    rows = []
     for arm_name in args.arms.split(","):
         for mode in args.modes.split(","):
             jobs = [SeedJob(arm_name, mode, seed, args.steps, prefixes, None if args.noise is None else tuple(args.noise))
@@ -121,7 +137,24 @@ def main() -> None:
             per_seed = sum(r[2] for r in results) / args.seeds  # task time, whatever ran in parallel
             med = f"{int(np.median(needed))}" if needed else "-"
             worst = f"{max(needed)}" if needed else "-"
-            print(f"{arm_name:10s} {mode:9s} {exact / args.seeds:6.0%} {med:>13s} {worst:>6s} {per_seed:7.1f}", flush=True)
+            prev = PREVIOUS.get(arm_label(arm_name), "-") if mode == "synthetic" and args.steps == 100 \
+                and args.noise is None else "-"
+            print(f"{arm_label(arm_name):10s} {mode:9s} {exact / args.seeds:6.0%} {med:>13s} {worst:>6s} "
+                  f"{per_seed:7.1f}  {prev}", flush=True)
+            rows.append([arm_label(arm_name), mode, f"{exact}/{args.seeds}", med, worst, round(per_seed, 1), prev])
+    print(f"paper: {PAPER}")
+    if args.json_path is not None:
+        noise = (f"{args.noise[0]:g} mm / {args.noise[1]:g} deg per axis, --theta auto" if args.noise else
+                 f"the paper's noise ({PAPER_NOISE_3D_MM:.0f} mm / {PAPER_NOISE_3D_DEG:.0f} deg RMS, 10 % dropout) "
+                 "with its thresholds")
+        write_benchmark(args.json_path, name="structure", title=f"Structure from scratch at N={args.steps} steps",
+                        script="benchmarks/bench_structure.py",
+                        columns=["arm", "mode", "exact at N", "median steps to exact", "worst", "seconds per seed",
+                                 "previous release (exact at N=100)"],
+                        rows=rows,
+                        notes=[f"synthetic mode: {noise}; camera mode: rendered frames, --theta auto; prefixes "
+                               f"{list(prefixes)}", f"paper: {PAPER}"],
+                        figures={"exact_fraction": {f"{r[0]} {r[1]}": r[2] for r in rows}})
 
 
 if __name__ == "__main__":

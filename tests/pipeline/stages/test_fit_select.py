@@ -52,6 +52,30 @@ def test_structure_from_scratch_at_paper_noise(tmp_path: Path, arm: str) -> None
 
 
 @pytest.mark.slow
+def test_a_joint_hidden_behind_a_wide_one_at_high_noise_still_gets_its_chain(tmp_path: Path) -> None:
+    # xArm6, seed 6, 100 steps at the paper's noise: the elbow (joint3) explained link2 -> link4 "within
+    # three sigmas" alone, so the right [joint3, joint4] chain was never fitted and no tree was valid
+    import tempfile
+
+    from recorder.arms import load_arm
+    from recorder.babble import RecordSettings, record
+    from recorder.scenarios import load_scenario
+
+    log = tmp_path / "babble.mcap"
+    with tempfile.TemporaryDirectory() as work:
+        arm = load_arm("pybullet_data:xarm/xarm6_robot.urdf", fiducials="auto", workdir=Path(work))
+        record(arm, load_scenario("babble", arm), RecordSettings(steps=100, seed=6, noise_mm=44 / 3**0.5,
+                                                                 noise_deg=15 / 3**0.5, dropout=0.1, teleport=True), log)
+    models, _ = _learn(log, tmp_path)
+    rows = pq.read_table(models / "candidates.parquet").to_pylist()
+    chain = next(r for r in rows if {r["part_a"], r["part_b"]} == {"part0_link2", "part1_link4"}
+                 and list(r["actions"]) == ["joint3", "joint4"])
+    assert chain["kind"] == "kinematic" and chain["valid"]
+    truth = L.LogReader(log).header().json_attachment(C.ATTACHMENT_GROUND_TRUTH)
+    assert structure_mismatches(load_schema(models), truth) == []
+
+
+@pytest.mark.slow
 def test_learned_schema_predicts_held_out_poses(tmp_path: Path) -> None:
     log = tmp_path / "clean.mcap"
     record_log(log, arm="sturm2", steps=120, seed=3, noise_mm=2.0, noise_deg=0.5, teleport=True)
