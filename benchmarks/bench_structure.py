@@ -45,7 +45,6 @@ from recorder.babble import (
 )
 from recorder.scenarios import load_scenario
 
-
 #: the paper (2-DOF arm, its noise): "the body schema converges robustly within the first 10 observations"
 PAPER = "2-DOF arm: converges within the first 10 observations"
 #: the previous releases' exact fraction at N=100 steps, paper noise, synthetic mode (issue 11, then the

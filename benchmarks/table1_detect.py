@@ -125,6 +125,10 @@ def fmt(values: list[float]) -> str:
     return f"{v.mean():.2f} +- {v.std():.2f}" + (f" ({missing} not recovered)" if missing else "")
 
 
+#: the previous release on rendered logs (issue 11): end-effector error after recovery 3.0 x the noise
+PREVIOUS_CAMERA = "3.0 x noise"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=20)
@@ -185,6 +189,10 @@ def main() -> None:
         print(f"{scenario:14s} {'paper (Table 1)':22s} {p[0]:>10s} {'-':>14s} {p[1]:>16s} {p[2]:>16s} {p[3]:>16s} "
               f"{p[4]:>17s}")
         table.append([scenario, "paper (Table 1)", p[0], "-", p[1], p[2], p[3], p[4]])
+        if camera:
+            print(f"{scenario:14s} {'previous release':22s} {'-':>10s} {'-':>14s} {'-':>16s} {'-':>16s} {'-':>16s} "
+                  f"{PREVIOUS_CAMERA:>17s}")
+            table.append([scenario, "previous release (rendered)", "-", "-", "-", "-", "-", PREVIOUS_CAMERA])
     false: dict[str, int] = {}
     for job, res in zip(jobs, results):
         if job.scenario == "babble":
@@ -203,7 +211,7 @@ def main() -> None:
 
 def write_result(args: argparse.Namespace, rows: list[list[str]], notes: list[str]) -> None:
     """The table as a benchmark result, written atomically."""
-    write_benchmark(args.json_path, name="table1",
+    write_benchmark(args.json_path, name="table1-camera" if args.mode == "camera" else "table1",
                     title="Table 1: recovery after a failure, its repair and the same failure again",
                     script="benchmarks/table1_detect.py", columns=COLUMNS, rows=rows, notes=notes)
 

@@ -142,6 +142,10 @@ def run_one(job: RunJob) -> dict[str, Any]:
     return {"errors": errors, "unrecovered": unrecovered, "stale": stale}
 
 
+#: the previous release's rendered-camera means (mm), learned / engineered start (issue 11: row (c) 10.7 / 12.9)
+PREVIOUS_CAMERA = {"c": "10.7 / 12.9"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=20)
@@ -178,16 +182,18 @@ def main() -> None:
              f"{args.runs} runs x 30 waypoints [2 std of the run means]; schema learned from {args.learn_steps} "
              f"steps, K = {args.adapt_steps}")
     print(title)
-    columns = ["body shape", "model", "ours, learned start", "ours, engineered start", "paper (Table 2)"]
+    columns = ["body shape", "model", "ours, learned start", "ours, engineered start", "paper (Table 2)",
+               "previous release (mean, learned / engineered)"]
     rows = []
     for key, shape, kind in ROWS:
         label = {"c'": f"adaptive, models grow to {args.refine_to} samples",
                  "c+": f"(c') + {args.corrections} visual corrections"}.get(key, kind)
         rows.append([shape, f"({key}) {label}", stat(errors[("learned", key)]),
-                     stat(errors[("engineered", key)]) if key != "c+" else "-", PAPER.get(key, "-")])
-    print(f"  {columns[0]:10s} {columns[1]:44s} {columns[2]:>26s} {columns[3]:>26s} {columns[4]:>17s}")
+                     stat(errors[("engineered", key)]) if key != "c+" else "-", PAPER.get(key, "-"),
+                     PREVIOUS_CAMERA.get(key, "-") if camera else "-"])
+    print(f"  {columns[0]:10s} {columns[1]:44s} {columns[2]:>26s} {columns[3]:>26s} {columns[4]:>17s}  previous")
     for r in rows:
-        print(f"  {r[0]:10s} {r[1]:44s} {r[2]:>26s} {r[3]:>26s} {r[4]:>17s}")
+        print(f"  {r[0]:10s} {r[1]:44s} {r[2]:>26s} {r[3]:>26s} {r[4]:>17s}  {r[5]}")
     notes = [f"adaptive follows left out because the schema had no valid tree after 300 babbling steps: {unrecovered}",
              f"commanded steps steered with the last valid tree while a repair was under way: {stale}",
              f"{time.perf_counter() - t0:.0f} s in all"]
