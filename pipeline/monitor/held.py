@@ -87,8 +87,13 @@ class HeldModel:
         if self.learns is ModelKind.KINEMATIC:
             z = transform_from_vector(np.array(self.train_y))[None]
             warm = self.kinematic if self.kinematic is not None and bool(self.kinematic.usable[0]) else None
-            self.kinematic = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0],
-                                               sigma_r=self.noise[1], init=warm)
+            cold = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0], sigma_r=self.noise[1])
+            if warm is not None:  # the last fit is a start, not a verdict: from a few rows it may sit in a wrong basin
+                again = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0],
+                                          sigma_r=self.noise[1], init=warm)
+                if bool(again.usable[0]) and not (bool(cold.usable[0]) and cold.cost[0] <= again.cost[0]):
+                    cold = again
+            self.kinematic = cold
             return
         self.fit = gp.fit_batch(inputs, np.array(self.train_y)[None])
 
