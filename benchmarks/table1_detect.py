@@ -125,8 +125,10 @@ def fmt(values: list[float]) -> str:
     return f"{v.mean():.2f} +- {v.std():.2f}" + (f" ({missing} not recovered)" if missing else "")
 
 
-#: the previous release on rendered logs (issue 11): end-effector error after recovery 3.0 x the noise
-PREVIOUS_CAMERA = "3.0 x noise"
+#: the previous release on rendered logs (20 seeds): recovery after the first failure, end-effector error
+#: after recovery (issue 11: 3.0 x the noise)
+PREVIOUS_CAMERA = {"blocked-joint": ("26.75 +- 5.25", "28.4 +- 9.0 mm (3.0 x noise)"),
+                   "deformed-limb": ("37.90 +- 9.89", "30.7 +- 9.1 mm (2.8 x noise)")}
 
 
 def main() -> None:
@@ -190,9 +192,10 @@ def main() -> None:
               f"{p[4]:>17s}")
         table.append([scenario, "paper (Table 1)", p[0], "-", p[1], p[2], p[3], p[4]])
         if camera:
-            print(f"{scenario:14s} {'previous release':22s} {'-':>10s} {'-':>14s} {'-':>16s} {'-':>16s} {'-':>16s} "
-                  f"{PREVIOUS_CAMERA:>17s}")
-            table.append([scenario, "previous release (rendered)", "-", "-", "-", "-", "-", PREVIOUS_CAMERA])
+            first, ee = PREVIOUS_CAMERA[scenario]
+            print(f"{scenario:14s} {'previous release':22s} {'-':>10s} {'-':>14s} {first:>16s} {'-':>16s} {'-':>16s} "
+                  f"{ee:>17s}")
+            table.append([scenario, "previous release (rendered, 20 seeds)", "-", "-", first, "-", "-", ee])
     false: dict[str, int] = {}
     for job, res in zip(jobs, results):
         if job.scenario == "babble":

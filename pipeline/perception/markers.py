@@ -570,7 +570,7 @@ def refine_corners_on_edges(gray: np.ndarray, quads: np.ndarray, *, samples: int
         lines = np.cross(np.concatenate([p_start, ones], -1), np.concatenate([p_end, ones], -1))
         x = np.cross(np.roll(lines, 1, axis=1), lines)  # corner k is on sides k-1 and k
         out = x[..., :2] / x[..., 2:3]
-    bad = ~np.isfinite(out).all(-1)
+    bad = np.asarray(~np.isfinite(out).all(-1))
     bad |= np.linalg.norm(np.where(bad[..., None], 0.0, out - c), axis=-1) > max_shift_px
     out[bad] = c[bad]
     return out
