@@ -247,6 +247,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
         aim, start = target.copy(), command
         # the aim (and the command that reached it) with the smallest observed miss so far
         best_aim, best_start, best_miss = aim, start, np.inf
+        best_vec, gain = np.zeros(3), 1.0  # the best attempt's miss, and the share of it the next re-aim adds
         for attempt in range(settings.corrections + 1):
             schema = current()
             fresh = schema.valid
@@ -275,10 +276,11 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
             elif seen_pose is not None:
                 miss = target - seen_pose[:3, 3]
                 if float(np.linalg.norm(miss)) < best_miss:  # re-aim by the miss seen
-                    best_aim, best_start, best_miss = aim, command, float(np.linalg.norm(miss))
+                    best_aim, best_start, best_miss, best_vec, gain = aim, command, float(np.linalg.norm(miss)), miss, 1.0
                     aim, start = aim + miss, command
                 else:  # the last re-aim made it worse (out of reach, or IK took another branch): go back
-                    aim, start = best_aim, best_start
+                    gain /= 2  # from the best attempt, by half the step
+                    aim, start = best_aim + gain * best_vec, best_start
     writer.flush()
     return FollowSummary(path=writer.path, steps=step, adapt_steps=babbled, waypoints=len(traj.points),
                          events=events_out, errors_m=errors, converged=converged, stale_steps=stale)
