@@ -19,6 +19,9 @@ from pipeline.transforms import pose_errors, poses_from_tf
 from recorder.babble import ObserveMode
 from tests.helpers import record_log
 
+#: the whole module is slow (real logs recorded and replayed, clusters started): make test runs it, test-quick not
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[2]
 CHECK = ROOT / "tools" / "foxglove-check"
 ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18", "--no-report"]

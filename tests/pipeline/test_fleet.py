@@ -12,6 +12,9 @@ from pipeline.io.contracts import FLEET
 from pipeline.stages.engine import Engine, parse_scheduler
 from tests.helpers import record_log
 
+#: the whole module is slow (real logs recorded and replayed, clusters started): make test runs it, test-quick not
+pytestmark = pytest.mark.slow
+
 ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18", "--no-report"]
 
 

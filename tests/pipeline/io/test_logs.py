@@ -146,6 +146,7 @@ def test_damage_outside_the_chunks_is_found_by_the_data_section_crc(small_log: P
 
 
 # --- cut files ----------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_log_cut_at_any_byte_reads_up_to_its_last_complete_chunk(small_log: Path) -> None:
     """Was: a cut 5 bytes after a chunk end (or only the last byte dropped) gave struct.error."""
     data = small_log.read_bytes()

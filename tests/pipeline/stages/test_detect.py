@@ -104,6 +104,7 @@ def test_several_logs_in_parallel(blocked_log: Path, tmp_path: Path) -> None:
     assert "valid tree" in res.stderr  # the summary table over all logs
 
 
+@pytest.mark.slow
 def test_progress_bar_on_a_terminal(blocked_log: Path, tmp_path: Path) -> None:
     """On a TTY, detect shows the steps replayed and the events so far (run under a real pseudo-terminal)."""
     import os

@@ -32,6 +32,9 @@ from pipeline.stages.metrics import (
 from pipeline.stages.select import run_select
 from tests.helpers import record_log
 
+#: the whole module is slow (real logs recorded and replayed, clusters started): make test runs it, test-quick not
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
