@@ -29,6 +29,7 @@ from pipeline.io.benchmarks import write_benchmark
 from pipeline.monitor import MonitorParams
 from pipeline.stages.detect import run_detect
 from pipeline.stages.engine import add_engine_arguments, engine_from_arguments
+from recorder.arms import AUTO_FIDUCIALS, arm_label, is_urdf_arm, load_arm
 
 #: the previous release's figures (issue 11): sturm6 took 59 steps and kuka_iiwa 41 to repair a camera
 #: move on fast-mode logs at the paper's noise; one sturm6 seed reported a false body change
@@ -44,7 +45,6 @@ class Job:
 
 
 def run_job(job: Job) -> dict[str, Any]:
-    from recorder.arms import load_arm
     from recorder.babble import (
         PAPER_NOISE_DEG_PER_AXIS,
         PAPER_NOISE_MM_PER_AXIS,
@@ -58,8 +58,7 @@ def run_job(job: Job) -> dict[str, Any]:
     synthetic = job.mode == "synthetic"
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(tmp_dir)
-        urdf = job.arm.endswith(".urdf") or job.arm.startswith("pybullet_data:")
-        arm = load_arm(job.arm, fiducials="auto" if urdf else None, workdir=tmp)
+        arm = load_arm(job.arm, fiducials=AUTO_FIDUCIALS if is_urdf_arm(job.arm) else None, workdir=tmp)
         if synthetic:
             settings = RecordSettings(steps=job.steps, seed=job.seed, observe=ObserveMode.SYNTHETIC,
                                       noise_mm=PAPER_NOISE_MM_PER_AXIS, noise_deg=PAPER_NOISE_DEG_PER_AXIS,
@@ -80,11 +79,6 @@ def run_job(job: Job) -> dict[str, Any]:
                 out["camera_repair"] = None if row is None else row.recovery_time
                 out["camera_false"] = 0 if gt is None else gt.false_detections
     return out
-
-
-def arm_label(arm: str) -> str:
-    """A short name for a table row: a URDF arm by its file's stem."""
-    return Path(arm.split(":", 1)[-1]).stem.removesuffix("_robot") if arm.endswith(".urdf") else arm
 
 
 def main() -> None:

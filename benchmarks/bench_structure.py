@@ -33,7 +33,7 @@ from pipeline.learn.evaluate import structure_mismatches
 from pipeline.learn.schema import schema_from_candidates
 from pipeline.stages.engine import add_engine_arguments, engine_from_arguments
 from pipeline.stages.extract import extract
-from recorder.arms import load_arm
+from recorder.arms import AUTO_FIDUCIALS, arm_label, is_urdf_arm, load_arm
 from recorder.babble import (
     PAPER_NOISE_3D_DEG,
     PAPER_NOISE_3D_MM,
@@ -50,11 +50,6 @@ PAPER = "2-DOF arm: converges within the first 10 observations"
 #: the previous releases' exact fraction at N=100 steps, paper noise, synthetic mode (issue 11, then the
 #: release before this change)
 PREVIOUS = {"panda": "70-90 %, then 90 %", "xarm6": "70-90 %, then 85 %"}
-
-
-def arm_label(arm: str) -> str:
-    """A short name for a table row: a URDF arm by its file's stem."""
-    return Path(arm.split(":", 1)[-1]).stem.removesuffix("_robot") if arm.endswith(".urdf") else arm
 
 
 def exact_structure(ds, n: int, truth: dict, tmp: Path, theta_auto: bool) -> bool:  # type: ignore[no-untyped-def]
@@ -86,8 +81,7 @@ def run_seed(job: SeedJob) -> tuple[bool, int | None, float]:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
-        urdf = job.arm.endswith(".urdf") or job.arm.startswith("pybullet_data:")
-        arm = load_arm(job.arm, fiducials="auto" if urdf else None, workdir=tmp)  # a URDF arm: markers placed auto
+        arm = load_arm(job.arm, fiducials=AUTO_FIDUCIALS if is_urdf_arm(job.arm) else None, workdir=tmp)
         scen = load_scenario("babble", arm)
         log = tmp / f"{job.seed}.mcap"
         synthetic = job.mode == "synthetic"

@@ -99,6 +99,16 @@ def is_gripper_joint(joint: str, child_link: str) -> bool:
     return any(w in text for w in GRIPPER_WORDS)
 
 
+def is_urdf_arm(arm: str) -> bool:
+    """``--arm`` names a URDF (a path, or ``pybullet_data:REL``) rather than a built-in arm or a spec file."""
+    return arm.endswith(".urdf") or arm.startswith("pybullet_data:")
+
+
+def arm_label(arm: str) -> str:
+    """A short name for an ``--arm`` in tables: a URDF arm by its file's stem (``xarm6_robot.urdf``: xarm6)."""
+    return Path(arm.split(":", 1)[-1]).stem.removesuffix("_robot") if is_urdf_arm(arm) else arm
+
+
 def load_arm(arm: str, *, fiducials: str | None, workdir: Path, joints: tuple[str, ...] | None = None) -> ArmModel:
     """Resolve ``--arm`` (a built-in name, a spec file, or a URDF with ``--fiducials``: a placement
     file or ``auto``; ``pybullet_data:REL`` names a model shipped with PyBullet).
