@@ -1639,7 +1639,7 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
             else:
                 decided[j] = decide_joint_kind(options[JointKind.REVOLUTE], options[JointKind.PRISMATIC])
             singles[j] = options[decided[j]]
-            explained[j] = _explains(singles[j], 3.0)
+            explained[j] = explains(singles[j], 3.0)
         moves = _motion_statistics(a, z, base_weight, obj, tonly) > relevance
         moves[[j for j in range(n_joints) if j not in decided]] = False
     # a pair that one joint explains to within the noise is moved by that joint alone, unless another
@@ -2090,7 +2090,7 @@ def bic(fit: KinematicFit) -> np.ndarray:
     return count * np.log(np.maximum(6 * fit.n_rows, 1)) - 2.0 * fit.log_likelihood
 
 
-def _explains(fit: KinematicFit, within: float) -> np.ndarray:
+def explains(fit: KinematicFit, within: float) -> np.ndarray:
     """``(m,)``: usable models whose robust residual sigmas are below ``within`` times the given ones."""
     with np.errstate(invalid="ignore"):
         return fit.usable & (fit.residual_sigma_t < within * fit.sigma_t) & (fit.residual_sigma_r < within * fit.sigma_r)
@@ -2111,7 +2111,7 @@ def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within
         raise KinematicInputError(f"the fits hold {revolute.n_models} and {prismatic.n_models} models; "
                                   "fit the same pairs with both kinds")
 
-    alone = _explains(revolute, within) | _explains(prismatic, within)
+    alone = explains(revolute, within) | explains(prismatic, within)
     if not alone.any():
         return JointKind.REVOLUTE
     diff = float(np.sum((bic(revolute) - bic(prismatic))[alone]))

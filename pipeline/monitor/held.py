@@ -87,13 +87,17 @@ class HeldModel:
         if self.learns is ModelKind.KINEMATIC:
             z = transform_from_vector(np.array(self.train_y))[None]
             warm = self.kinematic if self.kinematic is not None and bool(self.kinematic.usable[0]) else None
-            cold = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0], sigma_r=self.noise[1])
-            if warm is not None:  # the last fit is a start, not a verdict: from a few rows it may sit in a wrong basin
-                again = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0],
-                                          sigma_r=self.noise[1], init=warm)
-                if bool(again.usable[0]) and not (bool(cold.usable[0]) and cold.cost[0] <= again.cost[0]):
-                    cold = again
-            self.kinematic = cold
+            fit = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0], sigma_r=self.noise[1],
+                                    init=warm)
+            if warm is not None and not kin.explains(fit, 3.0)[0]:
+                # the last fit is a start, not a verdict: from its first few rows it may have settled in a
+                # wrong basin; a warm fit that does not explain its rows to within the noise is fitted again
+                # from scratch, and the lower robust cost kept
+                cold = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0],
+                                         sigma_r=self.noise[1])
+                if bool(cold.usable[0]) and not (bool(fit.usable[0]) and fit.cost[0] <= cold.cost[0]):
+                    fit = cold
+            self.kinematic = fit
             return
         self.fit = gp.fit_batch(inputs, np.array(self.train_y)[None])
 
