@@ -31,9 +31,11 @@ from pipeline.stages.detect import run_detect
 from pipeline.stages.engine import add_engine_arguments, engine_from_arguments
 from recorder.arms import AUTO_FIDUCIALS, arm_label, is_urdf_arm, load_arm
 
-#: the previous release's figures (issue 11): sturm6 took 59 steps and kuka_iiwa 41 to repair a camera
-#: move on fast-mode logs at the paper's noise; one sturm6 seed reported a false body change
-PREVIOUS = {"camera repair steps": {"sturm6": 59, "kuka_iiwa": 41}}
+#: the previous release's figures: median steps to repair a camera move and how many of 20 seeds took
+#: at most 40 (fast mode, the paper's noise); before the joint models, sturm6 took 59 steps and kuka_iiwa
+#: 41, and one sturm6 seed reported a false body change
+PREVIOUS = {"camera repair steps": {"sturm2": "28 (19/20)", "sturm4": "28 (20/20)", "sturm6": "28.5 (20/20)",
+                                    "sturm7": "27 (20/20)", "kuka_iiwa": "32 (19/20)", "xarm6": "40 (12/20)"}}
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,10 @@ def main() -> None:
                 cols = ["-", "-", "-", "-", "-"]
             print(f"{label:10s} {mode:10s} {false:12d} {cols[0]:>16s} {cols[1]!s:>14s} {cols[2]!s:>5s} "
                   f"{cols[3]:>11s}  {cols[4]}")
+            slow = [(r["seed"], r["camera_repair"]) for r in mine if mode == "synthetic"
+                    and (r["camera_repair"] is None or r["camera_repair"] > 40)]
+            if slow:
+                print(f"  camera move not repaired within 40 steps (seed, steps; None: never): {slow}")
             where = [(r["seed"], r["false_alarm_steps"]) for r in mine if r["false_alarms"]]
             if where:
                 print(f"  false alarms (seed, steps): {where}")
@@ -133,13 +139,14 @@ def main() -> None:
                  "false alarms = detections on fault-free babble plus (fast mode) detections before the camera "
                  "moves; repair = steps from the move to a valid tree again; camera mode records only the "
                  "fault-free log")
-    notes.append("the previous release: sturm6 59 and kuka_iiwa 41 steps to repair a camera move; one sturm6 seed "
+    notes.append("previous release: median repair steps (seeds within 40 steps); the release before the joint "
+                 "models: sturm6 59 and kuka_iiwa 41 steps to repair a camera move; one sturm6 seed "
                  "reported a false body change 82 steps before the move")
     if args.json_path is not None:
         write_benchmark(args.json_path, name="faults", title="False alarms and camera-move repair",
                         script="benchmarks/bench_faults.py",
                         columns=["arm", "mode", "false alarms", "camera move detected", "repair steps (median)", "max",
-                                 "repaired within 40 steps", "previous release (steps)"],
+                                 "repaired within 40 steps", "previous release (median, within 40)"],
                         rows=rows, notes=notes,
                         figures={"false_alarms": sum(r[2] for r in rows)})
 

@@ -852,6 +852,9 @@ class HeldModelDoc(Part):
     learns: Literal["gp", "kinematic"] = "gp"
     joint_kinds: list[Literal["revolute", "prismatic"]] = Field(default_factory=list)
     noise: tuple[float, float] = (0.01, 0.02)
+    #: the end ("a" or "b") at which a candidate re-anchors the failing model it replaces (its arrays
+    #: under ``m<id>.prior.kin.``); None: it learns on its own
+    anchor: Literal["a", "b"] | None = None
 
 
 class RepairDoc(Part):

@@ -71,6 +71,7 @@ and `describe` gives a model in URDF joint form.
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections.abc import Mapping, Sequence
@@ -1624,6 +1625,9 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     decided: dict[int, JointKind] = {}
     moves = np.zeros((n_joints, m), dtype=bool)
     explained = np.zeros((n_joints, m), dtype=bool)
+    # which commands move each pair, from a linear test that needs no fit: a joint's kind is decided on
+    # the pairs it moves alone (a pair moved by two joints can be fitted as well by the wrong single kind)
+    first_order = _motion_statistics(a, z, base_weight, obj, tonly) > relevance
     if joints:
         model_of = np.tile(everyone, len(joints))
         single_cols = [(j,) for j in joints for _ in range(m)]
@@ -1637,10 +1641,12 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
             if j in given:
                 decided[j] = given[j]
             else:
-                decided[j] = decide_joint_kind(options[JointKind.REVOLUTE], options[JointKind.PRISMATIC])
+                only_j = first_order[j] & ~np.delete(first_order, j, axis=0).any(axis=0)
+                decided[j] = decide_joint_kind(options[JointKind.REVOLUTE], options[JointKind.PRISMATIC],
+                                               pairs=only_j)
             singles[j] = options[decided[j]]
             explained[j] = explains(singles[j], 3.0)
-        moves = _motion_statistics(a, z, base_weight, obj, tonly) > relevance
+        moves = first_order.copy()
         moves[[j for j in range(n_joints) if j not in decided]] = False
     # a pair that one joint explains to within the noise is moved by that joint alone, unless another
     # joint explains what that joint's model leaves (at a high noise "within the noise" is loose)
@@ -2090,13 +2096,72 @@ def bic(fit: KinematicFit) -> np.ndarray:
     return count * np.log(np.maximum(6 * fit.n_rows, 1)) - 2.0 * fit.log_likelihood
 
 
+def reanchor(fit: KinematicFit, X: Any, Z: Any, *, side: str, index: int = 0, iterations: int = 4) -> KinematicFit:
+    """Model ``index`` of ``fit`` moved rigidly at one end to explain new rows: ``side="a"`` gives
+    ``C · model(q)`` (frame ``a`` moved, e.g. a bumped camera), ``side="b"`` gives ``model(q) · C``.
+
+    The joints' geometry is kept; only the six parameters of ``C`` are fitted, so one row already
+    determines it (the full model needs ``ceil(n_params / 6) + 1``). ``C`` minimises the fit's
+    whitened residuals (translations over ``sigma_t``, rotation angles over ``sigma_r``, chordal
+    for small angles) in closed form: for ``side="a"`` a weighted absolute orientation (the SVD of
+    ``sum (t_p - mean)(t_o - mean)^T / sigma_t^2 + sum R_p R_o^T / (2 sigma_r^2)``), for ``side="b"``
+    the mean of ``R_p^T (t_o - t_p)`` and the chordal mean of ``R_p^T R_o``; reweighted
+    ``iterations`` times by the fit's robust loss. ``X (n, k)``, ``Z (n, 4, 4)`` observed
+    ``a_from_b``. Returns a one-model fit (its covariance, costs and counts are those of the model
+    it came from, its residual sigmas those on the new rows)."""
+    if side not in ("a", "b"):
+        raise KinematicInputError(f"side must be 'a' or 'b'; got {side!r}")
+    obs = np.asarray(Z, dtype=np.float64)
+    if obs.ndim != 3 or obs.shape[1:] != (4, 4) or obs.shape[0] < 1 or not np.all(np.isfinite(obs)):
+        raise KinematicInputError(f"Z must be (n >= 1, 4, 4) finite transforms a_from_b; got shape {obs.shape}")
+    one = _model_indices(fit, index)
+    if fit.position_only[one].any():
+        raise KinematicInputError("a model of positions only has no frame to re-anchor")
+    pred = predict(fit, X, models=one)[0]
+    if pred.shape[0] != obs.shape[0]:
+        raise KinematicInputError(f"X has {pred.shape[0]} rows and Z {obs.shape[0]}")
+    obj = _objective(fit.sigma_t, fit.sigma_r, fit.loss, fit.f_scale)
+    w = np.ones(obs.shape[0])
+    c = np.eye(4)
+    for _ in range(max(1, iterations)):
+        wn = w / w.sum()
+        if side == "a":
+            t_p, t_o = pred[:, :3, 3], obs[:, :3, 3]
+            mp, mo = wn @ t_p, wn @ t_o
+            m = np.einsum("n,ni,nj->ij", w, t_p - mp, t_o - mo) / obj.sigma_t**2
+            m += np.einsum("n,nij,nkj->ik", w, pred[:, :3, :3], obs[:, :3, :3]) / (2.0 * obj.sigma_r**2)
+            u, _, vt = np.linalg.svd(m)
+            rot = vt.T @ np.diag([1.0, 1.0, np.linalg.det(vt.T @ u.T)]) @ u.T
+            c = _homogeneous(rot, mo - rot @ mp)
+            moved = c @ pred
+        else:
+            rel = np.swapaxes(pred[:, :3, :3], 1, 2)
+            t_c = wn @ np.einsum("nij,nj->ni", rel, obs[:, :3, 3] - pred[:, :3, 3])
+            c = _homogeneous(project_to_rotation(np.einsum("n,nij->ij", wn, rel @ obs[:, :3, :3])), t_c)
+            moved = pred @ c
+        dist = np.linalg.norm(moved[:, :3, 3] - obs[:, :3, 3], axis=1)
+        angle = geodesic_angle(moved[:, :3, :3], obs[:, :3, :3])
+        _, w = obj.rho((dist / obj.sigma_t) ** 2 + (angle / obj.sigma_r) ** 2)
+        w = np.maximum(w, 1e-12)
+    home, frames = fit.home[one].copy(), fit.joint_frames[one].copy()
+    if side == "a":
+        home, frames = c @ home, c @ frames
+    else:
+        home = home @ c
+    used = np.ones((1, obs.shape[0]), dtype=bool)
+    return dataclasses.replace(
+        select(fit, one), home=home, joint_frames=frames,
+        residual_sigma_t=_robust_sigma(dist[None], used), residual_sigma_r=_robust_sigma(angle[None], used))
+
+
 def explains(fit: KinematicFit, within: float) -> np.ndarray:
     """``(m,)``: usable models whose robust residual sigmas are below ``within`` times the given ones."""
     with np.errstate(invalid="ignore"):
         return fit.usable & (fit.residual_sigma_t < within * fit.sigma_t) & (fit.residual_sigma_r < within * fit.sigma_r)
 
 
-def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within: float = 3.0) -> JointKind:
+def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within: float = 3.0,
+                      pairs: Any = None) -> JointKind:
     """The kind of one action's joint for every pair, from its single-action fits of the same
     models as revolute and as prismatic: revolute iff its summed `bic` is the lower one over the
     pairs that one of the kinds explains to within the noise (robust residual sigmas below
@@ -2104,7 +2169,10 @@ def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within
     too say little about the kind (both fit badly). Without such a pair the joint is revolute: most
     joints are, and a joint always seen together with others (a positioner's first axis behind a
     full turn of its second) fits a single revolute and a single prismatic model equally badly, so
-    their costs do not decide (a prismatic joint shows itself on a pair that it moves alone)."""
+    their costs do not decide (a prismatic joint shows itself on a pair that it moves alone).
+    ``pairs``: optional ``(m,)`` bool, the pairs that may decide (`fit_subsets` passes those that a
+    first-order test says this joint moves and no other does: at a high noise a pair moved by two
+    joints can fall within three sigmas of the wrong single kind, and swing the sum)."""
     if revolute.kinds != (JointKind.REVOLUTE,) or prismatic.kinds != (JointKind.PRISMATIC,):
         raise KinematicInputError("decide_joint_kind needs a single-revolute and a single-prismatic fit")
     if revolute.n_models != prismatic.n_models:
@@ -2112,6 +2180,8 @@ def decide_joint_kind(revolute: KinematicFit, prismatic: KinematicFit, *, within
                                   "fit the same pairs with both kinds")
 
     alone = explains(revolute, within) | explains(prismatic, within)
+    if pairs is not None:
+        alone = alone & np.broadcast_to(np.asarray(pairs, dtype=bool), alone.shape)
     if not alone.any():
         return JointKind.REVOLUTE
     diff = float(np.sum((bic(revolute) - bic(prismatic))[alone]))

@@ -341,7 +341,7 @@ class Monitor:
 
     def _train(self, m: HeldModel, step: int, x: np.ndarray, a_from_b: np.ndarray) -> None:
         m.add_sample(step, x, a_from_b)
-        if len(m.train_steps) >= 2:
+        if len(m.train_steps) >= m.min_rows:
             m.refit()
         if len(m.train_steps) >= self.params.d_train:
             m.training = False
@@ -421,10 +421,15 @@ class Monitor:
             assert rep.candidate is not None
             cand = self._models[rep.candidate]
             verdict = self._judge.window_verdict(cand)
-            if verdict is True and rule:
+            # a candidate still learning is judged, like a recalled model, on its latest errors: the
+            # ones before were made from its first few samples, by a model it no longer is
+            converged = cand.training and self._judge.recent_verdict(cand)
+            if (verdict is True or converged) and rule:
                 old = self._edge_ref_of(failing)
                 del self._repairs[failing]
                 cand.in_history = True
+                if verdict is not True:
+                    cand.window = deque(list(cand.window)[-p.recall_window:], maxlen=p.d_test)
                 self._swap(failing, cand)
                 self._log.add_replacement(old, Replacement(old.label, ReplacementSource.NEW,
                                                            self._edge_ref_of(cand.id), step, rep.tried), changed)
@@ -438,6 +443,16 @@ class Monitor:
         m = self._new_model(rep.a, rep.b, rep.next_subset(), "new", step)
         m.training = True
         rep.candidate = m.id
+        # an edge at the camera re-fitted with its own actions: the arm is what it was, the camera moved,
+        # so the failing joint model moved rigidly at the camera's end is the start
+        failing = self._models.get(rep.failing)
+        learned = None if failing is None else (
+            failing.corrected.kinematic if failing.corrected is not None else failing.kinematic)
+        if (failing is not None and learned is not None and m.learns is ModelKind.KINEMATIC
+                and m.actions == failing.actions and CAMERA in (m.a, m.b) and (m.a, m.b) == (failing.a, failing.b)
+                and learned.kinds == tuple(kin.JointKind(k) for k in m.joint_kinds)
+                and bool(learned.usable[0]) and not learned.position_only[0]):
+            m.prior, m.anchor = learned, "a" if m.a == CAMERA else "b"
 
     def _drop_repair(self, failing: int) -> None:
         rep = self._repairs.pop(failing)

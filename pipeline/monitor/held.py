@@ -5,6 +5,7 @@ out-of-sample errors; while it trains it refits on every new sample.
 """
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -43,6 +44,11 @@ class HeldModel:
     train_steps: list[int] = field(default_factory=list)
     train_x: list[np.ndarray] = field(default_factory=list)
     train_y: list[np.ndarray] = field(default_factory=list)
+    #: a candidate replacing a kinematic edge whose frame ``anchor`` ("a" or "b") moved (a bumped
+    #: camera): the failing model, re-anchored by a rigid transform at that end until the candidate has
+    #: rows enough for its own fit, and then its start (`kin.reanchor`)
+    prior: kin.KinematicFit | None = None
+    anchor: str | None = None
 
     @property
     def kind(self) -> ModelKind:
@@ -80,12 +86,22 @@ class HeldModel:
         self.train_y.append(vector_from_transform(a_from_b))
         self.interval = (self.train_steps[0], step)
 
+    @property
+    def min_rows(self) -> int:
+        """Training rows before `refit` fits: one for a re-anchored prior (six parameters), else two."""
+        return 1 if self.prior is not None else 2
+
     def refit(self) -> None:
         """Fit the model again on every training sample (a GP, or a kinematic model warm-started from
-        its last fit)."""
+        its last fit). A candidate with a `prior` is that model re-anchored while its rows are fewer than
+        twice what its own fit needs (``ceil(n_params / 6) + 1``); its own fit then starts from it."""
         inputs = np.array(self.train_x).reshape(len(self.train_x), len(self.actions))
         if self.learns is ModelKind.KINEMATIC:
             z = transform_from_vector(np.array(self.train_y))[None]
+            if self.prior is not None and self.anchor is not None and \
+                    len(self.train_x) < 2 * (math.ceil(kin.n_params(self.joint_kinds) / 6) + 1):
+                self.kinematic = kin.reanchor(self.prior, inputs, z[0], side=self.anchor)
+                return
             warm = self.kinematic if self.kinematic is not None and bool(self.kinematic.usable[0]) else None
             fit = kin.fit_kinematic(inputs, z, kinds=self.joint_kinds, sigma_t=self.noise[0], sigma_r=self.noise[1],
                                     init=warm)

@@ -47,6 +47,8 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
                 arrays[f"{key}.cor.{name}"] = np.asarray(getattr(g, name))
             arrays[f"{key}.cor.grid_length_scales"] = np.array(g.grid.length_scales)
             arrays[f"{key}.cor.grid_noise_ratios"] = np.array(g.grid.noise_ratios)
+        if m.prior is not None:
+            arrays.update({f"{key}.prior.kin.{k}": v for k, v in kin.to_arrays(m.prior).items()})
         if m.analytic is not None:
             arrays[f"{key}.fixed"] = np.array(m.analytic.fixed)
             arrays[f"{key}.axes"] = np.array(m.analytic.axes).reshape(len(m.analytic.axes), 3)
@@ -63,7 +65,8 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
             window=[(int(s), float(t), float(r)) for s, t, r in m.window],
             has_kinematic=m.kinematic is not None, has_corrected=m.corrected is not None,
             learns="kinematic" if m.learns is ModelKind.KINEMATIC else "gp",
-            joint_kinds=list(m.joint_kinds), noise=(float(m.noise[0]), float(m.noise[1]))))  # type: ignore[arg-type]
+            joint_kinds=list(m.joint_kinds), noise=(float(m.noise[0]), float(m.noise[1])),  # type: ignore[arg-type]
+            anchor=m.anchor if m.prior is not None else None))  # type: ignore[arg-type]
     if mon._buffer:
         arrays["buffer.steps"] = np.array([s for s, _, _ in mon._buffer], dtype=np.int64)
         arrays["buffer.actions"] = np.array([x for _, x, _ in mon._buffer])
@@ -136,6 +139,10 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
                       interval=md.interval, kinematic=kinematic, corrected=corrected,
                       learns=ModelKind.KINEMATIC if md.learns == "kinematic" else ModelKind.GP,
                       joint_kinds=tuple(md.joint_kinds), noise=(float(md.noise[0]), float(md.noise[1])))
+        if md.anchor is not None:
+            m.prior = kin.from_arrays({k[len(key) + 11:]: v for k, v in arrays.items()
+                                       if k.startswith(f"{key}.prior.kin.")})
+            m.anchor = md.anchor
         if f"{key}.train_steps" in arrays:
             m.train_steps = [int(s) for s in arrays[f"{key}.train_steps"]]
             m.train_x = list(arrays[f"{key}.train_x"])

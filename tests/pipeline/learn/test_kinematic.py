@@ -11,7 +11,7 @@ from pipeline.learn.gp import GPGrid
 from pipeline.learn.kinematic import JointKind, KinematicInputError
 from pipeline.transforms import geodesic_angle
 
-from .chains import add_noise, axis_angle_error, line_distance, random_chain
+from .chains import add_noise, axis_angle_error, line_distance, random_chain, random_transform
 
 SIGMA_T = 0.001  # m, per axis
 SIGMA_R = 0.002  # rad, per axis
@@ -254,6 +254,34 @@ def test_a_warm_start_converges_at_once_on_one_more_sample() -> None:
     warm = K.fit_kinematic(q, z, kinds=("revolute",), sigma_t=SIGMA_T, sigma_r=SIGMA_R, init=first)
     assert warm.usable[0] and warm.iterations[0] <= 2
     np.testing.assert_allclose(K.predict(warm, q), K.predict(cold, q), atol=1e-4)
+
+
+@pytest.mark.parametrize("side", ["a", "b"])
+def test_a_model_moved_rigidly_at_one_end_is_re_anchored_from_a_few_rows(side: str) -> None:
+    rng = np.random.default_rng(5)
+    chain = random_chain(rng, ("revolute", "revolute"))
+    q = rng.uniform(-1.5, 1.5, (60, 2))
+    fit = K.fit_kinematic(q, add_noise(chain(q), rng, SIGMA_T, SIGMA_R)[None], kinds=("revolute", "revolute"),
+                          sigma_t=SIGMA_T, sigma_r=SIGMA_R)
+    moved = random_transform(rng, reach=0.2)
+
+    def truth(x: np.ndarray) -> np.ndarray:
+        return moved @ chain(x) if side == "a" else chain(x) @ moved
+
+    q_new, q_test = rng.uniform(-1.5, 1.5, (3, 2)), rng.uniform(-1.5, 1.5, (40, 2))
+    z_new = add_noise(truth(q_new), rng, SIGMA_T, SIGMA_R)
+    # one gross outlier among the new rows must not move the anchor
+    z_new = np.concatenate([z_new, (truth(q_new[:1]) @ random_transform(rng, reach=0.5))])
+    re = K.reanchor(fit, np.vstack([q_new, q_new[:1]]), z_new, side=side)
+    pred, want = K.predict(re, q_test)[0], truth(q_test)
+    assert np.max(np.linalg.norm(pred[:, :3, 3] - want[:, :3, 3], axis=1)) < 10 * SIGMA_T
+    assert np.max(geodesic_angle(pred[:, :3, :3], want[:, :3, :3])) < 10 * SIGMA_R
+    old = K.predict(fit, q_test)[0]
+    assert np.median(np.linalg.norm(old[:, :3, 3] - want[:, :3, 3], axis=1)) > 100 * SIGMA_T
+    with pytest.raises(KinematicInputError, match="side must be"):
+        K.reanchor(fit, q_new, z_new[:3], side="c")
+    with pytest.raises(KinematicInputError, match="rows"):
+        K.reanchor(fit, q_new, z_new, side=side)
 
 
 def test_weights_and_masks_ignore_what_they_exclude() -> None:

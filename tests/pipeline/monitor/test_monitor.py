@@ -307,3 +307,42 @@ def test_refining_grows_a_new_model_beyond_d_train_and_only_when_asked(blocked: 
     assert load_monitor(tmp_path / "state").params.refine_to == 60
     with pytest.raises(ConfigError, match="refine_to"):
         MonitorParams(refine_to=10)
+
+
+def test_a_camera_move_on_an_arm_nobody_tuned_for_is_repaired_within_40_steps(tmp_path: Path) -> None:
+    # the xArm6 at the paper's noise, learned from scratch with the default parameters: this seed's
+    # camera -> link2 chain on [joint1, joint2] was never learned again from its own samples (the
+    # fits from a few noisy rows of two +-2 pi joints settled in wrong basins); re-anchoring the
+    # failing chain at the camera's end needs one row per step
+    from recorder.arms import AUTO_FIDUCIALS, load_arm
+    from recorder.babble import (
+        PAPER_NOISE_DEG_PER_AXIS,
+        PAPER_NOISE_MM_PER_AXIS,
+        ObserveMode,
+        RecordSettings,
+        record,
+    )
+    from recorder.scenarios import load_scenario
+
+    arm = load_arm("pybullet_data:xarm/xarm6_robot.urdf", fiducials=AUTO_FIDUCIALS, workdir=tmp_path)
+    path = tmp_path / "camera-moved.mcap"
+    record(arm, load_scenario("camera-moved", arm),
+           RecordSettings(steps=260, seed=9, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_MM_PER_AXIS,
+                          noise_deg=PAPER_NOISE_DEG_PER_AXIS, dropout=0.1, teleport=True), path)
+    result = extract(path)
+    steps = list(dataset_steps(dataset_from_tables(result.observations, result.actions, result.summary.parts)))
+    monitor = Monitor()
+    statuses = _replay(monitor, steps)
+    assert [e.kind for e in monitor.events] == [EventKind.CAMERA_MOVED]
+    event = monitor.events[0]
+    assert event.recovered_step is not None and event.recovered_step - 200 <= 40
+    assert [r.edge.actions for r in event.replacements] == [m.actions for m in event.mismatching]
+    # saved while the re-anchored candidate trains, the monitor goes on as if it had not stopped
+    cut = next(k for k, s in enumerate(statuses) if s.n_training and steps[k][0] > 200)
+    first = Monitor()
+    _replay(first, steps[:cut + 1])
+    assert any(m.prior is not None for m in first._models.values())
+    save_monitor(first, tmp_path / "state")
+    restored = load_monitor(tmp_path / "state")
+    assert [repr(s) for s in _replay(restored, steps[cut + 1:])] == [repr(s) for s in statuses[cut + 1:]]
+    assert restored.events == monitor.events
