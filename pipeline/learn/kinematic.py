@@ -1568,7 +1568,8 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
 
     - each joint has one kind for every pair: its single-action models are fitted as revolute and
       as prismatic (all pairs and joints in one batch per kind) and `decide_joint_kind` picks the
-      lower summed BIC, unless ``kinds`` gives it;
+      lower summed BIC over the pairs that joint moves alone by the first-order test below, unless
+      ``kinds`` gives it;
     - a model of two or more actions is fitted only for pairs that all its joints move (``moves``). A pair
       that a single-joint model explains to within the noise (robust residual sigmas below three
       times the given ones) is moved by that joint alone, unless another joint's first-order effect

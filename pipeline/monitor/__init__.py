@@ -44,7 +44,9 @@ Semantics, in the order `update` applies them:
   action subsets of the excited joints up to ``max_complexity``, ordered by Jaccard proximity to
   the failing edge, then lower complexity (then joints commanded next to the failing edge's
   first). A candidate is trained only on samples recorded after it was instantiated; it joins the
-  tree (and the history) once it has ``min_test`` out-of-sample errors with a valid mean; with a
+  tree (and the history) once it has ``min_test`` out-of-sample errors with a valid mean, or, while
+  it is still training, once its latest ``recall_window`` errors have a valid mean (its window then
+  keeps only those: the errors before were made from its first few samples); with a
   full window (``d_test`` errors) and an invalid mean it is dropped and the next one instantiated,
   unless it is still learning and the mean of its latest ``recall_window`` errors is valid (its
   early errors, made from two or three training samples, must not condemn a model that converges).
@@ -56,7 +58,10 @@ Semantics, in the order `update` applies them:
 - **Camera moved.** When every current edge at ``camera_optical`` fails at once while every edge not
   touching the camera stays valid, the event's kind is ``camera-moved`` (else ``body-change``); the
   repair above then re-anchors the camera: only the camera's edges are replaced, first by a re-fit
-  with the same action set (rigid for a rigid edge), and the arm's edges are kept. (A camera with a
+  with the same action set (rigid for a rigid edge), and the arm's edges are kept. A re-fit of a
+  joint model at the camera starts as the failing model moved rigidly at the camera's end
+  (`pipeline.learn.kinematic.reanchor`, from one sample on) and fits on its own once it has twice
+  the rows its kind needs. (A camera with a
   single edge to a part moved by a joint cannot be told from a fault of that joint; the rule says
   camera-moved.)
 

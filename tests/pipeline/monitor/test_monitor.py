@@ -309,11 +309,14 @@ def test_refining_grows_a_new_model_beyond_d_train_and_only_when_asked(blocked: 
         MonitorParams(refine_to=10)
 
 
-def test_a_camera_move_on_an_arm_nobody_tuned_for_is_repaired_within_40_steps(tmp_path: Path) -> None:
-    # the xArm6 at the paper's noise, learned from scratch with the default parameters: this seed's
-    # camera -> link2 chain on [joint1, joint2] was never learned again from its own samples (the
-    # fits from a few noisy rows of two +-2 pi joints settled in wrong basins); re-anchoring the
-    # failing chain at the camera's end needs one row per step
+@pytest.mark.parametrize(("arm_name", "seed"), [("pybullet_data:xarm/xarm6_robot.urdf", 9), ("sturm2", 11)])
+def test_a_camera_move_is_repaired_within_40_steps(arm_name: str, seed: int, tmp_path: Path) -> None:
+    # at the paper's noise, learned from scratch with the default parameters (bench_faults' protocol).
+    # xArm6 seed 9: the camera -> link2 chain on [joint1, joint2] was never learned again from its own
+    # samples (fits from a few noisy rows of two +-2 pi joints settled in wrong basins); re-anchoring
+    # the failing chain at the camera's end needs one row per step. sturm2 seed 11 took 98 steps: its
+    # shoulder was learned as a prismatic joint, because pairs moved by both joints fell within three
+    # sigmas of a prismatic fit; a joint's kind is now decided on the pairs it moves alone
     from recorder.arms import AUTO_FIDUCIALS, load_arm
     from recorder.babble import (
         PAPER_NOISE_DEG_PER_AXIS,
@@ -324,15 +327,16 @@ def test_a_camera_move_on_an_arm_nobody_tuned_for_is_repaired_within_40_steps(tm
     )
     from recorder.scenarios import load_scenario
 
-    arm = load_arm("pybullet_data:xarm/xarm6_robot.urdf", fiducials=AUTO_FIDUCIALS, workdir=tmp_path)
+    arm = load_arm(arm_name, fiducials=AUTO_FIDUCIALS if ":" in arm_name else None, workdir=tmp_path)
     path = tmp_path / "camera-moved.mcap"
     record(arm, load_scenario("camera-moved", arm),
-           RecordSettings(steps=260, seed=9, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_MM_PER_AXIS,
+           RecordSettings(steps=260, seed=seed, observe=ObserveMode.SYNTHETIC, noise_mm=PAPER_NOISE_MM_PER_AXIS,
                           noise_deg=PAPER_NOISE_DEG_PER_AXIS, dropout=0.1, teleport=True), path)
     result = extract(path)
     steps = list(dataset_steps(dataset_from_tables(result.observations, result.actions, result.summary.parts)))
     monitor = Monitor()
     statuses = _replay(monitor, steps)
+    assert set(monitor._joint_kinds.values()) == {"revolute"}
     assert [e.kind for e in monitor.events] == [EventKind.CAMERA_MOVED]
     event = monitor.events[0]
     assert event.recovered_step is not None and event.recovered_step - 200 <= 40
