@@ -19,10 +19,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import os
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -30,7 +32,9 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, Kernel, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as Constant
+from threadpoolctl import threadpool_limits
 
+from pipeline.io.benchmarks import write_benchmark
 from pipeline.learn.candidates import FitParams, fit_candidates
 from pipeline.learn.dataset import Dataset
 from pipeline.learn.gp import (
@@ -239,6 +243,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="threads of the batched path (default 1)")
     parser.add_argument("--repeat", type=int, default=3, help="batched runs; the best time is reported")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", dest="json_path", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args()
 
     rng = np.random.default_rng(args.seed)
@@ -254,6 +259,9 @@ def main() -> None:
           "of pair rows")
     print(f"grid: {len(grid.length_scales)} length scales x {len(grid.noise_ratios)} noise ratios; "
           f"valid: translation < {theta_t:g} m and rotation < {theta_r:g} rad")
+    load = os.getloadavg()[0]
+    print(f"both paths on one BLAS thread (batched --threads {args.threads}); load average {load:.2f} on "
+          f"{os.cpu_count()} cores")
 
     run_batched(cands, grid, args.threads)  # warm-up (imports, first-call allocations)
     batched = min((run_batched(cands, grid, args.threads) for _ in range(max(1, args.repeat))),
@@ -287,13 +295,17 @@ def main() -> None:
         c, lam = batched.amplitude[model], batched.noise_ratio[model]
         return Constant(c, "fixed") * RBF(batched.length_scale[model], "fixed") + WhiteKernel(c * lam, "fixed"), False
 
-    naive_errors, naive_s = run_naive(cands, models, optimised)
+    # the naive loop on one BLAS thread, as the batched path runs by default: with two threads on a
+    # busy machine its small factorisations slow down about tenfold (and the ratio with them)
+    with threadpool_limits(limits=1):
+        naive_errors, naive_s = run_naive(cands, models, optimised)
     naive_total = naive_s * total / models.size
     print(f"(a) naive scikit-learn loop, each model optimises its own hyperparameters: {naive_s:.1f} s on "
           f"{models.size} models; whole set {naive_total:.1f} s ({label})")
     print(f"    time ratio naive / batched: {naive_total / batched.seconds:.0f}x ({label})")
 
-    fixed_errors, fixed_s = run_naive(cands, models, fixed)
+    with threadpool_limits(limits=1):
+        fixed_errors, fixed_s = run_naive(cands, models, fixed)
     ours = _take(batched.errors, models)
     diff = max(float(np.nanmax(np.abs(getattr(fixed_errors, f) - getattr(ours, f))))
                for f in ("translation", "rotation", "eq6"))
@@ -327,6 +339,26 @@ def main() -> None:
     print(f"    held-out Eq. 6 error, batched vs naive: median relative difference {100 * np.nanmedian(np.abs(rel)):.2f} %,"
           f" 90th percentile {100 * np.nanpercentile(np.abs(rel), 90):.2f} %, mean ratio "
           f"{np.nanmean(ours.eq6[gp]) / np.nanmean(naive_errors.eq6[gp]):.3f}")
+    if args.json_path is not None:
+        same = f"{100 * np.mean(valid_ours == valid_naive):.1f} %"
+        write_benchmark(
+            args.json_path, name="gp", title=f"Speed of fitting: {total} candidates of a 7-DOF arm, {args.samples} "
+            f"training samples, {100 * args.missing:g} % missing per part", script="benchmarks/bench_gp.py",
+            columns=["path", "seconds", "naive / this", "target", "previous release"],
+            rows=[["naive scikit-learn loop, each GP optimises its own hyperparameters", round(naive_total, 1),
+                   "1x", "-", "193.6 s (first release)"],
+                  ["(b) batched GPs, hyperparameters from the grid", round(batched.seconds, 3),
+                   f"{naive_total / batched.seconds:.0f}x", ">= 100x", "140x (first release)"],
+                  ["(b) the same with no missing rows", round(complete_s, 3), f"{naive_total / complete_s:.0f}x", "-",
+                   "-"],
+                  [f"(c) fit_candidates, every kind ({', '.join(f'{v} {k}' for k, v in sorted(kinds.items()))})",
+                   round(min(product), 3), f"{naive_total / min(product):.0f}x", ">= 100x", "-"]],
+            notes=[f"naive loop {label}; both paths on one BLAS thread; load average {load:.2f} on "
+                   f"{os.cpu_count()} cores",
+                   f"agreement: held-out errors at equal fixed hyperparameters within {diff:.1e}; same validity "
+                   f"verdict as the naive loop for {same} of {gp.sum()} GP candidates"],
+            figures={"ratio_batched": round(naive_total / batched.seconds, 1),
+                     "ratio_every_kind": round(naive_total / min(product), 1)})
 
 
 def _complete(y: np.ndarray, mask: np.ndarray) -> np.ndarray:
