@@ -51,6 +51,12 @@ from recorder.scenarios import load_scenario
 SAMPLES = (4, 5, 7, 10, 15, 20, 30, 50, 100)
 N_TEST = 15
 
+#: prediction / observation noise of the releases before: Gaussian processes only (10 seeds), and where
+#: measured, the one before this with joint models (3 seeds)
+PREVIOUS = {4: "4.54 (GP only)", 5: "3.45 (GP only)", 7: "3.03 (GP only)", 10: "1.88 (GP only); 0.95",
+            15: "1.56 (GP only)", 20: "1.32 (GP only)", 30: "1.13 (GP only)", 50: "0.84 (GP only)",
+            100: "0.54 (GP only)"}
+
 
 def schema_from(ds, params: FitParams, train: np.ndarray, test: np.ndarray) -> BodySchema:  # type: ignore[no-untyped-def]
     """What `pipeline fit` and `pipeline select` make of the training steps (refined, with joint models)."""
@@ -110,14 +116,15 @@ def main() -> None:
     print(f"Fig. 15: sturm2, fast mode, {PAPER_NOISE_3D_MM:.0f} mm RMS position noise (the paper's), "
           f"{per_axis_deg:.2f} deg per axis rotation noise, {args.seeds} seeds, {N_TEST} test steps each")
     print(f"  observation noise (mean end-effector localisation error): {obs_noise * 1e3:.1f} mm   [paper: 44 mm]")
-    print("  N samples | schema found | mean prediction error (mm) | vs noise | mean control error (mm) | vs noise")
+    print("  N samples | schema found | mean prediction error (mm) | vs noise | mean control error (mm) | vs noise "
+          "| previous (vs noise)")
     rows = []
     for n in SAMPLES:
         e = float(np.mean(errors[n])) if errors[n] else float("nan")
         c = float(np.mean(control[n])) if control[n] else float("nan")
         rows.append((n, found[n] / args.seeds, e * 1e3, e / obs_noise, c * 1e3, c / obs_noise))
         print(f"  {n:9d} | {found[n] / args.seeds:11.0%} | {e * 1e3:26.1f} | {e / obs_noise:8.2f} | {c * 1e3:23.1f} | "
-              f"{c / obs_noise:6.2f}")
+              f"{c / obs_noise:8.2f} | {PREVIOUS.get(n, '-')}")
     print("  paper: prediction below the observation noise after about 7-15 samples, converged within about 10; "
           "control error about the perception noise (~50 mm), slightly above the prediction error")
     if args.out:
@@ -133,8 +140,9 @@ def main() -> None:
             args.json, name="fig15", title=f"Fig. 15: sturm2, fast mode at the paper's noise, {args.seeds} seeds",
             script="benchmarks/fig15_prediction.py",
             columns=["N samples", "schema found", "prediction error (mm)", "prediction / noise",
-                     "control error (mm)", "control / noise"],
-            rows=[[str(r[0]), f"{r[1]:.0%}", f"{r[2]:.1f}", f"{r[3]:.2f}", f"{r[4]:.1f}", f"{r[5]:.2f}"] for r in rows],
+                     "control error (mm)", "control / noise", "previous releases (prediction / noise)"],
+            rows=[[str(r[0]), f"{r[1]:.0%}", f"{r[2]:.1f}", f"{r[3]:.2f}", f"{r[4]:.1f}", f"{r[5]:.2f}",
+                   PREVIOUS.get(int(r[0]), "-")] for r in rows],
             notes=[f"observation noise (mean end-effector localisation error): {obs_noise * 1e3:.1f} mm; paper 44 mm",
                    "paper: prediction below the observation noise after about 7-15 samples; control error about "
                    "the perception noise (~50 mm)"],
