@@ -6,7 +6,10 @@ parameters): `--steps` steps of fault-free babbling, where any detection is a fa
 built-in `camera-moved` scenario, where the figure is the number of steps from the move to a
 valid tree again (the recovery time of the matched event; the issue's target is 40 steps).
 In camera mode (rendered frames through marker detection) only the fault-free log is recorded:
-there the figure is the false alarms.
+there the figure is the false alarms, with the parameters the DVC pipeline's `detect` uses on
+rendered frames and the docs give for camera logs (`--theta auto --trim 0.2`: the paper's 150 mm and
+45 degrees belong to its 44 mm noise, and on millimetre-accurate poses they let a rigid model pass
+for a joint, which fails once the babbling moves that joint further).
 
     python benchmarks/bench_faults.py [--seeds 20] [--arms sturm2,sturm4,sturm6,sturm7,kuka_iiwa]
                                       (also URDF arms, e.g. pybullet_data:xarm/xarm6_robot.urdf, with
@@ -70,7 +73,8 @@ def run_job(job: Job) -> dict[str, Any]:
         for scenario in ("babble", "camera-moved") if synthetic else ("babble",):
             log = tmp / f"{scenario}.mcap"
             record(arm, load_scenario(scenario, arm), settings, log)
-            s = run_detect(log, tmp / f"run-{scenario}", MonitorParams(), cache_root=tmp / "cache")
+            params = MonitorParams() if synthetic else MonitorParams(theta_auto=True, trim=0.2)
+            s = run_detect(log, tmp / f"run-{scenario}", params, cache_root=tmp / "cache")
             if scenario == "babble":
                 out["false_alarms"] = s.n_events
                 out["false_alarm_steps"] = [e.detected_step for e in s.events]

@@ -2,6 +2,8 @@
 
     python benchmarks/bench_perception.py                 # records a 200-step sturm6 log first (~30 s)
     python benchmarks/bench_perception.py --log run.mcap  # or takes a rendered log
+    python benchmarks/bench_perception.py --supersample 1,2,3 [--json docs/results/perception.json]
+        # ours on logs rendered with the camera supersampled 1x, 2x, 3x (`recorder record --supersample`)
 
 For every method it runs PNG decoding + marker detection + part poses over all frames on one core
 and prints frames/s, the fraction of frames in which each part was posed, translation and rotation
@@ -26,6 +28,7 @@ from threadpoolctl import threadpool_limits
 
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
+from pipeline.io.benchmarks import write_benchmark
 from pipeline.perception.images import decode_gray
 from pipeline.perception.markers import (
     CornerRefinement,
@@ -135,15 +138,51 @@ def run(name: str, method: Method, layout: FiducialLayout, frames: list[Frame], 
                   np.array(t_err), np.array(r_err), np.array(z_err), np.array(methods))
 
 
-def record_default(path: Path, arm: str, steps: int, seed: int) -> None:
+def record_default(path: Path, arm: str, steps: int, seed: int, supersample: int = 1) -> None:
     from recorder.arms import load_arm
     from recorder.babble import ObserveMode, RecordSettings, record
     from recorder.scenarios import load_scenario
 
     with tempfile.TemporaryDirectory() as tmp:
         model = load_arm(arm, fiducials=None, workdir=Path(tmp))
+        model = dataclasses.replace(model, camera=dataclasses.replace(model.camera, supersample=supersample))
         record(model, load_scenario("babble", model), RecordSettings(steps=steps, seed=seed, observe=ObserveMode.CAMERA),
                path)
+
+
+def sweep_supersampling(args: argparse.Namespace) -> None:
+    """Ours on the same babbling rendered with the camera supersampled by each factor."""
+    factors = [int(f) for f in args.supersample.split(",")]
+    rows, figures = [], {}
+    print(f"{args.arm}, {args.steps} steps (seed {args.seed}), ours (edges + cluster PnP), by camera supersampling")
+    print(f"{'supersample':>11s} {'record s':>9s} {'posed':>6s} {'t med':>6s} {'t p95':>6s} {'r med':>6s} {'r p95':>6s}")
+    for s in factors:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "bench.mcap"
+            start = time.perf_counter()
+            record_default(path, args.arm, args.steps, args.seed, s)
+            seconds = time.perf_counter() - start
+            layout, frames = load_frames(path)
+            r = run("ours", params_method(PerceptionParams()), layout, frames, 1)
+        posed = float(np.mean(list(r.rate.values())))
+        t_med, t_p95 = float(np.median(r.t_err_mm)), float(np.percentile(r.t_err_mm, 95))
+        r_med, r_p95 = float(np.median(r.r_err_deg)), float(np.percentile(r.r_err_deg, 95))
+        print(f"{s:11d} {seconds:9.1f} {posed:6.1%} {t_med:6.2f} {t_p95:6.1f} {r_med:6.2f} {r_p95:6.2f}", flush=True)
+        rows.append([f"{s}x", round(seconds, 1), f"{posed:.1%}", round(t_med, 2), round(t_p95, 1), round(r_med, 2),
+                     round(r_p95, 2)])
+        figures[f"p95_mm_{s}x"] = round(t_p95, 2)
+    print("target (issue 11): translation p95 <= 10 mm on the default arm")
+    if args.json is not None:
+        write_benchmark(args.json, name="perception", script="benchmarks/bench_perception.py",
+                        title=f"Extracted part poses against ground truth by camera supersampling ({args.arm}, "
+                              f"{args.steps} rendered steps)",
+                        columns=["supersample", "recording (s)", "posed part-frames", "translation median (mm)",
+                                 "translation p95 (mm)", "rotation median (deg)", "rotation p95 (deg)"],
+                        rows=rows, figures=figures,
+                        notes=["1x is the renderer's own point-sampled pixels (the default); sx renders s times the "
+                               "resolution and averages s x s blocks, as a sensor integrates light over a pixel",
+                               "previous release (1x): translation median 2.34 mm, p95 23.6 mm",
+                               "target: translation p95 <= 10 mm without losing more than 5 % of posed part-frames"])
 
 
 def main() -> None:
@@ -154,7 +193,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3, help="timing: best of this many passes")
     ap.add_argument("--threads", type=int, default=1, help="OpenCV and BLAS threads")
+    ap.add_argument("--supersample", default=None,
+                    help="comma-separated factors: record a log per factor and compare ours on them")
+    ap.add_argument("--json", type=Path, default=None, help="with --supersample: write the result here")
     args = ap.parse_args()
+    if args.supersample is not None:
+        with threadpool_limits(args.threads):
+            sweep_supersampling(args)
+        return
 
     cv2.setNumThreads(args.threads)
     with tempfile.TemporaryDirectory() as tmp, threadpool_limits(args.threads):

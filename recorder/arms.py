@@ -57,6 +57,10 @@ class CameraSpec:
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)
     near: float = 0.05
     far: float = 6.0
+    #: render at this many times the resolution and average down to it (a box filter over each pixel,
+    #: as a real sensor integrates light): marker edges then carry sub-pixel information that the
+    #: renderer's point-sampled, hard-edged pixels do not. 1: the renderer's own pixels
+    supersample: int = 1
 
 
 @dataclass(frozen=True)
@@ -163,7 +167,7 @@ _SPEC_KEYS = ("name", "description", "base", "joints", "fiducials", "camera", "m
 _JOINT_KEYS = ("name", "axis", "limits_deg", "offset", "rpy_deg", "link", "effort")
 _LINK_KEYS = ("name", "length", "direction", "width", "bend_axis", "color")
 _FIDUCIAL_KEYS = ("part", "link", "kind", "marker_size", "xyz", "rpy_deg", "ids")
-_CAMERA_KEYS = ("width", "height", "fov_deg", "eye", "target", "up", "near", "far")
+_CAMERA_KEYS = ("width", "height", "fov_deg", "eye", "target", "up", "near", "far", "supersample")
 
 
 def _load_spec_arm(path: Path, workdir: Path) -> ArmModel:
@@ -338,6 +342,10 @@ def validate_camera(cam: CameraSpec, where: str) -> None:
         raise ConfigError(f"{where}: camera eye, target, up, fov, near and far must be finite numbers")
     if not (16 <= cam.width <= 8192 and 16 <= cam.height <= 8192):
         raise ConfigError(f"{where}: image size {cam.width}x{cam.height} outside 16..8192 pixels")
+    if not (isinstance(cam.supersample, int) and 1 <= cam.supersample <= 4):
+        raise ConfigError(f"{where}: supersample must be an integer from 1 to 4, got {cam.supersample!r}")
+    if cam.width * cam.supersample > 8192 or cam.height * cam.supersample > 8192:
+        raise ConfigError(f"{where}: {cam.width}x{cam.height} supersampled {cam.supersample}x exceeds 8192 pixels")
     if not 0 < cam.fov_deg < 170:
         raise ConfigError(f"{where}: fov_deg must be in (0, 170), got {cam.fov_deg}")
     if not 0 < cam.near < cam.far:
@@ -363,6 +371,7 @@ def _parse_camera(raw: object, where: str) -> CameraSpec:
         up=c.vector("up", 3, d.up),  # type: ignore[arg-type]
         near=c.number("near", d.near, positive=True),
         far=c.number("far", d.far, positive=True),
+        supersample=c.integer("supersample", d.supersample, minimum=1),
     )
     validate_camera(cam, where)
     return cam

@@ -347,6 +347,7 @@ def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: 
         "steps": str(settings.steps), "observe": settings.observe.value,
         "noise_mm": str(settings.noise_mm), "noise_deg": str(settings.noise_deg), "dropout": str(settings.dropout),
         "image_format": settings.image_format if settings.observe is ObserveMode.CAMERA else "",
+        "supersample": str(arm.camera.supersample) if settings.observe is ObserveMode.CAMERA else "",
         "commanded_joints": json.dumps(list(arm.commanded_joints)), "parts": json.dumps(parts),
         "recorder_version": __version__, "time_source": "simulation",
         "motion": "teleport" if settings.teleport else "drive", **(extra or {}),

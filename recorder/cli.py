@@ -69,21 +69,24 @@ def scenarios_command() -> None:
 @click.option("--height", type=int, default=None, help="Override the camera image height (pixels).")
 @click.option("--camera-eye", type=float, nargs=3, default=None, help="Override the camera position X Y Z (m).")
 @click.option("--camera-target", type=float, nargs=3, default=None, help="Override the point the camera looks at (m).")
+@click.option("--supersample", type=int, default=None,
+              help="Render at N times the resolution (1-4) and average down, as a real sensor integrates light "
+                   "over each pixel: sharper sub-pixel marker edges, N^2 times the rendering work.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .mcap file.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 @click.option("--json", "as_json", is_flag=True, help="Print the recording summary as JSON on stdout.")
 def record_command(arm: str, fiducials: str | None, joints: str | None, scenario: str, steps: int, seed: int, observe: str,
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
                    motion: str, image_format: str, chunk_steps: int, width: int | None, height: int | None,
-                   camera_eye: tuple[float, ...] | None, camera_target: tuple[float, ...] | None, output: Path,
-                   force: bool, as_json: bool) -> None:
+                   camera_eye: tuple[float, ...] | None, camera_target: tuple[float, ...] | None,
+                   supersample: int | None, output: Path, force: bool, as_json: bool) -> None:
     _check_output(output, force)
     settings = replace(_settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion),
                        chunk_steps=chunk_steps)
     _warn_noise_free(settings, noise_preset)
     with work_directory("recorder-arm-") as tmp_dir:
         model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir, joints=_joint_list(joints))
-        model = _override_camera(model, width, height, camera_eye, camera_target)
+        model = _override_camera(model, width, height, camera_eye, camera_target, supersample)
         scen = load_scenario(scenario, model)
         late = [e.step for e in scen.events if e.step >= steps]
         if late:
@@ -287,10 +290,14 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
                                "converged": summary.converged, "events": summary.events}, indent=1))
 
 
-def _override_camera(model, width, height, eye, target):  # type: ignore[no-untyped-def]
+def _override_camera(model, width, height, eye, target, supersample=None):  # type: ignore[no-untyped-def]
     import dataclasses
 
     changes = {}
+    if supersample is not None:
+        if not 1 <= supersample <= 4:
+            raise ConfigError(f"--supersample must be from 1 to 4, got {supersample}")
+        changes["supersample"] = supersample
     if width is not None:
         changes["width"] = width
     if height is not None:

@@ -42,6 +42,7 @@ class CameraModel:
     near: float
     far: float
     world_from_cam: np.ndarray  # (4, 4), camera_optical frame (OpenCV: z forward, y down)
+    supersample: int = 1  # rendered at this many times the resolution, then averaged down
 
     @classmethod
     def from_spec(cls, spec: CameraSpec) -> CameraModel:
@@ -49,13 +50,16 @@ class CameraModel:
         proj = np.array(pb.computeProjectionMatrixFOV(spec.fov_deg, spec.width / spec.height, spec.near, spec.far))
         proj = proj.reshape(4, 4, order="F")
         cam_from_world = CV_FROM_GL @ view
-        # TinyRenderer's pixel centres: principal point (W/2, H/2 - 1) reproduces its rasterisation
+        # TinyRenderer's pixel centres: principal point (W/2, H/2 - 1) reproduces its rasterisation. Rendered
+        # s times larger it is (sW/2, sH/2 - 1) there; averaging s x s blocks puts big pixel x at (x + 0.5)/s - 0.5
+        s = spec.supersample
         return cls(spec.width, spec.height, proj[0, 0] * spec.width / 2, proj[1, 1] * spec.height / 2,
-                   spec.width / 2, spec.height / 2 - 1, spec.near, spec.far, invert(cam_from_world))
+                   spec.width / 2 + 0.5 / s - 0.5, spec.height / 2 - 0.5 / s - 0.5, spec.near, spec.far,
+                   invert(cam_from_world), s)
 
     def moved(self, cam_from_newcam: np.ndarray) -> CameraModel:
         return CameraModel(self.width, self.height, self.fx, self.fy, self.cx, self.cy, self.near, self.far,
-                           self.world_from_cam @ cam_from_newcam)
+                           self.world_from_cam @ cam_from_newcam, self.supersample)
 
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the usual name
@@ -362,10 +366,15 @@ class Simulation:
             quat = pose_from_matrix(world_from_part)[1].tolist()
             pb.resetBasePositionAndOrientation(body, world_from_part[:3, 3].tolist(), quat, physicsClientId=c)
         cam = self.camera
-        img = pb.getCameraImage(cam.width, cam.height, cam.view_matrix(), cam.projection_matrix(),
+        s = cam.supersample
+        width, height = cam.width * s, cam.height * s
+        img = pb.getCameraImage(width, height, cam.view_matrix(), cam.projection_matrix(),
                                 renderer=pb.ER_TINY_RENDERER, shadow=0, lightDirection=[0.4, -0.6, 1.0],
                                 lightAmbientCoeff=0.65, lightDiffuseCoeff=0.35, lightSpecularCoeff=0.0,
                                 physicsClientId=c)
-        rgba = np.asarray(img[2], dtype=np.uint8).reshape(cam.height, cam.width, 4)
-        return np.ascontiguousarray(rgba[:, :, :3])
+        rgb = np.asarray(img[2], dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+        if s > 1:  # the mean of each s x s block, rounded
+            blocks = rgb.reshape(cam.height, s, cam.width, s, 3).astype(np.uint16).sum(axis=(1, 3))
+            rgb = ((blocks + (s * s) // 2) // (s * s)).astype(np.uint8)
+        return np.ascontiguousarray(rgb)
 

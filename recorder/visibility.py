@@ -4,6 +4,7 @@ A dataset check (the paper's Table 1 reports per-part visibility), not the pipel
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,9 @@ class Visibility:
     frames: int
     rate: dict[str, float]  # per part: fraction of frames with at least one of its markers detected
     corner_errors_px: np.ndarray  # distance of each detected corner to its ground-truth projection
+    corner_offsets_px: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+    """``(n, 2)`` detected minus projected corner (u, v): their mean is a principal point's error (the
+    detector's inward bias cancels over a marker's four corners)"""
 
     @property
     def mean_rate(self) -> float:
@@ -43,7 +47,7 @@ def marker_visibility(path: Path) -> Visibility:
     truth: dict[str, np.ndarray] = {}
     frames = 0
     seen = {p["name"]: 0 for p in layout["parts"]}
-    errors: list[np.ndarray] = []
+    offsets: list[np.ndarray] = []
     for m in reader.messages([C.TOPIC_CAMERA_INFO, C.TOPIC_GROUND_TRUTH, C.TOPIC_IMAGE]):
         if m.topic == C.TOPIC_CAMERA_INFO:
             k = np.array(m.message.k).reshape(3, 3)
@@ -64,8 +68,9 @@ def marker_visibility(path: Path) -> Visibility:
                 h = size / 2
                 corners3d = np.array([[-h, h, 0, 1], [h, h, 0, 1], [h, -h, 0, 1], [-h, -h, 0, 1]]).T
                 p = k @ (truth[part] @ part_from_marker @ corners3d)[:3]
-                errors.append(np.linalg.norm((p[:2] / p[2]).T - c[0], axis=1))
+                offsets.append(c[0] - (p[:2] / p[2]).T)
             for part in here:
                 seen[part] += 1
     rate = {p: n / max(frames, 1) for p, n in seen.items()}
-    return Visibility(frames, rate, np.concatenate(errors) if errors else np.zeros(0))
+    off = np.concatenate(offsets) if offsets else np.zeros((0, 2))
+    return Visibility(frames, rate, np.linalg.norm(off, axis=1), off)

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.errors import ConfigError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
 from pipeline.transforms import CAMERA_FRAME
@@ -62,3 +63,38 @@ def test_moved_camera_still_sees_the_arm(tmp_path: Path) -> None:
     info = [m.message for m in L.LogReader(path).messages([C.TOPIC_CAMERA_INFO])]
     assert list(info[0].k) == list(info[-1].k)  # intrinsics unchanged: only the pose moved
     assert min(summary.in_view_rate.values()) > 0.95
+
+
+def _pose_errors_mm(path: Path) -> np.ndarray:
+    """Translation errors (mm) of every extracted part pose against the log's ground truth."""
+    from pipeline.stages.extract import extract
+    from pipeline.transforms import poses_from_tf
+
+    truth = [poses_from_tf(m.message) for m in L.LogReader(path).messages([C.TOPIC_GROUND_TRUTH])]
+    obs = extract(path).observations.to_pandas()
+    return np.array([1e3 * np.linalg.norm(np.array([r.tx, r.ty, r.tz]) - truth[int(r.step)][r.part][:3, 3])
+                     for r in obs.itertuples()])
+
+
+def test_a_supersampled_camera_is_where_its_camera_info_says_and_sharper(rendered_sturm6: Path,
+                                                                         tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from recorder.cli import cli
+
+    path = tmp_path / "sturm6-ss2.mcap"
+    result = CliRunner().invoke(cli, ["record", "--arm", "sturm6", "--steps", "40", "--seed", "0", "--supersample", "2",
+                                      "-o", str(path)], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert L.LogReader(path).header().metadata[C.METADATA_RECORDING]["supersample"] == "2"
+    # the principal point of the averaged image: its corners are where the projection puts them
+    offsets = marker_visibility(path).corner_offsets_px
+    assert np.all(np.abs(np.median(offsets, axis=0)) < 0.1), np.median(offsets, axis=0)
+    # averaged pixels carry the edges' sub-pixel positions: extracted poses are more accurate
+    fine, coarse = _pose_errors_mm(path), _pose_errors_mm(rendered_sturm6)
+    assert fine.size > 0.9 * coarse.size
+    assert np.percentile(fine, 95) < 0.8 * np.percentile(coarse, 95)
+    bad = CliRunner().invoke(cli, ["record", "--arm", "sturm6", "--steps", "2", "--supersample", "9",
+                                   "-o", str(tmp_path / "bad.mcap")])
+    assert isinstance(bad.exception, ConfigError) and "supersample must be from 1 to 4" in str(bad.exception)
+    assert not (tmp_path / "bad.mcap").exists()
