@@ -142,7 +142,7 @@ def main() -> None:
     notes.append(f"{', '.join(f'{seeds[m]} seeds in {m} mode' for m in modes)}, {args.steps} steps per log; "
                  "false alarms = detections on fault-free babble plus (fast mode) detections before the camera "
                  "moves; repair = steps from the move to a valid tree again; camera mode records only the "
-                 "fault-free log")
+                 "fault-free log and detects with --theta auto --trim 0.2 (the rendered-frame parameters)")
     notes.append("previous release: median repair steps (seeds within 40 steps); the release before the joint "
                  "models: sturm6 59 and kuka_iiwa 41 steps to repair a camera move; one sturm6 seed "
                  "reported a false body change 82 steps before the move")
