@@ -23,7 +23,9 @@ Semantics, in the order `update` applies them:
   holds at least ``min_test`` errors and the mean translational error is >= ``theta_t`` or the mean
   rotational error >= ``theta_r``; valid when it holds ``min_test`` and both means are below. With
   fewer errors it keeps its prior verdict (valid for the initial schema, which was validated on
-  held-out data when it was learned). The window only moves when both parts are seen, so an edge
+  held-out data when it was learned). With ``theta_auto`` the thresholds are one observation's
+  3 sigma, widened by sqrt(2) for an edge between two observed parts (its relative pose carries both
+  observations' noise; an edge at the camera carries one). The window only moves when both parts are seen, so an edge
   whose parts were not seen recently keeps its last verdict: an occluded part is not a failure.
   The tree is valid when all its edges are valid.
 - **History.** Every model that was once valid in the tree is kept for good and keeps being tested

@@ -22,7 +22,9 @@ class MonitorParams:
     learn_steps: int = 100  # from scratch: steps buffered before the initial schema is learned
     speculate: bool = False  # train replacement candidates as soon as an edge turns invalid
     recall_window: int = 5  # latest errors a history model is judged on to be recalled (d_test: the whole window)
-    theta_auto: bool = False  # from scratch: thresholds = 3 sigma estimated while learning (as `fit --theta auto`)
+    #: from scratch: thresholds = 3 sigma estimated while learning (as `fit --theta auto`), sqrt(2) wider for
+    #: an edge between two observed parts
+    theta_auto: bool = False
     trim: float = 0.0  # fraction of a window's largest errors left out of its mean (0: the paper's mean)
     refine_to: int = 0  # > d_train: a new model keeps learning while valid in the tree, up to this many samples
     refine_every: int = 5  # refit a refining model every this many added samples

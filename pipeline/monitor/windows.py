@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from pipeline.learn.dataset import CAMERA
 from pipeline.monitor.held import HeldModel
 from pipeline.monitor.params import MonitorParams
 
@@ -32,12 +33,21 @@ class WindowJudge:
             return math.nan, math.nan, 0
         return self.mean([w[1] for w in m.window]), self.mean([w[2] for w in m.window]), n
 
+    def limits(self, m: HeldModel) -> tuple[float, float]:
+        """The thresholds for model `m`'s errors: with `theta_auto` (thresholds of one observation's
+        noise), those of a pair of two observed parts are sqrt(2) wider (its relative pose carries both
+        observations' noise; a pair with the camera carries one)."""
+        if self.params.theta_auto and CAMERA not in (m.a, m.b):
+            return self.theta_t * math.sqrt(2.0), self.theta_r * math.sqrt(2.0)
+        return self.theta_t, self.theta_r
+
     def window_verdict(self, m: HeldModel) -> bool | None:
         """True/False from a window of at least min_test errors, None before."""
         et, er, n = self.window_means(m)
         if n < self.params.min_test:
             return None
-        return et < self.theta_t and er < self.theta_r
+        lt, lr = self.limits(m)
+        return et < lt and er < lr
 
     def recent_verdict(self, m: HeldModel) -> bool:
         """Whether the mean of the latest `recall_window` errors (at least that many) is valid."""
@@ -45,8 +55,8 @@ class WindowJudge:
         if len(m.window) < max(k, 1):
             return False
         recent = list(m.window)[-k:]
-        return (self.mean([w[1] for w in recent]) < self.theta_t
-                and self.mean([w[2] for w in recent]) < self.theta_r)
+        lt, lr = self.limits(m)
+        return self.mean([w[1] for w in recent]) < lt and self.mean([w[2] for w in recent]) < lr
 
     def valid(self, m: HeldModel) -> bool:
         verdict = self.window_verdict(m)

@@ -350,3 +350,22 @@ def test_a_camera_move_is_repaired_within_40_steps(arm_name: str, seed: int, tmp
     restored = load_monitor(tmp_path / "state")
     assert [repr(s) for s in _replay(restored, steps[cut + 1:])] == [repr(s) for s in statuses[cut + 1:]]
     assert restored.events == monitor.events
+
+
+def test_estimated_thresholds_widen_by_sqrt2_for_a_pair_of_two_observed_parts() -> None:
+    # theta auto estimates one observation's noise; a relative pose of two observed parts carries two
+    from collections import deque
+
+    from pipeline.monitor.held import HeldModel
+    from pipeline.monitor.windows import WindowJudge
+
+    def held(a: str, b: str, error: float) -> HeldModel:
+        return HeldModel(0, a, b, (), "initial", 0, np.zeros(0, dtype=np.intp),
+                         deque([(k, error, 0.0) for k in range(15)], maxlen=15))
+
+    for auto, between_parts in ((True, True), (False, False)):
+        judge = WindowJudge(MonitorParams(theta_auto=auto), 0.010, 0.05)
+        assert judge.window_verdict(held("hand", "tool", 0.013)) is between_parts
+        assert judge.window_verdict(held(CAMERA, "tool", 0.013)) is False
+        assert judge.window_verdict(held("hand", "tool", 0.015)) is False
+        assert judge.recent_verdict(held("hand", "tool", 0.013)) is between_parts
