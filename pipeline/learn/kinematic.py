@@ -149,6 +149,15 @@ def n_params(kinds: Sequence[JointKind | str]) -> int:
     return HOME_SLOTS + sum(JointKind(k).n_params for k in kinds)
 
 
+def rows_needed(kinds: Sequence[JointKind | str], *, translation_only: bool = False) -> int:
+    """Training rows a model of ``kinds`` needs by default (`fit_kinematic`'s ``min_rows``): more
+    residuals than parameters plus one sample, ``ceil(n_params / 6) + 1`` (3 residuals per row and no
+    home rotation for a translation-only model)."""
+    if translation_only:
+        return math.ceil((n_params(kinds) - 3) / 3) + 1
+    return math.ceil(n_params(kinds) / 6) + 1
+
+
 # ---------------------------------------------------------------------------------------------
 # results
 
@@ -1407,7 +1416,10 @@ def _fit(x: np.ndarray, z: np.ndarray, mask_arr: np.ndarray, base_weight: np.nda
     tonly = np.zeros(m, dtype=bool) if translation_only is None else np.asarray(translation_only, dtype=bool)
     per_row = np.where(tonly, 3, 6)
     p_model = p - 3 * tonly  # a translation-only model has no home rotation
-    need = np.ceil(p_model / per_row).astype(int) + 1 if min_rows is None else np.full(m, int(min_rows))
+    if min_rows is None:
+        need = np.where(tonly, rows_needed(kind_tuple, translation_only=True), rows_needed(kind_tuple))
+    else:
+        need = np.full(m, int(min_rows))
     # [R | t] entries row-major with samples last (m, 12, n); unseen rows (and a translation-only
     # model's rotations) become the identity
     z = np.where(tonly[:, None, None, None] & (np.arange(4) < 3)[:, None] & (np.arange(4) < 3)[None, :],

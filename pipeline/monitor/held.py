@@ -5,7 +5,6 @@ out-of-sample errors; while it trains it refits on every new sample.
 """
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -94,12 +93,12 @@ class HeldModel:
     def refit(self) -> None:
         """Fit the model again on every training sample (a GP, or a kinematic model warm-started from
         its last fit). A candidate with a `prior` is that model re-anchored while its rows are fewer than
-        twice what its own fit needs (``ceil(n_params / 6) + 1``); its own fit then starts from it."""
+        twice what its own fit needs (`kin.rows_needed`); its own fit then starts from it."""
         inputs = np.array(self.train_x).reshape(len(self.train_x), len(self.actions))
         if self.learns is ModelKind.KINEMATIC:
             z = transform_from_vector(np.array(self.train_y))[None]
             if self.prior is not None and self.anchor is not None and \
-                    len(self.train_x) < 2 * (math.ceil(kin.n_params(self.joint_kinds) / 6) + 1):
+                    len(self.train_x) < 2 * kin.rows_needed(self.joint_kinds):
                 self.kinematic = kin.reanchor(self.prior, inputs, z[0], side=self.anchor)
                 return
             warm = self.kinematic if self.kinematic is not None and bool(self.kinematic.usable[0]) else None
