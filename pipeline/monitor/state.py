@@ -140,8 +140,8 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
                       learns=ModelKind.KINEMATIC if md.learns == "kinematic" else ModelKind.GP,
                       joint_kinds=tuple(md.joint_kinds), noise=(float(md.noise[0]), float(md.noise[1])))
         if md.anchor is not None:
-            m.prior = kin.from_arrays({k[len(key) + 11:]: v for k, v in arrays.items()
-                                       if k.startswith(f"{key}.prior.kin.")})
+            prefix = f"{key}.prior.kin."
+            m.prior = kin.from_arrays({k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})
             m.anchor = md.anchor
         if f"{key}.train_steps" in arrays:
             m.train_steps = [int(s) for s in arrays[f"{key}.train_steps"]]
