@@ -4,8 +4,9 @@ The rule: walking the babbled joints from the base, a marker cube sits on the ch
 second joint and on the last joint's, so that neighbouring parts are at most two commanded joints
 apart (what a complexity-2 structure search can learn). A cube is sized to its link (its face
 0.8 of the link's middle extent, within 4-10 cm), hangs off the link's collision box on the side
-(+-x, +-y, +-z of the link frame) that faces the camera in most of a set of random
-configurations, and turns its marker-free bottom face to the link.
+(+-x, +-y, +-z of the link frame) that is seen best over a set of random configurations (in the
+image, facing the camera and not hidden by the arm: rays against its collision shapes), and turns
+its marker-free bottom face to the link.
 """
 from __future__ import annotations
 
@@ -102,6 +103,7 @@ def random_configurations(limits: dict[str, tuple[float, float]], commanded: tup
 
 
 def _visible(cam: CameraModel, world_from_part: np.ndarray, outward_world: np.ndarray) -> bool:
+    """Whether the part's outward face is in the image and turned to the camera (occlusion aside)."""
     cam_from_part = invert(cam.world_from_cam) @ world_from_part
     centre = cam_from_part[:3, 3]
     if centre[2] <= cam.near:
@@ -111,6 +113,19 @@ def _visible(cam: CameraModel, world_from_part: np.ndarray, outward_world: np.nd
         return False
     normal = invert(cam.world_from_cam)[:3, :3] @ outward_world
     return bool(-normal @ centre / np.linalg.norm(centre) > FACING_COS)
+
+
+def _occluded(robot: _Robot, cam: CameraModel, world_from_part: np.ndarray, face: float) -> bool:
+    """Whether the arm hides any of five points of the part's outward face (its centre and four points
+    near its corners) from the camera: a ray from the camera to the point hits a link first. The
+    collision shapes stand in for the visual ones (a cube hung off a small link can sit inside its
+    neighbour's housing)."""
+    h = 0.4 * face
+    local = np.array([[0.0, 0.0], [h, h], [h, -h], [-h, h], [-h, -h]])
+    points = [world_from_part @ np.array([x, y, face / 2, 1.0]) for x, y in local]
+    eye = cam.world_from_cam[:3, 3].tolist()
+    hits = pb.rayTestBatch([eye] * len(points), [p[:3].tolist() for p in points], physicsClientId=robot.client)
+    return any(hit[0] == robot.body and hit[2] < 1.0 - 1e-6 for hit in hits)
 
 
 def auto_fiducials(urdf: Path, commanded: tuple[str, ...], camera: CameraSpec, *, configurations: int = 64,
@@ -141,8 +156,10 @@ def auto_fiducials(urdf: Path, commanded: tuple[str, ...], camera: CameraSpec, *
             robot.set(q)
             for link, cands in candidates.items():
                 w = robot.world_from_link(link)
-                for k, (_face, link_from_part) in enumerate(cands):
-                    score[link][k] += _visible(cam, w @ link_from_part, w[:3, :3] @ link_from_part[:3, 2])
+                for k, (face, link_from_part) in enumerate(cands):
+                    world_from_part = w @ link_from_part
+                    score[link][k] += (_visible(cam, world_from_part, world_from_part[:3, 2])
+                                       and not _occluded(robot, cam, world_from_part, face))
         out = []
         for n, link in enumerate(links):
             face, link_from_part = candidates[link][int(np.argmax(score[link]))]
@@ -184,7 +201,7 @@ def check_placement(arm: ArmModel, workdir: Path, *, configurations: int = 200, 
             if sim.collides(q):
                 continue
             tested += 1
-            seen += np.array(sim.visible_parts(q), dtype=float)
+            seen += np.array(sim.visible_parts(q, occlusion=True), dtype=float)
         parts, warnings = [], []
         links = {f.link: f.part for f in arm.fiducials}
         for k, f in enumerate(arm.fiducials):

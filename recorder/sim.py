@@ -220,10 +220,12 @@ class Simulation:
                 return True
         return False
 
-    def visible_parts(self, joints: dict[str, float]) -> list[bool]:
+    def visible_parts(self, joints: dict[str, float], *, occlusion: bool = False) -> list[bool]:
         """Per fiducial: could at least one of its markers be seen (in the image, facing the camera)?
 
-        Occlusion by the arm itself is not tested: the renderer decides that.
+        Occlusion by the arm itself is tested only with `occlusion` (rays from the camera to the
+        marker's centre and near its corners against the arm's collision shapes); otherwise the
+        renderer decides it.
         """
         self._set_checker(joints)
         world_from_parts = self._world_from_parts(self.checker, self.check_client)
@@ -242,12 +244,23 @@ class Simulation:
                 if facing < FACING_COS:
                     continue
                 uv = self.camera.project(pts)
-                if np.all((uv[:, 0] > margin) & (uv[:, 0] < self.camera.width - margin)
-                          & (uv[:, 1] > margin) & (uv[:, 1] < self.camera.height - margin)):
-                    seen = True
-                    break
+                if not np.all((uv[:, 0] > margin) & (uv[:, 0] < self.camera.width - margin)
+                              & (uv[:, 1] > margin) & (uv[:, 1] < self.camera.height - margin)):
+                    continue
+                if occlusion and self._hidden(world_from_part @ part_from_marker, corners):
+                    continue
+                seen = True
+                break
             out.append(seen)
         return out
+
+    def _hidden(self, world_from_marker: np.ndarray, corners: np.ndarray) -> bool:
+        """Whether the arm (on the checker) hides the marker's centre or a point near one of its corners."""
+        local = np.vstack([np.zeros(3), 0.9 * corners])
+        points = local @ world_from_marker[:3, :3].T + world_from_marker[:3, 3]
+        eye = self.camera.world_from_cam[:3, 3].tolist()
+        hits = pb.rayTestBatch([eye] * len(points), points.tolist(), physicsClientId=self.check_client)
+        return any(hit[0] == self.checker and hit[2] < 1.0 - 1e-6 for hit in hits)
 
     # -- the simulated arm ------------------------------------------------------------------------
     def drive(self, targets: dict[str, float], *, teleport: bool = False) -> int:

@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 from pipeline.io import contracts as C
 from pipeline.io.logs import open_log
@@ -53,6 +54,28 @@ def test_urdf_arms_record_unmodified_with_auto_fiducials(tmp_path: Path, arm: st
     assert len(gt["parts"]) >= 3 and not any("finger" in j for j in gt["commanded_joints"])
     res = run_main(["extract", str(log), "-o", str(tmp_path / "ex")])
     assert res.exit_code == 0, res.output
+
+
+@pytest.mark.slow
+def test_auto_placement_puts_no_cube_where_the_arm_hides_it(tmp_path: Path) -> None:
+    # the xarm6's last cube once hung off link6 into link5's housing: in view by the facing test in
+    # 97 % of configurations, posed in 9 % of rendered frames; the check now casts rays at the arm
+    placed = run_main(["placement", XARM, "--configurations", "30"], program="recorder")
+    assert placed.exit_code == 0, placed.output
+    out = run_main(["placement", XARM, "--configurations", "30", "--json"], program="recorder")
+    report = json.loads(out.stdout)
+    assert report["warnings"] == [] and all(p["visible"] >= 0.5 for p in report["parts"])
+    spec = yaml.safe_load(placed.stdout)
+    hidden = next(f for f in spec["fiducials"] if f["link"] == "link6")
+    hidden["xyz"], hidden["rpy_deg"] = [0.0, -0.0071, -0.0706], [180.0, 0.0, 180.0]  # under link6, inside link5
+    (tmp_path / "hidden.yaml").write_text(yaml.safe_dump(spec))
+    out = run_main(["placement", XARM, "--fiducials", str(tmp_path / "hidden.yaml"), "--configurations", "30",
+                    "--json"], program="recorder")
+    assert out.exit_code == 0, out.output
+    report = json.loads(out.stdout)
+    seen = {p["part"]: p["visible"] for p in report["parts"]}
+    assert seen[hidden["part"]] < 0.3 and min(v for k, v in seen.items() if k != hidden["part"]) >= 0.5
+    assert any(hidden["part"] in w for w in report["warnings"])
 
 
 def test_placement_errors_are_one_line(tmp_path: Path) -> None:
