@@ -15,7 +15,7 @@ from pipeline.cli.common import (
     params_option,
     positive_int,
 )
-from pipeline.learn.candidates import FitParams
+from pipeline.learn.candidates import RARE_PART_FRACTION, FitParams
 from pipeline.stages.select import SelectParams
 
 D = defaults_from(FitParams)
@@ -88,6 +88,10 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
     n = info.noise_estimate
     rotation = "no orientation observed" if n.rotation_rms_3d_rad is None else _deg(n.rotation_rms_3d_rad)
     click.echo(f"  estimated noise (3D RMS of relative poses): {_mm(n.translation_rms_3d_m)}, {rotation}", err=True)
+    if n.left_out:
+        click.echo(f"pipeline: warning: {', '.join(n.left_out)} seen in under {100 * RARE_PART_FRACTION:.0f} % of the steps "
+                   "the median part is: left out of the noise estimate (a mostly hidden part's poses and models "
+                   "say little of the noise); its models are judged against the others' thresholds", err=True)
     if info.position_only:
         click.echo(f"  seen as positions only (translation-only models, leaves of the tree): "
                    f"{', '.join(info.position_only)}", err=True)

@@ -389,6 +389,8 @@ class NoiseEstimate(Part):
     rotation_rms_3d_rad: float | None
     mean_best_error_t_m: float
     mean_best_error_r_rad: float | None
+    #: parts seen in too few held-out steps for their best model's error to be the noise's
+    left_out: list[str] = Field(default_factory=list)
 
 
 class FitDiagnostics(Part):

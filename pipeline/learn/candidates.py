@@ -62,6 +62,9 @@ KIND_CHOICES = ("auto", "gp", "kinematic")
 #: interpolation error is all that is left): no threshold can be estimated from them
 MIN_AUTO_THETA_T = 1e-4
 MIN_AUTO_THETA_R = math.radians(0.01)
+#: a part seen in fewer than this fraction of the steps the median part is seen in is left out of
+#: the noise estimate of `--theta auto`
+RARE_PART_FRACTION = 0.2
 
 
 @dataclass(frozen=True)
@@ -146,7 +149,7 @@ class CandidateSet:
     needs_more_actions: dict[str, tuple[str, ...]] = field(default_factory=dict)
     theta_t: float = 0.0
     theta_r: float = 0.0
-    sigma_estimate: dict[str, float | None] | None = None
+    sigma_estimate: dict[str, Any] | None = None
     n_train: int = 0
     n_test: int = 0
     folds: int = 0
@@ -374,7 +377,7 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
                                                             out.kinematic[subset])
         stats[subset] = per
     theta_t, theta_r = params.theta_t, params.theta_r
-    auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, params.robust)
+    auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, ds.seen.sum(axis=1), params.robust)
     auto_r = theta_r if auto_r_or_none is None else auto_r_or_none  # no orientation observed: nothing to judge
     if params.theta_auto:
         if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
@@ -536,8 +539,11 @@ def _choose(scores: dict[CandidateKind, np.ndarray], k: int, prefer_simpler: flo
 
 
 def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
-                     parts: tuple[str, ...], robust: bool) -> tuple[float, float | None, dict[str, float | None]]:
-    """theta = 3 sigma, with sigma from the best model of every part.
+                     parts: tuple[str, ...], seen_steps: np.ndarray, robust: bool
+                     ) -> tuple[float, float | None, dict[str, Any]]:
+    """theta = 3 sigma, with sigma from the best model of every part but the rarely seen ones: those
+    seen in fewer than `RARE_PART_FRACTION` of the steps the median part is (``seen_steps``, per part
+    with the camera first; ``left_out`` names them).
 
     Whatever else is true, the best candidate of each part explains its motion, so its held-out
     error is the observation noise of the relative pose; sigma is taken from the noisiest part.
@@ -555,14 +561,21 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     if not finite.any():
         raise BodySchemaError("cannot estimate the observation noise: no candidate has held-out samples "
                               "(too few steps, or no two parts seen together)")
+    # a part seen far more rarely than the others is mostly hidden: its few poses are of markers
+    # peeking out, and its best model is trained on a few rows; its error is not the noise (one such
+    # part made the thresholds 78-336 mm / 34-83 deg instead of about 28 mm / 5 deg)
+    counted = seen_steps[1:] >= RARE_PART_FRACTION * np.median(seen_steps[1:])
+    left_out = [parts[1 + i] for i in np.flatnonzero(finite & ~counted)]
+    if not (finite & counted).any():
+        counted, left_out = np.ones_like(counted), []
     # the worst part's best model: noise differs between parts (marker size, distance, how a single
     # marker is seen), and one global threshold must admit every part's true model
-    mean_t = float(np.max(best_t[1:][finite]))
-    finite_r = np.isfinite(best_r[1:])
+    mean_t = float(np.max(best_t[1:][finite & counted]))
+    finite_r = np.isfinite(best_r[1:]) & counted
     mean_r = float(np.max(best_r[1:][finite_r])) if finite_r.any() else None
     # (the errors are already those of one observation: a relative pose of two carries sqrt 2 more)
     sigma_t = mean_t / MEAN_NORM_PER_RMS
     sigma_r = None if mean_r is None else mean_r / MEAN_NORM_PER_RMS
     return 3 * sigma_t, None if sigma_r is None else 3 * sigma_r, {
         "translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r, "mean_best_error_t_m": mean_t * math.sqrt(2),
-        "mean_best_error_r_rad": None if mean_r is None else mean_r * math.sqrt(2)}
+        "mean_best_error_r_rad": None if mean_r is None else mean_r * math.sqrt(2), "left_out": left_out}

@@ -201,3 +201,35 @@ def test_theta_auto_on_noise_free_observations_is_a_clear_error(tmp_path: Path) 
     assert "--theta auto cannot set thresholds" in res.stderr and "carry no noise" in res.stderr
     res = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m2")])
     assert res.exit_code == 0 and "0 mm / 0.0 deg" not in res.stderr
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_mostly_hidden_part_does_not_set_the_noise_estimate(tmp_path: Path) -> None:
+    """A cube the arm hides most of the time (the xarm6's once hung inside its wrist: posed in 8 % of
+    the frames, the others in 66-78 %) has poses of markers peeking out and a best model of a few
+    rows, and --theta auto took that model's error for the noise: 78 mm / 34 deg, not about 28 / 5."""
+    import yaml
+
+    from tests.helpers import run_main
+
+    xarm = "pybullet_data:xarm/xarm6_robot.urdf"
+    placed = run_main(["placement", xarm, "--configurations", "10"], program="recorder")
+    assert placed.exit_code == 0, placed.output
+    spec = yaml.safe_load(placed.stdout)
+    hidden = next(f for f in spec["fiducials"] if f["link"] == "link6")
+    hidden["xyz"], hidden["rpy_deg"] = [0.0, -0.0071, -0.0706], [180.0, 0.0, 180.0]  # inside link5's housing
+    (tmp_path / "hidden.yaml").write_text(yaml.safe_dump(spec))
+    log = tmp_path / "hidden.mcap"
+    res = run_main(["record", "--arm", xarm, "--fiducials", str(tmp_path / "hidden.yaml"), "--steps", "120",
+                    "--seed", "16", "--motion", "teleport", "-o", str(log)], program="recorder")
+    assert res.exit_code == 0, res.output
+    assert run_main(["extract", str(log), "-o", str(tmp_path / "ex")]).exit_code == 0
+    res = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m"), "--theta", "auto", "--json"])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.stdout)
+    assert info["noise_estimate"]["left_out"] == [hidden["part"]]
+    assert info["diagnostics"]["visibility"][hidden["part"]] < 0.2
+    assert info["theta_t_m"] < 0.04 and math.degrees(info["theta_r_rad"]) < 10
+    warning = [line for line in res.stderr.splitlines() if "left out of the noise estimate" in line]
+    assert len(warning) == 1 and warning[0].startswith(f"pipeline: warning: {hidden['part']} seen in under 20 %")
