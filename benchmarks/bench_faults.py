@@ -38,7 +38,10 @@ from recorder.arms import AUTO_FIDUCIALS, arm_label, is_urdf_arm, load_arm
 #: at most 40 (fast mode, the paper's noise); before the joint models, sturm6 took 59 steps and kuka_iiwa
 #: 41, and one sturm6 seed reported a false body change
 PREVIOUS = {"camera repair steps": {"sturm2": "28 (19/20)", "sturm4": "28 (20/20)", "sturm6": "28.5 (20/20)",
-                                    "sturm7": "27 (20/20)", "kuka_iiwa": "32 (19/20)", "xarm6": "40 (12/20)"}}
+                                    "sturm7": "27 (20/20)", "kuka_iiwa": "32 (19/20)", "xarm6": "40 (12/20)"},
+            # rendered fault-free logs, 20 seeds, --theta auto --trim 0.2: false alarms (logs with any)
+            "camera false alarms": {"sturm2": "0", "sturm4": "0", "sturm6": "0", "sturm7": "0", "kuka_iiwa": "0",
+                                    "xarm6": "6 (3 logs)"}}
 
 
 @dataclass(frozen=True)
@@ -128,7 +131,7 @@ def main() -> None:
                 cols = [f"{detected}/{len(mine)}", med, worst, f"{within}/{len(mine)}",
                         prev if prev is not None else "-"]
             else:
-                cols = ["-", "-", "-", "-", "-"]
+                cols = ["-", "-", "-", "-", PREVIOUS["camera false alarms"].get(label, "-")]
             print(f"{label:10s} {mode:10s} {false:12d} {cols[0]:>16s} {cols[1]!s:>14s} {cols[2]!s:>5s} "
                   f"{cols[3]:>11s}  {cols[4]}")
             slow = [(r["seed"], r["camera_repair"]) for r in mine if mode == "synthetic"
@@ -143,14 +146,15 @@ def main() -> None:
                  "false alarms = detections on fault-free babble plus (fast mode) detections before the camera "
                  "moves; repair = steps from the move to a valid tree again; camera mode records only the "
                  "fault-free log and detects with --theta auto --trim 0.2 (the rendered-frame parameters)")
-    notes.append("previous release: median repair steps (seeds within 40 steps); the release before the joint "
-                 "models: sturm6 59 and kuka_iiwa 41 steps to repair a camera move; one sturm6 seed "
-                 "reported a false body change 82 steps before the move")
+    notes.append("previous release: median repair steps (seeds within 40 steps), in camera mode false alarms; "
+                 "the release before the joint models: sturm6 59 and kuka_iiwa 41 steps to repair a camera move; "
+                 "one sturm6 seed reported a false body change 82 steps before the move")
     if args.json_path is not None:
         write_benchmark(args.json_path, name="faults", title="False alarms and camera-move repair",
                         script="benchmarks/bench_faults.py",
                         columns=["arm", "mode", "false alarms", "camera move detected", "repair steps (median)", "max",
-                                 "repaired within 40 steps", "previous release (median, within 40)"],
+                                 "repaired within 40 steps",
+                                 "previous release (fast: repair median, within 40; camera: false alarms)"],
                         rows=rows, notes=notes,
                         figures={"false_alarms": sum(r[2] for r in rows)})
 
