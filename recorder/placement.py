@@ -22,7 +22,7 @@ from pipeline.transforms import invert, matrix_from_pose
 
 from ._pybullet import pb
 from .arms import ArmModel, CameraSpec, FiducialKind, FiducialSpec
-from .sim import FACING_COS, CameraModel
+from .sim import FACING_COS, CameraModel, hidden_by
 
 MIN_FACE, MAX_FACE = 0.04, 0.10
 #: markers per cube and the ids available (DICT_4X4_50)
@@ -121,11 +121,9 @@ def _occluded(robot: _Robot, cam: CameraModel, world_from_part: np.ndarray, face
     collision shapes stand in for the visual ones (a cube hung off a small link can sit inside its
     neighbour's housing)."""
     h = 0.4 * face
-    local = np.array([[0.0, 0.0], [h, h], [h, -h], [-h, h], [-h, -h]])
-    points = [world_from_part @ np.array([x, y, face / 2, 1.0]) for x, y in local]
-    eye = cam.world_from_cam[:3, 3].tolist()
-    hits = pb.rayTestBatch([eye] * len(points), [p[:3].tolist() for p in points], physicsClientId=robot.client)
-    return any(hit[0] == robot.body and hit[2] < 1.0 - 1e-6 for hit in hits)
+    local = np.array([[0.0, 0.0, face / 2], [h, h, face / 2], [h, -h, face / 2], [-h, h, face / 2], [-h, -h, face / 2]])
+    points = local @ world_from_part[:3, :3].T + world_from_part[:3, 3]
+    return hidden_by(robot.client, robot.body, cam.world_from_cam[:3, 3], points)
 
 
 def auto_fiducials(urdf: Path, commanded: tuple[str, ...], camera: CameraSpec, *, configurations: int = 64,

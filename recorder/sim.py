@@ -94,6 +94,14 @@ class JointLink:
     fixed: bool
 
 
+def hidden_by(client: int, body: int, eye: np.ndarray, points: np.ndarray) -> bool:
+    """Whether `body`'s collision shapes hide any of the world `points` ``(k, 3)`` from `eye`: a ray from
+    the eye to the point hits the body before reaching it."""
+    hits = pb.rayTestBatch([list(map(float, eye))] * len(points), np.asarray(points, dtype=float).tolist(),
+                           physicsClientId=client)
+    return any(hit[0] == body and hit[2] < 1.0 - 1e-6 for hit in hits)
+
+
 class Simulation:
     """One PyBullet world with the arm, its checker twin, the fiducials and the camera."""
 
@@ -256,11 +264,8 @@ class Simulation:
 
     def _hidden(self, world_from_marker: np.ndarray, corners: np.ndarray) -> bool:
         """Whether the arm (on the checker) hides the marker's centre or a point near one of its corners."""
-        local = np.vstack([np.zeros(3), 0.9 * corners])
-        points = local @ world_from_marker[:3, :3].T + world_from_marker[:3, 3]
-        eye = self.camera.world_from_cam[:3, 3].tolist()
-        hits = pb.rayTestBatch([eye] * len(points), points.tolist(), physicsClientId=self.check_client)
-        return any(hit[0] == self.checker and hit[2] < 1.0 - 1e-6 for hit in hits)
+        points = np.vstack([np.zeros(3), 0.9 * corners]) @ world_from_marker[:3, :3].T + world_from_marker[:3, 3]
+        return hidden_by(self.check_client, self.checker, self.camera.world_from_cam[:3, 3], points)
 
     # -- the simulated arm ------------------------------------------------------------------------
     def drive(self, targets: dict[str, float], *, teleport: bool = False) -> int:

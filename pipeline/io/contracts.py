@@ -389,7 +389,7 @@ class NoiseEstimate(Part):
     rotation_rms_3d_rad: float | None
     mean_best_error_t_m: float
     mean_best_error_r_rad: float | None
-    #: parts seen in too few held-out steps for their best model's error to be the noise's
+    #: parts seen far more rarely than the median part (`--theta auto` leaves them out of the estimate)
     left_out: list[str] = Field(default_factory=list)
 
 
