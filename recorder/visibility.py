@@ -4,7 +4,6 @@ A dataset check (the paper's Table 1 reports per-part visibility), not the pipel
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,10 +20,14 @@ from pipeline.transforms import matrix_from_pose, poses_from_tf
 class Visibility:
     frames: int
     rate: dict[str, float]  # per part: fraction of frames with at least one of its markers detected
-    corner_errors_px: np.ndarray  # distance of each detected corner to its ground-truth projection
-    corner_offsets_px: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+    corner_offsets_px: np.ndarray
     """``(n, 2)`` detected minus projected corner (u, v): their mean is a principal point's error (the
     detector's inward bias cancels over a marker's four corners)"""
+
+    @property
+    def corner_errors_px(self) -> np.ndarray:
+        """``(n,)`` distance of each detected corner to its ground-truth projection."""
+        return np.linalg.norm(self.corner_offsets_px, axis=1)
 
     @property
     def mean_rate(self) -> float:
@@ -72,5 +75,4 @@ def marker_visibility(path: Path) -> Visibility:
             for part in here:
                 seen[part] += 1
     rate = {p: n / max(frames, 1) for p, n in seen.items()}
-    off = np.concatenate(offsets) if offsets else np.zeros((0, 2))
-    return Visibility(frames, rate, np.linalg.norm(off, axis=1), off)
+    return Visibility(frames, rate, np.concatenate(offsets) if offsets else np.zeros((0, 2)))
