@@ -1638,10 +1638,10 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     decided: dict[int, JointKind] = {}
     moves = np.zeros((n_joints, m), dtype=bool)
     explained = np.zeros((n_joints, m), dtype=bool)
-    # which commands move each pair, from a linear test that needs no fit: a joint's kind is decided on
-    # the pairs it moves alone (a pair moved by two joints can be fitted as well by the wrong single kind)
-    first_order = _motion_statistics(a, z, base_weight, obj, tonly) > relevance
     if joints:
+        # which commands move each pair, from a linear test that needs no fit: a joint's kind is decided
+        # on the pairs it moves alone (a pair moved by two joints can be fitted as well by the wrong kind)
+        moves = _motion_statistics(a, z, base_weight, obj, tonly) > relevance
         model_of = np.tile(everyone, len(joints))
         single_cols = [(j,) for j in joints for _ in range(m)]
         per_kind = {}
@@ -1654,12 +1654,11 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
             if j in given:
                 decided[j] = given[j]
             else:
-                only_j = first_order[j] & ~np.delete(first_order, j, axis=0).any(axis=0)
+                only_j = moves[j] & ~np.delete(moves, j, axis=0).any(axis=0)
                 decided[j] = decide_joint_kind(options[JointKind.REVOLUTE], options[JointKind.PRISMATIC],
                                                pairs=only_j)
             singles[j] = options[decided[j]]
             explained[j] = explains(singles[j], 3.0)
-        moves = first_order.copy()
         moves[[j for j in range(n_joints) if j not in decided]] = False
     # a pair that one joint explains to within the noise is moved by that joint alone, unless another
     # joint explains what that joint's model leaves (at a high noise "within the noise" is loose)
