@@ -722,6 +722,21 @@ class RunInputs(Part):
     candidates: str | None = None  # candidates.parquet of the first schema, relative to the run (None: none)
 
 
+class Verdict(Part):
+    """Whether a detect run holds a body schema worth believing (`pipeline.report.verdict`): unreliable
+    when the tree was valid on fewer than half of the steps after learning, the end-effector's median
+    prediction error is above 3 times the observation noise the run's thresholds stand for
+    (``theta_t / 3``), or the median part was seen in fewer than half of the steps."""
+
+    reliable: bool
+    reasons: list[str] = Field(default_factory=list)  # one sentence per rule broken, with the measured value
+    advice: list[str] = Field(default_factory=list)  # what to do about it, one sentence each
+    valid_tree_fraction_after_learning: float | None = None  # None: the monitor never finished learning
+    end_effector_error_median_m: float | None = None
+    noise_m: float | None = None  # the observation noise (3D RMS) the thresholds stand for: theta_t / 3
+    median_visibility: float | None = None  # the median part's fraction of the steps seen
+
+
 class DetectSummary(Document):
     """``summary.json`` of a detect run."""
 
@@ -743,6 +758,7 @@ class DetectSummary(Document):
     visibility: dict[str, float] = Field(default_factory=dict)
     ground_truth: GroundTruthEval | None = None
     learned_on_steps: tuple[int, int] | None = None  # the steps the first schema was learned from (scratch)
+    verdict: Verdict | None = None  # None: written before the verdict existed (the report judges the run itself)
 
 
 class StructureMetrics(Part):

@@ -6,7 +6,9 @@ run names (for a few camera frames) and the benchmark results, and passes them h
 no scripts and no external resources; figures are inline SVG and camera frames inline PNG. A reader
 who was not there learns what the robot learned and when it changed:
 
-- at the top, whether anything was wrong, and if so each detected change with its ground truth;
+- at the top, whether the run holds a body schema worth believing (`pipeline.report.verdict`; if
+  not, why and what to do), whether anything was wrong, and if so each detected change with its
+  ground truth;
 - the log at a glance (arm, scenario, observation mode and noise, visibility per part) and a few
   camera frames with the detected markers and part axes drawn (rendered logs only);
 - the learned Bayesian network and how each event changed it (the paper's Figs. 6, 10, 12);
@@ -61,6 +63,7 @@ from pipeline.report.html import (
     tag,
 )
 from pipeline.report.html import step as step_text
+from pipeline.report.verdict import judge_run
 from pipeline.transforms import CAMERA_FRAME
 
 MAX_FRAMES = 4
@@ -130,6 +133,25 @@ def _replacement_text(r: dict[str, Any]) -> str:
     return f"{_edge_text(r['edge'])}: {how} (#{r['edge']['model_id']}{tried}) at step {r['step']}"
 
 
+def run_verdict(run: Run) -> dict[str, Any]:
+    """The run's verdict as detect wrote it into ``summary.json``, or judged here from the run's own
+    files for a summary written before there were verdicts."""
+    doc = run.summary.get("verdict")
+    if doc is not None:
+        return dict(doc)
+    tl = run.timeline
+    theta_t = float((run.trees or {}).get("theta_t", run.params.get("theta_t", math.nan)))
+    return judge_run(learning=np.asarray(tl["learning"], dtype=bool), tree_valid=np.asarray(tl["tree_valid"], dtype=bool),
+                     end_effector_error_t=np.asarray(tl["end_effector_error_t"], dtype=np.float64), theta_t=theta_t,
+                     visibility=run.summary.get("visibility", {}), start=run.start,
+                     learn_steps=int(run.params.get("learn_steps", 100))).model_dump(mode="json")
+
+
+def _with_code(text: str) -> Safe:
+    """`text` with its `backquoted` spans as code."""
+    return join(code(piece) if k % 2 else piece for k, piece in enumerate(text.split("`")))
+
+
 # --- sections ----------------------------------------------------------------------------------
 def verdict_section(run: Run) -> Safe:
     s = run.summary
@@ -138,13 +160,28 @@ def verdict_section(run: Run) -> Safe:
     faults = [r for r in truth if r.get("action") == "fault"]
     facts = (f"{n} steps replayed, a valid tree held {percent(s.get('valid_tree_fraction'), 0)} of them; median "
              f"end-effector prediction error {mm(s.get('end_effector_error_median_m'))}.")
-    if not run.events:
+    verdict = run_verdict(run)
+    out: list[Safe] = []
+    if not verdict["reliable"]:
+        reasons = "; ".join(verdict["reasons"])
+        out.append(p(tag("strong", "No reliable body schema: "), reasons[:1].upper() + reasons[1:] + ". ", facts,
+                     class_="verdict alert"))
+        out.append(p(tag("strong", "What to do: "), _with_code(" ".join(verdict["advice"])), class_="note"))
+        if not run.events:
+            unseen = (f" The log's ground truth has {len(faults)} fault event(s) (first at step {faults[0]['step']}): "
+                      "every one was missed." if faults else "")
+            out.append(p("No change was detected, which says nothing about the body here: the monitor could not "
+                         "tell a changed body from the one it learned." + unseen, class_="note"))
+            return join(out)
+    elif not run.events:
         if faults:
             return p(f"No change was detected, but the log's ground truth has {len(faults)} fault event(s) "
                      f"(first at step {faults[0]['step']}): every one was missed. ", facts, class_="verdict warn")
         return p("Nothing was wrong: no change of the body (or the camera) was detected. ", facts,
                  class_="verdict ok")
-    head = p(f"{len(run.events)} change(s) detected. ", facts, class_="verdict alert")
+    head = (p(f"{len(run.events)} change(s) detected, by a monitor whose schema was not reliable (above).",
+              class_="verdict warn") if out else p(f"{len(run.events)} change(s) detected. ", facts,
+                                                   class_="verdict alert"))
     rows = []
     for e in run.events:
         gt = _truth_for(run, e)
@@ -159,7 +196,7 @@ def verdict_section(run: Run) -> Safe:
             "" if gt is None else str(gt["delay"]),
             "" if gt is None or gt.get("recovery_time") is None else str(gt["recovery_time"]),
         ])
-    out = [head, table(["detected at step", "what", "mismatching edge(s)", "replaced by", "valid again from step",
+    out += [head, table(["detected at step", "what", "mismatching edge(s)", "replaced by", "valid again from step",
                         "ground truth", "delay (steps)", "recovery time (steps)"], rows)]
     if run.ground_truth is not None:
         missed = [r for r in truth if not r.get("detected")]
@@ -495,8 +532,8 @@ class Fitted:
 
 # --- camera frames -----------------------------------------------------------------------------
 def frame_steps(run: Run) -> list[int]:
-    """A healthy frame, then the frames at which the first changes were detected (or spread over
-    the log when nothing was)."""
+    """An early frame, then the frames at which the first changes were detected (or spread over the
+    log when nothing was)."""
     n = int(run.summary["steps"])
     steps = [min(n - 1, 10)]
     steps += [int(e["detected_step"]) for e in run.events]
@@ -506,10 +543,19 @@ def frame_steps(run: Run) -> list[int]:
 
 
 def _frame_caption(run: Run, s: int, n_markers: int, parts: Sequence[str]) -> str:
-    phase = "healthy"
-    for r in (run.ground_truth or {}).get("matched", []):
-        if int(r["step"]) <= s:
-            phase = f"after the {_truth_text(r)}"
+    """What is known about step `s`: the ground truth's word where the log has one, else only what
+    the monitor said (it cannot know that a body is healthy, only that it detected no change)."""
+    ex = run.extraction_summary
+    if run.ground_truth is not None or ex.get("ground_truth_events") is not None or ex.get("error_vs_ground_truth"):
+        matched = (run.ground_truth or {}).get("matched", [])
+        phase = "ground truth: no fault yet" if matched else "ground truth: no fault in the log"
+        for r in matched:
+            if int(r["step"]) <= s:
+                phase = f"ground truth: after the {_truth_text(r)}"
+    else:
+        before = [int(e["detected_step"]) for e in run.events if int(e["detected_step"]) <= s]
+        phase = (f"change detected at step {before[-1]}" if before
+                 else "no change detected yet" if run.events else "no change detected")
     detected = [e for e in run.events if int(e["detected_step"]) == s]
     what = f"; detected here: {', '.join(m['label'] for m in detected[0]['mismatching'])}" if detected else ""
     return f"Step {s} ({phase}{what}): {n_markers} markers, {len(parts)} parts posed."

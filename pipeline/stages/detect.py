@@ -31,6 +31,7 @@ from pipeline.io.files import check_run_directory, file_digest, write_document, 
 from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
 from pipeline.io.state import has_state, load_monitor, save_monitor
 from pipeline.monitor import Event, Monitor, MonitorParams, StepResult, dataset_steps
+from pipeline.report.verdict import describe_verdict, judge_run
 from pipeline.stages.extract import run_extract
 from pipeline.stages.fit import extraction_digest
 from pipeline.transforms import CAMERA_FRAME
@@ -229,6 +230,10 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         candidates = CANDIDATES_FILE
     elif initial is not None and (Path(initial) / CANDIDATES_FILE).is_file():
         candidates = os.path.relpath((Path(initial) / CANDIDATES_FILE).resolve(), out_dir.resolve())
+    visibility = {p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts) if i > 0}
+    theta_t, theta_r = monitor.thresholds
+    verdict = judge_run(learning=np.array(rows["learning"], dtype=bool), tree_valid=valid, end_effector_error_t=ee,
+                        theta_t=theta_t, visibility=visibility, start=start, learn_steps=params.learn_steps)
     inputs = C.RunInputs(
         log=None if src.log is None else str(src.log),
         log_from_run=None if src.log is None else os.path.relpath(src.log.resolve(), out_dir.resolve()),
@@ -240,9 +245,9 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         steps=len(ds.steps), replay_seconds=seconds, steps_per_second=len(ds.steps) / max(seconds, 1e-9),
         n_events=len(events), events=event_docs, valid_tree_fraction=float(valid.mean()),
         end_effector_error_median_m=float(np.nanmedian(ee)) if np.isfinite(ee).any() else None,
-        visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts) if i > 0}, ground_truth=evaluation,
+        visibility=visibility, ground_truth=evaluation,
         learned_on_steps=None if learned is None else (int(learned.dataset.steps[0]) - offset,
-                                                       int(learned.dataset.steps[-1]) - offset))
+                                                       int(learned.dataset.steps[-1]) - offset), verdict=verdict)
     shutil.rmtree(out_dir / MODELS_DIR, ignore_errors=True)
     (out_dir / CANDIDATES_FILE).unlink(missing_ok=True)
     if learned is not None:
@@ -250,7 +255,6 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     write_document(out_dir / EVENTS_FILE, C.EventsDoc(events=event_docs, ground_truth=evaluation,
                                                       provenance=provenance))
     write_table(out_dir / TIMELINE_FILE, timeline, C.TIMELINE)
-    theta_t, theta_r = monitor.thresholds
     write_document(out_dir / TREES_FILE, C.TreesDoc(
         end_effector=monitor.end_effector, parts=list(monitor.parts), joints=list(monitor.joints),
         theta_t=theta_t, theta_r_deg=float(np.degrees(theta_r)),
@@ -336,6 +340,8 @@ def describe(summary: C.DetectSummary) -> list[str]:
     out = [f"{source}: {summary.steps} steps replayed at {summary.steps_per_second:.0f} steps/s (start: "
            f"{summary.start}), {summary.n_events} change(s) detected, valid tree {summary.valid_tree_fraction:.0%} of "
            "the steps"]
+    if summary.verdict is not None and not summary.verdict.reliable:
+        out.append(f"  {describe_verdict(summary.verdict)}")
     out += [f"  {describe_event(e)}" for e in summary.events]
     gt = summary.ground_truth
     if gt:

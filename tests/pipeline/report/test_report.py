@@ -15,30 +15,12 @@ from click.testing import CliRunner
 
 from pipeline.cli.main import cli, main
 from tests.helpers import record_log
+from tests.pipeline.report.runs import ARGS, NOISE, detect
 
-ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18"]
-NOISE = {"noise_mm": 10.0, "noise_deg": 3.0, "dropout": 0.1, "teleport": True}
 BENCHMARKS = Path(__file__).parents[2] / "data" / "benchmarks"
 HOSTILE_PART = "<script>alert(1)</script>"
 HOSTILE_ARM = "<img src=x onerror=alert(1)>"
 CHROMIUM = Path("/usr/bin/chromium")
-
-
-def detect(log: Path, out: Path, *extra: str) -> Path:
-    res = CliRunner().invoke(cli, ["detect", str(log), "-o", str(out), "--cache", str(out.parent / "cache"),
-                                   *ARGS, *extra])
-    assert res.exit_code == 0, res.output
-    return out
-
-
-@pytest.fixture(scope="module")
-def blocked_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A fast-mode sturm4 log with the end-effector joint blocked at step 100 and repaired at 200,
-    replayed by `pipeline detect` (which writes report.html by default)."""
-    tmp = tmp_path_factory.mktemp("report")
-    log = tmp / "blocked.mcap"
-    record_log(log, arm="sturm4", scenario="blocked-joint", steps=230, seed=1, **NOISE)
-    return detect(log, tmp / "run")
 
 
 @pytest.mark.slow
