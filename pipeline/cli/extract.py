@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -44,6 +45,10 @@ D = defaults_from(ExtractParams)
 @click.option("--min-visibility", type=click.FloatRange(0.0, 1.0), default=D["min_visibility"], show_default=True,
               help="A part found in the log (a marker id with --marker-size, a tag id) seen in fewer than this "
                    "fraction of the steps is left out and reported.")
+@click.option("--bundles/--no-bundles", default=D["bundles"], show_default=True,
+              help="Markers found in the log (--marker-size, tag detections) that move rigidly together become one "
+                   "part, their layout learned from the log (written to layout.json; reuse it with --layout); "
+                   "--no-bundles: every marker (tag id) is a part of its own.")
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Worker processes decoding and detecting camera frames (the same tables for any number).")
 @params_option("extract", known=lambda: sorted(D))
@@ -52,7 +57,8 @@ D = defaults_from(ExtractParams)
 @json_option
 def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
                     observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
-                    marker_size: float | None, marker_names_file: str | None, min_visibility: float, jobs: int,
+                    marker_size: float | None, marker_names_file: str | None, min_visibility: float, bundles: bool,
+                    jobs: int,
                     params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
     from pipeline.io.logs import open_log
     from pipeline.stages.extract import run_extract, warn_damage
@@ -65,9 +71,11 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
     params = ExtractParams(image_topic=image_topic, camera_info_topic=camera_info_topic, command_topic=command_topic,
                            observed_topic=observed_topic, settle_ms=settle_ms, layout_file=layout_file,
                            dictionary=dictionary, marker_size=marker_size, marker_names_file=marker_names_file,
-                           min_visibility=min_visibility)
+                           min_visibility=min_visibility, bundles=bundles)
     topics = open_log(log).topics()
     frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
+    if bundles and marker_size is not None:
+        frames *= 2  # the frames are read twice: every marker alone, then the bundles learned from them
     with progress(frames, f"extracting {log.name}") as bar:
         result = run_extract(log, out_dir, params, force=force, progress=bar.update, strict=strict, jobs=jobs)
     s = result.summary
@@ -80,6 +88,17 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
         more = f" and {len(s.parts_left_out) - 8} more" if len(s.parts_left_out) > 8 else ""
         click.echo(f"pipeline: warning: left out {len(s.parts_left_out)} part(s) seen in fewer than "
                    f"{min_visibility:.0%} of the steps: {rare}{more} (--min-visibility)", err=True)
+    for line in s.bundle_warnings:
+        click.echo(f"pipeline: warning: {line}", err=True)
+    if s.bundles:
+        def worst(b: Any) -> str:
+            res = [v for v in b.residual_mm.values() if v is not None]
+            return f"{max(res):.0f} mm" if res else "n/a"
+        learned = "; ".join(f"{p} = {' + '.join(m.removeprefix('marker_') for m in b.markers)} (worst {worst(b)})"
+                            for p, b in s.bundles.items())
+        click.echo(f"learned {len(s.bundles)} marker bundle(s) (each marker's residual in summary.json"
+                   f"{', the layout in ' + str(out_dir) + '/layout.json' if s.source == 'images' else ''}): {learned}",
+                   err=True)
     rates = ", ".join(f"{p} {r:.0%}" for p, r in s.detection_rate.items())
     click.echo(f"wrote {out_dir}/observations.parquet ({result.observations.num_rows} rows), actions.parquet "
                f"({s.steps} steps, {len(s.joints)} joints), summary.json; detection per part: {rates}", err=True)

@@ -353,6 +353,16 @@ class DamageDoc(Part):
         return self.total + sum(self.invalid.values())
 
 
+class BundleDoc(Part):
+    """A part learned as a bundle of markers (or tag ids) that move rigidly together: its markers
+    (the first one's frame is the part's) and each one's median residual in it (None: never seen
+    with another of them)."""
+
+    markers: list[str]
+    residual_mm: dict[str, float | None]
+    residual_deg: dict[str, float | None]
+
+
 class ExtractSummary(Document):
     """``summary.json`` beside extract's tables (also written by `import-measurements`)."""
 
@@ -378,6 +388,11 @@ class ExtractSummary(Document):
     parts_left_out: dict[str, float] = Field(default_factory=dict)
     error_vs_ground_truth: ErrorVsTruth | None = None
     ground_truth_events: list[dict[str, Any]] | None = None  # the log's scenario events (evaluation only)
+    #: parts learned as bundles of several markers (marker mode, tag detections): part -> its bundle;
+    #: the learned layout is ``layout.json`` beside the tables (camera frames)
+    bundles: dict[str, BundleDoc] = Field(default_factory=dict)
+    #: markers left out of a bundle they did not move rigidly with, named markers never seen
+    bundle_warnings: list[str] = Field(default_factory=list)
     tables: dict[str, str] = Field(default_factory=dict)  # file name -> sha256: the set belongs together
 
 

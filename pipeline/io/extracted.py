@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -22,6 +23,7 @@ from pipeline.io.files import (
     read_table,
     replaced_directory,
     write_document,
+    write_json,
     write_table,
 )
 from pipeline.learn.dataset import Dataset, dataset_from_tables
@@ -30,7 +32,9 @@ SUMMARY = "summary.json"
 OBSERVATIONS_FILE = "observations.parquet"
 ACTIONS_FILE = "actions.parquet"
 MARKERS_FILE = "markers.parquet"
-FILES = (OBSERVATIONS_FILE, ACTIONS_FILE, MARKERS_FILE, SUMMARY)
+#: the marker bundles learned from the log, as a ``fiducials.json`` layout (reusable with --layout)
+LAYOUT_FILE = "layout.json"
+FILES = (OBSERVATIONS_FILE, ACTIONS_FILE, MARKERS_FILE, LAYOUT_FILE, SUMMARY)
 
 
 @dataclass
@@ -41,6 +45,7 @@ class ExtractResult:
     actions: pa.Table
     summary: C.ExtractSummary
     markers: pa.Table | None = None
+    layout: dict[str, Any] | None = None  # learned marker bundles (``layout.json``)
 
 
 def check_output_directory(out: Path, *, input_sha256: str | None, force: bool) -> None:
@@ -58,6 +63,9 @@ def write_extracted(result: ExtractResult, out: Path) -> None:
         if result.markers is not None:
             write_table(tmp / MARKERS_FILE, result.markers, C.MARKERS)
             names.append(MARKERS_FILE)
+        if result.layout is not None:
+            write_json(tmp / LAYOUT_FILE, result.layout)
+            names.append(LAYOUT_FILE)
         summary = result.summary.model_copy(update={"tables": digests(tmp, names)})
         write_document(tmp / SUMMARY, summary)
     result.summary = summary

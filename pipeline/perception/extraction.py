@@ -49,6 +49,9 @@ class ExtractParams:
     #: fewer than this fraction of the steps is left out (and reported): a face seen now and then, or
     #: a misread id, adds a part with too few samples to judge its models by
     min_visibility: float = 0.2
+    #: markers found in the log (marker mode, tag detections) that move rigidly together are one
+    #: part, their bundle learned from the log (`pipeline.perception.bundles`); False: one marker, one part
+    bundles: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.settle_ms, (int, float)) and math.isfinite(self.settle_ms) and self.settle_ms >= 0):

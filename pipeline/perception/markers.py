@@ -67,6 +67,7 @@ class PartKind(str, Enum):
 
     CUBE = "cube"  # a cube with one marker on each of several faces
     MARKER = "marker"  # a single flat marker
+    BUNDLE = "bundle"  # markers stuck anywhere on one rigid part, their poses learned (`pipeline.perception.bundles`)
 
 
 def square_corners(size: float) -> np.ndarray:
@@ -221,7 +222,8 @@ def dictionary_size(dictionary: str) -> int:
 
 @dataclass(frozen=True)
 class MarkerNames:
-    """What a marker-names file says: a part name and a marker size (m) per marker id, where given."""
+    """What a marker-names file says: a part name and a marker size (m) per marker id, where given
+    (markers named alike are one part, their bundle learned: `pipeline.perception.bundles`)."""
 
     names: Mapping[int, str] = field(default_factory=dict)
     sizes: Mapping[int, float] = field(default_factory=dict)
@@ -266,12 +268,6 @@ def marker_names_from_yaml(data: Any, *, source: str) -> MarkerNames:
         if name == CAMERA_FRAME:
             raise ConfigError(f"{source}: marker {marker_id}: {name!r} is the camera's frame, not a part")
         names[marker_id] = name
-    taken: dict[str, int] = {}
-    for marker_id, name in sorted(names.items()):
-        if name in taken:
-            raise ConfigError(f"{source}: markers {taken[name]} and {marker_id} are both named {name!r}; "
-                              "one marker is one part")
-        taken[name] = marker_id
     return MarkerNames(names, sizes)
 
 
@@ -293,6 +289,12 @@ def marker_parts_layout(dictionary: str, size: float, names: MarkerNames | None 
     if clash:
         raise ConfigError(f"{source}: {clash[0]!r} is the default name of marker {default_names[clash[0]]}; "
                           "choose another name")
+    taken: dict[str, int] = {}
+    for marker_id, name in sorted(names.names.items()):
+        if name in taken:
+            raise ConfigError(f"{source}: markers {taken[name]} and {marker_id} are both named {name!r}; "
+                              "without bundle learning (--no-bundles) one marker is one part")
+        taken[name] = marker_id
     parts = []
     index = {}
     for i in range(n):

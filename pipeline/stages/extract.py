@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, cast
 
+import pyarrow as pa
 import yaml
 
 from pipeline.errors import ConfigError, LogFormatError
@@ -13,17 +14,27 @@ from pipeline.io import contracts as C
 from pipeline.io.extracted import ExtractResult, check_output_directory, write_extracted
 from pipeline.io.files import file_digest, read_bytes, read_json
 from pipeline.io.logs import LogDamage, open_log
+from pipeline.perception.bundles import (
+    BundleResult,
+    bundle_layout,
+    fused_observations,
+    learn_bundles,
+    marker_poses,
+)
 from pipeline.perception.extraction import (
     DEFAULT_DICTIONARY,
     ExtractCounts,
     Extraction,
     ExtractParams,
+    ExtractPlan,
     extract_messages,
     layout_part_order,
     plan_extraction,
 )
 from pipeline.perception.markers import (
     FiducialLayout,
+    MarkerNames,
+    layout_from_json,
     marker_names_from_yaml,
     marker_parts_layout,
     resolve_dictionary,
@@ -83,21 +94,88 @@ def warn_damage(log: Path | str, s: C.ExtractSummary) -> list[str]:
     return out
 
 
-def marker_layout(params: ExtractParams) -> FiducialLayout:
-    """Marker mode's layout: every id of the dictionary a part, named and sized by the names file."""
+def marker_names(params: ExtractParams) -> MarkerNames | None:
+    """The names file of marker mode, if one is given."""
+    if not params.marker_names_file:
+        return None
+    path = Path(params.marker_names_file)
+    try:
+        data = yaml.safe_load(read_bytes(path, what="marker names file").decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not a text (YAML) file") from None
+    except (yaml.YAMLError, RecursionError):
+        raise ConfigError(f"{path} is not valid YAML (expected lines 'id: name')") from None
+    return marker_names_from_yaml(data, source=str(path))
+
+
+def marker_layout(params: ExtractParams, *, named: bool = True) -> FiducialLayout:
+    """Marker mode's layout: every id of the dictionary a part, sized by the names file and (`named`)
+    named by it; unnamed, every marker keeps its own part for the bundles to be learned from."""
     dictionary = resolve_dictionary(params.dictionary or DEFAULT_DICTIONARY)
-    names = None
-    if params.marker_names_file:
-        path = Path(params.marker_names_file)
-        try:
-            data = yaml.safe_load(read_bytes(path, what="marker names file").decode("utf-8"))
-        except UnicodeDecodeError:
-            raise ConfigError(f"{path} is not a text (YAML) file") from None
-        except (yaml.YAMLError, RecursionError):
-            raise ConfigError(f"{path} is not valid YAML (expected lines 'id: name')") from None
-        names = marker_names_from_yaml(data, source=str(path))
+    names = marker_names(params)
+    if names is not None and not named:
+        names = MarkerNames(sizes=names.sizes)
     assert params.marker_size is not None
     return marker_parts_layout(dictionary, params.marker_size, names, source=params.marker_names_file or "")
+
+
+@dataclass(frozen=True)
+class LearnedBundles:
+    """The bundles learned from a log's markers, as found (`result`), as the summary tells them and
+    (camera frames) as a ``fiducials.json`` layout."""
+
+    result: BundleResult
+    key_of: dict[str, str]  # part name in the first pass (one per marker) -> marker key
+    layout: dict[str, Any] | None
+
+    def doc(self) -> dict[str, C.BundleDoc]:
+        part_of = {key: part for part, key in self.key_of.items()}
+        return {b.name: C.BundleDoc(
+            markers=[part_of[m.key] for m in b.markers],
+            residual_mm={part_of[m.key]: None if m.residual_m is None else round(m.residual_m * 1e3, 2)
+                         for m in b.markers},
+            residual_deg={part_of[m.key]: None if m.residual_deg is None else round(m.residual_deg, 2)
+                          for m in b.markers}) for b in self.result.bundles if len(b.markers) > 1}
+
+
+def learn_marker_bundles(ex: Extraction, params: ExtractParams, layout: FiducialLayout | None) -> LearnedBundles:
+    """The bundles of an extraction in which every marker (or tag id) is a part of its own; `layout`,
+    that extraction's one-marker-per-part layout (camera frames; None for tag detections)."""
+    if layout is not None:
+        key_of = {p.name: str(p.markers[0].marker_id) for p in layout.parts if p.name in ex.counts.per_part}
+        names = marker_names(params)
+        user = {str(i): n for i, n in (names.names.items() if names is not None else ())}
+        result = learn_bundles(marker_poses(ex.observations, key_of=key_of), names=user,
+                               prefix_of={k: p for p, k in key_of.items()})
+        spec = {str(p.markers[0].marker_id): p.markers[0] for p in layout.parts}
+        doc = bundle_layout(result, dictionary=layout.dictionary, size_of={k: spec[k].size for k in spec},
+                            id_of={k: spec[k].marker_id for k in spec})
+        return LearnedBundles(result, key_of, doc)
+    key_of = {p: p for p in ex.counts.per_part}
+    return LearnedBundles(learn_bundles(marker_poses(ex.observations, key_of=key_of)), key_of, None)
+
+
+def fused_extraction(ex: Extraction, learned: LearnedBundles, params: ExtractParams) -> Extraction:
+    """`ex` (tag detections, one part per tag) with each bundle's tags fused into one part, and the
+    parts seen in fewer than ``params.min_visibility`` of the steps left out."""
+    obs = fused_observations(ex.observations, learned.result, key_of=learned.key_of)
+    parts = obs.column("part").to_pylist()
+    per_part: dict[str, int] = {}
+    for p in parts:
+        per_part[p] = per_part.get(p, 0) + 1
+    steps = ex.counts.steps
+    left_out = {p: n / steps for p, n in per_part.items() if n < params.min_visibility * steps}
+    if len(left_out) == len(per_part):
+        best = max(left_out, key=lambda p: (left_out[p], p))
+        raise LogFormatError(f"no part is seen in at least {params.min_visibility:.0%} of the {steps} steps (the most "
+                             f"often seen, {best}, in {left_out[best]:.0%}); lower --min-visibility or record the "
+                             "markers in view")
+    if left_out:
+        obs = obs.filter(pa.array([p not in left_out for p in parts]))
+    counts = replace(ex.counts, per_part={b.name: per_part[b.name] for b in learned.result.bundles
+                                          if b.name in per_part and b.name not in left_out})
+    return replace(ex, observations=obs, parts=list(counts.per_part), counts=counts, left_out=dict(
+        sorted(left_out.items())))
 
 
 def extract(log: Path, params: ExtractParams | None = None,
@@ -122,26 +200,42 @@ def extract(log: Path, params: ExtractParams | None = None,
     plan = plan_extraction(topics, params, log=str(log))
     layout: Any = None
     part_order = layout_part_order(header)
+    bundling = params.bundles and plan.discovers_parts
     if plan.use_images and params.marker_size is not None:
-        layout = marker_layout(params)
+        layout = marker_layout(params, named=not bundling)
         part_order = list(layout.part_names)
     elif plan.use_images:
         layout = (read_json(Path(params.layout_file), missing=f"layout {params.layout_file}: no such file")
                   if params.layout_file else header.json_attachment(C.ATTACHMENT_FIDUCIALS))
-    try:
-        ex = extract_messages(reader.stream(plan.topics), plan, params, log=str(log), layout=layout,
-                              part_order=part_order, progress=progress, jobs=jobs)
-    except LogFormatError as exc:
-        if reader.damage.total or reader.truncated:
-            d = damage_doc(reader.damage)
-            raise LogFormatError(f"{exc} (the log is damaged: {describe_damage(log, d, reader.truncated, steps=False)})"
-                                 ) from None
-        raise
-    return extract_result(log, params, ex, reader.damage, reader.truncated, strict=strict)
+
+    def run(reader: Any, plan: ExtractPlan, params: ExtractParams, layout: Any, part_order: list[str]) -> Extraction:
+        try:
+            return extract_messages(reader.stream(plan.topics), plan, params, log=str(log), layout=layout,
+                                    part_order=part_order, progress=progress, jobs=jobs)
+        except LogFormatError as exc:
+            if reader.damage.total or reader.truncated:
+                d = damage_doc(reader.damage)
+                raise LogFormatError(f"{exc} (the log is damaged: "
+                                     f"{describe_damage(log, d, reader.truncated, steps=False)})") from None
+            raise
+
+    if not bundling:
+        ex = run(reader, plan, params, layout, part_order)
+        return extract_result(log, params, ex, reader.damage, reader.truncated, strict=strict)
+    # every marker a part of its own first, however rarely seen; then the bundles they form
+    ex = run(reader, plan, replace(params, min_visibility=0.0), layout, part_order)
+    learned = learn_marker_bundles(ex, params, layout if plan.use_images else None)
+    if plan.use_images:  # pose every bundle from all its markers' corners at once, as a layout does
+        reader = open_log(log)
+        bundled = layout_from_json(learned.layout, source=f"the bundles learned from {log}")
+        ex = run(reader, plan, params, bundled, list(bundled.part_names))
+    else:
+        ex = fused_extraction(ex, learned, params)
+    return extract_result(log, params, ex, reader.damage, reader.truncated, strict=strict, bundles=learned)
 
 
 def extract_result(log: Path, params: ExtractParams, ex: Extraction, damage_read: LogDamage, truncated: bool, *,
-                   strict: bool = False) -> ExtractResult:
+                   strict: bool = False, bundles: LearnedBundles | None = None) -> ExtractResult:
     """The `ExtractResult` of an extraction of `log`, with its summary (what the reader lost in
     `damage_read`; with `strict` any damage or a cut file is a `LogFormatError`)."""
     counts = ex.counts
@@ -154,8 +248,11 @@ def extract_result(log: Path, params: ExtractParams, ex: Extraction, damage_read
         frames_without_command=counts.frames_without_command, undecodable_images=counts.undecodable_images,
         non_finite_poses_dropped=counts.non_finite_poses, damage=damage, joints=ex.joints, parts=ex.parts,
         detection_rate={p: counts.per_part.get(p, 0) / counts.steps for p in ex.parts}, parts_left_out=ex.left_out,
-        error_vs_ground_truth=ex.error_vs_ground_truth, ground_truth_events=ex.ground_truth_events)
-    return ExtractResult(ex.observations, ex.actions, summary, ex.markers)
+        error_vs_ground_truth=ex.error_vs_ground_truth, ground_truth_events=ex.ground_truth_events,
+        bundles=bundles.doc() if bundles is not None else {},
+        bundle_warnings=list(bundles.result.warnings) if bundles is not None else [])
+    return ExtractResult(ex.observations, ex.actions, summary, ex.markers,
+                         bundles.layout if bundles is not None else None)
 
 
 def run_extract(log: Path, out_dir: Path, params: ExtractParams | None = None, *, force: bool = False,

@@ -570,8 +570,12 @@ def test_marker_names_and_dictionaries_are_checked() -> None:
         resolve_dictionary("DICT_9X9_1")
     with pytest.raises(ConfigError, match=r"n.yaml: key 'x' is not a marker id"):
         marker_names_from_yaml({"x": "a"}, source="n.yaml")
-    with pytest.raises(ConfigError, match=r"markers 1 and 2 are both named 'a'"):
-        marker_names_from_yaml({1: "a", 2: "a"}, source="n.yaml")
+    # markers named alike are one part (its bundle learned from the log); a layout of one marker per
+    # part cannot hold them
+    assert marker_names_from_yaml({1: "a", 2: "a"}, source="n.yaml").names == {1: "a", 2: "a"}
+    with pytest.raises(ConfigError, match=r"markers 1 and 2 are both named 'a'; without bundle learning"):
+        marker_parts_layout("DICT_4X4_50", 0.05, marker_names_from_yaml({1: "a", 2: "a"}, source="n.yaml"),
+                            source="n.yaml")
     with pytest.raises(ConfigError, match=r"marker 3: size must be a positive number of metres, got nan"):
         marker_names_from_yaml({3: {"size": float("nan")}}, source="n.yaml")
     with pytest.raises(ConfigError, match=r"marker 3: unknown key 'colour'"):

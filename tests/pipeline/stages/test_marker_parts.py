@@ -1,8 +1,7 @@
-"""Markers as parts: a rendered log without its fiducial layout, every marker id a part of its own;
-the structure joins the markers of one link rigidly and puts exactly the right joints between links."""
+"""Markers as parts: a rendered log without its fiducial layout; the markers that move rigidly together
+are learned as bundles, one part per link, and the structure puts exactly the right joints between them."""
 from __future__ import annotations
 
-import itertools
 import json
 from pathlib import Path
 
@@ -30,7 +29,7 @@ def joint_mismatches(edges: list[tuple[str, str, tuple[str, ...]]], link_of: dic
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_markers_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_workdir: Path) -> None:
+def test_marker_bundles_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_workdir: Path) -> None:
     full = tmp_path / "full.mcap"
     record_log(full, arm="sturm6", steps=120, seed=2, observe=ObserveMode.CAMERA, teleport=True)
     log = tmp_path / "log.mcap"
@@ -42,8 +41,7 @@ def test_markers_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_wor
     names = tmp_path / "names.yaml"
     small = [i for f in model.fiducials if f.marker_size != 0.09 for i in f.ids]
     names.write_text("".join(f"{i}: {{size: 0.075}}\n" for i in small) + "3: base_side\n")
-    name_of = {i: f"marker_{i}" for f in model.fiducials for i in f.ids} | {3: "base_side"}
-    link_of = {name_of[i]: k for k, f in enumerate(model.fiducials) for i in f.ids} | {CAMERA_FRAME: 0}
+    link_of_marker = {f"marker_{i}": k for k, f in enumerate(model.fiducials) for i in f.ids}
 
     # without a layout the log cannot be read as before: one line that says what to pass
     out = run_main(["extract", str(log), "-o", str(tmp_path / "no")])
@@ -55,11 +53,38 @@ def test_markers_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_wor
     assert out.exit_code == 0, out.output
     summary = json.loads(out.stdout)
     parts = summary["parts"]
-    assert summary["source"] == "images" and set(parts) <= set(link_of) and len(parts) >= 12
-    assert len({link_of[p] for p in parts}) == len(model.fiducials)  # every link is seen through some marker
-    assert all(rate >= 0.2 for rate in summary["detection_rate"].values())
-    assert all(rate < 0.2 for rate in summary["parts_left_out"].values())
-    assert not set(summary["parts_left_out"]) & set(parts)
+    assert summary["source"] == "images" and "learned" in out.stderr and "marker bundle(s)" in out.stderr
+    # every part is markers of one link; the base's bundle carries the name given to marker 3
+    members = {p: summary["bundles"][p]["markers"] if p in summary["bundles"] else
+               ["marker_3" if p == "base_side" else p] for p in parts}
+    assert "base_side" in parts and "marker_3" in members["base_side"] and len(members["base_side"]) >= 2
+    link_of = {p: {link_of_marker[m] for m in ms} for p, ms in members.items()}
+    assert all(len(links) == 1 for links in link_of.values()), link_of
+    link_of = {p: links.pop() for p, links in link_of.items()} | {CAMERA_FRAME: 0}
+    assert len(set(link_of.values())) == len(model.fiducials)  # every link is seen
+    # bundled, a link is seen far more often than through any one marker
+    alone = tmp_path / "alone"
+    out = run_main(["extract", str(log), "-o", str(alone), "--marker-size", "0.09", "--marker-names", str(names),
+                    "--no-bundles", "--json"])
+    assert out.exit_code == 0, out.output
+    single = json.loads(out.stdout)
+    assert len(single["parts"]) >= 12 and single["bundles"] == {} and len(parts) < len(single["parts"]) - 4
+    best_alone = {k: max(r for p, r in single["detection_rate"].items() if link_of_marker.get(p, 0) == k)
+                  for k in range(1, len(model.fiducials))}
+    best_bundled = {k: max(r for p, r in summary["detection_rate"].items() if link_of[p] == k)
+                    for k in range(1, len(model.fiducials))}
+    assert sum(best_bundled.values()) > 1.5 * sum(best_alone.values()), (best_bundled, best_alone)
+    # the learned layout is a fiducials.json: extracting with it gives the same parts and poses
+    layout = json.loads((ex / "layout.json").read_text())
+    assert {p["name"] for p in layout["parts"]} >= set(parts)
+    again = tmp_path / "again"
+    out = run_main(["extract", str(log), "-o", str(again), "--layout", str(ex / "layout.json"), "--json"])
+    assert out.exit_code == 0, out.output
+    assert set(json.loads(out.stdout)["parts"]) >= set(parts)
+    a = pd.read_parquet(ex / "observations.parquet")
+    b = pd.read_parquet(again / "observations.parquet")
+    merged = a.merge(b, on=["step", "part"])
+    assert len(merged) == len(a) and np.allclose(merged.tx_x, merged.tx_y)
 
     m = tmp_path / "m"
     # the structure needs one joint per edge: layer 1 (complexity 2 finds the same at three times the cost)
@@ -71,18 +96,10 @@ def test_markers_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_wor
     assert doc["layer"] == 1 and len(doc["edges"]) == len(parts)
     edges = [(e["parent"], e["child"], tuple(e["actions"])) for e in doc["edges"]]
     assert joint_mismatches(edges, link_of, joints) == []
-    # every marker's path to the camera carries exactly the joints of its link
+    # every part's path to the camera carries exactly the joints of its link
     schema = load_schema(m)
     assert all(schema.actions_to_root(p) == set(joints[:link_of[p]]) for p in parts)
-    # markers of one link seen together are rigid to each other along the tree (directly, or through
-    # rigid edges); opposite faces of a cube never are in view together, so they may hang apart
-    obs = pd.read_parquet(ex / "observations.parquet")
-    steps = {p: set(g["step"]) for p, g in obs.groupby("part")}
-    together = [(a, b) for a, b in itertools.combinations(parts, 2)
-                if link_of[a] == link_of[b] and len(steps[a] & steps[b]) >= 10]
-    assert len(together) >= 8
-    assert [(a, b) for a, b in together if schema.actions_between(a, b)] == []
-    # the check can fail: the same tree judged against a wrong assignment of markers to links
+    # the check can fail: the same tree judged against a wrong assignment of parts to links
     shifted = {p: (k + 1) % len(model.fiducials) if k == 3 else k for p, k in link_of.items()}
     assert joint_mismatches(edges, shifted, joints)
 

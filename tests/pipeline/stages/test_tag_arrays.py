@@ -131,11 +131,27 @@ def test_tag_detections_become_parts(tmp_path: Path, kind: str) -> None:
     else:
         log = tmp_path / "tags.mcap"
         write_mcap(log, APRILTAG_ROS if kind.startswith("apriltag") else ISAAC_ROS)
+    # tags 3 and 1_2 sit on one rigid body: one part, named after the lower, posed from both
     result = extract(log, ExtractParams(command_topic="/joint_command", observed_topic="/tag_detections"))
     s = result.summary
-    bundle = [] if kind.startswith("isaac") else ["tag_1_2"]
-    assert s.source == "poses" and s.steps == N and s.parts == [*bundle, "tag_3", "tag_7"]
+    isaac = kind.startswith("isaac")
+    assert s.source == "poses" and s.steps == N and s.parts == ["tag_3" if isaac else "tag_1_2", "tag_7"]
     assert s.parts_left_out == {"tag_9": 2 / N}  # seen in 5 % of the steps, below --min-visibility
+    if not isaac:
+        assert s.bundles["tag_1_2"].markers == ["tag_1_2", "tag_3"] and s.bundle_warnings == []
+        assert max(s.bundles["tag_1_2"].residual_mm.values()) < 1e-6  # type: ignore[type-var]
+        obs = result.observations.to_pandas()
+        rows = obs[obs.part == "tag_1_2"]
+        assert len(rows) == N and set(rows.n_markers) == {2}
+        for _, row in rows.iloc[[0, 20]].iterrows():  # the frame: 1_2's orientation at the tags' centre
+            pose = matrix_from_pose([row.tx, row.ty, row.tz], [row.qx, row.qy, row.qz, row.qw])
+            np.testing.assert_allclose(pose, scene(0)[1]["1_2"], atol=1e-9)
+    # --no-bundles: one tag id, one part, posed as the detector said
+    result = extract(log, ExtractParams(command_topic="/joint_command", observed_topic="/tag_detections",
+                                        bundles=False))
+    s = result.summary
+    bundle = [] if isaac else ["tag_1_2"]
+    assert s.parts == [*bundle, "tag_3", "tag_7"] and s.bundles == {}
     obs = result.observations.to_pandas()
     for k in (0, 11, 39):
         _, truth = scene(k)
