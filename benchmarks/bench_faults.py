@@ -14,6 +14,8 @@ for a joint, which fails once the babbling moves that joint further).
     python benchmarks/bench_faults.py [--seeds 20] [--arms sturm2,sturm4,sturm6,sturm7,kuka_iiwa]
                                       (also URDF arms, e.g. pybullet_data:xarm/xarm6_robot.urdf, with
                                       markers placed by --fiducials auto)
+                                      [--joints J1,J2,...]   (a URDF arm's joints to babble; default:
+                                      the arm chain read from the URDF's structure, no gripper)
                                       [--modes synthetic,camera] [--camera-seeds K]
                                       [--steps 400] [--jobs N | --scheduler ADDRESS|local:N] [--json FILE]
 """
@@ -50,6 +52,7 @@ class Job:
     seed: int
     steps: int
     mode: str = "synthetic"
+    joints: tuple[str, ...] | None = None  # a URDF arm's joints to babble (None: the arm chain, `load_arm`'s default)
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -66,7 +69,8 @@ def run_job(job: Job) -> dict[str, Any]:
     synthetic = job.mode == "synthetic"
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(tmp_dir)
-        arm = load_arm(job.arm, fiducials=AUTO_FIDUCIALS if is_urdf_arm(job.arm) else None, workdir=tmp)
+        arm = load_arm(job.arm, fiducials=AUTO_FIDUCIALS if is_urdf_arm(job.arm) else None, workdir=tmp,
+                       joints=job.joints)
         if synthetic:
             settings = RecordSettings(steps=job.steps, seed=job.seed, observe=ObserveMode.SYNTHETIC,
                                       noise_mm=PAPER_NOISE_MM_PER_AXIS, noise_deg=PAPER_NOISE_DEG_PER_AXIS,
@@ -99,8 +103,11 @@ def main() -> None:
                     help="seeds in camera mode (default: --seeds); rendering 400 steps takes minutes per log")
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--json", dest="json_path", type=Path, default=None)
+    ap.add_argument("--joints", default=None, help="comma-separated joints to babble on the URDF arms "
+                    "(default: the arm chain read from the URDF's structure, its gripper left out)")
     add_engine_arguments(ap)
     args = ap.parse_args()
+    joints = None if args.joints is None else tuple(j.strip() for j in args.joints.split(",") if j.strip())
     engine = engine_from_arguments(args)
     arms = args.arms.split(",")
     modes = args.modes.split(",")
@@ -108,7 +115,7 @@ def main() -> None:
     if unknown:
         ap.error(f"--modes: unknown mode(s) {', '.join(sorted(unknown))}; expected synthetic and/or camera")
     seeds = {"synthetic": args.seeds, "camera": args.camera_seeds if args.camera_seeds is not None else args.seeds}
-    jobs = [Job(a, s, args.steps, m) for m in modes for a in arms for s in range(seeds[m])]
+    jobs = [Job(a, s, args.steps, m, joints if is_urdf_arm(a) else None) for m in modes for a in arms for s in range(seeds[m])]
     t0 = time.perf_counter()
     results = engine.map(run_job, jobs)
     rows, notes = [], []

@@ -9,6 +9,8 @@ it took (the smallest N tried that gave it).
     python benchmarks/bench_structure.py [--seeds 20] [--arms sturm2,sturm4,sturm6,sturm7,kuka_iiwa]
                                          (also URDF arms, e.g. pybullet_data:franka_panda/panda.urdf, with
                                          markers placed by --fiducials auto)
+                                         [--joints J1,J2,...]   (a URDF arm's joints to babble; default:
+                                         the arm chain read from the URDF's structure, no gripper)
                                          [--modes synthetic,camera] [--steps 200]
                                          [--jobs N | --scheduler ADDRESS|local:N]   (one task per seed)
                                          [--json FILE]
@@ -74,6 +76,7 @@ class SeedJob:
     steps: int
     prefixes: tuple[int, ...]
     noise: tuple[float, float] | None = None  # synthetic mode: (mm, deg) per axis instead of the paper's, fit --theta auto
+    joints: tuple[str, ...] | None = None  # a URDF arm's joints to babble (None: the arm chain, `load_arm`'s default)
 
 
 def run_seed(job: SeedJob) -> tuple[bool, int | None, float]:
@@ -81,7 +84,8 @@ def run_seed(job: SeedJob) -> tuple[bool, int | None, float]:
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp_s:
         tmp = Path(tmp_s)
-        arm = load_arm(job.arm, fiducials=AUTO_FIDUCIALS if is_urdf_arm(job.arm) else None, workdir=tmp)
+        arm = load_arm(job.arm, fiducials=AUTO_FIDUCIALS if is_urdf_arm(job.arm) else None, workdir=tmp,
+                       joints=job.joints)
         scen = load_scenario("babble", arm)
         log = tmp / f"{job.seed}.mcap"
         synthetic = job.mode == "synthetic"
@@ -109,8 +113,11 @@ def main() -> None:
     ap.add_argument("--json", dest="json_path", type=Path, default=None)
     ap.add_argument("--noise", type=float, nargs=2, default=None, metavar=("MM", "DEG"),
                     help="synthetic mode: this noise per axis instead of the paper's, with --theta auto")
+    ap.add_argument("--joints", default=None, help="comma-separated joints to babble on the URDF arms "
+                    "(default: the arm chain read from the URDF's structure, its gripper left out)")
     add_engine_arguments(ap)
     args = ap.parse_args()
+    joints = None if args.joints is None else tuple(j.strip() for j in args.joints.split(",") if j.strip())
     engine = engine_from_arguments(args)
     prefixes = tuple([n for n in (25, 50, 100, 150, 200, 300, 400) if n < args.steps] + [args.steps])
     print(f"structure from scratch, {args.seeds} seeds, prefixes {list(prefixes)} steps; synthetic = paper noise "
@@ -122,7 +129,8 @@ def main() -> None:
     rows = []
     for arm_name in args.arms.split(","):
         for mode in args.modes.split(","):
-            jobs = [SeedJob(arm_name, mode, seed, args.steps, prefixes, None if args.noise is None else tuple(args.noise))
+            jobs = [SeedJob(arm_name, mode, seed, args.steps, prefixes,
+                            None if args.noise is None else tuple(args.noise), joints if is_urdf_arm(arm_name) else None)
                     for seed in range(args.seeds)]
             results = engine.map(run_seed, jobs)
             exact = sum(r[0] for r in results)

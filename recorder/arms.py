@@ -5,6 +5,11 @@ A spec describes a serial arm: a base box, a chain of revolute joints each follo
 default camera.  Every generated link is split at its middle by two hidden, never-commanded
 joints (``<link>__bend`` revolute, ``<link>__stretch`` prismatic): deformation faults set them,
 so a bent limb changes the geometry the camera sees.  The distal half is the link ``<link>_tip``.
+
+On a URDF arm the joints to babble are read from the tree's structure (`joint_roles`): the serial
+chain of movable joints from the base to the end of the arm; the gripper (mimic joints, their
+masters and finger joints, with everything below them) is not babbled unless named, and a mimic
+joint always follows its master (the simulation sets it; it is never an action).
 """
 from __future__ import annotations
 
@@ -64,6 +69,18 @@ class CameraSpec:
 
 
 @dataclass(frozen=True)
+class Mimic:
+    """A URDF ``<mimic>``: the joint is at ``multiplier * master + offset`` (rad or m)."""
+
+    master: str
+    multiplier: float = 1.0
+    offset: float = 0.0
+
+    def follow(self, master_value: float) -> float:
+        return self.multiplier * master_value + self.offset
+
+
+@dataclass(frozen=True)
 class ArmModel:
     """Everything the simulator needs about an arm."""
 
@@ -79,6 +96,15 @@ class ArmModel:
     source_text: str  # the spec (or placement) file as given
     source_kind: str  # "spec" or "urdf"
     limits: dict[str, tuple[float, float]] = field(default_factory=dict)  # commanded joint -> (lower, upper) rad
+    #: mimic joint -> the movable joint it follows (through chains of mimics); the simulation sets it from there
+    mimic: dict[str, Mimic] = field(default_factory=dict)
+    #: every joint of the gripper subtree (URDF arms): drive, mimic and finger joints and all below them
+    gripper_joints: tuple[str, ...] = ()
+
+    @property
+    def arm_joints(self) -> tuple[str, ...]:
+        """The commanded joints that move the arm, not its gripper (what a fault chosen by role names)."""
+        return tuple(j for j in self.commanded_joints if j not in self.gripper_joints)
 
 
 def builtin_arm_names() -> list[str]:
@@ -90,17 +116,187 @@ def builtin_arm_description(name: str) -> str:
     return str(data.get("description", "")).strip().splitlines()[0] if isinstance(data, dict) else ""
 
 
-#: words that mark a gripper joint (in the joint's or its child link's name, any case): not babbled by default
+#: words that mark a gripper joint by name (in the joint's or its child link's name, any case): only the
+#: tie-breaker of `joint_roles` when the tree branches into equally long chains
 GRIPPER_WORDS = ("finger", "gripper", "grasp", "jaw", "claw")
 #: ``--fiducials auto``: place marker cubes on the links automatically (`recorder.placement`)
 AUTO_FIDUCIALS = "auto"
+MOVABLE_TYPES = ("revolute", "prismatic", "continuous")
+#: a branch of at most this many movable joints, with no branch of its own, beside another one from the same
+#: link is a finger (a knuckle and its phalanges); a longer branch is an arm
+MAX_FINGER_JOINTS = 3
 
 
 def is_gripper_joint(joint: str, child_link: str) -> bool:
-    """The documented rule: a joint whose name or child link's name holds one of `GRIPPER_WORDS`
-    opens and closes a gripper; it is not babbled unless named (``--joints``, ``commanded_joints``)."""
+    """Whether a joint's name or its child link's name holds one of `GRIPPER_WORDS`. Names do not decide
+    what is babbled (`joint_roles` reads the structure); this only breaks a tie between equally long
+    branches."""
     text = f"{joint} {child_link}".lower()
     return any(w in text for w in GRIPPER_WORDS)
+
+
+@dataclass(frozen=True)
+class UrdfJoint:
+    name: str
+    kind: str  # the URDF type: revolute, prismatic, continuous, fixed, ...
+    parent: str
+    child: str
+
+    @property
+    def movable(self) -> bool:
+        return self.kind in MOVABLE_TYPES
+
+
+@dataclass(frozen=True)
+class JointRoles:
+    """What the movable joints of a URDF are, read from its tree (`joint_roles`)."""
+
+    arm: tuple[str, ...]  # the serial chain from the base to the end of the arm, base first
+    gripper: tuple[str, ...]  # movable joints of the gripper subtree: drive, mimic and finger joints, all below
+    drive: tuple[str, ...]  # the masters of mimic joints (a gripper's drive joint)
+    mimic: dict[str, Mimic]  # mimic joint -> its master, resolved through chains of mimics to a joint that is not one
+    gripper_links: tuple[str, ...]  # the links the gripper joints move
+    #: why the arm chain stops short of the end of the tree (it branches into equally long chains); None: it does not
+    ambiguity: str | None = None
+
+
+def urdf_joints(root: ET.Element) -> list[UrdfJoint]:
+    """The URDF's ``<joint>`` elements, in document order."""
+    out = []
+    for el in root.findall("joint"):
+        parent, child = el.find("parent"), el.find("child")
+        out.append(UrdfJoint(el.get("name", ""), el.get("type", ""), "" if parent is None else parent.get("link", ""),
+                             "" if child is None else child.get("link", "")))
+    return out
+
+
+def _mimics(root: ET.Element, joints: dict[str, UrdfJoint], where: str) -> dict[str, Mimic]:
+    """Every movable joint's ``<mimic>``, its master resolved to a joint that mimics none."""
+    direct: dict[str, Mimic] = {}
+    for el in root.findall("joint"):
+        name, tag = el.get("name", ""), el.find("mimic")
+        if tag is None or not joints[name].movable:
+            continue
+        master = tag.get("joint", "")
+        if master not in joints or not joints[master].movable:
+            movable = ", ".join(j for j, v in joints.items() if v.movable and j != name)
+            raise ConfigError(f"{where}: joint {name!r} mimics {master!r}, which is not a movable joint of the URDF "
+                              f"(movable joints: {movable}); fix its <mimic joint=...>")
+        try:
+            direct[name] = Mimic(master, float(tag.get("multiplier", "1")), float(tag.get("offset", "0")))
+        except ValueError:
+            raise ConfigError(f"{where}: joint {name!r} has a non-numeric <mimic> multiplier or offset") from None
+    resolved: dict[str, Mimic] = {}
+    for name, m in direct.items():
+        seen = [name]
+        while m.master in direct:
+            if m.master in seen:
+                raise ConfigError(f"{where}: joint {name!r} mimics itself through {' -> '.join([*seen, m.master])}")
+            seen.append(m.master)
+            up = direct[m.master]
+            m = Mimic(up.master, m.multiplier * up.multiplier, m.multiplier * up.offset + m.offset)
+        resolved[name] = m
+    return resolved
+
+
+def urdf_joint_roles(urdf: Path) -> JointRoles:
+    """`joint_roles` of a URDF file."""
+    try:
+        return joint_roles(ET.fromstring(urdf.read_text()), str(urdf))
+    except OSError as exc:
+        raise InputFileError(f"cannot read {urdf}: {exc.strerror or exc}") from None
+    except (ET.ParseError, UnicodeDecodeError) as exc:
+        raise InputFileError(f"{urdf} is not a loadable URDF: {exc}") from None
+
+
+def joint_roles(root: ET.Element, where: str) -> JointRoles:
+    """The roles of a URDF's movable joints, from its structure (names do not decide them).
+
+    The gripper is the subtree below its seeds: mimic joints, their masters (the drive joint) and
+    fingers (two or more revolute or prismatic joints from the same rigid body, links joined by fixed
+    joints counting as one, each starting a serial branch of at most `MAX_FINGER_JOINTS` movable joints).
+    The arm is the serial chain of the other movable joints from the root link; where the tree branches,
+    it follows the branch with the longest chain (a tie: the branch whose joints are not all named like a
+    gripper's, `is_gripper_joint`; else `ambiguity` says where, and the chain stops there).
+    """
+    listed = urdf_joints(root)
+    joints = {j.name: j for j in listed}
+    parent_joint: dict[str, UrdfJoint] = {}
+    for j in listed:
+        if j.child in parent_joint:
+            raise ConfigError(f"{where}: link {j.child!r} is the child of two joints ({parent_joint[j.child].name}, "
+                              f"{j.name}); a URDF is a tree")
+        parent_joint[j.child] = j
+    for j in listed:  # a loop would never reach a root
+        link, steps = j.child, 0
+        while link in parent_joint:
+            link, steps = parent_joint[link].parent, steps + 1
+            if steps > len(listed):
+                raise ConfigError(f"{where}: the joints form a loop through joint {j.name!r}; a URDF is a tree")
+    mimic = _mimics(root, joints, where)
+    children: dict[str, list[UrdfJoint]] = {}
+    for j in listed:
+        children.setdefault(j.parent, []).append(j)
+
+    def body(link: str) -> str:  # the rigid body of a link: the top link of its fixed-joint group
+        while link in parent_joint and not parent_joint[link].movable:
+            link = parent_joint[link].parent
+        return link
+
+    def movable_from(link: str) -> list[UrdfJoint]:  # movable joints whose parent is in the link's rigid body
+        out = []
+        for j in children.get(link, []):
+            out.extend([j] if j.movable else movable_from(j.child))
+        return out
+
+    def below(j: UrdfJoint) -> list[UrdfJoint]:  # j and every joint under it
+        out = [j]
+        for k in children.get(j.child, []):
+            out.extend(below(k))
+        return out
+
+    def serial_length(j: UrdfJoint) -> int | None:  # movable joints of j's branch if it does not branch, else None
+        n, nxt = 1, movable_from(j.child)
+        while len(nxt) == 1:
+            n, nxt = n + 1, movable_from(nxt[0].child)
+        return n if not nxt else None
+
+    seeds = set(mimic) | {m.master for m in mimic.values()}  # a chain's middle masters are mimics themselves
+    for link in {body(j.parent) for j in listed}:
+        fingers = [j for j in movable_from(link) if j.kind in ("revolute", "prismatic")
+                   and (n := serial_length(j)) is not None and n <= MAX_FINGER_JOINTS]
+        if len(fingers) >= 2:
+            seeds |= {j.name for j in fingers}
+    subtree = [k for name in seeds for k in below(joints[name])]
+    gripper = {k.name for k in subtree if k.movable}
+    gripper_links = {k.child for k in subtree}
+
+    def depth(j: UrdfJoint) -> int:  # the longest chain of arm joints from j down
+        return 1 + max((depth(k) for k in movable_from(j.child) if k.name not in gripper), default=0)
+
+    roots = [link for link in (el.get("name", "") for el in root.findall("link")) if link not in parent_joint]
+    arm: list[str] = []
+    ambiguity = None
+    link = roots[0] if roots else ""
+    while True:
+        kids = [j for j in movable_from(link) if j.name not in gripper]
+        if not kids:
+            break
+        longest = max(depth(j) for j in kids)
+        best = [j for j in kids if depth(j) == longest]
+        if len(best) > 1:
+            best = [j for j in best if not all(is_gripper_joint(k.name, k.child) for k in below(j) if k.movable)]
+        if len(best) != 1:
+            ambiguity = (f"{where}: the arm branches at link {link!r} into equally long chains (joints "
+                         f"{', '.join(j.name for j in kids if depth(j) == longest)}); name the joints to babble "
+                         "with --joints (or commanded_joints in a placement)")
+            break
+        arm.append(best[0].name)
+        link = best[0].child
+    order = [j.name for j in listed]
+    return JointRoles(tuple(arm), tuple(n for n in order if n in gripper),
+                      tuple(n for n in order if n in {m.master for m in mimic.values()}), mimic,
+                      tuple(j.child for j in listed if j.child in gripper_links), ambiguity)
 
 
 def is_urdf_arm(arm: str) -> bool:
@@ -395,20 +591,28 @@ def _load_urdf_arm(urdf: Path, placement_path: Path | None, joints: tuple[str, .
     if root.tag != "robot":
         raise InputFileError(f"{urdf} is not a URDF (root element <{root.tag}>, expected <robot>)")
     links = {el.get("name", "") for el in root.findall("link")}
-    movable_el = [el for el in root.findall("joint") if el.get("type") in ("revolute", "prismatic", "continuous")]
-    movable = [el.get("name", "") for el in movable_el]
+    movable = [j.name for j in urdf_joints(root) if j.movable]
     where = str(placement_path) if placement_path is not None else f"{urdf} (--fiducials auto)"
     spec = Section(load_yaml(placement_path) if placement_path is not None else {}, where, _PLACEMENT_KEYS)
     if not movable:
         raise InputFileError(f"{urdf} has no movable (revolute, prismatic or continuous) joint to babble with")
-    arm_joints = [el.get("name", "") for el in movable_el if not is_gripper_joint(el.get("name", ""), _child(el))]
-    commanded = list(joints) if joints is not None else spec.get("commanded_joints", arm_joints or movable)
+    roles = joint_roles(root, str(urdf))
+    named = joints is not None or spec.has("commanded_joints")
+    if not named and roles.ambiguity is not None:
+        raise ConfigError(roles.ambiguity)
+    default = list(roles.arm) or [j for j in movable if j not in roles.mimic]
+    commanded = list(joints) if joints is not None else spec.get("commanded_joints", default)
     what = "--joints" if joints is not None else f"{where}.commanded_joints"
     if not isinstance(commanded, list) or not commanded:
         raise ConfigError(f"{what}: expected a non-empty list of joint names")
     for j in commanded:
         if j not in movable:
             raise ConfigError(f"{what}: no movable joint {j!r} in {urdf} (it has: {', '.join(movable)})")
+        if j in roles.mimic:
+            raise ConfigError(f"{what}: joint {j!r} is a mimic joint: it follows {roles.mimic[j].master!r} and is "
+                              f"never commanded; name {roles.mimic[j].master!r} instead")
+    if len(set(commanded)) != len(commanded):
+        raise ConfigError(f"{what}: a joint is named twice ({', '.join(commanded)})")
     camera = _parse_camera(spec.get("camera"), f"{where}.camera")
     if placement_path is not None:
         fiducials = _parse_fiducials(spec.sections("fiducials", _FIDUCIAL_KEYS), links, where=where)
@@ -416,8 +620,8 @@ def _load_urdf_arm(urdf: Path, placement_path: Path | None, joints: tuple[str, .
         from .placement import auto_fiducials
 
         fiducials = auto_fiducials(urdf, tuple(commanded), camera)
-    chain_links = [el.find("child").get("name", "") for el in root.findall("joint")  # type: ignore[union-attr]
-                   if el.get("name") in commanded]
+    # faults chosen by role deform arm links: a finger is not the arm's tool
+    chain_links = [j.child for j in urdf_joints(root) if j.name in commanded and j.name not in roles.gripper]
     name = spec.string("name", root.get("name") or urdf.stem)
     limits = {}
     for el in root.findall("joint"):
@@ -430,12 +634,7 @@ def _load_urdf_arm(urdf: Path, placement_path: Path | None, joints: tuple[str, .
     source = placement_path.read_text() if placement_path is not None else placement_yaml(urdf, tuple(commanded),
                                                                                           fiducials)
     return ArmModel(name, urdf.resolve(), urdf_text, tuple(commanded), {}, {}, tuple(chain_links), fiducials,
-                    camera, source, "urdf", limits)
-
-
-def _child(joint: ET.Element) -> str:
-    child = joint.find("child")
-    return "" if child is None else child.get("link", "")
+                    camera, source, "urdf", limits, roles.mimic, roles.gripper)
 
 
 def placement_yaml(urdf: Path, commanded: tuple[str, ...], fiducials: tuple[FiducialSpec, ...]) -> str:

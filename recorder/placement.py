@@ -69,10 +69,16 @@ def _open(urdf: Path) -> _Robot:
     return _Robot(client, body, joints, children, links, limits)
 
 
-def chosen_links(commanded: tuple[str, ...], joint_child: dict[str, str]) -> list[str]:
-    """The links that carry a cube: the child of every second commanded joint and of the last."""
-    picks = [k for k in range(len(commanded)) if k % 2 == 1 or k == len(commanded) - 1]
-    return list(dict.fromkeys(joint_child[commanded[k]] for k in picks))
+def chosen_links(commanded: tuple[str, ...], joint_child: dict[str, str], gripper: tuple[str, ...] = ()) -> list[str]:
+    """The links that carry a cube: the child of every second commanded arm joint and of the last. The
+    `gripper` joints (`recorder.arms.joint_roles`: drive, mimic and finger joints) are left out even when
+    babbled: no cube on a finger or knuckle."""
+    arm = [j for j in commanded if j not in gripper]
+    if not arm:
+        raise ConfigError(f"--fiducials auto puts cubes on arm links only, and the babbled joints "
+                          f"({', '.join(commanded)}) move only the gripper; babble an arm joint too or write a placement")
+    picks = [k for k in range(len(arm)) if k % 2 == 1 or k == len(arm) - 1]
+    return list(dict.fromkeys(joint_child[arm[k]] for k in picks))
 
 
 def _link_box(robot: _Robot, link: str) -> tuple[np.ndarray, np.ndarray]:
@@ -131,7 +137,9 @@ def auto_fiducials(urdf: Path, commanded: tuple[str, ...], camera: CameraSpec, *
     """Marker cubes on the links by the module's rule."""
     robot = _open(urdf)
     try:
-        links = chosen_links(commanded, robot.joint_child)
+        from .arms import urdf_joint_roles
+
+        links = chosen_links(commanded, robot.joint_child, urdf_joint_roles(urdf).gripper)
         if len(links) > MAX_CUBES:
             raise ConfigError(f"{urdf}: --fiducials auto would place {len(links)} cubes; at most {MAX_CUBES} fit the "
                               "marker dictionary; name fewer --joints or write a placement")

@@ -3,7 +3,9 @@
 A fault event names an id and a kind; a later event ``{step, repair: ID}`` undoes it and
 ``{step, fault: ID}`` without a kind repeats it with the same parameters (a joint is blocked at
 the same angle again, as in the paper).  Joints and links may be named, or chosen by role:
-``end-effector`` (the last commanded joint, the last link) and ``middle`` (the middle link).
+``end-effector`` (the last commanded arm joint, the last arm link) and ``middle`` (the middle link).
+A role never picks a gripper joint or link (`ArmModel.arm_joints`): a seized finger is not the
+paper's blocked joint.
 """
 from __future__ import annotations
 
@@ -163,7 +165,8 @@ def _parse_fault(ev: Section, fid: str, arm: ArmModel) -> Fault:
     if extra:
         raise ConfigError(f"{ev.where}: key {sorted(extra)[0]!r} does not apply to a {kind.value} fault")
     if kind is FaultKind.BLOCK_JOINT:
-        joint = _resolve(ev.string("joint", "end-effector"), arm.commanded_joints, "joint", ev.where)
+        joint = _resolve(ev.string("joint", "end-effector"), arm.commanded_joints, "joint", ev.where,
+                         by_role=arm.arm_joints or arm.commanded_joints)
         angle = ev.number("angle_deg") if ev.has("angle_deg") else None
         if angle is not None and joint in arm.limits:
             lo, hi = (np.degrees(v) for v in arm.limits[joint])
@@ -184,14 +187,20 @@ def _parse_fault(ev: Section, fid: str, arm: ArmModel) -> Fault:
                  rotation_deg=ev.vector("rotation_deg", 3, (0, 0, 0)))  # type: ignore[arg-type]
 
 
-def _resolve(name: str, options: tuple[str, ...], what: str, where: str) -> str:
+def _resolve(name: str, options: tuple[str, ...], what: str, where: str, *, by_role: tuple[str, ...] | None = None
+             ) -> str:
+    """A named joint or link among `options`, or one chosen by its role among `by_role` (default: `options`)."""
+    roles = options if by_role is None else by_role
+    if not roles and (name == "end-effector" or (name == "middle" and what == "link")):
+        raise ConfigError(f"{where}.{what}: no commanded arm {what} to choose as {name!r} (the commanded joints "
+                          "move only the gripper); babble an arm joint too")
     if name == "end-effector":
-        return options[-1]
+        return roles[-1]
     if name == "middle" and what == "link":
-        if len(options) < 3:
+        if len(roles) < 3:
             raise ConfigError(f"{where}.link: 'middle' needs an arm with at least three links (this one has "
-                              f"{', '.join(options)}); name the link")
-        return options[len(options) // 2]
+                              f"{', '.join(roles)}); name the link")
+        return roles[len(roles) // 2]
     if name not in options:
         raise ConfigError(f"{where}.{what}: no {what} {name!r} in this arm (it has: {', '.join(options)}; "
                           f"or 'end-effector'{', middle' if what == 'link' else ''})")

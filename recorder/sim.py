@@ -142,6 +142,8 @@ class Simulation:
                 self.limits[j] = (-np.pi, np.pi)
         self.hidden_joints = [n for n in self.joint_index if n not in arm.commanded_joints]
         self.hidden_targets: dict[str, float] = {n: 0.0 for n in self.hidden_joints}
+        # PyBullet ignores <mimic>: every time a master is set or driven, its mimic joints are set or driven with it
+        self.mimic = {n: m for n, m in arm.mimic.items() if n in self.joint_index and m.master in self.joint_index}
         self.blocked: dict[str, float] = {}
         self.fiducial_offsets: dict[str, np.ndarray] = {}  # part -> link_from_part override (URDF arms)
         self._fiducial_bodies: list[int] = []
@@ -155,6 +157,8 @@ class Simulation:
                 pb.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
                 self._fiducial_bodies.append(body)
         self._markers = [(fid, part_from_markers(fid), marker_corners(fid.marker_size)) for fid in arm.fiducials]
+        for name, value in self.with_mimics(dict(self.hidden_targets)).items():  # a mimic's offset, at the start
+            pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
         self._collision_pairs = self._find_collision_pairs()
         self.camera = CameraModel.from_spec(arm.camera)
         self.t_ns = 0
@@ -200,11 +204,17 @@ class Simulation:
         """Where the joints will go for a command: blocked joints ignore it."""
         return {j: self.blocked.get(j, a) for j, a in command.items()}
 
+    def with_mimics(self, values: dict[str, float]) -> dict[str, float]:
+        """`values` (joint -> rad or m) with every mimic joint at ``multiplier * master + offset``; a master
+        not in `values` is at its hidden target."""
+        out = dict(values)
+        for name, m in self.mimic.items():
+            out[name] = m.follow(out.get(m.master, self.hidden_targets.get(m.master, 0.0)))
+        return out
+
     def _set_checker(self, joints: dict[str, float]) -> None:
         c = self.check_client
-        for name, angle in joints.items():
-            pb.resetJointState(self.checker, self.joint_index[name], angle, physicsClientId=c)
-        for name, value in self.hidden_targets.items():
+        for name, value in self.with_mimics({**joints, **self.hidden_targets}).items():
             pb.resetJointState(self.checker, self.joint_index[name], value, physicsClientId=c)
 
     def collides(self, joints: dict[str, float]) -> bool:
@@ -276,11 +286,11 @@ class Simulation:
         Returns the simulated time it took, in nanoseconds; the simulation clock advances by it.
         """
         c = self.client
-        goal = dict(targets)
+        goal = self.with_mimics({**targets, **self.hidden_targets})
+        followers = [n for n, m in self.mimic.items() if m.master in targets]  # mimics of driven joints
         if teleport:
-            for name, value in goal.items():
-                pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
-        goal.update(self.hidden_targets)
+            for name in [*targets, *followers]:
+                pb.resetJointState(self.body, self.joint_index[name], goal[name], physicsClientId=c)
         names = list(goal)
         idx = [self.joint_index[n] for n in names]
         # hidden joints are the structure itself and a blocked joint is seized: both hold rigidly
@@ -290,6 +300,7 @@ class Simulation:
                                      physicsClientId=c)
         steps = 0
         while steps < MAX_SETTLE_STEPS:
+            self._follow_masters(followers)
             pb.stepSimulation(physicsClientId=c)
             steps += 1
             if steps >= 12 and steps % 4 == 0:
@@ -301,21 +312,43 @@ class Simulation:
             # caught on the floor or itself on the way (a path check samples the path, it cannot
             # prove it free): the operator frees the arm and places it at its target
             self.unjammed += 1
-            for name in targets:
+            for name in [*targets, *followers]:
                 pb.resetJointState(self.body, self.joint_index[name], goal[name], physicsClientId=c)
             for _ in range(MAX_SETTLE_STEPS // 4):
+                self._follow_masters(followers)
                 pb.stepSimulation(physicsClientId=c)
                 steps += 1
+        self._follow_masters(followers, snap=True)
         dt = int(round(steps * TIME_STEP * 1e9))
         self.t_ns += dt
         return dt
 
+    def _follow_masters(self, followers: list[str], *, snap: bool = False) -> None:
+        """Drive the mimic joints `followers` to follow their masters' present positions (`snap`: place them
+        there), so that the gripper moves with its drive joint on the way, not only at the end."""
+        if not followers:
+            return
+        c = self.client
+        masters = [self.mimic[n].master for n in followers]
+        now = dict(zip(masters, self.joint_positions(tuple(masters))))
+        values = [self.mimic[n].follow(float(now[self.mimic[n].master])) for n in followers]
+        idx = [self.joint_index[n] for n in followers]
+        if snap:
+            for i, v in zip(idx, values):
+                pb.resetJointState(self.body, i, v, physicsClientId=c)
+        pb.setJointMotorControlArray(self.body, idx, pb.POSITION_CONTROL, targetPositions=values,
+                                     forces=[1e5] * len(idx), positionGains=[POSITION_GAIN] * len(idx),
+                                     velocityGains=[1.0] * len(idx), physicsClientId=c)
+
     def set_hidden(self, values: dict[str, float], *, snap: bool) -> None:
-        """Set hidden (deformation) joints; `snap` moves them at once, as a sudden deformation does."""
+        """Set hidden (deformation) joints, and the mimic joints that follow them; `snap` moves them at once,
+        as a sudden deformation does."""
         self.hidden_targets.update(values)
         if snap:
-            for name, value in values.items():
-                pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=self.client)
+            moved = {n for n, m in self.mimic.items() if m.master in values}
+            for name, value in self.with_mimics(dict(self.hidden_targets)).items():
+                if name in values or name in moved:
+                    pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=self.client)
 
     def current(self) -> dict[str, float]:
         """The commanded joints' present angles (rad)."""
