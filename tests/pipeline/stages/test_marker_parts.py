@@ -10,9 +10,17 @@ import pandas as pd
 import pytest
 
 from pipeline.io.schemas import load_schema
-from pipeline.transforms import CAMERA_FRAME
+from pipeline.transforms import CAMERA_FRAME, matrix_from_pose
 from recorder.babble import ObserveMode
-from tests.helpers import copy_log, load, record_log, run_main
+from tests.helpers import load, record_log, run_main
+from tests.userlogs import (
+    REALSENSE_IMAGE,
+    REALSENSE_INFO,
+    ROBOT_COMMAND,
+    TAG_TOPIC,
+    repack_as_realsense_bag,
+    write_tag_array_bag,
+)
 
 
 def joint_mismatches(edges: list[tuple[str, str, tuple[str, ...]]], link_of: dict[str, int],
@@ -32,8 +40,11 @@ def joint_mismatches(edges: list[tuple[str, str, tuple[str, ...]]], link_of: dic
 def test_marker_bundles_become_parts_and_the_structure_is_exact(tmp_path: Path, arm_workdir: Path) -> None:
     full = tmp_path / "full.mcap"
     record_log(full, arm="sturm6", steps=120, seed=2, observe=ObserveMode.CAMERA, teleport=True)
-    log = tmp_path / "log.mcap"
-    copy_log(full, log, drop_attachments=("fiducials.json",))
+    # what a user with tags stuck on a real arm records: a ROS 2 bag of a RealSense driver's topics and
+    # the commands, no layout, no ground truth
+    log = tmp_path / "bag"
+    repack_as_realsense_bag(full, log)
+    topics = ["--image-topic", REALSENSE_IMAGE, "--camera-info-topic", REALSENSE_INFO, "--command-topic", ROBOT_COMMAND]
     model = load("sturm6", arm_workdir)
     joints = model.commanded_joints
     assert len(model.fiducials) == len(joints) + 1  # one marker cube per link, base first
@@ -44,12 +55,12 @@ def test_marker_bundles_become_parts_and_the_structure_is_exact(tmp_path: Path, 
     link_of_marker = {f"marker_{i}": k for k, f in enumerate(model.fiducials) for i in f.ids}
 
     # without a layout the log cannot be read as before: one line that says what to pass
-    out = run_main(["extract", str(log), "-o", str(tmp_path / "no")])
+    out = run_main(["extract", str(log), "-o", str(tmp_path / "no"), *topics])
     assert out.exit_code == 1 and "no fiducials.json attachment" in out.output and "--marker-size" in out.output
 
     ex = tmp_path / "ex"
     out = run_main(["extract", str(log), "-o", str(ex), "--marker-size", "0.09", "--marker-names", str(names),
-                    "--json"])
+                    *topics, "--json"])
     assert out.exit_code == 0, out.output
     summary = json.loads(out.stdout)
     parts = summary["parts"]
@@ -65,10 +76,10 @@ def test_marker_bundles_become_parts_and_the_structure_is_exact(tmp_path: Path, 
     # bundled, a link is seen far more often than through any one marker
     alone = tmp_path / "alone"
     out = run_main(["extract", str(log), "-o", str(alone), "--marker-size", "0.09", "--marker-names", str(names),
-                    "--no-bundles", "--json"])
+                    *topics, "--no-bundles", "--min-visibility", "0", "--json"])
     assert out.exit_code == 0, out.output
     single = json.loads(out.stdout)
-    assert len(single["parts"]) >= 12 and single["bundles"] == {} and len(parts) < len(single["parts"]) - 4
+    assert len(single["parts"]) >= 20 and single["bundles"] == {} and len(parts) < len(single["parts"]) - 10
     best_alone = {k: max(r for p, r in single["detection_rate"].items() if link_of_marker.get(p, 0) == k)
                   for k in range(1, len(model.fiducials))}
     best_bundled = {k: max(r for p, r in summary["detection_rate"].items() if link_of[p] == k)
@@ -78,13 +89,31 @@ def test_marker_bundles_become_parts_and_the_structure_is_exact(tmp_path: Path, 
     layout = json.loads((ex / "layout.json").read_text())
     assert {p["name"] for p in layout["parts"]} >= set(parts)
     again = tmp_path / "again"
-    out = run_main(["extract", str(log), "-o", str(again), "--layout", str(ex / "layout.json"), "--json"])
+    out = run_main(["extract", str(log), "-o", str(again), "--layout", str(ex / "layout.json"), *topics, "--json"])
     assert out.exit_code == 0, out.output
     assert set(json.loads(out.stdout)["parts"]) >= set(parts)
     a = pd.read_parquet(ex / "observations.parquet")
     b = pd.read_parquet(again / "observations.parquet")
     merged = a.merge(b, on=["step", "part"])
     assert len(merged) == len(a) and np.allclose(merged.tx_x, merged.tx_y)
+
+    # the same markers as a tag detector's output (apriltag_ros): the same bundles, from poses alone
+    obs = pd.read_parquet(alone / "observations.parquet")
+    actions = pd.read_parquet(alone / "actions.parquet")
+    tags: dict[int, dict[int, np.ndarray]] = {}
+    for row in obs.itertuples():
+        marker = 3 if row.part == "base_side" else int(str(row.part).removeprefix("marker_"))
+        tags.setdefault(int(row.t_ns), {})[marker] = matrix_from_pose([row.tx, row.ty, row.tz],
+                                                                      [row.qx, row.qy, row.qz, row.qw])
+    commands = [(int(r.t_ns), list(joints), [getattr(r, j) for j in joints]) for r in actions.itertuples()]
+    write_tag_array_bag(tmp_path / "tags", commands, tags, size=0.09)
+    out = run_main(["extract", str(tmp_path / "tags"), "-o", str(tmp_path / "tag_ex"), "--command-topic",
+                    ROBOT_COMMAND, "--observed-topic", TAG_TOPIC, "--json"])
+    assert out.exit_code == 0, out.output
+    tagged = json.loads(out.stdout)
+    for part, bundle in tagged["bundles"].items():
+        assert len({link_of_marker[f"marker_{m.removeprefix('tag_')}"] for m in bundle["markers"]}) == 1, part
+    assert len(tagged["bundles"]) >= len(summary["bundles"]) - 1
 
     m = tmp_path / "m"
     # the structure needs one joint per edge: layer 1 (complexity 2 finds the same at three times the cost)
