@@ -42,6 +42,7 @@ from pipeline.report.figures import (
     Timeline,
     TimeMark,
     curves_svg,
+    graph_is_wide,
     local_model_svg,
     schema_graph_svg,
     timeline_svg,
@@ -290,7 +291,7 @@ def schema_section(run: Run, fitted: Fitted | None) -> Safe:
                      "" if not e.get("interval") else f"{e['interval'][0]}-{e['interval'][1]}",
                      "" if cand is None else f"{mm(cand['error_t'])} / {deg(cand['error_r'])}"])
     thresholds = f"{mm(run.trees.get('theta_t'), 0)} / {run.trees.get('theta_r_deg', math.nan):.1f} deg"
-    body = [figure(svg, caption),
+    body = [figure(svg, caption, scroll=graph_is_wide(svg)),
             table(["edge (parent -> child)", "actions", "model", "trained on steps", "candidate's held-out error (t / r)"],
                   rows, caption=f"Local models of the first tree; the monitor judges them against {thresholds}")]
     if fitted is not None:
@@ -320,7 +321,8 @@ def schema_section(run: Run, fitted: Fitted | None) -> Safe:
         cap.append(("Replaced by " + "; ".join(_replacement_text(r) for r in e["replacements"]) + ". ")
                    if e["replacements"] else "No replacement yet. ")
         cap.append(f"Valid again from step {step_text(e['recovered_step'])}.")
-        body.append(figure(schema_graph_svg(f"event{k}", root, parts, tree, extra=extra), "".join(cap)))
+        event_svg = schema_graph_svg(f"event{k}", root, parts, tree, extra=extra)
+        body.append(figure(event_svg, "".join(cap), scroll=graph_is_wide(event_svg)))
     return section("schema", "The learned body schema (Bayesian network)", *body)
 
 

@@ -56,14 +56,29 @@ class GraphEdge:
     note: str = ""  # shown beside the local model (e.g. "new at 125")
 
 
-def tree_layout(root: str, parts: Sequence[str], edges: Sequence[GraphEdge], *, dx: float = 2.6
-                ) -> dict[str, tuple[float, float]]:
-    """Positions layered by tree depth: x = depth * `dx`, leaves one row apart, a parent centred on
-    its children. Parts the tree does not reach get a column of their own at the end."""
+#: inches per unit of the graph's layout: every figure of the graph has the same scale, so its text
+#: (in points) never grows or shrinks against the spacing of the nodes
+GRAPH_INCH_PER_UNIT = 0.62
+#: the page shows a figure up to about 11.5 inches wide, smaller if wider; the graph's legend takes
+#: 2.3 of them
+PAGE_WIDTH_IN = 11.5
+#: widest graph laid out across (inches, without its legend): shrunk to fit the page, its text stays
+#: above 0.8 of its size (7.2 pt for the part names); a wider one is laid out downwards if that is
+#: narrower, and else shown at its own size in a frame that scrolls (`graph_is_wide`)
+GRAPH_MAX_ACROSS_IN = (PAGE_WIDTH_IN / 0.8) - 2.3
+_NODE_FONT = 9.0
+_ACTION_FONT = 7.5
+_CHAR_UNITS = 0.125 * _NODE_FONT / 9.0  # width of one character of a node label, in layout units
+_ACTION_CHAR_UNITS = 0.125 * _ACTION_FONT / 9.0
+
+
+def tree_grid(root: str, parts: Sequence[str], edges: Sequence[GraphEdge]) -> dict[str, tuple[int, float]]:
+    """``(depth, row)`` of every part: depth in `edges` (a tree from `root`), leaves one row apart,
+    a parent centred on its children. Parts the tree does not reach get a level of their own at the end."""
     children: dict[str, list[str]] = {}
     for e in edges:
         children.setdefault(e.parent, []).append(e.child)
-    pos: dict[str, tuple[float, float]] = {}
+    pos: dict[str, tuple[int, float]] = {}
     row = [0.0]
 
     def place(node: str, depth: int, seen: frozenset[str]) -> float:
@@ -74,18 +89,72 @@ def tree_layout(root: str, parts: Sequence[str], edges: Sequence[GraphEdge], *, 
         else:
             ys = [place(c, depth + 1, seen | {node}) for c in kids]
             y = (min(ys) + max(ys)) / 2
-        pos[node] = (float(depth), y)
+        pos[node] = (depth, y)
         return y
 
     place(root, 0, frozenset())
-    depth = max((x for x, _ in pos.values()), default=0.0) + 1
+    depth = max((d for d, _ in pos.values()), default=0) + 1
     for k, part in enumerate(p for p in parts if p not in pos):
         pos[part] = (depth, float(k))
-    return {k: (x * dx, -y * 1.9) for k, (x, y) in pos.items()}
+    return pos
+
+
+@dataclass(frozen=True)
+class GraphLayout:
+    """Where the graph's nodes go (layout units, `GRAPH_INCH_PER_UNIT` inches each) and which way
+    the tree grows: ``vertical`` False, depth to the right (the paper's figures); True, depth
+    downwards (a deep tree, e.g. a long chain of parts, that would not fit the page across)."""
+
+    pos: Mapping[str, tuple[float, float]]
+    vertical: bool
+
+
+def graph_layout(root: str, parts: Sequence[str], edges: Sequence[GraphEdge]) -> GraphLayout:
+    """The layout of the body schema's graph: spacing from the longest part name and the most
+    actions on one edge, and the orientation: across if it is within `GRAPH_MAX_ACROSS_IN` or
+    narrower than downwards, else downwards."""
+    grid = tree_grid(root, parts, edges)
+    longest = max((len(str(p)) for p in [root, *parts]), default=8)
+    node = _CHAR_UNITS * longest + 0.35  # a node's box, across
+    lines = max((len(e.actions) for e in edges), default=1)
+    widest_action = max((len(a) for e in edges for a in e.actions), default=0)
+    action = _ACTION_CHAR_UNITS * widest_action + 0.3
+    levels = max(d for d, _ in grid.values()) + 1
+    rows = max(r for _, r in grid.values()) + 1
+    # across: a level holds a node and, between levels, the local model's dot with its actions below it
+    dx_across = max(2.6, node + 1.1, action + 0.6)
+    row_gap = 1.9 + 0.25 * max(0, lines - 1)  # room for the actions' box between rows
+    # downwards: a column holds a node, or a dot (near its child) with its actions' box to its left
+    dx_down = max(node + 0.5, 1.35 * action + 0.75, 2.2)
+    level_gap = max(1.9, 0.45 * lines + 1.1)
+    # a level after a part with many children is deeper: their edges converge on the parent, and
+    # their dots go near the children (`schema_graph_figure`), where the edges are far enough apart
+    fan: dict[str, int] = {}
+    for e in edges:
+        fan[e.parent] = fan.get(e.parent, 0) + 1
+    fans = {d for p, (d, _) in grid.items() if fan.get(p, 0) > 2}
+    across = np.cumsum([0.0] + [max(dx_across, 5.0) if d in fans else dx_across for d in range(levels - 1)])
+    fans_down = {d for p, (d, _) in grid.items() if fan.get(p, 0) > 1}
+    down = np.cumsum([0.0] + [max(level_gap, 2.8) if d in fans_down else level_gap for d in range(levels - 1)])
+    across_in = (across[-1] + node + 2.0) * GRAPH_INCH_PER_UNIT
+    down_in = ((rows - 1) * dx_down + node + 2.0) * GRAPH_INCH_PER_UNIT
+    vertical = across_in > GRAPH_MAX_ACROSS_IN and down_in < across_in
+    if vertical:
+        return GraphLayout({k: (r * dx_down, -float(down[d])) for k, (d, r) in grid.items()}, True)
+    return GraphLayout({k: (float(across[d]), -r * row_gap) for k, (d, r) in grid.items()}, False)
+
+
+def graph_is_wide(svg: str) -> bool:
+    """Whether a graph's SVG is wider than the page shows at its own size (it then scrolls)."""
+    import re
+
+    m = re.search(r'<svg[^>]*\swidth="([0-9.]+)pt"', svg)
+    return m is not None and float(m.group(1)) > PAGE_WIDTH_IN / 0.8 * 72
 
 
 def _bezier(p0: np.ndarray, p2: np.ndarray, bend: float, n: int = 40) -> np.ndarray:
-    """A quadratic curve from p0 to p2 bulging by `bend` times their distance (upwards if it can)."""
+    """A quadratic curve from p0 to p2 bulging by `bend` times their distance (upwards, or to the
+    right, if it can)."""
     d = p2 - p0
     length = float(np.hypot(*d)) or 1.0
     perp = np.array([-d[1], d[0]]) / length
@@ -96,34 +165,42 @@ def _bezier(p0: np.ndarray, p2: np.ndarray, bend: float, n: int = 40) -> np.ndar
     return (1 - t) ** 2 * p0 + 2 * (1 - t) * t * c + t**2 * p2
 
 
-def schema_graph_svg(name: str, root: str, parts: Sequence[str], tree: Sequence[GraphEdge], *,
-                     extra: Sequence[GraphEdge] = (), candidates: Mapping[tuple[str, str], tuple[int, int]] | None = None,
-                     title: str = "") -> Safe:
-    """The body schema as a Bayesian network (the paper's Figs. 6, 10, 12).
+def schema_graph_figure(root: str, parts: Sequence[str], tree: Sequence[GraphEdge], *,
+                        extra: Sequence[GraphEdge] = (),
+                        candidates: Mapping[tuple[str, str], tuple[int, int]] | None = None,
+                        title: str = "") -> Figure:
+    """The body schema as a Bayesian network (the paper's Figs. 6, 10, 12), as a matplotlib figure.
 
-    Body parts are boxes laid out by depth in `tree`; each edge carries its local model (a green
-    dot) with arrows from the actions it depends on. `extra` edges (replacements) are drawn as arcs
-    beside the edge they replace. `candidates` maps a pair of parts to (valid, total) candidate
-    counts: pairs outside the tree are drawn as grey arcs, faded and dotted when none is valid.
+    Body parts are boxes laid out by depth in `tree` (`graph_layout`: across, or downwards for a
+    deep tree); each edge carries its local model (a green dot) with an arrow from a box naming the
+    actions it depends on. `extra` edges (replacements) are drawn as arcs beside the edge they
+    replace. `candidates` maps a pair of parts to (valid, total) candidate counts: pairs outside the
+    tree are drawn as grey arcs, faded and dotted when none is valid. The figure's size grows with
+    the graph at a fixed scale, so no text overlaps whatever the number of parts.
     """
-    longest = max((len(str(p)) for p in parts), default=8)
-    pos = tree_layout(root, parts, tree, dx=max(2.6, 0.75 + 0.17 * longest))  # room for the dot between labels
+    layout = graph_layout(root, parts, [*tree, *extra])
+    pos = layout.pos
     xy = {k: np.array(v) for k, v in pos.items()}
-    width = max(x for x, _ in pos.values()) - min(x for x, _ in pos.values())
-    height = max(y for _, y in pos.values()) - min(y for _, y in pos.values())
-    fig = Figure(figsize=(min(11.5, 2.2 + width * 0.62), 2.4 + height * 0.62))
+    xs0 = [x for x, _ in pos.values()]
+    ys0 = [y for _, y in pos.values()]
+    fig = Figure(figsize=(2.0 + (max(xs0) - min(xs0) + 2.0) * GRAPH_INCH_PER_UNIT,
+                          0.6 + (max(ys0) - min(ys0) + 1.6) * GRAPH_INCH_PER_UNIT))
     ax = fig.add_subplot()
     ax.set_axis_off()
     in_tree = {frozenset((e.parent, e.child)) for e in tree}
+    fan: dict[str, int] = {}
+    for e in tree:
+        fan[e.parent] = fan.get(e.parent, 0) + 1
     extent = [np.array(v) for v in pos.values()]  # what the axes must show (text is not autoscaled)
-    for (a, b), (n_valid, _) in sorted((candidates or {}).items()):
-        if frozenset((a, b)) in in_tree or a not in xy or b not in xy:
-            continue
+    others = [(a, b, n_valid) for (a, b), (n_valid, _) in sorted((candidates or {}).items())
+              if frozenset((a, b)) not in in_tree and a in xy and b in xy]
+    fade = min(1.0, 3.0 / math.sqrt(max(len(others), 1)))  # many arcs: each fainter, together still grey
+    for a, b, n_valid in others:
         curve = _bezier(xy[a], xy[b], 0.18)
         if n_valid:
-            ax.plot(curve[:, 0], curve[:, 1], color=COLOURS["candidate"], lw=1.0, alpha=0.55, zorder=1)
+            ax.plot(curve[:, 0], curve[:, 1], color=COLOURS["candidate"], lw=1.0, alpha=0.55 * fade, zorder=1)
         else:
-            ax.plot(curve[:, 0], curve[:, 1], color=COLOURS["invalid"], lw=0.8, ls=":", alpha=0.6, zorder=1)
+            ax.plot(curve[:, 0], curve[:, 1], color=COLOURS["invalid"], lw=0.8, ls=":", alpha=0.6 * fade, zorder=1)
     for e, bend in [(e, 0.0) for e in tree] + [(e, 0.3) for e in extra]:
         if e.parent not in xy or e.child not in xy:
             continue
@@ -132,29 +209,56 @@ def schema_graph_svg(name: str, root: str, parts: Sequence[str], tree: Sequence[
         ax.plot(curve[:, 0], curve[:, 1], color=colour, lw=2.4 if e.style is not EdgeStyle.FAILED else 2.0,
                 ls="--" if e.style is EdgeStyle.FAILED else "-", zorder=2)
         mid = curve[len(curve) // 2]
+        near_child = bend == 0 and fan.get(e.parent, 0) > (1 if layout.vertical else 2)
+        if near_child:
+            # edges fanning out of one part converge on it: their dots go near the child, where
+            # the edges are almost a row apart, just clear of the child's box
+            d = xy[e.child] - xy[e.parent]
+            along = abs(d[1]) if layout.vertical else abs(d[0])
+            clear = 0.75 if layout.vertical else (_CHAR_UNITS * len(str(e.child)) + 0.35) / 2 + 0.55
+            t = min(0.85, max(0.5, 1 - clear / along)) if along > 0 else 0.5
+            mid = xy[e.parent] + t * d
         extent.append(mid)
         ax.plot([mid[0]], [mid[1]], "o", ms=9, color=COLOURS["model"] if e.style is EdgeStyle.TREE else colour,
                 mec="white", zorder=4)
-        above = bend > 0  # a replacement's actions go above its arc, the tree's below its edge
-        for k, action in enumerate(e.actions):
-            at = mid + np.array([(k - (len(e.actions) - 1) / 2) * 1.15, 0.62 if above else -0.62])
-            extent.append(at)
+        # the actions in one box: below the dot (across) or left of it (downwards) for the tree's
+        # edges, on the outer side of a replacement's arc
+        outer = bend > 0
+        if layout.vertical or near_child:
+            # beside the dot: a fanning edge's dot is near its child, the next edge's almost a row away
+            at, ha, va = mid + np.array([0.35 if outer else -0.35, 0.0]), "left" if outer else "right", "center"
+        else:
+            at, ha, va = mid + np.array([0.0, 0.62 if outer else -0.62]), "center", "center"
+        if e.actions:
+            extent.append(at + np.array([(0.3 + _ACTION_CHAR_UNITS * max(map(len, e.actions)))
+                                         * (1 if ha == "left" else -1 if ha == "right" else 0), 0.0]))
             ax.annotate("", xy=mid, xytext=at, arrowprops={"arrowstyle": "->", "color": "#777", "lw": 0.9},
                         zorder=3)
-            ax.text(at[0], at[1], _plain(action), ha="center", va="center", fontsize=7.5, zorder=5,
+            ax.text(at[0], at[1], _plain("\n".join(e.actions)), ha=ha, va=va, fontsize=_ACTION_FONT, zorder=5,
+                    linespacing=1.15,
                     bbox={"boxstyle": "round,pad=0.25", "fc": COLOURS["action"], "ec": "#c58b3a", "lw": 0.8})
         if e.note:
-            ax.text(mid[0] + 0.2, mid[1], _plain(e.note), ha="left", va="center", fontsize=7.5, color=colour,
-                    zorder=5)
+            note_at = mid + (np.array([0.35, -0.45]) if layout.vertical else np.array([0.2, 0.0]))
+            extent.append(note_at + np.array([_ACTION_CHAR_UNITS * len(e.note), 0.0]))
+            ax.text(note_at[0], note_at[1], _plain(e.note), ha="left", va="center", fontsize=_ACTION_FONT,
+                    color=colour, zorder=5)
     for part, (x, y) in pos.items():
         is_root = part == root
-        ax.text(x, y, _plain(part), ha="center", va="center", fontsize=9, zorder=6,
+        ax.text(x, y, _plain(part), ha="center", va="center", fontsize=_NODE_FONT, zorder=6,
                 bbox={"boxstyle": "round,pad=0.35", "fc": "#eef3fb" if not is_root else "#e8e8e8",
                       "ec": "#4c78a8" if not is_root else "#555", "lw": 1.2})
+        half = (_CHAR_UNITS * len(str(part)) + 0.35) / 2
+        extent += [np.array([x - half, y]), np.array([x + half, y])]
     xs = [x for x, _ in extent]
     ys = [y for _, y in extent]
-    ax.set_xlim(min(xs) - 1.0, max(xs) + 1.0)
+    ax.set_xlim(min(xs) - 0.4, max(xs) + 0.4)
     ax.set_ylim(min(ys) - 0.5, max(ys) + 0.6)
+    # the axes at the layout's scale: a unit is GRAPH_INCH_PER_UNIT inches both ways
+    width_in = (max(xs) - min(xs) + 0.8) * GRAPH_INCH_PER_UNIT
+    height_in = (max(ys) - min(ys) + 1.1) * GRAPH_INCH_PER_UNIT
+    fig.set_size_inches(width_in + 0.2, height_in + 0.2)
+    ax.set_position((0.1 / (width_in + 0.2), 0.1 / (height_in + 0.2), width_in / (width_in + 0.2),
+                     height_in / (height_in + 0.2)))
     handles = [Line2D([], [], color=COLOURS["tree"], lw=2.4, label="local model in the tree"),
                Line2D([], [], marker="o", ls="", color=COLOURS["model"], label="local model"),
                Line2D([], [], marker="s", ls="", mfc=COLOURS["action"], mec="#c58b3a", label="action (joint command)")]
@@ -170,7 +274,14 @@ def schema_graph_svg(name: str, root: str, parts: Sequence[str], tree: Sequence[
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
     if title:
         ax.set_title(_plain(title), fontsize=10, loc="left")
-    return svg_of(fig, name)
+    return fig
+
+
+def schema_graph_svg(name: str, root: str, parts: Sequence[str], tree: Sequence[GraphEdge], *,
+                     extra: Sequence[GraphEdge] = (), candidates: Mapping[tuple[str, str], tuple[int, int]] | None = None,
+                     title: str = "") -> Safe:
+    """`schema_graph_figure` as an inline ``<svg>``."""
+    return svg_of(schema_graph_figure(root, parts, tree, extra=extra, candidates=candidates, title=title), name)
 
 
 # --- local models (Figs. 8 and 9) ----------------------------------------------------------------

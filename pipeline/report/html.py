@@ -57,7 +57,11 @@ def section(anchor: str, title: object, *body: object) -> Safe:
     return tag("section", tag("h2", title), *body, id=anchor)
 
 
-def figure(svg_or_img: Safe, caption: object) -> Safe:
+def figure(svg_or_img: Safe, caption: object, *, scroll: bool = False) -> Safe:
+    """A figure and its caption; with `scroll`, shown at its own size in a frame that scrolls across
+    (a figure too wide for the page, whose text would shrink below legible)."""
+    if scroll:
+        return tag("figure", tag("div", svg_or_img, class_="scroll"), tag("figcaption", caption))
     return tag("figure", svg_or_img, tag("figcaption", caption))
 
 
@@ -117,6 +121,8 @@ caption { caption-side: top; text-align: left; font-weight: bold; padding-bottom
 .bar span { display: block; height: 100%; background: #4c78a8; }
 figure { margin: 0.8em 0 1.4em; }
 figure svg { max-width: 100%; height: auto; }
+figure .scroll { overflow-x: auto; }
+figure .scroll svg { max-width: none; }
 figcaption { color: #444; font-size: 0.9em; margin-top: 0.3em; max-width: 60em; }
 .frames { display: flex; flex-wrap: wrap; gap: 12px; }
 .frames figure { margin: 0; width: 540px; }
