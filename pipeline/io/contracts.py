@@ -741,7 +741,8 @@ class Verdict(Part):
     """Whether a detect run holds a body schema worth believing (`pipeline.report.verdict`): unreliable
     when the tree was valid on fewer than half of the steps after learning, the end-effector's median
     prediction error is above 3 times the observation noise the run's thresholds stand for
-    (``theta_t / 3``), or the median part was seen in fewer than half of the steps."""
+    (``theta_t / 3``) or above half of how far the end-effector moves, or the median part was seen in
+    fewer than half of the steps."""
 
     reliable: bool
     reasons: list[str] = Field(default_factory=list)  # one sentence per rule broken, with the measured value
@@ -749,6 +750,8 @@ class Verdict(Part):
     valid_tree_fraction_after_learning: float | None = None  # None: the monitor never finished learning
     end_effector_error_median_m: float | None = None
     noise_m: float | None = None  # the observation noise (3D RMS) the thresholds stand for: theta_t / 3
+    #: how far the end-effector moves: median distance of its observed positions from their mean
+    end_effector_spread_m: float | None = None
     median_visibility: float | None = None  # the median part's fraction of the steps seen
 
 

@@ -12,9 +12,20 @@ schema unreliable when any of three rules is broken:
   (the paper's sensor model, and what ``--theta auto`` estimates), so the noise is ``theta_t / 3``
   and the rule reads "median end-effector error above theta_t": the whole chain predicts the arm
   worse than a single local model is allowed to predict its part, a sign of a wrong structure;
+- the end-effector's median prediction error is above `VerdictRules.max_error_per_spread` (half)
+  of how far the end-effector moves (the median distance of its observed positions from their
+  mean): the schema predicts it little better than its average position would. This rule does not
+  lean on the thresholds, which a schema learned from too few steps can estimate wide enough to
+  pass anything (``--theta auto`` on 20 steps of half-seen parts: 1.2 m);
 - the median body part was seen in fewer than `VerdictRules.min_median_visibility` (half) of the
   steps: most parts are seldom seen together, and a schema learned from them is guesswork (markers
   without their layout, each marker a part of its own, give this).
+
+Measured on 120- to 240-step fast-mode sturm4 logs (10 mm noise): runs learned from 100 steps had
+an end-effector error of 0.04-0.08 of its spread and 0.24-0.38 of ``theta_t``, and without a fault
+a valid tree on every step after learning; runs learned from 20-30 steps of parts seen in a half or a quarter of
+the steps had a valid tree on 9-27 % of the steps after learning, or an error of 1.05-1.2 times the
+spread under thresholds of 1.2-1.9 m.
 """
 from __future__ import annotations
 
@@ -33,18 +44,21 @@ class VerdictRules:
 
     min_valid_fraction: float = 0.5  # of the steps after learning
     max_error_per_noise: float = 3.0  # median end-effector error / (theta_t / 3)
+    max_error_per_spread: float = 0.5  # median end-effector error / the end-effector's spread
     min_median_visibility: float = 0.5  # of the steps, for the median part
 
 
 def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_error_t: np.ndarray, theta_t: float,
               visibility: Mapping[str, float], start: str, learn_steps: int,
-              rules: VerdictRules = VerdictRules()) -> C.Verdict:
+              end_effector_spread_m: float | None = None, rules: VerdictRules = VerdictRules()) -> C.Verdict:
     """The verdict on one replay.
 
     ``learning``, ``tree_valid`` ``(n,)`` bool and ``end_effector_error_t`` ``(n,)`` m (NaN where not
     predicted) per step, as in ``timeline.parquet``; ``theta_t`` the translational threshold (m) the
     windows were judged by; ``visibility`` the fraction of the steps each body part was seen;
-    ``start`` ("scratch", "initial" or "state") and ``learn_steps`` choose the advice.
+    ``start`` ("scratch", "initial" or "state") and ``learn_steps`` choose the advice;
+    ``end_effector_spread_m`` how far the end-effector moves (`end_effector_spread`; None: unknown,
+    the rule on it is not applied).
     """
     learning = np.asarray(learning, dtype=bool)
     valid = np.asarray(tree_valid, dtype=bool)
@@ -69,6 +83,14 @@ def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_erro
                        f"{error_median / noise:.0f} times the observation noise of {noise * 1e3:.1f} mm the "
                        f"thresholds stand for (more than {rules.max_error_per_noise:g} times)")
         schema_advice = True
+    spread = end_effector_spread_m
+    if (error_median is not None and spread is not None and spread > 0
+            and error_median > rules.max_error_per_spread * spread):
+        reasons.append(f"the end-effector's median prediction error is {error_median * 1e3:.0f} mm, "
+                       f"{error_median / spread:.1f} times the {spread * 1e3:.0f} mm it moves about its mean position "
+                       f"(more than {rules.max_error_per_spread:g} times): the schema predicts it little better than its "
+                       "average position")
+        schema_advice = True
     seen = sorted(float(v) for v in visibility.values())
     median_seen = float(np.median(seen)) if seen else None
     advice: list[str] = []
@@ -92,7 +114,17 @@ def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_erro
                           "with enough learning steps (`--learn-steps N`).")
     return C.Verdict(reliable=not reasons, reasons=reasons, advice=advice,
                      valid_tree_fraction_after_learning=valid_fraction, end_effector_error_median_m=error_median,
-                     noise_m=noise, median_visibility=median_seen)
+                     noise_m=noise, end_effector_spread_m=spread, median_visibility=median_seen)
+
+
+def end_effector_spread(positions: np.ndarray) -> float | None:
+    """How far the end-effector moves: the median distance (m) of its observed positions ``(n, 3)``
+    (m, any one frame) from their mean; None without two of them."""
+    positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    positions = positions[np.isfinite(positions).all(axis=1)]
+    if len(positions) < 2:
+        return None
+    return float(np.median(np.linalg.norm(positions - positions.mean(axis=0), axis=1)))
 
 
 def describe_verdict(verdict: C.Verdict) -> str:

@@ -31,7 +31,7 @@ from pipeline.io.files import check_run_directory, file_digest, write_document, 
 from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
 from pipeline.io.state import has_state, load_monitor, save_monitor
 from pipeline.monitor import Event, Monitor, MonitorParams, StepResult, dataset_steps
-from pipeline.report.verdict import describe_verdict, judge_run
+from pipeline.report.verdict import describe_verdict, end_effector_spread, judge_run
 from pipeline.stages.extract import run_extract
 from pipeline.stages.fit import extraction_digest
 from pipeline.transforms import CAMERA_FRAME
@@ -232,8 +232,11 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         candidates = os.path.relpath((Path(initial) / CANDIDATES_FILE).resolve(), out_dir.resolve())
     visibility = {p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts) if i > 0}
     theta_t, theta_r = monitor.thresholds
+    ee_index = ds.parts.index(monitor.end_effector) if monitor.end_effector in ds.parts else None
+    spread = None if ee_index is None else end_effector_spread(ds.poses[ee_index][ds.seen[ee_index]][:, :3, 3])
     verdict = judge_run(learning=np.array(rows["learning"], dtype=bool), tree_valid=valid, end_effector_error_t=ee,
-                        theta_t=theta_t, visibility=visibility, start=start, learn_steps=params.learn_steps)
+                        theta_t=theta_t, visibility=visibility, start=start, learn_steps=params.learn_steps,
+                        end_effector_spread_m=spread)
     inputs = C.RunInputs(
         log=None if src.log is None else str(src.log),
         log_from_run=None if src.log is None else os.path.relpath(src.log.resolve(), out_dir.resolve()),

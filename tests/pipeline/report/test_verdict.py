@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from pipeline.cli.main import cli
 from pipeline.report.build import _frame_caption
-from pipeline.report.verdict import describe_verdict, judge_run
+from pipeline.report.verdict import describe_verdict, end_effector_spread, judge_run
 from pipeline.stages.report import load_run
 from tests.helpers import record_log, strip_ground_truth
 from tests.pipeline.report.runs import ARGS, NOISE, detect
@@ -70,6 +70,25 @@ def test_an_end_effector_error_above_three_times_the_noise() -> None:
                          "25.0 mm the thresholds stand for (more than 3 times)"]
 
 
+def test_an_end_effector_error_near_how_far_it_moves() -> None:
+    # thresholds wide enough to pass anything (a noise estimate from too few steps): the spread still tells
+    error = np.where(LEARNING, np.nan, 0.300)
+    assert judge(end_effector_error_t=error, theta_t=1.2).reliable  # the spread unknown: no rule on it
+    v = judge(end_effector_error_t=error, theta_t=1.2, end_effector_spread_m=0.280)
+    assert not v.reliable and v.end_effector_spread_m == 0.280
+    assert v.reasons == ["the end-effector's median prediction error is 300 mm, 1.1 times the 280 mm it moves about "
+                         "its mean position (more than 0.5 times): the schema predicts it little better than its "
+                         "average position"]
+    assert judge(end_effector_error_t=error, theta_t=1.2, end_effector_spread_m=0.601).reliable
+
+
+def test_end_effector_spread_is_the_median_distance_from_the_mean() -> None:
+    square = np.array([[1.0, 1.0, 0.0], [-1.0, 1.0, 0.0], [-1.0, -1.0, 0.0], [1.0, -1.0, 0.0]]) + [0.5, 0.2, 3.0]
+    assert end_effector_spread(square) == pytest.approx(np.sqrt(2))
+    assert end_effector_spread(np.vstack([square, np.full((3, 3), np.nan)])) == pytest.approx(np.sqrt(2))
+    assert end_effector_spread(square[:1]) is None
+
+
 def test_parts_mostly_unseen() -> None:
     v = judge(visibility={f"marker_{k}": 0.2 + 0.01 * k for k in range(23)})
     assert not v.reliable and v.median_visibility == pytest.approx(0.31)
@@ -113,6 +132,18 @@ def test_too_short_a_learning_phase_gets_no_green_banner(sparse_log: Path, tmp_p
     top = _top(out)
     assert "No reliable body schema" in top and "Nothing was wrong" not in top and 'class="verdict ok"' not in top
     assert "A valid tree held on only" in top and "<code>pipeline detect --learn-steps N</code>" in top
+
+
+def test_thresholds_estimated_from_too_few_steps_do_not_hide_a_bad_schema(sparse_log: Path, tmp_path: Path) -> None:
+    # 20 learning steps: thresholds of about a metre, a tree valid almost throughout, and an
+    # end-effector predicted no better than its average position
+    run = detect(sparse_log, tmp_path / "run", "--no-report", args=("--theta", "auto", "--learn-steps", "20"))
+    summary = json.loads((run / "summary.json").read_text())
+    verdict = summary["verdict"]
+    assert verdict["valid_tree_fraction_after_learning"] >= 0.5 and verdict["noise_m"] > 0.2
+    assert verdict["reliable"] is False and len(verdict["reasons"]) == 1
+    assert re.fullmatch(r"the end-effector's median prediction error is \d+ mm, [\d.]+ times the \d+ mm it moves "
+                        r"about its mean position \(more than 0.5 times\): .*", verdict["reasons"][0])
 
 
 def test_the_same_log_learned_long_enough_stays_green(sparse_log: Path, tmp_path: Path) -> None:
