@@ -231,3 +231,22 @@ def test_the_ur5_with_its_gripper_renders_and_its_parts_are_detected(tmp_path: P
     assert out.exit_code == 0, out.output
     res = run_main(["extract", str(log), "-o", str(tmp_path / "ex")])
     assert res.exit_code == 0, res.output
+
+
+def test_equally_long_branches_need_joints_named(tmp_path: Path) -> None:
+    links = ["base", "torso"] + [f"{side}{k}" for side in ("left", "right") for k in range(4)]
+    body = "".join(_link(n) for n in links) + _joint("waist", "base", "torso", 0.2, axis="0 0 1")
+    for side in ("left", "right"):
+        parent = "torso"
+        for k in range(4):
+            body += _joint(f"{side}_j{k}", parent, f"{side}{k}", 0.2)
+            parent = f"{side}{k}"
+    urdf = _urdf(tmp_path / "two_arms.urdf", body)
+    with pytest.raises(ConfigError, match="branches at link 'torso' into equally long chains .*--joints"):
+        load_arm(placed(tmp_path, urdf, "left3"), fiducials=None, workdir=tmp_path)
+    chosen = load_arm(placed(tmp_path, urdf, "left3", ("waist", "left_j0", "left_j1")), fiducials=None,
+                      workdir=tmp_path)
+    assert chosen.commanded_joints == ("waist", "left_j0", "left_j1")
+    # the name rule breaks the tie: a branch named like a gripper's is not the arm
+    renamed = urdf_joint_roles(Path(_urdf(tmp_path / "named.urdf", body.replace("right_j", "claw_j"))))
+    assert renamed.arm == ("waist", "left_j0", "left_j1", "left_j2", "left_j3") and renamed.ambiguity is None
