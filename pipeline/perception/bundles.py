@@ -510,3 +510,84 @@ def fused_observations(observations: pa.Table, result: BundleResult, *, key_of: 
     table = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.OBSERVATIONS}, schema=C.OBSERVATIONS)
     order = pc.sort_indices(table, sort_keys=[("step", "ascending"), ("part", "ascending")])
     return table.take(order)
+
+
+def refine_on_corners(bundle: Bundle, poses: MarkerPoses, corners: Mapping[str, Mapping[int, np.ndarray]],
+                      size_of: Mapping[str, float], K: np.ndarray, *, max_steps: int = 60) -> Bundle:
+    """The bundle's marker poses refined on the markers' corners (camera frames): a bundle
+    adjustment over up to `max_steps` evenly spread steps in which two or more of its markers are
+    seen, the part's pose per step and each marker's pose in the part free (the first marker's held
+    as the gauge), minimising the corners' reprojection error (robust: soft L1 at 1 px).
+
+    `corners`: marker key -> step -> ``(4, 2)`` undistorted corner pixels (ArUco order); `size_of`:
+    marker key -> side (m); `K` ``(3, 3)`` intrinsics. Pose-level fits leave each marker's depth
+    error along its line of sight in the geometry; the corners hold it to the pixels."""
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.perception.markers import square_corners
+
+    keys = [m.key for m in bundle.markers]
+    if len(keys) < 2:
+        return bundle
+    shared = sorted(s for s in {s for k in keys for s in corners.get(k, {})}
+                    if sum(s in corners.get(k, {}) for k in keys) >= 2)
+    if len(shared) < 3:
+        return bundle
+    shared = [shared[i] for i in np.linspace(0, len(shared) - 1, min(max_steps, len(shared))).round().astype(int)]
+    start = fuse_poses(bundle, {k: {s: poses[k][s] for s in shared if s in poses[k]} for k in keys})
+    shared = [s for s in shared if s in start]
+    obs = [(i, j, np.asarray(corners[k][s], dtype=np.float64).reshape(4, 2))
+           for i, s in enumerate(shared) for j, k in enumerate(keys) if s in corners.get(k, {})]
+    if len(shared) < 3 or len(obs) < 2 * len(shared):
+        return bundle
+    obj = [square_corners(size_of[k]) for k in keys]
+    n_s, n_m = len(shared), len(keys) - 1
+
+    def pack(T: np.ndarray) -> np.ndarray:
+        return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+    def unpack(x: np.ndarray) -> np.ndarray:
+        out = np.broadcast_to(np.eye(4), (len(x) // 6, 4, 4)).copy()
+        v = x.reshape(-1, 6)
+        out[:, :3, :3] = Rotation.from_rotvec(v[:, :3]).as_matrix()
+        out[:, :3, 3] = v[:, 3:]
+        return out
+
+    gauge = bundle.markers[0].part_from_marker
+    x0 = np.concatenate([*(pack(start[s][0]) for s in shared), *(pack(m.part_from_marker) for m in bundle.markers[1:])])
+    steps_i = np.array([o[0] for o in obs])
+    marker_j = np.array([o[1] for o in obs])
+    seen = np.array([o[2] for o in obs])  # (n, 4, 2)
+    obj_arr = np.array([obj[j] for j in marker_j])  # (n, 4, 3)
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        cam_from_part = unpack(x[:6 * n_s])
+        part_from = np.concatenate([gauge[None], unpack(x[6 * n_s:])])
+        T = cam_from_part[steps_i] @ part_from[marker_j]  # (n, 4, 4)
+        p = np.einsum("nij,nkj->nki", T[:, :3, :3], obj_arr) + T[:, None, :3, 3]
+        uv = np.einsum("ij,nkj->nki", K, p)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            proj = uv[..., :2] / np.maximum(uv[..., 2:3], 1e-9)
+        return (proj - seen).ravel()
+
+    sparsity = lil_matrix((8 * len(obs), 6 * (n_s + n_m)), dtype=np.int8)
+    for r, (i, j) in enumerate(zip(steps_i, marker_j)):
+        sparsity[8 * r:8 * r + 8, 6 * i:6 * i + 6] = 1
+        if j > 0:
+            sparsity[8 * r:8 * r + 8, 6 * (n_s + j - 1):6 * (n_s + j)] = 1
+    try:
+        fit = least_squares(residuals, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=1.0, method="trf",
+                            x_scale="jac", max_nfev=40)
+    except (ValueError, np.linalg.LinAlgError):
+        return bundle
+    before, after = np.nanmedian(np.abs(residuals(x0))), np.nanmedian(np.abs(residuals(fit.x)))
+    if not (np.all(np.isfinite(fit.x)) and after <= before):
+        return bundle
+    part_from = np.concatenate([gauge[None], unpack(fit.x[6 * n_s:])])
+    centre = np.eye(4)
+    centre[:3, 3] = part_from[:, :3, 3].mean(axis=0)
+    shift = invert(centre)
+    return Bundle(bundle.name, tuple(dataclasses.replace(m, part_from_marker=shift @ T)
+                                     for m, T in zip(bundle.markers, part_from)))

@@ -118,6 +118,8 @@ class Extraction:
     ground_truth_events: list[dict[str, Any]] | None  # the recorder's scenario events (evaluation only)
     #: parts found in the log but seen too rarely (below ``min_visibility``): part -> fraction of steps
     left_out: dict[str, float] = field(default_factory=dict)
+    #: the camera's last valid ``(3, 3)`` intrinsics and distortion coefficients (images; None: none)
+    intrinsics: tuple[np.ndarray, np.ndarray | None] | None = None
 
 
 def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams, *, log: str) -> ExtractPlan:
@@ -572,7 +574,8 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
                                                                p95=float(np.degrees(np.percentile(e_r, 95)))))
     return Extraction(observations, actions, None if markers is None else markers.table(),
                       "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events,
-                      dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))))
+                      dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))),
+                      None if k_matrix is None else (k_matrix, dist))
 
 
 def _natural(name: str) -> tuple[Any, ...]:

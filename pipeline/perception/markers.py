@@ -582,10 +582,14 @@ def refine_corners_on_edges(gray: np.ndarray, quads: np.ndarray, *, samples: int
 _SQRT2 = float(np.sqrt(2.0))
 
 
-def _undistort(points: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
+def undistort_points(points: np.ndarray, K: np.ndarray, dist: np.ndarray | None) -> np.ndarray:
+    """Pixels ``(..., 2)`` as an ideal pinhole camera with intrinsics `K` would see them."""
     if dist is None or not np.any(dist):
         return points
     return cv2.undistortPoints(points.reshape(-1, 1, 2), K, dist, P=K).reshape(points.shape)
+
+
+_undistort = undistort_points
 
 
 def _project(cam_from_obj: np.ndarray, obj: np.ndarray, K: np.ndarray) -> np.ndarray:

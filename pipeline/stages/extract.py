@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal, cast
 
+import numpy as np
 import pyarrow as pa
 import yaml
 
@@ -20,6 +21,7 @@ from pipeline.perception.bundles import (
     fused_observations,
     learn_bundles,
     marker_poses,
+    refine_on_corners,
 )
 from pipeline.perception.extraction import (
     DEFAULT_DICTIONARY,
@@ -138,6 +140,23 @@ class LearnedBundles:
                           for m in b.markers}) for b in self.result.bundles if len(b.markers) > 1}
 
 
+def marker_corners(markers: pa.Table, intrinsics: tuple[np.ndarray, np.ndarray | None]
+                   ) -> dict[str, dict[int, np.ndarray]]:
+    """Marker key (its id) -> step -> ``(4, 2)`` undistorted corner pixels, from a markers table."""
+    from pipeline.perception.markers import undistort_points
+
+    K, dist = intrinsics
+    ids = markers.column("marker_id").to_pylist()
+    steps = markers.column("step").to_pylist()
+    px = np.asarray(markers.column("corners_px").to_pylist(), dtype=np.float64).reshape(-1, 4, 2)
+    if len(px):
+        px = undistort_points(px.reshape(-1, 2), K, dist).reshape(-1, 4, 2)
+    out: dict[str, dict[int, np.ndarray]] = {}
+    for i, s, c in zip(ids, steps, px):
+        out.setdefault(str(i), {})[int(s)] = c
+    return out
+
+
 def learn_marker_bundles(ex: Extraction, params: ExtractParams, layout: FiducialLayout | None) -> LearnedBundles:
     """The bundles of an extraction in which every marker (or tag id) is a part of its own; `layout`,
     that extraction's one-marker-per-part layout (camera frames; None for tag detections)."""
@@ -145,9 +164,14 @@ def learn_marker_bundles(ex: Extraction, params: ExtractParams, layout: Fiducial
         key_of = {p.name: str(p.markers[0].marker_id) for p in layout.parts if p.name in ex.counts.per_part}
         names = marker_names(params)
         user = {str(i): n for i, n in (names.names.items() if names is not None else ())}
-        result = learn_bundles(marker_poses(ex.observations, key_of=key_of), names=user,
-                               prefix_of={k: p for p, k in key_of.items()})
+        poses = marker_poses(ex.observations, key_of=key_of)
+        result = learn_bundles(poses, names=user, prefix_of={k: p for p, k in key_of.items()})
         spec = {str(p.markers[0].marker_id): p.markers[0] for p in layout.parts}
+        if ex.markers is not None and ex.intrinsics is not None:
+            corners = marker_corners(ex.markers, ex.intrinsics)
+            result = replace(result, bundles=tuple(
+                refine_on_corners(b, poses, corners, {k: spec[k].size for k in b.keys}, ex.intrinsics[0])
+                for b in result.bundles))
         doc = bundle_layout(result, dictionary=layout.dictionary, size_of={k: spec[k].size for k in spec},
                             id_of={k: spec[k].marker_id for k in spec})
         return LearnedBundles(result, key_of, doc)

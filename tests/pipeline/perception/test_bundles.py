@@ -110,3 +110,47 @@ def test_markers_never_seen_together_stay_apart_and_parameters_are_checked() -> 
         BundleParams(max_rotation_deg=0.0)
     with pytest.raises(ConfigError, match=r"min_agreement must be in \(0, 1\]"):
         BundleParams(min_agreement=1.5)
+
+
+def test_corners_refine_the_bundle_geometry() -> None:
+    """Pose-level geometry with a few mm of depth error per marker, refined on the markers' corners
+    (0.2 px noise), comes out within a millimetre of the truth."""
+    from pipeline.perception.bundles import Bundle, MarkerFit, refine_on_corners
+    from pipeline.perception.markers import square_corners
+
+    rng = np.random.default_rng(3)
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    size = 0.05
+    # three faces of a bracket, tilted 40 deg from each other
+    true = {"3": _pose((0, 0, 0), (0, 0, 0.03)), "4": _pose((0, 0.7, 0), (0.03, 0, 0.01)),
+            "5": _pose((0.7, 0, 0), (0, -0.03, 0.01))}
+    facing = _pose((np.pi, 0, 0), (0, 0, 0))  # the part's z towards the camera
+    poses: dict[str, dict[int, np.ndarray]] = {k: {} for k in true}
+    corners: dict[str, dict[int, np.ndarray]] = {k: {} for k in true}
+    for s in range(60):
+        cam_from_part = _pose(tuple(rng.uniform(-0.5, 0.5, 3)), (rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1),
+                                                                  1.0)) @ facing
+        for k, part_from_marker in true.items():
+            T = cam_from_part @ part_from_marker
+            if T[2, 2] > -0.2:  # facing away: not seen
+                continue
+            p = (T[:3, :3] @ square_corners(size).T).T + T[:3, 3]
+            uv = (K @ p.T).T
+            corners[k][s] = uv[:, :2] / uv[:, 2:] + rng.normal(0, 0.2, (4, 2))
+            noisy = T.copy()
+            noisy[:3, 3] *= 1 + rng.normal(0, 0.004)  # a lone marker's depth error
+            poses[k][s] = noisy
+    assert sum(len(v) for v in corners.values()) > 120
+    guess = {k: T.copy() for k, T in true.items()}
+    guess["4"][:3, 3] += (0.006, -0.004, 0.005)
+    guess["5"][:3, 3] += (-0.005, 0.006, 0.004)
+    bundle = Bundle("b", tuple(MarkerFit(k, T, None, None, 0) for k, T in guess.items()))
+
+    def worst(b: Bundle) -> float:
+        first = b.markers[0].part_from_marker
+        return max(float(np.linalg.norm((invert(first) @ m.part_from_marker)[:3, 3] - (invert(true["3"]) @
+                                                                                       true[m.key])[:3, 3]))
+                   for m in b.markers[1:])
+
+    refined = refine_on_corners(bundle, poses, corners, {k: size for k in true}, K)
+    assert worst(bundle) > 0.007 and worst(refined) < 0.001, (worst(bundle), worst(refined))
