@@ -122,27 +122,36 @@ def _joint_list(joints: str | None) -> tuple[str, ...] | None:
     return names
 
 
-@cli.command("placement", help="Print and check a fiducial placement on a URDF arm: the parts' links and frames, the "
-                               "commanded joints between neighbouring parts, each part's visibility over random "
-                               "configurations; the placement YAML on stdout (--fiducials auto places it).")
+@cli.command("placement", help="Print and check a fiducial placement on a URDF arm (or a built-in arm): the parts' "
+                               "links and frames, the commanded joints between neighbouring parts, each part's "
+                               "predicted visibility over random configurations and the fraction of rendered frames "
+                               "perception poses it in; the placement YAML on stdout (--fiducials auto places it).")
 @click.argument("urdf")
-@click.option("--fiducials", "fiducials", default="auto", show_default=True, help="A placement YAML, or 'auto'.")
+@click.option("--fiducials", "fiducials", default="auto", show_default=True,
+              help="A placement YAML, or 'auto' (a built-in arm, spec or placement file places its own).")
 @click.option("--joints", default=None, help="Comma-separated joints to babble (default: all but a gripper's).")
 @click.option("--configurations", default=200, show_default=True, type=click.IntRange(min=1),
-              help="Random collision-free configurations to test visibility over.")
+              help="Random collision-free configurations to predict visibility over.")
+@click.option("--render", "render", default=40, show_default=True, type=click.IntRange(min=0),
+              help="Render the first K of them with the recorder's camera and run the pipeline's perception on the "
+                   "frames (about 0.1 s a frame at 640x480); 0 skips it.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--json", "as_json", is_flag=True, help="Print the check as JSON on stdout (instead of the YAML).")
-def placement_command(urdf: str, fiducials: str, joints: str | None, configurations: int, seed: int,
+def placement_command(urdf: str, fiducials: str, joints: str | None, configurations: int, render: int, seed: int,
                       as_json: bool) -> None:
+    from .arms import AUTO_FIDUCIALS, is_urdf_arm
     from .placement import check_placement
 
+    # a built-in arm, spec or placement file places its own fiducials
+    fiducials_arg = None if fiducials == AUTO_FIDUCIALS and not is_urdf_arm(urdf) else fiducials
     with work_directory("recorder-arm-") as tmp_dir:
-        model = load_arm(urdf, fiducials=fiducials, workdir=tmp_dir, joints=_joint_list(joints))
-        report = check_placement(model, tmp_dir, configurations=configurations, seed=seed)
+        model = load_arm(urdf, fiducials=fiducials_arg, workdir=tmp_dir, joints=_joint_list(joints))
+        report = check_placement(model, tmp_dir, configurations=configurations, seed=seed, render=render)
     for p in report["parts"]:
-        click.echo(f"{p['part']:24s} on {p['link']:20s} cube {p['marker_size'] * 1e3:.0f} mm, visible in "
-                   f"{p['visible']:.0%}, from its parent {p['parent']} over {len(p['joints_from_parent'])} joint(s) "
-                   f"{', '.join(p['joints_from_parent'])}", err=True)
+        rendered = "" if p["rendered"] is None else f", posed in {p['rendered']:.0%} of {report['rendered_frames']} rendered"
+        click.echo(f"{p['part']:24s} on {p['link']:20s} cube {p['marker_size'] * 1e3:.0f} mm, predicted visible in "
+                   f"{p['visible']:.0%} (in view {p['in_view']:.0%}){rendered}, from its parent {p['parent']} over "
+                   f"{len(p['joints_from_parent'])} joint(s) {', '.join(p['joints_from_parent'])}", err=True)
     for w in report["warnings"]:
         click.echo(f"recorder: warning: {w}", err=True)
     if as_json:
