@@ -741,8 +741,8 @@ class Verdict(Part):
     """Whether a detect run holds a body schema worth believing (`pipeline.report.verdict`): unreliable
     when the tree was valid on fewer than half of the steps after learning, the end-effector's median
     prediction error is above 3 times the observation noise the run's thresholds stand for
-    (``theta_t / 3``) or above half of how far the end-effector moves, or the median part was seen in
-    fewer than half of the steps."""
+    (``theta_t / 3``) or above half of how far the end-effector moves, fewer steps were left after
+    learning than the test window, or the median part was seen in fewer than half of the steps."""
 
     reliable: bool
     reasons: list[str] = Field(default_factory=list)  # one sentence per rule broken, with the measured value

@@ -145,7 +145,8 @@ def run_verdict(run: Run) -> dict[str, Any]:
     return judge_run(learning=np.asarray(tl["learning"], dtype=bool), tree_valid=np.asarray(tl["tree_valid"], dtype=bool),
                      end_effector_error_t=np.asarray(tl["end_effector_error_t"], dtype=np.float64), theta_t=theta_t,
                      visibility=run.summary.get("visibility", {}), start=run.start,
-                     learn_steps=int(run.params.get("learn_steps", 100))).model_dump(mode="json")
+                     learn_steps=int(run.params.get("learn_steps", 100)),
+                     test_window=int(run.params.get("d_test", 0))).model_dump(mode="json")
 
 
 def _with_code(text: str) -> Safe:

@@ -2,7 +2,7 @@
 
 A monitor that never held a valid tree detects nothing, so "no change detected" alone says nothing
 about the body. `judge_run` looks at what the run measured, never at ground truth, and calls the
-schema unreliable when any of three rules is broken:
+schema unreliable when any of these rules is broken:
 
 - the tree was valid on fewer than `VerdictRules.min_valid_fraction` (half) of the steps after the
   first schema was learned (or it never was): the monitor spent most of the log unable to explain
@@ -17,6 +17,8 @@ schema unreliable when any of three rules is broken:
   mean): the schema predicts it little better than its average position would. This rule does not
   lean on the thresholds, which a schema learned from too few steps can estimate wide enough to
   pass anything (``--theta auto`` on 20 steps of half-seen parts: 1.2 m);
+- fewer steps were left after learning than the monitor's test window (``d_test``): the schema
+  was never tested (learning takes longer than asked when no tree explains the first steps);
 - the median body part was seen in fewer than `VerdictRules.min_median_visibility` (half) of the
   steps: most parts are seldom seen together, and a schema learned from them is guesswork (markers
   without their layout, each marker a part of its own, give this).
@@ -50,7 +52,8 @@ class VerdictRules:
 
 def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_error_t: np.ndarray, theta_t: float,
               visibility: Mapping[str, float], start: str, learn_steps: int,
-              end_effector_spread_m: float | None = None, rules: VerdictRules = VerdictRules()) -> C.Verdict:
+              end_effector_spread_m: float | None = None, test_window: int = 0,
+              rules: VerdictRules = VerdictRules()) -> C.Verdict:
     """The verdict on one replay.
 
     ``learning``, ``tree_valid`` ``(n,)`` bool and ``end_effector_error_t`` ``(n,)`` m (NaN where not
@@ -58,19 +61,25 @@ def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_erro
     windows were judged by; ``visibility`` the fraction of the steps each body part was seen;
     ``start`` ("scratch", "initial" or "state") and ``learn_steps`` choose the advice;
     ``end_effector_spread_m`` how far the end-effector moves (`end_effector_spread`; None: unknown,
-    the rule on it is not applied).
+    the rule on it is not applied); ``test_window`` the monitor's window (``d_test``): fewer steps
+    after learning than that never tested the schema.
     """
     learning = np.asarray(learning, dtype=bool)
     valid = np.asarray(tree_valid, dtype=bool)
     error = np.asarray(end_effector_error_t, dtype=np.float64)
     n = len(valid)
     reasons: list[str] = []
-    schema_advice = False
+    schema_advice = advice_longer = False
     after = ~learning
     valid_fraction = float(valid[after].mean()) if after.any() else None
     if valid_fraction is None:
         reasons.append(f"the monitor never learned a schema: it was still learning after all {n} steps")
         schema_advice = True
+    elif int(after.sum()) < test_window:
+        first = int(np.flatnonzero(after)[0])
+        reasons.append(f"the first schema was learned only at step {first} (learning was to take {learn_steps}): "
+                       f"{int(after.sum())} steps were left to test it, fewer than the {test_window}-step window")
+        advice_longer = True
     elif valid_fraction < rules.min_valid_fraction:
         reasons.append(f"a valid tree held on only {valid_fraction:.0%} of the {int(after.sum())} steps after "
                        f"learning (fewer than {rules.min_valid_fraction:.0%}): a change during the others would go unnoticed")
@@ -101,6 +110,9 @@ def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_erro
         advice.append("Let every part be seen in most frames: if several markers sit on one part, give their layout "
                       "(`pipeline extract LOG --layout fiducials.json`) so that they pose the part together; "
                       "otherwise put on more or bigger markers.")
+    if advice_longer:
+        advice.append("Give the monitor steps to test its schema: a longer log (learning takes longer when no tree "
+                      "explains the first steps: see the reasons above).")
     if schema_advice:
         if start == "scratch":
             advice.append(f"Learn the first schema from more steps: `pipeline detect --learn-steps N` (this run "

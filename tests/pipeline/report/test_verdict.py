@@ -61,6 +61,17 @@ def test_a_monitor_that_never_finished_learning() -> None:
     assert v.reasons == ["the monitor never learned a schema: it was still learning after all 200 steps"]
 
 
+def test_too_few_steps_left_after_learning_to_test_the_schema() -> None:
+    late = np.arange(N) < 190  # asked to learn from 100 steps, it found a tree only at step 190
+    assert judge(learning=late, tree_valid=~late).reliable  # the window unknown: no rule on it
+    v = judge(learning=late, tree_valid=~late, test_window=15)
+    assert not v.reliable and v.valid_tree_fraction_after_learning == 1.0
+    assert v.reasons == ["the first schema was learned only at step 190 (learning was to take 100): 10 steps were "
+                         "left to test it, fewer than the 15-step window"]
+    assert v.advice[0].startswith("Give the monitor steps to test its schema: a longer log")
+    assert judge(test_window=15).reliable  # 100 steps after learning
+
+
 def test_an_end_effector_error_above_three_times_the_noise() -> None:
     # theta_t 75 mm stands for 25 mm of noise: 75 mm is the limit, 90 mm is 3.6 times the noise
     assert judge(end_effector_error_t=np.where(LEARNING, np.nan, 0.074)).reliable
