@@ -326,7 +326,8 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     counts = ds.seen[:, counted].sum(axis=1)
     out.rare_parts = {p: int(c) for p, c in zip(ds.parts, counts) if c < params.min_samples}
     all_pairs = [(i, j) for i in range(len(ds.parts)) for j in range(i + 1, len(ds.parts))]
-    both = np.array([[ds.seen[a, counted] & ds.seen[b, counted]] for a, b in all_pairs]).reshape(len(all_pairs), -1)
+    both = np.array([[ds.seen[a, counted] & ds.seen[b, counted]] for a, b in all_pairs], dtype=bool).reshape(
+        len(all_pairs), len(counted))
     oriented = ds.oriented
     # a pair is fitted in the frame of a part whose orientation is observed: two position-only parts
     # are no candidate, and one is always the second part of its pair (a translation-only model)

@@ -259,6 +259,14 @@ class Monitor:
         elif self.end_effector not in self.parts:
             raise BodySchemaError(f"end effector {self.end_effector!r} is not a body part ({', '.join(self.parts)})")
 
+    def _learn_later(self) -> None:
+        """Keep buffering (the most recent steps only) and try again a test window later."""
+        self._learn_at = len(self._buffer) + self.params.d_test
+        cap = 3 * self.params.learn_steps
+        if len(self._buffer) > cap:
+            self._buffer = self._buffer[-cap:]
+            self._learn_at = cap + self.params.d_test
+
     def _learn_initial(self, step: int) -> None:
         """Learn the initial schema from the buffered steps (fit every candidate, select the tree)."""
         steps = np.array([s for s, _, _ in self._buffer], dtype=np.int64)
@@ -277,17 +285,15 @@ class Monitor:
                                kinds="gp" if self.params.model_kinds == "gp" else "auto")
         keep = [i for i in range(len(parts)) if i == 0 or seen[i].sum() >= 2 * fit_params.min_samples]
         parts = tuple(parts[i] for i in keep)
+        if len(parts) < 2:  # no part seen often enough yet to learn anything about it
+            self._learn_later()
+            return
         ds = Dataset(steps, self.joints, np.array([x for _, x, _ in self._buffer]), parts, poses[keep], seen[keep])
         cs = fit_candidates(ds, fit_params)
         try:
             tree = select_tree(candidates_from_rows(cs.rows), parts, root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
         except NoValidTreeError:
-            # keep buffering (the most recent steps only) and try again a test window later
-            self._learn_at = len(self._buffer) + self.params.d_test
-            cap = 3 * self.params.learn_steps
-            if len(self._buffer) > cap:
-                self._buffer = self._buffer[-cap:]
-                self._learn_at = cap + self.params.d_test
+            self._learn_later()
             return
         self.parts = parts
         self.initial_learning = InitialLearning(ds, cs, tree)

@@ -131,3 +131,16 @@ def test_progress_bar_on_a_terminal(blocked_log: Path, tmp_path: Path) -> None:
     screen = b"".join(chunks).decode(errors="replace")
     assert "replaying blocked.mcap" in screen and "100%" in screen
     assert "0 event(s)" in screen and "1 event(s)" in screen  # the count goes up when the block is detected
+
+
+def test_learning_waits_while_no_part_is_seen_often_enough(tmp_path: Path) -> None:
+    """Three parts in four unseen and ten learning steps: the monitor keeps buffering until parts
+    are seen often enough (it once crashed in the candidate fit with no pair to fit) and the verdict
+    says the run is unreliable."""
+    log = tmp_path / "sparse.mcap"
+    record_log(log, arm="sturm4", steps=160, seed=1, noise_mm=10.0, noise_deg=3.0, dropout=0.75, teleport=True)
+    out = CliRunner().invoke(cli, ["detect", str(log), "-o", str(tmp_path / "run"), "--theta", "auto",
+                                   "--learn-steps", "10"])
+    assert out.exit_code == 0, out.output
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["learned_on_steps"][1] > 10 and summary["verdict"]["reliable"] is False
