@@ -215,7 +215,10 @@ def joint_roles(root: ET.Element, where: str) -> JointRoles:
     The gripper is the subtree below its seeds: mimic joints, their masters (the drive joint) and
     fingers (two or more revolute or prismatic joints from the same rigid body, links joined by fixed
     joints counting as one, each starting a serial branch of at most `MAX_FINGER_JOINTS` movable joints).
-    The arm is the serial chain of the other movable joints from the root link; where the tree branches,
+    A mimic joint or master with a joint below it that is neither a mimic nor itself couples arm
+    joints (a parallelogram linkage): it is no gripper seed, and the mimic is passive.
+    The arm is the serial chain of the other movable joints, mimics passed like fixed joints, from the
+    root link; where the tree branches,
     it follows the branch with the longest chain (a tie: the branch whose joints are not all named like a
     gripper's, `is_gripper_joint`; else `ambiguity` says where, and the chain stops there).
     """
@@ -243,10 +246,11 @@ def joint_roles(root: ET.Element, where: str) -> JointRoles:
             link = parent_joint[link].parent
         return link
 
-    def movable_from(link: str) -> list[UrdfJoint]:  # movable joints whose parent is in the link's rigid body
+    def movable_from(link: str, through: frozenset[str] = frozenset()) -> list[UrdfJoint]:
+        """The movable joints whose parent is in the link's rigid body (`through`: joints crossed as if fixed)."""
         out = []
         for j in children.get(link, []):
-            out.extend([j] if j.movable else movable_from(j.child))
+            out.extend([j] if j.movable and j.name not in through else movable_from(j.child, through))
         return out
 
     def below(j: UrdfJoint) -> list[UrdfJoint]:  # j and every joint under it
@@ -262,6 +266,8 @@ def joint_roles(root: ET.Element, where: str) -> JointRoles:
         return n if not nxt else None
 
     seeds = set(mimic) | {m.master for m in mimic.values()}  # a chain's middle masters are mimics themselves
+    # a mimic coupling arm joints (a parallelogram linkage) carries the rest of the arm: not a gripper
+    seeds = {s for s in seeds if not any(k.movable and k.name not in mimic and k.name != s for k in below(joints[s]))}
     for link in {body(j.parent) for j in listed}:
         fingers = [j for j in movable_from(link) if j.kind in ("revolute", "prismatic")
                    and (n := serial_length(j)) is not None and n <= MAX_FINGER_JOINTS]
@@ -271,15 +277,20 @@ def joint_roles(root: ET.Element, where: str) -> JointRoles:
     gripper = {k.name for k in subtree if k.movable}
     gripper_links = {k.child for k in subtree}
 
+    passive = frozenset(mimic)  # never babbled: the arm's chain passes them like fixed joints
+
+    def arm_from(link: str) -> list[UrdfJoint]:
+        return [k for k in movable_from(link, passive) if k.name not in gripper]
+
     def depth(j: UrdfJoint) -> int:  # the longest chain of arm joints from j down
-        return 1 + max((depth(k) for k in movable_from(j.child) if k.name not in gripper), default=0)
+        return 1 + max((depth(k) for k in arm_from(j.child)), default=0)
 
     roots = [link for link in (el.get("name", "") for el in root.findall("link")) if link not in parent_joint]
     arm: list[str] = []
     ambiguity = None
     link = roots[0] if roots else ""
     while True:
-        kids = [j for j in movable_from(link) if j.name not in gripper]
+        kids = arm_from(link)
         if not kids:
             break
         longest = max(depth(j) for j in kids)

@@ -250,3 +250,21 @@ def test_equally_long_branches_need_joints_named(tmp_path: Path) -> None:
     # the name rule breaks the tie: a branch named like a gripper's is not the arm
     renamed = urdf_joint_roles(Path(_urdf(tmp_path / "named.urdf", body.replace("right_j", "claw_j"))))
     assert renamed.arm == ("waist", "left_j0", "left_j1", "left_j2", "left_j3") and renamed.ambiguity is None
+
+
+def test_a_mimic_coupling_arm_joints_is_passive_and_not_a_gripper(tmp_path: Path) -> None:
+    # a parallelogram: j2b turns back by j2's angle, so the forearm keeps its orientation; j3 and j4 follow
+    links = ["base", "l1", "l2", "l2b", "l3", "l4"]
+    body = "".join(_link(n) for n in links) + _joint("j1", "base", "l1", 0.2, axis="0 0 1")
+    body += _joint("j2", "l1", "l2", 0.2) + _joint("j2b", "l2", "l2b", 0.2, limit=(-1.5, 1.5),
+                                                  extra='<mimic joint="j2" multiplier="-1"/>')
+    body += _joint("j3", "l2b", "l3", 0.2) + _joint("j4", "l3", "l4", 0.2, axis="0 0 1")
+    arm = load_arm(placed(tmp_path, _urdf(tmp_path / "linkage.urdf", body), "l4"), fiducials=None, workdir=tmp_path)
+    assert arm.commanded_joints == ("j1", "j2", "j3", "j4") and arm.gripper_joints == ()
+    assert arm.deformable_links == ("l1", "l2", "l3", "l4")
+    sim = Simulation(arm, tmp_path, render=False)
+    try:
+        sim.drive({"j1": 0.1, "j2": 0.4, "j3": -0.3, "j4": 0.2}, teleport=True)
+        assert _mimic_error("j2b", sim) < 1e-9
+    finally:
+        sim.close()
