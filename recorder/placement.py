@@ -8,7 +8,7 @@ apart (what a complexity-2 structure search can learn). A cube is sized to its l
 its marker-free bottom face to the link. Seen is the prediction of `recorder.visibility`: a marker in
 the image, facing the camera, not hidden by the arm (rays against its collision shapes) and at least
 ``DetectionLimits.min_side_px`` on its shortest projected side. A cube 1.5 or 2 times the rule's size
-(at most 10 cm) is taken instead when it is seen in `SIZE_GAIN` more of the configurations (a small
+(at most 10 cm) is taken instead when it is expected in `SIZE_GAIN` more of the configurations (a small
 link far from the camera). The placement is then rendered (`VALIDATE_FRAMES` frames, the recorder's
 camera and the pipeline's perception); a part posed in under half of them moves to its best larger
 cube, else its next-best side, for up to `VALIDATE_ROUNDS` rounds, and is warned about (one line on
@@ -46,8 +46,9 @@ SIZE_STEPS = (1.0, 1.5, 2.0)
 VALIDATE_FRAMES, VALIDATE_ROUNDS = 8, 3
 #: a part posed in fewer of the rendered frames than this is warned about
 WARN_BELOW = 0.5
-#: a larger cube than the size rule's is taken only when it is seen in this many more of the configurations
-SIZE_GAIN = 0.10
+#: a larger cube than the size rule's is taken only when it is expected to be seen in this many more of the
+#: configurations (a clearly better one: a larger cube changes the placement other measurements were made with)
+SIZE_GAIN = 0.25
 #: markers per cube and the ids available (DICT_4X4_50)
 MAX_CUBES = 10
 
