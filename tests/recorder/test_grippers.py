@@ -135,6 +135,8 @@ def test_a_joint_whose_child_is_named_gripper_is_babbled_and_fingers_are_not(tmp
     assert arm.commanded_joints == ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll",
                                     "gripper")
     assert arm.gripper_joints == ()
+    so100 = urdf_joint_roles(Path(__file__).parents[1] / "data" / "so100.urdf")
+    assert "wrist_roll" in so100.arm and so100.gripper == ()
     fingers = load_arm(placed(tmp_path, mimic_arm(tmp_path / "fingers.urdf", fingers=True), "link2"), fiducials=None,
                        workdir=tmp_path)
     assert fingers.commanded_joints == ("j1", "j2") and fingers.gripper_joints == ("finger_a", "finger_b")
