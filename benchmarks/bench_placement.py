@@ -27,8 +27,8 @@ from recorder.placement import check_placement
 from recorder.visibility import DetectionLimits
 
 ARMS = ("sturm2", "sturm4", "sturm6", "sturm7", "kuka_iiwa", "pybullet_data:franka_panda/panda.urdf",
-        "pybullet_data:xarm/xarm6_robot.urdf", "tests/data/so100.urdf", "pybullet_data:kuka_iiwa/model.urdf",
-        "benchmarks/data/positioner.urdf")
+        "pybullet_data:xarm/xarm6_robot.urdf", "tests/data/so100.urdf", "tests/data/ur5_robotiq.urdf",
+        "pybullet_data:kuka_iiwa/model.urdf", "benchmarks/data/positioner.urdf")
 #: the done criterion: prediction and rendered rate within this many percentage points for every part
 AGREEMENT_PP = 15.0
 
