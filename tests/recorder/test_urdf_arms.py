@@ -33,12 +33,17 @@ def test_panda_babbles_its_arm_joints_and_a_blocked_joint_is_an_arm_joint(tmp_pa
     chosen = load_arm(PANDA, fiducials="auto", workdir=tmp_path, joints=("panda_joint1", "panda_joint2",
                                                                          "panda_finger_joint1"))
     assert chosen.commanded_joints == ("panda_joint1", "panda_joint2", "panda_finger_joint1")
-    # neighbouring parts at most two commanded joints apart, each visible
+    # neighbouring parts at most two commanded joints apart, each seen in rendered frames about as
+    # often as predicted; the wrist's cubes (links 6 and 7) are posed in about half of the frames,
+    # and a part below half is warned about by name
     out = run_main(["placement", PANDA, "--configurations", "30", "--json"], program="recorder")
     assert out.exit_code == 0, out.output
     report = json.loads(out.stdout)
-    assert report["warnings"] == []
-    assert all(len(p["joints_from_parent"]) <= 2 and p["visible"] >= 0.5 for p in report["parts"])
+    parts = report["parts"]
+    assert all(len(p["joints_from_parent"]) <= 2 and p["rendered"] >= 0.4 for p in parts)
+    assert all(abs(p["visible"] - p["rendered"]) <= 0.15 for p in parts)
+    low = [p for p in parts if p["rendered"] < 0.5]
+    assert len(report["warnings"]) == len(low) and all("posed in only" in w for w in report["warnings"])
 
 
 @pytest.mark.slow
