@@ -320,25 +320,38 @@ def _verified(keys: Sequence[str], name: str, poses: MarkerPoses, pairs: Mapping
     ks = list(keys)
     out: list[str] = []
     warnings: list[str] = []
-    while len(ks) > 1:
-        fits = fit_bundle(ks, poses, _initial(ks, pairs), params)
 
-        def excess(f: MarkerFit) -> float:
-            if f.residual_m is None or f.residual_deg is None:
-                return math.inf
-            return max(f.residual_m / params.max_residual_m, f.residual_deg / params.max_residual_deg)
+    def excess(f: MarkerFit) -> float:
+        if f.residual_m is None or f.residual_deg is None:
+            return math.inf
+        return max(f.residual_m / params.max_residual_m, f.residual_deg / params.max_residual_deg)
 
-        worst = max(ks, key=lambda k: (excess(fits[k]), _natural(k)))
-        f = fits[worst]
-        if excess(f) <= 1.0:
-            return fits, out, warnings
+    def drop(k: str, f: MarkerFit) -> None:
         why = "is never seen with the others" if f.residual_m is None else (
             f"does not move rigidly with them: residual {f.residual_m * 1e3:.0f} mm / {f.residual_deg:.1f} deg "
             f"(median of {f.shared_steps} steps; at most {params.max_residual_m * 1e3:.0f} mm / "
             f"{params.max_residual_deg:.0f} deg)")
-        ks.remove(worst)
-        out.append(worst)
-        warnings.append(f"marker {worst} left out of part {name!r} ({', '.join(ks)}): it {why}")
+        ks.remove(k)
+        out.append(k)
+        warnings.append(f"marker {k} left out of part {name!r} ({', '.join(ks)}): it {why}")
+
+    # first the pairs' own word: a marker that more of the others it was judged against find not
+    # rigid than rigid goes (a residual against a mean that includes the wrong marker blames the
+    # right ones too)
+    while len(ks) > 2:
+        votes = {k: sum((1 if ev.rigid(params) else -1) for j in ks if j != k
+                        for ev in [pairs.get(frozenset((k, j)))]
+                        if ev is not None and ev.shared_steps >= params.min_shared_steps) for k in ks}
+        worst = min(ks, key=lambda k: (votes[k], _natural(k)))
+        if votes[worst] >= 0:
+            break
+        drop(worst, fit_bundle(ks, poses, _initial(ks, pairs), params)[worst])
+    while len(ks) > 1:
+        fits = fit_bundle(ks, poses, _initial(ks, pairs), params)
+        worst = max(ks, key=lambda k: (excess(fits[k]), _natural(k)))
+        if excess(fits[worst]) <= 1.0:
+            return fits, out, warnings
+        drop(worst, fits[worst])
     return {ks[0]: MarkerFit(ks[0], np.eye(4), None, None, 0)}, out, warnings
 
 
