@@ -48,7 +48,8 @@ def scenarios_command() -> None:
 @click.option("--fiducials", "fiducials", default=None,
               help="Fiducial placement YAML, or 'auto' (required with a URDF arm; see `recorder placement`).")
 @click.option("--joints", default=None,
-              help="URDF arm: comma-separated joints to babble (default: every movable joint but a gripper's).")
+              help="URDF arm: comma-separated joints to babble (default: the arm chain's joints; mimic joints, "
+                   "their masters and fingers are the gripper's, read from the URDF's structure).")
 @click.option("--scenario", default="babble", show_default=True, help="Built-in scenario name or scenario YAML.")
 @click.option("--steps", default=400, show_default=True, type=int, help="Babbling steps to record.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same log).")
