@@ -36,7 +36,7 @@ import pyarrow.compute as pc
 
 from pipeline.checks import check_fields
 from pipeline.errors import ConfigError
-from pipeline.transforms import invert, pose_from_matrix
+from pipeline.transforms import invert, pose_errors, pose_from_matrix, rotation_angle
 
 #: marker key -> step -> ``(4, 4)`` camera-from-marker transform
 MarkerPoses = Mapping[str, Mapping[int, np.ndarray]]
@@ -136,15 +136,12 @@ class BundleResult:
 
 def _angle_deg(r: np.ndarray) -> np.ndarray:
     """Rotation angles (degrees) of a ``(..., 3, 3)`` batch."""
-    c = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+    return np.degrees(rotation_angle(r))
 
 
 def _mean_rotation(r: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted chordal mean of a ``(n, 3, 3)`` batch (the rotation nearest the weighted sum)."""
-    u, _, vt = np.linalg.svd(np.einsum("n,nij->ij", w, r))
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+    return _project_rotations(np.einsum("n,nij->ij", w, r))
 
 
 def _robust_centre(rel: np.ndarray, params: BundleParams) -> tuple[np.ndarray, np.ndarray]:
@@ -207,10 +204,7 @@ def _natural(name: str) -> tuple[object, ...]:
 
 def _average(poses: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted mean pose of a ``(n, 4, 4)`` batch (chordal mean rotation, mean translation)."""
-    out = np.eye(4)
-    out[:3, :3] = _mean_rotation(poses[:, :3, :3], w)
-    out[:3, 3] = np.einsum("n,ni->i", w, poses[:, :3, 3]) / w.sum()
-    return out
+    return _pose_mean(poses, w, axis=0)
 
 
 def _weights(err_m: np.ndarray, err_deg: np.ndarray, params: BundleParams) -> np.ndarray:
@@ -221,8 +215,8 @@ def _weights(err_m: np.ndarray, err_deg: np.ndarray, params: BundleParams) -> np
 
 def _errors(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and rotation (deg) differences of two ``(n, 4, 4)`` batches."""
-    return (np.linalg.norm(a[..., :3, 3] - b[..., :3, 3], axis=-1),
-            _angle_deg(np.einsum("...ji,...jk->...ik", a[..., :3, :3], b[..., :3, :3])))
+    e_t, e_r = pose_errors(a, b)
+    return e_t, np.degrees(e_r)
 
 
 def _project_rotations(m: np.ndarray) -> np.ndarray:
