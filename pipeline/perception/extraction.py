@@ -539,12 +539,7 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
         raise LogFormatError(f"{log}: no marker was ever seen in {counts.steps} steps")
     left_out: dict[str, float] = {}
     if plan.discovers_parts:
-        left_out = {p: n / counts.steps for p, n in counts.per_part.items() if n < params.min_visibility * counts.steps}
-        if len(left_out) == len(counts.per_part):
-            best = max(left_out, key=lambda p: (left_out[p], p))
-            raise LogFormatError(f"{log}: no part is seen in at least {params.min_visibility:.0%} of the {counts.steps} "
-                                 f"steps (the most often seen, {best}, in {left_out[best]:.0%}); lower "
-                                 "--min-visibility or record the markers in view")
+        left_out = rare_parts(counts.per_part, counts.steps, params.min_visibility, log=log)
         if left_out:
             keep = [p not in left_out for p in rows["part"]]
             rows = {k: [v for v, ok in zip(values, keep) if ok] for k, values in rows.items()}
@@ -576,6 +571,18 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
                       "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events,
                       dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))),
                       None if k_matrix is None else (k_matrix, dist))
+
+
+def rare_parts(per_part: Mapping[str, int], steps: int, min_visibility: float, *, log: str) -> dict[str, float]:
+    """The parts (found in the log) seen in fewer than `min_visibility` of the `steps`: part ->
+    fraction of steps seen; a `LogFormatError` naming `log` if that is every part."""
+    left_out = {p: n / steps for p, n in per_part.items() if n < min_visibility * steps}
+    if per_part and len(left_out) == len(per_part):
+        best = max(left_out, key=lambda p: (left_out[p], p))
+        raise LogFormatError(f"{log}: no part is seen in at least {min_visibility:.0%} of the {steps} steps (the most "
+                             f"often seen, {best}, in {left_out[best]:.0%}); lower --min-visibility or record the "
+                             "markers in view")
+    return left_out
 
 
 def _natural(name: str) -> tuple[Any, ...]:

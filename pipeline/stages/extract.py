@@ -32,6 +32,7 @@ from pipeline.perception.extraction import (
     extract_messages,
     layout_part_order,
     plan_extraction,
+    rare_parts,
 )
 from pipeline.perception.markers import (
     FiducialLayout,
@@ -179,21 +180,15 @@ def learn_marker_bundles(ex: Extraction, params: ExtractParams, layout: Fiducial
     return LearnedBundles(learn_bundles(marker_poses(ex.observations, key_of=key_of)), key_of, None)
 
 
-def fused_extraction(ex: Extraction, learned: LearnedBundles, params: ExtractParams) -> Extraction:
+def fused_extraction(ex: Extraction, learned: LearnedBundles, params: ExtractParams, *, log: str) -> Extraction:
     """`ex` (tag detections, one part per tag) with each bundle's tags fused into one part, and the
-    parts seen in fewer than ``params.min_visibility`` of the steps left out."""
+    parts seen in fewer than ``params.min_visibility`` of the steps left out (`rare_parts`)."""
     obs = fused_observations(ex.observations, learned.result, key_of=learned.key_of)
     parts = obs.column("part").to_pylist()
     per_part: dict[str, int] = {}
     for p in parts:
         per_part[p] = per_part.get(p, 0) + 1
-    steps = ex.counts.steps
-    left_out = {p: n / steps for p, n in per_part.items() if n < params.min_visibility * steps}
-    if len(left_out) == len(per_part):
-        best = max(left_out, key=lambda p: (left_out[p], p))
-        raise LogFormatError(f"no part is seen in at least {params.min_visibility:.0%} of the {steps} steps (the most "
-                             f"often seen, {best}, in {left_out[best]:.0%}); lower --min-visibility or record the "
-                             "markers in view")
+    left_out = rare_parts(per_part, ex.counts.steps, params.min_visibility, log=log)
     if left_out:
         obs = obs.filter(pa.array([p not in left_out for p in parts]))
     counts = replace(ex.counts, per_part={b.name: per_part[b.name] for b in learned.result.bundles
@@ -254,7 +249,7 @@ def extract(log: Path, params: ExtractParams | None = None,
         bundled = layout_from_json(learned.layout, source=f"the bundles learned from {log}")
         ex = run(reader, plan, params, bundled, list(bundled.part_names))
     else:
-        ex = fused_extraction(ex, learned, params)
+        ex = fused_extraction(ex, learned, params, log=str(log))
     return extract_result(log, params, ex, reader.damage, reader.truncated, strict=strict, bundles=learned)
 
 
