@@ -334,7 +334,7 @@ class DamageDoc(Part):
     """What extract could not read from a damaged log, and what it dropped as invalid (all zero for
     an intact log; `pipeline extract --strict` fails instead of skipping anything)."""
 
-    total: int = 0  # chunks + records + messages skipped, + 1 if the data section's CRC does not match
+    total: int = 0  # chunks + records + messages skipped + unaccounted, + 1 if the data section's CRC does not match
     chunks_skipped: int = 0
     records_skipped: int = 0  # other records (attachments, metadata, indexes, records inside a chunk)
     messages_skipped: int = 0  # undecodable messages of the topics read
@@ -343,6 +343,8 @@ class DamageDoc(Part):
     summary_section: str = "absent"  # "used", "absent", or "ignored: why" (then the file was scanned)
     topics: dict[str, int] = Field(default_factory=dict)  # messages lost per topic, where the file still tells
     unknown_losses: int = 0  # skipped spans whose content the file no longer tells
+    out_of_place: int = 0  # records skipped (of records_skipped) that stand where the format puts none
+    unaccounted: int = 0  # message counts that disagree with the summary's statistics (1 each way)
     steps_lost: int | None = 0  # frames lost to damage (None: unknown, later steps are renumbered)
     invalid: dict[str, int] = Field(default_factory=dict)  # valid messages with invalid content, by kind
     reasons: list[str] = Field(default_factory=list)  # the first few, one line each

@@ -164,11 +164,14 @@ class LogDamage:
     summary_section: str = "absent"
     topics: Counter[str] = field(default_factory=Counter)  # messages lost per topic, where known
     unknown_losses: int = 0  # skipped spans whose messages the file no longer tells
+    out_of_place: int = 0  # records skipped because they stand where the format puts none
+    unaccounted: int = 0  # message counts that disagree with the summary's statistics
     reasons: list[str] = field(default_factory=list)
 
     @property
     def total(self) -> int:
-        return self.chunks_skipped + self.records_skipped + self.messages_skipped + int(self.data_crc == "mismatch")
+        return (self.chunks_skipped + self.records_skipped + self.messages_skipped + self.unaccounted
+                + int(self.data_crc == "mismatch"))
 
     def note(self, reason: str) -> None:
         if len(self.reasons) < 20:
@@ -248,6 +251,8 @@ class LogReader:
         d.truncated = s.truncated
         d.data_crc = s.data_crc
         d.unknown_losses += s.unknown_losses
+        d.out_of_place += s.out_of_place
+        d.unaccounted += s.unaccounted
         for cid, n in s.lost.items():
             d.topics[channels[cid].topic if cid in channels else f"(channel {cid})"] += n
         d.reasons[:0] = s.reasons

@@ -38,6 +38,9 @@ OP_ATTACHMENT, OP_ATTACHMENT_INDEX, OP_STATISTICS, OP_METADATA, OP_METADATA_INDE
 OP_SUMMARY_OFFSET, OP_DATA_END = 14, 15
 KNOWN_OPS = frozenset(range(1, 16))
 CHUNK_OPS = frozenset((OP_SCHEMA, OP_CHANNEL, OP_MESSAGE))  # the only records a chunk may hold
+_NAMES = {OP_CHUNK_INDEX: "ChunkIndex", OP_ATTACHMENT_INDEX: "AttachmentIndex", OP_STATISTICS: "Statistics",
+          OP_METADATA_INDEX: "MetadataIndex", OP_SUMMARY_OFFSET: "SummaryOffset", OP_DATA_END: "DataEnd",
+          OP_FOOTER: "Footer"}
 SUMMARY_OPS = frozenset((OP_CHUNK_INDEX, OP_ATTACHMENT_INDEX, OP_STATISTICS, OP_METADATA_INDEX, OP_SUMMARY_OFFSET))
 
 #: caps (documented in docs/reference/logs.md): a record that says it is bigger is damage
@@ -390,6 +393,8 @@ class Damage:
     data_crc: str = "absent"  # "ok", "mismatch", "absent" (not written), "unchecked" (damage before DataEnd)
     lost: Counter[int] = field(default_factory=Counter)  # channel id -> messages lost (where known)
     unknown_losses: int = 0  # skipped spans whose messages the file no longer tells
+    out_of_place: int = 0  # records where the format puts none (an index inside the data section, ...)
+    unaccounted: int = 0  # messages the summary's statistics count not read (or read beyond them): 1 each way
     reasons: list[str] = field(default_factory=list)  # the first few, "byte N: what"
 
     def note(self, offset: int, reason: str) -> None:
@@ -398,7 +403,7 @@ class Damage:
 
     @property
     def total(self) -> int:
-        return self.chunks_skipped + self.records_skipped + int(self.data_crc == "mismatch")
+        return self.chunks_skipped + self.records_skipped + self.unaccounted + int(self.data_crc == "mismatch")
 
 
 class _Source:
@@ -517,6 +522,7 @@ class Scan:
         self.damage = Damage()
         self._validated: tuple[int, bytes] | None = None  # a chunk found by resynchronising, decompressed
         self.damaged_attachments: list[str] = []
+        self.read_counts: Counter[int] = Counter()  # messages read per channel id
         size = self.src.size
         tail = self.src.read(size - 8 - _FOOTER_BYTES, 8 + _FOOTER_BYTES)
         self.complete = len(tail) == 8 + _FOOTER_BYTES and tail[-8:] == MAGIC and tail[0] == OP_FOOTER
@@ -599,6 +605,7 @@ class Scan:
                     for r in chunk_records(inner):
                         if isinstance(r, MessageRecord):
                             seen[r.channel_id] += 1
+                            self.read_counts[r.channel_id] += 1
                         yield r
                 except Bad as exc:
                     d.records_skipped += 1
@@ -610,6 +617,13 @@ class Scan:
                     pending.lost[rec.channel_id] += rec.count
             elif isinstance(rec, (SchemaRecord, ChannelRecord, MessageRecord, AttachmentRecord, MetadataRecord)):
                 yield rec
+            elif (op in SUMMARY_OPS or op in (OP_DATA_END, OP_FOOTER)) and not self._data_ends(pos, op, end):
+                # a record of the summary section (or an end) with data after it: damage, not the end
+                crc = None
+                d.records_skipped += 1
+                d.out_of_place += 1
+                d.note(pos, f"a {_NAMES.get(op, f'0x{op:02x}')} record inside the data section (chunks follow it); "
+                            "skipped")
             elif isinstance(rec, DataEndRecord):
                 if crc is None:
                     d.data_crc = "unchecked"
@@ -624,6 +638,8 @@ class Scan:
                 break
             elif op in SUMMARY_OPS or op == OP_FOOTER:
                 break  # the summary section: the data ended (without a DataEnd record)
+            if isinstance(rec, MessageRecord):
+                self.read_counts[rec.channel_id] += 1
             assert end is not None
             pos = end
         else:
@@ -631,6 +647,58 @@ class Scan:
                 d.truncated = True
         if pending is not None:
             yield from self._settle(pending)
+        if not until_first_chunk:
+            yield from self._shortfall()
+
+    def _shortfall(self) -> Iterator[Skipped]:
+        """What the summary's statistics count and this pass neither read nor counted as lost (a span
+        the reader never saw as damaged), and messages beyond what they count: damage either way."""
+        if self.summary is None or self.summary.statistics is None:
+            return
+        d = self.damage
+        stated = self.summary.statistics.channel_message_counts
+        missing: dict[int, int] = {}
+        for cid, n in stated.items():
+            short = int(n) - self.read_counts.get(cid, 0) - d.lost.get(cid, 0)
+            if short > 0:
+                missing[cid] = short
+        extra = sum(max(0, n - int(stated.get(cid, 0))) for cid, n in self.read_counts.items())
+        if extra:
+            d.unaccounted += 1
+            d.note(self.src.size, f"{extra} message(s) more than the summary's statistics count (a chunk "
+                                  "duplicated?)")
+        if missing:
+            d.lost.update(missing)
+            d.unaccounted += 1
+            d.note(self.src.size, f"{sum(missing.values())} message(s) the summary's statistics count were not read")
+            yield Skipped(self.src.size, "messages the summary counts were not read", missing)
+
+    def _data_ends(self, pos: int, op: int, end: int | None) -> bool:
+        """Whether the data section really ends at the record of opcode `op` at `pos` (a DataEnd,
+        a summary-section record or the footer): only summary-section records follow it up to the
+        footer (or the end of a cut file), and no chunk, message, attachment or DataEnd does."""
+        size = self.src.size
+        if op == OP_FOOTER:
+            return pos == size - 8 - _FOOTER_BYTES
+        q = pos if op != OP_DATA_END else end
+        while q is not None and q < size:
+            if q == size - 8 and self.src.read(q, 8) == MAGIC:
+                return True
+            head = self.src.read(q, 9)
+            if len(head) < 9:
+                return True  # cut inside the summary section: the data section was whole
+            nop = head[0]
+            (n,) = struct.unpack_from("<Q", head, 1)
+            if nop == OP_FOOTER:
+                return q == size - 8 - _FOOTER_BYTES or not self.complete
+            if nop not in SUMMARY_OPS | {OP_SCHEMA, OP_CHANNEL} or n > record_cap(nop) or q + 9 + n > size:
+                if nop in (OP_CHUNK, OP_MESSAGE, OP_MESSAGE_INDEX, OP_ATTACHMENT, OP_METADATA, OP_DATA_END) \
+                        and n <= record_cap(nop) and q + 9 + n <= size:
+                    return False
+                nxt = self._scan(q + 1)  # a damaged record: data ended here unless a chunk reads back later
+                return nxt is None or self.src.read(nxt, 1)[:1] in (bytes([OP_FOOTER]), b"")
+            q += 9 + n
+        return True
 
     def _count(self, op: int, whole_header: bool) -> None:
         if whole_header and op == OP_CHUNK:

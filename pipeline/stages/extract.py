@@ -54,7 +54,7 @@ def damage_doc(damage: LogDamage, counts: ExtractCounts | None = None) -> C.Dama
         messages_skipped=damage.messages_skipped, bytes_skipped=damage.bytes_skipped,
         data_crc=cast(DataCrc, damage.data_crc),
         summary_section=damage.summary_section, topics=dict(sorted(damage.topics.items())),
-        unknown_losses=damage.unknown_losses,
+        unknown_losses=damage.unknown_losses, out_of_place=damage.out_of_place, unaccounted=damage.unaccounted,
         steps_lost=None if counts is None or counts.steps_lost_unknown else counts.steps_lost,
         invalid=invalid, reasons=[*damage.reasons, *(counts.reasons if counts else [])][:20])
 
@@ -69,6 +69,8 @@ def describe_damage(log: Path | str, d: C.DamageDoc, truncated: bool, *, steps: 
         parts.append(f"{d.records_skipped} damaged record(s) skipped")
     if d.messages_skipped:
         parts.append(f"{d.messages_skipped} undecodable message(s) skipped")
+    if d.unaccounted:
+        parts.append("message counts disagree with the summary section's statistics")
     if d.data_crc == "mismatch":
         parts.append("the data section's CRC does not match")
     if truncated:
