@@ -120,12 +120,30 @@ def _exchange(a: Path, b: Path) -> bool:
     raise OSError(err, os.strerror(err), str(b))
 
 
+def _carry(src: Path, dst: Path) -> None:
+    """`src` (a file or a directory tree) at `dst` as hard links (a copy where links cannot be made):
+    the files of a set are only ever replaced by rename, never changed in place, so sharing them is safe."""
+    if src.is_dir() and not src.is_symlink():
+        dst.mkdir()
+        for child in src.iterdir():
+            _carry(child, dst / child.name)
+        return
+    try:
+        os.link(src, dst, follow_symlinks=False)
+    except OSError:
+        shutil.copy2(src, dst, follow_symlinks=False)
+
+
 @contextmanager
-def replaced_directory(target: Path) -> Iterator[Path]:
+def replaced_directory(target: Path, *, update: Iterable[str] | None = None) -> Iterator[Path]:
     """A fresh temporary directory beside `target`; on success it replaces `target` as a whole
     (the old set of files or the new one, never a mix, even if the process is killed: the two are
     exchanged in one step where the system can, and a run killed between two renames is repaired
-    by the next), on failure it is removed. Temporaries of killed runs are removed by the next."""
+    by the next), on failure it is removed. Temporaries of killed runs are removed by the next.
+
+    With `update` (names), the new set starts as the old one without those entries (carried over as
+    hard links), and the caller writes the entries it replaces: a stage that adds its files to
+    another stage's directory (select into fit's) changes it in one step too."""
     target = Path(target)
     prefix = f".{target.name}."
     try:
@@ -144,6 +162,11 @@ def replaced_directory(target: Path) -> Iterator[Path]:
     except OSError as exc:
         raise OutputError(f"cannot write {target}: {exc.strerror or exc}") from None
     try:
+        if update is not None and target.is_dir():
+            replaced = set(update)
+            for entry in sorted(target.iterdir()):
+                if entry.name not in replaced and not entry.name.startswith("."):
+                    _carry(entry, tmp / entry.name)
         try:
             yield tmp
         except OutputError as exc:  # name the files as the user knows them, not by the temporary directory

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -11,8 +10,8 @@ from pathlib import Path
 from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
-from pipeline.io.files import check_run_directory, write_document
-from pipeline.io.schemas import FILES, FIT_FILE, MODELS_DIR, REFINED_DIR, SCHEMA_FILE, write_candidates
+from pipeline.io.files import check_run_directory, replaced_directory, write_document
+from pipeline.io.schemas import FILES, FIT_FILE, write_candidates
 from pipeline.learn.candidates import FitParams, fit_candidates
 from pipeline.learn.dataset import first_steps, joint_ranges
 
@@ -59,10 +58,9 @@ def run_fit(extract_dir: Path, out_dir: Path, params: FitParams, *, force: bool 
         diagnostics=C.FitDiagnostics(joints_not_excited=list(cs.not_excited),
                                      needs_more_actions={p: list(a) for p, a in cs.needs_more_actions.items()},
                                      visibility={p: float(ds.seen[i].mean()) for i, p in enumerate(ds.parts)}))
-    # the old models and the schema chosen among them go: they are derived from the old candidates
-    shutil.rmtree(out / MODELS_DIR, ignore_errors=True)
-    shutil.rmtree(out / REFINED_DIR, ignore_errors=True)
-    (out / SCHEMA_FILE).unlink(missing_ok=True)
-    write_candidates(out, cs)
-    write_document(out / FIT_FILE, info)
+    # one set replaces the old as a whole (a killed run leaves the old set): the old models and the
+    # schema chosen among them go, they are derived from the old candidates
+    with replaced_directory(out) as tmp:
+        write_candidates(tmp, cs)
+        write_document(tmp / FIT_FILE, info)
     return info

@@ -13,7 +13,7 @@ from pipeline.checks import check_fields
 from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
-from pipeline.io.files import write_document
+from pipeline.io.files import replaced_directory, write_document
 from pipeline.io.schemas import (
     REFINED_DIR,
     SCHEMA_FILE,
@@ -142,19 +142,17 @@ def run_select(model_dir: Path, params: SelectParams = SelectParams()) -> C.Sche
     schema = BodySchema.from_document(doc, models)
     if params.end_effector is not None and params.end_effector not in schema.parts:
         raise InputFileError(f"--part {params.end_effector!r} is not a body part ({', '.join(schema.parts)})")
-    refined_dir = model_dir / REFINED_DIR  # always there (an empty directory when nothing is refined)
-    if refined_dir.exists() and refined_dir.is_dir():
-        for old in refined_dir.glob("*.npz"):
-            old.unlink()
-    refined_dir.mkdir(parents=True, exist_ok=True)
-    if params.refine:
-        doc = _refine(doc, schema, fit_info, model_dir)
-    doc = doc.model_copy(update={
-        "end_effector": schema.end_effector,
-        "provenance": C.Provenance(stage="select", input=str(model_dir / "candidates.parquet"),
-                                   input_sha256=fit_info.provenance.input_sha256,
-                                   params={"root": params.root, "end_effector": params.end_effector,
-                                           "refine": params.refine},
-                                   upstream=[fit_info.provenance])})
-    write_document(model_dir / SCHEMA_FILE, doc)
+    # the fit's files and this schema with its refined models change in one step (a killed run leaves the old)
+    with replaced_directory(model_dir, update=(REFINED_DIR, SCHEMA_FILE)) as tmp:
+        (tmp / REFINED_DIR).mkdir()  # always there (an empty directory when nothing is refined)
+        if params.refine:
+            doc = _refine(doc, schema, fit_info, tmp)
+        doc = doc.model_copy(update={
+            "end_effector": schema.end_effector,
+            "provenance": C.Provenance(stage="select", input=str(model_dir / "candidates.parquet"),
+                                       input_sha256=fit_info.provenance.input_sha256,
+                                       params={"root": params.root, "end_effector": params.end_effector,
+                                               "refine": params.refine},
+                                       upstream=[fit_info.provenance])})
+        write_document(tmp / SCHEMA_FILE, doc)
     return doc
