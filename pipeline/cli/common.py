@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import click
-import yaml
 
 from pipeline.errors import BodySchemaError, ConfigError
 
@@ -109,16 +108,9 @@ def emit_json(value: Any) -> None:
 
 
 def _load_block(path: Path, stage: str) -> Mapping[str, Any]:
-    from pipeline.io.files import read_bytes
+    from pipeline.io.params import read_params_file
 
-    try:
-        doc = yaml.safe_load(read_bytes(path, what="parameter file").decode("utf-8")) or {}
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path} is not a text (YAML) file") from None
-    except (yaml.YAMLError, RecursionError):
-        raise ConfigError(f"{path} is not valid YAML") from None
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{path}: expected a mapping of stage blocks")
+    doc = read_params_file(path)
     block = doc.get(stage, {}) or {}
     if not isinstance(block, dict):
         raise ConfigError(f"{path}: block {stage!r} must be a mapping")
@@ -136,6 +128,9 @@ def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[A
     mapping = dict(keys or {})
 
     def callback(ctx: click.Context, param: click.Parameter, value: Path | None) -> Path | None:
+        from pipeline.io.files import excerpt
+        from pipeline.io.params import number_problem
+
         if value is None or ctx.resilient_parsing:
             return value
         block = _load_block(value, stage)
@@ -150,6 +145,9 @@ def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[A
             name, convert = (target, None) if isinstance(target, str) else target
             if raw is None:
                 continue
+            problem = number_problem(raw)
+            if problem:
+                raise ConfigError(f"{value}: {stage}.{key}: {problem}")
             if name not in params:  # a key the stage knows that this command has no option for: kept as is
                 defaults[name] = raw
                 continue
@@ -157,8 +155,8 @@ def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[A
                 converted = convert(raw) if convert else raw
                 defaults[name] = params[name].type_cast_value(ctx, converted)
             except (click.BadParameter, TypeError, ValueError, AttributeError) as exc:
-                what = exc.format_message() if isinstance(exc, click.BadParameter) else \
-                    f"{raw!r} is not a valid {params[name].type.name}"
+                what = exc.format_message()[:200] if isinstance(exc, click.BadParameter) else \
+                    f"{excerpt(raw)} is not a valid {params[name].type.name}"
                 raise ConfigError(f"{value}: {stage}.{key}: {what}") from None
         ctx.default_map = defaults
         return value

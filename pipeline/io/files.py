@@ -253,6 +253,94 @@ def read_bytes(path: Path, *, limit: int = MAX_DOCUMENT_BYTES, what: str = "file
     return data
 
 
+#: a YAML input (parameters, names, measurements) is refused past these: its size, the nodes it
+#: expands to through aliases (a "billion laughs" document is a few hundred bytes), one scalar's length
+MAX_YAML_BYTES = 16 * 1024 * 1024
+MAX_YAML_NODES = 2_000_000
+MAX_YAML_SCALAR_CHARS = 100_000
+MAX_NUMBER_CHARS = 400  # a float64 needs at most ~25 characters; int(...) of 4,300+ digits raises
+
+
+def excerpt(value: Any, limit: int = 60) -> str:
+    """`value` as ``repr`` cut to `limit` characters (for error messages about untrusted values)."""
+    text = repr(value) if not isinstance(value, str) else repr(value[:limit + 1])
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _yaml_loader() -> type:
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        """PyYAML's safe loader that measures what a document expands to before building it."""
+
+        def construct_document(self, node: Any) -> Any:
+            _check_yaml_nodes(node)
+            return super().construct_document(node)
+
+    return Loader
+
+
+def _check_yaml_nodes(root: Any) -> None:
+    """`ConfigError`-ready `ValueError` if the node graph expands past the caps (aliases counted as
+    often as they are used), refers to itself, or holds an over-long scalar or number."""
+    import yaml
+
+    sizes: dict[int, int] = {}
+    active: set[int] = set()
+
+    def size(node: Any) -> int:
+        key = id(node)
+        if key in sizes:
+            return sizes[key]
+        if key in active:
+            raise ValueError("an alias refers to the node that holds it (a recursive document)")
+        if isinstance(node, yaml.ScalarNode):
+            value = node.value
+            if len(value) > MAX_NUMBER_CHARS and node.tag in ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float"):
+                raise ValueError(f"a number of {len(value)} characters at line {node.start_mark.line + 1} "
+                                 f"({excerpt(value, 30)}; at most {MAX_NUMBER_CHARS})")
+            if len(value) > MAX_YAML_SCALAR_CHARS:
+                raise ValueError(f"a value of {len(value)} characters at line {node.start_mark.line + 1} "
+                                 f"(at most {MAX_YAML_SCALAR_CHARS})")
+            sizes[key] = 1
+            return 1
+        active.add(key)
+        children = node.value if isinstance(node, yaml.SequenceNode) else [x for kv in node.value for x in kv]
+        total = 1
+        for child in children:
+            total += size(child)
+            if total > MAX_YAML_NODES:
+                raise ValueError(f"it expands to more than {MAX_YAML_NODES:,} values (aliases used over and over?)")
+        active.discard(key)
+        sizes[key] = total
+        return total
+
+    size(root)
+
+
+def read_yaml(path: Path, *, what: str, error: type[Exception] = InputFileError, limit: int = MAX_YAML_BYTES) -> Any:
+    """A YAML file (safe types only) read with limits: its size, what its aliases expand to, the length
+    of a scalar and of a number; anything past them, or not YAML, is one `error` line naming `path`."""
+    import yaml
+
+    data = read_bytes(path, limit=limit, what=what)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise error(f"{path} is not a text (YAML) file; expected a {what}") from None
+    try:
+        return yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - a SafeLoader subclass
+    except ValueError as exc:  # our caps, and int() past Python's digit limit
+        raise error(f"{path} is refused as a {what}: {str(exc)[:160]}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        problem = getattr(exc, "problem", None)
+        raise error(f"{path} is not valid YAML{where}{': ' + str(problem)[:80] if problem else ''}") from None
+    except RecursionError:
+        raise error(f"{path} nests too deeply to be a {what}") from None
+
+
 def read_json(path: Path, *, missing: str) -> Any:
     """A JSON file; `missing` is the error message when it does not exist."""
     if not Path(path).exists():

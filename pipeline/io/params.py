@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any, TypeVar
 
-import yaml
-
 from pipeline.errors import ConfigError
-from pipeline.io.files import read_bytes
+from pipeline.io.files import excerpt, read_yaml
 
 P = TypeVar("P")
 
@@ -19,12 +18,7 @@ def stage_params(cls: type[P], stage: str, path: Path | None, overrides: dict[st
     values are ignored). Unknown keys and values of the wrong type are errors that name them."""
     values: dict[str, Any] = {}
     if path is not None:
-        try:
-            doc = yaml.safe_load(read_bytes(Path(path), what="parameter file").decode("utf-8")) or {}
-        except UnicodeDecodeError:
-            raise ConfigError(f"{path} is not a text (YAML) file") from None
-        except (yaml.YAMLError, RecursionError):
-            raise ConfigError(f"{path} is not valid YAML") from None
+        doc = read_params_file(Path(path))
         block = doc.get(stage, {}) if isinstance(doc, dict) else {}
         if not isinstance(block, dict):
             raise ConfigError(f"{path}: block {stage!r} must be a mapping")
@@ -35,13 +29,45 @@ def stage_params(cls: type[P], stage: str, path: Path | None, overrides: dict[st
         for key, value in block.items():
             default = fields[key].default
             if isinstance(default, bool) and not isinstance(value, bool):
-                raise ConfigError(f"{path}: {stage}.{key}: expected true or false, got {value!r}")
+                raise ConfigError(f"{path}: {stage}.{key}: expected true or false, got {excerpt(value)}")
             if isinstance(default, (int, float)) and not isinstance(default, bool) and (
                     isinstance(value, bool) or not isinstance(value, (int, float))):
-                raise ConfigError(f"{path}: {stage}.{key}: expected a number, got {value!r}")
+                raise ConfigError(f"{path}: {stage}.{key}: expected a number, got {excerpt(value)}")
+            problem = number_problem(value)
+            if problem:
+                raise ConfigError(f"{path}: {stage}.{key}: {problem}")
         values.update(block)
     values.update({k: v for k, v in (overrides or {}).items() if v is not None})
     try:
         return cls(**values)
     except TypeError as exc:
-        raise ConfigError(f"bad {stage} parameters: {exc}") from None
+        raise ConfigError(f"bad {stage} parameters: {str(exc)[:200]}") from None
+
+
+#: a parameter file is a few kB; a bigger one is not one of ours
+MAX_PARAMS_BYTES = 1 << 20
+#: integers a parameter may hold (counts, seeds, steps): what a signed 64-bit integer holds
+MAX_PARAM_INT = 2**63 - 1
+
+
+def read_params_file(path: Path) -> dict[str, Any]:
+    """A parameter file's stage blocks, read with limits (`pipeline.io.files.read_yaml`: size, alias
+    expansion, number length); anything else is one `ConfigError` line naming the file."""
+    doc = read_yaml(Path(path), what="parameter file", error=ConfigError, limit=MAX_PARAMS_BYTES) or {}
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{path}: expected a mapping of stage blocks, got {type(doc).__name__}")
+    return doc
+
+
+def number_problem(value: Any) -> str | None:
+    """Why a number read from a parameter file cannot be used (None if it can): an integer beyond
+    64 bits, a float that is not finite; lists are checked item by item."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int) and abs(value) > MAX_PARAM_INT:
+        return f"the integer {excerpt(str(value), 30)} is out of range (at most {MAX_PARAM_INT})"
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"{value} is not finite (expected a finite number)"
+    if isinstance(value, (list, tuple)):
+        return next((p for p in map(number_problem, value) if p), None)
+    return None

@@ -20,7 +20,7 @@ import numpy as np
 from pipeline.errors import ConfigError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
-from pipeline.io.files import check_run_directory, file_digest, write_document, write_text
+from pipeline.io.files import check_run_directory, file_digest, replaced_directory, write_document, write_text
 from pipeline.io.importers import import_measurements
 from pipeline.io.schemas import SCHEMA_FILE
 from pipeline.io.urdf import ExtraLink, read_urdf, replace_origins
@@ -154,10 +154,10 @@ def run_calibrate(source: Path, urdf: Path, out_dir: Path, *, parts: Sequence[tu
         evaluations=cal.evaluations, converged=cal.converged, fit=_errors(cal.fit_errors), heldout=heldout,
         cam_from_root=_pose(cal.cam_from_root), link_from_part={p: _pose(m) for p, m in cal.link_from_part.items()},
         corrections=corrections)
-    out = Path(out_dir)
-    write_text(out / CALIBRATED_URDF, calibrated_urdf(urdf_text, cal))
-    write_document(out / SCHEMA_FILE, schema)
-    write_document(out / C.CalibrationDoc.FILE, doc)  # last: it marks the set complete
+    with replaced_directory(Path(out_dir)) as out:  # the set replaces the old whole (a killed run leaves the old)
+        write_text(out / CALIBRATED_URDF, calibrated_urdf(urdf_text, cal))
+        write_document(out / SCHEMA_FILE, schema)
+        write_document(out / C.CalibrationDoc.FILE, doc)
     return CalibrateResult(doc, schema, cal)
 
 

@@ -33,7 +33,14 @@ import pyarrow as pa
 from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted, step_times
-from pipeline.io.files import read_document, read_table, regular_file, write_document, write_text
+from pipeline.io.files import (
+    read_document,
+    read_table,
+    regular_file,
+    replaced_directory,
+    write_document,
+    write_text,
+)
 from pipeline.io.logs import open_log
 from pipeline.io.schemas import load_schema, read_fit_info
 from pipeline.learn.evaluate import evaluation_rows, prediction_figures, structure_figures
@@ -173,11 +180,25 @@ def run_metrics(run_dir: Path, *, log: Path, model_dir: Path, extract_dir: Path,
         "detection": detection_figures(events_doc),
         "monitor": monitor_figures(curves, timeline.column("tree_valid").to_numpy(zero_copy_only=False)),
     })
-    write_document(output or run_dir / METRICS_FILE, metrics)
-    plots = plots_dir or run_dir / PLOTS_DIR
-    for name, text in plot_tables(curves).items():
-        write_text(plots / name, text)
+    target = Path(output or run_dir / METRICS_FILE)
+    plots = Path(plots_dir or run_dir / PLOTS_DIR)
+    tables = plot_tables(curves)
+    if target.parent == plots.parent == Path(run_dir):  # one step: the document and its plots (a killed run leaves the old pair)
+        with replaced_directory(target.parent, update=(target.name, plots.name)) as tmp:
+            _write_metrics(tmp / target.name, tmp / plots.name, metrics, tables)
+    else:  # the plots replaced whole, then the document
+        with replaced_directory(plots) as tmp:
+            _write_metrics(None, tmp, metrics, tables)
+        write_document(target, metrics)
     return metrics.model_dump(mode="json")
+
+
+def _write_metrics(document: Path | None, plots: Path, metrics: C.MetricsDoc, tables: Mapping[str, str]) -> None:
+    plots.mkdir(exist_ok=True)
+    for name, text in tables.items():
+        write_text(plots / name, text)
+    if document is not None:
+        write_document(document, metrics)
 
 
 def skipped_benchmark(name: str, *, title: str, command: str, flag: str) -> dict[str, Any]:
