@@ -330,6 +330,16 @@ class ErrorVsTruth(Part):
     rotation_deg: ErrorStats | None = None  # None: no observation had an orientation
 
 
+class LatencyDoc(Part):
+    """How the camera's latency (exposure to stamp) was found (`pipeline.perception.timing`)."""
+
+    method: Literal["estimated", "given", "none"]  # none: commands held, or too little motion (latency 0)
+    note: str = ""
+    #: RMS of the positions' residuals in windows of the log, at the latency and at 0 (estimated only)
+    residual_mm: float | None = None
+    residual_at_zero_mm: float | None = None
+
+
 class DamageDoc(Part):
     """What extract could not read from a damaged log, and what it dropped as invalid (all zero for
     an intact log; `pipeline extract --strict` fails instead of skipping anything)."""
@@ -395,6 +405,11 @@ class ExtractSummary(Document):
     bundles: dict[str, BundleDoc] = Field(default_factory=dict)
     #: markers left out of a bundle they did not move rigidly with, named markers never seen
     bundle_warnings: list[str] = Field(default_factory=list)
+    #: s from a frame's exposure to its stamp: frames were paired with the commands at ``stamp - latency``
+    camera_latency_s: float = 0.0
+    camera_latency: LatencyDoc | None = None
+    #: what the user should know about the log's commands (a command topic that looks measured)
+    warnings: list[str] = Field(default_factory=list)
     tables: dict[str, str] = Field(default_factory=dict)  # file name -> sha256: the set belongs together
 
 

@@ -13,9 +13,10 @@ only: the monitor never sees them).
 from __future__ import annotations
 
 import os
-import shutil
+import sys
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,13 @@ from pipeline.errors import InputFileError, LogFormatError, OutputError
 from pipeline.io import contracts as C
 from pipeline.io.annotations import AnnotationWriter, TreeEdgeState
 from pipeline.io.extracted import SUMMARY, read_extracted, read_summary, step_times
-from pipeline.io.files import check_run_directory, file_digest, write_document, write_table
+from pipeline.io.files import (
+    check_run_directory,
+    file_digest,
+    replaced_directory,
+    write_document,
+    write_table,
+)
 from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
 from pipeline.io.state import has_state, load_monitor, save_monitor
 from pipeline.monitor import Event, Monitor, MonitorParams, StepResult, dataset_steps
@@ -178,10 +185,12 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     known = len(monitor.events)
     trees: dict[int, C.TreeDoc] = {}
     out_dir.mkdir(parents=True, exist_ok=True)
+    staged = ExitStack()  # the run's files go into a directory that replaces the old set whole at the end
+    staging = staged.enter_context(replaced_directory(out_dir))
     notes = None
     if annotations:
         times = dict(zip(np.asarray(ds.steps).tolist(), step_times(src.extraction).tolist()))
-        notes = AnnotationWriter(out_dir / ANNOTATIONS_FILE)
+        notes = AnnotationWriter(staging / ANNOTATIONS_FILE)
     n_steps = len(ds.steps)
     t0 = time.perf_counter()
     try:
@@ -209,11 +218,12 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     except BaseException:
         if notes is not None:
             notes.abort()
+        staged.__exit__(*sys.exc_info())  # the old set stays
         raise
     if notes is not None:
         notes.close()
     else:
-        (out_dir / ANNOTATIONS_FILE).unlink(missing_ok=True)  # not this run's
+        (staging / ANNOTATIONS_FILE).unlink(missing_ok=True)  # not this run's
     seconds = time.perf_counter() - t0
     timeline = pa.table({f.name: pa.array(rows[f.name], type=f.type) for f in C.TIMELINE}, schema=C.TIMELINE)
     events = [shifted(e, -offset) for e in monitor.events[known:]]
@@ -251,8 +261,7 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         visibility=visibility, ground_truth=evaluation,
         learned_on_steps=None if learned is None else (int(learned.dataset.steps[0]) - offset,
                                                        int(learned.dataset.steps[-1]) - offset), verdict=verdict)
-    shutil.rmtree(out_dir / MODELS_DIR, ignore_errors=True)
-    (out_dir / CANDIDATES_FILE).unlink(missing_ok=True)
+    run_dir, out_dir = out_dir, staging
     if learned is not None:
         write_candidates(out_dir, learned.candidates)
     write_document(out_dir / EVENTS_FILE, C.EventsDoc(events=event_docs, ground_truth=evaluation,
@@ -263,6 +272,8 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         theta_t=theta_t, theta_r_deg=float(np.degrees(theta_r)),
         trees=[trees[k] for k in sorted(trees, key=lambda k: trees[k].first_step)]))
     write_document(out_dir / SUMMARY_FILE, summary)
+    staged.close()  # the new set replaces the old
+    out_dir = run_dir
     if state is not None:
         save_monitor(monitor, state)
     return summary
