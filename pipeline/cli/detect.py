@@ -222,6 +222,8 @@ def _run_fleet(sources: tuple[Path, ...], target: Callable[[Path], Path], engine
 
     tasks = [DetectTask(s, target(s), params, cache_root, initial=initial, force=force, report=report,
                         annotations=annotations, strict=strict) for s in sources]
+    if engine.kind == "dask":  # workers may stand in another directory: they get absolute paths
+        tasks = [t.absolute() for t in tasks]
     n = len(tasks)
     finished = 0
 

@@ -23,6 +23,8 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 LOCAL_PREFIX = "local:"
+#: how long to try to reach a remote Dask scheduler (seconds)
+CONNECT_TIMEOUT_S = 10.0
 
 
 class SchedulerError(BodySchemaError):
@@ -106,6 +108,21 @@ def parse_scheduler(text: str) -> Engine:
     return Engine("dask", address=value if "://" in value else f"tcp://{value}")
 
 
+def _probe(address: str) -> None:
+    """Fail at once when nothing listens at a ``tcp://HOST:PORT`` scheduler address (the Dask client would
+    retry for `CONNECT_TIMEOUT_S`); other protocols are left to the client."""
+    scheme, _, host_port = address.rpartition("://")
+    if scheme not in ("tcp", ""):
+        return
+    host, _, port = host_port.rpartition(":")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise SchedulerError(f"cannot reach the Dask scheduler at {address} ({exc.strerror or exc}); start one "
+                             "with `dask scheduler` and workers with `dask worker ADDRESS`, or pass "
+                             "--scheduler local:N") from None
+
+
 def _map_dask(engine: Engine, task: Callable[[T], R], items: Sequence[T],
               on_done: Callable[[int, R], None] | None) -> list[R]:
     try:
@@ -121,8 +138,10 @@ def _map_dask(engine: Engine, task: Callable[[T], R], items: Sequence[T],
                                    dashboard_address=":0", silence_logs=40)  # any free port: no clash
             client = Client(cluster)
         else:
+            assert engine.address is not None
+            _probe(engine.address)  # a refused connection fails now, not after the connect timeout
             try:
-                client = Client(engine.address, timeout="10s")
+                client = Client(engine.address, timeout=f"{CONNECT_TIMEOUT_S}s")
             except (OSError, TimeoutError) as exc:
                 raise SchedulerError(f"cannot reach the Dask scheduler at {engine.address} ({exc}); start one "
                                      "with `dask scheduler` and workers with `dask worker ADDRESS`, or pass "

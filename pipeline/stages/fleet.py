@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pyarrow as pa
 
-from pipeline.errors import BodySchemaError
+from pipeline.errors import BodySchemaError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.files import write_table
 from pipeline.monitor import MonitorParams
@@ -36,6 +36,12 @@ class DetectTask:
     report: bool = True
     annotations: bool = False
     strict: bool = False
+
+    def absolute(self) -> DetectTask:
+        """The task with absolute paths (a Dask worker started in another directory reads them too)."""
+        return replace(self, source=self.source.absolute(), out_dir=self.out_dir.absolute(),
+                       cache_root=self.cache_root.absolute(),
+                       initial=None if self.initial is None else self.initial.absolute())
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,10 @@ def run_detect_task(task: DetectTask) -> TaskOutcome:
     summary = None
     error = None
     try:
+        if not task.source.exists() and worker_name().startswith(("tcp://", "tls://", "inproc://")):
+            raise InputFileError(f"{task.source}: no such file or directory on Dask worker {worker_name()}; "
+                                 "workers read the inputs under the paths given here: put the logs on a file "
+                                 "system every worker mounts at the same path")
         summary = run_detect(task.source, task.out_dir, task.params, cache_root=task.cache_root,
                              initial=task.initial, force=task.force, annotations=task.annotations,
                              strict=task.strict)

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -10,7 +11,7 @@ from click.testing import CliRunner
 from pipeline.cli.main import cli
 from pipeline.io.contracts import FLEET
 from pipeline.stages.engine import Engine, parse_scheduler
-from tests.helpers import record_log
+from tests.conftest import FAST_NOISE, SharedLog
 
 #: the whole module is slow (real logs recorded and replayed, clusters started): make test runs it, test-quick not
 pytestmark = pytest.mark.slow
@@ -19,14 +20,13 @@ ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18", "--no-report"]
 
 
 @pytest.fixture(scope="module")
-def fleet_logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+def fleet_logs(sturm4_blocked_log: Path, shared_log: SharedLog, tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     """Four fast-mode logs: a blocked joint, two fault-free ones and a corrupt one (100 bytes)."""
     d = tmp_path_factory.mktemp("fleet")
     logs = [d / "blocked.mcap", d / "babble-a.mcap", d / "babble-b.mcap"]
-    record_log(logs[0], arm="sturm4", scenario="blocked-joint", steps=200, seed=1, noise_mm=10.0, noise_deg=3.0,
-               dropout=0.1, teleport=True)
+    os.link(sturm4_blocked_log, logs[0])  # the shared logs under this test's names
     for seed, log in enumerate(logs[1:], start=2):
-        record_log(log, arm="sturm4", steps=130, seed=seed, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+        os.link(shared_log(arm="sturm4", steps=130, seed=seed, **FAST_NOISE), log)
     corrupt = d / "corrupt.mcap"
     corrupt.write_bytes(logs[1].read_bytes()[:100])
     return [logs[0], logs[1], corrupt, logs[2]]
@@ -65,7 +65,7 @@ def test_local_cluster_gives_the_sequential_events_and_a_fleet_row_per_log(fleet
     assert bad["status"] == "failed" and "corrupt.mcap" in bad["error"] and bad["steps"] is None
     assert not (out / "corrupt" / "events.json").exists()
     good = rows["blocked"]
-    assert good["status"] == "ok" and good["error"] is None and good["arm"] == "sturm4" and good["steps"] == 200
+    assert good["status"] == "ok" and good["error"] is None and good["arm"] == "sturm4" and good["steps"] == 230
     assert good["detections"] == len(sequential["blocked"]) and good["delays"] and good["delays"][0] >= 0
     assert good["detected_steps"] == [e["detected_step"] for e in sequential["blocked"]]
     assert rows["babble-a"]["detections"] == 0 and rows["babble-b"]["detections"] == 0
@@ -107,3 +107,20 @@ def test_an_unreachable_scheduler_is_one_line(fleet_logs: list[Path], tmp_path: 
     res = CliRunner().invoke(cli, ["detect", str(fleet_logs[1]), "-o", str(tmp_path / "r"), "--scheduler",
                                    "tcp://127.0.0.1:9", *ARGS], standalone_mode=False)
     assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in str(res.exception)
+
+
+def test_relative_paths_reach_workers_started_in_another_directory(fleet_logs: list[Path], tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    from distributed import LocalCluster
+
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # the workers start here ...
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0",
+                      silence_logs=40) as cluster:
+        monkeypatch.chdir(fleet_logs[1].parent)  # ... and the paths are given relative to here
+        res = CliRunner().invoke(cli, ["detect", fleet_logs[1].name, fleet_logs[3].name, "-o", "runs",
+                                       "--cache", "cache", "--scheduler", cluster.scheduler_address, *ARGS])
+    assert res.exit_code == 0, res.output
+    assert (fleet_logs[1].parent / "runs" / "babble-a" / "events.json").is_file()
+    assert not (elsewhere / "runs").exists()
