@@ -85,3 +85,70 @@ def write_tag_array_bag(dst: Path, commands: Iterable[tuple[int, list[str], np.n
                                                pose=stamped))
             w.write(c_cmd, t_ns, store.serialize_cdr(cmd, "sensor_msgs/msg/JointState"))
             w.write(c_tag, t_ns, store.serialize_cdr(T[array](header=header, detections=dets), array))
+
+
+#: ros2_control's forward position controller's command topic, and JointTrajectoryController's
+ARRAY_COMMAND = "/forward_position_controller/commands"
+TRAJECTORY_COMMAND = "/joint_trajectory_controller/joint_trajectory"
+MEASURED = "/joint_states"
+
+
+def ros2_control_urdf(urdf: str, joints: Iterable[str]) -> str:
+    """`urdf` with a ``<ros2_control>`` block giving `joints` a position command interface (as a robot's
+    description for ros2_control has)."""
+    block = "".join(f'<joint name="{j}"><command_interface name="position"/><state_interface name="position"/>'
+                    "</joint>" for j in joints)
+    return urdf.replace("</robot>", f'<ros2_control name="arm" type="system">{block}</ros2_control></robot>')
+
+
+def repack_commands_as(src: Path, dst: Path, kind: str, *, robot_description: str | None = None) -> int:
+    """Copy a fast-mode log's observed poses (``/fiducials/observed``) and measured joint states (as
+    ``/joint_states``, efforts included) into a ROS 2 bag directory `dst`, with its commands as a robot
+    publishes them: ``JointState`` on `ROBOT_COMMAND`, ros2_control's ``Float64MultiArray`` on
+    `ARRAY_COMMAND` (no joint names: `robot_description`, if given, is published on
+    ``/robot_description`` first) or a one-point ``JointTrajectory`` on `TRAJECTORY_COMMAND`. Returns
+    the number of commands."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import Writer
+
+    store = _typestore()
+    T = store.types
+    topic = {"JointState": ROBOT_COMMAND, "Float64MultiArray": ARRAY_COMMAND, "JointTrajectory": TRAJECTORY_COMMAND}[kind]
+    typename = {"JointState": "sensor_msgs/msg/JointState", "Float64MultiArray": "std_msgs/msg/Float64MultiArray",
+                "JointTrajectory": "trajectory_msgs/msg/JointTrajectory"}[kind]
+    n = 0
+    with AnyReader([Path(src)], default_typestore=store) as reader, Writer(Path(dst), version=8) as writer:
+        conns = [c for c in reader.connections if c.topic in (C.TOPIC_COMMAND, C.TOPIC_OBSERVED, C.TOPIC_JOINT_STATE)]
+        c_cmd = writer.add_connection(topic, typename, typestore=store)
+        c_obs = writer.add_connection(C.TOPIC_OBSERVED, C.TYPE_TF, typestore=store)
+        c_js = writer.add_connection(MEASURED, C.TYPE_JOINT_STATE, typestore=store)
+        if robot_description is not None:
+            c_rd = writer.add_connection(C.TOPIC_ROBOT_DESCRIPTION, C.TYPE_STRING, typestore=store)
+            writer.write(c_rd, 0, store.serialize_cdr(T["std_msgs/msg/String"](data=robot_description),
+                                                      C.TYPE_STRING))
+        for conn, t, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == C.TOPIC_OBSERVED:
+                writer.write(c_obs, t, raw)
+                continue
+            if conn.topic == C.TOPIC_JOINT_STATE:
+                msg.effort = np.zeros(len(msg.name))
+                writer.write(c_js, t, store.serialize_cdr(msg, C.TYPE_JOINT_STATE))
+                continue
+            n += 1
+            if kind == "JointState":
+                out = msg
+            elif kind == "Float64MultiArray":
+                layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+                out = T["std_msgs/msg/Float64MultiArray"](layout=layout, data=np.asarray(msg.position, dtype=np.float64))
+            else:
+                zero = T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0)
+                point = T["trajectory_msgs/msg/JointTrajectoryPoint"](
+                    positions=np.asarray(msg.position, dtype=np.float64), velocities=np.zeros(0),
+                    accelerations=np.zeros(0), effort=np.zeros(0), time_from_start=zero)
+                header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
+                                                  frame_id="")
+                out = T["trajectory_msgs/msg/JointTrajectory"](header=header, joint_names=list(msg.name),
+                                                               points=[point])
+            writer.write(c_cmd, t, store.serialize_cdr(out, typename))
+    return n

@@ -30,6 +30,14 @@ D = defaults_from(ExtractParams)
 @click.option("--command-topic", default=D["command_topic"], show_default=True, help="Requested joint values.")
 @click.option("--observed-topic", default=D["observed_topic"], show_default=True,
               help="Pre-computed part poses (TFMessage, PoseArray, PoseStamped); used instead of images when present.")
+@click.option("--joint-names", default=None,
+              help="Comma-separated joints of a Float64MultiArray command topic (ros2_control's forward "
+                   "controllers), in the controller's order (default: the log's /robot_description); with "
+                   "other command types, the joints to keep.")
+@click.option("--camera-latency-ms", type=FiniteFloat(non_negative=True), default=None,
+              help="Time from a frame's exposure to its stamp (a driver stamping frames on arrival); frames are "
+                   "paired with the commands interpolated at stamp - latency. Default: estimated from the log "
+                   "where its commands stream (summary.json: camera_latency_s), 0 where they are held.")
 @click.option("--settle-ms", default=D["settle_ms"], show_default=True, type=FiniteFloat(non_negative=True),
               help="Pair each frame with the latest command sent at least this long before it.")
 @click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
@@ -56,7 +64,7 @@ D = defaults_from(ExtractParams)
 @force_option
 @json_option
 def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
-                    observed_topic: str, settle_ms: float, layout_file: str | None, dictionary: str | None,
+                    observed_topic: str, joint_names: str | None, camera_latency_ms: float | None, settle_ms: float, layout_file: str | None, dictionary: str | None,
                     marker_size: float | None, marker_names_file: str | None, min_visibility: float, bundles: bool,
                     jobs: int,
                     params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
@@ -71,7 +79,8 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
     params = ExtractParams(image_topic=image_topic, camera_info_topic=camera_info_topic, command_topic=command_topic,
                            observed_topic=observed_topic, settle_ms=settle_ms, layout_file=layout_file,
                            dictionary=dictionary, marker_size=marker_size, marker_names_file=marker_names_file,
-                           min_visibility=min_visibility, bundles=bundles)
+                           min_visibility=min_visibility, bundles=bundles, joint_names=joint_names,
+                           camera_latency_ms=camera_latency_ms)
     topics = open_log(log).topics()
     frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
     if bundles and marker_size is not None:
@@ -88,8 +97,12 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
         more = f" and {len(s.parts_left_out) - 8} more" if len(s.parts_left_out) > 8 else ""
         click.echo(f"pipeline: warning: left out {len(s.parts_left_out)} part(s) seen in fewer than "
                    f"{min_visibility:.0%} of the steps: {rare}{more} (--min-visibility)", err=True)
-    for line in s.bundle_warnings:
+    for line in [*s.bundle_warnings, *s.warnings]:
         click.echo(f"pipeline: warning: {line}", err=True)
+    if s.camera_latency is not None and s.camera_latency.method != "none":
+        how = "estimated from the log" if s.camera_latency.method == "estimated" else "given"
+        click.echo(f"camera latency {s.camera_latency_s * 1e3:.1f} ms ({how}): frames paired with the commands at "
+                   "their exposure time", err=True)
     if s.bundles:
         def worst(b: Any) -> str:
             res = [v for v in b.residual_mm.values() if v is not None]

@@ -21,6 +21,9 @@ import pyarrow as pa
 from pipeline.checks import check_fields
 from pipeline.errors import ConfigError, LogFormatError
 from pipeline.io import contracts as C
+from pipeline.perception import commands as cmd
+from pipeline.perception.commands import Invalid
+from pipeline.perception.timing import CommandTrack, LatencyEstimate, estimate_latency
 from pipeline.transforms import (
     CAMERA_FRAME,
     MAX_POSE_DISTANCE_M,
@@ -52,8 +55,24 @@ class ExtractParams:
     #: markers found in the log (marker mode, tag detections) that move rigidly together are one
     #: part, their bundle learned from the log (`pipeline.perception.bundles`); False: one marker, one part
     bundles: bool = True
+    #: comma-separated joint names of a Float64MultiArray command topic, in the controller's order
+    #: (default: the log's /robot_description)
+    joint_names: str | None = None
+    #: ms from a frame's exposure to its stamp (a driver stamping on arrival); None: estimated from the
+    #: log where its commands stream (`pipeline.perception.timing`), 0 where they are held
+    camera_latency_ms: float | None = None
 
     def __post_init__(self) -> None:
+        if self.camera_latency_ms is not None and not (isinstance(self.camera_latency_ms, (int, float))
+                                                       and math.isfinite(self.camera_latency_ms)
+                                                       and 0 <= self.camera_latency_ms <= 1000):
+            raise ConfigError(f"--camera-latency-ms must be a number of milliseconds in [0, 1000], got "
+                              f"{self.camera_latency_ms!r}")
+        if self.joint_names is not None:
+            names = cmd.parse_joint_names(self.joint_names) or ()
+            if not names or any(not n for n in names) or len(set(names)) != len(names):
+                raise ConfigError(f"--joint-names must be distinct, comma-separated joint names, got "
+                                  f"{self.joint_names!r}")
         if not (isinstance(self.settle_ms, (int, float)) and math.isfinite(self.settle_ms) and self.settle_ms >= 0):
             raise ConfigError(f"--settle-ms must be a finite, non-negative number of milliseconds, got "
                               f"{self.settle_ms!r}")
@@ -82,6 +101,9 @@ class ExtractPlan:
     topics: tuple[str, ...]  # the topics to stream
     #: the parts are found in the log (marker ids, tag ids), not named by a layout: rare ones are left out
     discovers_parts: bool = False
+    command_kind: str = cmd.JOINT_STATE  # `pipeline.perception.commands.COMMAND_KINDS`
+    command_alternatives: tuple[str, ...] = ()  # other topics of the log that could carry commands
+    warnings: tuple[str, ...] = ()  # one line each, for the user (a command topic that looks measured)
 
 
 @dataclass
@@ -120,6 +142,9 @@ class Extraction:
     left_out: dict[str, float] = field(default_factory=dict)
     #: the camera's last valid ``(3, 3)`` intrinsics and distortion coefficients (images; None: none)
     intrinsics: tuple[np.ndarray, np.ndarray | None] | None = None
+    #: the camera's latency the frames were paired with the commands by
+    latency: LatencyEstimate = field(default_factory=lambda: LatencyEstimate(0.0, "none"))
+    warnings: list[str] = field(default_factory=list)  # one line each, for the user
 
 
 def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams, *, log: str) -> ExtractPlan:
@@ -138,8 +163,18 @@ def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams
         hint = f" ({', '.join(tags[:4])} carry poses)" if tags else ""
         raise LogFormatError(f"no topic {params.image_topic} or {params.observed_topic} in {log}; it has "
                              f"{', '.join(sorted(topics))}; pass --image-topic or --observed-topic{hint}")
-    _expect_type(log, topics, params.command_topic, ("JointState",), "--command-topic")
+    _expect_type(log, topics, params.command_topic, cmd.COMMAND_KINDS, "--command-topic")
+    kind = cmd.kind_of(topics[params.command_topic][0])
     wanted = [params.command_topic, C.TOPIC_GROUND_TRUTH, C.TOPIC_EVENTS]
+    if kind == cmd.FLOAT_ARRAY and params.joint_names is None:
+        if C.TOPIC_ROBOT_DESCRIPTION not in topics:
+            raise LogFormatError(f"--command-topic {params.command_topic} in {log} carries {cmd.FLOAT_ARRAY} (values "
+                                 f"without joint names) and the log has no {C.TOPIC_ROBOT_DESCRIPTION}; pass "
+                                 "--joint-names a,b,c (the controller's joints, in its order)")
+        wanted.append(C.TOPIC_ROBOT_DESCRIPTION)
+    reasons = cmd.measured_looking(params.command_topic)
+    others = tuple(cmd.command_alternatives(params.command_topic, topics))
+    warnings = (cmd.measured_warning(params.command_topic, reasons, others),) if reasons else ()
     if use_images:
         _expect_type(log, topics, params.image_topic, ("CompressedImage", "Image"), "--image-topic")
         if params.camera_info_topic not in topics:
@@ -153,7 +188,7 @@ def plan_extraction(topics: Mapping[str, tuple[str, int]], params: ExtractParams
     discovers = params.marker_size is not None if use_images else \
         topics[params.observed_topic][0].split("/")[-1] == TAG_ARRAY
     return ExtractPlan(use_images, params.image_topic if use_images else params.observed_topic, tuple(wanted),
-                       discovers)
+                       discovers, kind, others, warnings)
 
 
 #: the last name of a tag detector's message type (apriltag_ros, isaac_ros_apriltag_interfaces)
@@ -187,25 +222,6 @@ def _grouped(messages: Iterable[C.LogMessage | C.LogGap]) -> Iterator[list[C.Log
         group.append(m)
     if group:
         yield group
-
-
-class Invalid(Exception):
-    """A message that decoded but whose content cannot be used (the message says why)."""
-
-
-def command_of(msg: Any) -> tuple[list[str], np.ndarray]:
-    """Joint names and requested positions of a ``JointState`` command; `Invalid` if unusable."""
-    try:
-        names = [str(n) for n in msg.name]
-        positions = np.array(list(msg.position), dtype=np.float64)
-    except (AttributeError, TypeError, ValueError):
-        raise Invalid("the command is not a JointState with names and positions") from None
-    if positions.ndim != 1 or len(positions) != len(names):
-        raise Invalid(f"the command names {len(names)} joints but gives {positions.size} positions")
-    if not np.all(np.isfinite(positions)):
-        k = int(np.flatnonzero(~np.isfinite(positions))[0])
-        raise Invalid(f"the command's position of {names[k][:40]} is {positions[k]}")
-    return names, positions
 
 
 def intrinsics_of(msg: Any) -> tuple[np.ndarray, np.ndarray | None]:
@@ -378,6 +394,39 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
     last_frame_ns: int | None = None
     last_command_ns: int | None = None
     command_dropped = False  # the latest command was invalid (its frames are lost steps)
+    track: list[tuple[int, np.ndarray]] = []  # every command kept, for pairing frames at their exposure time
+    warnings = list(plan.warnings)
+    wanted_joints = cmd.parse_joint_names(params.joint_names)
+    array_joints: list[str] | None = list(wanted_joints) if wanted_joints else None
+
+    def decode(m: C.LogMessage) -> list[tuple[int, list[str], np.ndarray]]:
+        """The timed commands of one command message, in the joints of --joint-names where given."""
+        nonlocal array_joints
+        if plan.command_kind == cmd.FLOAT_ARRAY:
+            if array_joints is None:
+                raise LogFormatError(f"{log}: the {cmd.FLOAT_ARRAY} command at t={m.log_time_ns} comes before any "
+                                     f"{C.TOPIC_ROBOT_DESCRIPTION} naming its joints; pass --joint-names a,b,c")
+            return [(m.log_time_ns, array_joints, cmd.array_command(m.message, array_joints))]
+        if plan.command_kind == cmd.TRAJECTORY:
+            names, points = cmd.trajectory_commands(m.message, m.log_time_ns)
+            timed = [(t, names, v) for t, v in points]
+        else:
+            names, positions = cmd.joint_state_command(m.message)
+            if not warned_effort and _length(getattr(m.message, "effort", None)) > 0:
+                warned_effort.append(True)
+                warnings.append(cmd.measured_warning(params.command_topic, ["it carries efforts"],
+                                                     plan.command_alternatives))
+            timed = [(m.log_time_ns, names, positions)]
+        if wanted_joints is None:
+            return timed
+        missing = [n for n in wanted_joints if n not in names]
+        if missing:
+            raise LogFormatError(f"{log}: joint {missing[0]!r} of --joint-names is not in the command at "
+                                 f"t={m.log_time_ns}, which names {', '.join(names[:8])}")
+        index = [names.index(n) for n in wanted_joints]
+        return [(t, list(wanted_joints), v[index]) for t, _, v in timed]
+
+    warned_effort: list[bool] = [True] if plan.warnings else []  # one warning about the topic is enough
     for group in _grouped(messages):
         if isinstance(group, C.LogGap):
             lost = group.lost
@@ -393,37 +442,53 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
             continue
         truth: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] | None = None
         frames = []
+        if array_joints is None and plan.command_kind == cmd.FLOAT_ARRAY:
+            for m in group:
+                if m.topic == C.TOPIC_ROBOT_DESCRIPTION:
+                    found_joints = cmd.urdf_command_joints(str(getattr(m.message, "data", "")))
+                    if not found_joints:
+                        raise LogFormatError(f"{log}: {C.TOPIC_ROBOT_DESCRIPTION} at t={m.log_time_ns} is not a URDF "
+                                             "with movable joints; pass --joint-names a,b,c")
+                    array_joints = found_joints
         for m in group:
             if m.topic == params.command_topic:
                 try:
-                    names, positions = command_of(m.message)
+                    decoded = decode(m)
                 except Invalid as exc:
                     counts.drop("command", f"{params.command_topic} at t={m.log_time_ns}: {exc}")
                     commands.clear()  # never pair a frame with an older command in its place
                     command_dropped = True
                     continue
-                if joints is None:
-                    bad = [n for n in names if n in C.RESERVED_COLUMNS]
-                    if bad:
-                        raise LogFormatError(f"{log}: joint named {bad[0]!r} clashes with a reserved column "
-                                             f"({', '.join(C.RESERVED_COLUMNS)})")
-                    twice = sorted({n for n in names if names.count(n) > 1})
-                    if twice:
-                        raise LogFormatError(f"{log}: the command at t={m.log_time_ns} names joint {twice[0]!r} "
-                                             "more than once")
-                    if not names or any(not n.strip() for n in names):
-                        raise LogFormatError(f"{log}: the command at t={m.log_time_ns} has an empty joint name "
-                                             "(or none)")
-                    joints = names
-                elif names != joints:
-                    raise LogFormatError(f"{log}: the command at t={m.log_time_ns} names joints {names[:8]}, "
-                                         f"earlier commands {joints[:8]}")
-                if last_command_ns is not None and m.log_time_ns < last_command_ns:
-                    counts.drop("timestamp", f"{params.command_topic} at t={m.log_time_ns} goes back in time")
-                    continue
-                last_command_ns = m.log_time_ns
-                commands.append((m.log_time_ns, positions))
-                command_dropped = False
+                for t_cmd, names, positions in decoded:
+                    if joints is None:
+                        bad = [n for n in names if n in C.RESERVED_COLUMNS]
+                        if bad:
+                            raise LogFormatError(f"{log}: joint named {bad[0]!r} clashes with a reserved column "
+                                                 f"({', '.join(C.RESERVED_COLUMNS)})")
+                        twice = sorted({n for n in names if names.count(n) > 1})
+                        if twice:
+                            raise LogFormatError(f"{log}: the command at t={m.log_time_ns} names joint {twice[0]!r} "
+                                                 "more than once")
+                        if not names or any(not n.strip() for n in names):
+                            raise LogFormatError(f"{log}: the command at t={m.log_time_ns} has an empty joint name "
+                                                 "(or none)")
+                        joints = names
+                    elif names != joints:
+                        raise LogFormatError(f"{log}: the command at t={m.log_time_ns} names joints {names[:8]}, "
+                                             f"earlier commands {joints[:8]}")
+                    if last_command_ns is not None and t_cmd < last_command_ns:
+                        if plan.command_kind != cmd.TRAJECTORY:
+                            counts.drop("timestamp", f"{params.command_topic} at t={m.log_time_ns} goes back in time")
+                            continue
+                        # a new trajectory replaces what is left of the previous one
+                        while commands and commands[-1][0] > t_cmd:
+                            commands.pop()
+                        while track and track[-1][0] > t_cmd:
+                            track.pop()
+                    last_command_ns = t_cmd
+                    commands.append((t_cmd, positions))
+                    track.append((t_cmd, positions))
+                    command_dropped = False
             elif detector is not None and m.topic == params.camera_info_topic:
                 try:
                     k_matrix, dist = intrinsics_of(m.message)
@@ -537,6 +602,9 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
                              + ("" if counts.invalid.get("command") else "; check --settle-ms"))
     if not rows["part"]:
         raise LogFormatError(f"{log}: no marker was ever seen in {counts.steps} steps")
+    latency, action_rows, rows = _pair_at_exposure(track, action_rows, rows, params, counts, log=log)
+    if latency.note:
+        warnings.append(f"{log}: {latency.note}")
     left_out: dict[str, float] = {}
     if plan.discovers_parts:
         left_out = rare_parts(counts.per_part, counts.steps, params.min_visibility, log=log)
@@ -570,7 +638,59 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
     return Extraction(observations, actions, None if markers is None else markers.table(),
                       "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events,
                       dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))),
-                      None if k_matrix is None else (k_matrix, dist))
+                      None if k_matrix is None else (k_matrix, dist), latency, warnings)
+
+
+def _length(values: Any) -> int:
+    try:
+        return len(values) if values is not None else 0
+    except TypeError:
+        return 0
+
+
+def _pair_at_exposure(track: list[tuple[int, np.ndarray]], action_rows: list[tuple[int, int, np.ndarray]],
+                      rows: dict[str, list[Any]], params: ExtractParams, counts: ExtractCounts, *, log: str
+                      ) -> tuple[LatencyEstimate, list[tuple[int, int, np.ndarray]], dict[str, list[Any]]]:
+    """Where the commands stream: every step's action becomes the command interpolated at its frame's
+    exposure time (stamp less the latency, given or estimated), and the steps whose exposure comes
+    before the first command are dropped (counted as frames without a command). Held commands keep
+    the pairing of the loop (the latest command), with latency 0."""
+    given = params.camera_latency_ms
+    commands = CommandTrack(np.array([t for t, _ in track], dtype=np.int64),
+                            np.array([v for _, v in track], dtype=np.float64).reshape(len(track), -1))
+    if not commands.streams:
+        note = "" if not given else (f"--camera-latency-ms {given:g} is not used: the commands are held from one "
+                                     "step to the next, and a frame shows the latest")
+        return LatencyEstimate(0.0, "none", note), action_rows, rows
+    step_t = np.array([a[1] for a in action_rows], dtype=np.int64)
+    if given is not None:
+        latency = LatencyEstimate(given * 1e-3, "given")
+    else:
+        index_of = {a[0]: i for i, a in enumerate(action_rows)}
+        by_part: dict[str, list[tuple[Any, ...]]] = {}
+        for row in zip(rows["step"], rows["part"], rows["tx"], rows["ty"], rows["tz"], rows["qx"], rows["qy"],
+                       rows["qz"], rows["qw"]):
+            by_part.setdefault(row[1], []).append((index_of[row[0]], *row[2:]))
+        poses = {p: (np.array([r[0] for r in v]), np.array([r[1:4] for r in v]), np.array([r[4:8] for r in v]))
+                 for p, v in by_part.items()}
+        latency = estimate_latency(commands, step_t, poses)
+    values, valid = commands.at(step_t - int(round(latency.latency_s * 1e9)))
+    if not valid.all():
+        gone = {a[0] for a, ok in zip(action_rows, valid) if not ok}
+        counts.frames_without_command += len(gone)
+        counts.steps -= len(gone)
+        keep = [s not in gone for s in rows["step"]]
+        for part, ok in zip(rows["part"], keep):
+            if not ok:
+                counts.per_part[part] -= 1
+        rows = {k: [v for v, ok in zip(col, keep) if ok] for k, col in rows.items()}
+        for part in [p for p, n in counts.per_part.items() if n == 0]:
+            del counts.per_part[part]
+    out = [(a[0], a[1], v) for a, v, ok in zip(action_rows, values, valid) if ok]
+    if not out:
+        raise LogFormatError(f"{log}: every frame was exposed before the first command (camera latency "
+                             f"{latency.latency_s * 1e3:.0f} ms)")
+    return latency, out, rows
 
 
 def rare_parts(per_part: Mapping[str, int], steps: int, min_visibility: float, *, log: str) -> dict[str, float]:

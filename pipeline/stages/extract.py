@@ -42,6 +42,7 @@ from pipeline.perception.markers import (
     marker_parts_layout,
     resolve_dictionary,
 )
+from pipeline.perception.timing import LatencyEstimate
 
 DataCrc = Literal["ok", "mismatch", "absent", "unchecked"]
 
@@ -255,6 +256,15 @@ def extract(log: Path, params: ExtractParams | None = None,
     return extract_result(log, params, ex, reader.damage, reader.truncated, strict=strict, bundles=learned)
 
 
+def latency_doc(latency: LatencyEstimate) -> C.LatencyDoc:
+    """The summary's ``camera_latency`` block."""
+    def mm(v: float | None) -> float | None:
+        return None if v is None else round(v * 1e3, 3)
+
+    return C.LatencyDoc(method=cast(Any, latency.method), note=latency.note, residual_mm=mm(latency.residual_m),
+                        residual_at_zero_mm=mm(latency.residual_at_zero_m))
+
+
 def extract_result(log: Path, params: ExtractParams, ex: Extraction, damage_read: LogDamage, truncated: bool, *,
                    strict: bool = False, bundles: LearnedBundles | None = None) -> ExtractResult:
     """The `ExtractResult` of an extraction of `log`, with its summary (what the reader lost in
@@ -271,7 +281,9 @@ def extract_result(log: Path, params: ExtractParams, ex: Extraction, damage_read
         detection_rate={p: counts.per_part.get(p, 0) / counts.steps for p in ex.parts}, parts_left_out=ex.left_out,
         error_vs_ground_truth=ex.error_vs_ground_truth, ground_truth_events=ex.ground_truth_events,
         bundles=bundles.doc() if bundles is not None else {},
-        bundle_warnings=list(bundles.result.warnings) if bundles is not None else [])
+        bundle_warnings=list(bundles.result.warnings) if bundles is not None else [],
+        camera_latency_s=round(ex.latency.latency_s, 6), camera_latency=latency_doc(ex.latency),
+        warnings=list(ex.warnings))
     return ExtractResult(ex.observations, ex.actions, summary, ex.markers,
                          bundles.layout if bundles is not None else None)
 
