@@ -338,7 +338,8 @@ def link_transforms(sim: Simulation, t_ns: int, *, static: bool) -> dict[str, An
 
 # --- header: metadata and attachments --------------------------------------------------------
 def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: Scenario,
-                  settings: RecordSettings, extra: dict[str, str] | None = None) -> None:
+                  settings: RecordSettings, extra: dict[str, str] | None = None,
+                  distortion: tuple[float, ...] = (0.0,) * 5) -> None:
     parts = [f.part for f in arm.fiducials]
     noise = {"mode": settings.observe.value, "translation_sigma_mm_per_axis": settings.noise_mm,
              "rotation_sigma_deg_per_axis": settings.noise_deg, "dropout": settings.dropout}
@@ -356,7 +357,8 @@ def write_header(writer: L.LogWriter, sim: Simulation, arm: ArmModel, scenario: 
     writer.add_attachment(C.ATTACHMENT_FIDUCIALS, json.dumps(layout(arm.fiducials), indent=1).encode(), "application/json")
     writer.add_attachment(C.ATTACHMENT_CAMERA, json.dumps({
         "frame_id": CAMERA_FRAME, "width": cam.width, "height": cam.height, "k": cam.K.flatten().tolist(),
-        "distortion_model": "plumb_bob", "d": [0.0] * 5}, indent=1).encode(), "application/json")
+        "distortion_model": "plumb_bob", "d": [float(v) for v in distortion]}, indent=1).encode(),
+        "application/json")
     writer.add_attachment(C.ATTACHMENT_URDF, arm.urdf_text.encode(), "application/xml")
     writer.add_attachment(C.ATTACHMENT_ARM_SPEC, arm.source_text.encode(), "application/yaml")
     writer.add_attachment(C.ATTACHMENT_SCENARIO, scenario.source_text.encode(), "application/yaml")

@@ -60,8 +60,26 @@ def scenarios_command() -> None:
 @click.option("--noise-mm", type=float, default=None, help="Synthetic translation noise, sigma per axis (mm).")
 @click.option("--noise-deg", type=float, default=None, help="Synthetic rotation noise, sigma per axis (degrees).")
 @click.option("--dropout", type=float, default=0.0, show_default=True, help="Synthetic: fraction of part observations dropped.")
-@click.option("--motion", type=click.Choice(["drive", "teleport"]), default="drive", show_default=True,
-              help="drive: position control to each target; teleport: place the joints there, then settle (fast).")
+@click.option("--motion", type=click.Choice(["drive", "teleport", "continuous"]), default="drive", show_default=True,
+              help="drive: position control to each target, a frame when settled; teleport: place the joints "
+                   "there, then settle (fast); continuous: a smooth trajectory through random targets that never "
+                   "stops, a frame every 1/--fps s (scenario steps count frames; --steps is not used).")
+@click.option("--duration-s", type=float, default=20.0, show_default=True,
+              help="--motion continuous: seconds to record.")
+@click.option("--fps", type=float, default=30.0, show_default=True, help="--motion continuous: camera frame rate.")
+@click.option("--rate-hz", type=float, default=200.0, show_default=True,
+              help="--motion continuous: rate of the commands and measured joint states.")
+@click.option("--camera-latency-ms", type=float, default=0.0, show_default=True,
+              help="--motion continuous: a frame is stamped this long after its exposure's mid-time (a driver "
+                   "stamping frames on arrival).")
+@click.option("--exposure-ms", type=float, default=0.0, show_default=True,
+              help="--motion continuous: exposure time; the frame is the mean of renders across it (motion blur, "
+                   "three renders a frame instead of one).")
+@click.option("--distortion", default=None,
+              help="--motion continuous: plumb_bob lens distortion k1,k2,p1,p2,k3 applied to the frames and "
+                   "written in CameraInfo (e.g. -0.12,0.03,0,0,0).")
+@click.option("--pixel-noise", type=float, default=0.0, show_default=True,
+              help="--motion continuous: sensor noise, sigma in grey levels.")
 @click.option("--image-format", type=click.Choice(["png", "jpeg"]), default="png", show_default=True)
 @click.option("--chunk-steps", type=click.IntRange(min=1), default=10, show_default=True,
               help="Close an MCAP chunk every this many steps: what a recording killed mid-way keeps, and how far "
@@ -78,12 +96,28 @@ def scenarios_command() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the recording summary as JSON on stdout.")
 def record_command(arm: str, fiducials: str | None, joints: str | None, scenario: str, steps: int, seed: int, observe: str,
                    noise_preset: str | None, noise_mm: float | None, noise_deg: float | None, dropout: float,
-                   motion: str, image_format: str, chunk_steps: int, width: int | None, height: int | None,
+                   motion: str, duration_s: float, fps: float, rate_hz: float, camera_latency_ms: float,
+                   exposure_ms: float, distortion: str | None, pixel_noise: float, image_format: str,
+                   chunk_steps: int, width: int | None, height: int | None,
                    camera_eye: tuple[float, ...] | None, camera_target: tuple[float, ...] | None,
                    supersample: int | None, output: Path, force: bool, as_json: bool) -> None:
+    from .continuous import ContinuousSettings, record_continuous
+
     _check_output(output, force)
     settings = replace(_settings(steps, seed, observe, noise_preset, noise_mm, noise_deg, dropout, image_format, motion),
                        chunk_steps=chunk_steps)
+    moving = None
+    if motion == "continuous":
+        moving = ContinuousSettings(duration_s=duration_s, fps=fps, rate_hz=rate_hz,
+                                    camera_latency_ms=camera_latency_ms, exposure_ms=exposure_ms,
+                                    distortion=_distortion(distortion), pixel_noise=pixel_noise)
+        steps = moving.frames
+    else:
+        given = [o for o, v, d in (("--camera-latency-ms", camera_latency_ms, 0.0), ("--exposure-ms", exposure_ms, 0.0),
+                                   ("--distortion", distortion, None), ("--pixel-noise", pixel_noise, 0.0))
+                 if v != d]
+        if given:
+            raise ConfigError(f"{given[0]} applies to --motion continuous only (stop-and-go frames are taken at rest)")
     _warn_noise_free(settings, noise_preset)
     with work_directory("recorder-arm-") as tmp_dir:
         model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir, joints=_joint_list(joints))
@@ -94,7 +128,10 @@ def record_command(arm: str, fiducials: str | None, joints: str | None, scenario
             click.echo(f"recorder: warning: {len(late)} scenario event(s) from step {min(late)} on lie beyond "
                        f"--steps {steps} and will not happen", err=True)
         with click.progressbar(length=steps, label=f"recording {model.name}/{scen.name}", file=sys.stderr) as bar:
-            summary = record(model, scen, settings, output, force=force, progress=bar.update)
+            if moving is not None:
+                summary = record_continuous(model, scen, settings, moving, output, force=force, progress=bar.update)
+            else:
+                summary = record(model, scen, settings, output, force=force, progress=bar.update)
     rates = summary.observed_rate or summary.in_view_rate
     label = "observed" if summary.observed_rate else "in view"
     click.echo(f"wrote {summary.path}: {summary.steps} steps, {summary.sim_seconds:.1f} s simulated, "
@@ -112,6 +149,18 @@ def record_command(arm: str, fiducials: str | None, joints: str | None, scenario
                                "in_view_rate": summary.in_view_rate, "observed_rate": summary.observed_rate,
                                "rejected_commands": summary.rejected_commands, "unjammed": summary.unjammed,
                                "events": summary.events}, indent=1))
+
+
+def _distortion(text: str | None) -> tuple[float, float, float, float, float]:
+    if text is None:
+        return (0.0, 0.0, 0.0, 0.0, 0.0)
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"--distortion: expected five comma-separated numbers k1,k2,p1,p2,k3, got {text!r}") from None
+    if len(values) != 5:
+        raise ConfigError(f"--distortion: expected five comma-separated numbers k1,k2,p1,p2,k3, got {len(values)}")
+    return (values[0], values[1], values[2], values[3], values[4])
 
 
 def _joint_list(joints: str | None) -> tuple[str, ...] | None:

@@ -323,6 +323,14 @@ class Simulation:
         self.t_ns += dt
         return dt
 
+    def place(self, joints: dict[str, float]) -> None:
+        """Put the commanded `joints` (and their mimics) at these values at once, blocked joints at their
+        blocked angle: the arm of a continuous log follows its commanded trajectory kinematically."""
+        c = self.client
+        for name, value in self.with_mimics(self.actual_targets(joints)).items():
+            if name in joints or name in self.mimic:
+                pb.resetJointState(self.body, self.joint_index[name], value, physicsClientId=c)
+
     def _follow_masters(self, followers: list[str], *, snap: bool = False) -> None:
         """Drive the mimic joints `followers` to follow their masters' present positions (`snap`: place them
         there), so that the gripper moves with its drive joint on the way, not only at the end."""
