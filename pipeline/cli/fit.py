@@ -65,20 +65,23 @@ def check_theta(ctx: click.Context, theta: str) -> None:
 @click.option("--folds", type=click.IntRange(min=0), default=D["folds"], show_default=True,
               help="k >= 2: choose among the candidates by k-fold held-out errors, then refit the chosen models on "
                    "every step (for small, precious data sets); 0: hold out every --test-every-th step.")
+@click.option("--max-chain", type=click.IntRange(min=0), default=D["max_chain"], show_default=True,
+              help="A part that every smaller candidate misses (moved by more than --max-complexity actions) also "
+                   "gets a serial chain of the actions that move it, up to this many joints; 0: none.")
 @params_option("fit", keys={**THETA_KEYS}, known=lambda: sorted(D))
 @force_option
 @json_option
 @click.pass_context
 def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_complexity: int, theta: str,
                 theta_t: float, theta_r_deg: float, test_every: int, first_steps: int | None, kinds: str, folds: int,
-                params_file: Path | None, force: bool, as_json: bool) -> None:
+                max_chain: int, params_file: Path | None, force: bool, as_json: bool) -> None:
     from pipeline.stages.fit import run_fit
 
     check_theta(ctx, theta)
     block = ctx.default_map or {}
     params = FitParams(max_complexity=max_complexity, theta_t=theta_t, theta_r_deg=theta_r_deg,
                        theta_auto=theta == "auto", test_every=test_every, first_steps=first_steps, kinds=kinds,
-                       folds=folds,
+                       folds=folds, max_chain=max_chain,
                        **{k: block[k] for k in ("min_samples", "excite_threshold", "robust", "prefer_simpler")
                           if k in block})
     info = run_fit(extract_dir, out_dir, params, force=force)
@@ -92,6 +95,10 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
         click.echo(f"pipeline: warning: {', '.join(n.left_out)} seen in under {100 * RARE_PART_FRACTION:.0f} % of the steps "
                    "the median part is: left out of the noise estimate (a mostly hidden part's poses and models "
                    "say little of the noise); its models are judged against the others' thresholds", err=True)
+    if n.weak_left_out:
+        click.echo(f"pipeline: warning: {', '.join(n.weak_left_out)} left out of the noise estimate: no candidate "
+                   "explains it (moved by more actions than any candidate has), so its best error is a weak model's, "
+                   "not the noise", err=True)
     if info.position_only:
         click.echo(f"  seen as positions only (translation-only models, leaves of the tree): "
                    f"{', '.join(info.position_only)}", err=True)

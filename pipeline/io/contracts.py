@@ -213,6 +213,9 @@ CANDIDATES_REQUIRED = pa.schema([f for f in CANDIDATES if f.name not in ("kind",
 TIMELINE_EDGE = pa.struct([
     pa.field("label", pa.string()), pa.field("error_t", pa.float64()), pa.field("error_r", pa.float64()),
     pa.field("window_t", pa.float64()), pa.field("window_r", pa.float64()), pa.field("valid", pa.bool_()),
+    # what the test judges (the window means m / rad, or the CUSUM statistics) and the edge's thresholds
+    pa.field("statistic_t", pa.float64()), pa.field("statistic_r", pa.float64()),
+    pa.field("threshold_t", pa.float64()), pa.field("threshold_r", pa.float64()),
 ])
 
 #: ``timeline.parquet`` (detect): one row per replayed step, what the monitor knew after it.
@@ -423,6 +426,9 @@ class NoiseEstimate(Part):
     mean_best_error_r_rad: float | None
     #: parts seen far more rarely than the median part (`--theta auto` leaves them out of the estimate)
     left_out: list[str] = Field(default_factory=list)
+    #: parts no candidate can explain (moved by more actions than any candidate has): their best
+    #: error is a weak model's, not the noise, and is left out of the estimate
+    weak_left_out: list[str] = Field(default_factory=list)
 
 
 class FitDiagnostics(Part):
@@ -660,6 +666,18 @@ class ReplacementDoc(Part):
     candidates_tried: int
 
 
+class EvidenceDoc(Part):
+    """What the test judged of a mismatching edge when it was found failing (`pipeline.monitor.Evidence`)."""
+
+    label: str
+    step: int
+    test: Literal["window", "cusum"]
+    statistic_t: float
+    statistic_r: float
+    threshold_t: float
+    threshold_r: float
+
+
 class EventDoc(Part):
     """A detected change of the body (or of the camera) and how it was repaired."""
 
@@ -671,6 +689,7 @@ class EventDoc(Part):
     mismatching: list[EdgeRefDoc]
     replacements: list[ReplacementDoc] = Field(default_factory=list)
     recovered_step: int | None = None
+    evidence: list[EvidenceDoc] = Field(default_factory=list)
 
 
 class MatchedEvent(Part):
@@ -726,6 +745,23 @@ class TreeDoc(Part):
     edges: list[TreeEdgeDoc]
 
 
+class TestDoc(Part):
+    """The test detect judged the tree's edges by, with the thresholds in force."""
+
+    test: Literal["window", "cusum"]
+    #: window: the mean errors of a valid model (m, deg) in force (estimated with theta auto; an edge
+    #: between two observed parts gets sqrt(2) more); cusum: what new candidates were fitted against
+    theta_t_m: float
+    theta_r_deg: float
+    d_test: int
+    #: cusum: the mean steps between false alarms per edge asked for, the statistics' threshold and the
+    #: per-axis noise of one observation assumed where extract gave none (mm, deg)
+    false_alarm_steps: float | None = None
+    cusum_threshold: float | None = None
+    noise_t_mm: float | None = None
+    noise_r_deg: float | None = None
+
+
 class TreesDoc(Document):
     """``trees.json`` (detect): every tree the monitor used, and the thresholds it judged them by."""
 
@@ -740,6 +776,7 @@ class TreesDoc(Document):
     theta_t: float
     theta_r_deg: float
     trees: list[TreeDoc]
+    test: TestDoc | None = None  # None: written before the test was recorded (the window test)
 
 
 class RunInputs(Part):
@@ -794,6 +831,7 @@ class DetectSummary(Document):
     ground_truth: GroundTruthEval | None = None
     learned_on_steps: tuple[int, int] | None = None  # the steps the first schema was learned from (scratch)
     verdict: Verdict | None = None  # None: written before the verdict existed (the report judges the run itself)
+    test: TestDoc | None = None  # the test and thresholds in force (None: written before they were recorded)
 
 
 class StructureMetrics(Part):
@@ -905,6 +943,10 @@ class HeldModelDoc(Part):
     learns: Literal["gp", "kinematic"] = "gp"
     joint_kinds: list[Literal["revolute", "prismatic"]] = Field(default_factory=list)
     noise: tuple[float, float] = (0.01, 0.02)
+    #: the sequential test's statistics, latched alarm step and latest whitened residuals
+    cusum: tuple[float, float] = (0.0, 0.0)
+    alarm_step: int | None = None
+    whitened: list[tuple[float, float]] = Field(default_factory=list)
     #: the end ("a" or "b") at which a candidate re-anchors the failing model it replaces (its arrays
     #: under ``m<id>.prior.kin.``); None: it learns on its own
     anchor: Literal["a", "b"] | None = None

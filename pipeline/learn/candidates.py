@@ -38,6 +38,7 @@ from pipeline.checks import check_fields
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
+from pipeline.learn import kinematic_chain as chain
 from pipeline.learn.dataset import Dataset, pair_transforms, split_steps, translation_only_pairs
 from pipeline.transforms import pose_errors, transform_from_vector, vector_from_transform
 
@@ -84,6 +85,9 @@ class FitParams:
     #: > 1: a candidate is not valid when one with one more action for the same pair is valid and this
     #: many times better in held-out score (a simpler model must not pass for a joint it misses); 0: off
     dominance: float = 1.5
+    #: a pair that more than max_complexity actions move (the motion test) also gets a serial chain
+    #: of exactly those actions (`pipeline.learn.kinematic_chain`), up to this many joints; 0: off
+    max_chain: int = 12
 
     def __post_init__(self) -> None:
         check_fields(self, "fit parameter")
@@ -106,6 +110,8 @@ class FitParams:
             raise ConfigError(f"prefer_simpler must be a fraction >= 0, got {self.prefer_simpler}")
         if self.dominance and self.dominance <= 1:
             raise ConfigError(f"dominance must be 0 (off) or above 1, got {self.dominance}")
+        if self.max_chain < 0:
+            raise ConfigError(f"max_chain must be >= 0 (0: no long chains), got {self.max_chain}")
 
     @property
     def theta_r(self) -> float:
@@ -222,7 +228,8 @@ def _weights(ds: Dataset, pairs: np.ndarray, rows: np.ndarray) -> np.ndarray | N
 
 def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], pairs: np.ndarray,
                train: np.ndarray, test: np.ndarray, grid: gp.GPGrid | None,
-               sigma: tuple[float, float] | None, *, correct: bool = False
+               sigma: tuple[float, float] | None, *, correct: bool = False,
+               long_chains: dict[tuple[str, ...], np.ndarray] | None = None
                ) -> tuple[_Split, tuple[np.ndarray, np.ndarray]]:
     """Fit every kind on `train` rows and measure it on `test` rows (the corrections of every subset
     with actions only with `correct`). `sigma`: per-axis relative-pose noise (m, rad) for the joint
@@ -245,7 +252,8 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
         if sigma is None:
             sigma = _noise_from(split.gp_errors, subsets, pairs, len(ds.parts), params.robust)
         weights = _weights(ds, pairs, train) if params.robust else None
-        chains = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS]  # beyond: Gaussian processes alone
+        long_chains = long_chains or {}
+        chains = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS and s not in long_chains]
         result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in chains],
                                  sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
                                  loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR,
@@ -264,6 +272,17 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
                 if len(test):
                     pred = kin.predict_corrected(cor, ds.actions[test][:, cols])
                     split.cor_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
+        for subset, owners in long_chains.items():
+            cols = sorted(col[j] for j in subset)
+            kinds = [split.joint_kinds.get(ds.joints[c], "revolute") for c in cols]
+            kfit = chain.fit_chain_of(ds.actions[train][:, cols], z_train, owners=owners, kinds=kinds,
+                                      sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
+                                      loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR,
+                                      translation_only=tonly)
+            split.kinematic[subset] = kfit
+            if len(test):
+                pred = kin.predict(kfit, ds.actions[test][:, cols])
+                split.kin_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
     return split, (m_train, m_test)
 
 
@@ -336,26 +355,31 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     out.pairs = [(ds.parts[a], ds.parts[b]) for a, b in pairs]
     out.position_only = tuple(ds.position_only_parts)
     subsets = [s for c in range(min(params.max_complexity, len(excited)) + 1) for s in itertools.combinations(excited, c)]
+    base_subsets = set(subsets)
     if params.kinds == "kinematic":
         subsets = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS]
+    long_chains = _long_chains(ds, pairs, counted, excited, params) if params.kinds != "gp" else {}
+    subsets += [s for s in long_chains if s not in subsets]
+    chain_owner = {s: set(int(i) for i in owners) for s, owners in long_chains.items()}
 
     if params.folds:
         fold_of = np.arange(n) % params.folds
         held: list[_Split] = []
         for f in range(params.folds):
             split, _ = _fit_split(ds, params, subsets, pairs, np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f),
-                                  grid, None, correct=True)
+                                  grid, None, correct=True, long_chains=long_chains)
             held.append(split)
         gp_err = {s: _combine([h.gp_errors[s] for h in held]) for s in held[0].gp_errors}
         kin_err = {s: _combine([h.kin_errors[s] for h in held]) for s in held[0].kin_errors}
         cor_err = {s: _combine([h.cor_errors[s] for h in held]) for s in held[0].cor_errors}
         sigma = _noise_from(gp_err or kin_err, subsets, pairs, len(ds.parts), params.robust)
         final, (m_fit, _) = _fit_split(ds, params, subsets, pairs, all_rows, np.zeros(0, dtype=np.intp), grid, sigma,
-                                       correct=True)
+                                       correct=True, long_chains=long_chains)
         fit_rows = all_rows
         out.corrected = dict(final.corrected)
     else:
-        final, (m_fit, _) = _fit_split(ds, params, subsets, pairs, train_rows, test_rows, grid, None)
+        final, (m_fit, _) = _fit_split(ds, params, subsets, pairs, train_rows, test_rows, grid, None,
+                                       long_chains=long_chains)
         gp_err, kin_err, cor_err = final.gp_errors, final.kin_errors, {}
         fit_rows = train_rows
     out.fits = {s: (fit, out.pairs) for s, fit in final.gp.items()}
@@ -377,8 +401,17 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
             per[CandidateKind.CORRECTED] = _unusable_is_nan(summarise(*cor_err[subset], robust=params.robust),
                                                             out.kinematic[subset])
         stats[subset] = per
+    out.needs_more_actions = needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity)
+    for subset in long_chains:  # a part a chain explains needs no more actions
+        for k in chain_owner[subset]:
+            fit = out.kinematic[subset]
+            if fit.usable[k]:
+                for part in (ds.parts[pairs[k][0]], ds.parts[pairs[k][1]]):
+                    out.needs_more_actions.pop(part, None)
     theta_t, theta_r = params.theta_t, params.theta_r
-    auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, ds.seen.sum(axis=1), params.robust)
+    auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, ds.seen.sum(axis=1), params.robust,
+                                                                  weak=set(out.needs_more_actions),
+                                                                  refuse=params.theta_auto)
     auto_r = theta_r if auto_r_or_none is None else auto_r_or_none  # no orientation observed: nothing to judge
     if params.theta_auto:
         if not (auto_t >= MIN_AUTO_THETA_T and auto_r >= MIN_AUTO_THETA_R):
@@ -418,12 +451,13 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
 
     n_rows_fit = m_fit.sum(axis=1)
     tonly = translation_only_pairs(ds, pairs)
-    out.needs_more_actions = needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity)
     for subset in subsets:
         per = stats[subset]
         complexity = len(subset)
         scores = {kind: e.score(theta_t, theta_r) for kind, e in per.items()}
         for k, (a, b) in enumerate(pairs):
+            if subset in chain_owner and k not in chain_owner[subset] and subset not in base_subsets:
+                continue  # a long chain is a candidate of the pairs those actions move
             kind = _choose(scores, k, params.prefer_simpler)
             if kind is None:  # no kind has held-out samples: report the GP's (or the joints') NaN row
                 kind = CandidateKind.GP if CandidateKind.GP in per else CandidateKind.KINEMATIC
@@ -443,6 +477,47 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     if params.dominance:
         _dominated(out.rows, theta_t, theta_r, params.dominance, params.min_samples)
     return out
+
+
+def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str], params: FitParams
+                 ) -> dict[tuple[str, ...], np.ndarray]:
+    """Serial-chain candidates for the parts that no candidate of at most ``max_complexity`` actions
+    can explain (`needs_more_actions`: every pair holding them is moved by more, by the motion test
+    on the data alone); subset -> the pairs it is a candidate of.
+
+    The chain of such a pair holds every excited action, up to `FitParams.max_chain` of them (the
+    first-order motion test misses joints deep in a chain of wide motions: on 150 Panda flange poses
+    it finds joints 2, 4 and 6 of 7, so it cannot choose the chain's joints); with more excited
+    actions than that, the joints the test finds, grown by incremental joint addition
+    (`pipeline.learn.kinematic_chain.grow_chain`). One subset per pair and none for the parts that
+    smaller candidates explain, so many candidate joints cost one chain per such pair, not a
+    combinatorial search."""
+    if not params.max_chain or params.max_complexity >= len(excited) or not len(pairs):
+        return {}
+    needy = set(needs_more_actions(ds, pairs, rows, excited, params.max_complexity))
+    if not needy:
+        return {}
+    col = {j: k for k, j in enumerate(ds.joints)}
+    cols = [col[j] for j in excited]
+    z, mask = pair_transforms(ds, pairs, rows)
+    tonly = translation_only_pairs(ds, pairs)
+    holding = [k for k, (a, b) in enumerate(pairs) if ds.parts[a] in needy or ds.parts[b] in needy]
+    moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z[holding], mask=mask[holding],
+                                        translation_only=tonly[holding])
+    out: dict[tuple[str, ...], list[int]] = {}
+    for h, k in enumerate(holding):
+        found = [i for i, moved in enumerate(moves[:, h]) if moved]
+        if not decided[h] or len(found) <= params.max_complexity:
+            continue
+        if len(excited) <= params.max_chain:
+            movers = tuple(excited)
+        else:
+            grown = chain.grow_chain(ds.actions[rows][:, cols], z[k], start=found, mask=mask[k],
+                                     translation_only=bool(tonly[k]), max_joints=params.max_chain)
+            movers = tuple(excited[i] for i in grown)
+        if len(movers) <= params.max_chain:
+            out.setdefault(movers, []).append(k)
+    return {s: np.array(v, dtype=np.intp) for s, v in out.items()}
 
 
 def needs_more_actions(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str],
@@ -540,8 +615,8 @@ def _choose(scores: dict[CandidateKind, np.ndarray], k: int, prefer_simpler: flo
 
 
 def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
-                     parts: tuple[str, ...], seen_steps: np.ndarray, robust: bool
-                     ) -> tuple[float, float | None, dict[str, Any]]:
+                     parts: tuple[str, ...], seen_steps: np.ndarray, robust: bool, *, weak: set[str] | None = None,
+                     refuse: bool = True) -> tuple[float, float | None, dict[str, Any]]:
     """theta = 3 sigma, with sigma from the best model of every part but the rarely seen ones: those
     seen in fewer than `RARE_PART_FRACTION` of the steps the median part is (``seen_steps``, per part
     with the camera first; ``left_out`` names them).
@@ -556,6 +631,13 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     noise-free data set (simulation without noise) gives thresholds below `MIN_AUTO_THETA_T` /
     `MIN_AUTO_THETA_R`, which `fit_candidates` refuses. The rotation is estimated from the parts
     whose orientation is observed (None without any: the rotation threshold then judges nothing).
+
+    ``weak``: parts that no candidate can explain (every pair holding them is moved by more actions
+    than any candidate has, `needs_more_actions`): their best error is a weak model's, not the
+    noise, and taking it would raise the thresholds until a weak model passes (a Panda flange behind
+    seven joints: 594 mm held out with a rigid model chosen). They are left out (``weak_left_out``);
+    if every part is weak, the noise cannot be estimated and this raises `ConfigError` (with
+    ``refuse``; otherwise the weak parts are counted: the estimate is then only reported).
     """
     best_t, best_r = _best_per_part(stats, pairs, len(parts))
     finite = np.isfinite(best_t[1:])
@@ -569,6 +651,16 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     left_out = [parts[1 + i] for i in np.flatnonzero(finite & ~counted)]
     if not (finite & counted).any():
         counted, left_out = np.ones_like(counted), []
+    strong = np.array([p not in (weak or set()) for p in parts[1:]], dtype=bool)
+    weak_left_out = [parts[1 + i] for i in np.flatnonzero(finite & counted & ~strong)]
+    if not (finite & counted & strong).any() and not refuse:  # a report of the estimate only
+        strong, weak_left_out = np.ones_like(strong), []
+    elif not (finite & counted & strong).any():
+        raise ConfigError("--theta auto cannot estimate the noise: every part is moved by more actions than any "
+                          f"candidate has ({', '.join(weak_left_out)}), and a weak model's error is not the noise; allow "
+                          "serial chains (--max-chain), raise --max-complexity, or give the thresholds (--theta params "
+                          "--theta-t M --theta-r-deg D)")
+    counted = counted & strong
     # the worst part's best model: noise differs between parts (marker size, distance, how a single
     # marker is seen), and one global threshold must admit every part's true model
     mean_t = float(np.max(best_t[1:][finite & counted]))
@@ -579,4 +671,5 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     sigma_r = None if mean_r is None else mean_r / MEAN_NORM_PER_RMS
     return 3 * sigma_t, None if sigma_r is None else 3 * sigma_r, {
         "translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r, "mean_best_error_t_m": mean_t * math.sqrt(2),
-        "mean_best_error_r_rad": None if mean_r is None else mean_r * math.sqrt(2), "left_out": left_out}
+        "mean_best_error_r_rad": None if mean_r is None else mean_r * math.sqrt(2), "left_out": left_out,
+        "weak_left_out": weak_left_out}

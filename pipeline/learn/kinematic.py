@@ -434,6 +434,8 @@ def _forward(state: _State, revolute: np.ndarray, theta: np.ndarray) -> _Forward
     batched matrix product of the tensor basis ``(m, n, 3^i)`` with per-model coefficients
     (``3^i x 12``) built from the joint terms: no per-sample 3x3 products."""
     m, n, k = theta.shape
+    if k > MAX_CHAIN_JOINTS:  # 3^k coefficients would cost more than k products per sample
+        return _forward_direct(state, revolute, theta)
     basis = _basis(revolute, state.scale[:, None, :] * theta)
     terms = _joint_terms(state, revolute)
     prefix = np.broadcast_to(np.eye(4), (m, 1, 4, 4))
@@ -448,6 +450,32 @@ def _forward(state: _State, revolute: np.ndarray, theta: np.ndarray) -> _Forward
     home = _homogeneous(state.home_rot, state.home_trans)
     coef = (prefix @ home[:, None])[:, :, :3, :].reshape(m, -1, 12)
     return _Forward((beta @ coef).reshape(m, n, 3, 4), frames, basis)
+
+
+def _forward_direct(state: _State, revolute: np.ndarray, theta: np.ndarray) -> _Forward:
+    """`_forward` by per-sample products of the joint transforms (for long chains)."""
+    m, n, k = theta.shape
+    alpha = state.scale[:, None, :] * theta
+    basis = _basis(revolute, alpha)
+    frame = _homogeneous(state.frame_rot, state.frame_origin)  # (m, k, 4, 4)
+    frame_inv = _homogeneous(np.swapaxes(state.frame_rot, -1, -2),
+                             -np.einsum("mkji,mkj->mki", state.frame_rot, state.frame_origin))
+    prefix = np.broadcast_to(np.eye(4), (m, n, 4, 4))
+    frames = []
+    for i in range(k):
+        g = prefix @ frame[:, None, i]
+        frames.append(g[..., :3, :])
+        motion = np.broadcast_to(np.eye(4), (m, n, 4, 4)).copy()
+        c, s = basis[:, :, i, 1], basis[:, :, i, 2]
+        rev = revolute[:, i, None]
+        motion[..., 0, 0] = np.where(rev, c, 1.0)
+        motion[..., 1, 1] = np.where(rev, c, 1.0)
+        motion[..., 0, 1] = np.where(rev, -s, 0.0)
+        motion[..., 1, 0] = np.where(rev, s, 0.0)
+        motion[..., 2, 3] = np.where(rev, 0.0, alpha[:, :, i])
+        prefix = g @ motion @ frame_inv[:, None, i]
+    home = _homogeneous(state.home_rot, state.home_trans)
+    return _Forward((prefix @ home[:, None])[..., :3, :], frames, basis)
 
 
 def _jacobian(fwd: _Forward, revolute: np.ndarray, theta: np.ndarray, reference_point: np.ndarray | None = None
@@ -1300,7 +1328,22 @@ def _init_long_chain(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nd
     m, k, n = theta.shape
     th = np.ascontiguousarray(theta[:, order])
     revolute = np.broadcast_to(np.array([kinds[int(c)] is JointKind.REVOLUTE for c in order], dtype=bool), (m, k))
-    cols = np.flatnonzero(revolute[0])
+    axes = _harmonic_rotation_axes(th, rot, weight, revolute[0])
+    turned = np.tile(np.eye(3), (m, n, 1, 1))
+    for i in range(k):
+        if revolute[0, i]:
+            turned = turned @ _rotation_about(axes[:, i], th[:, i])
+    total = np.einsum("mnji,mjkn,mn->mik", turned, rot.reshape(m, 3, 3, n), weight)
+    home_rot = project_to_rotation(total + 1e-300 * np.eye(3))
+    return _init_translation(home_rot, axes, np.ascontiguousarray(revolute), np.ones((m, k)), th, trans, weight)
+
+
+def _harmonic_rotation_axes(th: np.ndarray, rot: np.ndarray, weight: np.ndarray, revolute: np.ndarray) -> np.ndarray:
+    """``(m, k, 3)`` axis estimates of the revolute joints (``revolute (k,)``; zero for the others)
+    from rotations ``(m, 9, n)`` and displacements ``th (m, k, n)``, unit scales: the regression of
+    `_init_long_chain`."""
+    m, k, n = th.shape
+    cols = np.flatnonzero(revolute)
     axes = np.zeros((m, k, 3))
     if cols.size:
         r = cols.size
@@ -1318,13 +1361,7 @@ def _init_long_chain(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nd
                                   product[:, 1, 0] - product[:, 0, 1]], axis=1)
             sign = np.sign(np.einsum("mi,mi->m", u, vee))
             axes[:, c] = u * np.where(sign == 0, 1.0, sign)[:, None]
-    turned = np.tile(np.eye(3), (m, n, 1, 1))
-    for i in range(k):
-        if revolute[0, i]:
-            turned = turned @ _rotation_about(axes[:, i], th[:, i])
-    total = np.einsum("mnji,mjkn,mn->mik", turned, rot.reshape(m, 3, 3, n), weight)
-    home_rot = project_to_rotation(total + 1e-300 * np.eye(3))
-    return _init_translation(home_rot, axes, np.ascontiguousarray(revolute), np.ones((m, k)), th, trans, weight)
+    return axes
 
 
 def _merge_states(a: _State, b: _State, use_b: np.ndarray) -> _State:

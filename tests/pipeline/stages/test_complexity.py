@@ -26,26 +26,40 @@ def positioner(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_too_small_a_complexity_is_said_with_the_fix(positioner: Path, tmp_path: Path) -> None:
-    # --theta auto: the one-joint misfit sets the noise estimate, so the wrong model passes as valid;
-    # the data show both joints move the target, and fit and select say so
+    # without serial chains (--max-chain 0) no candidate explains the target: --theta auto refuses to take
+    # the noise from a misfit (which would make the thresholds pass the wrong model) in one line
     out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m1"), "--theta", "auto", "--max-complexity", "1",
-                    "--json"])
+                    "--max-chain", "0"])
+    assert out.exit_code == 1 and out.output.count("\n") == 1 and "cannot estimate the noise" in out.output
+    assert "(target)" in out.output and "--max-chain" in out.output
+    # with fixed thresholds the fit says which actions move the target
+    out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m1w"), "--theta-t", "0.5", "--theta-r-deg", "90",
+                    "--max-complexity", "1", "--max-chain", "0", "--json"])
     assert out.exit_code == 0, out.output
-    info = json.loads(out.stdout)
-    assert info["diagnostics"]["needs_more_actions"] == {"target": ["joint_1", "joint_2"]}
-    assert info["theta_t_m"] > 0.1  # 3 sigma of a misfit, not of the camera's noise
+    assert json.loads(out.stdout)["diagnostics"]["needs_more_actions"] == {"target": ["joint_1", "joint_2"]}
     assert "warning: target is moved by 2 actions (joint_1, joint_2)" in out.stderr
     assert "fit again with --max-complexity 2" in out.stderr and "pipeline calibrate --urdf" in out.stderr
-    out = run_main(["select", str(tmp_path / "m1")])
-    assert out.exit_code == 0 and "the schema is likely wrong; the tree's model of it uses [joint_2] only" in out.stderr
+    out = run_main(["select", str(tmp_path / "m1w")])
+    assert out.exit_code == 0 and "the schema is likely wrong; the tree's model of it uses" in out.stderr
     # with fixed thresholds no one-joint model is valid: select fails in one line that names the cause
     out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m1p"), "--theta-t", "0.005", "--theta-r-deg", "1",
-                    "--max-complexity", "1"])
+                    "--max-complexity", "1", "--max-chain", "0"])
     assert out.exit_code == 0, out.output
     out = run_main(["select", str(tmp_path / "m1p")])
     assert out.exit_code == 1 and out.output.count("\n") == 1 and out.output.startswith("pipeline: error: ")
     assert "target seems to depend on more actions than --max-complexity 1 allows" in out.output
     assert "fit again with --max-complexity 2" in out.output
+    # with the default serial chains, --max-complexity 1 is enough: the target gets the chain of the two
+    # joints that move it, and the noise estimate is that chain's, not the misfit's
+    out = run_main(["fit", str(positioner), "-o", str(tmp_path / "c1"), "--theta", "auto", "--max-complexity", "1",
+                    "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr, out.stderr
+    info = json.loads(out.stdout)
+    assert info["diagnostics"]["needs_more_actions"] == {} and info["theta_t_m"] < 0.01
+    out = run_main(["select", str(tmp_path / "c1"), "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr
+    (edge,) = json.loads(out.stdout)["edges"]
+    assert edge["actions"] == ["joint_1", "joint_2"] and edge["model"]["kind"] in ("kinematic", "corrected")
     # the complexity the data need: no warning, both joints
     out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m2"), "--theta", "auto", "--json"])
     assert out.exit_code == 0 and "warning" not in out.stderr, out.stderr
@@ -79,8 +93,14 @@ def test_three_joints_behind_one_part_need_and_get_complexity_three(tmp_path: Pa
     csv = tmp_path / "tip.csv"
     three_joint_csv(csv)
     assert run_main(["import-measurements", str(csv), "-o", str(tmp_path / "ex")]).exit_code == 0
-    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m2"), "--theta", "auto"])
+    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m2"), "--theta-t", "0.5", "--max-chain", "0"])
     assert out.exit_code == 0 and "fit again with --max-complexity 3 (kinematic chains and" in out.stderr
+    # the default serial chains find the three joints at the default complexity
+    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "c2"), "--theta", "auto", "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr, out.output
+    assert 0.003 < json.loads(out.stdout)["noise_estimate"]["translation_rms_3d_m"] < 0.0045
+    out = run_main(["select", str(tmp_path / "c2"), "--json"])
+    assert out.exit_code == 0 and json.loads(out.stdout)["edges"][0]["actions"] == ["j1", "j2", "j3"]
     out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m3"), "--theta", "auto", "--max-complexity",
                     "3", "--json"])
     assert out.exit_code == 0 and "warning" not in out.stderr, out.output
@@ -130,7 +150,7 @@ def test_a_hand_seen_alone_behind_four_joints_is_flagged(tmp_path: Path) -> None
     for log, expected in ((full, {}), (hand, {"hand": ["base_yaw", "shoulder_pitch", "elbow_pitch", "wrist_pitch"]})):
         ex, m = tmp_path / f"ex_{log.stem}", tmp_path / f"m_{log.stem}"
         assert run_main(["extract", str(log), "-o", str(ex)]).exit_code == 0
-        out = run_main(["fit", str(ex), "-o", str(m), "--theta", "auto", "--json"])
+        out = run_main(["fit", str(ex), "-o", str(m), "--theta", "auto", "--max-chain", "0", "--json"])
         assert out.exit_code == 0, out.output
         assert json.loads(out.stdout)["diagnostics"]["needs_more_actions"] == expected
         assert ("fit again with --max-complexity 4" in out.stderr) == bool(expected)
