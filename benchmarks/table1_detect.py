@@ -4,14 +4,20 @@ For each scenario (blocked-joint, deformed-limb) and seed, a 400-step log is rec
 of 100 steps: healthy, fault, repaired, fault again; the paper sampled such blocks from two
 recorded logs, we record one log per seed) and replayed through the monitor. Rows:
 
-- paper protocol: fast mode at the paper's noise, |D_train| 30, |D_test| 15, 150 mm / 45 deg, an
-  engineered start: the analytic schema from the log's URDF (`pipeline analytic`);
-- ours: the same data learned from scratch, speculative replacement training (and `--ours-d-test`).
+- paper protocol: fast mode at the paper's noise, |D_train| 30, |D_test| 15, 150 mm / 45 deg, the
+  paper's window test, an engineered start: the analytic schema from the log's URDF (`pipeline analytic`);
+- ours: the same data learned from scratch by `pipeline detect` with its defaults (the sequential
+  test, `--test cusum`; on rendered frames with the docs' `--theta auto --trim 0.2`);
+- the previous release's figures (its results page) and the paper's, printed beside them.
+
+Delays and recovery times are given as mean +- std and median over the seeds, and the fraction of seeds
+whose first detection named an edge moved by the faulty joint (or at the deformed link).
 
 False detections are counted on fault-free babble logs of 1,000 steps. `--json FILE` also writes
 the table (our rows beside the paper's) as a benchmark result for `pipeline report --benchmarks`.
 
     python benchmarks/table1_detect.py [--seeds 20] [--babble-seeds 5] [--arm sturm6] [--json FILE]
+                                       [--mode synthetic|camera] [--ours-test cusum|window]
                                        [--jobs N | --scheduler ADDRESS|local:N]
 
 Each log (scenario and seed) is one task: ``--scheduler local:2`` runs them on a Dask LocalCluster,
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +41,7 @@ from pipeline.learn.analytic import analytic_document
 from pipeline.learn.dataset import dataset_from_tables
 from pipeline.learn.schema import BodySchema
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
-from pipeline.stages.detect import match_events
+from pipeline.stages.detect import dataset_uncertainty, match_events
 from pipeline.stages.engine import add_engine_arguments, engine_from_arguments
 from pipeline.stages.extract import extract
 from pipeline.transforms import poses_from_tf
@@ -64,8 +71,8 @@ def settings(steps: int, seed: int, camera: bool) -> RecordSettings:
 def replay(ds, params: MonitorParams, schema: BodySchema | None):  # type: ignore[no-untyped-def]
     monitor = Monitor(schema, params=params) if schema is not None else Monitor(params=params, parts=list(ds.parts))
     ee = []
-    for step, actions, obs in dataset_steps(ds):
-        ee.append(monitor.update(step, actions, obs).status.end_effector_error_t)
+    for (step, actions, obs), sigma in zip(dataset_steps(ds), dataset_uncertainty(ds)):
+        ee.append(monitor.update(step, actions, obs, uncertainty=sigma).status.end_effector_error_t)
     return monitor.events, np.array(ee)
 
 
@@ -84,7 +91,7 @@ class SeedJob:
 
 def rows_to_run(job: SeedJob, engineered: BodySchema):  # type: ignore[no-untyped-def]
     out = [] if job.camera else [("paper protocol", job.paper, engineered)]
-    return out + [("ours (scratch, spec.)", job.ours, None)]
+    return out + [("ours (scratch, defaults)", job.ours, None)]
 
 
 def run_seed(job: SeedJob) -> dict[str, Any]:
@@ -103,8 +110,24 @@ def run_seed(job: SeedJob) -> dict[str, Any]:
             events, ee = replay(ds, params, schema)
             matched = [r.model_dump() for r in match_events(events, truth, int(ds.steps[-1])).matched] if truth else []
             out["rows"][name] = {"events": len(events), "matched": matched, "ee": ee,
-                                 "visibility": float(ds.seen[1:].mean())}
+                                 "visibility": float(ds.seen[1:].mean()),
+                                 "localised": localised_right(events, truth)}
         return out
+
+
+def localised_right(events: list[Any], truth: list[dict[str, Any]]) -> bool | None:
+    """Whether the first detection after the first fault named an edge the fault acts on: one moved by
+    the blocked joint, or one at the deformed link (None: no fault in the log)."""
+    if not truth:
+        return None
+    start = int(truth[0]["step"])
+    stop = int(truth[1]["step"]) if len(truth) > 1 else None
+    first = next((e for e in events if e.detected_step >= start and (stop is None or e.detected_step < stop)), None)
+    if first is None:
+        return False
+    joint, link = truth[0].get("joint"), truth[0].get("link")
+    return any((joint is not None and joint in e.actions) or (link is not None and link in (e.parent, e.child))
+               for e in first.mismatching)
 
 
 def observation_noise(log: Path, ds, part: str) -> float:  # type: ignore[no-untyped-def]
@@ -122,13 +145,17 @@ def fmt(values: list[float]) -> str:
     if v.size == 0:
         return "-"
     missing = len(values) - v.size
-    return f"{v.mean():.2f} +- {v.std():.2f}" + (f" ({missing} not recovered)" if missing else "")
+    return (f"{v.mean():.2f} +- {v.std():.2f} (median {np.median(v):g})"
+            + (f" ({missing} not recovered)" if missing else ""))
 
 
-#: the previous release on rendered logs (20 seeds): recovery after the first failure, end-effector error
-#: after recovery (issue 11: 3.0 x the noise)
-PREVIOUS_CAMERA = {"blocked-joint": ("26.75 +- 5.25", "28.4 +- 9.0 mm (3.0 x noise)"),
-                   "deformed-limb": ("37.90 +- 9.89", "30.7 +- 9.1 mm (2.8 x noise)")}
+#: the previous release's results page (`--seeds 2 --babble-seeds 1`, the window test with speculative
+#: replacements, learned from scratch): delay, after failure, after repair, same failure (the repair and
+#: the repeat counted 0 when the remembered model took over within the step the tree turned invalid)
+PREVIOUS = {("synthetic", "blocked-joint"): ("19.00 +- 0.00", "19.00 +- 0.00", "0.00 +- 0.00", "0.00 +- 0.00"),
+            ("synthetic", "deformed-limb"): ("19.00 +- 0.00", "19.00 +- 0.00", "0.00 +- 0.00", "0.00 +- 0.00"),
+            ("camera", "blocked-joint"): ("21.00 +- 3.00", "21.50 +- 2.50", "0.00 +- 0.00", "0.00 +- 0.00"),
+            ("camera", "deformed-limb"): ("19.00 +- 1.00", "25.00 +- 5.00", "0.00 +- 0.00", "0.00 +- 0.00")}
 
 
 def main() -> None:
@@ -136,7 +163,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--babble-seeds", type=int, default=5)
     ap.add_argument("--arm", default="sturm6")
-    ap.add_argument("--ours-d-test", type=int, default=15, help="|D_test| of our row (the paper's: 15)")
+    ap.add_argument("--ours-test", choices=["cusum", "window"], default=MonitorParams().test,
+                    help="the test of our row (default: detect's default)")
     ap.add_argument("--mode", choices=["synthetic", "camera"], default="synthetic",
                     help="camera: rendered frames; our row then uses --theta auto --trim 0.2 and the paper row "
                          "(its thresholds belong to its noise) is left out")
@@ -146,22 +174,25 @@ def main() -> None:
     args = ap.parse_args()
     engine = engine_from_arguments(args)
     camera = args.mode == "camera"
-    paper_params = MonitorParams()
-    ours = MonitorParams(speculate=True, d_test=args.ours_d_test, theta_auto=camera, trim=0.2 if camera else 0.0)
+    paper_params = MonitorParams(test="window")
+    ours = MonitorParams(test=args.ours_test, theta_auto=camera, trim=0.2 if camera else 0.0)
     mode = "rendered camera" if camera else "fast mode at the paper's noise"
     print(f"Table 1 on {args.arm}, {mode}, {args.seeds} seeds; recovery times in steps "
           f"(mean +- std); engineered start = the analytic schema from the URDF; on {engine.describe()}")
+    t0 = time.perf_counter()
     jobs = [SeedJob(args.arm, scenario, 400, seed, camera, paper_params, ours)
             for scenario in ("blocked-joint", "deformed-limb") for seed in range(args.seeds)]
     jobs += [SeedJob(args.arm, "babble", 1000, 500 + seed, camera, paper_params, ours)
              for seed in range(args.babble_seeds)]
     results = engine.map(run_seed, jobs)
+    seconds = time.perf_counter() - t0
     header = f"{'scenario':14s} {'row':22s} {'visibility':>10s} {'delay':>14s} {'after failure':>16s} " \
              f"{'after repair':>16s} {'same failure':>16s} {'EE err after rec.':>17s}"
     print(header)
     table: list[list[str]] = []
     for scenario in ("blocked-joint", "deformed-limb"):
         rows: dict[str, tuple[list[Any], ...]] = {}
+        right: dict[str, list[bool]] = {}
         noise: list[float] = []
         for job, res in zip(jobs, results):
             if job.scenario != scenario:
@@ -169,6 +200,7 @@ def main() -> None:
             noise.append(res["noise_mm"])
             for name, r in res["rows"].items():
                 vis, delay, fail, rep, again, err = rows.setdefault(name, ([], [], [], [], [], []))
+                right.setdefault(name, []).append(bool(r["localised"]))
                 m = r["matched"]
                 vis.append(r["visibility"])
                 delay.append(m[0]["delay"])
@@ -182,20 +214,20 @@ def main() -> None:
         for name, (vis, delay, fail, rep, again, err) in rows.items():
             e = [x for x in err if x is not None]
             cell = f"{fmt(err)} mm ({np.mean(e) / rms:.2f} x noise)" if e else "-"
+            where = f"right edge {sum(right[name])}/{len(right[name])}"
             print(f"{scenario:14s} {name:22s} {np.mean(vis):10.1%} {fmt(delay):>14s} {fmt(fail):>16s} "
-                  f"{fmt(rep):>16s} {fmt(again):>16s} {cell:>30s}")
-            table.append([scenario, f"{name}, {args.seeds} seeds", f"{np.mean(vis):.1%}", fmt(delay), fmt(fail),
-                          fmt(rep), fmt(again), cell])
+                  f"{fmt(rep):>16s} {fmt(again):>16s} {cell:>30s}  {where}")
+            table.append([scenario, f"{name}, {args.seeds} seeds; {where}", f"{np.mean(vis):.1%}", fmt(delay),
+                          fmt(fail), fmt(rep), fmt(again), cell])
         print(f"{scenario:14s} our observation noise of the end-effector: {rms:.1f} mm RMS (3D)")
         p = PAPER[scenario]
         print(f"{scenario:14s} {'paper (Table 1)':22s} {p[0]:>10s} {'-':>14s} {p[1]:>16s} {p[2]:>16s} {p[3]:>16s} "
               f"{p[4]:>17s}")
         table.append([scenario, "paper (Table 1)", p[0], "-", p[1], p[2], p[3], p[4]])
-        if camera:
-            first, ee = PREVIOUS_CAMERA[scenario]
-            print(f"{scenario:14s} {'previous release':22s} {'-':>10s} {'-':>14s} {first:>16s} {'-':>16s} {'-':>16s} "
-                  f"{ee:>17s}")
-            table.append([scenario, "previous release (rendered, 20 seeds)", "-", "-", first, "-", "-", ee])
+        prev = PREVIOUS[(args.mode, scenario)]
+        print(f"{scenario:14s} {'previous release':22s} {'-':>10s} {prev[0]:>14s} {prev[1]:>16s} {prev[2]:>16s} "
+              f"{prev[3]:>16s} {'-':>17s}")
+        table.append([scenario, "previous release (window test, scratch, spec.; 2 seeds)", "-", *prev, "-"])
     false: dict[str, int] = {}
     for job, res in zip(jobs, results):
         if job.scenario == "babble":
@@ -204,12 +236,18 @@ def main() -> None:
     false_line = (f"false detections on fault-free babble ({args.babble_seeds} logs x 1,000 steps): "
                   + ", ".join(f"{k}: {v}" for k, v in false.items()))
     print(false_line)
+    protocol = (f"protocol run: {args.seeds} seeds per scenario and {args.babble_seeds} fault-free logs"
+                + (" (the paper's protocol: 20 and 5)" if (args.seeds, args.babble_seeds) != (20, 5) else "")
+                + f"; took {seconds / 60:.1f} min on {engine.describe()}")
+    print(protocol)
     if args.json_path is not None:
         write_result(args, table, [
-            f"{args.arm}, {mode}; recovery times in steps (mean +- std over seeds); engineered start = the analytic "
-            "schema from the URDF; the paper sampled its four blocks of 100 steps from two recorded logs, we record "
-            "one 400-step log per seed",
-            false_line])
+            f"{args.arm}, {mode}; recovery times in steps (mean +- std over seeds, and the median); our row: "
+            f"`pipeline detect`'s defaults learned from scratch (--test {args.ours_test}"
+            + (", --theta auto --trim 0.2" if camera else "") + "); engineered start = the analytic schema from the "
+            "URDF; the paper sampled its four blocks of 100 steps from two recorded logs, we record one 400-step log "
+            "per seed; a recovery time counts from the ground-truth step to a valid tree that held",
+            false_line, protocol])
 
 
 def write_result(args: argparse.Namespace, rows: list[list[str]], notes: list[str]) -> None:

@@ -20,6 +20,7 @@ from pipeline.cli.common import (
 )
 from pipeline.cli.fit import THETA_KEYS, check_theta, theta_options
 from pipeline.monitor import MonitorParams
+from pipeline.monitor.params import MAX_FALSE_ALARM_STEPS, MIN_FALSE_ALARM_STEPS
 
 if TYPE_CHECKING:
     from pipeline.io import contracts as C
@@ -44,6 +45,17 @@ D = defaults_from(MonitorParams)
 @click.option("--d-test", type=click.IntRange(min=1), default=D["d_test"], show_default=True,
               help="Test window, and steps without a valid tree before acting.")
 @theta_options(D)
+@click.option("--test", "test", type=click.Choice(["cusum", "window"]), default=D["test"], show_default=True,
+              help="How a tree edge is judged: cusum (a sequential test of the residuals whitened by the noise: "
+                   "an alarm as soon as the evidence suffices) or window (the paper's window mean against the "
+                   "thresholds, and --d-test steps without a valid tree before acting).")
+@click.option("--false-alarm-steps", type=click.FloatRange(min=MIN_FALSE_ALARM_STEPS, max=MAX_FALSE_ALARM_STEPS),
+              default=D["false_alarm_steps"], show_default=True,
+              help="--test cusum: mean steps between false alarms per edge; sets the threshold ln(2 N).")
+@click.option("--noise-t-mm", type=click.FloatRange(min=0, min_open=True), default=D["noise_t_mm"],
+              help="--test cusum: per-axis position noise of one observation (mm); default: from the data.")
+@click.option("--noise-r-deg", type=click.FloatRange(min=0, min_open=True), default=D["noise_r_deg"],
+              help="--test cusum: per-axis orientation noise of one observation (deg); default: from the data.")
 @click.option("--learn-steps", type=click.IntRange(min=10), default=D["learn_steps"], show_default=True,
               help="From scratch: steps to learn the initial schema.")
 @click.option("--speculate/--no-speculate", default=D["speculate"], show_default=True,
@@ -77,6 +89,7 @@ D = defaults_from(MonitorParams)
 @click.pass_context
 def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path | None, initial: Path | None,
                    state: Path | None, d_train: int, d_test: int, theta: str, theta_t: float, theta_r_deg: float,
+                   test: str, false_alarm_steps: float, noise_t_mm: float | None, noise_r_deg: float | None,
                    learn_steps: int, speculate: bool, trim: float, cache_root: Path, jobs: int | None,
                    scheduler: str | None, annotations: bool, follow: bool, idle_timeout: float,
                    fail_on_detection: bool, report: bool,
@@ -102,9 +115,13 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
                                "schema: give one of them")
     block = ctx.default_map or {}
     extra = {k: block[k] for k in D if k in block and k not in ctx.params and k not in THETA_KEYS}
-    params = MonitorParams(d_train=d_train, d_test=d_test, theta_t=theta_t, theta_r_deg=theta_r_deg,
-                           learn_steps=learn_steps, speculate=speculate, theta_auto=theta == "auto", trim=trim,
-                           **extra)
+    try:
+        params = MonitorParams(d_train=d_train, d_test=d_test, theta_t=theta_t, theta_r_deg=theta_r_deg,
+                               learn_steps=learn_steps, speculate=speculate, theta_auto=theta == "auto", trim=trim,
+                               test=test, false_alarm_steps=false_alarm_steps, noise_t_mm=noise_t_mm,
+                               noise_r_deg=noise_r_deg, **extra)
+    except ConfigError as exc:  # a parameter out of range: a usage error
+        raise click.UsageError(str(exc)) from None
 
     def target(source: Path) -> Path:
         name = source.stem if source.suffix else source.name

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import BodySchemaError
+from pipeline.io import contracts as C
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
 from pipeline.learn.candidates import CandidateSet, FitParams, fit_candidates
@@ -23,6 +24,7 @@ from pipeline.monitor.events import (
     EventKind,
     EventLog,
     EventTrigger,
+    Evidence,
     Replacement,
     ReplacementSource,
     StepResult,
@@ -31,8 +33,14 @@ from pipeline.monitor.events import (
 from pipeline.monitor.held import HeldModel, single_model
 from pipeline.monitor.params import MonitorParams
 from pipeline.monitor.repair import Repair, best_recall, candidate_queue
+from pipeline.monitor.sequential import SequentialJudge, make_judge, whitened, window_statistics
 from pipeline.monitor.windows import WindowJudge
 from pipeline.transforms import invert, pose_errors
+
+#: the least per-axis noise the sequential test assumes of a relative pose learned from the data (a log
+#: without noise would otherwise make every rounding error an alarm)
+MIN_NOISE_M = 1e-4
+MIN_NOISE_RAD = 1e-4
 
 
 @dataclass(frozen=True)
@@ -67,7 +75,7 @@ class Monitor:
         self.end_effector: str | None = end_effector
         #: from scratch: what the first schema was learned from (None until then, or given a schema)
         self.initial_learning: InitialLearning | None = None
-        self._judge = WindowJudge(self.params, self.params.theta_t, self.params.theta_r)
+        self._judge: WindowJudge = make_judge(self.params, self.params.theta_t, self.params.theta_r)
         self._wanted_parts = tuple(parts) if parts is not None else None
         self._col: dict[str, int] = {}
         self._models: dict[int, HeldModel] = {}
@@ -115,6 +123,17 @@ class Monitor:
         ``theta_auto`` the ones estimated while learning."""
         return self._judge.theta_t, self._judge.theta_r
 
+    def test_doc(self) -> C.TestDoc:
+        """The test the tree's edges are judged by, with the thresholds in force."""
+        p = self.params
+        doc: dict[str, Any] = {"test": p.test, "theta_t_m": self._judge.theta_t,
+                               "theta_r_deg": math.degrees(self._judge.theta_r), "d_test": p.d_test}
+        if isinstance(self._judge, SequentialJudge):
+            var_t, var_r = self.observation_variance("", {})
+            doc.update(false_alarm_steps=p.false_alarm_steps, cusum_threshold=self._judge.design.threshold,
+                       noise_t_mm=math.sqrt(var_t) * 1e3, noise_r_deg=math.degrees(math.sqrt(var_r)))
+        return C.TestDoc(**doc)
+
     @property
     def tree_id(self) -> int | None:
         return None if self._learning else self._tree_ids[frozenset(self._tree)]
@@ -156,9 +175,12 @@ class Monitor:
         return BodySchema(CAMERA, self.joints, edges, end_effector=self.end_effector, valid=self._tree_valid(),
                           joint_ranges=ranges if len(ranges) == len(self.joints) else None)
 
-    def update(self, step: int, actions: Mapping[str, float], observations: Mapping[str, np.ndarray]) -> StepResult:
+    def update(self, step: int, actions: Mapping[str, float], observations: Mapping[str, np.ndarray], *,
+               uncertainty: Mapping[str, tuple[float, float]] | None = None) -> StepResult:
         """Process one step: test, train, swap, detect, repair (`pipeline.monitor`). Returns the events
-        created or changed at this step and the status after it."""
+        created or changed at this step and the status after it. `uncertainty`: per observed part its
+        1-sigma 3D position (m) and orientation (rad) uncertainty where known (extract's; NaN: unknown),
+        for the sequential test's noise model."""
         step = int(step)
         if self._last_step is not None and step <= self._last_step:
             raise BodySchemaError(f"steps must increase: got step {step} after step {self._last_step}")
@@ -192,6 +214,8 @@ class Monitor:
                 z = predictions[m.id] if m.id in predictions else m.predict(x)
                 step_errors[m.id] = _errors(z, a_from_b)
                 m.window.append((step, *step_errors[m.id]))
+                if isinstance(self._judge, SequentialJudge):
+                    self._sequential_test(self._judge, m, step, x, step_errors[m.id], uncertainty or {})
             if m.training:
                 self._train(m, step, x, a_from_b)
             elif self._refining(m, step_errors.get(m.id)):
@@ -206,7 +230,7 @@ class Monitor:
             if self._invalid_run == 0:
                 self._invalid_since = step
             self._invalid_run += 1
-        if self._invalid_run >= self.params.d_test and self._log.open is None:
+        if self._invalid_run >= self.params.rule_steps and self._log.open is None:
             invalid = self._invalid_edges()
             self._open_event(step, EventTrigger.NO_VALID_TREE, [self._edge_ref_of(mid) for mid in invalid],
                              set(invalid), changed)
@@ -298,7 +322,7 @@ class Monitor:
         self.parts = parts
         self.initial_learning = InitialLearning(ds, cs, tree)
         if self.params.theta_auto:  # from now on the windows are judged against the estimated noise
-            self._judge = WindowJudge(self.params, cs.theta_t, cs.theta_r)
+            self._judge = make_judge(self.params, cs.theta_t, cs.theta_r)
         self._joint_kinds.update(cs.joint_kinds)
         noise_t = None if cs.sigma_estimate is None else cs.sigma_estimate["translation_rms_3d_m"]
         noise_r = None if cs.sigma_estimate is None else cs.sigma_estimate["rotation_rms_3d_rad"]
@@ -364,6 +388,45 @@ class Monitor:
         if (len(m.train_steps) - self.params.d_train) % self.params.refine_every == 0:
             m.refit()
 
+    def observation_variance(self, part: str, uncertainty: Mapping[str, tuple[float, float]]) -> tuple[float, float]:
+        """Per-axis variance (m^2, rad^2) of one observation of `part` for the sequential test: the
+        parameters' noise if given, else extract's per-pose uncertainty but at least the noise estimated
+        while learning (the camera's own frame is exact)."""
+        if part == CAMERA:
+            return 0.0, 0.0
+        p = self.params
+        if p.noise_t_mm is not None and p.noise_r_deg is not None:
+            return (p.noise_t_mm * 1e-3) ** 2, math.radians(p.noise_r_deg) ** 2
+        # self._noise is a relative pose's per-axis noise: two observations'
+        floor_t, floor_r = max(self._noise[0], MIN_NOISE_M) ** 2 / 2, max(self._noise[1], MIN_NOISE_RAD) ** 2 / 2
+        if p.noise_t_mm is not None:
+            floor_t = (p.noise_t_mm * 1e-3) ** 2
+        if p.noise_r_deg is not None:
+            floor_r = math.radians(p.noise_r_deg) ** 2
+        s_t, s_r = uncertainty.get(part, (math.nan, math.nan))
+        var_t = s_t * s_t / 3 if math.isfinite(s_t) else 0.0
+        var_r = s_r * s_r / 3 if math.isfinite(s_r) else 0.0
+        return max(var_t, floor_t), max(var_r, floor_r)
+
+    def _sequential_test(self, judge: SequentialJudge, m: HeldModel, step: int, x: np.ndarray,
+                         error: tuple[float, float], uncertainty: Mapping[str, tuple[float, float]]) -> None:
+        """One step of the sequential test of model `m` (`pipeline.monitor.sequential`): its residuals
+        whitened by the observations' noise (what a replacement is accepted on), and for a tree edge by
+        that plus its own predictive variance (what its CUSUM adds up); a tree edge alarms when a
+        statistic reaches the threshold."""
+        va_t, va_r = self.observation_variance(m.a, uncertainty)
+        vb_t, vb_r = self.observation_variance(m.b, uncertainty)
+        obs_t, obs_r = va_t + vb_t, va_r + vb_r
+        m.whitened.append((whitened(error[0], obs_t), whitened(error[1], obs_r)))
+        if m.id not in self._tree:
+            return
+        model_t, model_r = m.predictive_variance(x)
+        d = judge.design
+        m.cusum = (d.step(m.cusum[0], whitened(error[0], obs_t + model_t)),
+                   d.step(m.cusum[1], whitened(error[1], obs_r + model_r)))
+        if m.alarm_step is None and max(m.cusum) >= d.threshold:
+            m.alarm_step = step
+
     def _tree_valid(self) -> bool:
         return all(self._judge.valid(self._models[mid]) for mid in self._tree)
 
@@ -401,6 +464,7 @@ class Monitor:
                 self._open_event(step, EventTrigger.RECALLED, [old], set(invalid), changed)
             # judged from now on by the errors of the regime it was recalled for
             best.window = deque(list(best.window)[-self.params.recall_window:], maxlen=self.params.d_test)
+            best.cusum, best.alarm_step = (0.0, 0.0), None
             self._swap(failing, best)
             self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
                                                        self._edge_ref_of(best.id), step, 0), changed)
@@ -412,7 +476,7 @@ class Monitor:
         for failing in list(self._repairs):
             if failing not in invalid:  # valid again, or replaced: the search is over
                 self._drop_repair(failing)
-        rule = self._invalid_run >= p.d_test
+        rule = self._invalid_run >= p.rule_steps
         for failing in [mid for _, _, mid in self._edges if mid in invalid]:
             rep = self._repairs.get(failing)
             if rep is None:
@@ -434,6 +498,7 @@ class Monitor:
                 old = self._edge_ref_of(failing)
                 del self._repairs[failing]
                 cand.in_history = True
+                cand.cusum, cand.alarm_step = (0.0, 0.0), None  # its test starts when it joins the tree
                 if verdict is not True:
                     cand.window = deque(list(cand.window)[-p.recall_window:], maxlen=p.d_test)
                 self._swap(failing, cand)
@@ -476,6 +541,7 @@ class Monitor:
         m = HeldModel(self._next_id, a, b, tuple(actions), origin, step,
                       np.array([self._col[j] for j in actions], dtype=np.intp),
                       deque(maxlen=self.params.d_test), fit=fit, analytic=analytic, kinematic=kinematic,
+                      whitened=deque(maxlen=self.params.d_test),
                       corrected=corrected, learns=learns,
                       joint_kinds=tuple(self._joint_kinds.get(j, "revolute") for j in actions), noise=self._noise)
         self._next_id += 1
@@ -529,7 +595,17 @@ class Monitor:
         at_camera = {mid for parent, _, mid in self._edges if parent == CAMERA}
         kind = EventKind.CAMERA_MOVED if failing and failing == at_camera else EventKind.BODY_CHANGE
         self._log.open_event(Event(self._log.new_index(), kind, trigger, step, self._invalid_since,
-                                   tuple(mismatching)), changed)
+                                   tuple(mismatching), evidence=tuple(self._evidence(r, step) for r in mismatching)),
+                             changed)
+
+    def _evidence(self, ref: EdgeRef, step: int) -> Evidence:
+        st, sr, lt, lr = window_statistics(self._judge, self._models[ref.model_id])
+        return Evidence(ref.label, step, self.params.test, st, sr, lt, lr)
+
+    def _kind_of(self, labels: set[str]) -> EventKind:
+        """camera-moved when the edges failing in an event are exactly the tree's edges at the camera."""
+        at_camera = {f"{CAMERA} -> {child}" for parent, child, _ in self._edges if parent == CAMERA}
+        return EventKind.CAMERA_MOVED if labels == at_camera else EventKind.BODY_CHANGE
 
     def _track_open_event(self, step: int, valid: bool, changed: set[int]) -> None:
         event = self._log.current()
@@ -540,7 +616,14 @@ class Monitor:
             known = {r.model_id for r in event.mismatching} | {r.edge.model_id for r in event.replacements}
             extra = tuple(self._edge_ref_of(mid) for mid in self._invalid_edges() if mid not in known)
             if extra:
-                self._log.update_open(changed, mismatching=(*event.mismatching, *extra))
+                mismatching = (*event.mismatching, *extra)
+                fields: dict[str, Any] = {"mismatching": mismatching,
+                                          "evidence": (*event.evidence, *(self._evidence(r, step) for r in extra))}
+                if self.params.test == "cusum":
+                    # the sequential test alarms each edge at its own step: a moved camera's edges fail a step
+                    # or two apart, and the event is what they turn out to be together
+                    fields["kind"] = self._kind_of({r.label for r in mismatching})
+                self._log.update_open(changed, **fields)
             return
         assert self._valid_since is not None
         start = max(self._valid_since, event.detected_step)
@@ -554,7 +637,8 @@ class Monitor:
             m = self._models[mid]
             et, er, n = self._judge.window_means(m)
             now = step_errors.get(mid, (math.nan, math.nan))
-            edges.append(EdgeStatus(self._edge_ref(parent, child, mid), now[0], now[1], et, er, n, self._judge.valid(m)))
+            edges.append(EdgeStatus(self._edge_ref(parent, child, mid), now[0], now[1], et, er, n, self._judge.valid(m),
+                                    *window_statistics(self._judge, m)))
         return StepStatus(step, self._learning, self.tree_id, (not self._learning) and self._tree_valid(),
                           self._invalid_run, len(self._models), sum(m.training for m in self._models.values()),
                           self.end_effector, ee_t, ee_r, tuple(edges))

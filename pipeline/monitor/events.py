@@ -43,6 +43,21 @@ class Replacement:
 
 
 @dataclass(frozen=True)
+class Evidence:
+    """What the test judged of a mismatching edge at the step it was found failing: the statistic that
+    crossed and its threshold (the window means in m / rad and the edge's limits, or the CUSUM
+    statistics and their threshold)."""
+
+    label: str
+    step: int
+    test: str  # "window" or "cusum"
+    statistic_t: float
+    statistic_r: float
+    threshold_t: float
+    threshold_r: float
+
+
+@dataclass(frozen=True)
 class Event:
     """A detected change of the body (or the camera). Updated snapshots are returned by `Monitor.update`."""
 
@@ -54,6 +69,7 @@ class Event:
     mismatching: tuple[EdgeRef, ...]
     replacements: tuple[Replacement, ...] = ()
     recovered_step: int | None = None
+    evidence: tuple[Evidence, ...] = ()  # per mismatching edge, what its test judged when it was found failing
 
     def to_dict(self) -> dict[str, Any]:
         doc = asdict(self)
@@ -70,7 +86,10 @@ class Event:
         reps = tuple(Replacement(r["replaced"], ReplacementSource(r["source"]), edge(r["edge"]), int(r["step"]),
                                  int(r["candidates_tried"])) for r in doc["replacements"])
         return cls(int(doc["index"]), EventKind(doc["kind"]), EventTrigger(doc["trigger"]), int(doc["detected_step"]),
-                   doc["first_invalid_step"], tuple(edge(e) for e in doc["mismatching"]), reps, doc["recovered_step"])
+                   doc["first_invalid_step"], tuple(edge(e) for e in doc["mismatching"]), reps, doc["recovered_step"],
+                   tuple(Evidence(str(v["label"]), int(v["step"]), str(v["test"]), float(v["statistic_t"]),
+                                  float(v["statistic_r"]), float(v["threshold_t"]), float(v["threshold_r"]))
+                         for v in doc.get("evidence", ())))
 
 
 @dataclass(frozen=True)
@@ -82,6 +101,12 @@ class EdgeStatus:
     window_r: float  # rad
     n_window: int
     valid: bool
+    #: what the test judges and its thresholds (window means m / rad against the edge's limits, or the
+    #: CUSUM statistics against their threshold)
+    statistic_t: float = float("nan")
+    statistic_r: float = float("nan")
+    threshold_t: float = float("nan")
+    threshold_r: float = float("nan")
 
 
 @dataclass(frozen=True)

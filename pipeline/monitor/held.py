@@ -48,6 +48,12 @@ class HeldModel:
     #: rows enough for its own fit, and then its start (`kin.reanchor`)
     prior: kin.KinematicFit | None = None
     anchor: str | None = None
+    #: the sequential test (`pipeline.monitor.sequential`): its statistics (translation, rotation), the
+    #: step of its latched alarm, and the latest whitened squared residuals ``(q_t, q_r)`` against the
+    #: observations' noise alone (what a replacement is accepted on)
+    cusum: tuple[float, float] = (0.0, 0.0)
+    alarm_step: int | None = None
+    whitened: deque[tuple[float, float]] = field(default_factory=deque)
 
     @property
     def kind(self) -> ModelKind:
@@ -74,6 +80,24 @@ class HeldModel:
             return kin.predict(self.kinematic, inputs)[0, 0]
         assert self.fit is not None
         return transform_from_vector(gp.predict_mean(self.fit, inputs)[0, 0])
+
+    def predictive_variance(self, x: np.ndarray) -> tuple[float, float]:
+        """Per-axis variance of this model's own prediction at the full action vector ``x (J,)``:
+        translation (m^2) and rotation (rad^2). A kinematic model's translation variance comes from its
+        parameter covariance (its rotation's is not modelled: 0); a GP's posterior variance is shared by
+        its outputs; an analytic model has none."""
+        if self.analytic is not None or not self.can_predict:
+            return 0.0, 0.0
+        inputs = x[self.cols][None, :]
+        var_t = var_r = 0.0
+        kinematic = self.corrected.kinematic if self.corrected is not None else self.kinematic
+        if kinematic is not None:
+            var_t += float(kin.translation_variance(kinematic, inputs)[0, 0])
+        g = self.corrected.correction if self.corrected is not None else (self.fit if kinematic is None else None)
+        if g is not None:
+            v = float(gp.predict(g, inputs)[1][0, 0])
+            var_t, var_r = var_t + v, var_r + v
+        return (var_t if np.isfinite(var_t) else 0.0), (var_r if np.isfinite(var_r) else 0.0)
 
     def tokens(self) -> frozenset[str]:
         return tokens(self.a, self.b, self.actions)

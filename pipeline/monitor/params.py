@@ -7,6 +7,11 @@ from dataclasses import dataclass
 from pipeline.checks import check_fields
 from pipeline.errors import ConfigError
 
+#: the range of ``false_alarm_steps``: below 10 steps an alarm is noise; above 1e12 the threshold is beyond
+#: what any log can show
+MIN_FALSE_ALARM_STEPS = 10.0
+MAX_FALSE_ALARM_STEPS = 1e12
+
 
 @dataclass(frozen=True)
 class MonitorParams:
@@ -32,6 +37,17 @@ class MonitorParams:
     #: GPs; new candidates during a repair are joint models, which need fewer samples), or "gp" (the
     #: paper's Gaussian processes throughout)
     model_kinds: str = "auto"
+    #: the test of a tree edge: "cusum" (a sequential test of the whitened residuals, `pipeline.monitor.
+    #: sequential`: an alarm as soon as the evidence suffices) or "window" (the paper's window mean against
+    #: theta_t / theta_r, and d_test steps without a valid tree before the rule fires)
+    test: str = "cusum"
+    false_alarm_steps: float = 1e5  # cusum: mean steps between false alarms per edge (sets its threshold)
+    cusum_shift: float = 2.0  # cusum: residual scale, in units of the noise, the statistic is tuned to detect
+    min_alarm_steps: int = 3  # cusum: steps of evidence an alarm needs at least (no single wild observation alarms)
+    #: cusum: per-axis noise of one observation; None: from the data (extract's per-pose uncertainty, at
+    #: least the noise estimated while learning, or theta / 3 given a schema)
+    noise_t_mm: float | None = None
+    noise_r_deg: float | None = None
 
     def __post_init__(self) -> None:
         check_fields(self, "detect parameter")
@@ -57,6 +73,22 @@ class MonitorParams:
             raise ConfigError(f"refine_every must be >= 1, got {self.refine_every}")
         if self.model_kinds not in ("auto", "gp"):
             raise ConfigError(f"model_kinds must be auto or gp, got {self.model_kinds!r}")
+        if self.test not in ("cusum", "window"):
+            raise ConfigError(f"test must be cusum or window, got {self.test!r}")
+        if not (isinstance(self.false_alarm_steps, (int, float)) and math.isfinite(self.false_alarm_steps)
+                and MIN_FALSE_ALARM_STEPS <= self.false_alarm_steps <= MAX_FALSE_ALARM_STEPS):
+            raise ConfigError(f"false_alarm_steps (mean steps between false alarms per edge) must be between "
+                              f"{MIN_FALSE_ALARM_STEPS:g} and {MAX_FALSE_ALARM_STEPS:g}, got {self.false_alarm_steps!r}")
+        if not (math.isfinite(self.cusum_shift) and self.cusum_shift > 1.0):
+            raise ConfigError(f"cusum_shift must be above 1 (a residual scale larger than the noise), "
+                              f"got {self.cusum_shift!r}")
+        if self.min_alarm_steps < 1:
+            raise ConfigError(f"min_alarm_steps must be >= 1, got {self.min_alarm_steps}")
+        for name in ("noise_t_mm", "noise_r_deg"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive noise (per axis of one observation) or null to "
+                                  f"take it from the data, got {value!r}")
         if self.learn_steps < 10:
             raise ConfigError(f"learn_steps must be >= 10 to learn a schema, got {self.learn_steps}")
 
@@ -64,3 +96,9 @@ class MonitorParams:
     def theta_r(self) -> float:
         """Rotational threshold in radians."""
         return math.radians(self.theta_r_deg)
+
+    @property
+    def rule_steps(self) -> int:
+        """Steps without a valid tree before the detection rule fires: d_test for the window test, one
+        for the sequential test (its alarm is already the evidence)."""
+        return 1 if self.test == "cusum" else self.d_test

@@ -21,7 +21,7 @@ from pipeline.monitor.events import Event
 from pipeline.monitor.held import HeldModel
 from pipeline.monitor.params import MonitorParams
 from pipeline.monitor.repair import Repair
-from pipeline.monitor.windows import WindowJudge
+from pipeline.monitor.sequential import make_judge
 
 FIT_ARRAYS = ("inputs", "mask", "target_mean", "weights", "length_scale", "noise_ratio", "amplitude",
               "noise_variance", "log_marginal_likelihood", "lml_grid")
@@ -66,7 +66,9 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
             has_kinematic=m.kinematic is not None, has_corrected=m.corrected is not None,
             learns="kinematic" if m.learns is ModelKind.KINEMATIC else "gp",
             joint_kinds=list(m.joint_kinds), noise=(float(m.noise[0]), float(m.noise[1])),  # type: ignore[arg-type]
-            anchor=m.anchor if m.prior is not None else None))  # type: ignore[arg-type]
+            anchor=m.anchor if m.prior is not None else None,  # type: ignore[arg-type]
+            cusum=(float(m.cusum[0]), float(m.cusum[1])), alarm_step=m.alarm_step,
+            whitened=[(float(t), float(r)) for t, r in m.whitened]))
     if mon._buffer:
         arrays["buffer.steps"] = np.array([s for s, _, _ in mon._buffer], dtype=np.int64)
         arrays["buffer.actions"] = np.array([x for _, x, _ in mon._buffer])
@@ -104,7 +106,7 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
     mon = Monitor(params=params, parts=doc.wanted_parts, end_effector=doc.end_effector)
     mon.parts = tuple(doc.parts)
     if doc.thresholds is not None:
-        mon._judge = WindowJudge(params, float(doc.thresholds[0]), float(doc.thresholds[1]))
+        mon._judge = make_judge(params, float(doc.thresholds[0]), float(doc.thresholds[1]))
     if doc.joints:
         mon._set_joints(doc.joints)
         mon._joint_lo = np.array([np.inf if v is None else v for v in doc.joint_lo], dtype=np.float64)
@@ -138,7 +140,9 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
                       training=md.training, prior_valid=md.prior_valid, in_history=md.in_history,
                       interval=md.interval, kinematic=kinematic, corrected=corrected,
                       learns=ModelKind.KINEMATIC if md.learns == "kinematic" else ModelKind.GP,
-                      joint_kinds=tuple(md.joint_kinds), noise=(float(md.noise[0]), float(md.noise[1])))
+                      joint_kinds=tuple(md.joint_kinds), noise=(float(md.noise[0]), float(md.noise[1])),
+                      cusum=(float(md.cusum[0]), float(md.cusum[1])), alarm_step=md.alarm_step,
+                      whitened=deque(((float(t), float(r)) for t, r in md.whitened), maxlen=params.d_test))
         if md.anchor is not None:
             prefix = f"{key}.prior.kin."
             m.prior = kin.from_arrays({k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})

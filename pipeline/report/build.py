@@ -36,12 +36,14 @@ from pipeline.learn.dataset import Dataset, pair_vectors, split_steps
 from pipeline.learn.schema import LearnedModels
 from pipeline.report.benchmarks import PAPER, Benchmark
 from pipeline.report.figures import (
+    DetectionPanel,
     EdgeStyle,
     GraphEdge,
     LocalModelCurve,
     Timeline,
     TimeMark,
     curves_svg,
+    detections_svg,
     graph_is_wide,
     local_model_svg,
     schema_graph_svg,
@@ -291,7 +293,8 @@ def schema_section(run: Run, fitted: Fitted | None) -> Safe:
         rows.append([e["label"], ", ".join(e["actions"]) or "none (rigid)", f"{e['origin']} ({e['kind']})",
                      "" if not e.get("interval") else f"{e['interval'][0]}-{e['interval'][1]}",
                      "" if cand is None else f"{mm(cand['error_t'])} / {deg(cand['error_r'])}"])
-    thresholds = f"{mm(run.trees.get('theta_t'), 0)} / {run.trees.get('theta_r_deg', math.nan):.1f} deg"
+    thresholds = test_text(run.trees.get("test")) or \
+        f"{mm(run.trees.get('theta_t'), 0)} / {run.trees.get('theta_r_deg', math.nan):.1f} deg"
     body = [figure(svg, caption, scroll=graph_is_wide(svg)),
             table(["edge (parent -> child)", "actions", "model", "trained on steps", "candidate's held-out error (t / r)"],
                   rows, caption=f"Local models of the first tree; the monitor judges them against {thresholds}")]
@@ -366,17 +369,73 @@ def _model_words(kind: str) -> str:
             "corrected": "A kinematic joint model with a Gaussian process on its residual."}.get(kind, kind)
 
 
+def _edge_series(run: Run, label: str, key: str) -> np.ndarray:
+    """Per timeline row the value `key` of the tree edge `label` (NaN where it is absent)."""
+    values = np.full(len(run.edges), np.nan)
+    for k, edges in enumerate(run.edges):
+        for e in edges or []:
+            if e["label"] == label and e.get(key) is not None:
+                values[k] = e[key]
+    return values
+
+
+#: steps drawn before a detection in its evidence panel
+EVIDENCE_STEPS = 40
+
+
+def detection_panels(run: Run) -> list[DetectionPanel]:
+    """Per detection and failing edge, what its test judged: the statistic of the edge's model over
+    the steps before the detection (from the timeline) and at the detection (from the event's
+    evidence, taken before the edge was replaced), with its threshold. A run written before the
+    evidence was recorded draws the window means against the thresholds in trees.json."""
+    steps = np.asarray(run.timeline["step"])
+    trees = run.trees or {}
+    test = str(((trees.get("test") or {}).get("test")) or "window")
+    panels = []
+    for e in run.events:
+        evidence = {v["label"]: v for v in e.get("evidence", [])}
+        for m in e["mismatching"][:4]:
+            label = m["label"]
+            at = int(evidence[label]["step"]) if label in evidence else int(e["detected_step"])
+            before = (steps >= at - EVIDENCE_STEPS) & (steps < at)
+            if label in evidence:
+                v = evidence[label]
+                kind, thr_t, thr_r, at_t, at_r = (v["test"], float(v["threshold_t"]), float(v["threshold_r"]),
+                                                  float(v["statistic_t"]), float(v["statistic_r"]))
+                key_t, key_r = "statistic_t", "statistic_r"
+            else:  # an older run: the window means, the thresholds of trees.json
+                kind, key_t, key_r = test, "window_t", "window_r"
+                thr_t = float(trees.get("theta_t", math.nan))
+                thr_r = math.radians(float(trees.get("theta_r_deg", math.nan)))
+                row = np.flatnonzero(steps == at)
+                at_t = float(_edge_series(run, label, key_t)[row[0]]) if row.size else math.nan
+                at_r = float(_edge_series(run, label, key_r)[row[0]]) if row.size else math.nan
+            st = np.append(_edge_series(run, label, key_t)[before], at_t)
+            sr = np.append(_edge_series(run, label, key_r)[before], at_r)
+            title = (f"event {e['index']} ({e['trigger']}, step {e['detected_step']}): {label}, "
+                     + ("CUSUM of the whitened residuals" if kind == "cusum" else "window mean of the errors"))
+            panels.append(DetectionPanel(title, kind, np.append(steps[before], at), st, sr, thr_t, thr_r, at,
+                                         at_t, at_r))
+    return panels
+
+
+def detections_figure(run: Run) -> Safe:
+    panels = detection_panels(run)
+    if not panels:
+        return Safe("")
+    caption = ("Why each change was detected: for each detection and failing edge, the statistic its test "
+               "judged (left translation, right rotation; the window mean of the errors for the window test, the "
+               "CUSUM of the residuals whitened by the noise model for the sequential test) over the steps before "
+               "it, and the value at the detection step (a triangle where it reached its threshold, dashed), "
+               "taken before the edge was replaced.")
+    return figure(detections_svg("detections", panels), caption)
+
+
 def timeline_section(run: Run) -> Safe:
     tl = run.timeline
     labels = list(dict.fromkeys(m["label"] for e in run.events for m in e["mismatching"]))
-    windows = {}
-    for label in labels[:4]:
-        values = np.full(len(run.edges), np.nan)
-        for k, edges in enumerate(run.edges):
-            for e in edges or []:
-                if e["label"] == label and e["window_t"] is not None:
-                    values[k] = e["window_t"]
-        windows[label] = values
+    windows = {label: _edge_series(run, label, "window_t") for label in labels[:4]}
+    windows_r = {label: _edge_series(run, label, "window_r") for label in labels[:4]}
     marks: list[TimeMark] = []
     for r in (run.ground_truth or {}).get("matched", []):
         marks.append(TimeMark(int(r["step"]), "repair" if r.get("action") == "repair" else "fault",
@@ -391,7 +450,7 @@ def timeline_section(run: Run) -> Safe:
     d_test = int(run.params.get("d_test", 15))
     data = Timeline(np.asarray(tl["step"]), tl["end_effector_error_t"], tl["end_effector_error_r"],
                     np.asarray(tl["tree_valid"], dtype=bool), np.asarray(tl["learning"], dtype=bool),
-                    np.asarray(tl["n_models"]), np.asarray(tl["n_training"]), windows, theta_t, theta_r,
+                    np.asarray(tl["n_models"]), np.asarray(tl["n_training"]), windows, windows_r, theta_t, theta_r,
                     str(trees.get("end_effector") or ""), marks)
     svg = timeline_svg("timeline", data, window=d_test)
     ee = trees.get("end_effector") or "the end-effector"
@@ -400,7 +459,8 @@ def timeline_section(run: Run) -> Safe:
                "the same for rotation. Bottom: the local models held (tree, history and candidates; the paper's "
                "Figs. 17 and 20). Grey: learning the first schema; pink: no valid tree. Vertical lines: the log's "
                "ground-truth faults (red) and repairs (green); triangles: detections; circles: valid again.")
-    return section("timeline", "Prediction error and models over time (Figs. 16-21)", figure(svg, caption))
+    return section("timeline", "Prediction error and models over time (Figs. 16-21)", figure(svg, caption),
+                   detections_figure(run))
 
 
 def benchmarks_section(benchmarks: Sequence[Benchmark] | None) -> Safe:
@@ -429,6 +489,18 @@ def benchmarks_section(benchmarks: Sequence[Benchmark] | None) -> Safe:
     return section("benchmarks", title, *body)
 
 
+def test_text(test: dict[str, Any] | None) -> str:
+    """The test and the thresholds in force, in words ('' for a run that did not record them)."""
+    if not test:
+        return ""
+    if test["test"] == "cusum":
+        return (f"a CUSUM of the whitened residuals per edge, threshold {test['cusum_threshold']:.2f} "
+                f"(a mean of {test['false_alarm_steps']:.3g} steps between false alarms per edge; noise of one "
+                f"observation at least {test['noise_t_mm']:.1f} mm / {test['noise_r_deg']:.2f} deg per axis)")
+    return (f"the window mean of the last {test['d_test']} errors against {test['theta_t_m'] * 1e3:.1f} mm / "
+            f"{test['theta_r_deg']:.2f} deg")
+
+
 def provenance_section(run: Run, benchmarks: Sequence[Benchmark] | None) -> Safe:
     prov = run.summary["provenance"]
     files = ["summary.json", "events.json", "timeline.parquet"] + (["trees.json"] if run.trees is not None else [])
@@ -437,6 +509,7 @@ def provenance_section(run: Run, benchmarks: Sequence[Benchmark] | None) -> Safe
         ("log", code(prov.get("input"))),
         ("extraction", code(run.extraction_dir) if run.extraction_dir else "not found"),
         ("detect parameters", ", ".join(f"{k} {v}" for k, v in run.params.items())),
+        ("test in force", test_text(run.summary.get("test")) or "not recorded (a run of an older version)"),
         ("pipeline version", f"detect {prov.get('version')}, report {__version__}"),
     ]
     if benchmarks:

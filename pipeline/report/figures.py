@@ -348,6 +348,7 @@ class Timeline:
     n_models: np.ndarray
     n_training: np.ndarray
     edge_windows: Mapping[str, np.ndarray] = field(default_factory=dict)  # window mean (m) of an edge label
+    edge_windows_r: Mapping[str, np.ndarray] = field(default_factory=dict)  # window mean (rad) of an edge label
     theta_t: float = math.nan
     theta_r: float = math.nan
     end_effector: str = ""
@@ -409,9 +410,15 @@ def timeline_svg(name: str, tl: Timeline, *, window: int = 15) -> Safe:
         ax_t.axhline(tl.theta_t * 1e3, color="#555", lw=1.0, ls=":", label=f"threshold {tl.theta_t * 1e3:.0f} mm")
     ax_t.set_ylabel("translation error (mm)", fontsize=9)
     ax_r.plot(s, np.degrees(tl.end_effector_r), color="#9ab", lw=0.7)
-    ax_r.plot(s, np.degrees(_rolling_mean(tl.end_effector_r, window)), color="#1f4e79", lw=1.8)
+    rolling_r = np.degrees(_rolling_mean(tl.end_effector_r, window))
+    ax_r.plot(s, rolling_r, color="#1f4e79", lw=1.8)
+    for k, values in enumerate(tl.edge_windows_r.values()):
+        ax_r.plot(s, np.degrees(values), color=palette[k % len(palette)], lw=1.4, ls="--")
     if math.isfinite(tl.theta_r):
         ax_r.axhline(math.degrees(tl.theta_r), color="#555", lw=1.0, ls=":")
+    # an axis for the means and the threshold: single flipped observations (up to 180 deg) run off it
+    drawn = [rolling_r, *(np.degrees(v) for v in tl.edge_windows_r.values())]
+    ax_r.set_ylim(0, axis_top(np.concatenate(drawn) if drawn else rolling_r, math.degrees(tl.theta_r), math.nan))
     ax_r.set_ylabel("rotation error (deg)", fontsize=9)
     ax_n.step(s, tl.n_models, where="post", color="#333", lw=1.5, label="local models held")
     ax_n.step(s, tl.n_training, where="post", color="#e6550d", lw=1.2, label="of which still training")
@@ -440,6 +447,73 @@ def timeline_svg(name: str, tl: Timeline, *, window: int = 15) -> Safe:
     ax_n.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
     for ax in (ax_t, ax_r, ax_n):
         ax.tick_params(labelsize=8)
+    fig.tight_layout()
+    return svg_of(fig, name)
+
+
+# --- why each detection was made ----------------------------------------------------------------
+@dataclass(frozen=True)
+class DetectionPanel:
+    """The statistic of one failing edge around one detection, as the test judged it.
+
+    ``steps (n,)``; ``statistic_t`` / ``statistic_r (n,)``: the window means (m, rad) or the CUSUM
+    statistics (dimensionless) of the model that failed, NaN where it was not the edge's model;
+    ``threshold_t`` / ``threshold_r``: the thresholds (same units); ``at``: the detection step and the
+    two statistics then (what crossed)."""
+
+    title: str
+    test: str  # "window" or "cusum"
+    steps: np.ndarray
+    statistic_t: np.ndarray
+    statistic_r: np.ndarray
+    threshold_t: float
+    threshold_r: float
+    at: int
+    at_t: float
+    at_r: float
+
+    def scaled(self) -> tuple[np.ndarray, np.ndarray, float, float, float, float, str, str]:
+        """The series, thresholds and the detection's values in the units drawn (mm / deg for the window
+        test), and the two axes' labels."""
+        if self.test == "cusum":
+            return (self.statistic_t, self.statistic_r, self.threshold_t, self.threshold_r, self.at_t, self.at_r,
+                    "translation CUSUM", "rotation CUSUM")
+        return (self.statistic_t * 1e3, np.degrees(self.statistic_r), self.threshold_t * 1e3,
+                math.degrees(self.threshold_r), self.at_t * 1e3, math.degrees(self.at_r),
+                "translation window mean (mm)", "rotation window mean (deg)")
+
+
+def axis_top(values: np.ndarray, threshold: float, at: float) -> float:
+    """An axis top that shows the threshold, the detection's value and the series' bulk (its 98th
+    percentile: a series with wild outliers does not squash the threshold onto the zero line)."""
+    finite = values[np.isfinite(values)]
+    bulk = float(np.percentile(finite, 98)) if finite.size else 0.0
+    candidates = [x for x in (threshold, at, bulk) if math.isfinite(x)]
+    return 1.15 * max(candidates) if candidates and max(candidates) > 0 else 1.0
+
+
+def detections_svg(name: str, panels: Sequence[DetectionPanel]) -> Safe:
+    """For each detection, the statistic that crossed (translation left, rotation right) with its
+    threshold and the detection step marked."""
+    fig = Figure(figsize=(11.0, 2.3 * max(len(panels), 1)))
+    grid = fig.subplots(max(len(panels), 1), 2, squeeze=False)
+    for row, panel in zip(grid, panels):
+        st, sr, lt, lr, at_t, at_r, label_t, label_r = panel.scaled()
+        for ax, values, limit, at, label in ((row[0], st, lt, at_t, label_t), (row[1], sr, lr, at_r, label_r)):
+            ax.plot(panel.steps, values, color="#d62728", lw=1.4, label="statistic of the failing edge's model")
+            ax.axhline(limit, color="#555", lw=1.0, ls="--", label=f"threshold {limit:.3g}")
+            ax.axvline(panel.at, color=COLOURS["detected"], lw=1.0, ls=":")
+            crossed = math.isfinite(at) and at >= limit
+            ax.plot([panel.at], [at], "v" if crossed else "o", ms=8, color=COLOURS["detected"] if crossed else "#777",
+                    zorder=5, label=f"at step {panel.at}: {at:.3g}" + (" (crossed)" if crossed else ""))
+            ax.set_ylim(0, axis_top(values, limit, at))
+            ax.set_ylabel(_plain(label), fontsize=8)
+            ax.tick_params(labelsize=7.5)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="upper left", frameon=False)
+        row[0].set_title(_plain(panel.title), fontsize=8.5, loc="left")
+    for ax in grid[-1]:
+        ax.set_xlabel("step", fontsize=8.5)
     fig.tight_layout()
     return svg_of(fig, name)
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -108,11 +108,25 @@ def _refuse_damaged(source: Path, summary: C.ExtractSummary) -> None:
         raise LogFormatError(f"--strict: {describe_damage(source, summary.damage, summary.truncated)}")
 
 
+def dataset_uncertainty(ds: Any) -> Iterator[dict[str, tuple[float, float]]]:
+    """Per step (in `dataset_steps`' order) extract's 1-sigma position (m) and orientation (rad)
+    uncertainty of each part seen, where it has one (an empty dict where it has none)."""
+    sigma = getattr(ds, "sigma", None)
+    for k in np.argsort(ds.steps, kind="stable"):
+        if sigma is None:
+            yield {}
+            continue
+        yield {p: (float(sigma[i, k, 0]), float(sigma[i, k, 1])) for i, p in enumerate(ds.parts)
+               if i > 0 and ds.seen[i, k] and np.isfinite(sigma[i, k, 0])}
+
+
 def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step: int) -> C.GroundTruthEval:
     """Each ground-truth event with the first detection in its interval, the delay and the recovery time.
 
-    Recovery time: ``recovered_step`` minus the ground-truth step, or 0 if the tree never went
-    invalid in the interval (a remembered model took over at once, or nothing needed replacing).
+    Recovery time: ``recovered_step`` (the first step of a valid tree that held) minus the ground-truth
+    step when a detection in the interval recovered, never less than its delay; 0 when nothing was
+    detected in the interval (the tree stayed valid: nothing needed replacing); None when a detection
+    did not recover.
     """
     rows = []
     used: set[int] = set()
@@ -121,7 +135,6 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
         stop = int(truth[k + 1]["step"]) if k + 1 < len(truth) else last_step + 1
         inside = [d for d in detections if start <= d.detected_step < stop]
         first = inside[0] if inside else None
-        invalid = any(d.first_invalid_step is not None for d in inside)
         if first is not None:
             used.update(d.index for d in inside)
         recovered = next((d.recovered_step for d in inside if d.recovered_step is not None), None)
@@ -131,7 +144,7 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
             detected_step=None if first is None else first.detected_step,
             delay=None if first is None else first.detected_step - start,
             localised=[] if first is None else [e.label for e in first.mismatching], recovered_step=recovered,
-            recovery_time=(recovered - start) if (invalid and recovered is not None) else (0 if not invalid else None)))
+            recovery_time=(recovered - start) if recovered is not None else (0 if first is None else None)))
     false = [d for d in detections if d.index not in used and (not truth or d.detected_step < int(truth[0]["step"]))]
     return C.GroundTruthEval(matched=rows, false_detections=len(false),
                              false_detection_steps=[d.detected_step for d in false])
@@ -194,8 +207,9 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     n_steps = len(ds.steps)
     t0 = time.perf_counter()
     try:
-        for done, (step, actions, observations) in enumerate(dataset_steps(ds), start=1):
-            result = monitor.update(step + offset, actions, observations)
+        for done, ((step, actions, observations), sigma) in enumerate(zip(dataset_steps(ds),
+                                                                            dataset_uncertainty(ds)), start=1):
+            result = monitor.update(step + offset, actions, observations, uncertainty=sigma)
             s = result.status
             if on_event is not None:
                 for e in result.events:
@@ -211,7 +225,9 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
                                 ("end_effector_error_r", s.end_effector_error_r)):
                 rows[name].append(value)
             rows["edges"].append([{"label": e.edge.label, "error_t": e.error_t, "error_r": e.error_r,
-                                   "window_t": e.window_t, "window_r": e.window_r, "valid": e.valid}
+                                   "window_t": e.window_t, "window_r": e.window_r, "valid": e.valid,
+                                   "statistic_t": e.statistic_t, "statistic_r": e.statistic_r,
+                                   "threshold_t": e.threshold_t, "threshold_r": e.threshold_r}
                                   for e in s.edges])
             if progress is not None:
                 progress(done, n_steps, len(monitor.events) - known)
@@ -229,11 +245,17 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     events = [shifted(e, -offset) for e in monitor.events[known:]]
     event_docs = [C.EventDoc.model_validate(e.to_dict()) for e in events]
     truth = ex_summary.ground_truth_events
-    evaluation = match_events(events, truth, int(ds.steps[-1])) if truth else None
+    if truth is None and ex_summary.error_vs_ground_truth is not None:
+        truth = []  # a recorded log with ground truth and no scenario events: fault-free
+    # a log with ground truth is evaluated, a fault-free one too: its every detection is then false
+    evaluation = match_events(events, truth, int(ds.steps[-1])) if truth is not None else None
     ee = np.array(rows["end_effector_error_t"], dtype=float)
     valid = np.array(rows["tree_valid"])
     learned = monitor.initial_learning
-    provenance = C.Provenance(stage="detect", input=str(src.extraction), input_sha256=digest, params=asdict(params),
+    test = monitor.test_doc()
+    # the thresholds in force (estimated while learning with theta_auto), not the parameters' defaults
+    used = {**asdict(params), "theta_t": test.theta_t_m, "theta_r_deg": test.theta_r_deg}
+    provenance = C.Provenance(stage="detect", input=str(src.extraction), input_sha256=digest, params=used,
                               upstream=[ex_summary.provenance])
     candidates = None
     if learned is not None:
@@ -260,7 +282,8 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         end_effector_error_median_m=float(np.nanmedian(ee)) if np.isfinite(ee).any() else None,
         visibility=visibility, ground_truth=evaluation,
         learned_on_steps=None if learned is None else (int(learned.dataset.steps[0]) - offset,
-                                                       int(learned.dataset.steps[-1]) - offset), verdict=verdict)
+                                                       int(learned.dataset.steps[-1]) - offset), verdict=verdict,
+        test=test)
     run_dir, out_dir = out_dir, staging
     if learned is not None:
         write_candidates(out_dir, learned.candidates)
@@ -270,7 +293,7 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     write_document(out_dir / TREES_FILE, C.TreesDoc(
         end_effector=monitor.end_effector, parts=list(monitor.parts), joints=list(monitor.joints),
         theta_t=theta_t, theta_r_deg=float(np.degrees(theta_r)),
-        trees=[trees[k] for k in sorted(trees, key=lambda k: trees[k].first_step)]))
+        trees=[trees[k] for k in sorted(trees, key=lambda k: trees[k].first_step)], test=test))
     write_document(out_dir / SUMMARY_FILE, summary)
     staged.close()  # the new set replaces the old
     out_dir = run_dir

@@ -126,7 +126,8 @@ def fleet_table(outcomes: Sequence[TaskOutcome]) -> pa.Table:
                "detections": None if s is None else s.n_events,
                "detected_steps": None if s is None else [e.detected_step for e in s.events],
                "delays": None if gt is None else [m.delay for m in gt.matched if m.delay is not None],
-               "false_detections": None if gt is None else gt.false_detections,
+               # without ground truth (a real robot's log) every detection counts as false, as in the metrics
+               "false_detections": None if s is None else s.n_events if gt is None else gt.false_detections,
                "valid_tree_fraction": None if s is None else s.valid_tree_fraction,
                "end_effector_error_median_m": None if s is None else s.end_effector_error_median_m,
                "seconds": o.seconds, "peak_rss_mb": o.peak_rss_mb, "worker": o.worker}
