@@ -38,6 +38,11 @@ D = defaults_from(ExtractParams)
               help="Time from a frame's exposure to its stamp (a driver stamping frames on arrival); frames are "
                    "paired with the commands interpolated at stamp - latency. Default: estimated from the log "
                    "where its commands stream (summary.json: camera_latency_s), 0 where they are held.")
+@click.option("--exposure-ms", type=FiniteFloat(non_negative=True), default=None,
+              help="The camera's exposure time, if known: a pose's position uncertainty (sigma_t_m) grows by the "
+                   "part's travel during the exposure, and poses smeared over more than --max-blur-mm are dropped.")
+@click.option("--max-blur-mm", type=FiniteFloat(positive=True), default=D["max_blur_mm"], show_default=True,
+              help="With --exposure-ms: drop poses of parts that moved farther during the exposure.")
 @click.option("--settle-ms", default=D["settle_ms"], show_default=True, type=FiniteFloat(non_negative=True),
               help="Pair each frame with the latest command sent at least this long before it.")
 @click.option("--layout", "layout_file", default=None, help="fiducials.json for logs that carry no layout attachment.")
@@ -64,7 +69,8 @@ D = defaults_from(ExtractParams)
 @force_option
 @json_option
 def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_info_topic: str, command_topic: str,
-                    observed_topic: str, joint_names: str | None, camera_latency_ms: float | None, settle_ms: float, layout_file: str | None, dictionary: str | None,
+                    observed_topic: str, joint_names: str | None, camera_latency_ms: float | None, exposure_ms: float | None,
+                    max_blur_mm: float, settle_ms: float, layout_file: str | None, dictionary: str | None,
                     marker_size: float | None, marker_names_file: str | None, min_visibility: float, bundles: bool,
                     jobs: int,
                     params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
@@ -80,7 +86,7 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
                            observed_topic=observed_topic, settle_ms=settle_ms, layout_file=layout_file,
                            dictionary=dictionary, marker_size=marker_size, marker_names_file=marker_names_file,
                            min_visibility=min_visibility, bundles=bundles, joint_names=joint_names,
-                           camera_latency_ms=camera_latency_ms)
+                           camera_latency_ms=camera_latency_ms, exposure_ms=exposure_ms, max_blur_mm=max_blur_mm)
     topics = open_log(log).topics()
     frames = topics.get(params.observed_topic, topics.get(params.image_topic, ("", 0)))[1]
     if bundles and marker_size is not None:
@@ -99,6 +105,9 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
                    f"{min_visibility:.0%} of the steps: {rare}{more} (--min-visibility)", err=True)
     for line in [*s.bundle_warnings, *s.warnings]:
         click.echo(f"pipeline: warning: {line}", err=True)
+    if s.blurred_poses_dropped:
+        click.echo(f"pipeline: note: dropped {s.blurred_poses_dropped} pose(s) of parts that moved more than "
+                   f"{max_blur_mm:g} mm during the exposure (--max-blur-mm)", err=True)
     if s.camera_latency is not None and s.camera_latency.method != "none":
         how = "estimated from the log" if s.camera_latency.method == "estimated" else "given"
         click.echo(f"camera latency {s.camera_latency_s * 1e3:.1f} ms ({how}): frames paired with the commands at "

@@ -410,6 +410,7 @@ class ExtractSummary(Document):
     bundle_warnings: list[str] = Field(default_factory=list)
     #: s from a frame's exposure to its stamp: frames were paired with the commands at ``stamp - latency``
     camera_latency_s: float = 0.0
+    blurred_poses_dropped: int = 0  # poses smeared over more than ``max_blur_mm`` during the exposure
     camera_latency: LatencyDoc | None = None
     #: what the user should know about the log's commands (a command topic that looks measured)
     warnings: list[str] = Field(default_factory=list)

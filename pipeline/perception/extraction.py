@@ -61,8 +61,18 @@ class ExtractParams:
     #: ms from a frame's exposure to its stamp (a driver stamping on arrival); None: estimated from the
     #: log where its commands stream (`pipeline.perception.timing`), 0 where they are held
     camera_latency_ms: float | None = None
+    #: ms the camera exposes a frame, if known: a pose's uncertainty grows by the part's motion across
+    #: the exposure (``sigma_t_m``), and a pose blurred by more than `max_blur_mm` is dropped
+    exposure_ms: float | None = None
+    max_blur_mm: float = 10.0
 
     def __post_init__(self) -> None:
+        if self.exposure_ms is not None and not (isinstance(self.exposure_ms, (int, float))
+                                                 and math.isfinite(self.exposure_ms) and 0 <= self.exposure_ms <= 1000):
+            raise ConfigError(f"--exposure-ms must be a number of milliseconds in [0, 1000], got {self.exposure_ms!r}")
+        if not (isinstance(self.max_blur_mm, (int, float)) and math.isfinite(self.max_blur_mm)
+                and self.max_blur_mm > 0):
+            raise ConfigError(f"--max-blur-mm must be a positive number of millimetres, got {self.max_blur_mm!r}")
         if self.camera_latency_ms is not None and not (isinstance(self.camera_latency_ms, (int, float))
                                                        and math.isfinite(self.camera_latency_ms)
                                                        and 0 <= self.camera_latency_ms <= 1000):
@@ -113,6 +123,7 @@ class ExtractCounts:
     frames_without_command: int = 0
     undecodable_images: int = 0
     non_finite_poses: int = 0
+    blurred_poses: int = 0  # dropped: the part moved more than ``max_blur_mm`` during the exposure
     per_part: dict[str, int] = field(default_factory=dict)
     steps_lost: int = 0  # frames lost to damage or dropped as invalid (their step numbers stay unused)
     steps_lost_unknown: bool = False  # a gap whose frames the log no longer tells: later steps are renumbered
@@ -603,6 +614,8 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
     if not rows["part"]:
         raise LogFormatError(f"{log}: no marker was ever seen in {counts.steps} steps")
     latency, action_rows, rows = _pair_at_exposure(track, action_rows, rows, params, counts, log=log)
+    if params.exposure_ms:
+        rows = _blurred(rows, params, counts)
     if latency.note:
         warnings.append(f"{log}: {latency.note}")
     left_out: dict[str, float] = {}
@@ -639,6 +652,44 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
                       "images" if plan.use_images else "poses", joints, parts, counts, truth_stats, truth_events,
                       dict(sorted(left_out.items(), key=lambda kv: _natural(kv[0]))),
                       None if k_matrix is None else (k_matrix, dist), latency, warnings)
+
+
+def _blurred(rows: dict[str, list[Any]], params: ExtractParams, counts: ExtractCounts) -> dict[str, list[Any]]:
+    """Motion blur: each pose's position uncertainty grows by the part's travel during the exposure
+    (its speed from the poses of the frames before and after, times ``exposure_ms``; a uniform smear
+    of length b adds b / sqrt(12)); poses smeared over more than ``max_blur_mm`` are dropped and counted."""
+    assert params.exposure_ms is not None
+    n = len(rows["part"])
+    t = np.array(rows["t_ns"], dtype=np.float64) * 1e-9
+    p = np.column_stack([np.array(rows[k], dtype=np.float64) for k in ("tx", "ty", "tz")]) if n else np.zeros((0, 3))
+    steps = np.array(rows["step"])
+    speed = np.zeros(n)
+    by_part: dict[str, list[int]] = {}
+    for i, part in enumerate(rows["part"]):
+        by_part.setdefault(part, []).append(i)
+    for idx_list in by_part.values():
+        idx = np.array(idx_list)
+        idx = idx[np.argsort(steps[idx])]
+        if len(idx) < 2:
+            continue
+        prev = np.concatenate([idx[:1], idx[:-1]])
+        nxt = np.concatenate([idx[1:], idx[-1:]])
+        dt = t[nxt] - t[prev]
+        ok = dt > 0
+        speed[idx[ok]] = np.linalg.norm(p[nxt[ok]] - p[prev[ok]], axis=1) / dt[ok]
+    blur = speed * params.exposure_ms * 1e-3
+    sigma = np.array(rows["sigma_t_m"], dtype=np.float64)
+    rows["sigma_t_m"] = list(np.where(np.isfinite(sigma), np.sqrt(sigma**2 + blur**2 / 12), sigma))
+    keep = blur <= params.max_blur_mm * 1e-3
+    if keep.all():
+        return rows
+    for part, ok in zip(rows["part"], keep):
+        if not ok:
+            counts.per_part[part] -= 1
+            counts.blurred_poses += 1
+    for part in [q for q, c in counts.per_part.items() if c == 0]:
+        del counts.per_part[part]
+    return {k: [v for v, ok in zip(col, keep) if ok] for k, col in rows.items()}
 
 
 def _length(values: Any) -> int:

@@ -282,7 +282,7 @@ def extract_result(log: Path, params: ExtractParams, ex: Extraction, damage_read
         error_vs_ground_truth=ex.error_vs_ground_truth, ground_truth_events=ex.ground_truth_events,
         bundles=bundles.doc() if bundles is not None else {},
         bundle_warnings=list(bundles.result.warnings) if bundles is not None else [],
-        camera_latency_s=round(ex.latency.latency_s, 6), camera_latency=latency_doc(ex.latency),
+        blurred_poses_dropped=counts.blurred_poses, camera_latency_s=round(ex.latency.latency_s, 6), camera_latency=latency_doc(ex.latency),
         warnings=list(ex.warnings))
     return ExtractResult(ex.observations, ex.actions, summary, ex.markers,
                          bundles.layout if bundles is not None else None)

@@ -114,3 +114,20 @@ def test_the_latency_that_explains_the_positions_is_found(latency_s: float) -> N
 def test_a_still_arm_gives_no_latency_and_says_so() -> None:
     est = estimate_latency(*_moving(0.04, still=True))
     assert est.latency_s == 0.0 and est.method == "none" and "too little motion" in est.note
+
+
+def test_blur_raises_the_uncertainty_of_a_moving_part_and_drops_a_smeared_one() -> None:
+    from pipeline.perception.extraction import ExtractCounts, ExtractParams, _blurred
+
+    # part "slow" moves 1 mm per 33 ms frame (30 mm/s), "fast" 0.1 m per frame (3 m/s)
+    n = 5
+    rows: dict[str, list] = {k: [] for k in ("step", "t_ns", "part", "tx", "ty", "tz", "sigma_t_m")}
+    for part, step_m in (("slow", 0.001), ("fast", 0.1)):
+        for i in range(n):
+            for k, v in zip(rows, (i, i * 33_333_333, part, i * step_m, 0.0, 1.0, 0.001)):
+                rows[k].append(v)
+    counts = ExtractCounts(per_part={"slow": n, "fast": n})
+    out = _blurred(rows, ExtractParams(exposure_ms=8.0), counts)
+    assert set(out["part"]) == {"slow"} and counts.blurred_poses == n and "fast" not in counts.per_part
+    blur = 0.03 * 0.008  # m: 30 mm/s across 8 ms
+    np.testing.assert_allclose(out["sigma_t_m"], np.sqrt(0.001**2 + blur**2 / 12), rtol=1e-6)
