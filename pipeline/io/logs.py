@@ -27,6 +27,9 @@ from pipeline.io import cdr
 from pipeline.io import mcap_records as R
 from pipeline.io.contracts import LogGap, LogHeader, LogMessage
 
+#: the last time (ns) a log may hold: times are signed 64-bit integers in every table (MCAP's are unsigned)
+MAX_TIME_NS = 2**63 - 1
+
 
 def stamp_from_ns(t_ns: int) -> dict[str, int]:
     """``builtin_interfaces/Time`` from integer nanoseconds."""
@@ -302,6 +305,11 @@ class LogReader:
                             continue
                         if wanted is not None and channel.topic not in wanted:
                             continue
+                        if rec.log_time > MAX_TIME_NS:
+                            self._skip_message(channel.topic, f"a message's log time {rec.log_time} ns is beyond "
+                                                              "the signed 64-bit range of the log's clock")
+                            yield LogGap({channel.topic: 1}, "a message with an impossible log time")
+                            continue
                         decode = decoders.get(channel.id)
                         if decode is None:
                             decode = self._decoder(factory, channel, schemas.get(channel.schema_id))
@@ -448,6 +456,12 @@ class BagReader:
                     self.damage.note(f"the bag cannot be read further ({type(exc).__name__})")
                     yield LogGap(None, "the bag cannot be read further")
                     break
+                if not 0 <= int(t_ns) <= MAX_TIME_NS:
+                    self.damage.messages_skipped += 1
+                    self.damage.topics[conn.topic] += 1
+                    self.damage.note(f"{conn.topic}: a message's time {int(t_ns)} ns is outside 0 .. 2^63-1")
+                    yield LogGap({conn.topic: 1}, "a message with an impossible time")
+                    continue
                 try:
                     message = reader.deserialize(raw, conn.msgtype)
                 except Exception as exc:  # rosbags' deserialisers on untrusted bytes
