@@ -28,12 +28,10 @@ ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18", "--no-report"]
 
 
 @pytest.fixture(scope="module")
-def annotated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A blocked-joint log (fault at step 100 of 200) and its run directory with annotations.mcap."""
+def annotated(sturm4_blocked_log: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A blocked-joint log (fault at step 100 of 230) and its run directory with annotations.mcap."""
     d = tmp_path_factory.mktemp("annotated")
-    log = d / "blocked.mcap"
-    record_log(log, arm="sturm4", scenario="blocked-joint", steps=200, seed=1, noise_mm=10.0, noise_deg=3.0,
-               dropout=0.1, teleport=True)
+    log = sturm4_blocked_log
     res = CliRunner().invoke(cli, ["detect", str(log), "-o", str(d / "run"), "--cache", str(d / "cache"),
                                    "--annotations", *ARGS])
     assert res.exit_code == 0, res.output
@@ -57,7 +55,7 @@ def test_annotations_follow_the_log_and_show_the_fault(annotated: tuple[Path, Pa
     # one status per step, at the step's own log time
     assert [m.log_time_ns for m in status] == step_times
     steps = [json.loads(m.message.data) for m in status]
-    assert [s["step"] for s in steps] == list(range(200))
+    assert [s["step"] for s in steps] == list(range(230))
     # the tree predicts every part once learned, near where the ground truth is while it is valid
     tf = notes[C.TOPIC_TF]
     assert len(tf) == sum(not s["learning"] for s in steps) > 50

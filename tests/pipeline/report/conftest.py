@@ -5,16 +5,14 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import record_log
-from tests.pipeline.report.runs import NOISE, detect
+from tests.pipeline.report.runs import detect
 
 
 @pytest.fixture(scope="session")
-def blocked_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A fast-mode sturm4 log with the end-effector joint blocked at step 100 and repaired at 200."""
-    log = tmp_path_factory.mktemp("blocked") / "blocked.mcap"
-    record_log(log, arm="sturm4", scenario="blocked-joint", steps=230, seed=1, **NOISE)
-    return log
+def blocked_log(sturm4_blocked_log: Path) -> Path:
+    """A fast-mode sturm4 log with the end-effector joint blocked at step 100 and repaired at 200
+    (the suite's shared one, tests/conftest.py)."""
+    return sturm4_blocked_log
 
 
 @pytest.fixture(scope="session")

@@ -14,6 +14,7 @@ import yaml
 from click.testing import CliRunner
 
 from pipeline.cli.main import cli, main
+from tests.conftest import SharedLog
 from tests.helpers import record_log
 from tests.pipeline.report.runs import ARGS, NOISE, detect
 
@@ -82,9 +83,8 @@ def test_benchmark_file_breaking_the_contract(blocked_run: Path, tmp_path: Path)
 
 
 @pytest.mark.slow
-def test_babble_run_says_nothing_was_wrong(tmp_path: Path) -> None:
-    log = tmp_path / "babble.mcap"
-    record_log(log, arm="sturm4", steps=160, seed=2, **NOISE)
+def test_babble_run_says_nothing_was_wrong(shared_log: SharedLog, tmp_path: Path) -> None:
+    log = shared_log(arm="sturm4", steps=160, seed=2, **NOISE)
     run = detect(log, tmp_path / "run")
     html = (run / "report.html").read_text()
     top = html[:html.index('<section id="log">')]

@@ -9,17 +9,15 @@ from click.testing import CliRunner
 
 from pipeline.cli.main import cli
 from pipeline.io.contracts import TIMELINE
+from tests.conftest import FAST_NOISE, SharedLog
 from tests.helpers import record_log
 
 ARGS = ["--theta-t", "0.075", "--theta-r-deg", "18"]
 
 
 @pytest.fixture(scope="module")
-def blocked_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("detect") / "blocked.mcap"
-    record_log(path, arm="sturm4", scenario="blocked-joint", steps=230, seed=1, noise_mm=10.0, noise_deg=3.0,
-               dropout=0.1, teleport=True)
-    return path
+def blocked_log(sturm4_blocked_log: Path) -> Path:
+    return sturm4_blocked_log
 
 
 @pytest.mark.slow
@@ -47,9 +45,8 @@ def test_detect_cli_writes_events_timeline_and_matches_ground_truth(blocked_log:
 
 
 @pytest.mark.slow
-def test_fault_free_log_exits_zero_even_with_fail_on_detection(tmp_path: Path) -> None:
-    log = tmp_path / "babble.mcap"
-    record_log(log, arm="sturm4", steps=160, seed=2, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+def test_fault_free_log_exits_zero_even_with_fail_on_detection(shared_log: SharedLog, tmp_path: Path) -> None:
+    log = shared_log(arm="sturm4", steps=160, seed=2, **FAST_NOISE)
     res = CliRunner().invoke(cli, ["detect", str(log), "-o", str(tmp_path / "r"), "--cache", str(tmp_path / "c"),
                                    "--fail-on-detection", *ARGS])
     assert res.exit_code == 0, res.output
@@ -74,15 +71,14 @@ def test_trim_must_be_a_fraction() -> None:
 
 
 @pytest.mark.slow
-def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: Path) -> None:
+def test_state_carries_the_models_to_the_next_log(blocked_log: Path, shared_log: SharedLog, tmp_path: Path) -> None:
     runner = CliRunner()
     state = tmp_path / "robot"
     first = runner.invoke(cli, ["detect", str(blocked_log), "-o", str(tmp_path / "a"), "--cache", str(tmp_path / "c"),
                                 "--state", str(state), "--json", *ARGS])
     assert first.exit_code == 0, first.output
     assert json.loads(first.stdout)["start"] == "scratch" and (state / "monitor.json").is_file()
-    second_log = tmp_path / "next.mcap"
-    record_log(second_log, arm="sturm4", steps=40, seed=9, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+    second_log = shared_log(arm="sturm4", steps=40, seed=9, name="next.mcap", **FAST_NOISE)
     second = runner.invoke(cli, ["detect", str(second_log), "-o", str(tmp_path / "b"), "--cache", str(tmp_path / "c"),
                                  "--state", str(state), "--json", *ARGS])
     assert second.exit_code == 0, second.output
@@ -92,9 +88,8 @@ def test_state_carries_the_models_to_the_next_log(blocked_log: Path, tmp_path: P
 
 
 @pytest.mark.slow
-def test_several_logs_in_parallel(blocked_log: Path, tmp_path: Path) -> None:
-    other = tmp_path / "babble.mcap"
-    record_log(other, arm="sturm4", steps=130, seed=3, noise_mm=10.0, noise_deg=3.0, dropout=0.1, teleport=True)
+def test_several_logs_in_parallel(blocked_log: Path, shared_log: SharedLog, tmp_path: Path) -> None:
+    other = shared_log(arm="sturm4", steps=130, seed=3, **FAST_NOISE)
     res = CliRunner().invoke(cli, ["detect", str(blocked_log), str(other), "-o", str(tmp_path / "r"), "--cache",
                                    str(tmp_path / "c"), "--jobs", "2", "--json", *ARGS])
     assert res.exit_code == 0, res.output
