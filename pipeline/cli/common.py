@@ -29,12 +29,23 @@ _ENVIRONMENT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, err
                        errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG, errno.ELOOP, errno.EMFILE, errno.ENFILE}
 
 
+#: an error line is cut here (a value quoted from a file is already bounded; this bounds the rest)
+MAX_ERROR_CHARS = 2000
+
+
+def one_line(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """`text` as one line: line breaks and other control characters (a topic name from a log may hold
+    them) written as escapes, cut to `limit` characters."""
+    out = "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in text[:limit + 1])
+    return out if len(out) <= limit else out[:limit] + "..."
+
+
 def run(group: click.Group, prog_name: str) -> None:
     """Run a click group; the project's own errors become one line on stderr and exit code 1."""
     try:
         group.main(prog_name=prog_name, standalone_mode=False)
     except BodySchemaError as exc:
-        click.echo(f"{prog_name}: error: {exc}", err=True)
+        click.echo(f"{prog_name}: error: {one_line(str(exc))}", err=True)
         sys.exit(1)
     except click.exceptions.Abort:
         click.echo(f"{prog_name}: aborted", err=True)
@@ -50,7 +61,7 @@ def run(group: click.Group, prog_name: str) -> None:
         if exc.errno not in _ENVIRONMENT_ERRNOS:
             raise  # anything else is our bug: keep its traceback
         where = f"{exc.filename}: " if exc.filename else ""
-        click.echo(f"{prog_name}: error: {where}{exc.strerror or exc}", err=True)
+        click.echo(f"{prog_name}: error: {one_line(f'{where}{exc.strerror or exc}')}", err=True)
         sys.exit(1)
     except KeyboardInterrupt:
         click.echo(f"{prog_name}: interrupted", err=True)

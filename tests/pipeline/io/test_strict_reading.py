@@ -88,3 +88,20 @@ def test_a_time_beyond_int64_is_damage_not_a_traceback(small_log: Path, tmp_path
     for argv in (["extract", str(bad), "-o", str(tmp_path / "y"), "--strict"], ["inspect", str(bad), "--strict"]):
         r = run_main(argv)
         assert r.exit_code == 1 and "beyond the signed 64-bit range" in r.output, r.output
+
+
+def test_a_newline_in_a_topic_name_keeps_the_error_on_one_line(small_log: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "topic.mcap"
+    reader = L.LogReader(small_log)
+    header = reader.header()
+    with L.LogWriter(bad) as w:
+        for name, data in header.metadata.items():
+            w.add_metadata(name, data)
+        for name, blob in header.attachments.items():
+            w.add_attachment(name, blob)
+        for m in reader.messages():
+            topic = "/arm/joint\ncommand" if m.topic == C.TOPIC_COMMAND else m.topic
+            w.write(topic, m.typename, as_dict(m.message), m.log_time_ns)
+    r = run_main(["extract", str(bad), "-o", str(tmp_path / "x")])
+    assert r.exit_code == 1 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "/arm/joint\\ncommand" in r.output, r.output
