@@ -401,11 +401,15 @@ class BagReader:
         self.path = Path(path)
         self.truncated = False
         self.damage = LogDamage()
+        self._storage_problems = check_bag_files(self.path)
 
     @contextmanager
     def _open(self) -> Iterator[Any]:
         from rosbags.highlevel import AnyReader
 
+        for problem in self._storage_problems:  # the pass's damage starts with what the storage check found
+            self.damage.records_skipped += 1
+            self.damage.note(problem)
         try:
             reader = AnyReader([self.path])
             reader.open()
@@ -444,6 +448,8 @@ class BagReader:
         self.damage = LogDamage()
         self.truncated = False
         with self._open() as reader:
+            if self.damage.records_skipped:
+                yield LogGap(None, "the bag's storage is damaged")
             conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
             it = iter(reader.messages(connections=conns))
             while True:
@@ -476,6 +482,64 @@ class BagReader:
         for m in self.stream(topics):
             if isinstance(m, LogMessage):
                 yield m
+
+
+#: how long a rosbag2 SQLite file may stay locked before reading it is given up (s)
+SQLITE_TIMEOUT_S = 5.0
+
+
+def check_bag_files(path: Path) -> list[str]:
+    """A ROS 2 bag directory's storage files checked before rosbags opens them: ``metadata.yaml`` read
+    with limits, every file it names (and every ``.db3``/``.mcap`` beside it) a regular file (a FIFO
+    would never end: a one-line `LogFormatError`), each SQLite file opened read-only with a timeout
+    and its integrity checked. Returns the problems that are damage rather than refusal (a failed
+    integrity check), one line each. A ROS 1 ``.bag`` has nothing to check here."""
+    from pipeline.errors import InputFileError
+    from pipeline.io.files import read_yaml, regular_file
+
+    path = Path(path)
+    if not path.is_dir():
+        return []
+    try:
+        meta = read_yaml(path / "metadata.yaml", what="rosbag2 metadata.yaml", limit=4 << 20)
+    except InputFileError as exc:
+        raise LogFormatError(str(exc)) from None
+    info = meta.get("rosbag2_bagfile_information") if isinstance(meta, dict) else None
+    named = info.get("relative_file_paths") if isinstance(info, dict) else None
+    names = [n for n in named if isinstance(n, str)] if isinstance(named, list) else []
+    files = {path / n for n in names if "/" not in n and n not in ("", ".", "..")}
+    files |= {p for p in path.iterdir() if p.suffix in (".db3", ".mcap")}
+    problems = []
+    for f in sorted(files):
+        if not os.path.lexists(f):
+            continue  # rosbags says which file is missing
+        try:
+            regular_file(f, "bag storage file")
+        except InputFileError as exc:
+            raise LogFormatError(str(exc)) from None
+        if f.suffix == ".db3":
+            problem = _sqlite_problem(f)
+            if problem:
+                problems.append(f"{f.name}: {problem}")
+    return problems
+
+
+def _sqlite_problem(path: Path) -> str | None:
+    """Why a rosbag2 SQLite file is damaged (its integrity check's first complaint), None if sound."""
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=SQLITE_TIMEOUT_S)
+    except sqlite3.Error as exc:
+        raise LogFormatError(f"{path}: cannot open as SQLite ({str(exc)[:80]})") from None
+    try:
+        rows = con.execute("PRAGMA quick_check(3)").fetchall()
+    except sqlite3.DatabaseError as exc:
+        return f"SQLite: {str(exc)[:100]}"
+    finally:
+        con.close()
+    first = str(rows[0][0]) if rows else "no answer"
+    return None if first == "ok" else f"SQLite integrity check: {first[:100]}"
 
 
 def open_log(path: str | os.PathLike[str]) -> LogReader | BagReader:
