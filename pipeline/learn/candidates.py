@@ -229,8 +229,8 @@ def _weights(ds: Dataset, pairs: np.ndarray, rows: np.ndarray) -> np.ndarray | N
 def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], pairs: np.ndarray,
                train: np.ndarray, test: np.ndarray, grid: gp.GPGrid | None,
                sigma: tuple[float, float] | None, *, correct: bool = False,
-               long_chains: dict[tuple[str, ...], np.ndarray] | None = None
-               ) -> tuple[_Split, tuple[np.ndarray, np.ndarray]]:
+               long_chains: dict[tuple[str, ...], np.ndarray] | None = None,
+               joint_kinds: dict[str, str] | None = None) -> tuple[_Split, tuple[np.ndarray, np.ndarray]]:
     """Fit every kind on `train` rows and measure it on `test` rows (the corrections of every subset
     with actions only with `correct`). `sigma`: per-axis relative-pose noise (m, rad) for the joint
     fits (None: estimate it first)."""
@@ -240,6 +240,7 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
     y_train = vector_from_transform(z_train)
     col = {j: k for k, j in enumerate(ds.joints)}
     split = _Split({}, {}, {}, {}, {})
+    long_chains = long_chains or {}
     if params.kinds in ("auto", "gp"):
         for subset in subsets:
             cols = [col[j] for j in subset]
@@ -252,7 +253,6 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
         if sigma is None:
             sigma = _noise_from(split.gp_errors, subsets, pairs, len(ds.parts), params.robust)
         weights = _weights(ds, pairs, train) if params.robust else None
-        long_chains = long_chains or {}
         chains = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS and s not in long_chains]
         result = kin.fit_subsets(ds.actions[train], z_train, subsets=[tuple(col[j] for j in s) for s in chains],
                                  sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
@@ -274,7 +274,7 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
                     split.cor_errors[subset] = sample_errors(pred, z_test, m_test, tonly)
         for subset, owners in long_chains.items():
             cols = sorted(col[j] for j in subset)
-            kinds = [split.joint_kinds.get(ds.joints[c], "revolute") for c in cols]
+            kinds = [{**(joint_kinds or {}), **split.joint_kinds}.get(ds.joints[c], "revolute") for c in cols]
             kfit = chain.fit_chain_of(ds.actions[train][:, cols], z_train, owners=owners, kinds=kinds,
                                       sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
                                       loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR,
@@ -355,52 +355,72 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     out.pairs = [(ds.parts[a], ds.parts[b]) for a, b in pairs]
     out.position_only = tuple(ds.position_only_parts)
     subsets = [s for c in range(min(params.max_complexity, len(excited)) + 1) for s in itertools.combinations(excited, c)]
-    base_subsets = set(subsets)
     if params.kinds == "kinematic":
         subsets = [s for s in subsets if len(s) <= kin.MAX_CHAIN_JOINTS]
-    long_chains = _long_chains(ds, pairs, counted, excited, params) if params.kinds != "gp" else {}
-    subsets += [s for s in long_chains if s not in subsets]
-    chain_owner = {s: set(int(i) for i in owners) for s, owners in long_chains.items()}
+    base_subsets = set(subsets)
+    fold_of = np.arange(n) % params.folds if params.folds else None
 
-    if params.folds:
-        fold_of = np.arange(n) % params.folds
-        held: list[_Split] = []
-        for f in range(params.folds):
-            split, _ = _fit_split(ds, params, subsets, pairs, np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f),
-                                  grid, None, correct=True, long_chains=long_chains)
-            held.append(split)
-        gp_err = {s: _combine([h.gp_errors[s] for h in held]) for s in held[0].gp_errors}
-        kin_err = {s: _combine([h.kin_errors[s] for h in held]) for s in held[0].kin_errors}
-        cor_err = {s: _combine([h.cor_errors[s] for h in held]) for s in held[0].cor_errors}
-        sigma = _noise_from(gp_err or kin_err, subsets, pairs, len(ds.parts), params.robust)
-        final, (m_fit, _) = _fit_split(ds, params, subsets, pairs, all_rows, np.zeros(0, dtype=np.intp), grid, sigma,
-                                       correct=True, long_chains=long_chains)
-        fit_rows = all_rows
-        out.corrected = dict(final.corrected)
-    else:
-        final, (m_fit, _) = _fit_split(ds, params, subsets, pairs, train_rows, test_rows, grid, None,
-                                       long_chains=long_chains)
-        gp_err, kin_err, cor_err = final.gp_errors, final.kin_errors, {}
-        fit_rows = train_rows
+    def run(subsets_: list[tuple[str, ...]], chains: dict[tuple[str, ...], np.ndarray], kinds: dict[str, str],
+            sigma: tuple[float, float] | None, correct: bool) -> tuple[_Split, np.ndarray, dict, dict, dict]:
+        """Fit `subsets_` on the splits: the final split, its training mask and the held-out errors."""
+        if fold_of is not None:
+            held = [_fit_split(ds, params, subsets_, pairs, np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f),
+                               grid, sigma, correct=correct, long_chains=chains, joint_kinds=kinds)[0]
+                    for f in range(params.folds)]
+            gp_e = {s: _combine([h.gp_errors[s] for h in held]) for s in held[0].gp_errors}
+            kin_e = {s: _combine([h.kin_errors[s] for h in held]) for s in held[0].kin_errors}
+            cor_e = {s: _combine([h.cor_errors[s] for h in held]) for s in held[0].cor_errors}
+            sig = sigma or _noise_from(gp_e or kin_e, subsets_, pairs, len(ds.parts), params.robust)
+            fin, (m_f, _) = _fit_split(ds, params, subsets_, pairs, all_rows, np.zeros(0, dtype=np.intp), grid, sig,
+                                       correct=correct, long_chains=chains, joint_kinds=kinds)
+            return fin, m_f, gp_e, kin_e, cor_e
+        fin, (m_f, _) = _fit_split(ds, params, subsets_, pairs, train_rows, test_rows, grid, sigma, long_chains=chains,
+                                   joint_kinds=kinds)
+        return fin, m_f, fin.gp_errors, fin.kin_errors, {}
+
+    final, m_fit, gp_err, kin_err, cor_err = run(subsets, {}, {}, None, True)
+    fit_rows = all_rows if params.folds else train_rows
+    out.corrected = dict(final.corrected) if params.folds else {}
     out.fits = {s: (fit, out.pairs) for s, fit in final.gp.items()}
     out.kinematic = dict(final.kinematic)
     out.joint_kinds = dict(final.joint_kinds)
 
+    def summarise_all(subsets_: Sequence[tuple[str, ...]]) -> dict[tuple[str, ...], dict[CandidateKind, Errors]]:
+        result: dict[tuple[str, ...], dict[CandidateKind, Errors]] = {}
+        for subset in subsets_:
+            per: dict[CandidateKind, Errors] = {}
+            if subset in gp_err:
+                per[CandidateKind.GP] = summarise(*gp_err[subset], robust=params.robust)
+            if subset in kin_err:
+                per[CandidateKind.KINEMATIC] = _unusable_is_nan(summarise(*kin_err[subset], robust=params.robust),
+                                                                out.kinematic[subset])
+            if subset in cor_err:
+                per[CandidateKind.CORRECTED] = _unusable_is_nan(summarise(*cor_err[subset], robust=params.robust),
+                                                                out.kinematic[subset])
+            result[subset] = per
+        return result
+
     # per candidate: the errors of each kind, then the choice
     z_fit = None
-    stats: dict[tuple[str, ...], dict[CandidateKind, Errors]] = {}
-    for subset in subsets:
-        per: dict[CandidateKind, Errors] = {}
-        if subset in gp_err:
-            per[CandidateKind.GP] = summarise(*gp_err[subset], robust=params.robust)
-        if subset in kin_err:
-            k_err = summarise(*kin_err[subset], robust=params.robust)
-            fit = out.kinematic[subset]
-            per[CandidateKind.KINEMATIC] = _unusable_is_nan(k_err, fit)
-        if subset in cor_err:
-            per[CandidateKind.CORRECTED] = _unusable_is_nan(summarise(*cor_err[subset], robust=params.robust),
-                                                            out.kinematic[subset])
-        stats[subset] = per
+    stats = summarise_all(subsets)
+    # serial chains for the parts that no candidate explains (`_long_chains`), fitted on the same splits
+    long_chains: dict[tuple[str, ...], np.ndarray] = {}
+    if params.kinds != "gp" and params.max_chain:
+        weak = _weakly_explained(ds, pairs, fit_rows, stats) | set(
+            needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity))
+        long_chains = _long_chains(ds, pairs, fit_rows, excited, params, weak)
+        long_chains = {s: o for s, o in long_chains.items() if s not in base_subsets}
+    chain_owner = {s: set(int(i) for i in owners) for s, owners in long_chains.items()}
+    if long_chains:
+        chain_subsets = list(long_chains)
+        sigma = _noise_from(gp_err or kin_err, subsets, pairs, len(ds.parts), params.robust)
+        more, _, more_gp, more_kin, _ = run(chain_subsets, long_chains, out.joint_kinds, sigma, False)
+        gp_err.update(more_gp)
+        kin_err.update(more_kin)
+        out.kinematic.update(more.kinematic)
+        out.fits.update({s: (fit, out.pairs) for s, fit in more.gp.items()})
+        subsets += chain_subsets
+        stats.update(summarise_all(chain_subsets))
     out.needs_more_actions = needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity)
     for subset in long_chains:  # a part a chain explains needs no more actions
         for k in chain_owner[subset]:
@@ -410,7 +430,9 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
                     out.needs_more_actions.pop(part, None)
     theta_t, theta_r = params.theta_t, params.theta_r
     auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, ds.seen.sum(axis=1), params.robust,
-                                                                  weak=set(out.needs_more_actions),
+                                                                  weak=set(out.needs_more_actions) | (
+                                                                      _weakly_explained(ds, pairs, fit_rows, stats)
+                                                                      if params.max_chain else set()),
                                                                   refuse=params.theta_auto)
     auto_r = theta_r if auto_r_or_none is None else auto_r_or_none  # no orientation observed: nothing to judge
     if params.theta_auto:
@@ -479,11 +501,50 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     return out
 
 
-def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str], params: FitParams
-                 ) -> dict[tuple[str, ...], np.ndarray]:
-    """Serial-chain candidates for the parts that no candidate of at most ``max_complexity`` actions
-    can explain (`needs_more_actions`: every pair holding them is moved by more, by the motion test
-    on the data alone); subset -> the pairs it is a candidate of.
+#: a part whose best candidate's held-out error exceeds this fraction of the RMS spread of its
+#: positions (in every pair holding it) is explained by none of them: it gets a serial chain
+WEAK_FRACTION = 0.25
+
+
+def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
+                      stats: dict[tuple[str, ...], dict[CandidateKind, Errors]]) -> set[str]:
+    """Parts that no candidate explains: in every pair holding them, the best held-out translation
+    error is above `WEAK_FRACTION` of the RMS spread of the pair's translations on `rows` (a model of
+    the right actions predicts far inside the motion it explains; the first-order motion test,
+    `needs_more_actions`, can miss this: on 120 Panda flange poses it finds two of the seven joints)."""
+    if not len(pairs):
+        return set()
+    z, mask = pair_transforms(ds, pairs, rows)
+    t = np.where(mask[..., None], z[..., :3, 3], np.nan)
+    spread = np.sqrt(np.nanmean(np.sum((t - np.nanmean(t, axis=1, keepdims=True)) ** 2, axis=-1), axis=1))
+    best = np.full(len(pairs), np.inf)
+    for per in stats.values():
+        for e in per.values():
+            best = np.fmin(best, np.where(np.isfinite(e.translation), e.translation, np.inf))
+    weak_pair = np.isfinite(spread) & (best > WEAK_FRACTION * spread)
+    if weak_pair.any():  # a pair that no action moves (a part fixed to the camera) has only noise to spread
+        col = {j: k for k, j in enumerate(ds.joints)}
+        span = np.ptp(ds.actions[rows], axis=0) if len(rows) else np.zeros(len(ds.joints))
+        cols = [col[j] for j, sp in zip(ds.joints, span) if sp > 0]
+        idx = np.flatnonzero(weak_pair)
+        moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z[idx], mask=mask[idx],
+                                            translation_only=translation_only_pairs(ds, pairs)[idx])
+        weak_pair[idx] = decided & moves.any(axis=0)
+    explained: set[int] = set()
+    holding: set[int] = set()
+    for k, (a, b) in enumerate(pairs):
+        for part in (int(a), int(b)):
+            holding.add(part)
+            if not weak_pair[k] and np.isfinite(best[k]):
+                explained.add(part)
+    return {ds.parts[p] for p in holding - explained if p != 0}
+
+
+def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str], params: FitParams,
+                 parts: set[str]) -> dict[tuple[str, ...], np.ndarray]:
+    """Serial-chain candidates for `parts`, the parts that no candidate of at most
+    ``max_complexity`` actions explains (`needs_more_actions`, `_weakly_explained`); subset -> the
+    pairs it is a candidate of.
 
     The chain of such a pair holds every excited action, up to `FitParams.max_chain` of them (the
     first-order motion test misses joints deep in a chain of wide motions: on 150 Panda flange poses
@@ -492,22 +553,21 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
     (`pipeline.learn.kinematic_chain.grow_chain`). One subset per pair and none for the parts that
     smaller candidates explain, so many candidate joints cost one chain per such pair, not a
     combinatorial search."""
-    if not params.max_chain or params.max_complexity >= len(excited) or not len(pairs):
-        return {}
-    needy = set(needs_more_actions(ds, pairs, rows, excited, params.max_complexity))
-    if not needy:
+    if not parts or params.max_complexity >= len(excited) or not len(pairs):
         return {}
     col = {j: k for k, j in enumerate(ds.joints)}
     cols = [col[j] for j in excited]
     z, mask = pair_transforms(ds, pairs, rows)
     tonly = translation_only_pairs(ds, pairs)
-    holding = [k for k, (a, b) in enumerate(pairs) if ds.parts[a] in needy or ds.parts[b] in needy]
+    holding = [k for k, (a, b) in enumerate(pairs) if ds.parts[a] in parts or ds.parts[b] in parts]
+    if not holding:
+        return {}
     moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z[holding], mask=mask[holding],
                                         translation_only=tonly[holding])
     out: dict[tuple[str, ...], list[int]] = {}
     for h, k in enumerate(holding):
         found = [i for i, moved in enumerate(moves[:, h]) if moved]
-        if not decided[h] or len(found) <= params.max_complexity:
+        if not decided[h] or not found:
             continue
         if len(excited) <= params.max_chain:
             movers = tuple(excited)
@@ -515,7 +575,7 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
             grown = chain.grow_chain(ds.actions[rows][:, cols], z[k], start=found, mask=mask[k],
                                      translation_only=bool(tonly[k]), max_joints=params.max_chain)
             movers = tuple(excited[i] for i in grown)
-        if len(movers) <= params.max_chain:
+        if params.max_complexity < len(movers) <= params.max_chain:
             out.setdefault(movers, []).append(k)
     return {s: np.array(v, dtype=np.intp) for s, v in out.items()}
 

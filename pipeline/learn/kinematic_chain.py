@@ -118,36 +118,44 @@ def forward(chain: _Chain, revolute: np.ndarray, theta: np.ndarray) -> tuple[np.
     return prefix @ chain.home, frames, motions
 
 
-def _adjoint(t: np.ndarray, twist: np.ndarray) -> np.ndarray:
-    """``Ad_T`` of twists ``(n, 6, c)`` (``(v, w)`` order) by transforms ``(n, 4, 4)``."""
-    r, p = t[:, :3, :3], t[:, :3, 3]
-    w = r @ twist[:, 3:]
-    v = r @ twist[:, :3] + kin._cross(p[:, None, :], np.swapaxes(w, 1, 2)).swapaxes(1, 2)
-    return np.concatenate([v, w], axis=1)
+def _adjoint_matrix(t: np.ndarray) -> np.ndarray:
+    """``Ad_T`` ``(..., 6, 6)`` of transforms ``(..., 4, 4)`` for twists in ``(v, w)`` order:
+    ``[[R, [p]x R], [0, R]]``."""
+    r = t[..., :3, :3]
+    out = np.zeros((*t.shape[:-2], 6, 6))
+    out[..., :3, :3] = r
+    out[..., 3:, 3:] = r
+    out[..., :3, 3:] = kin._skew(t[..., :3, 3]) @ r
+    return out
 
 
 _UNIT = np.eye(6)
+#: the joint frame's perturbation slots rho_x, rho_y, phi_x, phi_y as twists (columns)
+_LOCAL = _UNIT[:, [0, 1, 3, 4]]
 
 
 def _jacobian(chain: _Chain, revolute: np.ndarray, theta: np.ndarray, pose: np.ndarray, frames: np.ndarray,
               motions: np.ndarray) -> np.ndarray:
     """``(n, 6, 6 + 5k)`` derivative of the residual ``(t_pred - t_obs, log(R_pred R_obs^T))`` with
     respect to the tangent slots: each slot's first-order spatial twist ``eta = (v, w)`` moves the
-    predicted pose as ``t <- t + v + w x t``, ``R <- exp(w) R``."""
+    predicted pose as ``t <- t + v + w x t``, ``R <- exp(w) R`` (the rotation residual's derivative
+    is that of its first order, exact at zero residual). A joint frame perturbation ``F <- F
+    exp(delta)`` turns ``T_i`` into ``exp(Ad_F (delta - Ad_J delta)) T_i``, carried to the pose by
+    the joints before it (``Ad_P``)."""
     n, k = theta.shape
     twists = np.zeros((n, 6, kin.HOME_SLOTS + kin.JOINT_SLOTS * k))
-    twists[:, :, :6] = _adjoint(pose, np.broadcast_to(_UNIT, (n, 6, 6)))
-    local = _UNIT[:, [0, 1, 3, 4]]  # rho_x, rho_y, phi_x, phi_y
-    for i in range(k):
-        j = motions[:, i]
-        moved = np.broadcast_to(local, (n, 6, 4)) - _adjoint(j, np.broadcast_to(local, (n, 6, 4)))
-        axis = np.zeros((n, 6, 1))
-        axis[:, 5 if revolute[i] else 2, 0] = theta[:, i]
-        base = kin.HOME_SLOTS + kin.JOINT_SLOTS * i
-        twists[:, :, base:base + 5] = _adjoint(frames[:, i], np.concatenate([moved, axis], axis=2))
+    twists[:, :, :6] = _adjoint_matrix(pose)
+    if k:
+        ad_g = _adjoint_matrix(frames)  # (n, k, 6, 6)
+        local = np.zeros((n, k, 6, 5))
+        local[..., :4] = _LOCAL - _adjoint_matrix(motions) @ _LOCAL
+        local[..., 5, 4] = np.where(revolute, theta, 0.0)  # the scale: about z (revolute) or along it
+        local[..., 2, 4] = np.where(revolute, 0.0, theta)
+        joint = ad_g @ local  # (n, k, 6, 5)
+        twists[:, :, kin.HOME_SLOTS:] = np.swapaxes(joint, 1, 2).reshape(n, 6, kin.JOINT_SLOTS * k)
     t = pose[:, :3, 3]
     jac = np.empty_like(twists)
-    jac[:, :3] = twists[:, :3] + kin._cross(np.swapaxes(twists[:, 3:], 1, 2), t[:, None, :]).swapaxes(1, 2)
+    jac[:, :3] = twists[:, :3] - kin._skew(t) @ twists[:, 3:]  # v + w x t = v - [t]x w
     jac[:, 3:] = twists[:, 3:]
     return jac
 
@@ -213,9 +221,10 @@ def _solve(p: _Problem, start: _Chain, *, max_iterations: int, tolerance: float,
         it += 1
         jac = _jacobian(chain, p.revolute, p.theta, pose, frames, motions)[:, :, act] * scale_w[None, :, None]
         w = p.weight * irls
-        jw = jac * w[:, None, None]
-        a = np.einsum("nip,niq->pq", jw, jac)
-        g = np.einsum("nip,ni->p", jw, r)
+        flat = jac.reshape(-1, act.size)
+        jw = (jac * w[:, None, None]).reshape(-1, act.size)
+        a = jw.T @ flat
+        g = jw.T @ r.reshape(-1)
         hessian = np.zeros((p.active.size, p.active.size))
         hessian[np.ix_(act, act)] = a
         diag = np.maximum(np.diag(a), 1e-12 * max(float(np.max(np.diag(a))), 1e-300))

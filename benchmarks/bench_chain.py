@@ -1,0 +1,194 @@
+"""Long serial chains learned from scratch (no URDF), through the command line.
+
+One observed part behind seven joints: pybullet_data's ``franka_panda/panda.urdf`` (the true robot,
+PyBullet's own forward kinematics), a board on the flange (``panda_link8``), 150 random
+configurations inside 80 % of each joint's range with the board facing a camera 1.6 m away, 1 mm /
+0.1 deg noise per axis (seed 0). Each of 5 folds (pose index mod 5) runs the plain command line on
+the other 120 poses, nothing tuned::
+
+    pipeline import-measurements train.yaml -o ex --part board --joint-names panda_joint1,...
+    pipeline fit ex -o fit --theta auto
+    pipeline select fit
+
+and the selected schema predicts the held-out poses (`BodySchema.predict`); the figure is the
+median distance from the held-out observations (its floor: 1.54 mm, the median distance of an
+observation with 1 mm per-axis noise from the truth; target 1.5x that, 2.3 mm). The same with the
+board's positions only (a motion-capture CSV: ``import-measurements train.csv``). Structure: the
+selected edge from the camera to the board holds the seven arm joints, in chain order.
+
+Beside: the figures of the previous release on the same data (the issue that asked for this:
+594 mm, a rigid model selected because --theta auto took the noise from a weak model), and the
+library's cost of one 7-joint chain from 150 poses (`pipeline.learn.kinematic_chain.fit_chain`).
+
+    python benchmarks/bench_chain.py [--poses 150] [--folds 5] [--json docs/results/chain.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_calibrate import ARM_JOINTS, FLANGE_FROM_BOARD, PandaTruth, measurements_yaml, noisy  # noqa: E402
+
+from pipeline.io.benchmarks import write_benchmark  # noqa: E402
+from pipeline.io.schemas import load_schema  # noqa: E402
+from pipeline.transforms import invert, matrix_from_pose  # noqa: E402
+
+BIN = Path(sys.executable).parent
+CHI3_MEDIAN = 1.5382
+#: the previous release on this data set (plain CLI, 5-fold held-out median), and the target
+PREVIOUS_MM = 594.0
+TARGET_FACTOR = 1.5
+#: the camera 1.6 m in front of the robot's base, at 0.7 m height, looking at it
+CAM_FROM_ROOT = invert(matrix_from_pose([1.6, 0.0, 0.7], [0.0, 0.0, 0.0, 1.0]) @ np.array(
+    [[0, 0, -1, 0], [1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]]))
+
+
+def pipeline(*args: str) -> tuple[dict, str]:
+    res = subprocess.run([str(BIN / "pipeline"), *args, "--json"], capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"pipeline {' '.join(args)} failed: {res.stderr.strip()}")
+    return json.loads(res.stdout), res.stderr
+
+
+def panda_set(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` configurations ``(n, 7)``, the true cam_from_board ``(n, 4, 4)`` and the noisy observations."""
+    import pybullet_data
+
+    from pipeline.io.urdf import read_urdf
+
+    rng = np.random.default_rng(seed)
+    urdf = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
+    robot, _ = read_urdf(urdf)
+    lo, hi = np.array([robot.joint(j).limits for j in ARM_JOINTS]).T
+    truth = PandaTruth(urdf)
+    qs, poses = [], []
+    while len(qs) < n:
+        q = rng.uniform(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo))
+        pose = CAM_FROM_ROOT @ truth.root_from_flange(q) @ FLANGE_FROM_BOARD
+        t = pose[:3, 3]
+        if t[2] > 0.4 and -pose[:3, 2] @ t / np.linalg.norm(t) > math.cos(math.radians(70)):
+            qs.append(q)
+            poses.append(pose)
+    truth.close()
+    exact = np.array(poses)
+    return np.array(qs), exact, noisy(exact, 1e-3, math.radians(0.1), rng)
+
+
+def positions_csv(q: np.ndarray, poses: np.ndarray) -> str:
+    lines = [",".join([*ARM_JOINTS, "board_x", "board_y", "board_z"])]
+    lines += [",".join(f"{v:.9g}" for v in (*qk, *pk[:3, 3])) for qk, pk in zip(q, poses)]
+    return "\n".join(lines) + "\n"
+
+
+def run_fold(work: Path, q: np.ndarray, obs: np.ndarray, test: np.ndarray, *, positions: bool) -> dict:
+    """The plain command line on the training poses; held-out distances of the selected schema."""
+    train = ~test
+    work.mkdir(parents=True)
+    if positions:
+        src = work / "train.csv"
+        src.write_text(positions_csv(q[train], obs[train]))
+        args = ["import-measurements", str(src), "-o", str(work / "ex")]
+    else:
+        src = work / "train.yaml"
+        src.write_text(measurements_yaml(q[train], obs[train]))
+        args = ["import-measurements", str(src), "-o", str(work / "ex"), "--part", "board", "--joint-names",
+                ",".join(ARM_JOINTS)]
+    pipeline(*args)
+    t0 = time.perf_counter()
+    fit, _ = pipeline("fit", str(work / "ex"), "-o", str(work / "fit"), "--theta", "auto")
+    selected, _ = pipeline("select", str(work / "fit"))
+    seconds = time.perf_counter() - t0
+    schema = load_schema(work / "fit")
+    pred = schema.predict(q[test], ["board"])["board"]
+    dist = np.linalg.norm(pred[:, :3, 3] - obs[test][:, :3, 3], axis=1)
+    edge = next(e for e in selected["edges"] if e["child"] == "board")
+    chain = [j["action"] for j in edge["model"].get("joints", [])] if edge["model"]["kind"] != "gp" else []
+    return {"distances": dist.tolist(), "seconds": seconds, "actions": edge["actions"], "chain": chain,
+            "kind": edge["model"]["kind"], "theta_t_m": fit["theta_t_m"]}
+
+
+def bench_cli(q: np.ndarray, obs: np.ndarray, folds: int, work: Path, *, positions: bool) -> dict:
+    runs = []
+    for f in range(folds):
+        test = np.arange(len(q)) % folds == f
+        runs.append(run_fold(work / f"{'pos' if positions else 'pose'}_{f}", q, obs, test, positions=positions))
+    dist = np.concatenate([r["distances"] for r in runs])
+    exact = sum(r["actions"] == list(ARM_JOINTS) and r["chain"] == list(ARM_JOINTS) for r in runs)
+    return {"median_mm": float(np.median(dist) * 1e3), "p95_mm": float(np.percentile(dist, 95) * 1e3),
+            "structure_exact": int(exact), "folds": folds, "seconds_per_fold": float(np.mean([r["seconds"] for r in runs])),
+            "theta_t_mm": float(np.median([r["theta_t_m"] for r in runs]) * 1e3),
+            "kinds": sorted({r["kind"] for r in runs})}
+
+
+def bench_one_chain(q: np.ndarray, obs: np.ndarray, repeat: int = 3) -> dict:
+    """`fit_chain` of the seven joints on all poses: best wall-clock time of `repeat`."""
+    from pipeline.learn import kinematic_chain as chain
+
+    best = math.inf
+    fit = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fit = chain.fit_chain(q, obs[None], kinds=["revolute"] * 7, sigma_t=1e-3, sigma_r=math.radians(0.1))
+        best = min(best, time.perf_counter() - t0)
+    assert fit is not None
+    return {"seconds": best, "usable": bool(fit.fit.usable[0]), "order": fit.fit.order[0].tolist(),
+            "residual_sigma_mm": float(fit.fit.residual_sigma_t[0] * 1e3)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--poses", type=int, default=150)
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="Write the result (benchmark contract) here.")
+    args = ap.parse_args()
+    q, exact, obs = panda_set(args.poses, args.seed)
+    floor = CHI3_MEDIAN * 1.0
+    target = TARGET_FACTOR * floor
+    with tempfile.TemporaryDirectory() as tmp:
+        pose = bench_cli(q, obs, args.folds, Path(tmp), positions=False)
+        pos = bench_cli(q, obs, args.folds, Path(tmp), positions=True)
+    one = bench_one_chain(q, obs)
+    rows = []
+    for name, r in (("Panda flange, 6D poses", pose), ("Panda flange, positions only", pos)):
+        rows.append([name, args.poses, r["folds"], f"{PREVIOUS_MM:.0f}" if r is pose else "-", f"{r['median_mm']:.2f}",
+                     f"{r['p95_mm']:.2f}", f"<= {target:.2f}", "yes" if r["median_mm"] <= target else "NO",
+                     f"{r['structure_exact']}/{r['folds']}", ",".join(r["kinds"]), f"{r['theta_t_mm']:.1f}",
+                     f"{r['seconds_per_fold']:.1f}"])
+    columns = ["data", "poses", "folds", "previous release median (mm)", "held-out median (mm)", "p95 (mm)",
+               "target", "met", "7 joints in order", "model kind", "theta_t auto (mm)", "fit+select s/fold"]
+    print("plain CLI (import-measurements -> fit --theta auto -> select), held-out distance from the observations")
+    print("  " + " | ".join(columns))
+    for r in rows:
+        print("  " + " | ".join(str(c) for c in r))
+    print(f"  noise floor {floor:.2f} mm (1 mm per axis); the previous release selected a rigid model "
+          f"({PREVIOUS_MM:.0f} mm): its --theta auto took the noise from the best weak model")
+    print(f"  one 7-joint chain from {args.poses} poses (fit_chain): {one['seconds']:.2f} s, usable {one['usable']}, "
+          f"order {one['order']}, residual sigma {one['residual_sigma_mm']:.2f} mm per axis")
+    figures = {"pose_median_mm": pose["median_mm"], "position_median_mm": pos["median_mm"], "target_mm": target,
+               "previous_median_mm": PREVIOUS_MM, "pose_structure_exact": pose["structure_exact"],
+               "position_structure_exact": pos["structure_exact"], "folds": args.folds,
+               "one_chain_seconds": one["seconds"], "one_chain_residual_sigma_mm": one["residual_sigma_mm"]}
+    if args.json:
+        write_benchmark(args.json, name="chain", title="Long chains from scratch: a Panda flange through the CLI",
+                        script="benchmarks/bench_chain.py", columns=columns, rows=rows, figures=figures,
+                        notes=[f"pybullet_data franka_panda/panda.urdf, {args.poses} random configurations inside 80 % "
+                               "of each range, board on panda_link8 facing a camera 1.6 m away, 1 mm / 0.1 deg noise "
+                               f"per axis, seed {args.seed}; fold = pose index mod {args.folds}",
+                               f"target: {TARGET_FACTOR}x the noise floor ({floor:.2f} mm)",
+                               f"one 7-joint chain from {args.poses} poses: {one['seconds']:.2f} s (best of 3)"])
+
+
+if __name__ == "__main__":
+    main()
