@@ -74,7 +74,7 @@ def scenarios_command() -> None:
                    "stamping frames on arrival).")
 @click.option("--exposure-ms", type=float, default=0.0, show_default=True,
               help="--motion continuous: exposure time; the frame is the mean of renders across it (motion blur, "
-                   "three renders a frame instead of one).")
+                   "two renders a frame instead of one).")
 @click.option("--distortion", default=None,
               help="--motion continuous: plumb_bob lens distortion k1,k2,p1,p2,k3 applied to the frames and "
                    "written in CameraInfo (e.g. -0.12,0.03,0,0,0).")

@@ -2,7 +2,7 @@
 
 The arm follows a smooth trajectory through random targets (a cubic Hermite curve through them, each
 target passed at speed), commanded and measured at `ContinuousSettings.rate_hz`. The camera exposes
-a frame every ``1 / fps`` s; the frame is the mean of renders across its exposure (motion blur), with
+a frame every ``1 / fps`` s; the frame is the mean of two renders across its exposure (motion blur), with
 lens distortion (plumb_bob, written in CameraInfo) and sensor noise, and it is stamped when it
 arrives: its exposure's mid-time plus the camera's latency, as a driver stamping on arrival does.
 The ground truth of a frame is stamped like the frame and is the pose at its exposure's mid-time.
@@ -141,10 +141,11 @@ def distortion_maps(cam: CameraModel, d: tuple[float, ...]) -> tuple[np.ndarray,
 
 def expose(sim: Simulation, q_at: Callable[[float], dict[str, float]], mid_s: float, moving: ContinuousSettings,
            maps: tuple[np.ndarray, np.ndarray] | None, rng: np.random.Generator) -> np.ndarray:
-    """The ``(H, W, 3)`` uint8 frame exposed around `mid_s`: the mean of renders at the middles of three
-    equal parts of the exposure (one render without one), distorted, with sensor noise."""
+    """The ``(H, W, 3)`` uint8 frame exposed around `mid_s`: the mean of renders at the middles of the
+    exposure's two halves (one render without an exposure), distorted, with sensor noise. Two renders
+    (a render is most of a frame's cost) draw the smear of the few pixels a part travels in a few ms."""
     e = moving.exposure_ms * 1e-3
-    offsets = [0.0] if e <= 0 else [-e / 3, 0.0, e / 3]
+    offsets = [0.0] if e <= 0 else [-e / 4, e / 4]
     acc: np.ndarray | None = None
     for off in offsets:
         sim.place(q_at(mid_s + off))

@@ -165,15 +165,30 @@ def estimate_latency(track: CommandTrack, frame_t_ns: np.ndarray,
                                             "so the camera latency cannot be estimated; using 0 (pass "
                                             "--camera-latency-ms)")
 
+    keep: list[np.ndarray | None] = [None] * len(explained)  # the rows each pair is scored on
+
     def cost(latency_ns: float) -> float:
         q = track.at(frame_t_ns - latency_ns)[0]
         sse, dof = 0.0, 0
-        for p_i, j in explained:
+        for k, (p_i, j) in enumerate(explained):
             idx, y = pairs[p_i]
+            rows = keep[k]
+            if rows is not None:
+                idx, y = idx[rows], y[rows]
             sse += _sse(q[idx, j], y)
             dof += y.size
         return sse / max(dof, 1)
 
+    costs = np.array([cost(t) for t in coarse])
+    # a pose flipped along the line of sight is an outlier of tens of mm: score the offset on the
+    # rows within three times the median residual of the first search's best offset, and search again
+    q_best = track.at(frame_t_ns - float(coarse[int(np.argmin(costs))]))[0]
+    for k, (p_i, j) in enumerate(explained):
+        idx, y = pairs[p_i]
+        a = _basis(q_best[idx, j])
+        coef, *_ = np.linalg.lstsq(a, y, rcond=1e-10)
+        r = np.linalg.norm(y - a @ coef, axis=1)
+        keep[k] = r <= 3 * float(np.median(r))
     costs = np.array([cost(t) for t in coarse])
     best = float(coarse[int(np.argmin(costs))])
     fine = np.arange(max(0.0, best - 10e6), min(float(max_ns), best + 10e6) + 1, 1e6)

@@ -1,0 +1,212 @@
+"""Continuous motion and a late camera: the latency estimated from the data, the schema learned from
+frames paired at their exposure time, and a blocked joint detected while the arm never stops.
+
+1. For each of `--latencies`: a rendered sturm6 log (`recorder record --motion continuous --duration-s 20
+   --fps 30 --camera-latency-ms L --exposure-ms 8`), extracted with no hint (`pipeline extract`); the
+   estimated `camera_latency_s` against L.
+2. On the `--learn-latency` log: a schema fitted on the first 80 % of the frames (`fit --theta auto
+   --first N`, `select`) predicts the end-effector on the other 20 %; its median distance to the ground
+   truth against the camera's own (ratio); and the same with the frames paired with the command at
+   their stamp (`--camera-latency-ms 0`: what the previous release did).
+3. A stop-and-go rendered log (`--motion teleport`): the latency is 0 and the actions are the
+   commands of the frames' own steps, as before.
+4. A blocked joint (the blocked-joint scenario's four blocks of 100 frames) in a continuous fast-mode
+   log with a 40 ms camera latency, against a stop-and-go fast-mode log of the same length and noise:
+   detection delay and recovery (`pipeline detect --theta auto`).
+
+    python benchmarks/bench_continuous.py [--latencies 0,20,40,100] [--duration-s 20] [--json FILE]
+
+Targets (issue): latency within 5 ms of the truth; prediction ratio <= 1.0; the blocked joint
+detected within 1.5x the stop-and-go delay.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.io import contracts as C
+from pipeline.io import logs as L
+from pipeline.io.benchmarks import write_benchmark
+from pipeline.io.extracted import write_extracted
+from pipeline.io.schemas import load_schema
+from pipeline.learn.candidates import FitParams
+from pipeline.learn.dataset import dataset_from_tables
+from pipeline.perception.extraction import ExtractParams
+from pipeline.stages.extract import extract
+from pipeline.stages.fit import run_fit
+from pipeline.stages.select import run_select
+from pipeline.transforms import poses_from_tf
+
+BIN = Path(sys.executable).parent
+
+
+def record(out: Path, *args: str) -> float:
+    """``recorder record ... -o out``; returns the wall-clock seconds it took."""
+    t0 = time.perf_counter()
+    subprocess.run([str(BIN / "recorder"), "record", "--arm", "sturm6", *args, "-o", str(out), "--force"], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def truth_by_step(log: Path, steps: np.ndarray) -> list[dict[str, np.ndarray]]:
+    """The ground-truth poses of the frames at `steps` (the log's frame numbers)."""
+    truth = [poses_from_tf(m.message) for m in L.LogReader(log).messages([C.TOPIC_GROUND_TRUTH])]
+    return [truth[int(s)] for s in steps]
+
+
+def held_out_prediction(log: Path, work: Path, latency_ms: float | None) -> dict[str, Any]:
+    """Fit on the first 80 % of the frames, predict the end-effector on the rest (median mm against
+    the ground truth, and the camera's own error there)."""
+    result = extract(log, ExtractParams(camera_latency_ms=latency_ms))
+    ex = work / "ex"
+    write_extracted(result, ex)
+    ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+    first = int(0.8 * len(ds.steps))
+    models = work / "models"
+    run_fit(ex, models, FitParams(theta_auto=True, first_steps=first))
+    ee = run_select(models).end_effector
+    assert ee is not None
+    schema = load_schema(models)
+    test = np.arange(first, len(ds.steps))
+    truth = truth_by_step(log, np.asarray(ds.steps)[test])
+    pred = schema.predict(ds.actions[test], [ee])[ee]
+    k = ds.part_index(ee)
+    e_pred = [np.linalg.norm(pred[j, :3, 3] - truth[j][ee][:3, 3]) for j in range(len(test))]
+    e_obs = [np.linalg.norm(ds.poses[k, i, :3, 3] - truth[j][ee][:3, 3]) for j, i in enumerate(test) if ds.seen[k, i]]
+    mp, mo = float(np.median(e_pred)) * 1e3, float(np.median(e_obs)) * 1e3
+    return {"end_effector": ee, "first": first, "test": len(test), "pred_mm": mp, "obs_mm": mo, "ratio": mp / mo,
+            "latency_s": result.summary.camera_latency_s}
+
+
+def detect(log: Path, work: Path) -> dict[str, Any]:
+    """``pipeline detect LOG --theta auto``: the first fault's delay, its recovery and false detections."""
+    run = work / "run"
+    subprocess.run([str(BIN / "pipeline"), "detect", str(log), "-o", str(run), "--theta", "auto", "--cache",
+                    str(work / "cache"), "--force"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    summary = json.loads((run / "summary.json").read_text())
+    gt = summary["ground_truth"]
+    faults = [m for m in gt["matched"] if m.get("action") == "fault"]
+    return {"delays": [m.get("delay") for m in faults], "detected": sum(bool(m["detected"]) for m in faults),
+            "faults": len(faults), "false": gt["false_detections"],
+            "recovery": [m.get("recovery_time") for m in gt["matched"]]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--latencies", default="0,20,40,100", help="camera latencies to record (ms)")
+    ap.add_argument("--learn-latency", type=float, default=40.0, help="the log the schema is learned from (ms)")
+    ap.add_argument("--duration-s", type=float, default=20.0)
+    ap.add_argument("--exposure-ms", type=float, default=8.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--detect-noise-mm", type=float, default=5.0, help="fast-mode noise of the blocked-joint logs")
+    ap.add_argument("--skip-detect", action="store_true")
+    ap.add_argument("--json", type=Path, default=None, help="Write the result (benchmark contract) here.")
+    args = ap.parse_args()
+    rows: list[list[Any]] = []
+    figures: dict[str, Any] = {}
+    notes: list[str] = []
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        print(f"1. latency estimated from rendered continuous sturm6 logs ({args.duration_s:g} s, 30 fps, exposure "
+              f"{args.exposure_ms:g} ms, seed {args.seed}), pipeline extract with no hint  [target: within 5 ms]")
+        logs: dict[float, Path] = {}
+        for ms in (float(v) for v in args.latencies.split(",")):
+            log = tmp / f"moving-{ms:g}.mcap"
+            wall = record(log, "--motion", "continuous", "--duration-s", str(args.duration_s), "--fps", "30",
+                          "--camera-latency-ms", str(ms), "--exposure-ms", str(args.exposure_ms), "--seed",
+                          str(args.seed))
+            logs[ms] = log
+            t0 = time.perf_counter()
+            s = extract(log).summary
+            dt = time.perf_counter() - t0
+            est = s.camera_latency_s * 1e3
+            e = s.error_vs_ground_truth
+            assert e is not None
+            seen = float(np.mean(list(s.detection_rate.values())))
+            print(f"  true {ms:5.1f} ms  estimated {est:6.1f} ms  (error {est - ms:+.1f} ms; {s.steps} frames, parts "
+                  f"posed in {seen:.0%} of them, translation vs ground truth median {e.translation_mm.median:.1f} / "
+                  f"p95 {e.translation_mm.p95:.1f} mm; recorded in {wall:.0f} s, extracted in {dt:.0f} s)", flush=True)
+            rows.append([f"latency {ms:g} ms", f"estimated {est:.1f} ms", f"{est - ms:+.1f} ms", "within 5 ms"])
+            figures[f"latency_{ms:g}ms.estimated_ms"] = round(est, 2)
+            figures[f"latency_{ms:g}ms.error_ms"] = round(est - ms, 2)
+            figures[f"latency_{ms:g}ms.record_s"] = round(wall, 1)
+
+        print(f"2. schema fitted on the first 80 % of the {args.learn_latency:g} ms log, end-effector on the rest  "
+              "[target: ratio <= 1.0]")
+        log = logs.get(args.learn_latency)
+        if log is not None:
+            for label, given in (("latency estimated", None), ("paired at the stamp (previous release)", 0.0)):
+                work = tmp / f"learn-{given}"
+                work.mkdir()
+                r = held_out_prediction(log, work, given)
+                print(f"  {label:40s} {r['end_effector']}: predicted {r['pred_mm']:.1f} mm, camera {r['obs_mm']:.1f} mm, "
+                      f"ratio {r['ratio']:.2f} (fit on {r['first']} frames, {r['test']} held out)", flush=True)
+                rows.append([f"prediction, {label}", f"{r['pred_mm']:.1f} / {r['obs_mm']:.1f} mm",
+                             f"ratio {r['ratio']:.2f}", "ratio <= 1.0"])
+                figures[f"prediction.{'estimated' if given is None else 'at_stamp'}.ratio"] = round(r["ratio"], 3)
+
+        print("3. a stop-and-go rendered log (--motion teleport, 60 steps): latency and pairing")
+        still = tmp / "still.mcap"
+        record(still, "--motion", "teleport", "--steps", "60", "--seed", str(args.seed))
+        s_still = extract(still)
+        commands = {m.log_time_ns: list(m.message.position) for m in L.LogReader(still).messages([C.TOPIC_COMMAND])}
+        joints = s_still.summary.joints
+        acts = s_still.actions
+        same = all(commands[t] == [acts.column(j)[i].as_py() for j in joints]
+                   for i, t in enumerate(acts.column("t_ns").to_pylist()))
+        lat = s_still.summary.camera_latency
+        print(f"  latency {s_still.summary.camera_latency_s * 1e3:.1f} ms ({lat.method if lat else '-'}: "
+              f"{lat.note if lat else ''}); every action is its frame's own command: {same}")
+        rows.append(["stop-and-go log", f"latency {s_still.summary.camera_latency_s * 1e3:.1f} ms",
+                     f"actions = the frames' commands: {same}", "0, unchanged"])
+        figures["stop_and_go.latency_ms"] = s_still.summary.camera_latency_s * 1e3
+        figures["stop_and_go.actions_unchanged"] = same
+
+        if not args.skip_detect:
+            print(f"4. blocked joint (blocked-joint scenario), fast mode {args.detect_noise_mm:g} mm / 2 deg: continuous "
+                  "with a 40 ms latency against stop-and-go of the same length  [target: delay <= 1.5x]")
+            moving = tmp / "blocked-moving.mcap"
+            noise = ["--observe", "synthetic", "--noise-mm", str(args.detect_noise_mm), "--noise-deg", "2"]
+            record(moving, "--scenario", "blocked-joint", "--motion", "continuous", "--duration-s",
+                   str(args.duration_s), "--camera-latency-ms", "40", "--seed", str(args.seed), *noise)
+            frames = extract(moving).summary.steps
+            still_b = tmp / "blocked-still.mcap"
+            record(still_b, "--scenario", "blocked-joint", "--motion", "teleport", "--steps", str(frames), "--seed",
+                   str(args.seed), *noise)
+            result = {}
+            for label, path in (("continuous", moving), ("stop-and-go", still_b)):
+                work = tmp / f"detect-{label}"
+                work.mkdir()
+                result[label] = d = detect(path, work)
+                print(f"  {label:12s} faults detected {d['detected']}/{d['faults']}, delays {d['delays']}, recovery "
+                      f"{d['recovery']}, false detections {d['false']}", flush=True)
+            d_m, d_s = result["continuous"]["delays"][0], result["stop-and-go"]["delays"][0]
+            ratio = None if d_m is None or d_s is None else d_m / d_s
+            print(f"  first block: delay {d_m} against {d_s} steps"
+                  + (f" ({ratio:.2f}x)" if ratio is not None else ""))
+            rows.append(["blocked joint, continuous vs stop-and-go", f"delay {d_m} vs {d_s} steps",
+                         "-" if ratio is None else f"{ratio:.2f}x", "<= 1.5x"])
+            figures["blocked.continuous"] = result["continuous"]
+            figures["blocked.stop_and_go"] = result["stop-and-go"]
+            figures["blocked.delay_ratio"] = ratio
+            notes.append(f"blocked joint: fast mode (ground truth + {args.detect_noise_mm:g} mm / 2 deg noise), "
+                         f"{frames} frames each; the continuous log's frames are stamped 40 ms late")
+    notes.append("rendered logs: sturm6, default camera (640x480), TinyRenderer; blur = the mean of two renders "
+                 "across the exposure")
+    if args.json:
+        write_benchmark(args.json, name="continuous", title="Continuous motion and a late camera: latency estimated "
+                        "from the data, prediction and detection", script="benchmarks/bench_continuous.py",
+                        columns=["case", "measured", "error / ratio", "target"], rows=rows, notes=notes,
+                        figures=figures)
+
+
+if __name__ == "__main__":
+    main()
