@@ -89,8 +89,10 @@ def calibrate_command(measurements: Path, urdf: Path, parts: tuple[tuple[str, st
         click.echo(f"pipeline: warning: the measurements give no value for joint(s) {', '.join(d.held_at_zero)} on the "
                    "parts' chains: held at position 0, not refined", err=True)
     click.echo(f"calibrated {len(d.joints)} joint origin(s) of {d.robot} ({d.n_parameters} parameters with the camera "
-               f"and {len(d.parts)} part(s)) from {d.n_observations} observations; noise {d.sigma_t_m * 1e3:.3f} mm / "
-               f"{math.degrees(d.sigma_r_rad):.4f} deg per axis ({'estimated' if d.noise_estimated else 'given'}); "
+               f"and {len(d.parts)} part(s)) from {d.n_observations} observations; noise {d.sigma_t_m * 1e3:.3f} mm"
+               + (" per axis (positions only: no rotation observed" if d.fit.rotation_median is None else
+                  f" / {math.degrees(d.sigma_r_rad):.4f} deg per axis (") + f"{'; ' if d.fit.rotation_median is None else ''}"
+               f"{'estimated' if d.noise_estimated else 'given'}); "
                f"fit median {_mm(d.fit.translation_median)} / {_deg(d.fit.rotation_median)}"
                + ("" if d.converged else " (the optimiser stopped before converging)"), err=True)
     if d.heldout is not None:

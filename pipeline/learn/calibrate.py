@@ -91,10 +91,12 @@ class PoseErrorStats:
 
     @classmethod
     def of(cls, dt: np.ndarray, dr: np.ndarray) -> PoseErrorStats:
+        """Statistics of per-observation errors; rotations NaN (positions only) are left out."""
         if dt.size == 0:
             return cls(0, math.nan, math.nan, math.nan, math.nan)
-        return cls(int(dt.size), float(np.median(dt)), float(np.percentile(dt, 95)), float(np.median(dr)),
-                   float(np.percentile(dr, 95)))
+        r = dr[np.isfinite(dr)]
+        return cls(int(dt.size), float(np.median(dt)), float(np.percentile(dt, 95)),
+                   float(np.median(r)) if r.size else math.nan, float(np.percentile(r, 95)) if r.size else math.nan)
 
 
 @dataclass(frozen=True)
@@ -150,6 +152,9 @@ class _Problem:
     observed: tuple[np.ndarray, ...]  # per part: (k, 4, 4) cam_from_part
     cam0: np.ndarray
     x0: tuple[np.ndarray, ...]  # per part: initial link_from_part
+    #: per part: seen as positions only (its rotation residuals are not used; its placement's
+    #: rotation is not determined and stays at the start's identity)
+    position_only: tuple[bool, ...] = ()
 
     @property
     def n_params(self) -> int:
@@ -202,8 +207,11 @@ def _residuals(p: np.ndarray, prob: _Problem, refine_joints: bool, sigma_t: floa
     full = np.zeros((len(p), prob.n_params))
     full[:, :p.shape[1]] = p
     parts = []
-    for pred, obs in zip(_predictions(full, prob, refine_joints), prob.observed):
+    for k, (pred, obs) in enumerate(zip(_predictions(full, prob, refine_joints), prob.observed)):
         rt = (pred[..., :3, 3] - obs[None, :, :3, 3]) / sigma_t
+        if _position_only(prob, k):  # the rotations were not observed
+            parts.append(rt.reshape(len(p), -1))
+            continue
         rel = pred[..., :3, :3] @ np.swapaxes(obs[:, :3, :3], 1, 2)[None]
         rr = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_rotvec().reshape(*rel.shape[:2], 3) / sigma_r
         parts.append(np.concatenate([rt, rr], axis=2).reshape(len(p), -1))
@@ -212,9 +220,18 @@ def _residuals(p: np.ndarray, prob: _Problem, refine_joints: bool, sigma_t: floa
     return np.concatenate(parts, axis=1)
 
 
+def _position_only(prob: _Problem, k: int) -> bool:
+    return bool(prob.position_only and prob.position_only[k])
+
+
 def _errors(p: np.ndarray, prob: _Problem, refine_joints: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per observation the translation (m) and rotation (rad; NaN for a part seen as positions) errors."""
     preds = _predictions(p[None], prob, refine_joints)
-    dts, drs = zip(*(pose_errors(pred[0], obs) for pred, obs in zip(preds, prob.observed)))
+    dts, drs = [], []
+    for k, (pred, obs) in enumerate(zip(preds, prob.observed)):
+        dt, dr = pose_errors(pred[0], obs)
+        dts.append(dt)
+        drs.append(np.full_like(dr, np.nan) if _position_only(prob, k) else dr)
     return np.concatenate(dts), np.concatenate(drs)
 
 
@@ -263,6 +280,91 @@ def hand_eye(observed: Sequence[np.ndarray], chains: Sequence[np.ndarray]) -> tu
     return y, xs
 
 
+def camera_from_points(observed: Sequence[np.ndarray], chains: Sequence[np.ndarray], *, iterations: int = 20
+                       ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """``cam_from_root`` (Y) and each part's point on its link (``link_from_part`` with the identity
+    rotation) from positions alone: ``p_i ≈ Y · F_i · x`` (``observed (k_p, 4, 4)`` whose translations
+    are the observed points, ``chains`` the nominal ``root_from_link``). Alternates the rigid
+    registration (Kabsch, scipy's `Rotation.align_vectors`) of the points on the links to the
+    observed ones with a linear solve of the points on their links; no rotation is used. Raises
+    `BodySchemaError` when the points do not span a plane (the camera's rotation is not determined)."""
+    seen = np.concatenate([c[:, :3, 3] for c in observed])
+    xs = [_point_on_link(c, f) for c, f in zip(observed, chains)]
+    y = np.eye(4)
+    for _ in range(iterations):
+        on_link = np.concatenate([f[:, :3, :3] @ x + f[:, :3, 3] for f, x in zip(chains, xs)])
+        centred = on_link - on_link.mean(0)
+        spread = np.linalg.svd(centred, compute_uv=False)
+        if spread.size < 2 or spread[1] <= 1e-6 * max(spread[0], 1e-300) or len(on_link) < 3:
+            raise BodySchemaError("the camera-to-base pose cannot be solved from these positions: the observed points "
+                                  "do not span a plane (move more joints, or observe the orientation)")
+        rot, _ = Rotation.align_vectors(seen - seen.mean(0), centred)
+        y[:3, :3] = rot.as_matrix()
+        # the translation and the points on the links, linear given the rotation
+        n_parts = len(observed)
+        lhs, rhs = [], []
+        for p, (c, f) in enumerate(zip(observed, chains)):
+            block = np.zeros((3 * len(c), 3 * (1 + n_parts)))
+            block[:, :3] = np.tile(np.eye(3), (len(c), 1))
+            block[:, 3 * (1 + p): 3 * (2 + p)] = (y[:3, :3] @ f[:, :3, :3]).reshape(-1, 3)
+            lhs.append(block)
+            rhs.append((c[:, :3, 3] - f[:, :3, 3] @ y[:3, :3].T).reshape(-1))
+        sol = np.linalg.lstsq(np.concatenate(lhs), np.concatenate(rhs), rcond=None)[0]
+        y[:3, 3] = sol[:3]
+        moved = max(float(np.linalg.norm(sol[3 * (1 + p): 3 * (2 + p)] - xs[p])) for p in range(n_parts))
+        xs = [sol[3 * (1 + p): 3 * (2 + p)] for p in range(n_parts)]
+        if moved < 1e-9:
+            break
+    out = []
+    for x in xs:
+        t = np.eye(4)
+        t[:3, 3] = x
+        out.append(t)
+    return y, out
+
+
+def _point_on_link(observed: np.ndarray, chain: np.ndarray) -> np.ndarray:
+    """A start for a part's point ``x`` on its link from ``p_n = Y (R_n x + t_n) + t_Y``: each
+    coordinate of ``p`` is linear in ``vec(R_n)``, ``t_n`` and 1 with coefficients ``Y_ij x_k``,
+    ``Y_ij`` and ``t_Y`` (one least-squares solve); ``x`` is the rank-one factor of the first
+    block, scaled so that the rotation ``Y`` has unit rows."""
+    n = len(chain)
+    features = np.concatenate([chain[:, :3, :3].reshape(n, 9), chain[:, :3, 3], np.ones((n, 1))], axis=1)
+    coef = np.linalg.lstsq(features, observed[:, :3, 3], rcond=1e-10)[0]  # (13, 3)
+    g = coef[:9].T.reshape(3, 3, 3)  # g[i, j, k] = Y_ij x_k
+    u, sv, vt = np.linalg.svd(g.reshape(9, 3))
+    if not np.isfinite(sv).all() or sv[0] <= 1e-12:
+        return np.zeros(3)
+    x = vt[0] * sv[0] / math.sqrt(3.0)  # |vec Y| = sqrt 3 for a rotation
+    y = u[:, 0].reshape(3, 3) * math.sqrt(3.0)
+    if np.linalg.det(y) < 0:
+        x = -x
+    return x
+
+
+def _start(observed: Sequence[np.ndarray], chains: Sequence[np.ndarray], position_only: Sequence[bool]
+           ) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The camera and the parts' placements to start from: the hand-eye solution on the parts whose
+    orientation is observed; with none, `camera_from_points`; the points of position-only parts
+    on their links by a linear solve given the camera."""
+    oriented = [k for k, po in enumerate(position_only) if not po]
+    if not oriented:
+        return camera_from_points(observed, chains)
+    cam, xs_o = hand_eye([observed[k] for k in oriented], [chains[k] for k in oriented])
+    xs: list[np.ndarray] = [np.eye(4)] * len(observed)
+    for k, x in zip(oriented, xs_o):
+        xs[k] = x
+    for k, po in enumerate(position_only):
+        if po:  # p = R_Y (R_F x + t_F) + t_Y: linear in x
+            f, c = chains[k], observed[k]
+            a = (cam[:3, :3] @ f[:, :3, :3]).reshape(-1, 3)
+            b = (c[:, :3, 3] - f[:, :3, 3] @ cam[:3, :3].T - cam[:3, 3]).reshape(-1)
+            x = np.eye(4)
+            x[:3, 3] = np.linalg.lstsq(a, b, rcond=None)[0]
+            xs[k] = x
+    return cam, xs
+
+
 # --- fitting ----------------------------------------------------------------------------------
 def refined_joints(tree: RobotTree, part_links: Mapping[str, str], commanded: Sequence[str]
                    ) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -293,18 +395,23 @@ def _problem(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], rows: 
     use = np.ones(len(ds.steps), dtype=bool) if rows is None else np.isin(np.arange(len(ds.steps)), rows)
     col = {j: k for k, j in enumerate(ds.joints)}
     positions = {j: ds.actions[:, col[j]] for j in ds.joints if j in tree.by_name}
-    seen_rows, observed, chains = [], [], []
+    seen_rows, observed, chains, position_only = [], [], [], []
     for p in parts:
         i = ds.part_index(p)
         r = np.flatnonzero(ds.seen[i] & use)
         if len(r) < 3:
             raise BodySchemaError(f"part {p} is seen at {len(r)} step(s): too few to calibrate from (at least 3)")
         seen_rows.append(r)
-        observed.append(ds.poses[i, r])
+        poses = ds.poses[i, r].copy()
+        po = not bool(ds.oriented[i])
+        if po:  # positions only: no rotation is used anywhere
+            poses[:, :3, :3] = np.eye(3)
+        observed.append(poses)
+        position_only.append(po)
         chains.append(tree.link_from_link(tree.root, part_links[p], {j: v[r] for j, v in positions.items()}, len(r)))
-    cam0, x0 = hand_eye(observed, chains)
+    cam0, x0 = _start(observed, chains, position_only)
     return _Problem(tree, parts, tuple(part_links[p] for p in parts), joints, held, positions, tuple(seen_rows),
-                    tuple(observed), cam0, tuple(x0))
+                    tuple(observed), cam0, tuple(x0), tuple(position_only))
 
 
 def _solve(prob: _Problem, p0: np.ndarray, refine_joints: bool, sigma_t: float, sigma_r: float,
@@ -332,7 +439,11 @@ def _solve(prob: _Problem, p0: np.ndarray, refine_joints: bool, sigma_t: float, 
 
 
 def _noise_from(dt: np.ndarray, dr: np.ndarray) -> tuple[float, float]:
-    return max(float(np.median(dt)) / _CHI3_MEDIAN, 1e-7), max(float(np.median(dr)) / _CHI3_MEDIAN, 1e-8)
+    """Per-axis sigmas from the median errors; rotation 1 rad where no orientation is observed (it
+    weighs no residual then)."""
+    dr = dr[np.isfinite(dr)]
+    return (max(float(np.median(dt)) / _CHI3_MEDIAN, 1e-7),
+            max(float(np.median(dr)) / _CHI3_MEDIAN, 1e-8) if dr.size else 1.0)
 
 
 def _fit(prob: _Problem, params: CalibrationParams, refine_joints: bool, sigma: tuple[float, float] | None
@@ -402,7 +513,12 @@ def heldout_errors(tree: RobotTree, ds: Dataset, part_links: Mapping[str, str], 
                     continue
                 pos = {j: v[r] for j, v in prob.positions.items()}
                 pred = cam @ t.link_from_link(t.root, link, pos, len(r)) @ x
-                dt, dr = pose_errors(pred, ds.poses[i, r])
+                obs = ds.poses[i, r].copy()
+                if not ds.oriented[i]:
+                    obs[:, :3, :3] = pred[:, :3, :3]
+                dt, dr = pose_errors(pred, obs)
+                if not ds.oriented[i]:
+                    dr = np.full_like(dr, np.nan)
                 pooled[part][slot].append(dt)
                 pooled[part][slot + 1].append(dr)
 

@@ -95,3 +95,38 @@ def test_calibrate_errors_are_one_line(tmp_path: Path) -> None:
               "expected LINK=PART", code=2)
     _one_line(["calibrate", str(MEASUREMENTS), "--urdf", str(POSITIONER), "--noise-mm", "nan", *cal],
               "is not finite", code=2)
+
+
+def _positions_csv(path: Path) -> None:
+    """The real positioner measurements as a motion-capture CSV: the target's positions, no rotation."""
+    import yaml
+
+    data = yaml.safe_load(MEASUREMENTS.read_text())
+    rows = ["joint_1,joint_2,target_x,target_y,target_z"]
+    for key in sorted(data, key=float):
+        e = data[key]
+        rows.append(",".join(str(v) for v in [*e["target_joints"], *(e["pose"][k] for k in "xyz")]))
+    path.write_text("\n".join(rows) + "\n")
+
+
+@pytest.mark.slow
+def test_positions_only_calibrate_from_points(tmp_path: Path) -> None:
+    # the hand-eye step used the (all-NaN) rotations of a position-only part: numpy's LinAlgError
+    _positions_csv(tmp_path / "points.csv")
+    assert run_main(["import-measurements", str(tmp_path / "points.csv"), "-o", str(tmp_path / "ex")]).exit_code == 0
+    out = run_main(["calibrate", str(tmp_path / "ex"), "--urdf", str(POSITIONER), "--part", "table=target",
+                    "-o", str(tmp_path / "cal"), "--folds", "2", "--json"])
+    assert out.exit_code == 0, out.output
+    doc = C.CalibrationDoc.model_validate(json.loads(out.stdout))
+    assert doc.heldout is not None and doc.heldout.calibrated.translation_median < 1e-3
+    assert doc.heldout.calibrated.rotation_median is None and "positions only" in out.stderr
+
+
+def test_camera_from_points_refuses_points_on_a_line() -> None:
+    from pipeline.errors import BodySchemaError
+    from pipeline.learn.calibrate import camera_from_points
+
+    chain = np.tile(np.eye(4), (5, 1, 1))
+    chain[:, 0, 3] = np.linspace(0, 1, 5)  # the link slides along x: its points lie on a line
+    with pytest.raises(BodySchemaError, match="do not span a plane"):
+        camera_from_points([chain.copy()], [chain])
