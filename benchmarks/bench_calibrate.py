@@ -13,6 +13,9 @@
 2. The real positioner (data/kinematic_calibration/, see its NOTICE; read as bench_positioner.py
    does): ``pipeline calibrate`` with the two-joint nominal URDF benchmarks/data/positioner.urdf.
    Target: 5-fold held-out median <= 0.13 mm.
+3. The Panda's observations of (1) as positions only (a motion-capture CSV through
+   ``import-measurements``): the camera-to-base from the points alone (no rotation used; the
+   previous release failed with numpy's LinAlgError in the hand-eye step). Target as in (1).
 
     python benchmarks/bench_calibrate.py [--measurements FILE] [--poses 114] [--json FILE]
 """
@@ -171,8 +174,19 @@ def bench_panda(n_poses: int, work: Path, seed: int = 0) -> dict:
     seconds = time.perf_counter() - t0
     schema = load_schema(work / "panda")
     dt, dr = pose_errors(schema.predict(q_fresh, ["board"])["board"], exact_fresh)
+    # the same observations as positions only (a motion-capture CSV): no rotation is used
+    observed = noisy(exact, sigma_t, sigma_r, np.random.default_rng(seed + 1))
+    lines = [",".join([*ARM_JOINTS, "board_x", "board_y", "board_z"])]
+    lines += [",".join(f"{v:.9g}" for v in (*qk, *pk[:3, 3])) for qk, pk in zip(q, observed)]
+    (work / "points.csv").write_text("\n".join(lines) + "\n")
+    pipeline("import-measurements", str(work / "points.csv"), "-o", str(work / "points"))
+    t0 = time.perf_counter()
+    positions = pipeline("calibrate", str(work / "points"), "--urdf", str(nominal), "--part", f"{FLANGE}=board",
+                         "-o", str(work / "panda_points"))
+    positions_seconds = time.perf_counter() - t0
     return {"poses": n_poses, "seconds": seconds, "result": out, "truth_median_mm": float(np.median(dt) * 1e3),
-            "truth_median_deg": float(np.degrees(np.median(dr))), "noise_floor_mm": CHI3_MEDIAN * sigma_t * 1e3}
+            "truth_median_deg": float(np.degrees(np.median(dr))), "noise_floor_mm": CHI3_MEDIAN * sigma_t * 1e3,
+            "positions": {"seconds": positions_seconds, "result": positions}}
 
 
 def bench_positioner(path: Path, work: Path) -> dict:
@@ -194,15 +208,19 @@ def main() -> None:
     rows = []
     figures = {}
     for name, r, target in (("panda (synthetic, perturbed origins)", panda, 1.5 * panda["noise_floor_mm"]),
+                            ("panda, positions only", panda["positions"], 1.5 * panda["noise_floor_mm"]),
                             ("positioner (real)", pos, 0.13)):
         h = r["result"]["heldout"]
         nom, cal = h["nominal"], h["calibrated"]
+        def deg(v: float | None) -> str:
+            return "-" if v is None else f"{math.degrees(v):.4f}"
+
         rows.append([name, h["folds"], f"{nom['translation_median'] * 1e3:.3f}",
-                     f"{math.degrees(nom['rotation_median']):.4f}", f"{cal['translation_median'] * 1e3:.3f}",
-                     f"{math.degrees(cal['rotation_median']):.4f}", f"{cal['translation_p95'] * 1e3:.3f}",
+                     deg(nom["rotation_median"]), f"{cal['translation_median'] * 1e3:.3f}",
+                     deg(cal["rotation_median"]), f"{cal['translation_p95'] * 1e3:.3f}",
                      f"<= {target:.2f} mm", "yes" if cal["translation_median"] * 1e3 <= target else "NO",
                      f"{r['seconds']:.0f}"])
-        key = "panda" if r is panda else "positioner"
+        key = "panda" if r is panda else "panda_positions" if r is panda["positions"] else "positioner"
         figures[f"{key}_nominal_median_mm"] = nom["translation_median"] * 1e3
         figures[f"{key}_calibrated_median_mm"] = cal["translation_median"] * 1e3
         figures[f"{key}_target_mm"] = target

@@ -1229,6 +1229,12 @@ def _initial_states(kinds: tuple[JointKind, ...], theta: np.ndarray, rot: np.nda
     if revolute_cols.all():
         starts = _init_revolute_pair(rot, weight, theta) + [_init_revolute_peeled(rot, weight, theta, first)
                                                              for first in (0, 1)]
+        # parallel axes (an elbow and a wrist pitch): the rotation turns by the summed angle about one
+        # axis, and the invariant of `_init_revolute_pair` holds for every vector in the plane of motion
+        axis, scale, home_rot = _init_revolute_rotation(rot, weight, theta[:, 0] + theta[:, 1])
+        both = np.repeat(axis[:, None], 2, axis=1)
+        starts += [(both, np.repeat(scale[:, None], 2, axis=1), home_rot, order)
+                   for order in (np.array([0, 1]), np.array([1, 0]))]
         for axes, scales, home_rot, order in starts:
             out.append((_init_translation(home_rot, axes, np.ones((m, 2), dtype=bool), scales,
                                           np.ascontiguousarray(theta[:, order]), trans, weight), order))

@@ -487,3 +487,30 @@ def test_fit_subsets_mixes_oriented_and_translation_only_pairs() -> None:
     fit = out.fits[(0,)]
     assert fit.usable.all() and fit.position_only.tolist() == [False, True]
     assert (fit.residual_sigma_t < 1.5 * SIGMA_T).all()
+
+
+def test_two_parallel_axes_are_fitted_as_parallel() -> None:
+    """An elbow and a wrist pitch (UR5, SO-100): the common normal's direction is undetermined; the
+    two-joint start of the summed angle about one axis finds them (it diverged to 368 mm at 10 mm noise)."""
+    from scipy.spatial.transform import Rotation as R
+
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-2, 2, (100, 2))
+    pose = np.tile(np.eye(4), (100, 1, 1))
+    for i, point in enumerate(((0.0, 0.0, 0.4), (0.39, 0.0, 0.4))):
+        turn = np.tile(np.eye(4), (100, 1, 1))
+        turn[:, :3, :3] = R.from_rotvec(np.array([0.0, 1.0, 0.0]) * q[:, i, None]).as_matrix()
+        turn[:, :3, 3] = np.array(point) - turn[:, :3, :3] @ np.array(point)
+        pose = pose @ turn
+    home = np.eye(4)
+    home[:3, 3] = (0.48, 0.1, 0.45)
+    exact = pose @ home
+    obs = exact.copy()
+    obs[:, :3, 3] += rng.normal(0, 0.01, (100, 3))
+    obs[:, :3, :3] = obs[:, :3, :3] @ R.from_rotvec(rng.normal(0, 0.02, (100, 3))).as_matrix()
+    fit = K.fit_kinematic(q, obs[None], kinds=["revolute"] * 2, sigma_t=0.01, sigma_r=0.02)
+    assert fit.usable[0]
+    pred = K.predict(fit, q)[0]
+    assert np.median(np.linalg.norm(pred[:, :3, 3] - exact[:, :3, 3], axis=1)) < 0.006
+    axes = fit.joint_frames[0, :, :3, 2]
+    assert abs(axes[0] @ axes[1]) > 0.999
