@@ -8,10 +8,13 @@ Conventions used everywhere in the project:
 """
 from __future__ import annotations
 
-from typing import Any
+import math
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 # OpenGL cameras look down -Z with +Y up; OpenCV's optical frame looks down +Z with +Y down.
 CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -24,6 +27,58 @@ CAMERA_FRAME = "camera_optical"
 whose pose is the identity at every step."""
 
 
+def _rotation() -> type[Rotation]:
+    """scipy's Rotation, imported on first use (scipy.spatial costs most of a command's start-up)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
+
+
+def _matrix_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(n, 3, 3)`` of quaternions ``(n, 4)`` (x, y, z, w; normalised here), as
+    scipy's ``Rotation.from_quat(q).as_matrix()`` (equal to within rounding; measured 7e-16)."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    out = np.empty((len(q), 3, 3))
+    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    out[:, 0, 1] = 2 * (x * y - z * w)
+    out[:, 0, 2] = 2 * (x * z + y * w)
+    out[:, 1, 0] = 2 * (x * y + z * w)
+    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    out[:, 1, 2] = 2 * (y * z - x * w)
+    out[:, 2, 0] = 2 * (x * z - y * w)
+    out[:, 2, 1] = 2 * (y * z + x * w)
+    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
+def _quat_from_rotation(m: list[list[float]]) -> list[float] | None:
+    """Quaternion (x, y, z, w) of one proper rotation matrix (nested lists), by the algorithm of scipy's
+    ``Rotation.from_matrix`` (the same arithmetic, so the same bits); None when `m` is not orthonormal
+    to 1e-9 (scipy first projects such a matrix onto the rotations)."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    for u, v in (((a, b, c), (a, b, c)), ((d, e, f), (d, e, f)), ((g, h, i), (g, h, i)),
+                 ((a, b, c), (d, e, f)), ((a, b, c), (g, h, i)), ((d, e, f), (g, h, i))):
+        dot = u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+        if abs(dot - (1.0 if u is v else 0.0)) > 1e-9:
+            return None
+    trace = a + e + i
+    choice = max(range(4), key=lambda k: (a, e, i, trace)[k])  # the first maximum, as numpy's argmax
+    if choice == 3:
+        q = [h - f, c - g, d - b, 1 + trace]
+    else:
+        q = [0.0, 0.0, 0.0, 0.0]
+        i0 = choice
+        j0 = (i0 + 1) % 3
+        k0 = (j0 + 1) % 3
+        q[i0] = 1 - trace + 2 * m[i0][i0]
+        q[j0] = m[j0][i0] + m[i0][j0]
+        q[k0] = m[k0][i0] + m[i0][k0]
+        q[3] = m[k0][j0] - m[j0][k0]
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return [v / norm for v in q]
+
+
 def matrix_from_pose(translation: Any, quat_xyzw: Any) -> np.ndarray:
     """Transform(s) from translation ``(..., 3)`` and quaternion ``(..., 4)`` (x, y, z, w)."""
     t = np.asarray(translation, dtype=np.float64)
@@ -32,7 +87,7 @@ def matrix_from_pose(translation: Any, quat_xyzw: Any) -> np.ndarray:
     t2 = t.reshape(-1, 3)
     q2 = q.reshape(-1, 4)
     out = np.zeros((len(t2), 4, 4))
-    out[:, :3, :3] = Rotation.from_quat(q2).as_matrix()
+    out[:, :3, :3] = _matrix_from_quat(q2)
     out[:, :3, 3] = t2
     out[:, 3, 3] = 1.0
     return out if batch else out[0]
@@ -42,8 +97,14 @@ def pose_from_matrix(transform: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation ``(..., 3)`` and unit quaternion ``(..., 4)`` (x, y, z, w, with w >= 0)."""
     m = np.asarray(transform, dtype=np.float64)
     batch = m.ndim == 3
+    if not batch:  # one transform (the recorder's messages): plain floats, no array overhead
+        q1 = _quat_from_rotation(m[:3, :3].tolist())
+        if q1 is not None:
+            if q1[3] < 0:
+                q1 = [-v for v in q1]
+            return m[:3, 3].copy(), np.array(q1)
     m3 = m.reshape(-1, 4, 4)
-    q = Rotation.from_matrix(m3[:, :3, :3]).as_quat()
+    q = _rotation().from_matrix(m3[:, :3, :3]).as_quat()
     q = np.where(q[:, 3:4] < 0, -q, q)
     t = m3[:, :3, 3].copy()
     return (t, q) if batch else (t[0], q[0])
@@ -52,7 +113,7 @@ def pose_from_matrix(transform: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def matrix_from_rotvec(rotvec: Any, translation: Any = (0.0, 0.0, 0.0)) -> np.ndarray:
     """Transform from a rotation vector (axis times angle, radians) and a translation."""
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
+    out[:3, :3] = _rotation().from_rotvec(np.asarray(rotvec, dtype=np.float64)).as_matrix()
     out[:3, 3] = np.asarray(translation, dtype=np.float64)
     return out
 
@@ -63,14 +124,14 @@ def matrix_from_xyz_rpy(xyz: Any, rpy: Any) -> np.ndarray:
     Only for reading URDF and spec files, which use this convention; stored data never does.
     """
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_euler("xyz", np.asarray(rpy, dtype=np.float64)).as_matrix()
+    out[:3, :3] = _rotation().from_euler("xyz", np.asarray(rpy, dtype=np.float64)).as_matrix()
     out[:3, 3] = np.asarray(xyz, dtype=np.float64)
     return out
 
 
 def xyz_rpy_from_matrix(transform: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """URDF-style ``xyz`` and ``rpy`` of a transform (for writing URDF only)."""
-    return transform[:3, 3].copy(), Rotation.from_matrix(transform[:3, :3]).as_euler("xyz")
+    return transform[:3, 3].copy(), _rotation().from_matrix(transform[:3, :3]).as_euler("xyz")
 
 
 def invert(transform: np.ndarray) -> np.ndarray:

@@ -59,3 +59,22 @@ def test_rotation_angle() -> None:
     for angle in (0.0, 0.3, 1.0, np.pi - 1e-9):
         m = matrix_from_rotvec(np.array([0.0, angle, 0.0]))
         assert np.isclose(rotation_angle(m[:3, :3]), angle, atol=1e-7)
+
+
+def test_one_pose_is_converted_like_scipy_bit_for_bit() -> None:
+    rotations = [*Rotation.random(300, random_state=7).as_matrix(), np.eye(3), np.diag([1.0, -1.0, -1.0]),
+                 np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    for r in rotations:
+        m = np.eye(4)
+        m[:3, :3] = r
+        m[:3, 3] = [0.1, -0.2, 0.3]
+        t, q = pose_from_matrix(m)
+        expected = Rotation.from_matrix(r).as_quat()
+        expected = -expected if expected[3] < 0 else expected
+        assert np.array_equal(q, expected) and np.array_equal(t, m[:3, 3])
+        assert np.allclose(matrix_from_pose(t, q), m, atol=1e-15)
+    # a matrix that is not a rotation goes to scipy, which projects it onto the rotations first
+    skewed = np.eye(4)
+    skewed[:3, :3] = rotations[0] + 1e-3
+    expected = Rotation.from_matrix(skewed[:3, :3]).as_quat()
+    assert np.allclose(pose_from_matrix(skewed)[1], expected if expected[3] >= 0 else -expected)
