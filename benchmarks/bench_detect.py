@@ -1,7 +1,9 @@
 """Speed of the replay with failure detection and adaptation (`pipeline detect`'s inner loop).
 
 A 400-step sturm6 log with a blocked joint (fast mode at the paper's noise) is replayed through
-`Monitor.update`, from scratch and from the engineered schema, and the steps per second printed.
+`Monitor.update`, from scratch and from the engineered schema, with the sequential test (detect's
+default) and the paper's window test, and the steps per second printed beside the previous
+release's (the window test only; the paper gives no replay speed).
 The baseline, in the same process, is what the monitor avoids: refitting everything every step
 (all candidate local models on the latest |D_train| steps, then the spanning tree), timed on
 `--baseline-steps` steps and reported per step.
@@ -24,6 +26,7 @@ from pipeline.learn.dataset import dataset_from_tables
 from pipeline.learn.schema import BodySchema
 from pipeline.learn.structure import NoValidTreeError, candidates_from_rows, select_tree
 from pipeline.monitor import Monitor, MonitorParams, dataset_steps
+from pipeline.stages.detect import dataset_uncertainty
 from pipeline.stages.extract import extract
 from recorder.arms import load_arm
 from recorder.babble import (
@@ -34,6 +37,9 @@ from recorder.babble import (
     record,
 )
 from recorder.scenarios import load_scenario
+
+#: the previous release's results page (the window test, on a machine as loaded: load average 7.6)
+PREVIOUS = {"from scratch, window test": "39", "from the engineered schema, window test": "113"}
 
 
 def main() -> None:
@@ -54,22 +60,26 @@ def main() -> None:
         ex = extract(log)
         ds = dataset_from_tables(ex.observations, ex.actions, ex.summary.parts)
         engineered = BodySchema.from_document(analytic_document(LogReader(log).header()), tmp)
-        steps = list(dataset_steps(ds))
+        steps = list(zip(dataset_steps(ds), dataset_uncertainty(ds)))
         params = MonitorParams()
         rates = {}
         rows = []
-        for name, make in (("from scratch", lambda: Monitor(params=params, parts=list(ds.parts))),
-                           ("from the engineered schema", lambda: Monitor(engineered, params=params))):
-            monitor = make()
-            t0 = time.perf_counter()
-            for step, actions, obs in steps:
-                monitor.update(step, actions, obs)
-            seconds = time.perf_counter() - t0
-            rates[name] = len(steps) / seconds
-            rows.append([f"monitor, {name}", f"{rates[name]:.0f}", f"{seconds:.2f}", len(monitor.events),
-                         monitor.n_models])
-            print(f"monitor, {name}: {len(steps)} steps in {seconds:.2f} s = {rates[name]:.0f} steps/s, "
-                  f"{len(monitor.events)} event(s), {monitor.n_models} models held")
+        for test in ("cusum", "window"):
+            p = MonitorParams(test=test)
+            for start, make in (("from scratch", lambda p=p: Monitor(params=p, parts=list(ds.parts))),
+                                ("from the engineered schema", lambda p=p: Monitor(engineered, params=p))):
+                name = f"{start}, {test} test"
+                monitor = make()
+                t0 = time.perf_counter()
+                for (step, actions, obs), sigma in steps:
+                    monitor.update(step, actions, obs, uncertainty=sigma)
+                seconds = time.perf_counter() - t0
+                rates[name] = len(steps) / seconds
+                rows.append([f"monitor, {name}", f"{rates[name]:.0f}", f"{seconds:.2f}", len(monitor.events),
+                             monitor.n_models, PREVIOUS.get(name, "-")])
+                print(f"monitor, {name}: {len(steps)} steps in {seconds:.2f} s = {rates[name]:.0f} steps/s, "
+                      f"{len(monitor.events)} event(s), {monitor.n_models} models held "
+                      f"(previous release: {PREVIOUS.get(name, '-')} steps/s)")
         fit = FitParams(theta_t=params.theta_t, theta_r_deg=params.theta_r_deg)
         t0 = time.perf_counter()
         k0 = params.learn_steps
@@ -92,13 +102,14 @@ def main() -> None:
 
         from pipeline.io.benchmarks import write_benchmark
 
-        rows = [[*r, f"{rates[r[0].removeprefix('monitor, ')] * per_step:.0f}x"] for r in rows]
+        rows = [[*r[:5], f"{rates[str(r[0]).removeprefix('monitor, ')] * per_step:.0f}x", r[5]] for r in rows]
         rows.append(["baseline: refit every candidate and the tree every step", f"{1 / per_step:.1f}",
-                     f"{per_step:.2f} per step", "", "", "1x"])
+                     f"{per_step:.2f} per step", "", "", "1x", "0.2"])
         write_benchmark(
             args.json, name="bench_detect", title="Speed of the monitor: replay with detection and adaptation",
             script="benchmarks/bench_detect.py",
-            columns=["replay", "steps/s", "seconds", "events", "models held", "faster than the baseline"], rows=rows,
+            columns=["replay", "steps/s", "seconds", "events", "models held", "faster than the baseline",
+                     "previous release (steps/s)"], rows=rows,
             notes=[f"a {args.steps}-step sturm6 blocked-joint log, fast mode at the paper's noise, one process; the "
                    f"baseline timed on {args.baseline_steps} steps in the same process",
                    f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"])

@@ -948,6 +948,7 @@ class HeldModelDoc(Part):
     cusum: tuple[float, float] = (0.0, 0.0)
     alarm_step: int | None = None
     whitened: list[tuple[float, float]] = Field(default_factory=list)
+    noise_scale: tuple[float, float] = (1.0, 1.0)  # variance factors of the sequential test (translation, rotation)
     #: the end ("a" or "b") at which a candidate re-anchors the failing model it replaces (its arrays
     #: under ``m<id>.prior.kin.``); None: it learns on its own
     anchor: Literal["a", "b"] | None = None

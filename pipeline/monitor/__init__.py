@@ -19,7 +19,13 @@ Semantics, in the order `update` applies them:
   unless ``refine_to`` > ``d_train`` (off by default, the paper's protocol): then a model the
   monitor made itself goes on adding samples while it is a valid tree edge and the sample's own
   error is below the thresholds, refitted every ``refine_every`` samples, up to ``refine_to``.
-- **Verdicts.** Only the current tree's edges are monitored. A model is invalid when its window
+- **Tests.** ``test = "cusum"`` (the default) judges each tree edge by a sequential test of its
+  residuals whitened by the noise model (`pipeline.monitor.sequential`): an edge is invalid from the
+  step its CUSUM reaches ``ln(2 false_alarm_steps)``, and a replacement (new or remembered) is valid
+  once its latest ``recall_window`` held-out residuals are consistent with the noise. The rule then
+  fires at the alarm (no ``d_test`` wait) and the event's kind follows the edges that failed in it.
+  ``test = "window"`` is the paper's window test, as below.
+- **Verdicts (window test).** Only the current tree's edges are monitored. A model is invalid when its window
   holds at least ``min_test`` errors and the mean translational error is >= ``theta_t`` or the mean
   rotational error >= ``theta_r``; valid when it holds ``min_test`` and both means are below. With
   fewer errors it keeps its prior verdict (valid for the initial schema, which was validated on
@@ -38,7 +44,8 @@ Semantics, in the order `update` applies them:
   makes re-use after a repair or a repeated fault nearly instant (the paper's Table 1;
   ``recall_window = d_test`` judges it on the whole window). If no event is open, such a switch
   opens an event with trigger ``recalled``.
-- **Detection rule.** When no valid tree holds for ``d_test`` consecutive steps, the rule fires: an
+- **Detection rule.** When no valid tree holds for ``d_test`` consecutive steps (one with the sequential
+  test), the rule fires: an
   event with trigger ``no-valid-tree``, ``detected_step`` = this step and the mismatching edges
   (the tree's invalid edges, e.g. ``hand -> tool``).
 - **Repair.** While the rule holds (the tree has been invalid for ``d_test`` steps), each invalid
@@ -74,7 +81,8 @@ every ``d_test`` steps while no valid tree exists). Its whole state can be saved
 (`pipeline.monitor.state`; on disk `pipeline.io.state.save_monitor` / `load_monitor`), so a robot's
 next log starts from what the last one learned.
 
-Modules: `params` (MonitorParams), `held` (the held local models), `windows` (verdicts), `repair`
+Modules: `params` (MonitorParams), `held` (the held local models), `windows` (window verdicts),
+`sequential` (the sequential test's statistics and verdicts), `repair`
 (the repair policy), `events` (events and step status), `core` (the Monitor), `state` (persistence).
 """
 from __future__ import annotations

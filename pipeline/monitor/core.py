@@ -335,6 +335,7 @@ class Monitor:
                                 fit=g_fit, kinematic=k_fit, corrected=c_fit)
             m.interval = (int(steps[0]), int(steps[-1]))
             m.prior_valid = m.in_history = True
+            m.noise_scale = self._noise_scale(m, float(row["error_t"]), float(row["error_r"]))
             self._tree.append(m.id)
         self._learning = False
         self._buffer = []
@@ -408,6 +409,19 @@ class Monitor:
         var_r = s_r * s_r / 3 if math.isfinite(s_r) else 0.0
         return max(var_t, floor_t), max(var_r, floor_r)
 
+    def _noise_scale(self, m: HeldModel, error_t: float, error_r: float) -> tuple[float, float]:
+        """How much a learned model's held-out errors (means, m / rad) exceed what the noise model
+        expects of them (the mean norm of a 3D Gaussian residual is sqrt(8 / pi) sigma): its variance
+        factors for the sequential test, at least 1. A model that explains its pair less well than the
+        noise (a joint chain fitted over full-turn joints) is then judged against its own residuals."""
+        va_t, va_r = self.observation_variance(m.a, {})
+        vb_t, vb_r = self.observation_variance(m.b, {})
+        out = []
+        for error, var in ((error_t, va_t + vb_t), (error_r, va_r + vb_r)):
+            expected = math.sqrt(8 / math.pi) * math.sqrt(var)
+            out.append(max(1.0, (error / expected) ** 2) if math.isfinite(error) and expected > 0 else 1.0)
+        return out[0], out[1]
+
     def _sequential_test(self, judge: SequentialJudge, m: HeldModel, step: int, x: np.ndarray,
                          error: tuple[float, float], uncertainty: Mapping[str, tuple[float, float]]) -> None:
         """One step of the sequential test of model `m` (`pipeline.monitor.sequential`): its residuals
@@ -416,11 +430,12 @@ class Monitor:
         statistic reaches the threshold."""
         va_t, va_r = self.observation_variance(m.a, uncertainty)
         vb_t, vb_r = self.observation_variance(m.b, uncertainty)
-        obs_t, obs_r = va_t + vb_t, va_r + vb_r
+        obs_t, obs_r = (va_t + vb_t) * m.noise_scale[0], (va_r + vb_r) * m.noise_scale[1]
         m.whitened.append((whitened(error[0], obs_t), whitened(error[1], obs_r)))
         if m.id not in self._tree:
             return
         model_t, model_r = m.predictive_variance(x)
+        model_t, model_r = model_t * m.noise_scale[0], model_r * m.noise_scale[1]
         d = judge.design
         m.cusum = (d.step(m.cusum[0], whitened(error[0], obs_t + model_t)),
                    d.step(m.cusum[1], whitened(error[1], obs_r + model_r)))

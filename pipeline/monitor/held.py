@@ -54,6 +54,9 @@ class HeldModel:
     cusum: tuple[float, float] = (0.0, 0.0)
     alarm_step: int | None = None
     whitened: deque[tuple[float, float]] = field(default_factory=deque)
+    #: the factors (translation, rotation) by which the model's residual variance exceeds the noise
+    #: model's, from its held-out errors when it was learned (>= 1; 1 for a model accepted on the noise)
+    noise_scale: tuple[float, float] = (1.0, 1.0)
 
     @property
     def kind(self) -> ModelKind:

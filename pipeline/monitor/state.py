@@ -68,7 +68,8 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
             joint_kinds=list(m.joint_kinds), noise=(float(m.noise[0]), float(m.noise[1])),  # type: ignore[arg-type]
             anchor=m.anchor if m.prior is not None else None,  # type: ignore[arg-type]
             cusum=(float(m.cusum[0]), float(m.cusum[1])), alarm_step=m.alarm_step,
-            whitened=[(float(t), float(r)) for t, r in m.whitened]))
+            whitened=[(float(t), float(r)) for t, r in m.whitened],
+            noise_scale=(float(m.noise_scale[0]), float(m.noise_scale[1]))))
     if mon._buffer:
         arrays["buffer.steps"] = np.array([s for s, _, _ in mon._buffer], dtype=np.int64)
         arrays["buffer.actions"] = np.array([x for _, x, _ in mon._buffer])
@@ -142,7 +143,8 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
                       learns=ModelKind.KINEMATIC if md.learns == "kinematic" else ModelKind.GP,
                       joint_kinds=tuple(md.joint_kinds), noise=(float(md.noise[0]), float(md.noise[1])),
                       cusum=(float(md.cusum[0]), float(md.cusum[1])), alarm_step=md.alarm_step,
-                      whitened=deque(((float(t), float(r)) for t, r in md.whitened), maxlen=params.d_test))
+                      whitened=deque(((float(t), float(r)) for t, r in md.whitened), maxlen=params.d_test),
+                      noise_scale=(float(md.noise_scale[0]), float(md.noise_scale[1])))
         if md.anchor is not None:
             prefix = f"{key}.prior.kin."
             m.prior = kin.from_arrays({k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})

@@ -340,7 +340,9 @@ def test_a_camera_move_is_repaired_within_40_steps(arm_name: str, seed: int, tmp
     assert [e.kind for e in monitor.events] == [EventKind.CAMERA_MOVED]
     event = monitor.events[0]
     assert event.recovered_step is not None and event.recovered_step - 200 <= 40
-    assert [r.edge.actions for r in event.replacements] == [m.actions for m in event.mismatching]
+    # each failing edge at the camera replaced by a re-fit on its own actions (in the order they were accepted)
+    assert {r.replaced: r.edge.actions for r in event.replacements} == {m.label: m.actions for m in event.mismatching}
+    assert len(event.replacements) == len(event.mismatching)
     # saved while the re-anchored candidate trains, the monitor goes on as if it had not stopped
     cut = next(k for k, s in enumerate(statuses) if s.n_training and steps[k][0] > 200)
     first = Monitor()
