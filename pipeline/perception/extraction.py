@@ -709,7 +709,7 @@ def _pair_at_exposure(track: list[tuple[int, np.ndarray]], action_rows: list[tup
     given = params.camera_latency_ms
     commands = CommandTrack(np.array([t for t, _ in track], dtype=np.int64),
                             np.array([v for _, v in track], dtype=np.float64).reshape(len(track), -1))
-    if not commands.streams:
+    if not commands.streams or len(track) < 2 * len(action_rows):  # a command per frame is a step's command
         note = "" if not given else (f"--camera-latency-ms {given:g} is not used: the commands are held from one "
                                      "step to the next, and a frame shows the latest")
         return LatencyEstimate(0.0, "none", note), action_rows, rows

@@ -3,7 +3,8 @@
 A camera driver usually stamps a frame when it arrives, 20-100 ms after its exposure. Where a robot
 streams its commands (ros2_control at 100-1000 Hz) a frame is paired with the command interpolated at
 ``stamp - latency``; where it holds each command until the next step (a stop-and-go log) the
-latest command before the frame is the one it shows, and the latency is 0.
+latest command before the frame is the one it shows, and the latency is 0 (the extraction also
+takes a log with about one command per frame for one that holds them, however short its steps).
 
 The latency is estimated as the offset that best explains the observed poses by the commands. The
 pose of a part relative to its neighbour across one joint is, exactly, affine in that joint's cos

@@ -123,3 +123,13 @@ def test_the_cli_prints_the_warning(twins: dict[str, Path], tmp_path: Path) -> N
     assert result.exit_code == 0, result.output
     line = next(x for x in result.stderr.splitlines() if "looks like measured" in x)
     assert line.startswith("pipeline: warning: --command-topic /joint_states") and ROBOT_COMMAND in line
+
+
+def test_a_stop_and_go_log_keeps_its_pairing_with_latency_zero(fast_log: Path) -> None:
+    s = extract(fast_log).summary
+    assert s.camera_latency_s == 0.0 and s.camera_latency is not None and s.camera_latency.method == "none"
+    assert s.camera_latency.note == "" and not s.warnings  # nothing to warn about
+    given = extract(fast_log, ExtractParams(camera_latency_ms=40.0))
+    assert given.summary.camera_latency_s == 0.0 and "is not used" in given.summary.warnings[0]
+    np.testing.assert_array_equal(given.actions.column("shoulder").to_numpy(),
+                                  extract(fast_log).actions.column("shoulder").to_numpy())
