@@ -1,0 +1,28 @@
+"""The `pipeline` group: its help lists every command without importing them, in their own words."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import click
+
+from pipeline.cli.main import COMMANDS, cli
+
+
+def test_listed_help_is_the_start_of_each_commands_own() -> None:
+    ctx = click.Context(cli)
+    for name, (_, summary) in COMMANDS.items():
+        command = cli.get_command(ctx, name)
+        assert command is not None and command.help is not None, name
+        assert command.help.startswith(summary.rstrip(".")), (name, summary, command.help[:120])
+
+
+def test_group_help_imports_no_command_and_ends_with_an_example() -> None:
+    code = ("import sys; from click.testing import CliRunner; from pipeline.cli.main import cli; "
+            "r = CliRunner().invoke(cli, ['--help']); print(r.output); "
+            "print(sorted(m for m in sys.modules if m.startswith(('pipeline.cli.', 'scipy', 'pandas', 'pyarrow'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    help_text, modules = out.rsplit("\n", 2)[0], out.rsplit("\n", 2)[1]
+    assert all(f"  {name} " in help_text for name in COMMANDS)
+    assert help_text.rstrip().splitlines()[-2].strip().startswith("Example")
+    assert modules == "['pipeline.cli.common', 'pipeline.cli.main']"
