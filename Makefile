@@ -4,6 +4,9 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# the tests run on every core (pytest-xdist), a module's tests on one worker so that its fixtures are
+# made once; PYTEST_JOBS= runs them in this process
+PYTEST_JOBS ?= -n auto --dist loadfile
 
 .PHONY: demo test test-quick fuzz setup bench clean
 
@@ -25,10 +28,11 @@ test: $(STAMP)
 	$(BIN)/mypy
 	.ci/install-browser
 	.ci/install-foxglove-check
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q $(PYTEST_JOBS)
 
+# not the rendering, slow, fuzz or browser tests
 test-quick: $(STAMP)
-	$(BIN)/pytest -q -m "not sim and not slow and not fuzz"
+	$(BIN)/pytest -q $(PYTEST_JOBS) -m "not sim and not slow and not fuzz and not browser"
 
 # the long fuzz run (20,000 damaged logs; its figures go to the results page, docs/results.md)
 fuzz: $(STAMP)
