@@ -9,10 +9,13 @@ model:
 
 - analytic edges (`pipeline analytic`, `pipeline calibrate`): their fixed chain as it is;
 - kinematic edges: `pipeline.learn.kinematic.describe` (joint origins and z axes at command 0);
-  a scale other than 1 (a command in other units than the joint's) cannot be said in URDF and is
-  an approximation;
+  a scale other than exactly 1 (a command in other units than the joint's) cannot be said in URDF:
+  the edge is refitted with unit scales to its own prediction and is an approximation unless that
+  refit is within `EXACT_TOLERANCE` (0.1 mm) of it; every learned edge's URDF form is checked
+  against the schema's prediction at the edge's inputs;
 - an edge that only a Gaussian process explains (``gp``): approximated by its best joint model,
-  a kinematic chain (each joint revolute or prismatic, whichever fits best) fitted to the GP's
+  a kinematic chain (each joint revolute or prismatic, whichever fits best; revolute joints over
+  more than two actions) fitted to the GP's
   mean at its training inputs; ``corrected`` edges: their kinematic part, the GP correction
   dropped. Both are approximations: each is reported (`Approximation`) with how far the joint
   model is from the schema's prediction there.
@@ -35,8 +38,8 @@ from pipeline.learn.robot import JointType, RobotJoint, RobotTree
 from pipeline.learn.schema import BodySchema, ModelKind, SchemaEdge
 from pipeline.transforms import invert, pose_errors
 
-#: a kinematic joint's scale this far from 1 cannot be exported exactly
-SCALE_TOLERANCE = 1e-3
+#: a joint model this far (max over the edge's inputs, m) from the schema's prediction is not exact
+EXACT_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -102,12 +105,12 @@ def _inputs(edge: SchemaEdge, schema: BodySchema, rng: np.random.Generator) -> n
 
 
 def _best_joint_model(edge: SchemaEdge, x: np.ndarray) -> tuple[_Chain, list[float]]:
-    """The kinematic chain that fits a GP edge's mean best (each joint revolute or prismatic)."""
+    """The kinematic chain that fits a GP edge's mean best (each joint revolute or prismatic; over
+    more than two actions, revolute joints by `pipeline.learn.kinematic_chain`)."""
     k = len(edge.actions)
-    if k > 2:
-        raise BodySchemaError(f"edge {edge.parent} -> {edge.child}: a Gaussian process over {k} actions has no joint "
-                              "model to export (chains of more than two joints are not fitted)")
     z = edge.model_predict(x)
+    if k > 2:
+        return _unit_chain(edge, x, z)
     best: tuple[float, kin.KinematicFit] | None = None
     for kinds in product(("revolute", "prismatic"), repeat=k):
         fit = kin.fit_kinematic(x, z[None], kinds=kinds, sigma_t=1e-3, sigma_r=1e-2)
@@ -118,10 +121,29 @@ def _best_joint_model(edge: SchemaEdge, x: np.ndarray) -> tuple[_Chain, list[flo
     return _kinematic_chain(best[1], 0, edge.actions)
 
 
+def _unit_chain(edge: SchemaEdge, x: np.ndarray, z: np.ndarray, kinds: Sequence[str] | None = None
+                ) -> tuple[_Chain, list[float]]:
+    """The chain with unit scales (what a URDF can say: a joint's position is its command) that
+    fits the edge's prediction ``z (n, 4, 4)`` at ``x (n, k)`` best (`pipeline.learn.kinematic_chain`)."""
+    from pipeline.learn import kinematic_chain
+
+    k = len(edge.actions)
+    fit = kinematic_chain.fit_chain(x, z[None], kinds=list(kinds or ["revolute"] * k), sigma_t=1e-4,
+                                    sigma_r=1e-3, loss=kin.RobustLoss.LINEAR, orders=[list(range(k))]).fit
+    if not fit.usable[0]:
+        raise BodySchemaError(f"edge {edge.parent} -> {edge.child}: no joint model with unit scales fits it "
+                              f"({fit.reasons[0]})")
+    return _kinematic_chain(fit, 0, edge.actions)
+
+
 def _edge_chain(edge: SchemaEdge, schema: BodySchema, rng: np.random.Generator
                 ) -> tuple[_Chain, str | None, np.ndarray]:
     """The edge's model as a chain (as fitted, before inversion), why it is an approximation (None:
-    exact), and the inputs to measure the approximation at."""
+    exact), and the inputs to measure the approximation at.
+
+    A kinematic joint's scale other than exactly 1 cannot be said in URDF (a joint's position is its
+    command): such an edge is refitted with unit scales to its own prediction, and is exact only if
+    that refit is (`EXACT_TOLERANCE`); it is never rounded to 1 silently."""
     reason = None
     if edge.kind is ModelKind.ANALYTIC:
         assert edge.analytic is not None
@@ -140,11 +162,28 @@ def _edge_chain(edge: SchemaEdge, schema: BodySchema, rng: np.random.Generator
         chain, scales = _best_joint_model(edge, x)
         reason = ("only a Gaussian process explains it: approximated by its best joint model ("
                   + (" + ".join(chain.kinds) or "rigid") + ")")
-    odd = [f"{a} {s:.4f}" for a, s in zip(chain.actions, scales) if abs(s - 1.0) > SCALE_TOLERANCE]
-    if odd:
+    odd = [f"{a} {s:.4f}" for a, s in zip(chain.actions, scales) if s != 1.0]
+    if odd and edge.kind is not ModelKind.GP:
+        z = edge.model_predict(x) if edge.kind is ModelKind.KINEMATIC else _kinematic_prediction(chain, scales, x,
+                                                                                                edge.actions)
+        chain, _ = _unit_chain(edge, x, z, chain.kinds)
+        dt, _ = pose_errors(chain.predict(x, edge.actions), z)
+        if float(dt.max()) > EXACT_TOLERANCE:
+            reason = (reason + "; " if reason else "") + "joint scale(s) other than 1 (" + ", ".join(odd) + \
+                ") cannot be said in URDF: refitted with unit scales"
+    elif odd:
         reason = (reason + "; " if reason else "") + "joint scale(s) other than 1 (" + ", ".join(odd) + \
             ") cannot be said in URDF: exported as 1"
     return chain, reason, x
+
+
+def _kinematic_prediction(chain: _Chain, scales: Sequence[float], x: np.ndarray, actions: Sequence[str]) -> np.ndarray:
+    """The chain's prediction with its scales (what the schema's kinematic part predicts)."""
+    col = {a: i for i, a in enumerate(actions)}
+    scaled = x.copy()
+    for a, s in zip(chain.actions, scales):
+        scaled[:, col[a]] = x[:, col[a]] * s
+    return chain.predict(scaled, actions)
 
 
 def robot_from_schema(schema: BodySchema, *, name: str = "bodyschema", seed: int = 0
@@ -160,11 +199,14 @@ def robot_from_schema(schema: BodySchema, *, name: str = "bodyschema", seed: int
     for edge in schema.edges:
         chain, reason, x = _edge_chain(edge, schema, rng)
         exported = chain.inverted() if edge.inverted else chain
-        if reason is not None:
+        if len(x):  # every learned edge is checked against the schema's prediction at its inputs
             truth = edge.predict(x)
             dt, dr = pose_errors(exported.predict(x, edge.actions), truth)
-            approximations.append(Approximation(edge.parent, edge.child, reason, float(np.median(dt)), float(dt.max()),
-                                                float(np.median(dr)), float(dr.max())))
+            if reason is None and edge.kind is ModelKind.KINEMATIC and float(dt.max()) > EXACT_TOLERANCE:
+                reason = f"its URDF form is more than {EXACT_TOLERANCE * 1e3:.1f} mm from the kinematic model"
+            if reason is not None:
+                approximations.append(Approximation(edge.parent, edge.child, reason, float(np.median(dt)),
+                                                    float(dt.max()), float(np.median(dr)), float(dr.max())))
         parent = edge.parent
         origin = exported.fixed[0]
         for axis, kind, action, after in zip(exported.axes, exported.kinds, exported.actions, exported.fixed[1:]):

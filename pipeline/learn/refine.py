@@ -256,6 +256,10 @@ def _edge_model(edge: TreeEdge, x: np.ndarray, offset: int) -> _EdgeModel:
     revolute = np.array([fit.kinds[int(c)] is JointKind.REVOLUTE for c in order[0]], dtype=bool)[None]
     theta = np.take_along_axis(x[None] - one.reference[:, None, :], order[:, None, :], axis=2)
     active = ~_inactive_slots(revolute)[0]
+    # a unit scale (a command in radians or metres, as chains from scratch are fitted) stays unit:
+    # refining it would trade the URDF's exactness for noise
+    unit = np.abs(np.abs(one.scales[0]) - 1.0) < 1e-12
+    active[HOME_SLOTS + JOINT_SLOTS * np.flatnonzero(unit) + 4] = False
     if not one.usable[0]:
         active[HOME_SLOTS:] = False  # it predicts its rigid mean: only the home transform is refined
     return _EdgeModel(_state_of(one), revolute, theta, active, offset, model.inverted)

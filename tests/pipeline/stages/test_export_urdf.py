@@ -123,3 +123,46 @@ def test_export_errors_are_one_line(tmp_path: Path) -> None:
     out = run_main(["export-urdf", str(tmp_path / "bad"), "-o", str(tmp_path / "r.urdf")])
     assert out.exit_code == 1 and "exists" in out.stderr
     assert run_main(["export-urdf", "--help"]).exit_code == 0
+
+
+def _chain_measurements(path: Path, n: int = 120) -> None:
+    """A board behind five revolute joints (two of them parallel), as industrial_calibration
+    measurements (camera_from_board, 1 mm / 0.1 deg noise)."""
+    import yaml
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1.5, 1.5, (n, 5))
+    axes = [(0, 0, 1), (0, 1, 0), (0, 1, 0), (1, 0, 0), (0, 0, 1)]
+    points = [(0, 0, 0.1), (0, 0, 0.4), (0.3, 0, 0.4), (0.5, 0, 0.45), (0.55, 0, 0.5)]
+    entries = {}
+    for k in range(n):
+        pose = np.eye(4)
+        for i, (u, p) in enumerate(zip(axes, points)):
+            turn = np.eye(4)
+            turn[:3, :3] = Rotation.from_rotvec(np.array(u, dtype=float) * q[k, i]).as_matrix()
+            turn[:3, 3] = np.array(p) - turn[:3, :3] @ np.array(p)
+            pose = pose @ turn
+        pose[:3, 3] += pose[:3, :3] @ np.array([0.6, 0.05, 0.5]) + rng.normal(0, 1e-3, 3)
+        quat = (Rotation.from_matrix(pose[:3, :3]) * Rotation.from_rotvec(rng.normal(0, np.radians(0.1), 3))).as_quat()
+        entries[str(1_700_000_000 + k)] = {"camera_joints": [], "target_joints": [float(v) for v in q[k]],
+                                           "pose": dict(zip(("x", "y", "z", "qx", "qy", "qz", "qw"),
+                                                            (float(v) for v in (*pose[:3, 3] + [0, 0, 1.0], *quat))))}
+    path.write_text(yaml.safe_dump(entries))
+
+
+@pytest.mark.slow
+def test_a_long_chain_learned_from_scratch_exports_exactly(tmp_path: Path) -> None:
+    _chain_measurements(tmp_path / "m.yaml")
+    for args in (["import-measurements", str(tmp_path / "m.yaml"), "-o", str(tmp_path / "ex"), "--part", "board"],
+                 ["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m"), "--theta", "auto"],
+                 ["select", str(tmp_path / "m")]):
+        res = run_main(args)
+        assert res.exit_code == 0, res.output
+    schema = load_schema(tmp_path / "m")
+    (edge,) = schema.edges
+    assert edge.kind is ModelKind.KINEMATIC and list(edge.actions) == [f"joint_{i}" for i in range(1, 6)]
+    out = run_main(["export-urdf", str(tmp_path / "m"), "-o", str(tmp_path / "robot.urdf"), "--json"])
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.stdout)["approximated"] == []
+    check_export(tmp_path / "m", tmp_path / "robot.urdf")
