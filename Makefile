@@ -34,9 +34,10 @@ test: $(STAMP)
 test-quick: $(STAMP)
 	$(BIN)/pytest -q $(PYTEST_JOBS) -m "not sim and not slow and not fuzz and not browser"
 
-# the long fuzz run (20,000 damaged logs; its figures go to the results page, docs/results.md)
+# the long fuzz run (10,000 damaged logs and 2,000 damaged bags through extract, inspect --strict and detect;
+# its figures go to the results page, docs/results.md)
 fuzz: $(STAMP)
-	$(BIN)/python -m tests.pipeline.io.fuzz --mutants 20000 --json docs/results/fuzz.json
+	$(BIN)/python -m tests.pipeline.io.fuzz --mutants 10000 --bag-mutants 2000 --json docs/results/fuzz.json
 	$(BIN)/python benchmarks/make_results_page.py
 
 bench: $(STAMP)

@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import resource
+import shutil
 import signal
 import struct
 import sys
@@ -44,6 +45,8 @@ import numpy as np
 MAGIC = b"\x89MCAP0\r\n"
 OP_CHUNK, OP_DATA_END, OP_FOOTER = 0x06, 0x0F, 0x02
 FAILURES = ("silent", "traceback", "hang", "blowup")
+#: a bag whose tables changed with nothing reported: no checksum covers a bag's payload (counted, not a failure)
+UNFLAGGED = "unflagged"
 
 
 # --- the structure of a valid log ------------------------------------------------------------------
@@ -235,10 +238,101 @@ def truncation(data: bytes, rng: np.random.Generator) -> tuple[bytes, bool]:
     return data[:cut], False
 
 
+OP_MESSAGE_INDEX = 0x07
+#: records of the summary section (and the ends of the data section) that a mutant puts among the chunks
+OUT_OF_PLACE_OPS = (0x08, 0x0A, 0x0B, 0x0D, 0x0E, 0x0F)
+
+
+def _chunk_blocks(data: bytes) -> list[tuple[int, int]]:
+    """(start, end) of each chunk with the message index records that follow it."""
+    recs = records(data)
+    out = []
+    for k, r in enumerate(recs):
+        if r.op != OP_CHUNK:
+            continue
+        end = r.offset + 9 + r.length
+        for nxt in recs[k + 1:]:
+            if nxt.op != OP_MESSAGE_INDEX:
+                break
+            end = nxt.offset + 9 + nxt.length
+        out.append((r.offset, end))
+    return out
+
+
+def record_out_of_place(data: bytes, rng: np.random.Generator) -> tuple[bytes, bool]:
+    """A copy of a summary-section record (a chunk, attachment or metadata index, the statistics, a
+    summary offset, the DataEnd) inserted in front of a chunk: the records after it must still be read."""
+    recs = records(data)
+    movable = [r for r in recs if r.op in OUT_OF_PLACE_OPS]
+    rec = movable[int(rng.integers(len(movable)))]
+    blob = data[rec.offset:rec.offset + 9 + rec.length]
+    at = _chunk_blocks(data)[int(rng.integers(len(_chunk_blocks(data))))][0]
+    return data[:at] + blob + data[at:], False
+
+
+def chunks_reordered(data: bytes, rng: np.random.Generator) -> tuple[bytes, bool]:
+    """Two chunks (with their message indexes) swapped, the data section's CRC recomputed: a file
+    consistent with itself but for its summary's offsets, whose messages go back in time."""
+    blocks = _chunk_blocks(data)
+    if len(blocks) < 2:
+        raise ValueError("one chunk")
+    i, j = sorted(int(x) for x in rng.choice(len(blocks), 2, replace=False))
+    (a0, a1), (b0, b1) = blocks[i], blocks[j]
+    out = data[:a0] + data[b0:b1] + data[a1:b0] + data[a0:a1] + data[b1:]
+    return _fix_data_crc(out), True
+
+
+def chunk_duplicated(data: bytes, rng: np.random.Generator) -> tuple[bytes, bool]:
+    """A chunk (with its message indexes) copied in after another one, the data CRC recomputed."""
+    blocks = _chunk_blocks(data)
+    a0, a1 = blocks[int(rng.integers(len(blocks)))]
+    at = blocks[int(rng.integers(len(blocks)))][1]
+    return _fix_data_crc(data[:at] + data[a0:a1] + data[at:]), True
+
+
+def huge_value(data: bytes, rng: np.random.Generator) -> tuple[bytes, bool]:
+    """A time or a size in an otherwise valid record set to a huge value, every CRC recomputed: a
+    message's log time (>= 2^63 ns), a chunk's start or end time, a statistics count."""
+    huge = [2**63, 2**63 + int(rng.integers(1, 2**32)), 2**64 - 1, 2**62 + int(rng.integers(2**32))][int(rng.integers(4))]
+    which = int(rng.integers(3))
+    chunks = [r for r in records(data) if r.op == OP_CHUNK]
+    if which == 0:  # a message's log time, inside a chunk
+        import zstandard
+
+        rec = chunks[int(rng.integers(len(chunks)))]
+        h = chunk_header(data, rec)
+        (size,) = struct.unpack_from("<Q", data, h["uncompressed_size"])
+        (n,) = struct.unpack_from("<Q", data, h["records_len"])
+        inner = bytearray(zstandard.ZstdDecompressor().decompress(data[h["records"]:h["records"] + n],
+                                                                  max_output_size=size))
+        spots, pos = [], 0
+        while pos + 9 <= len(inner):
+            op = inner[pos]
+            (length,) = struct.unpack_from("<Q", inner, pos + 1)
+            if op == 0x05:
+                spots.append(pos)
+            pos += 9 + length
+        at = spots[int(rng.integers(len(spots)))]
+        struct.pack_into("<Q", inner, at + 9 + 6, huge)  # after the channel id (2) and the sequence (4)
+        return _fix_data_crc(_rewrite_chunk(data, rec, bytes(inner), crc=True)), True
+    out = bytearray(data)
+    if which == 1:
+        rec = chunks[int(rng.integers(len(chunks)))]
+        h = chunk_header(data, rec)
+        struct.pack_into("<Q", out, h["start_time" if rng.integers(2) else "end_time"], huge)
+        return _fix_data_crc(bytes(out)), True
+    stats = [r for r in records(data) if r.op == 0x0B]
+    if not stats:
+        raise ValueError("no statistics")
+    struct.pack_into("<Q", out, stats[0].offset + 9, huge)  # the message count (the summary CRC now fails)
+    return bytes(out), False
+
+
 MUTATIONS: dict[str, Mutation] = {
     "bit_flips": bit_flips, "record_length": record_length, "chunk_length": chunk_length, "chunk_field": chunk_field,
     "chunk_inner": chunk_inner, "zeroed_range": zeroed_range, "duplicated_range": duplicated_range,
-    "truncation": truncation,
+    "truncation": truncation, "record_out_of_place": record_out_of_place, "chunks_reordered": chunks_reordered,
+    "chunk_duplicated": chunk_duplicated, "huge_value": huge_value,
 }
 
 
@@ -272,10 +366,13 @@ def table_digest(tables: Iterable[Any]) -> str:
     return h.hexdigest()
 
 
-def _extract_in_child(path: Path, out: Path) -> None:
+def _extract_in_child(path: Path, out: Path, schema: Path | None = None) -> None:
+    """Extract `path` (and, as ``inspect --strict`` does, read and decode every message; with a
+    `schema`, replay the extraction through ``detect --initial``), writing what happened to `out`."""
     from pipeline.errors import BodySchemaError
     from pipeline.stages.extract import extract
 
+    r = None
     try:
         r = extract(path)
         s = r.summary
@@ -289,7 +386,53 @@ def _extract_in_child(path: Path, out: Path) -> None:
         result = {"status": "blowup"}
     except BaseException:
         result = {"status": "traceback", "traceback": traceback.format_exc()[-3000:]}
+    if result["status"] in ("ok", "error"):
+        result.update(_inspect_strict(path))
+    if result["status"] == "ok" and schema is not None and r is not None:
+        result.update(_detect(r, out.with_suffix(".run"), schema))
     out.write_text(json.dumps(result))
+
+
+def _inspect_strict(path: Path) -> dict[str, Any]:
+    """``inspect --strict``'s pass: whether it finds damage (None: a one-line error), or its failure."""
+    from pipeline.cli.inspect import strict_topics
+    from pipeline.errors import BodySchemaError
+    from pipeline.io.logs import open_log
+
+    try:
+        reader = open_log(path)
+        reader.header()
+        invalid: dict[str, int] = {}
+        strict_topics(reader, invalid, [])
+        return {"inspect_damage": bool(reader.damage.total or reader.truncated or invalid)}
+    except BodySchemaError as exc:
+        return {"inspect_damage": None} if len(str(exc).splitlines()) == 1 else \
+            {"status": "traceback", "traceback": "inspect: a multi-line error: " + str(exc)[:300]}
+    except MemoryError:
+        return {"status": "blowup"}
+    except BaseException:
+        return {"status": "traceback", "traceback": "inspect: " + traceback.format_exc()[-3000:]}
+
+
+def _detect(r: Any, work: Path, schema: Path) -> dict[str, Any]:
+    """``detect --initial SCHEMA`` on a mutant's extraction: a one-line error or a run, never a traceback."""
+    from pipeline.errors import BodySchemaError
+    from pipeline.io.extracted import write_extracted
+    from pipeline.monitor import MonitorParams
+    from pipeline.stages.detect import run_detect
+
+    try:
+        write_extracted(r, work / "x")
+        run_detect(work / "x", work / "run", MonitorParams(), cache_root=work / "cache", initial=schema)
+        return {"detect": "ok"}
+    except BodySchemaError as exc:
+        if len(str(exc).splitlines()) != 1:
+            return {"status": "traceback", "traceback": "detect: a multi-line error: " + str(exc)[:300]}
+        return {"detect": "error"}
+    except MemoryError:
+        return {"status": "blowup"}
+    except BaseException:
+        return {"status": "traceback", "traceback": "detect: " + traceback.format_exc()[-3000:]}
 
 
 def _vm_bytes() -> int:
@@ -308,6 +451,8 @@ class Outcome:
     detail: str = ""
     seconds: float = 0.0
     chunks_skipped: int = 0
+    detected: bool = False  # also replayed through detect
+    disagree: bool = False  # extract found damage and inspect --strict did not, or the other way
 
 
 @dataclass
@@ -327,36 +472,64 @@ class Report:
                 "identical successes": c["identical"], "successes reporting damage": c["damaged"],
                 "skipped-chunk successes": sum(1 for o in ok if o.chunks_skipped > 0),
                 "self-consistent hostile successes": c["hostile"], "clean errors": c["error"],
+                "replayed by detect": sum(1 for o in self.outcomes if o.detected),
+                "bag changes no checksum can catch": c[UNFLAGGED],
+                "extract and inspect --strict disagree": sum(1 for o in self.outcomes if o.disagree),
                 **{k: c[k] for k in FAILURES}}
 
 
-def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, seed: int, workdir: Path,
+def _schema_of(r: Any, out: Path) -> Path:
+    """The body schema learned from an original's extraction (fit, select): detect's --initial."""
+    from pipeline.io.extracted import write_extracted
+    from pipeline.learn.candidates import FitParams
+    from pipeline.stages.fit import run_fit
+    from pipeline.stages.select import run_select
+
+    write_extracted(r, out / "x")
+    run_fit(out / "x", out / "fit", FitParams(), force=True)
+    run_select(out / "fit")
+    return out / "fit"
+
+
+def run_corpus(originals: dict[str, Any], plan: Sequence[tuple[str, int]], *, seed: int, workdir: Path,
                jobs: int = 2, cpu_limit_s: int = 20, wall_limit_s: float = 300.0, memory_budget: int = 1 << 30,
-               progress: Callable[[int], None] | None = None) -> Report:
+               progress: Callable[[int], None] | None = None, detect_every: int = 0,
+               bags_from: str = "fast60") -> Report:
     """Extract every mutant of `plan` ((log name, mutant index) pairs) in forked children, `jobs` at
     a time, each limited to `cpu_limit_s` of CPU time (a hang: its CPU time, not the wall clock, so
     that a busy machine is not a hang), `wall_limit_s` of wall time (a hang that waits rather than
     computes) and its parent's address space plus `memory_budget` (a blow-up)."""
     from pipeline.stages.extract import extract
+    from tests.pipeline.io import fuzz_bags as FB
 
     workdir.mkdir(parents=True, exist_ok=True)
     reference = {}
+    schemas: dict[str, Path] = {}
     for name, data in originals.items():
-        p = workdir / f"{name}.mcap"
-        p.write_bytes(data)
+        if isinstance(data, dict):
+            p = FB.write_bag(workdir, name, data)
+        else:
+            p = workdir / f"{name}.mcap"
+            p.write_bytes(data)
         r = extract(p)
         reference[name] = table_digest([r.observations, r.actions, r.markers])
+        if detect_every and not isinstance(data, dict):
+            schemas[name] = _schema_of(r, workdir / f"schema-{name}")
+    for name in originals:  # a bag is made from a log of the corpus: that log's schema
+        if name not in schemas and bags_from in schemas:
+            schemas[name] = schemas[bags_from]
     limit = _vm_bytes() + memory_budget
     report = Report()
-    running: dict[int, tuple[int, str, str, bool, Path, float]] = {}
+    running: dict[int, tuple[int, str, str, bool, Path, float, Path]] = {}
     queue = list(plan)
     sys.stdout.flush()
     sys.stderr.flush()
 
     def reap(pid: int, status: int | None) -> None:
-        index, name, ops, consistent, res, t0 = running.pop(pid)
+        index, name, ops, consistent, res, t0, path = running.pop(pid)
         seconds = time.monotonic() - t0
         chunks = 0
+        detected = disagree = False
         if status is None:
             kind, detail = "hang", f"no result after {wall_limit_s:.0f} s of wall time"
         elif os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGXCPU:
@@ -368,13 +541,21 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
         else:
             r = json.loads(res.read_text())
             chunks = int(r.get("chunks_skipped", 0))
+            detected = "detect" in r
+            reported = bool(r.get("damage") or r.get("truncated"))
+            # inspect --strict reads every topic, extract only its own: only damage extract saw and inspect did not
+            disagree = r["status"] == "ok" and r.get("inspect_damage") is not None and reported and \
+                bool(r["inspect_damage"]) != reported
             if r["status"] == "ok":
                 if r["digest"] == reference[name]:
                     kind, detail = "identical", ""
-                elif r["damage"] or r["truncated"]:
-                    kind, detail = "damaged", f"damage {r['damage']}, truncated {r['truncated']}"
+                elif reported or r.get("skipped"):
+                    kind, detail = "damaged", f"damage {r['damage']}, skipped {r.get('skipped')}, truncated " \
+                                              f"{r['truncated']}"
                 elif consistent:
                     kind, detail = "hostile", "a self-consistent file with other content"
+                elif isinstance(originals[name], dict):  # no checksum can tell: counted, not a failure
+                    kind, detail = "unflagged", "the tables differ and the bag has no checksum that says so"
                 else:
                     kind, detail = "silent", "the tables differ and no damage was reported"
             elif r["status"] == "error":
@@ -383,30 +564,37 @@ def run_corpus(originals: dict[str, bytes], plan: Sequence[tuple[str, int]], *, 
             else:
                 kind, detail = r["status"], r.get("traceback", "")
         res.unlink(missing_ok=True)
-        (workdir / f"m{index}-{name}.mcap").unlink(missing_ok=True)
+        FB.remove_bag(path)
+        shutil.rmtree(res.with_suffix(".run"), ignore_errors=True)
         report.outcomes.append(Outcome(index, name, ops, kind, detail, seconds,
-                                       chunks if kind in ("identical", "damaged", "hostile") else 0))
+                                       chunks if kind in ("identical", "damaged", "hostile") else 0,
+                                       detected=detected, disagree=disagree))
         if progress is not None:
             progress(1)
 
     while queue or running:
         while queue and len(running) < jobs:
             name, index = queue.pop(0)
-            ops, data, consistent = mutant(originals[name], seed, index)
-            path = workdir / f"m{index}-{name}.mcap"
-            path.write_bytes(data)
+            if isinstance(originals[name], dict):
+                ops, files = FB.bag_mutant(originals[name], seed, index)
+                path, consistent = FB.write_bag(workdir, f"m{index}-{name}", files), False
+            else:
+                ops, data, consistent = mutant(originals[name], seed, index)
+                path = workdir / f"m{index}-{name}.mcap"
+                path.write_bytes(data)
             res = workdir / f"m{index}-{name}.json"
+            schema = schemas.get(name) if detect_every and index % detect_every == 0 else None
             pid = os.fork()
             if pid == 0:  # the child: limited, extracts, writes its result, exits without cleanup
                 code = 0
                 try:
                     resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
                     resource.setrlimit(resource.RLIMIT_CPU, (cpu_limit_s, cpu_limit_s + 5))
-                    _extract_in_child(path, res)
+                    _extract_in_child(path, res, schema)
                 except BaseException:
                     code = 3
                 os._exit(code)
-            running[pid] = (index, name, ops, consistent, res, time.monotonic())
+            running[pid] = (index, name, ops, consistent, res, time.monotonic(), path)
         time.sleep(0.002)
         for pid in list(running):
             done, status = os.waitpid(pid, os.WNOHANG)
@@ -448,11 +636,15 @@ def corpus_plan(n: int, shares: dict[str, float]) -> list[tuple[str, int]]:
 
 
 SHARES = {"fast60": 0.75, "fast150": 0.20, "rendered30": 0.05}  # a rendered mutant costs ten fast ones
+BAG_SHARES = {"bag1": 0.5, "bag2": 0.5}  # bags of fast60: a ROS 1 .bag, a rosbag2 (SQLite) directory
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mutants", type=int, default=20000)
+    ap.add_argument("--mutants", type=int, default=10000, help="MCAP mutants.")
+    ap.add_argument("--bag-mutants", type=int, default=2000, help="Bag mutants (half ROS 1, half rosbag2).")
+    ap.add_argument("--detect-every", type=int, default=20,
+                    help="Also replay every N-th mutant's extraction through detect --initial (0: never).")
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2)
     ap.add_argument("--logs", type=Path, default=Path(tempfile.gettempdir()) / "bodyschema-fuzz-logs",
@@ -460,8 +652,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="Write the figures and failures here.")
     args = ap.parse_args(argv)
     t0 = time.monotonic()
-    originals = make_logs(args.logs)
-    plan = corpus_plan(args.mutants, SHARES)
+    from tests.pipeline.io.fuzz_bags import make_bags
+
+    originals: dict[str, Any] = dict(make_logs(args.logs))
+    originals.update(make_bags(args.logs / "fast60.mcap", args.logs / "bags"))
+    plan = corpus_plan(args.mutants, SHARES) + (corpus_plan(args.bag_mutants, BAG_SHARES) if args.bag_mutants else [])
+    total = Counter(name for name, _ in plan)
+    plan.sort(key=lambda p: (p[1] / total[p[0]], p[0]))  # bags interleaved: a run stopped early has some of each
     done = [0]
 
     def tick(n: int) -> None:
@@ -470,16 +667,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {done[0]}/{len(plan)} mutants, {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
 
     with tempfile.TemporaryDirectory(prefix="bodyschema-fuzz-") as tmp:
-        report = run_corpus(originals, plan, seed=args.seed, workdir=Path(tmp), jobs=args.jobs, progress=tick)
+        report = run_corpus(originals, plan, seed=args.seed, workdir=Path(tmp), jobs=args.jobs, progress=tick,
+                            detect_every=args.detect_every)
     figures = report.figures()
     seconds = time.monotonic() - t0
-    print(f"fuzz: {len(plan)} mutants of {', '.join(originals)} (seed {args.seed}) in {seconds:.0f} s")
+    n_bags = sum(1 for name, _ in plan if name.startswith("bag"))
+    print(f"fuzz: {len(plan) - n_bags} MCAP and {n_bags} bag mutants of {', '.join(originals)} (seed {args.seed}) "
+          f"in {seconds:.0f} s")
     for k, v in figures.items():
         print(f"  {k:28s} {v}")
     by_op = Counter(o.ops.split("+")[0] for o in report.outcomes)
     print("  by first operation: " + ", ".join(f"{k} {v}" for k, v in sorted(by_op.items())))
     errors = Counter(o.detail.split(":")[-1].strip()[:60] for o in report.outcomes if o.kind == "error")
     print("  commonest clean errors: " + "; ".join(f"{v}x {k}" for k, v in errors.most_common(5)))
+    for o in [o for o in report.outcomes if o.disagree][:10]:
+        print(f"  disagreement {o.log} #{o.index} ({o.ops}): extract {o.kind}, {o.detail[-200:]}")
     for o in report.failures()[:20]:
         print(f"  FAILURE {o.kind} {o.log} #{o.index} ({o.ops}): {o.detail[-400:]}")
     if args.json is not None:  # a benchmark result (docs/results/fuzz.json for the results page)
@@ -487,15 +689,20 @@ def main(argv: list[str] | None = None) -> int:
 
         failures = report.failures()
         write_benchmark(
-            args.json, name="fuzz", title="Mutation fuzzer: damaged logs through `pipeline extract`",
+            args.json, name="fuzz",
+            title="Mutation fuzzer: damaged logs and bags through `pipeline extract`, `inspect --strict` and `detect`",
             script="-m tests.pipeline.io.fuzz", columns=["outcome", "mutants"],
             rows=[[k, v] for k, v in figures.items()],
-            notes=[f"{len(plan)} mutants of {', '.join(originals)} (seed {args.seed}) in {seconds:.0f} s on "
-                   f"{args.jobs} process(es); a failure is a traceback, a hang, a memory blow-up or a success "
-                   "whose tables differ from the original's without a damage count",
+            notes=[f"{len(plan) - n_bags} MCAP and {n_bags} bag mutants of {', '.join(originals)} (seed {args.seed}) "
+                   f"in {seconds:.0f} s on {args.jobs} process(es), every one extracted and read as inspect --strict "
+                   f"does, every {args.detect_every}th also replayed by detect --initial; a failure is a traceback, a "
+                   "hang, a memory blow-up or an MCAP success whose tables differ from the original's without a "
+                   "damage count; a bag's changed tables without one are counted as what no checksum can catch",
                    "by first operation: " + ", ".join(f"{k} {v}" for k, v in sorted(by_op.items())),
                    *[f"failure: {o.kind} {o.log} #{o.index} ({o.ops}): {o.detail[-200:]}" for o in failures[:10]]],
-            figures={"mutants": len(plan), "failures": len(failures), "seconds": round(seconds, 1)})
+            figures={"mutants": len(plan), "mcap_mutants": len(plan) - n_bags, "bag_mutants": n_bags,
+                     "failures": len(failures), "unflagged_bag_changes": figures["bag changes no checksum can catch"],
+                     "seconds": round(seconds, 1)})
     return 1 if report.failures() else 0
 
 
