@@ -16,9 +16,13 @@ observation with 1 mm per-axis noise from the truth; target 1.5x that, 2.3 mm). 
 board's positions only (a motion-capture CSV: ``import-measurements train.csv``). Structure: the
 selected edge from the camera to the board holds the seven arm joints, in chain order.
 
+Each fold's schema also goes through ``pipeline export-urdf``: the URDF's forward kinematics
+(yourdfpy) against `BodySchema.predict` at 100 random configurations (target: 0.1 mm, nothing
+approximated).
+
 Beside: the figures of the previous release on the same data (the issue that asked for this:
 594 mm, a rigid model selected because --theta auto took the noise from a weak model), and the
-library's cost of one 7-joint chain from 150 poses (`pipeline.learn.kinematic_chain.fit_chain`).
+library's cost of one 7-joint chain from 150 poses (`pipeline.learn.kinematic.chain.fit_chain`).
 
     python benchmarks/bench_chain.py [--poses 150] [--folds 5] [--json docs/results/chain.json]
 """
@@ -114,8 +118,32 @@ def run_fold(work: Path, q: np.ndarray, obs: np.ndarray, test: np.ndarray, *, po
     dist = np.linalg.norm(pred[:, :3, 3] - obs[test][:, :3, 3], axis=1)
     edge = next(e for e in selected["edges"] if e["child"] == "board")
     chain = [j["action"] for j in edge["model"].get("joints", [])] if edge["model"]["kind"] != "gp" else []
+    export = export_deviation(work / "fit", work / "robot.urdf", schema)
     return {"distances": dist.tolist(), "seconds": seconds, "actions": edge["actions"], "chain": chain,
-            "kind": edge["model"]["kind"], "theta_t_m": fit["theta_t_m"]}
+            "kind": edge["model"]["kind"], "theta_t_m": fit["theta_t_m"], "export": export}
+
+
+def export_deviation(schema_dir: Path, urdf: Path, schema) -> dict:  # type: ignore[no-untyped-def]
+    """``pipeline export-urdf`` of the schema: what it approximated, and the largest distance of the
+    board between the URDF's forward kinematics (yourdfpy) and `BodySchema.predict` at 100 random
+    configurations inside the joint ranges."""
+    import yourdfpy
+
+    out, _ = pipeline("export-urdf", str(schema_dir), "-o", str(urdf))
+    robot = yourdfpy.URDF.load(str(urdf))
+    rng = np.random.default_rng(1)
+    ranges = schema.joint_ranges or {}
+    lo = np.array([ranges[j][0] for j in schema.joints])
+    hi = np.array([ranges[j][1] for j in schema.joints])
+    q = rng.uniform(lo, hi, (100, len(schema.joints)))
+    pred = schema.predict(q)
+    worst = 0.0
+    for part in schema.parts[1:]:
+        for row, want in zip(q, pred[part]):
+            robot.update_cfg({j: float(row[schema.joints.index(j.split("__")[0])]) for j in robot.actuated_joint_names})
+            got = robot.get_transform(frame_to=part, frame_from=schema.root)
+            worst = max(worst, float(np.linalg.norm(got[:3, 3] - want[:3, 3])))
+    return {"approximated": len(out["approximated"]), "max_mm": worst * 1e3}
 
 
 def bench_cli(q: np.ndarray, obs: np.ndarray, folds: int, work: Path, *, positions: bool) -> dict:
@@ -125,7 +153,9 @@ def bench_cli(q: np.ndarray, obs: np.ndarray, folds: int, work: Path, *, positio
         runs.append(run_fold(work / f"{'pos' if positions else 'pose'}_{f}", q, obs, test, positions=positions))
     dist = np.concatenate([r["distances"] for r in runs])
     exact = sum(r["actions"] == list(ARM_JOINTS) and r["chain"] == list(ARM_JOINTS) for r in runs)
-    return {"median_mm": float(np.median(dist) * 1e3), "p95_mm": float(np.percentile(dist, 95) * 1e3),
+    return {"export_max_mm": max(r["export"]["max_mm"] for r in runs),
+            "export_approximated": sum(r["export"]["approximated"] for r in runs),
+            "median_mm": float(np.median(dist) * 1e3), "p95_mm": float(np.percentile(dist, 95) * 1e3),
             "structure_exact": int(exact), "folds": folds, "seconds_per_fold": float(np.mean([r["seconds"] for r in runs])),
             "theta_t_mm": float(np.median([r["theta_t_m"] for r in runs]) * 1e3),
             "kinds": sorted({r["kind"] for r in runs})}
@@ -133,7 +163,7 @@ def bench_cli(q: np.ndarray, obs: np.ndarray, folds: int, work: Path, *, positio
 
 def bench_one_chain(q: np.ndarray, obs: np.ndarray, repeat: int = 3) -> dict:
     """`fit_chain` of the seven joints on all poses: best wall-clock time of `repeat`."""
-    from pipeline.learn import kinematic_chain as chain
+    from pipeline.learn.kinematic import chain
 
     best = math.inf
     fit = None
@@ -165,9 +195,10 @@ def main() -> None:
         rows.append([name, args.poses, r["folds"], f"{PREVIOUS_MM:.0f}" if r is pose else "-", f"{r['median_mm']:.2f}",
                      f"{r['p95_mm']:.2f}", f"<= {target:.2f}", "yes" if r["median_mm"] <= target else "NO",
                      f"{r['structure_exact']}/{r['folds']}", ",".join(r["kinds"]), f"{r['theta_t_mm']:.1f}",
-                     f"{r['seconds_per_fold']:.1f}"])
+                     f"{r['seconds_per_fold']:.1f}", f"{r['export_max_mm']:.4f} ({r['export_approximated']})"])
     columns = ["data", "poses", "folds", "previous release median (mm)", "held-out median (mm)", "p95 (mm)",
-               "target", "met", "7 joints in order", "model kind", "theta_t auto (mm)", "fit+select s/fold"]
+               "target", "met", "7 joints in order", "model kind", "theta_t auto (mm)", "fit+select s/fold",
+               "export-urdf vs predict, max mm (edges approximated)"]
     print("plain CLI (import-measurements -> fit --theta auto -> select), held-out distance from the observations")
     print("  " + " | ".join(columns))
     for r in rows:
@@ -179,7 +210,8 @@ def main() -> None:
     figures = {"pose_median_mm": pose["median_mm"], "position_median_mm": pos["median_mm"], "target_mm": target,
                "previous_median_mm": PREVIOUS_MM, "pose_structure_exact": pose["structure_exact"],
                "position_structure_exact": pos["structure_exact"], "folds": args.folds,
-               "one_chain_seconds": one["seconds"], "one_chain_residual_sigma_mm": one["residual_sigma_mm"]}
+               "one_chain_seconds": one["seconds"], "one_chain_residual_sigma_mm": one["residual_sigma_mm"],
+               "pose_export_max_mm": pose["export_max_mm"], "position_export_max_mm": pos["export_max_mm"]}
     if args.json:
         write_benchmark(args.json, name="chain", title="Long chains from scratch: a Panda flange through the CLI",
                         script="benchmarks/bench_chain.py", columns=columns, rows=rows, figures=figures,

@@ -38,8 +38,8 @@ from pipeline.checks import check_fields
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
-from pipeline.learn import kinematic_chain as chain
 from pipeline.learn.dataset import Dataset, pair_transforms, split_steps, translation_only_pairs
+from pipeline.learn.kinematic import chain
 from pipeline.transforms import pose_errors, transform_from_vector, vector_from_transform
 
 #: held-out statistic of a 3D Gaussian error's norm, in units of its 3D RMS: the mean (paper) and
@@ -86,7 +86,7 @@ class FitParams:
     #: many times better in held-out score (a simpler model must not pass for a joint it misses); 0: off
     dominance: float = 1.5
     #: a pair that more than max_complexity actions move (the motion test) also gets a serial chain
-    #: of exactly those actions (`pipeline.learn.kinematic_chain`), up to this many joints; 0: off
+    #: of exactly those actions (`pipeline.learn.kinematic.chain`), up to this many joints; 0: off
     max_chain: int = 12
 
     def __post_init__(self) -> None:
@@ -550,7 +550,7 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
     first-order motion test misses joints deep in a chain of wide motions: on 150 Panda flange poses
     it finds joints 2, 4 and 6 of 7, so it cannot choose the chain's joints); with more excited
     actions than that, the joints the test finds, grown by incremental joint addition
-    (`pipeline.learn.kinematic_chain.grow_chain`). One subset per pair and none for the parts that
+    (`pipeline.learn.kinematic.chain.grow_chain`). One subset per pair and none for the parts that
     smaller candidates explain, so many candidate joints cost one chain per such pair, not a
     combinatorial search."""
     if not parts or params.max_complexity >= len(excited) or not len(pairs):

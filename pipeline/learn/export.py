@@ -106,7 +106,7 @@ def _inputs(edge: SchemaEdge, schema: BodySchema, rng: np.random.Generator) -> n
 
 def _best_joint_model(edge: SchemaEdge, x: np.ndarray) -> tuple[_Chain, list[float]]:
     """The kinematic chain that fits a GP edge's mean best (each joint revolute or prismatic; over
-    more than two actions, revolute joints by `pipeline.learn.kinematic_chain`)."""
+    more than two actions, revolute joints by `pipeline.learn.kinematic.chain`)."""
     k = len(edge.actions)
     z = edge.model_predict(x)
     if k > 2:
@@ -124,8 +124,8 @@ def _best_joint_model(edge: SchemaEdge, x: np.ndarray) -> tuple[_Chain, list[flo
 def _unit_chain(edge: SchemaEdge, x: np.ndarray, z: np.ndarray, kinds: Sequence[str] | None = None
                 ) -> tuple[_Chain, list[float]]:
     """The chain with unit scales (what a URDF can say: a joint's position is its command) that
-    fits the edge's prediction ``z (n, 4, 4)`` at ``x (n, k)`` best (`pipeline.learn.kinematic_chain`)."""
-    from pipeline.learn import kinematic_chain
+    fits the edge's prediction ``z (n, 4, 4)`` at ``x (n, k)`` best (`pipeline.learn.kinematic.chain`)."""
+    from pipeline.learn.kinematic import chain as kinematic_chain
 
     k = len(edge.actions)
     fit = kinematic_chain.fit_chain(x, z[None], kinds=list(kinds or ["revolute"] * k), sigma_t=1e-4,

@@ -44,7 +44,7 @@ from scipy.spatial.transform import Rotation
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
 from pipeline.learn.gp import single_blas_thread
-from pipeline.transforms import transform_from_vector, vector_from_transform
+from pipeline.transforms import project_to_rotation, transform_from_vector, vector_from_transform
 
 #: BIC units by which free revolute scales must beat unit scales to be kept (a clear margin: 10
 #: is "very strong" evidence on the usual scale)
@@ -349,7 +349,7 @@ def _surrogate_axes(p: _Problem, *, points: int = 9) -> tuple[np.ndarray, np.nda
                 axis, _ = kin._circle_axis(pose[i, :, :3, 3].T[None], np.ones((1, points)), a[None])
                 out[i] = axis[0]
             else:
-                rot = kin.project_to_rotation(pose[i, :, :3, :3])
+                rot = project_to_rotation(pose[i, :, :3, :3])
                 mid = rot[points // 2]
                 vec = Rotation.from_matrix(rot @ mid.T).as_rotvec()
                 out[i] = (vec * np.sign(a)[:, None]).sum(0)
@@ -389,7 +389,7 @@ def _with_axes(p: _Problem, axes: np.ndarray, scale: np.ndarray | None = None) -
         home_rot = np.eye(3)
     else:
         total = np.einsum("nji,njk,n->ik", turned, p.obs[:, :3, :3], p.weight)
-        home_rot = kin.project_to_rotation(total + 1e-300 * np.eye(3))
+        home_rot = project_to_rotation(total + 1e-300 * np.eye(3))
     chain = _solve_translations(home_rot, axes, p.revolute, theta, p.obs[:, :3, 3], p.weight)
     chain.scale = np.where(p.revolute, scale, chain.scale)
     return chain
@@ -667,7 +667,7 @@ def _rigid_mean(z: np.ndarray, weight: np.ndarray, translation_only: bool) -> np
     if ok.any():
         out[:3, 3] = (z[ok, :3, 3] * w[ok, None]).sum(0) / total
         if not translation_only:
-            out[:3, :3] = kin.project_to_rotation((z[ok, :3, :3] * w[ok, None, None]).sum(0) + 1e-300 * np.eye(3))
+            out[:3, :3] = project_to_rotation((z[ok, :3, :3] * w[ok, None, None]).sum(0) + 1e-300 * np.eye(3))
     return out
 
 

@@ -1,4 +1,4 @@
-"""Serial chains of any length from scratch (pipeline.learn.kinematic_chain)."""
+"""Serial chains of any length from scratch (pipeline.learn.kinematic.chain)."""
 from __future__ import annotations
 
 import math
@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.learn import kinematic as K
-from pipeline.learn import kinematic_chain as C
+from pipeline.learn.kinematic import chain as C
 
 
 def poe_arm(axes: list[tuple[float, float, float]], points: list[tuple[float, float, float]], home: np.ndarray):
