@@ -39,6 +39,8 @@ detect:
   learn_steps: 100
   theta_auto: true  # thresholds from the noise estimated while learning (rendered frames)
   trim: 0.2  # leave a window's largest fifth of errors out of its mean (heavy-tailed perception)
+  test: cusum  # the sequential test (window: the paper's window test)
+  false_alarm_steps: 100000  # cusum: mean steps between false alarms per edge
 
 # The paper's benchmarks, each behind its `run` flag (off by default: they take from minutes to an
 # hour). A stage that is off writes a result that says so; turn one on and `dvc repro` runs it.
