@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import os
 import stat
+import struct
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager, redirect_stderr
@@ -452,16 +453,19 @@ class BagReader:
                 yield LogGap(None, "the bag's storage is damaged")
             conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
             it = iter(reader.messages(connections=conns))
+            read: Counter[int] = Counter()  # messages per connection, decoded or not
             while True:
                 try:
                     conn, t_ns, raw = next(it)
                 except StopIteration:
+                    yield from self._check_counts(conns, read)
                     break
                 except Exception as exc:  # a damaged bag: what was read so far stands
                     self.truncated = self.damage.truncated = True
                     self.damage.note(f"the bag cannot be read further ({type(exc).__name__})")
                     yield LogGap(None, "the bag cannot be read further")
                     break
+                read[id(conn)] += 1
                 if not 0 <= int(t_ns) <= MAX_TIME_NS:
                     self.damage.messages_skipped += 1
                     self.damage.topics[conn.topic] += 1
@@ -477,6 +481,24 @@ class BagReader:
                     yield LogGap({conn.topic: 1}, "an undecodable message")
                     continue
                 yield LogMessage(conn.topic, conn.msgtype, int(t_ns), message)
+
+    def _check_counts(self, conns: list[Any], read: Counter[int]) -> Iterator[LogGap]:
+        """The bag's own message counts (a ROS 1 bag's index and chunk info records, a rosbag2
+        ``metadata.yaml``) against what was read: the index and the data disagree, which is damage;
+        messages it counts that were not read are lost."""
+        missing: dict[str, int] = {}
+        for c in conns:
+            stated = int(c.msgcount or 0)
+            got = read.get(id(c), 0)
+            if stated != got:
+                self.damage.note(f"{c.topic}: the bag's index counts {stated} message(s), {got} were read")
+                if stated > got:
+                    missing[c.topic] = missing.get(c.topic, 0) + stated - got
+        if missing or any(int(c.msgcount or 0) != read.get(id(c), 0) for c in conns):
+            self.damage.unaccounted += 1
+            self.damage.topics.update(missing)
+            if missing:
+                yield LogGap(missing, "messages the bag's index counts were not read")
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
         for m in self.stream(topics):
@@ -499,7 +521,7 @@ def check_bag_files(path: Path) -> list[str]:
 
     path = Path(path)
     if not path.is_dir():
-        return []
+        return ros1_index_problems(path) if path.is_file() else []
     try:
         meta = read_yaml(path / "metadata.yaml", what="rosbag2 metadata.yaml", limit=4 << 20)
     except InputFileError as exc:
@@ -522,6 +544,85 @@ def check_bag_files(path: Path) -> list[str]:
             if problem:
                 problems.append(f"{f.name}: {problem}")
     return problems
+
+
+def _ros1_fields(header: bytes) -> dict[str, bytes]:
+    fields, k = {}, 0
+    while k + 4 <= len(header):
+        (n,) = struct.unpack_from("<I", header, k)
+        field = header[k + 4:k + 4 + n]
+        if n > len(header) - k - 4 or b"=" not in field:
+            raise ValueError("a header field does not fit")
+        name, _, value = field.partition(b"=")
+        fields[name.decode("latin-1")] = value
+        k += 4 + n
+    return fields
+
+
+def ros1_index_problems(path: Path, *, max_records: int = 10_000_000) -> list[str]:
+    """A ROS 1 bag's chunk and index records checked against each other (rosbags trusts the index
+    data records alone): every chunk info must point at a chunk and count, per connection, what the
+    index data records after that chunk count; the bag header's connection and chunk counts must be
+    the number of connection and chunk info records. Reads record headers only (chunks are skipped
+    by their lengths). Returns the problems, one line each (at most a few)."""
+    problems: list[str] = []
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if f.read(13) != b"#ROSBAG V2.0\n":
+                return []
+            pos = 13
+            chunks: dict[int, Counter[int]] = {}  # chunk position -> messages per connection (index data)
+            infos: list[tuple[int, dict[int, int]]] = []
+            header: dict[str, bytes] | None = None
+            n_conns = 0
+            last_chunk: int | None = None
+            for _ in range(max_records):
+                if pos + 8 > size:
+                    break
+                f.seek(pos)
+                (hlen,) = struct.unpack("<I", f.read(4))
+                if hlen > min(size - pos - 8, 1 << 20):
+                    return [f"byte {pos}: a ROS 1 record header of {hlen} bytes does not fit"]
+                fields = _ros1_fields(f.read(hlen))
+                (dlen,) = struct.unpack("<I", f.read(4))
+                if dlen > size - pos - 8 - hlen:
+                    return [f"byte {pos}: a ROS 1 record of {dlen} data bytes does not fit"]
+                op = fields.get("op", b"\xff")[:1]
+                if op == b"\x03":
+                    header = fields
+                elif op == b"\x05":
+                    last_chunk = pos
+                    chunks[pos] = Counter()
+                elif op == b"\x04" and last_chunk is not None:
+                    conn = struct.unpack("<I", fields.get("conn", b"\0\0\0\0")[:4].ljust(4, b"\0"))[0]
+                    count = struct.unpack("<I", fields.get("count", b"\0\0\0\0")[:4].ljust(4, b"\0"))[0]
+                    chunks[last_chunk][conn] += count
+                elif op == b"\x07":
+                    n_conns += 1
+                elif op == b"\x06":
+                    chunk_pos = struct.unpack("<Q", fields.get("chunk_pos", b"")[:8].ljust(8, b"\0"))[0]
+                    f.seek(pos + 8 + hlen)
+                    data = f.read(dlen)
+                    entries = {int(c): int(n) for c, n in struct.iter_unpack("<II", data[:len(data) // 8 * 8])}
+                    infos.append((chunk_pos, entries))
+                pos += 8 + hlen + dlen
+    except (OSError, ValueError, struct.error):
+        return ["the ROS 1 index records cannot be read"]
+    for chunk_pos, entries in infos:
+        counted = chunks.get(chunk_pos)
+        if counted is None:
+            problems.append(f"a ROS 1 chunk info record points at byte {chunk_pos}, where no chunk starts")
+        elif dict(counted) != {c: n for c, n in entries.items() if n}:
+            problems.append(f"the ROS 1 chunk at byte {chunk_pos}: its chunk info and its index records count "
+                            "different messages")
+    if header is not None and infos:
+        for key, found in (("conn_count", n_conns), ("chunk_count", len(infos))):
+            value = header.get(key, b"")
+            if len(value) == 4 and struct.unpack("<I", value)[0] != found:
+                problems.append(f"the ROS 1 bag header's {key} is {struct.unpack('<I', value)[0]}, the bag holds "
+                                f"{found}")
+    return problems[:5]
 
 
 def _sqlite_problem(path: Path) -> str | None:

@@ -90,3 +90,44 @@ def test_a_hostile_metadata_yaml_is_one_line(tmp_path: Path, text: str, expected
     bag = _sqlite_bag(tmp_path / "bag", n=5)
     (bag / "metadata.yaml").write_text(text)
     _one_line(["inspect", str(bag)], "metadata.yaml", expected)
+
+
+def test_counts_that_disagree_with_the_bag_index_are_damage(tmp_path: Path) -> None:
+    """A rosbag2 metadata.yaml or a ROS 1 chunk info record that counts more messages than the
+    storage holds: the shortfall is lost messages and damage, and --strict refuses it."""
+    import re
+    import struct
+
+    from pipeline.io.logs import open_log
+    from tests.pipeline.io.fuzz_bags import _ros1_records
+
+    bag = _sqlite_bag(tmp_path / "bag", n=20)
+    meta = bag / "metadata.yaml"
+    meta.write_text(re.sub(r"message_count: 20\b", "message_count: 25", meta.read_text(), count=1))
+    reader = open_log(bag)
+    assert sum(1 for _ in reader.messages()) == 40
+    assert reader.damage.unaccounted == 1 and sum(reader.damage.topics.values()) == 5, reader.damage
+    r = run_main(["extract", str(bag), "-o", str(tmp_path / "x"), *ARGS, "--strict"])
+    assert r.exit_code == 1 and "index counts" in r.output, r.output
+
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.typesys import Stores, get_typestore
+
+    from tests.pipeline.stages.test_extract import _bag_messages
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    path = tmp_path / "run.bag"
+    with Writer1(path) as writer:
+        c_cmd = writer.add_connection("/cmd", "sensor_msgs/msg/JointState", typestore=store)
+        for t, cmd, _ in _bag_messages(store, 20):
+            writer.write(c_cmd, t, store.serialize_ros1(cmd, "sensor_msgs/msg/JointState"))
+    data = bytearray(path.read_bytes())
+    pos, _, hlen, dlen = next(r for r in _ros1_records(bytes(data)) if r[1] == 0x06)  # a chunk info record
+    at = pos + 8 + hlen + 4  # its first (connection, count) entry's count
+    struct.pack_into("<I", data, at, struct.unpack_from("<I", data, at)[0] + 3)
+    path.write_bytes(bytes(data))
+    reader = open_log(path)
+    got = sum(1 for _ in reader.messages())
+    assert reader.damage.total >= 1 or reader.truncated, (got, reader.damage)
+    r = run_main(["inspect", str(path), "--strict"])
+    assert r.exit_code == 1 and len(r.output.strip().splitlines()) == 1, r.output
