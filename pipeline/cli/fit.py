@@ -86,7 +86,7 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
                           if k in block})
     info = run_fit(extract_dir, out_dir, params, force=force)
     click.echo(f"fitted {info.n_candidates} candidates ({info.n_valid} valid) over {len(info.parts)} parts and "
-               f"{len(info.joints)} joints in {info.fit_seconds:.2f} s; thresholds "
+               f"{len(info.joints)} joints in {info.fit_seconds or 0.0:.2f} s; thresholds "
                f"{_mm(info.theta_t_m)} / {_deg(info.theta_r_rad)} ({info.theta_source})", err=True)
     n = info.noise_estimate
     rotation = "no orientation observed" if n.rotation_rms_3d_rad is None else _deg(n.rotation_rms_3d_rad)

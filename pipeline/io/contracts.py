@@ -461,7 +461,9 @@ class FitInfo(Document):
     n_test: int
     n_candidates: int
     n_valid: int
-    fit_seconds: float
+    #: the fit's time, for the command's message; never stored (fit.json is the same on every run of the
+    #: same input, so DVC sees no change)
+    fit_seconds: float | None = None
     diagnostics: FitDiagnostics = Field(default_factory=FitDiagnostics)
     position_only: list[str] = Field(default_factory=list)  # parts seen as positions only (leaves of the tree)
 
@@ -822,8 +824,10 @@ class DetectSummary(Document):
     start: Literal["scratch", "initial", "state"]
     inputs: RunInputs
     steps: int
-    replay_seconds: float
-    steps_per_second: float
+    #: the replay's time, for the command's message; never stored (summary.json is the same on every run of
+    #: the same input, so DVC sees no change)
+    replay_seconds: float | None = None
+    steps_per_second: float | None = None
     n_events: int
     events: list[EventDoc]
     valid_tree_fraction: float

@@ -294,7 +294,8 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
         end_effector=monitor.end_effector, parts=list(monitor.parts), joints=list(monitor.joints),
         theta_t=theta_t, theta_r_deg=float(np.degrees(theta_r)),
         trees=[trees[k] for k in sorted(trees, key=lambda k: trees[k].first_step)], test=test))
-    write_document(out_dir / SUMMARY_FILE, summary)
+    write_document(out_dir / SUMMARY_FILE, summary.model_copy(update={"replay_seconds": None,
+                                                                      "steps_per_second": None}))  # no timings
     staged.close()  # the new set replaces the old
     out_dir = run_dir
     if state is not None:
@@ -374,7 +375,8 @@ def extraction_warnings(summary: C.DetectSummary) -> list[str]:
 def describe(summary: C.DetectSummary) -> list[str]:
     """The one-screen summary."""
     source = summary.inputs.log or summary.inputs.extraction
-    out = [f"{source}: {summary.steps} steps replayed at {summary.steps_per_second:.0f} steps/s (start: "
+    speed = "" if summary.steps_per_second is None else f" at {summary.steps_per_second:.0f} steps/s"
+    out = [f"{source}: {summary.steps} steps replayed{speed} (start: "
            f"{summary.start}), {summary.n_events} change(s) detected, valid tree {summary.valid_tree_fraction:.0%} of "
            "the steps"]
     if summary.verdict is not None and not summary.verdict.reliable:

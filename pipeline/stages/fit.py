@@ -62,5 +62,5 @@ def run_fit(extract_dir: Path, out_dir: Path, params: FitParams, *, force: bool 
     # schema chosen among them go, they are derived from the old candidates
     with replaced_directory(out) as tmp:
         write_candidates(tmp, cs)
-        write_document(tmp / FIT_FILE, info)
+        write_document(tmp / FIT_FILE, info.model_copy(update={"fit_seconds": None}))  # no timings stored
     return info
