@@ -51,7 +51,7 @@ def scenarios_command() -> None:
               help="URDF arm: comma-separated joints to babble (default: the arm chain's joints; mimic joints, "
                    "their masters and fingers are the gripper's, read from the URDF's structure).")
 @click.option("--scenario", default="babble", show_default=True, help="Built-in scenario name or scenario YAML.")
-@click.option("--steps", default=400, show_default=True, type=int, help="Babbling steps to record.")
+@click.option("--steps", default=400, show_default=True, type=click.IntRange(min=1), help="Babbling steps to record.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same log).")
 @click.option("--observe", type=click.Choice([m.value for m in ObserveMode]), default="camera", show_default=True,
               help="camera: render frames; synthetic: ground-truth poses plus noise (fast mode).")
@@ -59,7 +59,8 @@ def scenarios_command() -> None:
               help="Synthetic noise preset; 'paper' is 44 mm / 15 deg RMS in 3D (25.4 mm / 8.66 deg per axis).")
 @click.option("--noise-mm", type=float, default=None, help="Synthetic translation noise, sigma per axis (mm).")
 @click.option("--noise-deg", type=float, default=None, help="Synthetic rotation noise, sigma per axis (degrees).")
-@click.option("--dropout", type=float, default=0.0, show_default=True, help="Synthetic: fraction of part observations dropped.")
+@click.option("--dropout", type=click.FloatRange(0.0, 1.0, max_open=True), default=0.0, show_default=True,
+              help="Synthetic: fraction of part observations dropped.")
 @click.option("--motion", type=click.Choice(["drive", "teleport", "continuous"]), default="drive", show_default=True,
               help="drive: position control to each target, a frame when settled; teleport: place the joints "
                    "there, then settle (fast); continuous: a smooth trajectory through random targets that never "
@@ -88,7 +89,7 @@ def scenarios_command() -> None:
 @click.option("--height", type=int, default=None, help="Override the camera image height (pixels).")
 @click.option("--camera-eye", type=float, nargs=3, default=None, help="Override the camera position X Y Z (m).")
 @click.option("--camera-target", type=float, nargs=3, default=None, help="Override the point the camera looks at (m).")
-@click.option("--supersample", type=int, default=None,
+@click.option("--supersample", type=click.IntRange(1, 4), default=None,
               help="Render at N times the resolution (1-4) and average down, as a real sensor integrates light "
                    "over each pixel: sharper sub-pixel marker edges, N^2 times the rendering work.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .mcap file.")

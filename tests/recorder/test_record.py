@@ -205,7 +205,6 @@ def _run(args: list[str]) -> tuple[int, str]:
     [
         (["--arm", "sturm9"], "unknown arm 'sturm9'"),
         (["--scenario", "melted"], "unknown scenario 'melted'"),
-        (["--dropout", "1.5", "--observe", "synthetic"], "--dropout must be a fraction"),
         (["--noise", "paper"], "apply to --observe synthetic only"),
         (["--arm", "missing.yaml"], "arm file missing.yaml does not exist"),
     ],
@@ -213,6 +212,17 @@ def _run(args: list[str]) -> tuple[int, str]:
 def test_cli_bad_input_one_line(tmp_path: Path, args: list[str], message: str) -> None:
     code, err = _run(["record", *args, "--steps", "3", "-o", str(tmp_path / "x.mcap")])
     assert code == 1 and message in err
+    assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--dropout", "1.5", "--observe", "synthetic"], "'--dropout': 1.5 is not in the range 0.0<=x<1.0"),
+    (["--steps", "0"], "'--steps': 0 is not in the range x>=1"),
+    (["--supersample", "9"], "'--supersample': 9 is not in the range 1<=x<=4"),
+])
+def test_cli_out_of_range_options_are_usage_errors(tmp_path: Path, args: list[str], message: str) -> None:
+    res = CliRunner().invoke(cli, ["record", "--steps", "3", *args, "-o", str(tmp_path / "x.mcap")])
+    assert res.exit_code == 2 and message in res.output
     assert not (tmp_path / "x.mcap").exists()
 
 

@@ -6,7 +6,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import ConfigError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
 from pipeline.transforms import CAMERA_FRAME
@@ -96,5 +95,5 @@ def test_a_supersampled_camera_is_where_its_camera_info_says_and_sharper(rendere
     assert np.percentile(fine, 95) < 0.8 * np.percentile(coarse, 95)
     bad = CliRunner().invoke(cli, ["record", "--arm", "sturm6", "--steps", "2", "--supersample", "9",
                                    "-o", str(tmp_path / "bad.mcap")])
-    assert isinstance(bad.exception, ConfigError) and "supersample must be from 1 to 4" in str(bad.exception)
+    assert bad.exit_code == 2 and "'--supersample': 9 is not in the range 1<=x<=4" in bad.output  # a usage error
     assert not (tmp_path / "bad.mcap").exists()
