@@ -52,6 +52,7 @@ def _one_line(argv: list[str], *words: str) -> None:
     assert all(w in r.output for w in words), r.output
 
 
+@pytest.mark.slow
 def test_a_fifo_in_place_of_the_database_is_refused(tmp_path: Path, no_hang: None) -> None:
     bag = _sqlite_bag(tmp_path / "bag")
     db = next(bag.glob("*.db3"))
@@ -61,6 +62,7 @@ def test_a_fifo_in_place_of_the_database_is_refused(tmp_path: Path, no_hang: Non
     _one_line(["inspect", str(bag)], "not a regular file")
 
 
+@pytest.mark.slow
 def test_a_damaged_sqlite_page_is_damage(tmp_path: Path, no_hang: None) -> None:
     bag = _sqlite_bag(tmp_path / "bag")
     assert run_main(["extract", str(bag), "-o", str(tmp_path / "good"), *ARGS, "--strict"]).exit_code == 0
@@ -92,6 +94,7 @@ def test_a_hostile_metadata_yaml_is_one_line(tmp_path: Path, text: str, expected
     _one_line(["inspect", str(bag)], "metadata.yaml", expected)
 
 
+@pytest.mark.slow
 def test_counts_that_disagree_with_the_bag_index_are_damage(tmp_path: Path) -> None:
     """A rosbag2 metadata.yaml or a ROS 1 chunk info record that counts more messages than the
     storage holds: the shortfall is lost messages and damage, and --strict refuses it."""

@@ -49,6 +49,7 @@ def test_a_summary_record_in_the_data_section_loses_nothing_and_is_damage(small_
     assert any("inside the data section" in r for r in reader.damage.reasons)
 
 
+@pytest.mark.slow
 def test_extract_inspect_and_detect_strict_fail_on_it_and_extract_counts_every_step(
         small_log: Path, tmp_path: Path) -> None:
     bad = tmp_path / "bad.mcap"
@@ -89,6 +90,7 @@ def _statistics_claim_more(data: bytes, channel_id: int, more: int) -> bytes:
     return bytes(out)
 
 
+@pytest.mark.slow
 def test_messages_the_statistics_count_but_no_pass_reads_are_lost_steps(small_log: Path, tmp_path: Path) -> None:
     summary = L.LogReader(small_log).summary()
     assert summary is not None

@@ -17,10 +17,10 @@ BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
 
 HOSTILE = {
     "alias bomb": (BOMB, "expands to more than"),
-    "huge integer": ("fit:\n  min_samples: " + "9" * 500_001 + "\n", "a number of 500001 characters"),
+    "huge integer": ("fit:\n  min_samples: " + "9" * 5_001 + "\n", "a number of 5001 characters"),  # > int()'s 4,300
     "5,000,001 digits": ("fit:\n  min_samples: " + "9" * 5_000_001 + "\n", "larger than 1 MB"),
     "recursive alias": ("fit: &f\n  min_samples: *f\n", "refers to the node that holds it"),
-    "long string": ("fit:\n  robust: '" + "y" * 200_000 + "'\n", "a value of 200000 characters"),
+    "long string": ("fit:\n  robust: '" + "y" * 100_001 + "'\n", "a value of 100001 characters"),
     "64-bit overflow": ("fit:\n  min_samples: 123456789012345678901234567890\n", "out of range"),
     "not finite": ("fit:\n  theta_t: .nan\n", "finite"),
     "not YAML": ("fit: [1, 2\n", "not valid YAML (line"),

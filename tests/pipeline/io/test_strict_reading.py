@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from mcap.writer import Writer
 
 from pipeline.io import contracts as C
@@ -65,6 +66,7 @@ def test_inspect_strict_decodes_every_message(tmp_path: Path) -> None:
     _strict_fails(_log(tmp_path / "garbage.mcap", [], garbage=True), "undecodable message")
 
 
+@pytest.mark.slow
 def test_a_time_beyond_int64_is_damage_not_a_traceback(small_log: Path, tmp_path: Path) -> None:
     bad = tmp_path / "late.mcap"
     reader = L.LogReader(small_log)
@@ -90,6 +92,7 @@ def test_a_time_beyond_int64_is_damage_not_a_traceback(small_log: Path, tmp_path
         assert r.exit_code == 1 and "beyond the signed 64-bit range" in r.output, r.output
 
 
+@pytest.mark.slow
 def test_a_newline_in_a_topic_name_keeps_the_error_on_one_line(small_log: Path, tmp_path: Path) -> None:
     bad = tmp_path / "topic.mcap"
     reader = L.LogReader(small_log)
