@@ -3,6 +3,7 @@ steering with a schema, and scoring a following log."""
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -54,10 +55,13 @@ class JointValue(click.ParamType):
 @click.option("--frame", default=None, help="The frame the target is given in (default: the camera).")
 @click.option("--start", "start_values", multiple=True, type=JointValue(),
               help="Current angle of a joint (repeatable; default: the middle of its trained range).")
+@click.option("--allow-miss", is_flag=True,
+              help="Exit 0 when the target is not reached (the closest pose found is printed either way; "
+                   "without this flag a missed target exits 1).")
 @json_option
 def control_command(schema_dir: Path, target: tuple[float, float, float], orientation: tuple[float, ...] | None,
                     part: str | None, frame: str | None, start_values: tuple[tuple[str, float], ...],
-                    as_json: bool) -> None:
+                    allow_miss: bool, as_json: bool) -> None:
     from pipeline.control.ik import solve_ik
     from pipeline.stages.control import load_control_schema
     from pipeline.transforms import matrix_from_pose
@@ -71,13 +75,17 @@ def control_command(schema_dir: Path, target: tuple[float, float, float], orient
     result = solve_ik(schema, goal, part=part, frame=frame, start=start or None)
     if as_json:
         emit_json(result.to_dict())
-        return
-    verdict = "reached" if result.converged else "NOT reached (closest pose found)"
-    click.echo(f"{result.part} in {result.frame}: target {verdict}, predicted miss {result.error_t * 1e3:.1f} mm, "
-               f"model uncertainty {result.predicted_std_m * 1e3:.1f} mm, {result.iterations} iterations"
-               + (f", at limit: {', '.join(result.at_limit)}" if result.at_limit else ""), err=True)
-    for j, v in result.actions.items():
-        click.echo(f"{j} {v:.6f}")
+    else:
+        verdict = "reached" if result.converged else "NOT reached (closest pose found)"
+        click.echo(f"{result.part} in {result.frame}: target {verdict}, predicted miss {result.error_t * 1e3:.1f} mm, "
+                   f"model uncertainty {result.predicted_std_m * 1e3:.1f} mm, {result.iterations} iterations"
+                   + (f", at limit: {', '.join(result.at_limit)}" if result.at_limit else ""), err=True)
+        for j, v in result.actions.items():
+            click.echo(f"{j} {v:.6f}")
+    if not result.converged and not allow_miss:
+        click.echo("pipeline: target not reached: exit 1 (pass --allow-miss to exit 0 with the closest pose)",
+                   err=True)
+        sys.exit(1)
 
 
 @click.command("control-error", help="Score a following log (recorder follow): where the part went against the "

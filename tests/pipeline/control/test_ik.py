@@ -143,6 +143,13 @@ def test_control_cli(sturm4_log: Path, tmp_path: Path) -> None:
     assert doc["converged"] and doc["part"] == "hand" and set(doc["actions"]) == set(exact.joints)
     res = runner.invoke(cli, ["control", str(tmp_path / "eng"), "--target", "0", "0", "1", "--start", "elbow"])
     assert res.exit_code != 0 and "JOINT=RADIANS" in str(res.exception) + res.output
+    # out of reach: the closest pose is printed, and the exit code says it is not the target
+    far = [str(v) for v in target + np.array([5.0, 5.0, 0.0])]
+    res = runner.invoke(cli, ["control", str(tmp_path / "eng"), "--target", *far])
+    assert res.exit_code == 1 and "NOT reached" in res.stderr and "--allow-miss" in res.stderr
+    assert len(res.stdout.splitlines()) == len(exact.joints)
+    res = runner.invoke(cli, ["control", str(tmp_path / "eng"), "--target", *far, "--allow-miss", "--json"])
+    assert res.exit_code == 0 and json.loads(res.stdout)["converged"] is False
 
 
 @pytest.mark.slow

@@ -38,7 +38,7 @@ def test_positioner_measurements_calibrate_into_a_schema(tmp_path: Path) -> None
     links = calibrated.forward({"joint_1": q[:, 0], "joint_2": q[:, 1]}, ["camera_optical", "target"])
     np.testing.assert_allclose(invert(links["camera_optical"]) @ links["target"], schema.predict(q, ["target"])["target"],
                                atol=1e-9)
-    res = run_main(["control", str(tmp_path / "cal"), "--target", "-0.5", "-0.8", "0.9"])
+    res = run_main(["control", str(tmp_path / "cal"), "--target", "-0.5", "-0.8", "0.9", "--allow-miss"])
     assert res.exit_code == 0, res.output
     assert "joint_1" in res.stdout
 
