@@ -466,6 +466,8 @@ class FitInfo(Document):
     fit_seconds: float | None = None
     diagnostics: FitDiagnostics = Field(default_factory=FitDiagnostics)
     position_only: list[str] = Field(default_factory=list)  # parts seen as positions only (leaves of the tree)
+    #: file -> sha256 of its content (a model file: of its arrays): the set belongs together
+    files: dict[str, str] = Field(default_factory=dict)
 
 
 class Thresholds(Part):
@@ -585,6 +587,8 @@ class SchemaDoc(Document):
     diagnostics: FitDiagnostics | None = None
     refinement: RefinementDoc | None = None
     provenance: Provenance | None = None
+    #: refined model file -> sha256 of its arrays (`pipeline select`): the set belongs together
+    files: dict[str, str] = Field(default_factory=dict)
 
 
 class PoseErrorsDoc(Part):

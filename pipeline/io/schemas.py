@@ -187,9 +187,52 @@ def read_candidate_rows(model_dir: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def content_digest(path: Path) -> str:
+    """sha256 of a set's file: of a model file's arrays (an ``.npz`` records when it was zipped, so its
+    bytes differ between two runs that wrote the same models), of any other file's bytes."""
+    import hashlib
+
+    from pipeline.io.files import file_digest
+
+    path = Path(path)
+    if path.suffix != ".npz":
+        return file_digest(path)
+    h = hashlib.sha256()
+    try:
+        with np.load(regular_file(path, "model file"), allow_pickle=False) as z:
+            for name in sorted(z.files):
+                a = z[name]
+                h.update(f"{name}:{a.dtype}:{a.shape};".encode())
+                h.update(np.ascontiguousarray(a).tobytes())
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError):
+        raise InputFileError(f"{path} is not a readable model file") from None
+    return h.hexdigest()
+
+
+def set_digests(directory: Path, names: Iterable[str]) -> dict[str, str]:
+    return {n: content_digest(Path(directory) / n) for n in names}
+
+
+def check_set(directory: Path, recorded: dict[str, str], document: str, writer: str) -> None:
+    """That the files a document records are there with the content it recorded: a set mixed by a
+    run killed mid-way (by an older version) or by copying is one line naming what does not belong."""
+    if not recorded:
+        return
+    d = Path(directory)
+    missing = sorted(n for n in recorded if not (d / n).is_file())
+    changed = sorted(n for n, h in recorded.items() if n not in missing and content_digest(d / n) != h)
+    if missing or changed:
+        what = [f"missing {', '.join(missing[:3])}" if missing else "", f"{', '.join(changed[:3])} changed"
+                if changed else ""]
+        raise InputFileError(f"{d}: an incomplete or mixed set ({'; '.join(w for w in what if w)} since {writer} "
+                             f"wrote its {document}); run {writer} again")
+
+
 def read_fit_info(model_dir: Path) -> C.FitInfo:
-    return read_document(Path(model_dir) / FIT_FILE, C.FitInfo,
+    info = read_document(Path(model_dir) / FIT_FILE, C.FitInfo,
                          missing=f"{model_dir} has no {FIT_FILE}; run `pipeline fit` into it first")
+    check_set(Path(model_dir), info.files, FIT_FILE, "`pipeline fit`")
+    return info
 
 
 def model_path(directory: Path, name: str) -> Path:
@@ -232,6 +275,7 @@ def load_schema(directory: Path) -> BodySchema:
     if not d.is_dir():
         raise InputFileError(f"{d}: no such directory; expected a schema (pipeline select, pipeline analytic)")
     doc = read_schema_document(d)
+    check_set(d, doc.files, SCHEMA_FILE, "`pipeline select`")
     files = [e.model.file for e in doc.edges if isinstance(e.model, C.ModelRef)]
     try:
         return BodySchema.from_document(doc, load_batches(d, files))

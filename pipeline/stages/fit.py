@@ -11,7 +11,7 @@ from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
 from pipeline.io.files import check_run_directory, replaced_directory, write_document
-from pipeline.io.schemas import FILES, FIT_FILE, write_candidates
+from pipeline.io.schemas import CANDIDATES_FILE, FILES, FIT_FILE, MODELS_DIR, set_digests, write_candidates
 from pipeline.learn.candidates import FitParams, fit_candidates
 from pipeline.learn.dataset import first_steps, joint_ranges
 
@@ -62,5 +62,7 @@ def run_fit(extract_dir: Path, out_dir: Path, params: FitParams, *, force: bool 
     # schema chosen among them go, they are derived from the old candidates
     with replaced_directory(out) as tmp:
         write_candidates(tmp, cs)
-        write_document(tmp / FIT_FILE, info.model_copy(update={"fit_seconds": None}))  # no timings stored
+        names = [CANDIDATES_FILE, *sorted(str(p.relative_to(tmp)) for p in (tmp / MODELS_DIR).rglob("*.npz"))]
+        files = set_digests(tmp, names)  # read back only as one set
+        write_document(tmp / FIT_FILE, info.model_copy(update={"fit_seconds": None, "files": files}))  # no timings
     return info

@@ -21,6 +21,7 @@ from pipeline.io.schemas import (
     read_candidate_rows,
     read_fit_info,
     save_kinematic,
+    set_digests,
 )
 from pipeline.learn import kinematic as kin
 from pipeline.learn.dataset import first_steps, split_steps
@@ -154,5 +155,8 @@ def run_select(model_dir: Path, params: SelectParams = SelectParams()) -> C.Sche
                                        params={"root": params.root, "end_effector": params.end_effector,
                                                "refine": params.refine},
                                        upstream=[fit_info.provenance])})
+        used = {e.model.file for e in doc.edges if isinstance(e.model, C.ModelRef)}
+        used |= {str(p.relative_to(tmp)) for p in (tmp / REFINED_DIR).glob("*.npz")}
+        doc = doc.model_copy(update={"files": set_digests(tmp, sorted(used))})  # read back only as one set
         write_document(tmp / SCHEMA_FILE, doc)
     return doc
