@@ -494,7 +494,7 @@ def _schema_of(r: Any, out: Path) -> Path:
 def run_corpus(originals: dict[str, Any], plan: Sequence[tuple[str, int]], *, seed: int, workdir: Path,
                jobs: int = 2, cpu_limit_s: int = 20, wall_limit_s: float = 300.0, memory_budget: int = 1 << 30,
                progress: Callable[[int], None] | None = None, detect_every: int = 0,
-               bags_from: str = "fast60") -> Report:
+               bags_from: str = "fast60", budget_s: float | None = None) -> Report:
     """Extract every mutant of `plan` ((log name, mutant index) pairs) in forked children, `jobs` at
     a time, each limited to `cpu_limit_s` of CPU time (a hang: its CPU time, not the wall clock, so
     that a busy machine is not a hang), `wall_limit_s` of wall time (a hang that waits rather than
@@ -572,7 +572,10 @@ def run_corpus(originals: dict[str, Any], plan: Sequence[tuple[str, int]], *, se
         if progress is not None:
             progress(1)
 
+    started = time.monotonic()
     while queue or running:
+        if budget_s is not None and time.monotonic() - started > budget_s:
+            queue.clear()  # out of time: the mutants started finish, the rest are not run (the figures say how many)
         while queue and len(running) < jobs:
             name, index = queue.pop(0)
             if isinstance(originals[name], dict):
@@ -643,6 +646,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mutants", type=int, default=10000, help="MCAP mutants.")
     ap.add_argument("--bag-mutants", type=int, default=2000, help="Bag mutants (half ROS 1, half rosbag2).")
+    ap.add_argument("--budget-min", type=float, default=None,
+                    help="Stop starting mutants after this many minutes (on a busy machine); the figures say how many ran.")
     ap.add_argument("--detect-every", type=int, default=20,
                     help="Also replay every N-th mutant's extraction through detect --initial (0: never).")
     ap.add_argument("--seed", type=int, default=2026)
@@ -663,17 +668,21 @@ def main(argv: list[str] | None = None) -> int:
 
     def tick(n: int) -> None:
         done[0] += n
-        if done[0] % 500 == 0:
+        if done[0] % 50 == 0:
             print(f"  {done[0]}/{len(plan)} mutants, {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
 
     with tempfile.TemporaryDirectory(prefix="bodyschema-fuzz-") as tmp:
         report = run_corpus(originals, plan, seed=args.seed, workdir=Path(tmp), jobs=args.jobs, progress=tick,
-                            detect_every=args.detect_every)
+                            detect_every=args.detect_every,
+                            budget_s=None if args.budget_min is None else 60 * args.budget_min)
+    asked = Counter("bag" if name.startswith("bag") else "mcap" for name, _ in plan)
+    ran = Counter("bag" if o.log.startswith("bag") else "mcap" for o in report.outcomes)
     figures = report.figures()
     seconds = time.monotonic() - t0
-    n_bags = sum(1 for name, _ in plan if name.startswith("bag"))
-    print(f"fuzz: {len(plan) - n_bags} MCAP and {n_bags} bag mutants of {', '.join(originals)} (seed {args.seed}) "
-          f"in {seconds:.0f} s")
+    n_bags = ran["bag"]
+    ran_all = f"{ran['mcap']} MCAP and {n_bags} bag mutants" + (
+        "" if ran == asked else f" (of {asked['mcap']} and {asked['bag']} asked for: the time budget ended the run)")
+    print(f"fuzz: {ran_all} of {', '.join(originals)} (seed {args.seed}) in {seconds:.0f} s")
     for k, v in figures.items():
         print(f"  {k:28s} {v}")
     by_op = Counter(o.ops.split("+")[0] for o in report.outcomes)
@@ -693,14 +702,15 @@ def main(argv: list[str] | None = None) -> int:
             title="Mutation fuzzer: damaged logs and bags through `pipeline extract`, `inspect --strict` and `detect`",
             script="-m tests.pipeline.io.fuzz", columns=["outcome", "mutants"],
             rows=[[k, v] for k, v in figures.items()],
-            notes=[f"{len(plan) - n_bags} MCAP and {n_bags} bag mutants of {', '.join(originals)} (seed {args.seed}) "
+            notes=[f"{ran_all} of {', '.join(originals)} (seed {args.seed}) "
                    f"in {seconds:.0f} s on {args.jobs} process(es), every one extracted and read as inspect --strict "
                    f"does, every {args.detect_every}th also replayed by detect --initial; a failure is a traceback, a "
                    "hang, a memory blow-up or an MCAP success whose tables differ from the original's without a "
                    "damage count; a bag's changed tables without one are counted as what no checksum can catch",
                    "by first operation: " + ", ".join(f"{k} {v}" for k, v in sorted(by_op.items())),
                    *[f"failure: {o.kind} {o.log} #{o.index} ({o.ops}): {o.detail[-200:]}" for o in failures[:10]]],
-            figures={"mutants": len(plan), "mcap_mutants": len(plan) - n_bags, "bag_mutants": n_bags,
+            figures={"mutants": len(report.outcomes), "mcap_mutants": ran["mcap"], "bag_mutants": n_bags,
+                     "mcap_mutants_asked": asked["mcap"], "bag_mutants_asked": asked["bag"],
                      "failures": len(failures), "unflagged_bag_changes": figures["bag changes no checksum can catch"],
                      "seconds": round(seconds, 1)})
     return 1 if report.failures() else 0
