@@ -1,5 +1,5 @@
 # The pipeline, once per scenario S of params.yaml; each stage reads its predecessor's files:
-#   record@S -> extract@S -> fit@S -> select@S -> metrics@S
+#   record -> extract@S -> fit@S -> select@S -> metrics@S
 #               extract@S -> detect@S -> metrics@S, report@S   (detect learns its own schema from scratch)
 #   table1, fig15, table2 (the benchmarks; off unless params.yaml turns them on) -> report@S
 # `dvc dag` draws it. `dvc repro` reruns what changed: a stage depends on its inputs, on the code it
@@ -7,28 +7,30 @@
 # `pipeline` command is given explicitly (--params). Stages run the project's own commands (put the
 # venv's bin first on PATH). Where two stages write into one directory, each lists its files.
 stages:
+  # every scenario's log at once, one recorder process per core (tools/record_scenarios.py runs
+  # `recorder record ${record} --scenario S --force -o datasets/logs/S.mcap` for each S)
   record:
-    foreach: ${scenarios}
-    do:
-      cmd: recorder record ${record} --scenario ${item} --force -o datasets/logs/${item}.mcap
-      deps:
-        - recorder
-        - pipeline/__init__.py
-        - pipeline/checks.py
-        - pipeline/errors.py
-        - pipeline/transforms.py
-        - pipeline/io/__init__.py
-        - pipeline/io/cdr.py
-        - pipeline/io/contracts.py
-        - pipeline/io/files.py
-        - pipeline/io/logs.py
-        - pipeline/io/mcap_records.py
-        - pipeline/cli/__init__.py
-        - pipeline/cli/common.py
-      params:
-        - record
-      outs:
-        - datasets/logs/${item}.mcap
+    cmd: python tools/record_scenarios.py --params params.yaml -o datasets/logs -- ${record}
+    deps:
+      - tools/record_scenarios.py
+      - recorder
+      - pipeline/__init__.py
+      - pipeline/checks.py
+      - pipeline/errors.py
+      - pipeline/transforms.py
+      - pipeline/io/__init__.py
+      - pipeline/io/cdr.py
+      - pipeline/io/contracts.py
+      - pipeline/io/files.py
+      - pipeline/io/logs.py
+      - pipeline/io/mcap_records.py
+      - pipeline/cli/__init__.py
+      - pipeline/cli/common.py
+    params:
+      - scenarios
+      - record
+    outs:
+      - datasets/logs
 
   extract:
     foreach: ${scenarios}
@@ -146,15 +148,14 @@ stages:
         - pipeline
       metrics:
         - reports/${item}/metrics.json
+      outs:  # the curves as tables
+        - reports/${item}/plots/end_effector_error.csv
+        - reports/${item}/plots/models_held.csv
+      # the same curves drawn (dvc plots show puts images on its page as they are: no Vega from a CDN,
+      # so the page renders offline)
       plots:
-        - reports/${item}/plots/end_effector_error.csv:
-            x: step
-            y: end_effector_error_mm
-            title: ${item}, end-effector prediction error of the monitor (mm)
-        - reports/${item}/plots/models_held.csv:
-            x: step
-            y: models_held
-            title: ${item}, local models held by the monitor
+        - reports/${item}/plots/end_effector_error.png
+        - reports/${item}/plots/models_held.png
 
   # The report reads the run, the extraction and the log the run names (to draw a few camera frames
   # with what extract found in them), and the benchmark results; it detects and fits nothing.

@@ -15,8 +15,11 @@ record:
   arm: sturm6
   steps: 400       # the scenarios' four blocks of 100 steps
   seed: 0
-  observe: camera  # rendered frames, about 45 s per log on one core
-  motion: drive
+  observe: camera  # rendered frames
+  # teleport: each target is set, then the arm settles under gravity (about 80 physics sub-steps a step;
+  # drive simulates the whole path, about 530, and doubles the recording time); a step's frame shows the
+  # settled arm either way
+  motion: teleport
 
 # `pipeline extract` (pipeline.extract.ExtractParams)
 extract:

@@ -55,7 +55,8 @@ def repo(tmp_path: Path) -> Path:
         pytest.skip("dvc is not installed (pip install -e '.[workflow]')")
     for name in ("pipeline", "recorder", "benchmarks"):
         shutil.copytree(ROOT / name, tmp_path / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-    for name in ("dvc.yaml", ".dvcignore", ".gitignore"):
+    (tmp_path / "tools").mkdir()
+    for name in ("dvc.yaml", ".dvcignore", ".gitignore", "tools/record_scenarios.py"):
         shutil.copy(ROOT / name, tmp_path / name)
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(TINY_PARAMS, sort_keys=False))
     for cmd in (["git", "init", "-q"], [str(dvc), "init", "-q"]):
@@ -82,6 +83,12 @@ def test_repro_runs_everything_once_then_only_what_a_parameter_changes(repo: Pat
     for name in ("end_effector_error.csv", "models_held.csv"):
         lines = (run_dir / "plots" / name).read_text().splitlines()
         assert lines[0].startswith("step,") and len(lines) > 50
+    # dvc plots show draws the curves as images: a page that needs nothing from the network
+    page = run([dvc, "plots", "show", "-o", "plots-page"], repo)
+    assert page.returncode == 0, page.stderr
+    html = (repo / "plots-page" / "index.html").read_text()
+    assert html.count("<img") == 2 and "<script" not in html and "://" not in html
+    assert all(p.read_bytes().startswith(b"\x89PNG") for p in (repo / "plots-page" / "static").iterdir())
     skipped = json.loads((repo / "reports" / "benchmarks" / "table1.json").read_text())
     assert skipped["name"] == "table1" and skipped["rows"] == [] and "not run" in skipped["notes"][0]
     if "report" in dvc_stages():

@@ -13,7 +13,8 @@ stage's outputs, `run_metrics` writes
   own median end-effector error and the most local models it held);
 - ``plots/end_effector_error.csv`` (``step, end_effector_error_mm``: the monitor's prediction
   error per step, steps without a prediction left out) and ``plots/models_held.csv``
-  (``step, models_held``): CSV, because DVC plots read CSV, JSON or TSV.
+  (``step, models_held``), and the same curves drawn as ``end_effector_error.png`` and
+  ``models_held.png`` (the figures `dvc plots show` shows: they need no network).
 
 Lengths are in millimetres, steps are the log's steps; a figure that cannot be computed (a log
 without ground truth, a fault never detected) is null.
@@ -51,6 +52,8 @@ METRICS_FILE = "metrics.json"
 PLOTS_DIR = "plots"
 END_EFFECTOR_CSV = "end_effector_error.csv"
 MODELS_HELD_CSV = "models_held.csv"
+END_EFFECTOR_PNG = "end_effector_error.png"
+MODELS_HELD_PNG = "models_held.png"
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,33 @@ def plot_tables(curves: Curves) -> dict[str, str]:
     }
 
 
+def plot_images(curves: Curves, run_name: str) -> dict[str, bytes]:
+    """File name -> PNG of each curve (what `dvc plots show` draws: an image needs no script from the
+    network, where DVC's own template loads Vega from a CDN and draws a blank page offline). The bytes
+    are the same on every run of the same curves (no timestamp in the file)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    ee = curves.end_effector_error_mm
+    keep = np.isfinite(ee)
+    out = {}
+    for name, x, y, label in ((END_EFFECTOR_PNG, curves.steps[keep], ee[keep], "end-effector prediction error (mm)"),
+                              (MODELS_HELD_PNG, curves.steps, curves.models_held, "local models held")):
+        fig = Figure(figsize=(7.0, 3.0), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_subplot()
+        ax.plot(x, y, linewidth=1.0)
+        ax.set_xlabel("step")
+        ax.set_ylabel(label)
+        ax.set_title(f"{run_name}: {label} of the monitor", fontsize=10)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", metadata={"Software": None})
+        out[name] = buf.getvalue()
+    return out
+
+
 # -- files -----------------------------------------------------------------------------------------
 
 def ground_truth_of(log: Path) -> dict[str, Any] | None:
@@ -182,7 +212,7 @@ def run_metrics(run_dir: Path, *, log: Path, model_dir: Path, extract_dir: Path,
     })
     target = Path(output or run_dir / METRICS_FILE)
     plots = Path(plots_dir or run_dir / PLOTS_DIR)
-    tables = plot_tables(curves)
+    tables: dict[str, str | bytes] = {**plot_tables(curves), **plot_images(curves, Path(run_dir).resolve().name)}
     if target.parent == plots.parent == Path(run_dir):  # one step: the document and its plots (a killed run leaves the old pair)
         with replaced_directory(target.parent, update=(target.name, plots.name)) as tmp:
             _write_metrics(tmp / target.name, tmp / plots.name, metrics, tables)
@@ -193,10 +223,14 @@ def run_metrics(run_dir: Path, *, log: Path, model_dir: Path, extract_dir: Path,
     return metrics.model_dump(mode="json")
 
 
-def _write_metrics(document: Path | None, plots: Path, metrics: C.MetricsDoc, tables: Mapping[str, str]) -> None:
+def _write_metrics(document: Path | None, plots: Path, metrics: C.MetricsDoc,
+                   tables: Mapping[str, str | bytes]) -> None:
     plots.mkdir(exist_ok=True)
-    for name, text in tables.items():
-        write_text(plots / name, text)
+    for name, content in tables.items():
+        if isinstance(content, bytes):
+            (plots / name).write_bytes(content)  # plots is a staging directory, renamed when complete
+        else:
+            write_text(plots / name, content)
     if document is not None:
         write_document(document, metrics)
 
