@@ -13,6 +13,7 @@ joint always follows its master (the simulation sets it; it is never an action).
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -121,6 +122,9 @@ def builtin_arm_description(name: str) -> str:
 GRIPPER_WORDS = ("finger", "gripper", "grasp", "jaw", "claw")
 #: ``--fiducials auto``: place marker cubes on the links automatically (`recorder.placement`)
 AUTO_FIDUCIALS = "auto"
+#: ``--fiducials end-effector``: only the fiducials of the last link of the chain (a built-in arm's, or
+#: a URDF arm's auto placement's): one observed part behind every joint, as calibration data are
+END_EFFECTOR_FIDUCIALS = "end-effector"
 MOVABLE_TYPES = ("revolute", "prismatic", "continuous")
 #: a branch of at most this many movable joints, with no branch of its own, beside another one from the same
 #: link is a finger (a knuckle and its phalanges); a longer branch is an arm
@@ -327,6 +331,9 @@ def load_arm(arm: str, *, fiducials: str | None, workdir: Path, joints: tuple[st
     Generated URDFs are written into `workdir` (a temporary directory owned by the caller).
     `joints`: the joints to babble (a URDF arm's; default: every movable joint but the gripper's).
     """
+    if fiducials == END_EFFECTOR_FIDUCIALS:
+        model = load_arm(arm, fiducials=AUTO_FIDUCIALS if is_urdf_arm(arm) else None, workdir=workdir, joints=joints)
+        return end_effector_only(model)
     if arm.startswith("pybullet_data:"):
         arm = str(_resolve_urdf(arm, Path(".")))
     path = Path(arm)
@@ -349,6 +356,24 @@ def load_arm(arm: str, *, fiducials: str | None, workdir: Path, joints: tuple[st
     if isinstance(raw, dict) and "urdf" in raw:  # a placement that names its URDF
         return _load_urdf_arm(_resolve_urdf(str(raw["urdf"]), path), path, joints)
     return _load_spec_arm(path, workdir)
+
+
+def end_effector_only(model: ArmModel) -> ArmModel:
+    """`model` with only the fiducials of its last link along the chain (the deepest link that carries
+    one): the recorder's end-effector-only observation mode (`END_EFFECTOR_FIDUCIALS`)."""
+    parent_of = {j.child: j.parent for j in urdf_joints(ET.fromstring(model.urdf_text))}
+
+    def depth(link: str) -> int:
+        d = 0
+        while link in parent_of:
+            link, d = parent_of[link], d + 1
+        return d
+
+    if not model.fiducials:
+        raise ConfigError(f"arm {model.name} has no fiducials to keep")
+    deepest = max(depth(f.link) for f in model.fiducials)
+    kept = tuple(f for f in model.fiducials if depth(f.link) == deepest)
+    return dataclasses.replace(model, fiducials=kept)
 
 
 def _placement_keys(path: Path) -> set[str]:

@@ -46,7 +46,8 @@ def scenarios_command() -> None:
 @cli.command("record", help="Record a babbling log: random joint targets, faults on schedule, a camera watching.")
 @click.option("--arm", default="sturm6", show_default=True, help="Built-in arm name, arm spec YAML, or URDF path.")
 @click.option("--fiducials", "fiducials", default=None,
-              help="Fiducial placement YAML, or 'auto' (required with a URDF arm; see `recorder placement`).")
+              help="Fiducial placement YAML, or 'auto' (required with a URDF arm; see `recorder placement`), or "
+                   "'end-effector': only the last link's fiducials (any arm; one part behind every joint).")
 @click.option("--joints", default=None,
               help="URDF arm: comma-separated joints to babble (default: the arm chain's joints; mimic joints, "
                    "their masters and fingers are the gripper's, read from the URDF's structure).")

@@ -28,6 +28,7 @@ from __future__ import annotations
 import enum
 import itertools
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -413,7 +414,9 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     chain_owner = {s: set(int(i) for i in owners) for s, owners in long_chains.items()}
     if long_chains:
         chain_subsets = list(long_chains)
-        sigma = _noise_from(gp_err or kin_err, subsets, pairs, len(ds.parts), params.robust)
+        # the loss scale of the chains: the sensor's noise where extract gives it, else a tight default
+        # (a weak model's error would make every start look like it explains the part)
+        sigma = _sensor_noise(ds) or CHAIN_SIGMA
         more, _, more_gp, more_kin, _ = run(chain_subsets, long_chains, out.joint_kinds, sigma, False)
         gp_err.update(more_gp)
         kin_err.update(more_kin)
@@ -504,6 +507,27 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
 #: a part whose best candidate's held-out error exceeds this fraction of the RMS spread of its
 #: positions (in every pair holding it) is explained by none of them: it gets a serial chain
 WEAK_FRACTION = 0.25
+#: per-axis noise (m, rad) of a relative pose that serial chains are fitted at when extract gave no
+#: per-pose uncertainty (a tight scale: the robust loss stays consistent, and restarts run until the
+#: chain explains the data to within a few of it or stop improving)
+CHAIN_SIGMA = (1e-3, math.radians(0.1))
+
+
+def _sensor_noise(ds: Dataset) -> tuple[float, float] | None:
+    """Per-axis noise (m, rad) of a relative pose of two observations from extract's per-pose
+    uncertainty (the median over the observed parts), or None where it is not known."""
+    if ds.sigma is None:
+        return None
+    values = ds.sigma[1:][ds.seen[1:]]
+    t = values[:, 0][np.isfinite(values[:, 0]) & (values[:, 0] > 0)]
+    r = values[:, 1][np.isfinite(values[:, 1]) & (values[:, 1] > 0)]
+    if not t.size:
+        return None
+    return (float(np.median(t)) * math.sqrt(2), float(np.median(r)) * math.sqrt(2) if r.size else CHAIN_SIGMA[1])
+
+
+#: a pair whose positions spread over more than this (m) moves, when its observations' noise is unknown
+MOVED_SPREAD = 0.02
 
 
 def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
@@ -522,14 +546,25 @@ def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
         for e in per.values():
             best = np.fmin(best, np.where(np.isfinite(e.translation), e.translation, np.inf))
     weak_pair = np.isfinite(spread) & (best > WEAK_FRACTION * spread)
-    if weak_pair.any():  # a pair that no action moves (a part fixed to the camera) has only noise to spread
+    if weak_pair.any():
+        # a pair that nothing moves (a part fixed to the camera) has only noise to spread: it moves if
+        # the motion test says so, or if it spreads over more than ten times its observations' noise
+        # (`ds.sigma`), or, with no noise known, over more than `MOVED_SPREAD` (the first-order test
+        # misses wide motions: a UR5's flange behind six joints of +-170 degrees)
         col = {j: k for k, j in enumerate(ds.joints)}
         span = np.ptp(ds.actions[rows], axis=0) if len(rows) else np.zeros(len(ds.joints))
         cols = [col[j] for j, sp in zip(ds.joints, span) if sp > 0]
         idx = np.flatnonzero(weak_pair)
         moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z[idx], mask=mask[idx],
                                             translation_only=translation_only_pairs(ds, pairs)[idx])
-        weak_pair[idx] = decided & moves.any(axis=0)
+        floor = np.full(idx.size, MOVED_SPREAD)
+        if ds.sigma is not None:
+            var = ds.sigma[pairs[idx, 0]][:, rows, 0] ** 2 + ds.sigma[pairs[idx, 1]][:, rows, 0] ** 2
+            with warnings.catch_warnings():  # a pair without any known uncertainty: NaN, the default floor
+                warnings.simplefilter("ignore", RuntimeWarning)
+                noise = np.sqrt(np.nanmedian(np.where(mask[idx], var, np.nan), axis=1))
+            floor = np.where(np.isfinite(noise) & (noise > 0), 10.0 * noise, floor)
+        weak_pair[idx] = (decided & moves.any(axis=0)) | (spread[idx] > floor)
     explained: set[int] = set()
     holding: set[int] = set()
     for k, (a, b) in enumerate(pairs):
@@ -567,10 +602,10 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
     out: dict[tuple[str, ...], list[int]] = {}
     for h, k in enumerate(holding):
         found = [i for i, moved in enumerate(moves[:, h]) if moved]
-        if not decided[h] or not found:
-            continue
         if len(excited) <= params.max_chain:
             movers = tuple(excited)
+        elif not decided[h] or not found:
+            continue
         else:
             grown = chain.grow_chain(ds.actions[rows][:, cols], z[k], start=found, mask=mask[k],
                                      translation_only=bool(tonly[k]), max_joints=params.max_chain)

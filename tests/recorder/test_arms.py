@@ -9,8 +9,8 @@ from recorder.arms import FiducialKind, builtin_arm_names, load_arm
 from recorder.sim import Simulation
 from tests.helpers import load
 
-EXPECTED_PARTS = {"sturm2": 5, "sturm4": 5, "sturm6": 7, "sturm7": 10}
-EXPECTED_DOF = {"sturm2": 2, "sturm4": 4, "sturm6": 6, "sturm7": 7}
+EXPECTED_PARTS = {"sturm2": 5, "sturm4": 5, "sturm6": 7, "sturm7": 10, "ur5": 7, "so100": 6}
+EXPECTED_DOF = {"sturm2": 2, "sturm4": 4, "sturm6": 6, "sturm7": 7, "ur5": 6, "so100": 5}
 
 
 def test_builtin_arms_listed() -> None:
@@ -143,3 +143,12 @@ def test_a_hostile_arm_name_never_becomes_a_path_outside_the_work_directory(tmp_
     new = _snapshot(tmp_path) - before
     assert new and all(p.parent == work for p in new), sorted(map(str, new))
     assert not Path("/tmp/hostile-ARM.urdf").exists() and not (tmp_path / "x").exists()
+
+
+def test_end_effector_only_keeps_the_last_links_fiducials(arm_workdir: Path) -> None:
+    from recorder.arms import END_EFFECTOR_FIDUCIALS
+
+    arm = load_arm("ur5", fiducials=END_EFFECTOR_FIDUCIALS, workdir=arm_workdir)
+    assert [f.part for f in arm.fiducials] == ["tool"] and len(arm.commanded_joints) == 6
+    arm = load_arm("sturm6", fiducials=END_EFFECTOR_FIDUCIALS, workdir=arm_workdir)
+    assert [f.part for f in arm.fiducials] == ["tool"]
