@@ -41,6 +41,33 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: command name -> an example, shown at the end of the command's --help
+EXAMPLES = {
+    "inspect": "pipeline inspect run.mcap",
+    "extract": "pipeline extract run.mcap -o extracted",
+    "import-measurements": "pipeline import-measurements measurements.yaml -o extracted",
+    "fit": "pipeline fit extracted -o model --first 100 --theta auto",
+    "select": "pipeline select model",
+    "detect": "pipeline detect extracted -o run --theta auto --trim 0.2",
+    "metrics": "pipeline metrics run --log run.mcap --model model --extracted extracted",
+    "report": "pipeline report run",
+    "benchmark-skipped": ("pipeline benchmark-skipped table1 -o table1.json --title 'Table 1' "
+                          "--command 'python benchmarks/table1_detect.py' --flag benchmarks.table1.run"),
+    "analytic": "pipeline analytic run.mcap -o engineered",
+    "control": "pipeline control model --target 0.10 0.05 1.20",
+    "control-error": "pipeline control-error following.mcap",
+    "calibrate": "pipeline calibrate extracted --urdf robot.urdf -o calibrated",
+    "export-urdf": "pipeline export-urdf model -o robot.urdf",
+}
+
+
+def with_example(command: click.Command, example: str) -> click.Command:
+    """`command` with `example` at the end of its --help (after its own epilog, if any)."""
+    if "Example:" not in (command.epilog or ""):
+        command.epilog = "\n\n".join(p for p in (command.epilog, f"\b\nExample:\n  {example}") if p)
+    return command
+
+
 class LazyGroup(click.Group):
     """A group whose commands are imported on first use; its help lists them without importing any."""
 
@@ -53,7 +80,7 @@ class LazyGroup(click.Group):
             return None
         module, attribute = entry[0].split(":")
         command: Any = getattr(importlib.import_module(module), attribute)
-        return command
+        return with_example(command, EXAMPLES[cmd_name])
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         rows = [(name, COMMANDS[name][1]) for name in self.list_commands(ctx)]

@@ -26,3 +26,21 @@ def test_group_help_imports_no_command_and_ends_with_an_example() -> None:
     assert all(f"  {name} " in help_text for name in COMMANDS)
     assert help_text.rstrip().splitlines()[-2].strip().startswith("Example")
     assert modules == "['pipeline.cli.common', 'pipeline.cli.main']"
+
+
+def test_every_commands_help_ends_with_an_example_of_its_own_options() -> None:
+    from click.testing import CliRunner
+
+    from pipeline.cli.main import EXAMPLES
+
+    ctx = click.Context(cli)
+    assert set(EXAMPLES) == set(COMMANDS)
+    for name, example in EXAMPLES.items():
+        command = cli.get_command(ctx, name)
+        assert command is not None
+        words = example.split()
+        assert words[:2] == ["pipeline", name], example
+        known = {o for p in command.params for o in getattr(p, "opts", []) + getattr(p, "secondary_opts", [])}
+        assert {w for w in words if w.startswith("-")} <= known, (name, example)
+        res = CliRunner().invoke(cli, [name, "--help"])
+        assert res.exit_code == 0 and res.output.rstrip().endswith(example), res.output[-300:]
