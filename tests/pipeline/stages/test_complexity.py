@@ -49,17 +49,6 @@ def test_too_small_a_complexity_is_said_with_the_fix(positioner: Path, tmp_path:
     assert out.exit_code == 1 and out.output.count("\n") == 1 and out.output.startswith("pipeline: error: ")
     assert "target seems to depend on more actions than --max-complexity 1 allows" in out.output
     assert "fit again with --max-complexity 2" in out.output
-    # with the default serial chains, --max-complexity 1 is enough: the target gets the chain of the two
-    # joints that move it, and the noise estimate is that chain's, not the misfit's
-    out = run_main(["fit", str(positioner), "-o", str(tmp_path / "c1"), "--theta", "auto", "--max-complexity", "1",
-                    "--json"])
-    assert out.exit_code == 0 and "warning" not in out.stderr, out.stderr
-    info = json.loads(out.stdout)
-    assert info["diagnostics"]["needs_more_actions"] == {} and info["theta_t_m"] < 0.01
-    out = run_main(["select", str(tmp_path / "c1"), "--json"])
-    assert out.exit_code == 0 and "warning" not in out.stderr
-    (edge,) = json.loads(out.stdout)["edges"]
-    assert edge["actions"] == ["joint_1", "joint_2"] and edge["model"]["kind"] in ("kinematic", "corrected")
     # the complexity the data need: no warning, both joints
     out = run_main(["fit", str(positioner), "-o", str(tmp_path / "m2"), "--theta", "auto", "--json"])
     assert out.exit_code == 0 and "warning" not in out.stderr, out.stderr
@@ -95,12 +84,6 @@ def test_three_joints_behind_one_part_need_and_get_complexity_three(tmp_path: Pa
     assert run_main(["import-measurements", str(csv), "-o", str(tmp_path / "ex")]).exit_code == 0
     out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m2"), "--theta-t", "0.5", "--max-chain", "0"])
     assert out.exit_code == 0 and "fit again with --max-complexity 3 (kinematic chains and" in out.stderr
-    # the default serial chains find the three joints at the default complexity
-    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "c2"), "--theta", "auto", "--json"])
-    assert out.exit_code == 0 and "warning" not in out.stderr, out.output
-    assert 0.003 < json.loads(out.stdout)["noise_estimate"]["translation_rms_3d_m"] < 0.0045
-    out = run_main(["select", str(tmp_path / "c2"), "--json"])
-    assert out.exit_code == 0 and json.loads(out.stdout)["edges"][0]["actions"] == ["j1", "j2", "j3"]
     out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "m3"), "--theta", "auto", "--max-complexity",
                     "3", "--json"])
     assert out.exit_code == 0 and "warning" not in out.stderr, out.output
@@ -116,6 +99,34 @@ def test_three_joints_behind_one_part_need_and_get_complexity_three(tmp_path: Pa
     out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "k"), "--kinds", "kinematic",
                     "--max-complexity", "5"])
     assert out.exit_code == 1 and "chains of at most 4 joints" in out.output and out.output.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_serial_chains_need_no_larger_complexity(positioner: Path, tmp_path: Path) -> None:
+    # with the default serial chains, --max-complexity 1 is enough: the target gets the chain of the two
+    # joints that move it, and the noise estimate is that chain's, not the misfit's
+    out = run_main(["fit", str(positioner), "-o", str(tmp_path / "c1"), "--theta", "auto", "--max-complexity", "1",
+                    "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr, out.stderr
+    info = json.loads(out.stdout)
+    assert info["diagnostics"]["needs_more_actions"] == {} and info["theta_t_m"] < 0.01
+    out = run_main(["select", str(tmp_path / "c1"), "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr
+    (edge,) = json.loads(out.stdout)["edges"]
+    assert edge["actions"] == ["joint_1", "joint_2"] and edge["model"]["kind"] in ("kinematic", "corrected")
+
+
+@pytest.mark.slow
+def test_three_joints_get_a_chain_at_the_default_complexity(tmp_path: Path) -> None:
+    csv = tmp_path / "tip.csv"
+    three_joint_csv(csv)
+    assert run_main(["import-measurements", str(csv), "-o", str(tmp_path / "ex")]).exit_code == 0
+    # the default serial chains find the three joints at the default complexity
+    out = run_main(["fit", str(tmp_path / "ex"), "-o", str(tmp_path / "c2"), "--theta", "auto", "--json"])
+    assert out.exit_code == 0 and "warning" not in out.stderr, out.output
+    assert 0.003 < json.loads(out.stdout)["noise_estimate"]["translation_rms_3d_m"] < 0.0045
+    out = run_main(["select", str(tmp_path / "c2"), "--json"])
+    assert out.exit_code == 0 and json.loads(out.stdout)["edges"][0]["actions"] == ["j1", "j2", "j3"]
 
 
 def test_fit_params_refuse_long_kinematic_chains() -> None:
