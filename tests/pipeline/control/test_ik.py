@@ -117,6 +117,7 @@ def test_bad_targets_and_names(exact: BodySchema) -> None:
         IKParams(tol_t=0.0)
 
 
+@pytest.mark.slow
 def test_learned_schema_steers_close_to_the_true_arm(sturm4_log: Path, exact: BodySchema, tmp_path: Path) -> None:
     ex = extract(sturm4_log)
     ds = dataset_from_tables(ex.observations, ex.actions, ex.summary.parts)

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from pipeline.io.extracted import read_extracted_tables
 from tests.helpers import record_log, run_main
 from tests.pipeline.io.fuzz import table_digest
@@ -19,6 +21,7 @@ def _set_digest(out: Path) -> tuple[str, str]:
     return summary.provenance.input, table_digest([obs, actions])
 
 
+@pytest.mark.slow
 def test_extract_killed_while_replacing_an_earlier_run_leaves_one_whole_set(small_log: Path, tmp_path: Path) -> None:
     other = tmp_path / "other.mcap"
     record_log(other, arm="sturm6", steps=40, seed=5, noise_mm=5.0, teleport=True)

@@ -449,6 +449,7 @@ def test_a_hostile_layout_gives_a_part_order_never_a_keyerror() -> None:
         assert order in ([], ["a", "a", "3"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["ros2", "ros1"])
 def test_damaged_bags_are_one_line_or_read_as_far_as_they_go(tmp_path: Path, kind: str) -> None:
     """rosbags reads the container: a damaged one is one line, or read up to the damage and said."""

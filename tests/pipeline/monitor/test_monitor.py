@@ -291,6 +291,7 @@ def test_bad_input_is_named(tmp_path: Path) -> None:
         load_monitor(tmp_path)
 
 
+@pytest.mark.slow
 def test_refining_grows_a_new_model_beyond_d_train_and_only_when_asked(blocked: Log,
                                                                         blocked_run: tuple[Monitor, list[StepStatus]],
                                                                         tmp_path: Path) -> None:

@@ -53,6 +53,7 @@ def test_each_detection_of_a_run_is_drawn_above_its_threshold(blocked_run: Path)
     _check_run(blocked_run)
 
 
+@pytest.mark.slow
 def test_the_window_test_explains_its_detections_too(blocked_log: Path, tmp_path: Path) -> None:
     from tests.pipeline.report.runs import detect
 

@@ -128,6 +128,7 @@ def _top(run: Path) -> str:
     return html[:html.index('<section id="log">')]
 
 
+@pytest.mark.slow
 def test_too_short_a_learning_phase_gets_no_green_banner(sparse_log: Path, tmp_path: Path) -> None:
     # 30 learning steps of half-seen parts: a schema that the next steps mostly do not fit
     out = tmp_path / "run"
@@ -145,6 +146,7 @@ def test_too_short_a_learning_phase_gets_no_green_banner(sparse_log: Path, tmp_p
     assert "A valid tree held on only" in top and "<code>pipeline detect --learn-steps N</code>" in top
 
 
+@pytest.mark.slow
 def test_thresholds_estimated_from_too_few_steps_do_not_hide_a_bad_schema(sparse_log: Path, tmp_path: Path) -> None:
     # 20 learning steps: thresholds of about a metre, a tree valid almost throughout, and an
     # end-effector predicted no better than its average position
@@ -157,6 +159,7 @@ def test_thresholds_estimated_from_too_few_steps_do_not_hide_a_bad_schema(sparse
                         r"about its mean position \(more than 0.5 times\): .*", verdict["reasons"][0])
 
 
+@pytest.mark.slow
 def test_the_same_log_learned_long_enough_stays_green(sparse_log: Path, tmp_path: Path) -> None:
     run = detect(sparse_log, tmp_path / "run")  # the default 100 learning steps and the given thresholds
     verdict = json.loads((run / "summary.json").read_text())["verdict"]
@@ -165,6 +168,7 @@ def test_the_same_log_learned_long_enough_stays_green(sparse_log: Path, tmp_path
     assert "Nothing was wrong" in top and 'class="verdict ok"' in top and "No reliable body schema" not in top
 
 
+@pytest.mark.slow
 def test_a_healthy_run_says_nothing_was_wrong(tmp_path: Path) -> None:
     log = tmp_path / "babble.mcap"
     record_log(log, arm="sturm4", steps=120, seed=2, **NOISE)
@@ -176,6 +180,7 @@ def test_a_healthy_run_says_nothing_was_wrong(tmp_path: Path) -> None:
     assert "Nothing was wrong" in _top(tmp_path / "run")
 
 
+@pytest.mark.slow
 def test_an_old_summary_without_a_verdict_is_judged_by_the_report(sparse_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     detect(sparse_log, out, "--no-report", args=("--theta", "auto", "--learn-steps", "30"))
@@ -187,6 +192,7 @@ def test_an_old_summary_without_a_verdict_is_judged_by_the_report(sparse_log: Pa
     assert "No reliable body schema" in _top(out) and "Nothing was wrong" not in _top(out)
 
 
+@pytest.mark.slow
 def test_without_ground_truth_nothing_is_called_healthy(blocked_log: Path, tmp_path: Path) -> None:
     log = tmp_path / "no-truth.mcap"
     strip_ground_truth(blocked_log, log)

@@ -25,6 +25,7 @@ def positioner(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_too_small_a_complexity_is_said_with_the_fix(positioner: Path, tmp_path: Path) -> None:
     # without serial chains (--max-chain 0) no candidate explains the target: --theta auto refuses to take
     # the noise from a misfit (which would make the thresholds pass the wrong model) in one line
@@ -78,6 +79,7 @@ def three_joint_csv(path: Path, n: int = 300, noise: float = 0.002) -> None:
     path.write_text("\n".join(rows) + "\n")
 
 
+@pytest.mark.slow
 def test_three_joints_behind_one_part_need_and_get_complexity_three(tmp_path: Path) -> None:
     csv = tmp_path / "tip.csv"
     three_joint_csv(csv)

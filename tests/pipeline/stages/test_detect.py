@@ -128,6 +128,7 @@ def test_progress_bar_on_a_terminal(blocked_log: Path, tmp_path: Path) -> None:
     assert "0 event(s)" in screen and "1 event(s)" in screen  # the count goes up when the block is detected
 
 
+@pytest.mark.slow
 def test_learning_waits_while_no_part_is_seen_often_enough(tmp_path: Path) -> None:
     """Three parts in four unseen and ten learning steps: the monitor keeps buffering until parts
     are seen often enough (it once crashed in the candidate fit with no pair to fit) and the verdict

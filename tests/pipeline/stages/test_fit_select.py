@@ -133,6 +133,7 @@ def test_missing_columns_are_named(tmp_path: Path) -> None:
         run_fit(tmp_path / "ex", tmp_path / "m", FitParams())
 
 
+@pytest.mark.slow
 def test_cli_fit_select_json_and_theta_auto(tmp_path: Path) -> None:
     log = tmp_path / "x.mcap"
     record_log(log, arm="sturm2", steps=100, seed=4, noise_mm=20.0, noise_deg=5.0, teleport=True)

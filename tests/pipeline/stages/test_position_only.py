@@ -99,6 +99,7 @@ def test_a_fast_log_with_some_orientations_dropped_learns_the_structure(tmp_path
     assert out.exit_code == 1 and "seen as positions only" in out.output and out.output.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_a_fast_log_of_positions_only_learns_the_structure(tmp_path: Path, arm_workdir: Path) -> None:
     full = tmp_path / "full.mcap"
     record_log(full, arm="sturm2", steps=120, seed=3, noise_mm=5.0, dropout=0.1, teleport=True)
