@@ -32,6 +32,13 @@ FAST_THETA = ["--theta-t", "0.075", "--theta-r-deg", "18"]
 SharedLog = Callable[..., Path]
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """`pipeline detect LOG` keeps its extraction in the user's cache directory: a test run's in its own."""
+    import tempfile
+
+    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="bodyschema-test-cache-")
+
+
 def _shared_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):  # basetemp is per worker; its parent is the run's

@@ -62,9 +62,10 @@ D = defaults_from(MonitorParams)
               help="Train replacements as soon as an edge fails.")
 @click.option("--trim", type=FiniteFloat(non_negative=True), default=D["trim"], show_default=True,
               help="Leave this fraction of a window's largest errors out of its mean (0: the paper's mean).")
-@click.option("--cache", "cache_root", type=click.Path(file_okay=False, path_type=Path),
-              default=Path("datasets/extracted"), show_default=True,
-              help="Where the extractions of logs given as input are kept and reused.")
+@click.option("--cache", "cache_root", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the extractions of logs given as input are kept and reused (default: "
+                   "$XDG_CACHE_HOME/bodyschema/extracted, or ~/.cache/bodyschema/extracted: the same place "
+                   "wherever the command is run).")
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
               help="Inputs processed in parallel on this machine (default 1).")
 @click.option("--scheduler", default=None, metavar="ADDRESS",
@@ -90,7 +91,7 @@ D = defaults_from(MonitorParams)
 def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path | None, initial: Path | None,
                    state: Path | None, d_train: int, d_test: int, theta: str, theta_t: float, theta_r_deg: float,
                    test: str, false_alarm_steps: float, noise_t_mm: float | None, noise_r_deg: float | None,
-                   learn_steps: int, speculate: bool, trim: float, cache_root: Path, jobs: int | None,
+                   learn_steps: int, speculate: bool, trim: float, cache_root: Path | None, jobs: int | None,
                    scheduler: str | None, annotations: bool, follow: bool, idle_timeout: float,
                    fail_on_detection: bool, report: bool,
                    params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
@@ -122,6 +123,9 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
                                noise_r_deg=noise_r_deg, **extra)
     except ConfigError as exc:  # a parameter out of range: a usage error
         raise click.UsageError(str(exc)) from None
+
+    if cache_root is None:
+        cache_root = default_cache_root()
 
     def target(source: Path) -> Path:
         name = source.stem if source.suffix else source.name
@@ -218,6 +222,14 @@ def _follow(source: Path, out: Path, params: MonitorParams, *, cache_root: Path,
         click.echo(json.dumps({"summary": result.summary.model_dump(mode="json")}))
     if fail_on_detection and result.summary.n_events:
         sys.exit(1)
+
+
+def default_cache_root() -> Path:
+    """The user's cache directory for extractions (XDG base directories)."""
+    import os
+
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "bodyschema" / "extracted"
 
 
 def _print_run(summary: C.DetectSummary, out: Path, report: bool, annotations: bool) -> None:

@@ -140,3 +140,15 @@ def test_learning_waits_while_no_part_is_seen_often_enough(tmp_path: Path) -> No
     assert out.exit_code == 0, out.output
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["learned_on_steps"][1] > 10 and summary["verdict"]["reliable"] is False
+
+
+def test_a_log_is_extracted_into_the_user_cache_wherever_detect_runs(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    log = tmp_path / "short.mcap"
+    record_log(log, arm="sturm2", steps=30, seed=2, teleport=True)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache-home"))
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["detect", str(log), "-o", str(tmp_path / "r")], standalone_mode=False)
+    assert "too short for the windows" in str(res.exception)  # after the extraction
+    assert [p.name.split("-")[0] for p in (tmp_path / "cache-home" / "bodyschema" / "extracted").iterdir()] == ["short"]
+    assert not (tmp_path / "datasets").exists()
