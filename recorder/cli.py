@@ -82,7 +82,8 @@ def scenarios_command() -> None:
                    "written in CameraInfo (e.g. -0.12,0.03,0,0,0).")
 @click.option("--pixel-noise", type=float, default=0.0, show_default=True,
               help="--motion continuous: sensor noise, sigma in grey levels.")
-@click.option("--image-format", type=click.Choice(["png", "jpeg"]), default="png", show_default=True)
+@click.option("--image-format", type=click.Choice(["png", "jpeg"]), default="png", show_default=True,
+              help="Encoding of the camera frames in the log.")
 @click.option("--chunk-steps", type=click.IntRange(min=1), default=10, show_default=True,
               help="Close an MCAP chunk every this many steps: what a recording killed mid-way keeps, and how far "
                    "a reader following the log (`pipeline detect --follow`) lags behind.")
@@ -187,7 +188,7 @@ def _joint_list(joints: str | None) -> tuple[str, ...] | None:
 @click.option("--render", "render", default=40, show_default=True, type=click.IntRange(min=0),
               help="Render the first K of them with the recorder's camera and run the pipeline's perception on the "
                    "frames (about 0.1 s a frame at 640x480); 0 skips it.")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed of the configurations.")
 @click.option("--json", "as_json", is_flag=True, help="Print the check as JSON on stdout (instead of the YAML).")
 def placement_command(urdf: str, fiducials: str, joints: str | None, configurations: int, render: int, seed: int,
                       as_json: bool) -> None:
@@ -246,11 +247,11 @@ def _settings(steps: int, seed: int, observe: str, noise_preset: str | None, noi
                                 "configurations) for `recorder follow`.")
 @click.option("--arm", default="sturm4", show_default=True, help="Built-in arm name, arm spec YAML, or URDF path.")
 @click.option("--fiducials", "fiducials", default=None, help="Fiducial placement YAML (required with a URDF arm).")
-@click.option("--waypoints", default=30, show_default=True, type=int)
+@click.option("--waypoints", default=30, show_default=True, type=int, help="Waypoints in the trajectory.")
 @click.option("--anchors", default=6, show_default=True, type=int,
               help="Random configurations the path passes through (joint-space interpolation between them).")
 @click.option("--part", default=None, help="The part to steer (default: the end-effector).")
-@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same trajectory).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .json file.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
 def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors: int, part: str | None, seed: int,
@@ -289,12 +290,16 @@ def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors:
 @click.option("--corrections", default=0, show_default=True, type=int,
               help="Visual re-aiming steps per waypoint (observe the miss, aim again); 0 = the paper's open loop.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed of babbling and noise.")
-@click.option("--observe", type=click.Choice([m.value for m in ObserveMode]), default="camera", show_default=True)
-@click.option("--noise", "noise_preset", type=click.Choice(["none", "paper"]), default=None)
-@click.option("--noise-mm", type=float, default=None)
-@click.option("--noise-deg", type=float, default=None)
-@click.option("--dropout", type=float, default=0.0, show_default=True)
-@click.option("--motion", type=click.Choice(["drive", "teleport"]), default="drive", show_default=True)
+@click.option("--observe", type=click.Choice([m.value for m in ObserveMode]), default="camera", show_default=True,
+              help="camera: render frames; synthetic: ground-truth poses plus noise (fast mode).")
+@click.option("--noise", "noise_preset", type=click.Choice(["none", "paper"]), default=None,
+              help="Synthetic noise preset; 'paper' is 44 mm / 15 deg RMS in 3D.")
+@click.option("--noise-mm", type=float, default=None, help="Synthetic translation noise, sigma per axis (mm).")
+@click.option("--noise-deg", type=float, default=None, help="Synthetic rotation noise, sigma per axis (degrees).")
+@click.option("--dropout", type=click.FloatRange(0.0, 1.0, max_open=True), default=0.0, show_default=True,
+              help="Synthetic: fraction of part observations dropped.")
+@click.option("--motion", type=click.Choice(["drive", "teleport"]), default="drive", show_default=True,
+              help="drive: position control to each target; teleport: place the joints there, then settle.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .mcap file.")
 @click.option("--state-out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Save the adapted monitor here afterwards (for the next log).")

@@ -14,7 +14,8 @@ from pipeline.cli.common import FiniteFloat, emit_json, json_option
 
 @click.command("analytic", help="Build the engineered (analytic) body schema from a log's URDF, for --initial.")
 @click.argument("log", type=click.Path(path_type=Path))
-@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Output directory for schema.json (the engineered schema).")
 @json_option
 def analytic_command(log: Path, out_dir: Path, as_json: bool) -> None:
     from pipeline.stages.analytic import run_analytic

@@ -139,7 +139,8 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
                     "pose) or a plain CSV (joint columns, then x, y, z per marker: positions without orientation, "
                     "one part per marker).")
 @click.argument("measurements", type=click.Path(path_type=Path))
-@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Output directory: an extraction (observations.parquet, actions.parquet, summary.json).")
 @click.option("--format", "file_format", type=click.Choice(["auto", "yaml", "csv"]), default="auto", show_default=True,
               help="auto: csv for a .csv (or .txt) file, yaml otherwise.")
 @click.option("--part", default="target", show_default=True, help="YAML: name of the observed body part.")

@@ -51,7 +51,8 @@ def check_theta(ctx: click.Context, theta: str) -> None:
 
 @click.command("fit", help="Fit every candidate local model (GP regression) on an extraction's tables.")
 @click.argument("extract_dir", type=click.Path(path_type=Path))
-@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Output directory: candidates.parquet, fit.json and the models (select adds schema.json).")
 @click.option("--max-complexity", type=click.IntRange(min=0), default=D["max_complexity"], show_default=True,
               help="Largest action subset per model.")
 @theta_options(D)

@@ -57,7 +57,8 @@ def report_command(run_dir: Path, out_file: Path | None, bench_dir: Path | None,
 @click.command("benchmark-skipped", help="Write the result of a benchmark that was not run (a pipeline stage turned "
                                          "off).")
 @click.argument("name")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="The result file to write (JSON).")
 @click.option("--title", required=True, help="What the benchmark reproduces.")
 @click.option("--command", "bench_command", required=True, help="How to run it.")
 @click.option("--flag", required=True, help="The parameter that turns it on (e.g. benchmarks.table1.run).")

@@ -44,3 +44,14 @@ def test_every_commands_help_ends_with_an_example_of_its_own_options() -> None:
         assert {w for w in words if w.startswith("-")} <= known, (name, example)
         res = CliRunner().invoke(cli, [name, "--help"])
         assert res.exit_code == 0 and res.output.rstrip().endswith(example), res.output[-300:]
+
+
+def test_every_option_of_every_command_has_help() -> None:
+    from recorder.cli import cli as recorder_cli
+
+    ctx = click.Context(cli)
+    commands = [(f"pipeline {n}", cli.get_command(ctx, n)) for n in COMMANDS]
+    commands += [(f"recorder {n}", c) for n, c in recorder_cli.commands.items()]
+    missing = [(name, p.opts) for name, c in commands if c is not None for p in c.params
+               if isinstance(p, click.Option) and not p.help]
+    assert missing == []
