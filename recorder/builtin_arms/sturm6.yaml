@@ -36,6 +36,10 @@ fiducials:
   - {part: hand, link: hand, kind: cube, marker_size: 0.075, xyz: [0, 0, 0.05]}
   - {part: tool, link: tool_tip, kind: cube, marker_size: 0.075, xyz: [0.07, 0, 0.04]}
 camera:
+  # the paper's 1280x960: markers twice as many pixels across as at 640x480, where they broke the 30 px
+  # rule and poses from a single marker erred by tens of mm along the line of sight (benchmarks/bench_camera.py)
+  width: 1280
+  height: 960
   eye: [1.05, -1.0, 0.9]
   target: [0.0, 0.0, 0.42]
   fov_deg: 58

@@ -34,7 +34,7 @@ def test_frames_decode(rendered_sturm6: Path) -> None:
     images = [m.message for m in L.LogReader(rendered_sturm6).messages([C.TOPIC_IMAGE])]
     assert len(images) == 40 and images[0].format == "png" and images[0].header.frame_id == CAMERA_FRAME
     img = cv2.imdecode(np.frombuffer(images[0].data, np.uint8), cv2.IMREAD_COLOR)
-    assert img.shape == (480, 640, 3) and img.std() > 10  # a real picture, not a blank frame
+    assert img.shape == (960, 1280, 3) and img.std() > 10  # a real picture, not a blank frame
 
 
 def test_markers_are_detectable_and_where_the_log_says(rendered_sturm6: Path) -> None:
@@ -75,22 +75,24 @@ def _pose_errors_mm(path: Path) -> np.ndarray:
                      for r in obs.itertuples()])
 
 
-def test_a_supersampled_camera_is_where_its_camera_info_says_and_sharper(rendered_sturm6: Path,
-                                                                         tmp_path: Path) -> None:
+def test_a_supersampled_camera_is_where_its_camera_info_says_and_sharper(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
     from recorder.cli import cli
 
-    path = tmp_path / "sturm6-ss2.mcap"
-    result = CliRunner().invoke(cli, ["record", "--arm", "sturm6", "--steps", "40", "--seed", "0", "--supersample", "2",
-                                      "-o", str(path)], catch_exceptions=False)
+    # at 640x480 (sturm6's own camera is 1280x960: supersampled, 2560x1920 renders)
+    small = ["record", "--arm", "sturm6", "--steps", "40", "--seed", "0", "--width", "640", "--height", "480"]
+    path, plain = tmp_path / "sturm6-ss2.mcap", tmp_path / "sturm6-640.mcap"
+    result = CliRunner().invoke(cli, [*small, "--supersample", "2", "-o", str(path)], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    result = CliRunner().invoke(cli, [*small, "-o", str(plain)], catch_exceptions=False)
     assert result.exit_code == 0, result.output
     assert L.LogReader(path).header().metadata[C.METADATA_RECORDING]["supersample"] == "2"
     # the principal point of the averaged image: its corners are where the projection puts them
     offsets = marker_visibility(path).corner_offsets_px
     assert np.all(np.abs(np.median(offsets, axis=0)) < 0.1), np.median(offsets, axis=0)
     # averaged pixels carry the edges' sub-pixel positions: extracted poses are more accurate
-    fine, coarse = _pose_errors_mm(path), _pose_errors_mm(rendered_sturm6)
+    fine, coarse = _pose_errors_mm(path), _pose_errors_mm(plain)
     assert fine.size > 0.9 * coarse.size
     assert np.percentile(fine, 95) < 0.8 * np.percentile(coarse, 95)
     bad = CliRunner().invoke(cli, ["record", "--arm", "sturm6", "--steps", "2", "--supersample", "9",
