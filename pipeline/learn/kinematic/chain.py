@@ -368,6 +368,58 @@ def _surrogate_axes(p: _Problem, *, points: int = 9) -> tuple[np.ndarray, np.nda
     return axes, evidence
 
 
+#: random rotation-only starts of `_rotation_multistart`
+_ROTATION_STARTS = 20
+
+
+def _rotation_residuals(angles: np.ndarray, p: _Problem) -> np.ndarray:
+    """Whitened rotation residuals ``(3 n,)`` of the chain of revolute axes given by spherical angles
+    ``(2 k,)``, with the home rotation that fits them best (the chordal mean of the rotations turned
+    back): a function of the axes alone."""
+    k = p.theta.shape[1]
+    a = angles.reshape(k, 2)
+    axes = np.stack([np.sin(a[:, 0]) * np.cos(a[:, 1]), np.sin(a[:, 0]) * np.sin(a[:, 1]), np.cos(a[:, 0])], axis=1)
+    n = p.theta.shape[0]
+    turned = np.tile(np.eye(3), (n, 1, 1))
+    for i in range(k):
+        turned = turned @ kin._rotation_about(axes[None, i], p.theta[None, :, i])[0]
+    home = project_to_rotation(np.einsum("nji,njk,n->ik", turned, p.obs[:, :3, :3], p.weight) + 1e-300 * np.eye(3))
+    w, _ = kin._log_relative(turned @ home, p.obs[:, :3, :3])
+    return (w * np.sqrt(p.weight)[:, None]).reshape(-1) / p.obj.sigma_r
+
+
+def _rotation_multistart(p: _Problem, given: Sequence[np.ndarray], rng: np.random.Generator,
+                         starts: int = _ROTATION_STARTS) -> np.ndarray | None:
+    """The best revolute axes ``(k, 3)`` of the rotations alone from the `given` axes and `starts`
+    random ones, each a short least-squares run (scipy, numerical derivatives: a rotation-only
+    chain costs microseconds per sample), the best three continued; None if none improves."""
+    from scipy.optimize import least_squares
+
+    k = p.theta.shape[1]
+
+    def spherical(axes: np.ndarray) -> np.ndarray:
+        u = axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-300)
+        return np.stack([np.arccos(np.clip(u[:, 2], -1, 1)), np.arctan2(u[:, 1], u[:, 0])], axis=1).reshape(-1)
+
+    x0s = [spherical(a) for a in given]
+    for _ in range(starts):
+        x0s.append(spherical(rng.normal(size=(k, 3))))
+    short = []
+    for x0 in x0s:
+        res = least_squares(_rotation_residuals, x0, args=(p,), method="lm", max_nfev=8 * (2 * k + 1))
+        short.append((float(res.cost), res.x))
+    short.sort(key=lambda r: r[0])
+    best_cost, best = math.inf, None
+    for _, x in short[:3]:
+        res = least_squares(_rotation_residuals, x, args=(p,), method="lm", max_nfev=100 * (2 * k + 1))
+        if res.cost < best_cost:
+            best_cost, best = float(res.cost), res.x
+    if best is None:
+        return None
+    a = best.reshape(k, 2)
+    return np.stack([np.sin(a[:, 0]) * np.cos(a[:, 1]), np.sin(a[:, 0]) * np.sin(a[:, 1]), np.cos(a[:, 0])], axis=1)
+
+
 def _order_from(evidence: np.ndarray) -> np.ndarray:
     """A chain order from `_surrogate_axes`' evidence: a joint whose axis more joints carry (by the
     summed evidence) is further from ``a``."""
@@ -501,6 +553,15 @@ def _fit_one(theta_cols: np.ndarray, revolute_cols: np.ndarray, obs: np.ndarray,
         c2, cost2, h2, _, conv2 = solve_from(p, _start(p), max_iterations)
         if cost2 < cost:
             chain, cost, hessian, converged = c2, cost2, h2, conv2
+    if not _explained(p, chain) and not translation_only and p.revolute.all():
+        # the rotations alone have local minima (a UR5's flange behind six wide joints): many cheap
+        # rotation-only starts, the best one through the full fit
+        found = _rotation_multistart(p, [_axes_of(chain)] + ([axes[order]] if axes is not None else []),
+                                     np.random.default_rng(0))
+        if found is not None:
+            c2, cost2, h2, _, conv2 = solve_from(p, _with_axes(p, found), max_iterations)
+            if cost2 < cost:
+                chain, cost, hessian, converged = c2, cost2, h2, conv2
     for _ in range(restarts):
         if _explained(p, chain):
             break
