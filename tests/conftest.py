@@ -34,9 +34,12 @@ SharedLog = Callable[..., Path]
 
 def pytest_configure(config: pytest.Config) -> None:
     """`pipeline detect LOG` keeps its extraction in the user's cache directory: a test run's in its own."""
+    import atexit
+    import shutil
     import tempfile
 
-    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="bodyschema-test-cache-")
+    os.environ["XDG_CACHE_HOME"] = cache = tempfile.mkdtemp(prefix="bodyschema-test-cache-")
+    atexit.register(shutil.rmtree, cache, ignore_errors=True)
 
 
 def _shared_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
