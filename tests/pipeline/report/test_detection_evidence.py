@@ -72,7 +72,7 @@ def test_the_readme_example_explains_its_three_detections(tmp_path: Path) -> Non
     assert r.exit_code == 0, r.output
     assert run_main(["extract", str(log), "-o", str(tmp_path / "extracted")]).exit_code == 0
     r = run_main(["detect", str(tmp_path / "extracted"), "-o", str(tmp_path / "run"), "--theta", "auto",
-                  "--trim", "0.2"])
+                  "--trim", "0.2", "--test", "window"])
     assert r.exit_code == 0, r.output
     _check_run(tmp_path / "run", n_events=3)
     assert np.isfinite(load_run(tmp_path / "run").timeline["end_effector_error_t"]).any()
