@@ -70,7 +70,8 @@ def kill_sweep(target: Path, runs: dict[str, Sequence[str]], *, timed: Sequence[
     assert sets[names[0]] != sets[names[1]], "the two runs must make different sets"
     current = names[0]
     seen: set[str] = set()
-    plan = [(other, ("call", k)) for other in names for k in _moments(calls[other], most)]
+    plan: list[tuple[str, tuple[str, float]]] = [(other, ("call", k)) for other in names
+                                                 for k in _moments(calls[other], most)]
     plan += [(other, ("time", f)) for other in names for f in timed]
     for other, (how, when) in plan:
         if other == current:  # replace the other set: make it first
@@ -132,7 +133,7 @@ def test_calibrate_killed(tmp_path: Path) -> None:
     target = tmp_path / "cal"
     base = ["calibrate", str(MEASUREMENTS), "--urdf", str(POSITIONER), "--part", "table=target", "-o", str(target),
             "--folds", "0", "--force"]
-    seen = kill_sweep(target, {"soft_l1": base, "linear": [*base, "--loss", "linear"]})
+    seen = kill_sweep(target, {"soft_l1": base, "linear": [*base, "--loss", "linear"]}, most=6)
     assert {"killed", "old", "new"} <= seen
 
 
@@ -142,14 +143,15 @@ def test_report_killed(chain: dict[str, Path], tmp_path: Path) -> None:
     # one file renamed into place is the whole commit: nothing changes after it, so the new set is
     # seen only from a run that finished (the kill at twice its duration comes too late)
     seen = kill_sweep(target, {d: ["report", str(chain[d]), "-o", str(target)] for d in ("da", "db")},
-                      timed=(0.5, 2.0))
+                      timed=(0.5, 2.0), most=4)
     assert {"killed", "old", "new"} <= seen
 
 
 @pytest.mark.slow
 def test_analytic_killed(chain: dict[str, Path], tmp_path: Path) -> None:
     target = tmp_path / "analytic"
-    seen = kill_sweep(target, {x: ["analytic", str(chain[x]), "-o", str(target)] for x in ("a", "sturm6")})
+    seen = kill_sweep(target, {x: ["analytic", str(chain[x]), "-o", str(target)] for x in ("a", "sturm6")},
+                      timed=(0.5, 2.0))  # one file: see test_report_killed
     assert {"killed", "old", "new"} <= seen
 
 
@@ -157,7 +159,7 @@ def test_analytic_killed(chain: dict[str, Path], tmp_path: Path) -> None:
 def test_export_urdf_killed(chain: dict[str, Path], tmp_path: Path) -> None:
     target = tmp_path / "arm.urdf"
     seen = kill_sweep(target, {f: ["export-urdf", str(chain[f]), "-o", str(target), "--force"]
-                               for f in ("fa", "fb")})
+                               for f in ("fa", "fb")}, timed=(0.5, 2.0))  # one file: see test_report_killed
     assert {"killed", "old", "new"} <= seen
 
 

@@ -32,7 +32,7 @@ def _insert_before_last_chunk(data: bytes, op: int) -> bytes:
 
 def _frames(path: Path) -> int:
     reader = L.LogReader(path)
-    return sum(1 for m in reader.messages([C.TOPIC_OBSERVED]) if m)
+    return len(list(reader.messages([C.TOPIC_OBSERVED])))
 
 
 @pytest.mark.parametrize("kind", sorted(OUT_OF_PLACE))
