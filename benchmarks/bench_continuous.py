@@ -1,9 +1,10 @@
 """Continuous motion and a late camera: the latency estimated from the data, the schema learned from
 frames paired at their exposure time, and a blocked joint detected while the arm never stops.
 
-1. For each of `--latencies`: a rendered sturm6 log (`recorder record --motion continuous --duration-s 20
-   --fps 30 --camera-latency-ms L --exposure-ms 8`), extracted with no hint (`pipeline extract`); the
-   estimated `camera_latency_s` against L.
+1. A rendered sturm6 log (`recorder record --motion continuous --duration-s 20 --fps 30
+   --camera-latency-ms 40 --exposure-ms 8 --width 640 --height 480`), and the same frames restamped for each other latency
+   of `--latencies` (rendering is the cost; the latency moves only the stamps), each extracted with no
+   hint (`pipeline extract`); the estimated `camera_latency_s` against the truth.
 2. On the `--learn-latency` log: a schema fitted on the first 80 % of the frames (`fit --theta auto
    --first N`, `select`) predicts the end-effector on the other 20 %; its median distance to the ground
    truth against the camera's own (ratio); and the same with the frames paired with the command at
@@ -46,6 +47,8 @@ from pipeline.stages.select import run_select
 from pipeline.transforms import poses_from_tf
 
 BIN = Path(sys.executable).parent
+#: the camera of the rendered logs: 640x480, four times cheaper to render than sturm6's own 1280x960
+CAMERA = ("--width", "640", "--height", "480")
 
 
 def record(out: Path, *args: str) -> float:
@@ -54,6 +57,91 @@ def record(out: Path, *args: str) -> float:
     subprocess.run([str(BIN / "recorder"), "record", "--arm", "sturm6", *args, "-o", str(out), "--force"], check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return time.perf_counter() - t0
+
+
+#: the topics a frame's stamp moves (everything stamped at a frame's arrival)
+FRAME_TOPICS = (C.TOPIC_IMAGE, C.TOPIC_CAMERA_INFO, C.TOPIC_GROUND_TRUTH, C.TOPIC_EVENTS, C.TOPIC_OBSERVED)
+
+
+def _shift_stamp(data: bytes, offset: int, delta_ns: int) -> bytes:
+    """CDR `data` with the builtin_interfaces/Time at `offset` (after the 4-byte encapsulation) moved by `delta_ns`."""
+    import struct
+
+    sec, nsec = struct.unpack_from("<iI", data, 4 + offset)
+    t = sec * 10**9 + nsec + delta_ns
+    out = bytearray(data)
+    struct.pack_into("<iI", out, 4 + offset, t // 10**9, t % 10**9)
+    return bytes(out)
+
+
+def _shift_tf(data: bytes, delta_ns: int) -> bytes:
+    """A CDR TFMessage with every transform's header stamp moved by `delta_ns`."""
+    import struct
+
+    out = data
+    (count,) = struct.unpack_from("<I", data, 4)
+    pos = 4  # relative to the data after the encapsulation
+
+    def align(p: int, n: int) -> int:
+        return p + (-p) % n
+
+    for _ in range(count):
+        pos = align(pos, 4)
+        out = _shift_stamp(out, pos, delta_ns)
+        pos += 8
+        (n,) = struct.unpack_from("<I", data, 4 + pos)
+        pos += 4 + n  # header.frame_id
+        pos = align(pos, 4)
+        (n,) = struct.unpack_from("<I", data, 4 + pos)
+        pos += 4 + n  # child_frame_id
+        pos = align(pos, 8) + 7 * 8  # translation and rotation
+    return out
+
+
+def restamp(src: Path, dst: Path, delta_ns: int) -> None:
+    """Copy a continuous log with its frames (and all else stamped at a frame's arrival) stamped
+    `delta_ns` later: the log of the same recording with a camera latency `delta_ns` longer (the
+    recorder renders the same frames whatever the latency; only their stamps move)."""
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import CompressionType, Writer
+
+    with open(src, "rb") as f_in:
+        records = list(StreamReader(f_in).records)
+    schemas = {r.id: r for r in records if isinstance(r, Schema)}
+    channels = {r.id: r for r in records if isinstance(r, Channel)}
+    messages = []
+    for r in records:
+        if not isinstance(r, Message):
+            continue
+        ch = channels[r.channel_id]
+        if ch.topic in FRAME_TOPICS:
+            data = r.data
+            if ch.topic in (C.TOPIC_IMAGE, C.TOPIC_CAMERA_INFO):
+                data = _shift_stamp(data, 0, delta_ns)
+            elif ch.topic in (C.TOPIC_GROUND_TRUTH, C.TOPIC_OBSERVED):
+                data = _shift_tf(data, delta_ns)
+            messages.append((r.log_time + delta_ns, r.channel_id, data, r.publish_time + delta_ns))
+        else:
+            messages.append((r.log_time, r.channel_id, r.data, r.publish_time))
+    messages.sort(key=lambda m: m[0])  # stable: the order within a stamp is kept
+    with open(dst, "wb") as f_out:
+        writer = Writer(f_out, compression=CompressionType.ZSTD)
+        writer.start(profile="ros2", library="bench_continuous restamp")
+        for r in records:
+            if isinstance(r, Attachment):
+                writer.add_attachment(r.create_time, r.log_time, r.name, r.media_type, r.data)
+            elif isinstance(r, Metadata):
+                meta = dict(r.metadata)
+                if "camera_latency_ms" in meta:
+                    meta["camera_latency_ms"] = str(float(meta["camera_latency_ms"]) + delta_ns / 1e6)
+                writer.add_metadata(r.name, meta)
+        schema_ids = {i: writer.register_schema(s.name, s.encoding, s.data) for i, s in schemas.items()}
+        channel_ids = {i: writer.register_channel(c.topic, c.message_encoding, schema_ids[c.schema_id])
+                       for i, c in channels.items()}
+        for log_time, channel, data, publish_time in messages:
+            writer.add_message(channel_ids[channel], log_time, data, publish_time)
+        writer.finish()
 
 
 def truth_by_step(log: Path, steps: np.ndarray) -> list[dict[str, np.ndarray]]:
@@ -108,6 +196,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--detect-noise-mm", type=float, default=5.0, help="fast-mode noise of the blocked-joint logs")
     ap.add_argument("--skip-detect", action="store_true")
+    ap.add_argument("--log", type=Path, default=None,
+                    help="a continuous rendered log recorded with --learn-latency instead of recording one")
     ap.add_argument("--json", type=Path, default=None, help="Write the result (benchmark contract) here.")
     args = ap.parse_args()
     rows: list[list[Any]] = []
@@ -118,11 +208,19 @@ def main() -> None:
         print(f"1. latency estimated from rendered continuous sturm6 logs ({args.duration_s:g} s, 30 fps, exposure "
               f"{args.exposure_ms:g} ms, seed {args.seed}), pipeline extract with no hint  [target: within 5 ms]")
         logs: dict[float, Path] = {}
+        base = tmp / f"moving-{args.learn_latency:g}.mcap"
+        if args.log is not None:
+            base, wall = args.log, float("nan")
+        else:
+            wall = record(base, *CAMERA, "--motion", "continuous", "--duration-s", str(args.duration_s), "--fps", "30",
+                          "--camera-latency-ms", str(args.learn_latency), "--exposure-ms", str(args.exposure_ms),
+                          "--seed", str(args.seed))
+        figures["record_s"] = None if args.log is not None else round(wall, 1)
         for ms in (float(v) for v in args.latencies.split(",")):
-            log = tmp / f"moving-{ms:g}.mcap"
-            wall = record(log, "--motion", "continuous", "--duration-s", str(args.duration_s), "--fps", "30",
-                          "--camera-latency-ms", str(ms), "--exposure-ms", str(args.exposure_ms), "--seed",
-                          str(args.seed))
+            log = base
+            if ms != args.learn_latency:  # the same frames, stamped later or earlier
+                log = tmp / f"moving-{ms:g}.mcap"
+                restamp(base, log, int(round((ms - args.learn_latency) * 1e6)))
             logs[ms] = log
             t0 = time.perf_counter()
             s = extract(log).summary
@@ -133,20 +231,23 @@ def main() -> None:
             seen = float(np.mean(list(s.detection_rate.values())))
             print(f"  true {ms:5.1f} ms  estimated {est:6.1f} ms  (error {est - ms:+.1f} ms; {s.steps} frames, parts "
                   f"posed in {seen:.0%} of them, translation vs ground truth median {e.translation_mm.median:.1f} / "
-                  f"p95 {e.translation_mm.p95:.1f} mm; recorded in {wall:.0f} s, extracted in {dt:.0f} s)", flush=True)
+                  f"p95 {e.translation_mm.p95:.1f} mm; extracted in {dt:.0f} s)", flush=True)
             rows.append([f"latency {ms:g} ms", f"estimated {est:.1f} ms", f"{est - ms:+.1f} ms", "within 5 ms"])
             figures[f"latency_{ms:g}ms.estimated_ms"] = round(est, 2)
             figures[f"latency_{ms:g}ms.error_ms"] = round(est - ms, 2)
-            figures[f"latency_{ms:g}ms.record_s"] = round(wall, 1)
+        recorded = "recorded beforehand (--log)" if args.log is not None else f"recorded in {wall:.0f} s"
+        notes.append(f"one rendered recording ({args.learn_latency:g} ms latency, {recorded}); the "
+                     "other latencies are the same frames restamped (the recorder renders the same frames whatever "
+                     "the latency; only the stamps of frames, camera info and ground truth move)")
 
         print(f"2. schema fitted on the first 80 % of the {args.learn_latency:g} ms log, end-effector on the rest  "
               "[target: ratio <= 1.0]")
-        log = logs.get(args.learn_latency)
-        if log is not None:
+        learn_log = logs.get(args.learn_latency)
+        if learn_log is not None:
             for label, given in (("latency estimated", None), ("paired at the stamp (previous release)", 0.0)):
                 work = tmp / f"learn-{given}"
                 work.mkdir()
-                r = held_out_prediction(log, work, given)
+                r = held_out_prediction(learn_log, work, given)
                 print(f"  {label:40s} {r['end_effector']}: predicted {r['pred_mm']:.1f} mm, camera {r['obs_mm']:.1f} mm, "
                       f"ratio {r['ratio']:.2f} (fit on {r['first']} frames, {r['test']} held out)", flush=True)
                 rows.append([f"prediction, {label}", f"{r['pred_mm']:.1f} / {r['obs_mm']:.1f} mm",
@@ -155,7 +256,7 @@ def main() -> None:
 
         print("3. a stop-and-go rendered log (--motion teleport, 60 steps): latency and pairing")
         still = tmp / "still.mcap"
-        record(still, "--motion", "teleport", "--steps", "60", "--seed", str(args.seed))
+        record(still, *CAMERA, "--motion", "teleport", "--steps", "60", "--seed", str(args.seed))
         s_still = extract(still)
         commands = {m.log_time_ns: list(m.message.position) for m in L.LogReader(still).messages([C.TOPIC_COMMAND])}
         joints = s_still.summary.joints
@@ -199,13 +300,22 @@ def main() -> None:
             figures["blocked.delay_ratio"] = ratio
             notes.append(f"blocked joint: fast mode (ground truth + {args.detect_noise_mm:g} mm / 2 deg noise), "
                          f"{frames} frames each; the continuous log's frames are stamped 40 ms late")
-    notes.append("rendered logs: sturm6, default camera (640x480), TinyRenderer; blur = the mean of two renders "
+    notes.append("rendered logs: sturm6 at 640x480 (--width 640 --height 480), TinyRenderer; blur = the mean of two renders "
                  "across the exposure")
     if args.json:
         write_benchmark(args.json, name="continuous", title="Continuous motion and a late camera: latency estimated "
                         "from the data, prediction and detection", script="benchmarks/bench_continuous.py",
                         columns=["case", "measured", "error / ratio", "target"], rows=rows, notes=notes,
-                        figures=figures)
+                        figures=figures, argv=_without_log(sys.argv[1:]))
+
+
+def _without_log(argv: list[str]) -> list[str]:
+    """The arguments less ``--log PATH`` (a log recorded beforehand is recorded by the command itself)."""
+    out = list(argv)
+    if "--log" in out:
+        k = out.index("--log")
+        del out[k:k + 2]
+    return [a for a in out if not a.startswith("--log=")]
 
 
 if __name__ == "__main__":

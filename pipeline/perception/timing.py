@@ -186,9 +186,9 @@ def estimate_latency(track: CommandTrack, frame_t_ns: np.ndarray,
     q_best = track.at(frame_t_ns - float(coarse[int(np.argmin(costs))]))[0]
     for k, (p_i, j) in enumerate(explained):
         idx, y = pairs[p_i]
-        a = _basis(q_best[idx, j])
-        coef, *_ = np.linalg.lstsq(a, y, rcond=1e-10)
-        r = np.linalg.norm(y - a @ coef, axis=1)
+        basis = _basis(q_best[idx, j])
+        coef, *_ = np.linalg.lstsq(basis, y, rcond=1e-10)
+        r = np.linalg.norm(y - basis @ coef, axis=1)
         keep[k] = r <= 3 * float(np.median(r))
     costs = np.array([cost(t) for t in coarse])
     best = float(coarse[int(np.argmin(costs))])
