@@ -328,3 +328,13 @@ def test_driven_babbling_reaches_every_command(tmp_path: Path) -> None:
     deviation = np.degrees(np.max(np.abs(np.array(actual) - np.array(commands)), axis=1))
     assert deviation.max() < 3.0, np.flatnonzero(deviation >= 3.0)
     assert summary.unjammed <= 5
+
+
+def test_listing_commands_and_trajectory_print_json(tmp_path: Path) -> None:
+    arms = CliRunner().invoke(cli, ["arms", "--json"])
+    assert arms.exit_code == 0 and "sturm6" in json.loads(arms.stdout)
+    scenarios = CliRunner().invoke(cli, ["scenarios", "--json"])
+    assert scenarios.exit_code == 0 and "blocked-joint" in json.loads(scenarios.stdout)
+    out = tmp_path / "t.json"
+    traj = CliRunner().invoke(cli, ["trajectory", "--waypoints", "3", "-o", str(out), "--json"])
+    assert traj.exit_code == 0 and json.loads(traj.stdout) == json.loads(out.read_text())
