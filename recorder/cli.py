@@ -32,13 +32,22 @@ def cli() -> None:
 
 
 @cli.command("arms", help="List the built-in arms.")
-def arms_command() -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print {name: description} as JSON on stdout.")
+def arms_command(as_json: bool) -> None:
+    if as_json:
+        click.echo(json.dumps({name: builtin_arm_description(name) for name in builtin_arm_names()}, indent=1))
+        return
     for name in builtin_arm_names():
         click.echo(f"{name:10s} {builtin_arm_description(name)}")
 
 
 @cli.command("scenarios", help="List the built-in fault scenarios.")
-def scenarios_command() -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print {name: description} as JSON on stdout.")
+def scenarios_command(as_json: bool) -> None:
+    if as_json:
+        click.echo(json.dumps({name: builtin_scenario_description(name) for name in builtin_scenario_names()},
+                              indent=1))
+        return
     for name in builtin_scenario_names():
         click.echo(f"{name:18s} {builtin_scenario_description(name)}")
 
@@ -255,8 +264,9 @@ def _settings(steps: int, seed: int, observe: str, noise_preset: str | None, noi
 @click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same trajectory).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=Path), help="Output .json file.")
 @click.option("--force", is_flag=True, help="Overwrite an existing output file.")
+@click.option("--json", "as_json", is_flag=True, help="Also print the trajectory written as JSON on stdout.")
 def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors: int, part: str | None, seed: int,
-                       output: Path, force: bool) -> None:
+                       output: Path, force: bool, as_json: bool) -> None:
     from pipeline.io.files import write_json
 
     from .follow import make_trajectory
@@ -268,6 +278,8 @@ def trajectory_command(arm: str, fiducials: str | None, waypoints: int, anchors:
                                anchors=anchors, part=part)
     write_json(output, traj.to_json())
     click.echo(f"wrote {output}: {len(traj.points)} waypoints for {traj.part} in {traj.frame}", err=True)
+    if as_json:
+        click.echo(json.dumps(traj.to_json(), indent=1))
 
 
 @cli.command("follow", help="Drive the arm through a trajectory by IK on a learned body schema (closed loop), "
