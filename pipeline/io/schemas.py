@@ -205,7 +205,7 @@ def content_digest(path: Path) -> str:
                 h.update(f"{name}:{a.dtype}:{a.shape};".encode())
                 h.update(np.ascontiguousarray(a).tobytes())
     except (OSError, ValueError, zipfile.BadZipFile, EOFError):
-        raise InputFileError(f"{path} is not a readable model file") from None
+        raise InputFileError(f"{path} is not a model file written by `pipeline fit` (not a readable .npz)") from None
     return h.hexdigest()
 
 

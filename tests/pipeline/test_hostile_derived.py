@@ -138,8 +138,18 @@ def _fit_json(change: Callable[[dict[str, Any]], Any]) -> Callable[[Path], None]
     return edit
 
 
-def _candidates(change: Callable[[pa.Table], pa.Table]) -> Callable[[Path], None]:
-    return lambda models: _edit_table(models / "candidates.parquet", change)
+def _candidates(change: Callable[[pa.Table], pa.Table], *, reseal: bool = True) -> Callable[[Path], None]:
+    """A change of candidates.parquet; `reseal`: its new digest recorded in fit.json (a hostile set
+    that belongs together, so that what is checked is the table's content)."""
+    def edit(models: Path) -> None:
+        _edit_table(models / "candidates.parquet", change)
+        if reseal:
+            from pipeline.io.schemas import content_digest
+
+            doc = json.loads((models / "fit.json").read_text())
+            doc["files"]["candidates.parquet"] = content_digest(models / "candidates.parquet")
+            (models / "fit.json").write_text(json.dumps(doc))
+    return edit
 
 
 MODEL_DAMAGE: dict[str, tuple[Callable[[Path], None], str]] = {
@@ -159,6 +169,8 @@ MODEL_DAMAGE: dict[str, tuple[Callable[[Path], None], str]] = {
         [10_000] * t.num_rows, pa.int32()))), "model 10000 of models/"),
     "models: not a zip": (lambda m: [p.write_bytes(b"PK\x03\x04junk") for p in (m / "models").glob("*.npz")],
                           "is not a model file written by `pipeline fit`"),
+    "candidates from another fit": (_candidates(lambda t: t.slice(1), reseal=False),
+                                    "candidates.parquet changed since `pipeline fit` wrote its fit.json"),
 }
 
 
