@@ -13,7 +13,7 @@ frames paired at their exposure time, and a blocked joint detected while the arm
    commands of the frames' own steps, as before.
 4. A blocked joint (the blocked-joint scenario's four blocks of 100 frames) in a continuous fast-mode
    log with a 40 ms camera latency, against a stop-and-go fast-mode log of the same length and noise:
-   detection delay and recovery (`pipeline detect --theta auto`).
+   detection delay and recovery (`pipeline detect --theta auto --test cusum`, its default).
 
     python benchmarks/bench_continuous.py [--latencies 0,20,40,100] [--duration-s 20] [--json FILE]
 
@@ -174,10 +174,10 @@ def held_out_prediction(log: Path, work: Path, latency_ms: float | None) -> dict
             "latency_s": result.summary.camera_latency_s}
 
 
-def detect(log: Path, work: Path) -> dict[str, Any]:
-    """``pipeline detect LOG --theta auto``: the first fault's delay, its recovery and false detections."""
+def detect(log: Path, work: Path, test: str) -> dict[str, Any]:
+    """``pipeline detect LOG --theta auto --test TEST``: the first fault's delay, its recovery and false detections."""
     run = work / "run"
-    subprocess.run([str(BIN / "pipeline"), "detect", str(log), "-o", str(run), "--theta", "auto", "--cache",
+    subprocess.run([str(BIN / "pipeline"), "detect", str(log), "-o", str(run), "--theta", "auto", "--test", test, "--cache",
                     str(work / "cache"), "--force"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     summary = json.loads((run / "summary.json").read_text())
     gt = summary["ground_truth"]
@@ -196,6 +196,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--detect-noise-mm", type=float, default=5.0, help="fast-mode noise of the blocked-joint logs")
     ap.add_argument("--skip-detect", action="store_true")
+    ap.add_argument("--test", default="cusum", choices=["cusum", "window"], help="pipeline detect --test")
     ap.add_argument("--log", type=Path, default=None,
                     help="a continuous rendered log recorded with --learn-latency instead of recording one")
     ap.add_argument("--json", type=Path, default=None, help="Write the result (benchmark contract) here.")
@@ -286,7 +287,7 @@ def main() -> None:
             for label, path in (("continuous", moving), ("stop-and-go", still_b)):
                 work = tmp / f"detect-{label}"
                 work.mkdir()
-                result[label] = d = detect(path, work)
+                result[label] = d = detect(path, work, args.test)
                 print(f"  {label:12s} faults detected {d['detected']}/{d['faults']}, delays {d['delays']}, recovery "
                       f"{d['recovery']}, false detections {d['false']}", flush=True)
             d_m, d_s = result["continuous"]["delays"][0], result["stop-and-go"]["delays"][0]
@@ -298,7 +299,8 @@ def main() -> None:
             figures["blocked.continuous"] = result["continuous"]
             figures["blocked.stop_and_go"] = result["stop-and-go"]
             figures["blocked.delay_ratio"] = ratio
-            notes.append(f"blocked joint: fast mode (ground truth + {args.detect_noise_mm:g} mm / 2 deg noise), "
+            notes.append(f"blocked joint: pipeline detect --theta auto --test {args.test}; fast mode (ground truth + "
+                         f"{args.detect_noise_mm:g} mm / 2 deg noise), "
                          f"{frames} frames each; the continuous log's frames are stamped 40 ms late")
     notes.append("rendered logs: sturm6 at 640x480 (--width 640 --height 480), TinyRenderer; blur = the mean of two renders "
                  "across the exposure")
