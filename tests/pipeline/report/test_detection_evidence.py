@@ -54,6 +54,7 @@ def test_each_detection_of_a_run_is_drawn_above_its_threshold(blocked_run: Path)
 
 
 @pytest.mark.slow
+@pytest.mark.slow  # a replay of its own (seconds)
 def test_the_window_test_explains_its_detections_too(blocked_log: Path, tmp_path: Path) -> None:
     from tests.pipeline.report.runs import detect
 
