@@ -642,6 +642,19 @@ SHARES = {"fast60": 0.75, "fast150": 0.20, "rendered30": 0.05}  # a rendered mut
 BAG_SHARES = {"bag1": 0.5, "bag2": 0.5}  # bags of fast60: a ROS 1 .bag, a rosbag2 (SQLite) directory
 
 
+def _without_logs(args: Sequence[str]) -> list[str]:
+    """The command's arguments without ``--logs DIR`` (a place on this machine, not part of the recipe)."""
+    out, skip = [], False
+    for a in args:
+        if skip:
+            skip = False
+        elif a == "--logs":
+            skip = True
+        elif not a.startswith("--logs="):
+            out.append(a)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mutants", type=int, default=10000, help="MCAP mutants.")
@@ -709,6 +722,7 @@ def main(argv: list[str] | None = None) -> int:
                    "damage count; a bag's changed tables without one are counted as what no checksum can catch",
                    "by first operation: " + ", ".join(f"{k} {v}" for k, v in sorted(by_op.items())),
                    *[f"failure: {o.kind} {o.log} #{o.index} ({o.ops}): {o.detail[-200:]}" for o in failures[:10]]],
+            argv=_without_logs(sys.argv[1:] if argv is None else argv),
             figures={"mutants": len(report.outcomes), "mcap_mutants": ran["mcap"], "bag_mutants": n_bags,
                      "mcap_mutants_asked": asked["mcap"], "bag_mutants_asked": asked["bag"],
                      "failures": len(failures), "unflagged_bag_changes": figures["bag changes no checksum can catch"],
