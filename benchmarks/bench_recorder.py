@@ -1,6 +1,6 @@
 """Recorder throughput and dataset visibility.
 
-Prints rendered steps per second, the fast (synthetic) mode's steps per second with and without
+Prints rendered steps per second (driven, and with --motion teleport as the demo records), the fast (synthetic) mode's steps per second with and without
 simulated motion, and the per-part marker visibility of the rendered log (plain OpenCV ArUco
 detection; the paper: markers visible 86.8 % of the time in its blocked-joint runs, Table 1: 91.9 % and
 79.0 %).
@@ -39,12 +39,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         rendered = timed(args.arm, d / "r.mcap", steps=args.steps, observe=ObserveMode.CAMERA)
+        rendered_teleport = timed(args.arm, d / "rt.mcap", steps=args.steps, observe=ObserveMode.CAMERA, teleport=True)
         fast_drive = timed(args.arm, d / "s.mcap", steps=args.steps, observe=ObserveMode.SYNTHETIC)
         fast_teleport = timed(args.arm, d / "t.mcap", steps=args.steps, observe=ObserveMode.SYNTHETIC, teleport=True)
         vis = marker_visibility(d / "r.mcap")
         size_kb = (d / "r.mcap").stat().st_size / 1024 / args.steps
     print(f"arm {args.arm}, {args.steps} steps per run, one process")
     print(f"  rendered (camera, PNG, driven)       {rendered:7.1f} steps/s   {size_kb:.1f} kB/step")
+    print(f"  rendered, --motion teleport (the demo's) {rendered_teleport:5.1f} steps/s   "
+          f"({rendered_teleport / rendered:.1f}x rendered driven)")
     print(f"  fast mode (synthetic, driven)        {fast_drive:7.1f} steps/s   ({fast_drive / rendered:.1f}x rendered)")
     print(f"  fast mode (synthetic, --motion teleport) {fast_teleport:5.1f} steps/s   ({fast_teleport / rendered:.1f}x rendered)")
     print(f"  marker visibility (OpenCV ArUco defaults, {vis.frames} frames): mean {vis.mean_rate:.1%}"
@@ -61,6 +64,8 @@ def main() -> None:
             args.json, name="bench_recorder", title=f"Recorder throughput and marker visibility ({args.arm})",
             script="benchmarks/bench_recorder.py", columns=["what", "figure"],
             rows=[["rendered steps (camera, PNG, driven)", f"{rendered:.1f} steps/s, {size_kb:.1f} kB per step"],
+                  ["rendered, --motion teleport (the demo's)",
+                   f"{rendered_teleport:.1f} steps/s ({rendered_teleport / rendered:.1f}x rendered driven)"],
                   ["fast mode (synthetic, driven)", f"{fast_drive:.1f} steps/s ({fast_drive / rendered:.1f}x rendered)"],
                   ["fast mode (synthetic, --motion teleport)",
                    f"{fast_teleport:.1f} steps/s ({fast_teleport / rendered:.1f}x rendered)"],
