@@ -50,6 +50,9 @@ Predictor = Callable[[np.ndarray], np.ndarray]
 """A fixed edge model: commands ``(q, k)`` of its actions to ``parent_from_child`` ``(q, 4, 4)``."""
 
 
+#: a revolute joint's scale within this many standard errors of 1 is taken as 1 (unit scales by default)
+UNIT_SCALE_SIGMAS = 3.0
+
 @dataclass(frozen=True)
 class ParametricEdge:
     """An edge modelled by model ``index`` of a `KinematicFit`; ``inverted``: the fit predicts
@@ -256,13 +259,19 @@ def _edge_model(edge: TreeEdge, x: np.ndarray, offset: int) -> _EdgeModel:
     revolute = np.array([fit.kinds[int(c)] is JointKind.REVOLUTE for c in order[0]], dtype=bool)[None]
     theta = np.take_along_axis(x[None] - one.reference[:, None, :], order[:, None, :], axis=2)
     active = ~_inactive_slots(revolute)[0]
-    # a unit scale (a command in radians or metres, as chains from scratch are fitted) stays unit:
-    # refining it would trade the URDF's exactness for noise
-    unit = np.abs(np.abs(one.scales[0]) - 1.0) < 1e-12
-    active[HOME_SLOTS + JOINT_SLOTS * np.flatnonzero(unit) + 4] = False
+    # unit scales by default: a revolute scale within `UNIT_SCALE_SIGMAS` standard errors of 1 (a
+    # command in radians, as chains from scratch are fitted) is set to 1 and stays there; refining it
+    # would trade the URDF's exactness for noise. A scale the data put clearly elsewhere stays free.
+    state = _state_of(one)
+    scale = one.scales[0]
+    slot = HOME_SLOTS + JOINT_SLOTS * np.arange(scale.size) + 4
+    sd = np.sqrt(np.maximum(np.diagonal(one.covariance[0])[slot], 0.0))
+    unit = revolute[0] & (np.abs(np.abs(scale) - 1.0) <= np.maximum(UNIT_SCALE_SIGMAS * sd, 1e-12))
+    state.scale[0, unit] = np.sign(scale[unit])
+    active[slot[unit]] = False
     if not one.usable[0]:
         active[HOME_SLOTS:] = False  # it predicts its rigid mean: only the home transform is refined
-    return _EdgeModel(_state_of(one), revolute, theta, active, offset, model.inverted)
+    return _EdgeModel(state, revolute, theta, active, offset, model.inverted)
 
 
 def _fixed_prediction(edge: TreeEdge, x: np.ndarray, n: int) -> np.ndarray:

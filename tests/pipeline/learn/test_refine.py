@@ -83,7 +83,16 @@ def test_refinement_lowers_the_error_against_ground_truth() -> None:
     arm, q, obs, seen = observed_arm(seed=1)
     edges = pairwise_tree(q, obs, seen)
     result = refine_tree(edges, q, obs, seen=seen, sigma_t=SIGMA_T, sigma_r=SIGMA_R)
-    assert result.report.converged and result.report.n_parameters == 6 + 11 + 11 + 9 + 11
+    # the revolute scales the pairwise fits found within 3 standard errors of 1 are unit and not refined
+    from pipeline.learn.refine import UNIT_SCALE_SIGMAS
+
+    unit = 0
+    for edge in edges[1:]:
+        fit = edge.model.fit  # type: ignore[union-attr]
+        sd = np.sqrt(fit.covariance[0, K.HOME_SLOTS + 4, K.HOME_SLOTS + 4])
+        unit += int(fit.kinds[0] is K.JointKind.REVOLUTE and abs(abs(fit.scales[0, 0]) - 1) <= UNIT_SCALE_SIGMAS * sd)
+    assert unit >= 1
+    assert result.report.converged and result.report.n_parameters == 6 + 11 + 11 + 9 + 11 - unit
     q_test = np.random.default_rng(2).uniform(-1.4, 1.4, (200, len(KINDS)))
     before_t, before_r = ground_truth_error(edges, arm, q_test)
     after_t, after_r = ground_truth_error(list(result.edges), arm, q_test)
