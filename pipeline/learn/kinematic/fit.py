@@ -402,6 +402,23 @@ def fit_subsets(actions: Any, Z: Any, *, subsets: Sequence[Sequence[int]], sigma
     return SubsetFits(fits={cols: out[cols] for cols in dict.fromkeys(wanted)}, kinds=decided, moves=moves)
 
 
+def _weighted_least_squares(features: np.ndarray, weight: np.ndarray, y: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per pair, the weighted least-squares fit of ``y`` (m, 12, n) on ``features`` (F, n) with a
+    tiny ridge: the inverse Gram matrix (m, F, F), the coefficients (m, F, 12), the residual sums of
+    squares (m, 12) and the residual degrees of freedom (m,)."""
+    width = features.shape[0]
+    fw = features[None] * weight[:, None, :]
+    gram = fw @ features.T
+    gram = gram + 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / width * np.eye(width)
+    rhs = fw @ np.swapaxes(y, 1, 2)  # (m, F, 12)
+    inverse = np.linalg.inv(gram)
+    coef = inverse @ rhs
+    rss = np.maximum(np.einsum("mn,mon->mo", weight, y * y) - np.einsum("mfo,mfo->mo", rhs, coef), 1e-300)
+    dof = np.maximum((weight > 0).sum(1) - width, 1)
+    return inverse, coef, rss, dof
+
+
 def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, obj: _Objective,
                        translation_only: np.ndarray | None = None) -> np.ndarray:
     """``(J, m)`` evidence that command ``j`` moves pair ``i``: the largest over the 12 whitened
@@ -415,15 +432,7 @@ def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, o
     y = np.swapaxes(np.where(weight[..., None, None] > 0, z, np.eye(4))[..., :3, :].reshape(m, n, 12), 1, 2)
     y = y * np.tile(_output_whitening(obj), 3)[:, None]  # (m, 12, n)
     features = np.concatenate([np.ones((1, n)), np.cos(actions.T), np.sin(actions.T), actions.T])  # (1 + 3J, n)
-    width = features.shape[0]
-    fw = features[None] * weight[:, None, :]
-    gram = fw @ features.T
-    gram = gram + 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / width * np.eye(width)
-    rhs = fw @ np.swapaxes(y, 1, 2)  # (m, F, 12)
-    inverse = np.linalg.inv(gram)
-    coef = inverse @ rhs
-    rss = np.maximum(np.einsum("mn,mon->mo", weight, y * y) - np.einsum("mfo,mfo->mo", rhs, coef), 1e-300)  # (m, 12)
-    dof = np.maximum((weight > 0).sum(1) - width, 1)
+    inverse, coef, rss, dof = _weighted_least_squares(features, weight, y)
     out = np.zeros((n_cmd, m))
     for j in range(n_cmd):
         block = np.array([1 + j, 1 + n_cmd + j, 1 + 2 * n_cmd + j])
@@ -433,7 +442,7 @@ def _motion_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarray, o
         if translation_only is not None and translation_only.any():  # constant rotation entries: round-off
             f_stat = np.where(translation_only[:, None] & (_ROTATION_ENTRIES > 0), 0.0, f_stat)
         out[j] = np.max(f_stat, axis=1)
-    return np.where((weight > 0).sum(1) > width, out, np.inf)  # too few rows to tell: assume it moves
+    return np.where((weight > 0).sum(1) > features.shape[0], out, np.inf)  # too few rows to tell: assume it moves
 
 
 def moving_actions(actions: Any, Z: Any, *, mask: Any = None, translation_only: Any = False,
@@ -493,15 +502,7 @@ def _interaction_statistics(actions: np.ndarray, z: np.ndarray, weight: np.ndarr
             features += [cos[i] * cos[j], cos[i] * sin[j], sin[i] * cos[j], sin[i] * sin[j]]
             owners += [(i, j)] * 4
     f = np.array(features)
-    width = f.shape[0]
-    fw = f[None] * weight[:, None, :]
-    gram = fw @ f.T
-    gram = gram + 1e-10 * np.trace(gram, axis1=1, axis2=2)[:, None, None] / width * np.eye(width)
-    rhs = fw @ np.swapaxes(y, 1, 2)  # (m, F, 12)
-    inverse = np.linalg.inv(gram)
-    coef = inverse @ rhs
-    rss = np.maximum(np.einsum("mn,mon->mo", weight, y * y) - np.einsum("mfo,mfo->mo", rhs, coef), 1e-300)
-    dof = np.maximum((weight > 0).sum(1) - width, 1)
+    inverse, coef, rss, dof = _weighted_least_squares(f, weight, y)
     out = np.zeros((n_cmd, m))
     for j in range(n_cmd):
         block = np.array([k for k, o in enumerate(owners) if j in o])
