@@ -139,13 +139,7 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
         seen = write_step(writer, sim, settings, rng_obs, command, cam_from_parts)
         if seen.keep is not None:
             observed += seen.keep
-        for e in step_events:
-            writer.write(C.TOPIC_EVENTS, C.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, t_ns)
-            events_out.append(e)
-        if (step + 1) % settings.chunk_steps == 0:
-            writer.flush()
-        if progress is not None:
-            progress(1)
+        finish_step(writer, settings, step, t_ns, step_events, events_out, progress)
     n = float(settings.steps)
     return RecordSummary(
         path=writer.path, steps=settings.steps, sim_seconds=sim.t_ns / 1e9,
@@ -162,6 +156,20 @@ class StepObservation:
     rgb: np.ndarray | None
     cam_from_part: dict[str, np.ndarray]
     keep: np.ndarray | None
+
+
+def finish_step(writer: L.LogWriter, settings: RecordSettings, step: int, t_ns: int,
+                step_events: list[dict[str, Any]], events_out: list[dict[str, Any]],
+                progress: Callable[[int], None] | None) -> None:
+    """The end of one recorded step: its scenario events on the events topic (kept in
+    ``events_out``), a flush every ``chunk_steps`` steps, and one tick of progress."""
+    for e in step_events:
+        writer.write(C.TOPIC_EVENTS, C.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, t_ns)
+        events_out.append(e)
+    if (step + 1) % settings.chunk_steps == 0:
+        writer.flush()
+    if progress is not None:
+        progress(1)
 
 
 def write_step(writer: L.LogWriter, sim: Simulation, settings: RecordSettings, rng_obs: np.random.Generator,

@@ -37,6 +37,7 @@ from .babble import (
     apply_event,
     camera_info,
     choose_command,
+    finish_step,
     link_transforms,
     simulated_log,
     write_header,
@@ -221,13 +222,7 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
             observed[:] += keep
             writer.write(C.TOPIC_OBSERVED, C.TYPE_TF, _tf_message(
                 t_ns, [p for p, k in zip(parts, keep) if k], [m for m, k in zip(noisy, keep) if k]), t_ns)
-        for e in step_events:
-            writer.write(C.TOPIC_EVENTS, C.TYPE_STRING, {"data": json.dumps(e, sort_keys=True)}, t_ns)
-            events_out.append(e)
-        if (step + 1) % settings.chunk_steps == 0:
-            writer.flush()
-        if progress is not None:
-            progress(1)
+        finish_step(writer, settings, step, t_ns, step_events, events_out, progress)
 
     for i in range(n_ticks):
         t = i * tick
