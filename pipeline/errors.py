@@ -25,3 +25,9 @@ class LogFormatError(InputFileError):
 
 class OutputError(BodySchemaError):
     """An output cannot be written (exists already without --force, unwritable directory)."""
+
+
+class NoiseEstimateError(ConfigError):
+    """``--theta auto`` cannot estimate the observation noise from these data: no candidate explains
+    any part (each is moved by more actions than a candidate may take). The monitor, which learns
+    from a growing buffer, waits for more steps instead; `fit` reports it."""

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.checks import check_fields
-from pipeline.errors import BodySchemaError, ConfigError
+from pipeline.errors import BodySchemaError, ConfigError, NoiseEstimateError
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
 from pipeline.learn.dataset import Dataset, pair_transforms, split_steps, translation_only_pairs
@@ -751,7 +751,7 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
     if not (finite & counted & strong).any() and not refuse:  # a report of the estimate only
         strong, weak_left_out = np.ones_like(strong), []
     elif not (finite & counted & strong).any():
-        raise ConfigError("--theta auto cannot estimate the noise: every part is moved by more actions than any "
+        raise NoiseEstimateError("--theta auto cannot estimate the noise: every part is moved by more actions than any "
                           f"candidate has ({', '.join(weak_left_out)}), and a weak model's error is not the noise; allow "
                           "serial chains (--max-chain), raise --max-complexity, or give the thresholds (--theta params "
                           "--theta-t M --theta-r-deg D)")

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import BodySchemaError
+from pipeline.errors import BodySchemaError, NoiseEstimateError
 from pipeline.io import contracts as C
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
@@ -94,6 +94,8 @@ class Monitor:
         self._joint_hi = np.zeros(0)
         self._learning = schema is None
         self._learn_at = self.params.learn_steps
+        #: why the last attempt to learn the initial schema waited for more steps (None: it did not)
+        self.learning_obstacle: str | None = None
         self._buffer: list[tuple[int, np.ndarray, dict[str, np.ndarray]]] = []
         #: per joint the kind of joint it is ("revolute" unless learning decided "prismatic"), and the
         #: per-axis noise (m, rad) of a relative pose, for new kinematic candidates
@@ -313,7 +315,13 @@ class Monitor:
             self._learn_later()
             return
         ds = Dataset(steps, self.joints, np.array([x for _, x, _ in self._buffer]), parts, poses[keep], seen[keep])
-        cs = fit_candidates(ds, fit_params)
+        try:
+            cs = fit_candidates(ds, fit_params)
+        except NoiseEstimateError as err:  # no part explained yet: more steps may show what moves it
+            self.learning_obstacle = str(err)
+            self._learn_later()
+            return
+        self.learning_obstacle = None
         try:
             tree = select_tree(candidates_from_rows(cs.rows), parts, root=CAMERA, theta_t=cs.theta_t, theta_r=cs.theta_r)
         except NoValidTreeError:

@@ -25,9 +25,11 @@ schema unreliable when any of these rules is broken:
 
 Measured on 120- to 240-step fast-mode sturm4 logs (10 mm noise): runs learned from 100 steps had
 an end-effector error of 0.04-0.08 of its spread and 0.24-0.38 of ``theta_t``, and without a fault
-a valid tree on every step after learning; runs learned from 20-30 steps of parts seen in a half or a quarter of
-the steps had a valid tree on 9-27 % of the steps after learning, or an error of 1.05-1.2 times the
-spread under thresholds of 1.2-1.9 m.
+a valid tree on every step after learning. Runs learned with ``--theta auto`` from 10-30 steps of
+parts seen in half the steps learn the right tree (valid on 91-100 % of the later steps, an
+end-effector error about the noise); thresholds given far too wide (1 m, 90 deg, 10 learning
+steps) select too-simple models that the sequential test then rejects: a valid tree on 16 % of the
+steps after learning.
 """
 from __future__ import annotations
 
@@ -53,7 +55,7 @@ class VerdictRules:
 def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_error_t: np.ndarray, theta_t: float,
               visibility: Mapping[str, float], start: str, learn_steps: int,
               end_effector_spread_m: float | None = None, test_window: int = 0,
-              rules: VerdictRules = VerdictRules()) -> C.Verdict:
+              learning_obstacle: str | None = None, rules: VerdictRules = VerdictRules()) -> C.Verdict:
     """The verdict on one replay.
 
     ``learning``, ``tree_valid`` ``(n,)`` bool and ``end_effector_error_t`` ``(n,)`` m (NaN where not
@@ -62,7 +64,8 @@ def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_erro
     ``start`` ("scratch", "initial" or "state") and ``learn_steps`` choose the advice;
     ``end_effector_spread_m`` how far the end-effector moves (`end_effector_spread`; None: unknown,
     the rule on it is not applied); ``test_window`` the monitor's window (``d_test``): fewer steps
-    after learning than that never tested the schema.
+    after learning than that never tested the schema; ``learning_obstacle`` why the last attempt to
+    learn waited (quoted when the monitor never learned).
     """
     learning = np.asarray(learning, dtype=bool)
     valid = np.asarray(tree_valid, dtype=bool)
@@ -73,7 +76,8 @@ def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_erro
     after = ~learning
     valid_fraction = float(valid[after].mean()) if after.any() else None
     if valid_fraction is None:
-        reasons.append(f"the monitor never learned a schema: it was still learning after all {n} steps")
+        reasons.append(f"the monitor never learned a schema: it was still learning after all {n} steps"
+                       + ("" if learning_obstacle is None else f" ({learning_obstacle})"))
         schema_advice = True
     elif int(after.sum()) < test_window:
         first = int(np.flatnonzero(after)[0])

@@ -268,7 +268,8 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     spread = None if ee_index is None else end_effector_spread(ds.poses[ee_index][ds.seen[ee_index]][:, :3, 3])
     verdict = judge_run(learning=np.array(rows["learning"], dtype=bool), tree_valid=valid, end_effector_error_t=ee,
                         theta_t=theta_t, visibility=visibility, start=start, learn_steps=params.learn_steps,
-                        end_effector_spread_m=spread, test_window=params.d_test)
+                        end_effector_spread_m=spread, test_window=params.d_test,
+                        learning_obstacle=monitor.learning_obstacle)
     inputs = C.RunInputs(
         log=None if src.log is None else str(src.log),
         log_from_run=None if src.log is None else os.path.relpath(src.log.resolve(), out_dir.resolve()),

@@ -189,6 +189,7 @@ def chunk_inner(data: bytes, rng: np.random.Generator) -> tuple[bytes, bool]:
         spots.append((pos, op, length))
         pos += 9 + length
     at, op, length = spots[int(rng.integers(len(spots)))]
+    original = bytes(inner)
     what = int(rng.integers(6))
     if what == 0:  # the record's length
         struct.pack_into("<Q", inner, at + 1, _lengths(rng, length, len(inner)))
@@ -206,7 +207,7 @@ def chunk_inner(data: bytes, rng: np.random.Generator) -> tuple[bytes, bool]:
         k = at + int(rng.integers(length + 9))
         n = int(rng.integers(1, 64))
         inner[k:k + n] = bytes(len(inner[k:k + n]))
-    else:
+    if what == 5 or bytes(inner) == original:  # a flipped bit (also where the field chosen was not there)
         k = int(rng.integers(len(inner)))
         inner[k] ^= 1 << int(rng.integers(8))
     consistent = bool(rng.integers(2))

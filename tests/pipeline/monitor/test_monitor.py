@@ -95,9 +95,10 @@ def test_blocked_joint_is_detected_localised_and_repaired(blocked: Log,
     first = events[0]
     assert first.trigger is EventTrigger.NO_VALID_TREE and first.kind is EventKind.BODY_CHANGE
     assert fault_step <= first.detected_step <= fault_step + PARAMS.d_test + 10
-    # the rule fires d_test steps into the run without a valid tree
-    assert first.first_invalid_step is not None
-    assert first.detected_step - first.first_invalid_step + 1 == PARAMS.d_test
+    # the sequential test (the default) fires on the step its statistic crosses, which makes the
+    # tree invalid: at most d_test steps after the first invalid one (the window test waits d_test)
+    assert PARAMS.test == "cusum" and first.first_invalid_step is not None
+    assert 1 <= first.detected_step - first.first_invalid_step + 1 <= PARAMS.d_test
     # localised: every mismatching edge's true kinematic path contains the blocked joint, and
     # only that edge was replaced
     assert first.mismatching

@@ -53,14 +53,18 @@ def test_each_detection_of_a_run_is_drawn_above_its_threshold(blocked_run: Path)
     _check_run(blocked_run)
 
 
-@pytest.mark.slow
 @pytest.mark.slow  # a replay of its own (seconds)
 def test_the_window_test_explains_its_detections_too(blocked_log: Path, tmp_path: Path) -> None:
     from tests.pipeline.report.runs import detect
 
     run = detect(blocked_log, tmp_path / "window", "--test", "window", "--no-report")
-    assert json.loads((run / "summary.json").read_text())["test"]["test"] == "window"
+    test = json.loads((run / "summary.json").read_text())["test"]
+    assert test["test"] == "window"
     _check_run(run)
+    # the paper's rule: a missing valid tree is a body change after d_test steps without one
+    waits = [e["detected_step"] - e["first_invalid_step"] + 1 for e in load_run(run).events
+             if e["trigger"] == "no-valid-tree" and e.get("first_invalid_step") is not None]
+    assert waits and all(w == test["d_test"] for w in waits), waits
 
 
 @pytest.mark.slow

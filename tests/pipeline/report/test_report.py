@@ -45,8 +45,10 @@ def test_detect_writes_a_report_with_every_section(blocked_run: Path) -> None:
     assert "sturm4" in html and "blocked-joint" in html and "fast mode" in html and "10.0 mm" in html
     for part in json.loads((blocked_run / "summary.json").read_text())["visibility"]:
         assert f"<td>{part}</td>" in html
-    # figures: the network, one per event, two local models, the timeline; all inline SVG
-    assert html.count("<svg") == 1 + len(events) + 2 + 1
+    # figures: the network, one per event, two local models, the timeline, and the evidence of the
+    # detections (one figure of panels); all inline SVG
+    assert html.count("<svg") == 1 + len(events) + 2 + 1 + 1
+    assert "Why each change was detected" in html
     assert "Figs. 8 and 9" in html and "Figs. 16-21" in html
     assert "mismatching (failed)" in html and "pair with only invalid candidates" in html
     # no benchmarks given: the section says how to make them

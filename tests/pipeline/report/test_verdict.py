@@ -59,6 +59,10 @@ def test_a_monitor_that_never_finished_learning() -> None:
               end_effector_error_t=np.full(N, np.nan))
     assert not v.reliable and v.valid_tree_fraction_after_learning is None
     assert v.reasons == ["the monitor never learned a schema: it was still learning after all 200 steps"]
+    why = "--theta auto cannot estimate the noise: every part is moved by more actions than any candidate has"
+    v = judge(learning=np.ones(N, dtype=bool), tree_valid=np.zeros(N, dtype=bool),
+              end_effector_error_t=np.full(N, np.nan), learning_obstacle=why)
+    assert v.reasons == [f"the monitor never learned a schema: it was still learning after all 200 steps ({why})"]
 
 
 def test_too_few_steps_left_after_learning_to_test_the_schema() -> None:
@@ -128,17 +132,25 @@ def _top(run: Path) -> str:
     return html[:html.index('<section id="log">')]
 
 
+# Thresholds wide enough to pass any model (1 m, 90 deg) given for 10 learning steps: the simplest
+# models are selected, the sequential test rejects them on most later steps, and the tree is valid on
+# 16 % of the steps after learning. (Learning alone no longer gives a bad schema here: from 10, 20 or
+# 30 steps of these half-seen parts `--theta auto` learns the right tree, valid on 91-100 % of the
+# later steps, with a 20 mm end-effector error for 20 mm of noise.)
+WIDE = ("--theta", "params", "--theta-t", "1.0", "--theta-r-deg", "90", "--learn-steps", "10")
+
+
 @pytest.mark.slow
-def test_too_short_a_learning_phase_gets_no_green_banner(sparse_log: Path, tmp_path: Path) -> None:
-    # 30 learning steps of half-seen parts: a schema that the next steps mostly do not fit
+def test_a_schema_that_does_not_hold_gets_no_green_banner(sparse_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     res = CliRunner().invoke(cli, ["detect", str(sparse_log), "-o", str(out), "--cache", str(tmp_path / "cache"),
-                                   "--theta", "auto", "--learn-steps", "30"])
+                                   *WIDE])
     assert res.exit_code == 0, res.output
     verdict = json.loads((out / "summary.json").read_text())["verdict"]
     assert verdict["reliable"] is False and verdict["valid_tree_fraction_after_learning"] < 0.5
     assert verdict["reasons"][0].startswith("a valid tree held on only ")
-    assert "--learn-steps N" in verdict["advice"][0] and "learned from 30" in verdict["advice"][0]
+    assert "--learn-steps N" in verdict["advice"][0] and "learned from 10" in verdict["advice"][0]
+    assert verdict["end_effector_spread_m"] > 0.2  # measured by the run, for the rule on the spread
     lines = [line for line in res.stderr.splitlines() if "no reliable body schema" in line]
     assert len(lines) == 1 and "a valid tree held on only" in lines[0] and "--learn-steps N" in lines[0]
     top = _top(out)
@@ -147,16 +159,11 @@ def test_too_short_a_learning_phase_gets_no_green_banner(sparse_log: Path, tmp_p
 
 
 @pytest.mark.slow
-def test_thresholds_estimated_from_too_few_steps_do_not_hide_a_bad_schema(sparse_log: Path, tmp_path: Path) -> None:
-    # 20 learning steps: thresholds of about a metre, a tree valid almost throughout, and an
-    # end-effector predicted no better than its average position
+def test_a_few_learning_steps_of_half_seen_parts_learn_a_schema_that_holds(sparse_log: Path, tmp_path: Path) -> None:
     run = detect(sparse_log, tmp_path / "run", "--no-report", args=("--theta", "auto", "--learn-steps", "20"))
-    summary = json.loads((run / "summary.json").read_text())
-    verdict = summary["verdict"]
-    assert verdict["valid_tree_fraction_after_learning"] >= 0.5 and verdict["noise_m"] > 0.2
-    assert verdict["reliable"] is False and len(verdict["reasons"]) == 1
-    assert re.fullmatch(r"the end-effector's median prediction error is \d+ mm, [\d.]+ times the \d+ mm it moves "
-                        r"about its mean position \(more than 0.5 times\): .*", verdict["reasons"][0])
+    verdict = json.loads((run / "summary.json").read_text())["verdict"]
+    assert verdict["reliable"] is True and verdict["valid_tree_fraction_after_learning"] >= 0.9
+    assert verdict["end_effector_error_median_m"] < 2 * verdict["noise_m"]
 
 
 @pytest.mark.slow
@@ -183,7 +190,7 @@ def test_a_healthy_run_says_nothing_was_wrong(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_an_old_summary_without_a_verdict_is_judged_by_the_report(sparse_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    detect(sparse_log, out, "--no-report", args=("--theta", "auto", "--learn-steps", "30"))
+    detect(sparse_log, out, "--no-report", args=WIDE)
     summary = json.loads((out / "summary.json").read_text())
     del summary["verdict"]
     (out / "summary.json").write_text(json.dumps(summary))
