@@ -616,6 +616,7 @@ def _extract(messages: Iterable[C.LogMessage | C.LogGap], plan: ExtractPlan, par
     latency, action_rows, rows = _pair_at_exposure(track, action_rows, rows, params, counts, log=log)
     if params.exposure_ms:
         rows = _blurred(rows, params, counts)
+    action_rows, rows = _implausible(action_rows, rows, counts, log=log)
     if latency.note:
         warnings.append(f"{log}: {latency.note}")
     left_out: dict[str, float] = {}
@@ -690,6 +691,88 @@ def _blurred(rows: dict[str, list[Any]], params: ExtractParams, counts: ExtractC
     for part in [q for q, c in counts.per_part.items() if c == 0]:
         del counts.per_part[part]
     return {k: [v for v, ok in zip(col, keep) if ok] for k, col in rows.items()}
+
+
+#: semantic guards (`_implausible`): a joint command beyond this magnitude (rad or m) is not a command
+MAX_COMMAND = 1e3
+#: a pose farther from its part's median position than this many times the part's 90th percentile
+#: distance from it, plus `WORKSPACE_MARGIN_M`, is outside the part's workspace
+WORKSPACE_FACTOR = 4.0
+WORKSPACE_MARGIN_M = 0.1
+#: a pose that jumps away from both its neighbours in time (within `SPIKE_MAX_GAP_S`) by more than
+#: `SPIKE_FACTOR` times the part's median step and at least `SPIKE_MIN_M`, while they agree with
+#: each other to a quarter of that jump, is a spike no motion explains
+SPIKE_MAX_GAP_S = 0.2
+SPIKE_FACTOR = 10.0
+SPIKE_MIN_M = 0.05
+
+
+def _implausible(action_rows: list[tuple[int, int, np.ndarray]], rows: dict[str, list[Any]],
+                 counts: ExtractCounts, *, log: str
+                 ) -> tuple[list[tuple[int, int, np.ndarray]], dict[str, list[Any]]]:
+    """Semantic guards for values no checksum covers (a bag's payload, a pose array's floats): a step
+    whose command exceeds `MAX_COMMAND` is dropped (its frame's step lost); a pose behind the camera
+    (z <= 0), outside its part's workspace (`WORKSPACE_FACTOR`) or a spike between two neighbours
+    in time that agree (`SPIKE_FACTOR`) is dropped. Each is counted as invalid content
+    (``implausible_command``, ``implausible_pose``), so it shows in ``summary.json`` and on stderr
+    and ``--strict`` refuses it. What they cannot see (a value changed within what the arm could
+    have done) is left to the robust fit: docs/logs.md says so."""
+    bad_steps = set()
+    for step, t_ns, values in action_rows:
+        v = np.asarray(values, dtype=np.float64)
+        if v.size and not (np.abs(v) <= MAX_COMMAND).all():
+            bad_steps.add(step)
+            counts.drop("implausible_command", f"the command of step {step} (t={t_ns}) holds "
+                        f"{float(v[np.argmax(np.abs(v))]):.3g}, beyond {MAX_COMMAND:g} rad or m")
+    if bad_steps:
+        action_rows = [a for a in action_rows if a[0] not in bad_steps]
+        counts.steps -= len(bad_steps)
+        counts.steps_lost += len(bad_steps)
+    n = len(rows["part"])
+    if not n:
+        return action_rows, rows
+    p = np.column_stack([np.array(rows[k], dtype=np.float64) for k in ("tx", "ty", "tz")])
+    t = np.array(rows["t_ns"], dtype=np.float64) * 1e-9
+    steps = np.array(rows["step"])
+    why: dict[int, str] = {int(i): "the step's command was dropped" for i in np.flatnonzero(np.isin(steps, list(bad_steps)))}
+    for k in np.flatnonzero(p[:, 2] <= 0):
+        why.setdefault(int(k), f"z = {p[k, 2]:.3g} m puts it behind the camera")
+    by_part: dict[str, list[int]] = {}
+    for row, part in enumerate(rows["part"]):
+        by_part.setdefault(part, []).append(row)
+    for idx_list in by_part.values():
+        idx = np.array([i for i in idx_list if i not in why])
+        if len(idx) < 8:
+            continue
+        dev = np.linalg.norm(p[idx] - np.median(p[idx], axis=0), axis=1)
+        limit = WORKSPACE_FACTOR * float(np.percentile(dev, 90)) + WORKSPACE_MARGIN_M
+        for k, d in zip(idx[dev > limit], dev[dev > limit]):
+            why[int(k)] = f"{d:.3g} m from the part's median position (its workspace: {limit:.3g} m)"
+        idx = idx[dev <= limit]
+        idx = idx[np.argsort(t[idx], kind="stable")]
+        if len(idx) < 3:
+            continue
+        step_m = np.linalg.norm(np.diff(p[idx], axis=0), axis=1)
+        jump = max(SPIKE_MIN_M, SPIKE_FACTOR * float(np.median(step_m)))
+        prev, mid, nxt = idx[:-2], idx[1:-1], idx[2:]
+        a = np.linalg.norm(p[mid] - p[prev], axis=1)
+        b = np.linalg.norm(p[mid] - p[nxt], axis=1)
+        c = np.linalg.norm(p[nxt] - p[prev], axis=1)
+        near = (t[mid] - t[prev] <= SPIKE_MAX_GAP_S) & (t[nxt] - t[mid] <= SPIKE_MAX_GAP_S)
+        spike = near & (np.minimum(a, b) > jump) & (c < np.minimum(a, b) / 4)
+        for k, d in zip(mid[spike], np.minimum(a, b)[spike]):
+            why[int(k)] = f"it jumps {d:.3g} m away from both its neighbours in time, which agree"
+    if not why:
+        return action_rows, rows
+    for i in sorted(why):
+        if steps[i] not in bad_steps:
+            counts.drop("implausible_pose", f"the pose of {str(rows['part'][i])[:40]!r} at step {steps[i]} "
+                        f"(t={rows['t_ns'][i]}): {why[i]}")
+        counts.per_part[rows["part"][i]] -= 1
+    for part in [q for q, c in counts.per_part.items() if c == 0]:
+        del counts.per_part[part]
+    keep = [i not in why for i in range(n)]
+    return action_rows, {k: [v for v, ok in zip(col, keep) if ok] for k, col in rows.items()}
 
 
 def _length(values: Any) -> int:

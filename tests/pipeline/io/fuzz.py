@@ -8,6 +8,8 @@ The outcome of one mutant (`Outcome.kind`):
 
 - ``identical``: extract succeeded and the tables equal the original's (damage reported or not);
 - ``damaged``: it succeeded with other tables and its summary reports damage (or a cut file);
+- ``flagged``: a bag that succeeded with other tables and no damage, but whose semantic guards
+  dropped values that cannot be right (``implausible_*`` invalid content in its summary);
 - ``hostile``: a ``consistent`` mutant (below) that succeeded with other tables and no damage: a
   different, valid file, not a damaged one;
 - ``error``: a one-line error of the project's own (`BodySchemaError`);
@@ -379,7 +381,9 @@ def _extract_in_child(path: Path, out: Path, schema: Path | None = None) -> None
         s = r.summary
         result = {"status": "ok", "digest": table_digest([r.observations, r.actions, r.markers]),
                   "damage": s.damage.total, "truncated": s.truncated, "skipped": s.damage.skipped,
-                  "chunks_skipped": s.damage.chunks_skipped, "steps": s.steps}
+                  "chunks_skipped": s.damage.chunks_skipped, "steps": s.steps,
+                  "invalid": sum(s.damage.invalid.values()),
+                  "implausible": sum(n for k, n in s.damage.invalid.items() if k.startswith("implausible"))}
     except BodySchemaError as exc:
         text = str(exc)
         result = {"status": "error", "message": text[:300], "lines": len(text.splitlines())}
@@ -468,12 +472,13 @@ class Report:
 
     def figures(self) -> dict[str, int]:
         c = self.counts()
-        ok = [o for o in self.outcomes if o.kind in ("identical", "damaged", "hostile")]
+        ok = [o for o in self.outcomes if o.kind in ("identical", "damaged", "hostile", "flagged")]
         return {"mutants": len(self.outcomes), "successes": len(ok),
                 "identical successes": c["identical"], "successes reporting damage": c["damaged"],
                 "skipped-chunk successes": sum(1 for o in ok if o.chunks_skipped > 0),
                 "self-consistent hostile successes": c["hostile"], "clean errors": c["error"],
                 "replayed by detect": sum(1 for o in self.outcomes if o.detected),
+                "bag changes flagged by the semantic guards": c["flagged"],
                 "bag changes no checksum can catch": c[UNFLAGGED],
                 "extract and inspect --strict disagree": sum(1 for o in self.outcomes if o.disagree),
                 **{k: c[k] for k in FAILURES}}
@@ -550,7 +555,9 @@ def run_corpus(originals: dict[str, Any], plan: Sequence[tuple[str, int]], *, se
             if r["status"] == "ok":
                 if r["digest"] == reference[name]:
                     kind, detail = "identical", ""
-                elif reported or r.get("skipped"):
+                elif r.get("implausible") and not reported and isinstance(originals[name], dict):
+                    kind, detail = "flagged", f"the semantic guards dropped {r['implausible']} value(s)"
+                elif reported or r.get("skipped") or r.get("invalid"):
                     kind, detail = "damaged", f"damage {r['damage']}, skipped {r.get('skipped')}, truncated " \
                                               f"{r['truncated']}"
                 elif consistent:
@@ -568,7 +575,7 @@ def run_corpus(originals: dict[str, Any], plan: Sequence[tuple[str, int]], *, se
         FB.remove_bag(path)
         shutil.rmtree(res.with_suffix(".run"), ignore_errors=True)
         report.outcomes.append(Outcome(index, name, ops, kind, detail, seconds,
-                                       chunks if kind in ("identical", "damaged", "hostile") else 0,
+                                       chunks if kind in ("identical", "damaged", "hostile", "flagged") else 0,
                                        detected=detected, disagree=disagree))
         if progress is not None:
             progress(1)
@@ -720,13 +727,15 @@ def main(argv: list[str] | None = None) -> int:
                    f"in {seconds:.0f} s on {args.jobs} process(es), every one extracted and read as inspect --strict "
                    f"does, every {args.detect_every}th also replayed by detect --initial; a failure is a traceback, a "
                    "hang, a memory blow-up or an MCAP success whose tables differ from the original's without a "
-                   "damage count; a bag's changed tables without one are counted as what no checksum can catch",
+                   "damage count or dropped invalid content; a bag's changed tables without one are either flagged "
+                   "by the semantic guards (implausible values dropped) or counted as what no checksum can catch",
                    "by first operation: " + ", ".join(f"{k} {v}" for k, v in sorted(by_op.items())),
                    *[f"failure: {o.kind} {o.log} #{o.index} ({o.ops}): {o.detail[-200:]}" for o in failures[:10]]],
             argv=_without_logs(sys.argv[1:] if argv is None else argv),
             figures={"mutants": len(report.outcomes), "mcap_mutants": ran["mcap"], "bag_mutants": n_bags,
                      "mcap_mutants_asked": asked["mcap"], "bag_mutants_asked": asked["bag"],
                      "failures": len(failures), "unflagged_bag_changes": figures["bag changes no checksum can catch"],
+                     "flagged_bag_changes": figures["bag changes flagged by the semantic guards"],
                      "seconds": round(seconds, 1)})
     return 1 if report.failures() else 0
 
