@@ -10,7 +10,7 @@ import click
 import numpy as np
 
 from pipeline import __version__
-from pipeline.cli.common import run
+from pipeline.cli.common import run, warn
 from pipeline.errors import ConfigError, OutputError
 from pipeline.io.files import work_directory
 
@@ -138,8 +138,8 @@ def record_command(arm: str, fiducials: str | None, joints: str | None, scenario
         scen = load_scenario(scenario, model)
         late = [e.step for e in scen.events if e.step >= steps]
         if late:
-            click.echo(f"recorder: warning: {len(late)} scenario event(s) from step {min(late)} on lie beyond "
-                       f"--steps {steps} and will not happen", err=True)
+            warn(f"{len(late)} scenario event(s) from step {min(late)} on lie beyond "
+                 f"--steps {steps} and will not happen", program="recorder")
         with click.progressbar(length=steps, label=f"recording {model.name}/{scen.name}", file=sys.stderr) as bar:
             if moving is not None:
                 summary = record_continuous(model, scen, settings, moving, output, force=force, progress=bar.update)
@@ -155,8 +155,8 @@ def record_command(arm: str, fiducials: str | None, joints: str | None, scenario
                    "their targets", err=True)
     hidden = [p for p, r in summary.in_view_rate.items() if r < 0.5]
     if hidden:
-        click.echo(f"recorder: warning: part(s) {', '.join(hidden)} were in the camera's view in less than half of "
-                   "the steps; check the camera pose and the fiducial placement", err=True)
+        warn(f"part(s) {', '.join(hidden)} were in the camera's view in less than half of "
+             "the steps; check the camera pose and the fiducial placement", program="recorder")
     if as_json:
         click.echo(json.dumps({"path": str(summary.path), "steps": summary.steps, "sim_seconds": summary.sim_seconds,
                                "in_view_rate": summary.in_view_rate, "observed_rate": summary.observed_rate,
@@ -216,7 +216,7 @@ def placement_command(urdf: str, fiducials: str, joints: str | None, configurati
                    f"{p['visible']:.0%} (in view {p['in_view']:.0%}){rendered}, from its parent {p['parent']} over "
                    f"{len(p['joints_from_parent'])} joint(s) {', '.join(p['joints_from_parent'])}", err=True)
     for w in report["warnings"]:
-        click.echo(f"recorder: warning: {w}", err=True)
+        warn(w, program="recorder")
     if as_json:
         click.echo(json.dumps(report, indent=1))
     else:
@@ -233,9 +233,9 @@ def _check_output(output: Path, force: bool) -> None:
 def _warn_noise_free(settings: RecordSettings, noise_preset: str | None) -> None:
     if settings.observe is ObserveMode.SYNTHETIC and settings.noise_mm == 0 and settings.noise_deg == 0 \
             and noise_preset != "none":
-        click.echo("recorder: warning: --observe synthetic without --noise, --noise-mm or --noise-deg records exact "
-                   "poses: `pipeline fit --theta auto` cannot estimate thresholds from them (pass --noise paper, or "
-                   "--noise none to mean it)", err=True)
+        warn("--observe synthetic without --noise, --noise-mm or --noise-deg records exact "
+             "poses: `pipeline fit --theta auto` cannot estimate thresholds from them (pass --noise paper, or "
+             "--noise none to mean it)", program="recorder")
 
 
 def _settings(steps: int, seed: int, observe: str, noise_preset: str | None, noise_mm: float | None,

@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-from pipeline.cli.common import FiniteFloat, emit_json, force_option, json_option, positive_int
+from pipeline.cli.common import FiniteFloat, emit_json, force_option, json_option, positive_int, warn
 
 
 class LinkPart(click.ParamType):
@@ -86,8 +86,8 @@ def calibrate_command(measurements: Path, urdf: Path, parts: tuple[tuple[str, st
                       force=force)
     d = r.doc
     if d.held_at_zero:
-        click.echo(f"pipeline: warning: the measurements give no value for joint(s) {', '.join(d.held_at_zero)} on the "
-                   "parts' chains: held at position 0, not refined", err=True)
+        warn(f"the measurements give no value for joint(s) {', '.join(d.held_at_zero)} on the "
+             "parts' chains: held at position 0, not refined")
     click.echo(f"calibrated {len(d.joints)} joint origin(s) of {d.robot} ({d.n_parameters} parameters with the camera "
                f"and {len(d.parts)} part(s)) from {d.n_observations} observations; noise {d.sigma_t_m * 1e3:.3f} mm"
                + (" per axis (positions only: no rotation observed" if d.fit.rotation_median is None else
@@ -124,7 +124,7 @@ def export_urdf_command(schema_dir: Path, output: Path, name: str | None, strict
 
     r = run_export_urdf(schema_dir, output, name=name, strict=strict, force=force)
     for a in r.approximations:
-        click.echo(f"pipeline: warning: {a.describe()} (flagged in the file)", err=True)
+        warn(f"{a.describe()} (flagged in the file)")
     movable = [j for j in r.robot.joints if j.type.movable]
     click.echo(f"wrote {output}: {len(r.robot.links)} links, {len(movable)} movable and "
                f"{len(r.robot.joints) - len(movable)} fixed joints, root {r.robot.root}", err=True)

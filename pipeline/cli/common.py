@@ -40,6 +40,11 @@ def one_line(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     return out if len(out) <= limit else out[:limit] + "..."
 
 
+def warn(text: str, *, program: str = "pipeline") -> None:
+    """A warning on stderr, as one line (`one_line`: a name from a log may hold line breaks)."""
+    click.echo(f"{program}: warning: {one_line(text)}", err=True)
+
+
 def run(group: click.Group, prog_name: str) -> None:
     """Run a click group; the project's own errors become one line on stderr and exit code 1."""
     try:

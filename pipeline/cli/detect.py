@@ -17,6 +17,7 @@ from pipeline.cli.common import (
     json_option,
     params_option,
     strict_option,
+    warn,
 )
 from pipeline.cli.fit import THETA_KEYS, check_theta, theta_options
 from pipeline.monitor import MonitorParams
@@ -211,8 +212,8 @@ def _follow(source: Path, out: Path, params: MonitorParams, *, cache_root: Path,
     result = run_follow(source, out, params, cache_root=cache_root, initial=initial, force=force,
                         idle_timeout_s=idle_timeout, on_event=said)
     if not result.finished:
-        click.echo(f"pipeline: warning: {source} was not finished: it did not grow for {idle_timeout:g} s; "
-                   f"{result.steps_live} steps were read", err=True)
+        warn(f"{source} was not finished: it did not grow for {idle_timeout:g} s; "
+             f"{result.steps_live} steps were read")
     if report:
         from pipeline.stages.report import write_report
 
@@ -236,7 +237,7 @@ def _print_run(summary: C.DetectSummary, out: Path, report: bool, annotations: b
     from pipeline.stages.detect import describe, extraction_warnings
 
     for line in extraction_warnings(summary):
-        click.echo(f"pipeline: warning: {line}", err=True)
+        warn(line)
     for line in describe(summary):
         click.echo(line, err=True)
     click.echo(f"  wrote {out}/events.json, timeline.parquet, trees.json, summary.json"

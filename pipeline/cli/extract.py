@@ -15,6 +15,7 @@ from pipeline.cli.common import (
     params_option,
     progress,
     strict_option,
+    warn,
 )
 from pipeline.perception.extraction import DEFAULT_DICTIONARY, ExtractParams
 
@@ -95,16 +96,16 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
         result = run_extract(log, out_dir, params, force=force, progress=bar.update, strict=strict, jobs=jobs)
     s = result.summary
     if s.truncated:
-        click.echo(f"pipeline: warning: {log} is truncated; kept its {s.steps} complete steps", err=True)
+        warn(f"{log} is truncated; kept its {s.steps} complete steps")
     for line in warn_damage(log, s):
-        click.echo(f"pipeline: warning: {line}", err=True)
+        warn(line)
     if s.parts_left_out:
         rare = ", ".join(f"{p} ({r:.0%})" for p, r in list(s.parts_left_out.items())[:8])
         more = f" and {len(s.parts_left_out) - 8} more" if len(s.parts_left_out) > 8 else ""
-        click.echo(f"pipeline: warning: left out {len(s.parts_left_out)} part(s) seen in fewer than "
-                   f"{min_visibility:.0%} of the steps: {rare}{more} (--min-visibility)", err=True)
+        warn(f"left out {len(s.parts_left_out)} part(s) seen in fewer than "
+             f"{min_visibility:.0%} of the steps: {rare}{more} (--min-visibility)")
     for line in [*s.bundle_warnings, *s.warnings]:
-        click.echo(f"pipeline: warning: {line}", err=True)
+        warn(line)
     if s.blurred_poses_dropped:
         click.echo(f"pipeline: note: dropped {s.blurred_poses_dropped} pose(s) of parts that moved more than "
                    f"{max_blur_mm:g} mm during the exposure (--max-blur-mm)", err=True)

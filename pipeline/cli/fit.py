@@ -14,6 +14,7 @@ from pipeline.cli.common import (
     json_option,
     params_option,
     positive_int,
+    warn,
 )
 from pipeline.learn.candidates import RARE_PART_FRACTION, FitParams
 from pipeline.stages.select import SelectParams
@@ -93,24 +94,24 @@ def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_comple
     rotation = "no orientation observed" if n.rotation_rms_3d_rad is None else _deg(n.rotation_rms_3d_rad)
     click.echo(f"  estimated noise (3D RMS of relative poses): {_mm(n.translation_rms_3d_m)}, {rotation}", err=True)
     if n.left_out:
-        click.echo(f"pipeline: warning: {', '.join(n.left_out)} seen in under {100 * RARE_PART_FRACTION:.0f} % of the steps "
-                   "the median part is: left out of the noise estimate (a mostly hidden part's poses and models "
-                   "say little of the noise); its models are judged against the others' thresholds", err=True)
+        warn(f"{', '.join(n.left_out)} seen in under {100 * RARE_PART_FRACTION:.0f} % of the steps "
+             "the median part is: left out of the noise estimate (a mostly hidden part's poses and models "
+             "say little of the noise); its models are judged against the others' thresholds")
     if n.weak_left_out:
-        click.echo(f"pipeline: warning: {', '.join(n.weak_left_out)} left out of the noise estimate: no candidate "
-                   "explains it (moved by more actions than any candidate has), so its best error is a weak model's, "
-                   "not the noise", err=True)
+        warn(f"{', '.join(n.weak_left_out)} left out of the noise estimate: no candidate "
+             "explains it (moved by more actions than any candidate has), so its best error is a weak model's, "
+             "not the noise")
     if info.position_only:
         click.echo(f"  seen as positions only (translation-only models, leaves of the tree): "
                    f"{', '.join(info.position_only)}", err=True)
     if info.theta_source == "params" and info.theta_t_m > 2 * 3 * n.translation_rms_3d_m:
-        click.echo(f"pipeline: warning: the threshold {info.theta_t_m * 1e3:.0f} mm is over twice 3 sigma of the "
-                   f"estimated noise ({3 * n.translation_rms_3d_m * 1e3:.0f} mm): wrong, simpler models may pass as "
-                   "valid; consider --theta auto", err=True)
+        warn(f"the threshold {info.theta_t_m * 1e3:.0f} mm is over twice 3 sigma of the "
+             f"estimated noise ({3 * n.translation_rms_3d_m * 1e3:.0f} mm): wrong, simpler models may pass as "
+             "valid; consider --theta auto")
     for part, movers in info.diagnostics.needs_more_actions.items():
         from pipeline.learn.structure import more_actions_hint
 
-        click.echo(f"pipeline: warning: {more_actions_hint(part, movers, max_complexity)}", err=True)
+        warn(f"{more_actions_hint(part, movers, max_complexity)}")
     if info.diagnostics.joints_not_excited:
         click.echo(f"  never excited (constant command): {', '.join(info.diagnostics.joints_not_excited)}", err=True)
     if as_json:
@@ -151,8 +152,8 @@ def select_command(model_dir: Path, end_effector: str | None, root: str, params_
         for part, movers in doc.diagnostics.needs_more_actions.items():
             edge = next((e for e in doc.edges if e.child == part), None)
             used = f"; the tree's model of it uses [{', '.join(edge.actions)}] only" if edge is not None else ""
-            click.echo(f"pipeline: warning: the schema is likely wrong{used}: "
-                       f"{more_actions_hint(part, movers, max(top, doc.layer or 0))}", err=True)
+            warn(f"the schema is likely wrong{used}: "
+                 f"{more_actions_hint(part, movers, max(top, doc.layer or 0))}")
     for line in doc.structure:
         click.echo(f"  {line}", err=True)
     if as_json:

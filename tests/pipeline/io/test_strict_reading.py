@@ -108,3 +108,10 @@ def test_a_newline_in_a_topic_name_keeps_the_error_on_one_line(small_log: Path, 
     r = run_main(["extract", str(bad), "-o", str(tmp_path / "x")])
     assert r.exit_code == 1 and len(r.output.strip().splitlines()) == 1, r.output
     assert "/arm/joint\\ncommand" in r.output, r.output
+
+
+def test_a_warning_is_one_line_too(capsys: pytest.CaptureFixture[str]) -> None:
+    from pipeline.cli.common import warn
+
+    warn("a topic /arm/joint\ncommand\x1b[2J", program="recorder")
+    assert capsys.readouterr().err == "recorder: warning: a topic /arm/joint\\ncommand\\x1b[2J\n"
