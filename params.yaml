@@ -27,8 +27,8 @@ extract:
 
 # `pipeline fit` (pipeline.fit.FitParams): learn from the healthy first block of every log
 fit:
-  first_steps: 100
-  theta_auto: true  # rendered frames: thresholds 3 sigma of the noise estimated from the data
+  learn_steps: 100
+  theta: auto  # rendered frames: thresholds 3 sigma of the noise estimated from the data
   max_complexity: 2
 
 # `pipeline select` (pipeline.params.SelectParams)
@@ -40,7 +40,7 @@ detect:
   d_train: 30
   d_test: 15
   learn_steps: 100
-  theta_auto: true  # thresholds from the noise estimated while learning (rendered frames)
+  theta: auto  # thresholds from the noise estimated while learning (rendered frames)
   trim: 0.2  # leave a window's largest fifth of errors out of its mean (heavy-tailed perception)
   test: cusum  # the sequential test (window: the paper's window test)
   false_alarm_steps: 100000  # cusum: mean steps between false alarms per edge

@@ -6,7 +6,7 @@ frames paired at their exposure time, and a blocked joint detected while the arm
    of `--latencies` (rendering is the cost; the latency moves only the stamps), each extracted with no
    hint (`pipeline extract`); the estimated `camera_latency_s` against the truth.
 2. On the `--learn-latency` log: a schema fitted on the first 80 % of the frames (`fit --theta auto
-   --first N`, `select`) predicts the end-effector on the other 20 %; its median distance to the ground
+   --learn-steps N`, `select`) predicts the end-effector on the other 20 %; its median distance to the ground
    truth against the camera's own (ratio); and the same with the frames paired with the command at
    their stamp (`--camera-latency-ms 0`: what the previous release did).
 3. A stop-and-go rendered log (`--motion teleport`): the latency is 0 and the actions are the
@@ -159,7 +159,7 @@ def held_out_prediction(log: Path, work: Path, latency_ms: float | None) -> dict
     ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
     first = int(0.8 * len(ds.steps))
     models = work / "models"
-    run_fit(ex, models, FitParams(theta_auto=True, first_steps=first))
+    run_fit(ex, models, FitParams(theta_auto=True, learn_steps=first))
     ee = run_select(models).end_effector
     assert ee is not None
     schema = load_schema(models)

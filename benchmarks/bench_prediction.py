@@ -92,7 +92,7 @@ def main() -> None:
                 for kinds in ("gp", "auto"):
                     out = tmp / f"m-{kinds}"
                     # the paper's thresholds belong to the paper's noise; rendered frames are far less noisy
-                    run_fit(tmp / "ex", out, FitParams(theta_auto=not synthetic, first_steps=first, kinds=kinds))
+                    run_fit(tmp / "ex", out, FitParams(theta_auto=not synthetic, learn_steps=first, kinds=kinds))
                     doc = run_select(out)
                     schema = load_schema(out)
                     ee = doc.end_effector

@@ -26,10 +26,16 @@ Both programs follow the same rules (`pipeline/cli/common.py` defines the shared
   `default_map`): `pipeline extract`, `fit`, `select` and `detect` read the blocks `extract`, `fit`,
   `select` and `detect` of a `params.yaml`; `recorder follow` reads the `detect` block for its
   monitor. Options given on the command line win. An unknown key is a one-line error that names it
-  (`pipeline: error: p.yaml: unknown key fit.fist_steps (known: ...)`). No file is read unless it
+  (`pipeline: error: p.yaml: unknown key fit.lern_steps (known: ...)`). No file is read unless it
   is named: a `params.yaml` in the working directory changes nothing by itself (the DVC stages pass
   `--params params.yaml` explicitly). `--help` alone shows the built-in defaults;
   `--params FILE --help` shows the defaults that file sets.
+- **One name per concept.** A params key is its option's name with underscores: learning from
+  the first N steps is `--learn-steps N` / `learn_steps: N` in `fit`, `detect` and `calibrate`;
+  the thresholds' source is `--theta auto|params` / `theta: auto`; the end-effector is
+  `select --end-effector` / `end_effector` (`control --part` and the recorder's `--part` name the
+  part to steer). The old names (`fit --first`, `select --part`, the keys `first_steps` and
+  `theta_auto: true|false`) still work for this release, with a deprecation warning.
 - **Exit codes.** 0 on success; **2** for a usage error (click's: an unknown option, a value of the
   wrong type or out of range such as `--jobs 0`, conflicting options such as `--theta auto` with
   `--theta-t`, or `--state` with `--initial`), with click's usage message; **1** for bad input (a

@@ -24,9 +24,9 @@ TINY_PARAMS = {
     "record": {"arm": "sturm4", "steps": 200, "seed": 1, "observe": "synthetic", "noise-mm": 5.0, "noise-deg": 1.0,
                "dropout": 0.1, "motion": "teleport"},
     "extract": {},
-    "fit": {"first_steps": 100, "theta_auto": True},
+    "fit": {"learn_steps": 100, "theta": "auto"},
     "select": {},
-    "detect": {"d_test": 15, "theta_auto": True},
+    "detect": {"d_test": 15, "theta": "auto"},
     "benchmarks": {"table1": {"run": False, "seeds": 1, "babble_seeds": 1, "mode": "synthetic"},
                    "fig15": {"run": False, "seeds": 1}, "table2": {"run": False, "runs": 1, "mode": "synthetic"}},
 }

@@ -65,12 +65,15 @@ def _deg(v: float | None) -> str:
               help="K-fold held-out errors (0: none).")
 @click.option("--max-evaluations", type=positive_int(10), default=2000, show_default=True,
               help="Residual evaluations per least-squares fit.")
+@click.option("--learn-steps", type=positive_int(), default=None,
+              help="Calibrate from the first N steps only (default: all), as fit and detect learn from them: "
+                   "leave out the steps of a log after a fault.")
 @force_option
 @json_option
 def calibrate_command(measurements: Path, urdf: Path, parts: tuple[tuple[str, str], ...], joint_names: str | None,
                       out_dir: Path, loss: str, f_scale: float, noise_mm: float | None, noise_deg: float | None,
-                      prior_mm: float, prior_deg: float, folds: int, max_evaluations: int, force: bool,
-                      as_json: bool) -> None:
+                      prior_mm: float, prior_deg: float, folds: int, max_evaluations: int, learn_steps: int | None,
+                      force: bool, as_json: bool) -> None:
     from pipeline.learn.calibrate import CalibrationLoss, CalibrationParams
     from pipeline.stages.calibrate import run_calibrate
 
@@ -83,7 +86,7 @@ def calibrate_command(measurements: Path, urdf: Path, parts: tuple[tuple[str, st
                                prior_t=prior_mm / 1e3, prior_r=math.radians(prior_deg),
                                max_evaluations=max_evaluations)
     r = run_calibrate(measurements, urdf, out_dir, parts=parts, joint_names=names, params=params, folds=folds,
-                      force=force)
+                      force=force, learn_steps=learn_steps)
     d = r.doc
     if d.held_at_zero:
         warn(f"the measurements give no value for joint(s) {', '.join(d.held_at_zero)} on the "

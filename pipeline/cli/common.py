@@ -133,6 +133,40 @@ def _load_block(path: Path, stage: str) -> Mapping[str, Any]:
     return block
 
 
+def renamed_option(old: str, new: str, param: str, **option: Any) -> Callable[[F], F]:
+    """The old spelling `old` of the option `new` (parameter `param`), accepted for one release with
+    a deprecation warning (hidden from --help); both at once is a usage error."""
+    import functools
+
+    dest = "renamed_" + old.lstrip("-").replace("-", "_")
+
+    def decorate(f: F) -> F:
+        @functools.wraps(f)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            value = kwargs.pop(dest)
+            if value is not None:
+                ctx = click.get_current_context()
+                if ctx.get_parameter_source(param) == click.core.ParameterSource.COMMANDLINE:
+                    raise click.UsageError(f"{old} is the old name of {new}: give {new} only")
+                warn(f"{old} is deprecated and will be removed in the next release: use {new}")
+                kwargs[param] = value
+            return f(*args, **kwargs)
+
+        return click.option(old, dest, hidden=True, default=None, **option)(wrapper)  # type: ignore[return-value]
+
+    return decorate
+
+
+#: params-file keys renamed to the option names they now share across commands (old -> new); the
+#: old ones are read for one release with a deprecation warning
+RENAMED_KEYS = {"first_steps": "learn_steps", "theta_auto": "theta"}
+
+
+def theta_value(value: Any) -> Any:
+    """The old ``theta_auto: true/false`` as the ``theta`` key's value (auto / params)."""
+    return ("auto" if value else "params") if isinstance(value, bool) else value
+
+
 def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[Any], Any]]] | None = None,
                   known: Callable[[], list[str]] | None = None) -> Callable[[F], F]:
     """``--params FILE``: the defaults of this command from the `stage` block of a parameter file.
@@ -155,7 +189,14 @@ def params_option(stage: str, *, keys: Mapping[str, str | tuple[str, Callable[[A
                          [k for k in set(params) | set(mapping) if k not in ("params_file", "as_json", "force")])
         defaults: dict[str, Any] = dict(ctx.default_map or {})
         for key, raw in block.items():
-            if key not in allowed:
+            if key in RENAMED_KEYS and RENAMED_KEYS[key] in params:
+                new = RENAMED_KEYS[key]
+                if new in block:
+                    raise ConfigError(f"{value}: {stage}.{key} is the old name of {stage}.{new}: give {new} only")
+                warn(f"{value}: {stage}.{key} is deprecated and will be refused in the next release: write "
+                     f"{stage}.{new}" + (" (auto or params)" if new == "theta" else ""))
+                key, raw = new, theta_value(raw) if new == "theta" else raw
+            elif key not in allowed:
                 raise ConfigError(f"{value}: unknown key {stage}.{key} (known: {', '.join(allowed)})")
             target = mapping.get(key, key)
             name, convert = (target, None) if isinstance(target, str) else target

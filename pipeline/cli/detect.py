@@ -19,7 +19,7 @@ from pipeline.cli.common import (
     strict_option,
     warn,
 )
-from pipeline.cli.fit import THETA_KEYS, check_theta, theta_options
+from pipeline.cli.fit import check_theta, theta_keys, theta_options
 from pipeline.monitor import MonitorParams
 from pipeline.monitor.params import MAX_FALSE_ALARM_STEPS, MIN_FALSE_ALARM_STEPS
 
@@ -84,7 +84,7 @@ D = defaults_from(MonitorParams)
 @click.option("--fail-on-detection", is_flag=True, help="Exit 1 when any change was detected.")
 @click.option("--report/--no-report", default=True, show_default=True,
               help="Write report.html into the output directory (`pipeline report` makes it separately).")
-@params_option("detect", keys={**THETA_KEYS}, known=lambda: sorted(D))
+@params_option("detect", known=lambda: theta_keys(D))
 @strict_option
 @force_option
 @json_option
@@ -116,7 +116,7 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
         raise click.UsageError("--state restores a monitor (or starts it from scratch); --initial starts from a "
                                "schema: give one of them")
     block = ctx.default_map or {}
-    extra = {k: block[k] for k in D if k in block and k not in ctx.params and k not in THETA_KEYS}
+    extra = {k: block[k] for k in D if k in block and k not in ctx.params and k != "theta_auto"}
     try:
         params = MonitorParams(d_train=d_train, d_test=d_test, theta_t=theta_t, theta_r_deg=theta_r_deg,
                                learn_steps=learn_steps, speculate=speculate, theta_auto=theta == "auto", trim=trim,

@@ -14,6 +14,7 @@ from pipeline.cli.common import (
     json_option,
     params_option,
     positive_int,
+    renamed_option,
     warn,
 )
 from pipeline.learn.candidates import RARE_PART_FRACTION, FitParams
@@ -38,7 +39,10 @@ def theta_options(defaults: dict[str, object]):  # type: ignore[no-untyped-def]
     return decorate
 
 
-THETA_KEYS = {"theta_auto": ("theta", lambda v: "auto" if v else "params")}
+def theta_keys(defaults: dict[str, object]) -> list[str]:
+    """A params block's keys for a stage whose dataclass has ``theta_auto``: the option's name,
+    ``theta`` (auto or params), in its place (``theta_auto`` is read as its old name)."""
+    return sorted({*defaults, "theta"} - {"theta_auto"})
 
 
 def check_theta(ctx: click.Context, theta: str) -> None:
@@ -59,8 +63,9 @@ def check_theta(ctx: click.Context, theta: str) -> None:
 @theta_options(D)
 @click.option("--test-every", type=positive_int(2), default=D["test_every"], show_default=True,
               help="Hold out every k-th step.")
-@click.option("--first", "first_steps", type=positive_int(), default=D["first_steps"],
-              help="Learn from the first N steps only (default: all).")
+@click.option("--learn-steps", type=positive_int(), default=D["learn_steps"],
+              help="Learn from the first N steps only (default: all), as detect --learn-steps does.")
+@renamed_option("--first", "--learn-steps", "learn_steps", type=positive_int())
 @click.option("--kinds", type=click.Choice(["auto", "gp", "kinematic"]), default=D["kinds"], show_default=True,
               help="Local model kinds: auto (joint models and GPs, the better per candidate), gp (the paper's), "
                    "kinematic (joint models only).")
@@ -70,19 +75,19 @@ def check_theta(ctx: click.Context, theta: str) -> None:
 @click.option("--max-chain", type=click.IntRange(min=0), default=D["max_chain"], show_default=True,
               help="A part that every smaller candidate misses (moved by more than --max-complexity actions) also "
                    "gets a serial chain of the actions that move it, up to this many joints; 0: none.")
-@params_option("fit", keys={**THETA_KEYS}, known=lambda: sorted(D))
+@params_option("fit", known=lambda: theta_keys(D))
 @force_option
 @json_option
 @click.pass_context
 def fit_command(ctx: click.Context, extract_dir: Path, out_dir: Path, max_complexity: int, theta: str,
-                theta_t: float, theta_r_deg: float, test_every: int, first_steps: int | None, kinds: str, folds: int,
+                theta_t: float, theta_r_deg: float, test_every: int, learn_steps: int | None, kinds: str, folds: int,
                 max_chain: int, params_file: Path | None, force: bool, as_json: bool) -> None:
     from pipeline.stages.fit import run_fit
 
     check_theta(ctx, theta)
     block = ctx.default_map or {}
     params = FitParams(max_complexity=max_complexity, theta_t=theta_t, theta_r_deg=theta_r_deg,
-                       theta_auto=theta == "auto", test_every=test_every, first_steps=first_steps, kinds=kinds,
+                       theta_auto=theta == "auto", test_every=test_every, learn_steps=learn_steps, kinds=kinds,
                        folds=folds, max_chain=max_chain,
                        **{k: block[k] for k in ("min_samples", "excite_threshold", "robust", "prefer_simpler")
                           if k in block})
@@ -133,8 +138,9 @@ S = defaults_from(SelectParams)
 
 @click.command("select", help="Select the body schema (spanning tree of valid local models) from fitted candidates.")
 @click.argument("model_dir", type=click.Path(path_type=Path))
-@click.option("--part", "end_effector", default=S["end_effector"],
+@click.option("--end-effector", "end_effector", default=S["end_effector"],
               help="The end-effector part (default: the part with the most actions to the root).")
+@renamed_option("--part", "--end-effector", "end_effector")
 @click.option("--root", default=S["root"], show_default=True, help="Root part of the tree.")
 @params_option("select", known=lambda: sorted(S))
 @json_option

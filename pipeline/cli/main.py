@@ -46,7 +46,7 @@ EXAMPLES = {
     "inspect": "pipeline inspect run.mcap",
     "extract": "pipeline extract run.mcap -o extracted",
     "import-measurements": "pipeline import-measurements measurements.yaml -o extracted",
-    "fit": "pipeline fit extracted -o model --first 100 --theta auto",
+    "fit": "pipeline fit extracted -o model --learn-steps 100 --theta auto",
     "select": "pipeline select model",
     "detect": "pipeline detect extracted -o run --theta auto --trim 0.2",
     "metrics": "pipeline metrics run --log run.mcap --model model --extracted extracted",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -23,6 +24,7 @@ def stage_params(cls: type[P], stage: str, path: Path | None, overrides: dict[st
         if not isinstance(block, dict):
             raise ConfigError(f"{path}: block {stage!r} must be a mapping")
         fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        block = _canonical_keys(block, fields, stage, path)
         unknown = sorted(set(block) - set(fields))
         if unknown:
             raise ConfigError(f"{path}: unknown key {stage}.{unknown[0]} (known: {', '.join(sorted(fields))})")
@@ -42,6 +44,32 @@ def stage_params(cls: type[P], stage: str, path: Path | None, overrides: dict[st
         return cls(**values)
     except TypeError as exc:
         raise ConfigError(f"bad {stage} parameters: {str(exc)[:200]}") from None
+
+
+def _canonical_keys(block: dict[str, Any], fields: Mapping[str, Any], stage: str, path: Path) -> dict[str, Any]:
+    """A block in the keys of the dataclass: ``theta: auto|params`` (the option's name, as the
+    command line reads it) as ``theta_auto``; the old ``first_steps`` as ``learn_steps`` and the old
+    ``theta_auto`` accepted with a `DeprecationWarning` (refused in the next release)."""
+    import warnings
+
+    out = dict(block)
+    if "theta" in out and "theta_auto" in fields:
+        if "theta_auto" in out:
+            raise ConfigError(f"{path}: {stage}.theta_auto is the old name of {stage}.theta: give theta only")
+        value = out.pop("theta")
+        if value not in ("auto", "params"):
+            raise ConfigError(f"{path}: {stage}.theta: expected auto or params, got {excerpt(value)}")
+        out["theta_auto"] = value == "auto"
+    elif "theta_auto" in out and "theta_auto" in fields:
+        warnings.warn(f"{path}: {stage}.theta_auto is deprecated: write {stage}.theta (auto or params)",
+                      DeprecationWarning, stacklevel=3)
+    if "first_steps" in out and "learn_steps" in fields:
+        if "learn_steps" in out:
+            raise ConfigError(f"{path}: {stage}.first_steps is the old name of {stage}.learn_steps: give learn_steps only")
+        warnings.warn(f"{path}: {stage}.first_steps is deprecated: write {stage}.learn_steps", DeprecationWarning,
+                      stacklevel=3)
+        out["learn_steps"] = out.pop("first_steps")
+    return out
 
 
 #: a parameter file is a few kB; a bigger one is not one of ours

@@ -76,7 +76,7 @@ class FitParams:
     theta_r_deg: float = 45.0
     theta_auto: bool = False  # estimate the thresholds as 3 sigma from the data
     test_every: int = 5  # every k-th step is held out
-    first_steps: int | None = None  # learn from the first N steps only (e.g. the healthy block of a log)
+    learn_steps: int | None = None  # learn from the first N steps only (e.g. the healthy block of a log)
     min_samples: int = 4  # training samples a candidate needs to be valid
     excite_threshold: float = 1e-6  # a joint whose command spans less (rad) was never excited
     kinds: str = "auto"  # "gp": the paper's Gaussian processes only; "kinematic": joint models only; "auto": both

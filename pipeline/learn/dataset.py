@@ -131,7 +131,7 @@ def joint_ranges(ds: Dataset) -> dict[str, tuple[float, float]]:
 def first_steps(ds: Dataset, n: int) -> Dataset:
     """The dataset restricted to its first `n` steps."""
     if n < 1:
-        raise ConfigError(f"first_steps must be at least 1, got {n}")
+        raise ConfigError(f"learn_steps (the first steps to learn from) must be at least 1, got {n}")
     return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n],
                    None if ds.sigma is None else ds.sigma[:, :n], ds.position_only)
 

@@ -50,11 +50,11 @@ def structure_figures(schema: BodySchema, ground_truth: Mapping[str, Any] | None
     return {"found": not mismatches, "mismatched_pairs": len(mismatches)}
 
 
-def evaluation_rows(n_steps: int, *, first_steps: int | None, test_every: int, healthy_until: int | None) -> np.ndarray:
-    """``(n,)`` bool: the steps a schema fitted on the first `first_steps` steps (every
+def evaluation_rows(n_steps: int, *, learn_steps: int | None, test_every: int, healthy_until: int | None) -> np.ndarray:
+    """``(n,)`` bool: the steps a schema fitted on the first `learn_steps` steps (every
     `test_every`-th held out) was not trained on and that are healthy (before `healthy_until`)."""
     rows = np.zeros(n_steps, dtype=bool)
-    trained = n_steps if first_steps is None else min(first_steps, n_steps)
+    trained = n_steps if learn_steps is None else min(learn_steps, n_steps)
     rows[:trained] = split_steps(trained, test_every)
     rows[trained:] = True
     if healthy_until is not None:

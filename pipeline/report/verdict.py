@@ -120,11 +120,11 @@ def judge_run(*, learning: np.ndarray, tree_valid: np.ndarray, end_effector_erro
     if schema_advice:
         if start == "scratch":
             advice.append(f"Learn the first schema from more steps: `pipeline detect --learn-steps N` (this run "
-                          f"learned from {learn_steps}), or `pipeline fit --first N` and `pipeline select`, then "
+                          f"learned from {learn_steps}), or `pipeline fit --learn-steps N` and `pipeline select`, then "
                           "`pipeline detect --initial`.")
         elif start == "initial":
             advice.append("The given schema does not fit this log: learn it again from more steps of this arm "
-                          "(`pipeline fit --first N`, `pipeline select`), or start from scratch without --initial.")
+                          "(`pipeline fit --learn-steps N`, `pipeline select`), or start from scratch without --initial.")
         else:
             advice.append("The restored monitor's schema does not fit this log: start from scratch (without --state) "
                           "with enough learning steps (`--learn-steps N`).")

@@ -25,7 +25,7 @@ from pipeline.io.importers import import_measurements
 from pipeline.io.schemas import SCHEMA_FILE
 from pipeline.io.urdf import ExtraLink, read_urdf, replace_origins
 from pipeline.learn import calibrate as K
-from pipeline.learn.dataset import Dataset, dataset_from_tables
+from pipeline.learn.dataset import Dataset, dataset_from_tables, first_steps
 from pipeline.learn.robot import RobotTree
 from pipeline.learn.schema import BodySchema
 from pipeline.transforms import CAMERA_FRAME, invert, pose_from_matrix
@@ -111,11 +111,15 @@ def _digest(*paths: Path) -> str:
 
 def run_calibrate(source: Path, urdf: Path, out_dir: Path, *, parts: Sequence[tuple[str, str]] = (),
                   joint_names: Sequence[str] | None = None, params: K.CalibrationParams | None = None,
-                  folds: int = 5, force: bool = False) -> CalibrateResult:
+                  folds: int = 5, force: bool = False, learn_steps: int | None = None) -> CalibrateResult:
+    """Calibrate `urdf` against the measurements of `source` (an extraction or a measurements YAML),
+    from its first `learn_steps` steps only if given (a log whose later steps hold a fault)."""
     params = params or K.CalibrationParams()
     tree, urdf_text = read_urdf(urdf)
     yaml_part = parts[0][1] if len(parts) == 1 else "target"
     ds = load_measurements(source, tree, part=yaml_part, joint_names=joint_names)
+    if learn_steps is not None:
+        ds = first_steps(ds, learn_steps)
     placement = part_links(tree, ds.parts[1:], parts)
     digest = _digest(Path(source), Path(urdf))
     check_run_directory(Path(out_dir), own=FILES, document=C.CalibrationDoc.FILE, cls=C.CalibrationDoc,
@@ -133,7 +137,7 @@ def run_calibrate(source: Path, urdf: Path, out_dir: Path, *, parts: Sequence[tu
                               params={"urdf": str(urdf), "parts": placement, "loss": params.loss.value,
                                       "f_scale": params.f_scale, "sigma_t": params.sigma_t,
                                       "sigma_r": params.sigma_r, "prior_t": params.prior_t,
-                                      "prior_r": params.prior_r, "folds": folds})
+                                      "prior_r": params.prior_r, "folds": folds, "learn_steps": learn_steps})
     schema = schema.model_copy(update={"end_effector": end_effector, "provenance": provenance})
     corrections = []
     for j in cal.joints:

@@ -31,8 +31,8 @@ def run_fit(extract_dir: Path, out_dir: Path, params: FitParams, *, force: bool 
     digest = extraction_digest(summary)
     check_run_directory(out, own=FILES, document=FIT_FILE, cls=C.FitInfo, input_sha256=digest, force=force,
                         what="fitted candidates")
-    if params.first_steps is not None:
-        ds = first_steps(ds, params.first_steps)
+    if params.learn_steps is not None:
+        ds = first_steps(ds, params.learn_steps)
     if len(ds.steps) < 2 * params.test_every:
         raise InputFileError(f"{d}: {len(ds.steps)} steps are too few to fit; need at least {2 * params.test_every} "
                              f"(with test_every={params.test_every}) and many more for a useful model")

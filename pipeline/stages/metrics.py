@@ -195,7 +195,7 @@ def run_metrics(run_dir: Path, *, log: Path, model_dir: Path, extract_dir: Path,
     gt_events = (events_doc.get("ground_truth") or {}).get("matched", [])
     fault_steps = [int(m["step"]) for m in gt_events]
     healthy_until = int(np.searchsorted(ds.steps, min(fault_steps))) if fault_steps else None
-    rows = evaluation_rows(len(ds.steps), first_steps=fit_params.get("first_steps"),
+    rows = evaluation_rows(len(ds.steps), learn_steps=fit_params.get("learn_steps", fit_params.get("first_steps")),
                            test_every=int(fit_params.get("test_every", 5)), healthy_until=healthy_until)
     if truth is not None:
         unknown = [p for p in schema.parts if p != schema.root and p not in truth.get("parts", {})]

@@ -93,8 +93,9 @@ def _refine(doc: C.SchemaDoc, schema: BodySchema, fit_info: C.FitInfo, model_dir
     if ds.position_only is not None:
         return doc  # whole-tree refinement fits 6D observations; positions alone are not refined (yet)
     fp = fit_info.provenance.params
-    if fp.get("first_steps"):
-        ds = first_steps(ds, int(fp["first_steps"]))
+    learned_on = fp.get("learn_steps", fp.get("first_steps"))  # (first_steps: a fit.json of an older release)
+    if learned_on:
+        ds = first_steps(ds, int(learned_on))
     n = len(ds.steps)
     rows = np.arange(n) if fp.get("folds") else np.flatnonzero(~split_steps(n, int(fp.get("test_every", 5))))
     per_axis = 1.0 / math.sqrt(3)

@@ -107,7 +107,7 @@ def test_fit_killed(chain: dict[str, Path], tmp_path: Path) -> None:
 def test_select_killed(chain: dict[str, Path], tmp_path: Path) -> None:
     target = tmp_path / "fit"
     shutil.copytree(chain["fa"], target)
-    seen = kill_sweep(target, {"hand": ["select", str(target)], "forearm": ["select", str(target), "--part", "forearm"]})
+    seen = kill_sweep(target, {"hand": ["select", str(target)], "forearm": ["select", str(target), "--end-effector", "forearm"]})
     assert {"killed", "old", "new"} <= seen
 
 

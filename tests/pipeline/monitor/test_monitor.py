@@ -183,7 +183,7 @@ def test_occlusion_alone_raises_no_detection(tmp_path: Path) -> None:
 def test_save_and_load_give_the_same_subsequent_events(blocked: Log, tmp_path: Path) -> None:
     ex, models = tmp_path / "ex", tmp_path / "models"
     write_extracted(extract(blocked.path), ex)
-    run_fit(ex, models, FitParams(theta_t=PARAMS.theta_t, theta_r_deg=PARAMS.theta_r_deg, first_steps=100))
+    run_fit(ex, models, FitParams(theta_t=PARAMS.theta_t, theta_r_deg=PARAMS.theta_r_deg, learn_steps=100))
     run_select(models)
     monitor = Monitor(load_schema(models), params=PARAMS)  # the engineered start
     statuses = _replay(monitor, blocked.steps)

@@ -66,6 +66,30 @@ def test_a_recorded_log_calibrates_and_detect_starts_from_it(tmp_path: Path) -> 
     assert summary["start"] == "initial" and summary["n_events"] == 0
 
 
+@pytest.mark.slow
+def test_learn_steps_leaves_the_steps_after_a_fault_out(tmp_path: Path) -> None:
+    # a limb bent at step 100: calibrated across the fault, the fit is poor; on the first 100 steps it is not
+    log = tmp_path / "bent.mcap"
+    record_log(log, arm="sturm2", scenario="deformed-limb", steps=160, seed=3, teleport=True, noise_mm=1.0,
+               noise_deg=0.2)
+    header = open_log(log).header()
+    urdf = tmp_path / "robot.urdf"
+    urdf.write_bytes(header.attachments[C.ATTACHMENT_URDF])
+    gt = header.json_attachment(C.ATTACHMENT_GROUND_TRUTH)
+    assert run_main(["extract", str(log), "-o", str(tmp_path / "ex")]).exit_code == 0
+    args = ["calibrate", str(tmp_path / "ex"), "--urdf", str(urdf), "--folds", "0", "--json"]
+    for part, info in gt["parts"].items():
+        args += ["--part", f"{info['link']}={part}"]
+    docs = {}
+    for name, extra in (("all", []), ("first", ["--learn-steps", "100"])):
+        out = run_main([*args, "-o", str(tmp_path / name), *extra])
+        assert out.exit_code == 0, out.output
+        docs[name] = C.CalibrationDoc.model_validate(json.loads(out.stdout))
+    assert docs["first"].provenance.params["learn_steps"] == 100
+    assert docs["first"].n_observations < docs["all"].n_observations
+    assert docs["first"].fit.translation_p95 < 0.5 * docs["all"].fit.translation_p95
+
+
 def _one_line(args: list[str], match: str, code: int = 1) -> None:
     out = run_main(args)
     assert out.exit_code == code, out.output

@@ -46,7 +46,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     ex = root / "extracted"
     write_extracted(extract(log), ex)
     models = root / "models"
-    run_fit(ex, models, FitParams(first_steps=100, theta_auto=True))
+    run_fit(ex, models, FitParams(learn_steps=100, theta_auto=True))
     run_select(models)
     out = root / "report"
     run_detect(log, out, MonitorParams(theta_auto=True), cache_root=root / "cache")
@@ -97,9 +97,9 @@ def test_wrong_structure_is_reported(run: dict[str, Path]) -> None:
 
 
 def test_evaluation_rows_leave_out_training_and_faulty_steps() -> None:
-    rows = evaluation_rows(20, first_steps=10, test_every=5, healthy_until=15)
+    rows = evaluation_rows(20, learn_steps=10, test_every=5, healthy_until=15)
     assert np.flatnonzero(rows).tolist() == [4, 9, 10, 11, 12, 13, 14]
-    assert np.flatnonzero(evaluation_rows(10, first_steps=None, test_every=5, healthy_until=None)).tolist() == [4, 9]
+    assert np.flatnonzero(evaluation_rows(10, learn_steps=None, test_every=5, healthy_until=None)).tolist() == [4, 9]
 
 
 def test_no_evaluation_rows_no_prediction_error(run: dict[str, Path]) -> None:
