@@ -231,7 +231,8 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
                train: np.ndarray, test: np.ndarray, grid: gp.GPGrid | None,
                sigma: tuple[float, float] | None, *, correct: bool = False,
                long_chains: dict[tuple[str, ...], np.ndarray] | None = None,
-               joint_kinds: dict[str, str] | None = None) -> tuple[_Split, tuple[np.ndarray, np.ndarray]]:
+               joint_kinds: dict[str, str] | None = None, chain_search: bool = True
+               ) -> tuple[_Split, tuple[np.ndarray, np.ndarray]]:
     """Fit every kind on `train` rows and measure it on `test` rows (the corrections of every subset
     with actions only with `correct`). `sigma`: per-axis relative-pose noise (m, rad) for the joint
     fits (None: estimate it first)."""
@@ -279,7 +280,7 @@ def _fit_split(ds: Dataset, params: FitParams, subsets: list[tuple[str, ...]], p
             kfit = chain.fit_chain_of(ds.actions[train][:, cols], z_train, owners=owners, kinds=kinds,
                                       sigma_t=sigma[0], sigma_r=sigma[1], mask=m_train, weights=weights,
                                       loss=kin.RobustLoss.SOFT_L1 if params.robust else kin.RobustLoss.LINEAR,
-                                      translation_only=tonly)
+                                      translation_only=tonly, search=chain_search)
             split.kinematic[subset] = kfit
             if len(test):
                 pred = kin.predict(kfit, ds.actions[test][:, cols])
@@ -362,21 +363,23 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     fold_of = np.arange(n) % params.folds if params.folds else None
 
     def run(subsets_: list[tuple[str, ...]], chains: dict[tuple[str, ...], np.ndarray], kinds: dict[str, str],
-            sigma: tuple[float, float] | None, correct: bool) -> tuple[_Split, np.ndarray, dict, dict, dict]:
+            sigma: tuple[float, float] | None, correct: bool, search: bool = True
+            ) -> tuple[_Split, np.ndarray, dict, dict, dict]:
         """Fit `subsets_` on the splits: the final split, its training mask and the held-out errors."""
         if fold_of is not None:
             held = [_fit_split(ds, params, subsets_, pairs, np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f),
-                               grid, sigma, correct=correct, long_chains=chains, joint_kinds=kinds)[0]
+                               grid, sigma, correct=correct, long_chains=chains, joint_kinds=kinds,
+                               chain_search=search)[0]
                     for f in range(params.folds)]
             gp_e = {s: _combine([h.gp_errors[s] for h in held]) for s in held[0].gp_errors}
             kin_e = {s: _combine([h.kin_errors[s] for h in held]) for s in held[0].kin_errors}
             cor_e = {s: _combine([h.cor_errors[s] for h in held]) for s in held[0].cor_errors}
             sig = sigma or _noise_from(gp_e or kin_e, subsets_, pairs, len(ds.parts), params.robust)
             fin, (m_f, _) = _fit_split(ds, params, subsets_, pairs, all_rows, np.zeros(0, dtype=np.intp), grid, sig,
-                                       correct=correct, long_chains=chains, joint_kinds=kinds)
+                                       correct=correct, long_chains=chains, joint_kinds=kinds, chain_search=search)
             return fin, m_f, gp_e, kin_e, cor_e
         fin, (m_f, _) = _fit_split(ds, params, subsets_, pairs, train_rows, test_rows, grid, sigma, long_chains=chains,
-                                   joint_kinds=kinds)
+                                   joint_kinds=kinds, chain_search=search)
         return fin, m_f, fin.gp_errors, fin.kin_errors, {}
 
     final, m_fit, gp_err, kin_err, cor_err = run(subsets, {}, {}, None, True)
@@ -409,15 +412,22 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     if params.kinds != "gp" and params.max_chain:
         weak = _weakly_explained(ds, pairs, fit_rows, stats) | set(
             needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity))
-        long_chains = _long_chains(ds, pairs, fit_rows, excited, params, weak)
+        explained = _explained_noise(stats, pairs, ds, params.robust, weak)
+        noise = _sensor_noise(ds) or explained
+        long_chains = _long_chains(ds, pairs, fit_rows, excited, params, weak,
+                                   skip=_within_noise(stats, len(pairs), noise))
         long_chains = {s: o for s, o in long_chains.items() if s not in base_subsets}
     chain_owner = {s: set(int(i) for i in owners) for s, owners in long_chains.items()}
     if long_chains:
         chain_subsets = list(long_chains)
-        # the loss scale of the chains: the sensor's noise where extract gives it, else a tight default
-        # (a weak model's error would make every start look like it explains the part)
-        sigma = _sensor_noise(ds) or CHAIN_SIGMA
-        more, _, more_gp, more_kin, _ = run(chain_subsets, long_chains, out.joint_kinds, sigma, False)
+        # the loss scale of the chains: the sensor's noise where extract gives it, else the noise the
+        # parts that small candidates explain show, else a tight default (a weak model's error would
+        # make every start look like it explains the part)
+        sigma = noise or CHAIN_SIGMA
+        # where small candidates explain other parts, a chain no start explains holds joints that do
+        # not move its pair: no search for it (`chain.fit_chain`'s ``search``)
+        more, _, more_gp, more_kin, _ = run(chain_subsets, long_chains, out.joint_kinds, sigma, False,
+                                            search=explained is None)
         gp_err.update(more_gp)
         kin_err.update(more_kin)
         out.kinematic.update(more.kinematic)
@@ -513,6 +523,25 @@ WEAK_FRACTION = 0.25
 CHAIN_SIGMA = (1e-3, math.radians(0.1))
 
 
+def _explained_noise(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray, ds: Dataset,
+                     robust: bool, weak: set[str]) -> tuple[float, float] | None:
+    """Per-axis noise (m, rad) of a relative pose from the best held-out errors of the parts that
+    some small candidate explains (not `weak`, as `_auto_thresholds` estimates it), or None if
+    every part is weak or no orientation is observed. Without it a chain at the paper's noise (44 mm)
+    is judged against `CHAIN_SIGMA`: no start explains it, and every random and peeled restart runs
+    (a 200-step sturm6 fit took minutes instead of seconds)."""
+    if not weak or all(p in weak for p in ds.parts[1:]):
+        return None
+    try:
+        _, _, info = _auto_thresholds(stats, pairs, ds.parts, ds.seen.sum(axis=1), robust, weak=weak, refuse=True)
+    except BodySchemaError:
+        return None
+    if info["rotation_rms_3d_rad"] is None:
+        return None
+    per_axis = math.sqrt(2 / 3)  # one observation's 3D RMS -> a relative pose's per-axis sigma
+    return info["translation_rms_3d_m"] * per_axis, info["rotation_rms_3d_rad"] * per_axis
+
+
 def _sensor_noise(ds: Dataset) -> tuple[float, float] | None:
     """Per-axis noise (m, rad) of a relative pose of two observations from extract's per-pose
     uncertainty (the median over the observed parts), or None where it is not known."""
@@ -575,8 +604,24 @@ def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
     return {ds.parts[p] for p in holding - explained if p != 0}
 
 
+def _within_noise(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], n_pairs: int,
+                  noise: tuple[float, float] | None) -> np.ndarray:
+    """``(n_pairs,)`` bool: pairs whose best held-out translation error is within three times the
+    per-axis relative-pose `noise` (as a mean 3D norm: 1.596 sigma): a small candidate already
+    explains them, and no chain is fitted for them (at the paper's 44 mm a short limb's spread is
+    mostly noise, so its part looks weakly explained; a chain of every joint cannot fit a pair that
+    some of them do not move, and its restarts cost minutes). None: no pair is skipped."""
+    if noise is None or not n_pairs:
+        return np.zeros(n_pairs, dtype=bool)
+    best = np.full(n_pairs, np.inf)
+    for per in stats.values():
+        for e in per.values():
+            best = np.fmin(best, np.where(np.isfinite(e.translation), e.translation, np.inf))
+    return best <= 3.0 * (MEAN_NORM_PER_RMS * math.sqrt(3)) * noise[0]
+
+
 def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str], params: FitParams,
-                 parts: set[str]) -> dict[tuple[str, ...], np.ndarray]:
+                 parts: set[str], skip: np.ndarray | None = None) -> dict[tuple[str, ...], np.ndarray]:
     """Serial-chain candidates for `parts`, the parts that no candidate of at most
     ``max_complexity`` actions explains (`needs_more_actions`, `_weakly_explained`); subset -> the
     pairs it is a candidate of.
@@ -587,14 +632,16 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
     actions than that, the joints the test finds, grown by incremental joint addition
     (`pipeline.learn.kinematic.chain.grow_chain`). One subset per pair and none for the parts that
     smaller candidates explain, so many candidate joints cost one chain per such pair, not a
-    combinatorial search."""
+    combinatorial search. ``skip``: pairs a small candidate explains within the noise
+    (`_within_noise`), left without a chain."""
     if not parts or params.max_complexity >= len(excited) or not len(pairs):
         return {}
     col = {j: k for k, j in enumerate(ds.joints)}
     cols = [col[j] for j in excited]
     z, mask = pair_transforms(ds, pairs, rows)
     tonly = translation_only_pairs(ds, pairs)
-    holding = [k for k, (a, b) in enumerate(pairs) if ds.parts[a] in parts or ds.parts[b] in parts]
+    holding = [k for k, (a, b) in enumerate(pairs) if (ds.parts[a] in parts or ds.parts[b] in parts)
+               and not (skip is not None and skip[k])]
     if not holding:
         return {}
     moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z[holding], mask=mask[holding],

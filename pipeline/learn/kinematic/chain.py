@@ -499,7 +499,7 @@ def _active(revolute: np.ndarray, free_scales: bool, translation_only: bool) -> 
 
 def _fit_one(theta_cols: np.ndarray, revolute_cols: np.ndarray, obs: np.ndarray, weight: np.ndarray,
              obj: kin._Objective, translation_only: bool, orders: Sequence[np.ndarray], *, free_scales: bool,
-             max_iterations: int, tolerance: float, restarts: int, trusted: bool
+             max_iterations: int, tolerance: float, restarts: int, trusted: bool, search: bool = True
              ) -> tuple[_Chain, np.ndarray, float, np.ndarray, int, bool, bool]:
     """The best chain of one model over the chain orders (`orders`, and the one the surrogate's
     evidence gives) and starts: chain, order, cost, hessian, iterations, converged, scales free.
@@ -553,7 +553,7 @@ def _fit_one(theta_cols: np.ndarray, revolute_cols: np.ndarray, obs: np.ndarray,
         c2, cost2, h2, _, conv2 = solve_from(p, _start(p), max_iterations)
         if cost2 < cost:
             chain, cost, hessian, converged = c2, cost2, h2, conv2
-    if not _explained(p, chain) and not translation_only and p.revolute.all():
+    if search and not _explained(p, chain) and not translation_only and p.revolute.all():
         # the rotations alone have local minima (a UR5's flange behind six wide joints): many cheap
         # rotation-only starts, the best one through the full fit
         found = _rotation_multistart(p, [_axes_of(chain)] + ([axes[order]] if axes is not None else []),
@@ -562,7 +562,7 @@ def _fit_one(theta_cols: np.ndarray, revolute_cols: np.ndarray, obs: np.ndarray,
             c2, cost2, h2, _, conv2 = solve_from(p, _with_axes(p, found), max_iterations)
             if cost2 < cost:
                 chain, cost, hessian, converged = c2, cost2, h2, conv2
-    for _ in range(restarts):
+    for _ in range(restarts if search else 0):
         if _explained(p, chain):
             break
         better = False
@@ -597,7 +597,7 @@ def fit_chain(X: Any, Z: Any, *, kinds: Sequence[kin.JointKind | str], sigma_t: 
               mask: Any = None, weights: Any = None, loss: kin.RobustLoss | str = kin.RobustLoss.SOFT_L1,
               f_scale: float = 2.0, translation_only: Any = False, orders: Sequence[Sequence[int]] | None = None,
               free_scales: bool = False, min_rows: int | None = None, max_iterations: int = 100,
-              tolerance: float = 1e-7, restarts: int = 2, noise_known: bool = False) -> ChainFit:
+              tolerance: float = 1e-7, restarts: int = 2, noise_known: bool = False, search: bool = True) -> ChainFit:
     """Fit ``m`` serial chains of ``k`` joints (any ``k``) from scratch.
 
     Arguments as `pipeline.learn.kinematic.fit_kinematic` (``X (n, k)`` or ``(m, n, k)``, ``Z (m, n,
@@ -607,7 +607,10 @@ def fit_chain(X: Any, Z: Any, *, kinds: Sequence[kin.JointKind | str], sigma_t: 
     `SCALE_BIC_MARGIN`. ``restarts``: rounds of peeled restarts for a model not explained to within
     three times the given noise. ``noise_known``: ``sigma_t``/``sigma_r`` are the sensor's (not an
     estimate from weaker models): the first order that explains the data to within three times them
-    is kept without trying the others. Never raises for degenerate data: a model with too few rows, a
+    is kept without trying the others. ``search``: for a model no start explains, also the random
+    rotation-only starts and the peeled restarts (False: the starts only; for chains of every
+    excited joint on pairs that some of them may not move, where the search cannot succeed and
+    costs seconds per pair). Never raises for degenerate data: a model with too few rows, a
     constant action or an undetermined axis is not usable, with a reason naming the action column."""
     kind_tuple = kin._parse_kinds(kinds)
     obj = kin._objective(sigma_t, sigma_r, loss, f_scale)
@@ -668,7 +671,7 @@ def fit_chain(X: Any, Z: Any, *, kinds: Sequence[kin.JointKind | str], sigma_t: 
             chain, order, c, hessian, it, conv, sf = _fit_one(
                 theta_cols, revolute_cols, z[i], base_weight[i], obj, bool(tonly[i]), order_list,
                 free_scales=free_scales, max_iterations=max_iterations, tolerance=tolerance, restarts=restarts,
-                trusted=noise_known)
+                trusted=noise_known, search=search)
             rev = revolute_cols[order]
             p = _Problem(theta_cols[used[i]][:, order], rev, z[i][used[i]], base_weight[i][used[i]], obj,
                          bool(tonly[i]), _active(rev, sf, bool(tonly[i])))
@@ -735,7 +738,7 @@ def _rigid_mean(z: np.ndarray, weight: np.ndarray, translation_only: bool) -> np
 def fit_chain_of(X: Any, Z: Any, *, owners: Any, kinds: Sequence[kin.JointKind | str], sigma_t: float,
                  sigma_r: float, mask: Any = None, weights: Any = None,
                  loss: kin.RobustLoss | str = kin.RobustLoss.SOFT_L1, translation_only: Any = False,
-                 free_scales: bool = False) -> kin.KinematicFit:
+                 free_scales: bool = False, search: bool = True) -> kin.KinematicFit:
     """`fit_chain` of the models ``owners`` (indices into the ``m`` models of ``Z (m, n, 4, 4)``) as a
     fit of all ``m`` (a candidate set's layout: one model per pair); the others are not usable
     ("not a chain of these actions") and predict the identity."""
@@ -746,7 +749,7 @@ def fit_chain_of(X: Any, Z: Any, *, owners: Any, kinds: Sequence[kin.JointKind |
     w = None if weights is None else np.asarray(weights, dtype=np.float64)[own]
     tonly = np.broadcast_to(np.asarray(translation_only, dtype=bool), (m,))
     part = fit_chain(X, z[own], kinds=kinds, sigma_t=sigma_t, sigma_r=sigma_r, mask=mask_arr[own], weights=w,
-                     loss=loss, translation_only=tonly[own], free_scales=free_scales).fit
+                     loss=loss, translation_only=tonly[own], free_scales=free_scales, search=search).fit
     return expand(part, own, m, translation_only=tonly)
 
 
