@@ -51,7 +51,7 @@ def test_cli_reference_lists_every_command_and_option() -> None:
             assert command is not None
             section = page.split(f"### `{prog} {name}`\n", 1)[1].split("\n### ", 1)[0]
             for param in command.params:
-                if isinstance(param, click.Option):
+                if isinstance(param, click.Option) and not param.hidden:  # (hidden: an old name, deprecated)
                     assert any(f"`{opt}" in section or f" {opt}" in section for opt in param.opts), \
                         f"{prog} {name}: {param.opts[0]} missing from the reference"
 
