@@ -237,8 +237,9 @@ def extract(log: Path, params: ExtractParams | None = None,
         except LogFormatError as exc:
             if reader.damage.total or reader.truncated:
                 d = damage_doc(reader.damage)
-                raise LogFormatError(f"{exc} (the log is damaged: "
-                                     f"{describe_damage(log, d, reader.truncated, steps=False)})") from None
+                text = f"{exc} (the log is damaged: {describe_damage(log, d, reader.truncated, steps=False)})"
+                # one line even for library callers: a damaged topic name may hold a line break
+                raise LogFormatError("".join(c if c.isprintable() else repr(c)[1:-1] for c in text)) from None
             raise
 
     if not bundling:
