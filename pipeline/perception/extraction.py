@@ -711,8 +711,8 @@ def _implausible(action_rows: list[tuple[int, int, np.ndarray]], rows: dict[str,
                  counts: ExtractCounts, *, log: str
                  ) -> tuple[list[tuple[int, int, np.ndarray]], dict[str, list[Any]]]:
     """Semantic guards for values no checksum covers (a bag's payload, a pose array's floats): a step
-    whose command exceeds `MAX_COMMAND` is dropped (its frame's step lost); a pose behind the camera
-    (z <= 0), outside its part's workspace (`WORKSPACE_FACTOR`) or a spike between two neighbours
+    whose command exceeds `MAX_COMMAND` is dropped (its frame's step lost); a pose outside its
+    part's workspace (`WORKSPACE_FACTOR`) or a spike between two neighbours
     in time that agree (`SPIKE_FACTOR`) is dropped. Each is counted as invalid content
     (``implausible_command``, ``implausible_pose``), so it shows in ``summary.json`` and on stderr
     and ``--strict`` refuses it. What they cannot see (a value changed within what the arm could
@@ -735,8 +735,6 @@ def _implausible(action_rows: list[tuple[int, int, np.ndarray]], rows: dict[str,
     t = np.array(rows["t_ns"], dtype=np.float64) * 1e-9
     steps = np.array(rows["step"])
     why: dict[int, str] = {int(i): "the step's command was dropped" for i in np.flatnonzero(np.isin(steps, list(bad_steps)))}
-    for k in np.flatnonzero(p[:, 2] <= 0):
-        why.setdefault(int(k), f"z = {p[k, 2]:.3g} m puts it behind the camera")
     by_part: dict[str, list[int]] = {}
     for row, part in enumerate(rows["part"]):
         by_part.setdefault(part, []).append(row)

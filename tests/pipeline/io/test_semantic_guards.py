@@ -1,5 +1,5 @@
 """Semantic guards: a bag's payload has no checksum, so a value changed in it is caught only if it
-cannot be right (a command of 10^12 rad, a tag behind the camera or kilometres away, a pose that
+cannot be right (a command of 10^12 rad, a tag metres outside its workspace, a pose that
 jumps away from two neighbours in time that agree). Such rows are dropped, counted as invalid
 content in summary.json, and refused by --strict; values that could be right pass."""
 from __future__ import annotations
@@ -67,7 +67,7 @@ def test_values_no_arm_can_give_are_dropped_counted_and_refused_by_strict(tmp_pa
     assert summary["damage"]["invalid"] == {"implausible_command": 1, "implausible_pose": 2}
     assert summary["steps"] == 59 and summary["damage"]["steps_lost"] == 1
     reasons = " ".join(summary["damage"]["reasons"])
-    assert "beyond 1000 rad or m" in reasons and "workspace" in reasons and "behind the camera" in reasons
+    assert "beyond 1000 rad or m" in reasons and reasons.count("workspace") == 2
     assert "implausible" in stderr
     import pyarrow.parquet as pq
 
