@@ -152,8 +152,7 @@ def renamed_option(old: str, new: str, param: str, **option: Any) -> Callable[[F
                 kwargs[param] = value
             return f(*args, **kwargs)
 
-        return click.option(old, dest, hidden=True, default=None, help=f"Deprecated: the old name of {new}.",
-                            **option)(wrapper)  # type: ignore[return-value]
+        return click.option(old, dest, hidden=True, default=None, **option)(wrapper)  # type: ignore[return-value]
 
     return decorate
 

@@ -53,5 +53,5 @@ def test_every_option_of_every_command_has_help() -> None:
     commands = [(f"pipeline {n}", cli.get_command(ctx, n)) for n in COMMANDS]
     commands += [(f"recorder {n}", c) for n, c in recorder_cli.commands.items()]
     missing = [(name, p.opts) for name, c in commands if c is not None for p in c.params
-               if isinstance(p, click.Option) and not p.help]
+               if isinstance(p, click.Option) and not p.help and not p.hidden]  # (hidden: a deprecated old name)
     assert missing == []
