@@ -20,11 +20,18 @@ Each fold's schema also goes through ``pipeline export-urdf``: the URDF's forwar
 (yourdfpy) against `BodySchema.predict` at 100 random configurations (target: 0.1 mm, nothing
 approximated).
 
+Two hands behind a torso: ``tests/data/torso_two_arms.urdf`` (a waist yaw and pitch, then two
+five-joint arms: 12 joints, 7 behind each hand), 500 random configurations inside 80 % of each
+range, each hand's marker position only (a motion-capture CSV), 1 mm noise per axis, through the
+same plain command line; the schema predicts 200 further configurations. Target: each hand's chain
+(its 7 joints, none of the other arm's) to <= 5 mm held out, fit and select in under a minute.
+
 Beside: the figures of the previous release on the same data (the issue that asked for this:
 594 mm, a rigid model selected because --theta auto took the noise from a weak model), and the
 library's cost of one 7-joint chain from 150 poses (`pipeline.learn.kinematic.chain.fit_chain`).
 
-    python benchmarks/bench_chain.py [--poses 150] [--folds 5] [--json docs/results/chain.json]
+    python benchmarks/bench_chain.py [--poses 150] [--folds 5] [--torso-poses 500] [--only panda|torso]
+                                     [--json docs/results/chain.json]
 """
 from __future__ import annotations
 
@@ -176,13 +183,86 @@ def bench_one_chain(q: np.ndarray, obs: np.ndarray, repeat: int = 3) -> dict:
             "residual_sigma_mm": float(fit.fit.residual_sigma_t[0] * 1e3)}
 
 
+TORSO_URDF = Path(__file__).resolve().parents[1] / "tests" / "data" / "torso_two_arms.urdf"
+TORSO_HANDS = {"lhand": "l_hand_marker", "rhand": "r_hand_marker"}
+#: the torso's targets: held-out median per hand (mm) and fit + select (s)
+TORSO_TARGET_MM, TORSO_TARGET_S = 5.0, 60.0
+#: the previous release on the torso set: fit --theta auto refused (every hand's chain held all
+#: 12 joints, and the other arm's five cannot be unit-scale joints of it)
+TORSO_PREVIOUS = "refused"
+
+
+def torso_set(n: int, seed: int) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
+    """Joint names, ``n`` configurations and each hand's noisy marker positions ``(n, 3)`` in a
+    motion-capture frame."""
+    from pipeline.io.urdf import read_urdf
+
+    robot, _ = read_urdf(TORSO_URDF)
+    names = list(robot.movable_joints)
+    lo, hi = np.array([robot.joint(j).limits for j in names]).T
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), (n, len(names)))
+    fk = robot.forward({j: q[:, i] for i, j in enumerate(names)}, list(TORSO_HANDS.values()))
+    mocap_from_base = matrix_from_pose([2.0, 0.3, -1.0], [0.0, 0.0, 0.38268343, 0.92387953])
+    hands = {h: (mocap_from_base @ fk[link])[:, :3, 3] + rng.normal(0.0, 1e-3, (n, 3))
+             for h, link in TORSO_HANDS.items()}
+    return names, q, hands
+
+
+def bench_torso(n: int, seed: int, work: Path) -> dict:
+    """The plain command line on `torso_set`; held-out distances per hand on 200 other configurations."""
+    names, q, hands = torso_set(n, seed)
+    _, q_test, hands_test = torso_set(200, seed + 1000)
+    lines = [",".join([*names, *(f"{h}_{c}" for h in hands for c in "xyz")])]
+    lines += [",".join(f"{v:.9g}" for v in (*q[i], *(v for h in hands for v in hands[h][i]))) for i in range(n)]
+    work.mkdir(parents=True)
+    (work / "train.csv").write_text("\n".join(lines) + "\n")
+    pipeline("import-measurements", str(work / "train.csv"), "-o", str(work / "ex"))
+    t0 = time.perf_counter()
+    pipeline("fit", str(work / "ex"), "-o", str(work / "fit"), "--theta", "auto")
+    selected, _ = pipeline("select", str(work / "fit"))
+    seconds = time.perf_counter() - t0
+    schema = load_schema(work / "fit")
+    cols = [schema.joints.index(j) for j in names] if set(schema.joints) == set(names) else None
+    per: dict[str, dict] = {}
+    for hand in hands:
+        edge = next(e for e in selected["edges"] if e["child"] == hand)
+        side = hand[0]
+        want = [j for j in names if j.startswith("torso_") or j.startswith(side + "_")]
+        row: dict = {"actions": edge["actions"], "exact": sorted(edge["actions"]) == sorted(want)}
+        if cols is not None:
+            x = np.zeros((len(q_test), len(schema.joints)))
+            x[:, cols] = q_test
+            pred = schema.predict(x, [hand])[hand]
+            row["median_mm"] = float(np.median(np.linalg.norm(pred[:, :3, 3] - hands_test[hand], axis=1)) * 1e3)
+        per[hand] = row
+    return {"hands": per, "seconds": seconds, "joints": len(names)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--poses", type=int, default=150)
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None, help="Write the result (benchmark contract) here.")
+    ap.add_argument("--torso-poses", type=int, default=500)
+    ap.add_argument("--only", choices=["panda", "torso"], default=None,
+                    help="Run one of the two data sets (a JSON needs both).")
     args = ap.parse_args()
+    if args.json and args.only:
+        raise SystemExit("bench_chain: --json needs both data sets (drop --only)")
+    if args.only != "panda":
+        with tempfile.TemporaryDirectory() as tmp:
+            torso = bench_torso(args.torso_poses, args.seed, Path(tmp) / "torso")
+        print(f"two hands behind a torso ({torso['joints']} joints, {args.torso_poses} configurations, positions "
+              "only, 1 mm noise), plain CLI, 200 held-out configurations")
+        print("  hand | previous release | actions of its edge | its 7 joints, none of the other arm's | "
+              f"held-out median (mm) | target | fit+select (s, target < {TORSO_TARGET_S:.0f})")
+        for hand, r in torso["hands"].items():
+            print(f"  {hand} | {TORSO_PREVIOUS} | {','.join(r['actions'])} | {'yes' if r['exact'] else 'NO'} | "
+                  f"{r.get('median_mm', math.nan):.2f} | <= {TORSO_TARGET_MM:.1f} | {torso['seconds']:.1f}")
+        if args.only == "torso":
+            return
     q, exact, obs = panda_set(args.poses, args.seed)
     floor = CHI3_MEDIAN * 1.0
     target = TARGET_FACTOR * floor
@@ -212,6 +292,16 @@ def main() -> None:
                "position_structure_exact": pos["structure_exact"], "folds": args.folds,
                "one_chain_seconds": one["seconds"], "one_chain_residual_sigma_mm": one["residual_sigma_mm"],
                "pose_export_max_mm": pose["export_max_mm"], "position_export_max_mm": pos["export_max_mm"]}
+    if args.only is None:
+        for hand, r in torso["hands"].items():
+            rows.append([f"torso, {hand} (positions only)", args.torso_poses, "200 held out", TORSO_PREVIOUS,
+                         f"{r.get('median_mm', math.nan):.2f}", "-", f"<= {TORSO_TARGET_MM:.1f}",
+                         "yes" if r.get("median_mm", math.inf) <= TORSO_TARGET_MM else "NO",
+                         "its 7 joints" if r["exact"] else "NO: " + ",".join(r["actions"]), "kinematic", "-",
+                         f"{torso['seconds']:.1f}", "-"])
+            figures[f"torso_{hand}_median_mm"] = r.get("median_mm", math.nan)
+            figures[f"torso_{hand}_exact"] = bool(r["exact"])
+        figures["torso_seconds"] = torso["seconds"]
     if args.json:
         write_benchmark(args.json, name="chain", title="Long chains from scratch: a Panda flange through the CLI",
                         script="benchmarks/bench_chain.py", columns=columns, rows=rows, figures=figures,

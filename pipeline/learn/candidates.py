@@ -415,7 +415,7 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
         explained = _explained_noise(stats, pairs, ds, params.robust, weak)
         noise = _sensor_noise(ds) or explained
         long_chains = _long_chains(ds, pairs, fit_rows, excited, params, weak,
-                                   skip=_within_noise(stats, len(pairs), noise))
+                                   skip=_within_noise(stats, len(pairs), noise), sigma=noise or CHAIN_SIGMA)
         long_chains = {s: o for s, o in long_chains.items() if s not in base_subsets}
     chain_owner = {s: set(int(i) for i in owners) for s, owners in long_chains.items()}
     if long_chains:
@@ -621,16 +621,20 @@ def _within_noise(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], n_p
 
 
 def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequence[str], params: FitParams,
-                 parts: set[str], skip: np.ndarray | None = None) -> dict[tuple[str, ...], np.ndarray]:
+                 parts: set[str], skip: np.ndarray | None = None,
+                 sigma: tuple[float, float] = CHAIN_SIGMA) -> dict[tuple[str, ...], np.ndarray]:
     """Serial-chain candidates for `parts`, the parts that no candidate of at most
     ``max_complexity`` actions explains (`needs_more_actions`, `_weakly_explained`); subset -> the
     pairs it is a candidate of.
 
     The chain of such a pair holds every excited action, up to `FitParams.max_chain` of them (the
     first-order motion test misses joints deep in a chain of wide motions: on 150 Panda flange poses
-    it finds joints 2, 4 and 6 of 7, so it cannot choose the chain's joints); with more excited
-    actions than that, the joints the test finds, grown by incremental joint addition
-    (`pipeline.learn.kinematic.chain.grow_chain`). One subset per pair and none for the parts that
+    it finds joints 2, 4 and 6 of 7, so it cannot choose the chain's joints), unless the joints the
+    test finds, grown by incremental joint addition (`pipeline.learn.kinematic.chain.grow_chain`),
+    explain the pair (the other arm's joints do not move a torso's hand, and no chain of unit-scale
+    joints holding them fits it); with more excited actions than `FitParams.max_chain`, that grown
+    chain whether it explains the pair or not. ``sigma``: the per-axis noise (m, rad) the
+    chains are fitted at. One subset per pair and none for the parts that
     smaller candidates explain, so many candidate joints cost one chain per such pair, not a
     combinatorial search. ``skip``: pairs a small candidate explains within the noise
     (`_within_noise`), left without a chain."""
@@ -647,16 +651,24 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
     moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z[holding], mask=mask[holding],
                                         translation_only=tonly[holding])
     out: dict[tuple[str, ...], list[int]] = {}
+    x = ds.actions[rows][:, cols]
     for h, k in enumerate(holding):
         found = [i for i, moved in enumerate(moves[:, h]) if moved]
         if len(excited) <= params.max_chain:
             movers = tuple(excited)
+            if decided[h] and found and len(found) < len(excited):
+                # some excited actions may not move the pair (the other arm of a torso): the chain of
+                # the joints incremental addition finds, alone if it explains the pair
+                grown = chain.grow_chain(x, z[k], start=found, mask=mask[k], translation_only=bool(tonly[k]),
+                                         max_joints=params.max_chain, sigma=sigma, search=False)
+                if grown.explained:
+                    movers = tuple(excited[i] for i in grown.columns)
         elif not decided[h] or not found:
             continue
         else:
-            grown = chain.grow_chain(ds.actions[rows][:, cols], z[k], start=found, mask=mask[k],
-                                     translation_only=bool(tonly[k]), max_joints=params.max_chain)
-            movers = tuple(excited[i] for i in grown)
+            grown = chain.grow_chain(x, z[k], start=found, mask=mask[k], translation_only=bool(tonly[k]),
+                                     max_joints=params.max_chain, sigma=sigma)
+            movers = tuple(excited[i] for i in grown.columns)
         if params.max_complexity < len(movers) <= params.max_chain:
             out.setdefault(movers, []).append(k)
     return {s: np.array(v, dtype=np.intp) for s, v in out.items()}

@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -586,6 +586,15 @@ def _fit_one(theta_cols: np.ndarray, revolute_cols: np.ndarray, obs: np.ndarray,
     return chain, order, cost, hessian, iterations, converged, False
 
 
+def explains(fit: kin.KinematicFit, i: int = 0) -> bool:
+    """Whether usable model ``i`` of a `fit_chain` result explains its rows to within three times
+    the noise it was fitted at (its robust residual sigmas, as `_explained` judges a start)."""
+    if not fit.usable[i]:
+        return False
+    ok_t = fit.residual_sigma_t[i] <= _EXPLAINED * fit.sigma_t
+    return bool(ok_t and (fit.position_only[i] or fit.residual_sigma_r[i] <= _EXPLAINED * fit.sigma_r))
+
+
 def _explained(p: _Problem, chain: _Chain) -> bool:
     pose, _, _ = forward(chain, p.revolute, p.theta)
     _, dist, angle = _residuals(p, pose)
@@ -789,8 +798,17 @@ def _placed_transforms(values: np.ndarray, owners: np.ndarray, m: int) -> np.nda
     return out
 
 
+class Grown(NamedTuple):
+    """`grow_chain`'s result: the action columns in command order, and whether the chain of them
+    explains the pair (`explains`)."""
+
+    columns: tuple[int, ...]
+    explained: bool
+
+
 def grow_chain(actions: Any, Z: Any, *, start: Sequence[int], mask: Any = None, translation_only: bool = False,
-               max_joints: int = 12, rounds: int = 4, relevance: float = 10.0) -> tuple[int, ...]:
+               max_joints: int = 12, rounds: int = 4, relevance: float = 10.0,
+               sigma: tuple[float, float] = (1e-3, math.radians(0.1)), search: bool = True) -> Grown:
     """The action columns that move one pair, by incremental joint addition from ``start``.
 
     The first-order motion test (`pipeline.learn.kinematic.moving_actions`) misses joints deep in
@@ -799,16 +817,23 @@ def grow_chain(actions: Any, Z: Any, *, start: Sequence[int], mask: Any = None, 
     far, run the same test on what it leaves (the residual transforms ``pred^-1 Z``, where the
     found joints' motion no longer hides the others), add what it finds, and repeat until nothing
     is added (at most `rounds` times or `max_joints` columns). ``actions (n, J)``, ``Z (n, 4, 4)``,
-    ``mask (n,)``. Returns the columns in command order."""
+    ``mask (n,)``; ``sigma``: the per-axis noise (m, rad) the chains are fitted at; ``search``: as
+    `fit_chain`'s (False: the starts only, for a cheap screen)."""
     a = np.asarray(actions, dtype=np.float64)
     z = np.asarray(Z, dtype=np.float64)[None]
     mk = np.ones((1, a.shape[0]), dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(1, -1)
     cols = sorted(int(c) for c in start)
+
+    def fit_of(columns: list[int]) -> kin.KinematicFit:
+        return fit_chain(a[:, columns], z, kinds=["revolute"] * len(columns), sigma_t=sigma[0], sigma_r=sigma[1],
+                         mask=mk, translation_only=translation_only, restarts=0, search=search).fit
+
+    fitted: tuple[list[int], kin.KinematicFit] | None = None
     for _ in range(rounds):
         if len(cols) >= max_joints or len(cols) >= a.shape[1]:
             break
-        fit = fit_chain(a[:, cols], z, kinds=["revolute"] * len(cols), sigma_t=1e-3, sigma_r=math.radians(0.1),
-                        mask=mk, translation_only=translation_only, restarts=0).fit
+        fit = fit_of(cols)
+        fitted = (list(cols), fit)
         rest = [c for c in range(a.shape[1]) if c not in cols]
         pred = kin.predict(fit, a[:, cols])
         left = np.where(mk[..., None, None], _inverse(pred) @ np.where(mk[..., None, None], z, np.eye(4)), np.eye(4))
@@ -820,6 +845,7 @@ def grow_chain(actions: Any, Z: Any, *, start: Sequence[int], mask: Any = None, 
         found = [c for c, moved in zip(rest, moves[:, 0]) if moved and decided[0]]
         if not found:
             break
-        cols = sorted(cols + found)[:max_joints] if len(cols) + len(found) <= max_joints else cols + found
-        cols = sorted(cols)
-    return tuple(cols)
+        cols = sorted(cols + found[:max_joints - len(cols)])
+    if fitted is None or fitted[0] != cols:
+        fitted = (list(cols), fit_of(cols))
+    return Grown(tuple(cols), explains(fitted[1]))

@@ -129,3 +129,46 @@ def test_expand_places_the_owners_models() -> None:
     assert fit.n_models == 3 and fit.usable.tolist() == [False, False, False]
     assert fit.reasons[0].startswith("not a chain of these actions") and "constant" in fit.reasons[1]
     np.testing.assert_allclose(K.predict(fit, q[:3], models=0)[0], np.broadcast_to(np.eye(4), (3, 4, 4)))
+
+
+def torso(n: int, seed: int = 0):
+    """Joint names, configurations and the two hands' noisy positions (1 mm) of the two-arm torso
+    in tests/data (12 joints, 7 behind each hand)."""
+    from pathlib import Path
+
+    from pipeline.io.urdf import read_urdf
+
+    robot, _ = read_urdf(Path(__file__).resolve().parents[2] / "data" / "torso_two_arms.urdf")
+    names = list(robot.movable_joints)
+    lo, hi = np.array([robot.joint(j).limits for j in names]).T
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), (n, len(names)))
+    fk = robot.forward({j: q[:, i] for i, j in enumerate(names)}, ["l_hand_marker", "r_hand_marker"])
+    hands = {}
+    for side, link in (("l", "l_hand_marker"), ("r", "r_hand_marker")):
+        z = fk[link].copy()
+        z[:, :3, 3] += rng.normal(0.0, 1e-3, (n, 3))
+        hands[side] = z
+    return names, q, hands
+
+
+@pytest.mark.slow
+def test_growing_a_chain_finds_the_joints_that_move_a_hand_and_none_of_the_other_arm() -> None:
+    names, q, hands = torso(300)
+    for side, z in hands.items():
+        want = [i for i, j in enumerate(names) if j.startswith(("torso_", side + "_"))]
+        moves, decided = K.moving_actions(q, z[None], translation_only=True)
+        found = [i for i in range(len(names)) if moves[i, 0]]
+        assert decided[0] and set(found) < set(want)  # the first-order test misses some
+        grown = C.grow_chain(q, z, start=found, translation_only=True, search=False)
+        assert list(grown.columns) == want and grown.explained
+    # the chain of every joint, the other arm's included, does not explain a hand
+    every = C.fit_chain(q, hands["l"][None], kinds=["revolute"] * len(names), sigma_t=1e-3,
+                        sigma_r=math.radians(0.1), translation_only=True, search=False, restarts=0).fit
+    assert not C.explains(every)
+
+
+def test_grow_chain_stops_at_max_joints() -> None:
+    q, _, obs = data(60)
+    grown = C.grow_chain(q, obs, start=[1], max_joints=2, rounds=3, search=False)
+    assert len(grown.columns) <= 2 and 1 in grown.columns
