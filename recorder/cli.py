@@ -10,7 +10,7 @@ import click
 import numpy as np
 
 from pipeline import __version__
-from pipeline.cli.common import run, warn
+from pipeline.cli.common import run, warn, with_example
 from pipeline.errors import ConfigError, OutputError
 from pipeline.io.files import work_directory
 
@@ -390,6 +390,20 @@ def _override_camera(model, width, height, eye, target, supersample=None):  # ty
     if (width is not None and width < 16) or (height is not None and height < 16):
         raise ConfigError("--width and --height must be at least 16 pixels")
     return dataclasses.replace(model, camera=dataclasses.replace(model.camera, **changes))
+
+
+#: command name -> an example, shown at the end of the command's --help
+EXAMPLES = {
+    "arms": "recorder arms",
+    "scenarios": "recorder scenarios",
+    "record": "recorder record --arm sturm6 --scenario blocked-joint --steps 300 -o run.mcap",
+    "placement": "recorder placement robot.urdf --fiducials auto --render 2",
+    "trajectory": "recorder trajectory --arm sturm4 --waypoints 30 -o trajectory.json",
+    "follow": "recorder follow --arm sturm4 --schema model --trajectory trajectory.json -o following.mcap",
+}
+for _name, _example in EXAMPLES.items():
+    with_example(cli.commands[_name], _example)
+cli.epilog = "\b\nExample (then `pipeline detect run.mcap -o run`):\n  " + EXAMPLES["record"]
 
 
 def main() -> None:

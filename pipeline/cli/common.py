@@ -45,6 +45,13 @@ def warn(text: str, *, program: str = "pipeline") -> None:
     click.echo(f"{program}: warning: {one_line(text)}", err=True)
 
 
+def with_example(command: click.Command, example: str) -> click.Command:
+    """`command` with `example` at the end of its --help (after its own epilog, if any)."""
+    if "Example:" not in (command.epilog or ""):
+        command.epilog = "\n\n".join(p for p in (command.epilog, f"\b\nExample:\n  {example}") if p)
+    return command
+
+
 def run(group: click.Group, prog_name: str) -> None:
     """Run a click group; the project's own errors become one line on stderr and exit code 1."""
     try:

@@ -9,7 +9,7 @@ from typing import Any
 import click
 
 from pipeline import __version__
-from pipeline.cli.common import run
+from pipeline.cli.common import run, with_example
 
 #: command name -> ("module:attribute" of its click command, its one-line help for `pipeline --help`;
 #: a test checks it against the command's own)
@@ -59,13 +59,6 @@ EXAMPLES = {
     "calibrate": "pipeline calibrate extracted --urdf robot.urdf -o calibrated",
     "export-urdf": "pipeline export-urdf model -o robot.urdf",
 }
-
-
-def with_example(command: click.Command, example: str) -> click.Command:
-    """`command` with `example` at the end of its --help (after its own epilog, if any)."""
-    if "Example:" not in (command.epilog or ""):
-        command.epilog = "\n\n".join(p for p in (command.epilog, f"\b\nExample:\n  {example}") if p)
-    return command
 
 
 class LazyGroup(click.Group):

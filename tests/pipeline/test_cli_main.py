@@ -55,3 +55,27 @@ def test_every_option_of_every_command_has_help() -> None:
     missing = [(name, p.opts) for name, c in commands if c is not None for p in c.params
                if isinstance(p, click.Option) and not p.help and not p.hidden]  # (hidden: a deprecated old name)
     assert missing == []
+
+
+def test_every_recorder_commands_help_ends_with_an_example_of_its_own_options() -> None:
+    from click.testing import CliRunner
+
+    from recorder.cli import EXAMPLES
+    from recorder.cli import cli as recorder_cli
+
+    assert set(EXAMPLES) == set(recorder_cli.commands)
+    runner = CliRunner()
+    for name, example in EXAMPLES.items():
+        command = recorder_cli.commands[name]
+        words = example.split()
+        assert words[:2] == ["recorder", name], example
+        known = {o for p in command.params for o in getattr(p, "opts", []) + getattr(p, "secondary_opts", [])}
+        assert {w for w in words if w.startswith("-")} <= known, (name, example)
+        res = runner.invoke(recorder_cli, [name, "--help"])
+        assert res.exit_code == 0 and res.output.rstrip().endswith(example), res.output[-300:]
+    # the scenario and arm the record example names exist
+    words = EXAMPLES["record"].split()
+    for option, listing in (("--scenario", "scenarios"), ("--arm", "arms")):
+        value = words[words.index(option) + 1]
+        assert value in runner.invoke(recorder_cli, [listing]).output.split(), (option, value)
+    assert runner.invoke(recorder_cli, ["--help"]).output.rstrip().endswith(EXAMPLES["record"])
