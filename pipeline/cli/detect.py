@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -25,6 +25,7 @@ from pipeline.monitor.params import MAX_FALSE_ALARM_STEPS, MIN_FALSE_ALARM_STEPS
 
 if TYPE_CHECKING:
     from pipeline.io import contracts as C
+    from pipeline.perception.extraction import ExtractParams
     from pipeline.stages.engine import Engine
     from pipeline.stages.fleet import TaskOutcome
 
@@ -81,6 +82,14 @@ D = defaults_from(MonitorParams)
                    "it happens (a JSON line each with --json), and stop when the log is finished.")
 @click.option("--idle-timeout", type=FiniteFloat(non_negative=True), default=30.0, show_default=True,
               help="With --follow: stop when the log has not grown for this many seconds.")
+@click.option("--command-topic", default=None,
+              help="A log's requested joint values, as extract's --command-topic (default: extract's).")
+@click.option("--joint-names", default=None,
+              help="A log's joint names for a Float64MultiArray command topic, as extract's --joint-names.")
+@click.option("--layout", "layout_file", default=None,
+              help="A log's fiducials.json, for logs that carry none, as extract's --layout.")
+@click.option("--marker-size", type=FiniteFloat(positive=True), default=None,
+              help="A log's marker side (m), every marker a part of its own, as extract's --marker-size.")
 @click.option("--fail-on-detection", is_flag=True, help="Exit 1 when any change was detected.")
 @click.option("--report/--no-report", default=True, show_default=True,
               help="Write report.html into the output directory (`pipeline report` makes it separately).")
@@ -94,7 +103,8 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
                    test: str, false_alarm_steps: float, noise_t_mm: float | None, noise_r_deg: float | None,
                    learn_steps: int, speculate: bool, trim: float, cache_root: Path | None, jobs: int | None,
                    scheduler: str | None, annotations: bool, follow: bool, idle_timeout: float,
-                   fail_on_detection: bool, report: bool,
+                   command_topic: str | None, joint_names: str | None, layout_file: str | None,
+                   marker_size: float | None, fail_on_detection: bool, report: bool,
                    params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
     from pipeline.errors import ConfigError
     from pipeline.stages.detect import run_detect
@@ -127,6 +137,8 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
 
     if cache_root is None:
         cache_root = default_cache_root()
+    extract_params = _extract_params(command_topic=command_topic, joint_names=joint_names, layout_file=layout_file,
+                                     marker_size=marker_size)
 
     def target(source: Path) -> Path:
         name = source.stem if source.suffix else source.name
@@ -139,14 +151,16 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
             raise click.UsageError("--follow watches one log as it is written: give one input, without --jobs, "
                                    "--scheduler, --state or --annotations")
         _follow(sources[0], target(sources[0]), params, cache_root=cache_root, initial=initial, force=force,
-                idle_timeout=idle_timeout, report=report, as_json=as_json, fail_on_detection=fail_on_detection)
+                idle_timeout=idle_timeout, report=report, as_json=as_json, fail_on_detection=fail_on_detection,
+                extract_params=extract_params)
         return
     if len(sources) == 1 and engine.kind != "dask":  # one log here: errors stop it, a progress bar shows it
         source = sources[0]
         bar = ReplayBar(f"replaying {source.name}")
         try:
             summary = run_detect(source, target(source), params, cache_root=cache_root, initial=initial, state=state,
-                                 force=force, progress=bar, annotations=annotations, strict=strict)
+                                 force=force, progress=bar, annotations=annotations, strict=strict,
+                                 extract_params=extract_params)
         finally:
             bar.close()
         if report:
@@ -160,7 +174,7 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
             sys.exit(1)
         return
     outcomes = _run_fleet(sources, target, engine, params, cache_root=cache_root, initial=initial, force=force,
-                          report=report, annotations=annotations, strict=strict)
+                          report=report, annotations=annotations, strict=strict, extract_params=extract_params)
     fleet_dir = out_dir if out_dir is not None else Path("reports")
     from pipeline.stages.fleet import FLEET_FILE, memory_per_worker, write_fleet
 
@@ -187,8 +201,22 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
         sys.exit(1)
 
 
+def _extract_params(**given: Any) -> ExtractParams | None:
+    """extract's settings for the logs among the inputs: its defaults where an option was not given
+    (None: all defaults)."""
+    from pipeline.perception.extraction import ExtractParams
+
+    given = {k: v for k, v in given.items() if v is not None}
+    if not given:
+        return None
+    if given.get("marker_size") is not None and given.get("layout_file") is not None:
+        raise click.UsageError("--marker-size makes every marker a part of its own; do not give --layout as well")
+    return ExtractParams(**given)
+
+
 def _follow(source: Path, out: Path, params: MonitorParams, *, cache_root: Path, initial: Path | None, force: bool,
-            idle_timeout: float, report: bool, as_json: bool, fail_on_detection: bool) -> None:
+            idle_timeout: float, report: bool, as_json: bool, fail_on_detection: bool,
+            extract_params: ExtractParams | None = None) -> None:
     import json
 
     from pipeline.io.contracts import EventDoc
@@ -210,7 +238,7 @@ def _follow(source: Path, out: Path, params: MonitorParams, *, cache_root: Path,
 
     click.echo(f"following {source} (stops when the log is finished, or idle for {idle_timeout:g} s)", err=True)
     result = run_follow(source, out, params, cache_root=cache_root, initial=initial, force=force,
-                        idle_timeout_s=idle_timeout, on_event=said)
+                        idle_timeout_s=idle_timeout, on_event=said, extract_params=extract_params)
     if not result.finished:
         warn(f"{source} was not finished: it did not grow for {idle_timeout:g} s; "
              f"{result.steps_live} steps were read")
@@ -246,12 +274,12 @@ def _print_run(summary: C.DetectSummary, out: Path, report: bool, annotations: b
 
 def _run_fleet(sources: tuple[Path, ...], target: Callable[[Path], Path], engine: Engine, params: MonitorParams, *,
                cache_root: Path, initial: Path | None, force: bool, report: bool,
-               annotations: bool, strict: bool) -> list[TaskOutcome]:
+               annotations: bool, strict: bool, extract_params: ExtractParams | None = None) -> list[TaskOutcome]:
     """One task per input on `engine`; a line on stderr as each finishes."""
     from pipeline.stages.fleet import DetectTask, run_detect_task
 
     tasks = [DetectTask(s, target(s), params, cache_root, initial=initial, force=force, report=report,
-                        annotations=annotations, strict=strict) for s in sources]
+                        annotations=annotations, strict=strict, extract_params=extract_params) for s in sources]
     if engine.kind == "dask":  # workers may stand in another directory: they get absolute paths
         tasks = [t.absolute() for t in tasks]
     n = len(tasks)

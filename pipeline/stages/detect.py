@@ -12,6 +12,9 @@ only: the monitor never sees them).
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import os
 import sys
 import time
@@ -38,6 +41,7 @@ from pipeline.io.files import (
 from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
 from pipeline.io.state import has_state, load_monitor, save_monitor
 from pipeline.monitor import Event, Monitor, MonitorParams, StepResult, dataset_steps
+from pipeline.perception.extraction import ExtractParams
 from pipeline.report.verdict import describe_verdict, end_effector_spread, judge_run
 from pipeline.stages.extract import run_extract
 from pipeline.stages.fit import extraction_digest
@@ -68,9 +72,11 @@ def is_extraction(path: Path) -> bool:
     return Path(path).is_dir() and (Path(path) / SUMMARY).is_file() and not (Path(path) / "metadata.yaml").exists()
 
 
-def resolve_source(source: Path, cache_root: Path, *, strict: bool = False) -> Source:
-    """An extraction directory as given, or a log's extraction from the cache (made if missing);
-    with `strict`, one made from a damaged or cut log is refused."""
+def resolve_source(source: Path, cache_root: Path, *, strict: bool = False,
+                   extract_params: ExtractParams | None = None) -> Source:
+    """An extraction directory as given, or a log's extraction from the cache (made if missing, with
+    `extract_params`: the cache is keyed on them too); with `strict`, one made from a damaged or cut
+    log is refused."""
     source = Path(source)
     if not source.exists():
         raise InputFileError(f"{source}: no such file or directory; give a log or an extraction directory")
@@ -83,7 +89,7 @@ def resolve_source(source: Path, cache_root: Path, *, strict: bool = False) -> S
             log = source / ".." / log
         return Source(source, log if log.exists() else None, True)
     digest = file_digest(source)
-    out = cache_directory(source, cache_root, digest)
+    out = cache_directory(source, cache_root, digest, extract_params)
     try:
         cached: C.ExtractSummary | None = read_summary(out)
     except InputFileError:
@@ -92,13 +98,27 @@ def resolve_source(source: Path, cache_root: Path, *, strict: bool = False) -> S
         if strict:
             _refuse_damaged(source, cached)
         return Source(out, source, True)
-    run_extract(source, out, force=True, strict=strict)
+    run_extract(source, out, extract_params, force=True, strict=strict)
     return Source(out, source, False)
 
 
-def cache_directory(log: Path, cache_root: Path, digest: str) -> Path:
-    """Where the extraction of `log` (whose content has sha256 `digest`) is kept for reuse."""
-    return Path(cache_root) / f"{log.stem if log.is_file() else log.name}-{digest[:12]}"
+def cache_directory(log: Path, cache_root: Path, digest: str, extract_params: ExtractParams | None = None) -> Path:
+    """Where the extraction of `log` (whose content has sha256 `digest`) is kept for reuse; an
+    extraction with settings other than extract's defaults has its own (their digest appended)."""
+    name = f"{log.stem if log.is_file() else log.name}-{digest[:12]}"
+    changed = _changed_settings(extract_params)
+    if changed:
+        name += "-" + hashlib.sha256(json.dumps(changed, sort_keys=True).encode()).hexdigest()[:8]
+    return Path(cache_root) / name
+
+
+def _changed_settings(params: ExtractParams | None) -> dict[str, Any]:
+    """The settings of `params` that differ from extract's defaults."""
+    if params is None:
+        return {}
+    default = ExtractParams()
+    return {f.name: getattr(params, f.name) for f in dataclasses.fields(params)
+            if getattr(params, f.name) != getattr(default, f.name)}
 
 
 def _refuse_damaged(source: Path, summary: C.ExtractSummary) -> None:
@@ -154,14 +174,15 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
                initial: Path | None = None, state: Path | None = None, force: bool = False,
                on_event: Callable[[Event], None] | None = None,
                progress: Callable[[int, int, int], None] | None = None, strict: bool = False,
-               annotations: bool = False) -> C.DetectSummary:
+               annotations: bool = False, extract_params: ExtractParams | None = None) -> C.DetectSummary:
     """Replay `source` (an extraction or a log) into `out_dir`; returns the run's summary.
 
     `progress(steps done, steps in all, events so far)` is called after every step; `annotations`
     also writes ``annotations.mcap`` (`pipeline.io.annotations`), time-aligned with the log. With
-    `strict`, a log that is damaged or cut (or an extraction made from one) is refused."""
+    `strict`, a log that is damaged or cut (or an extraction made from one) is refused;
+    `extract_params`: how a log is extracted (extract's options; default its defaults)."""
     out_dir = Path(out_dir)
-    src = resolve_source(Path(source), Path(cache_root), strict=strict)
+    src = resolve_source(Path(source), Path(cache_root), strict=strict, extract_params=extract_params)
     ds, ex_summary = read_extracted(src.extraction)
     if ds.position_only is not None:
         raise InputFileError(f"{source}: {', '.join(ds.position_only_parts[:4])} "

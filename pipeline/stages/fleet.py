@@ -18,6 +18,7 @@ from pipeline.errors import BodySchemaError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.files import write_table
 from pipeline.monitor import MonitorParams
+from pipeline.perception.extraction import ExtractParams
 from pipeline.stages.engine import peak_rss_mb, worker_name
 
 FLEET_FILE = "fleet.parquet"
@@ -36,6 +37,7 @@ class DetectTask:
     report: bool = True
     annotations: bool = False
     strict: bool = False
+    extract_params: ExtractParams | None = None  # how a log is extracted (default: extract's defaults)
 
     def absolute(self) -> DetectTask:
         """The task with absolute paths (a Dask worker started in another directory reads them too)."""
@@ -79,7 +81,7 @@ def run_detect_task(task: DetectTask) -> TaskOutcome:
                                  "system every worker mounts at the same path")
         summary = run_detect(task.source, task.out_dir, task.params, cache_root=task.cache_root,
                              initial=task.initial, force=task.force, annotations=task.annotations,
-                             strict=task.strict)
+                             strict=task.strict, extract_params=task.extract_params)
         if task.report:
             from pipeline.stages.report import write_report
 

@@ -56,12 +56,13 @@ class FollowResult:
 def run_follow(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: Path, initial: Path | None = None,
                force: bool = False, idle_timeout_s: float = 30.0, poll_s: float = 0.05,
                on_event: Callable[[LiveEvent], None] | None = None,
-               on_step: Callable[[int], None] | None = None) -> FollowResult:
+               on_step: Callable[[int], None] | None = None,
+               extract_params: ExtractParams | None = None) -> FollowResult:
     """Follow `log` while it is written (see the module's docstring); `on_step(step)` after each step."""
     log = Path(log)
     t0 = time.monotonic()
     growing = GrowingLog(log, idle_timeout_s=idle_timeout_s, poll_s=poll_s)
-    ex_params = ExtractParams()
+    ex_params = extract_params or ExtractParams()
     messages = growing.messages()
     first = next(messages, None)  # the header and the first chunk's channels are known from here on
     if first is None:
@@ -90,7 +91,8 @@ def run_follow(log: Path, out_dir: Path, params: MonitorParams, *, cache_root: P
     ex = extract_messages(wanted(), plan, ex_params, log=str(log), layout=layout,
                           part_order=layout_part_order(growing.header), on_step=step)
     result = extract_result(log, ex_params, ex, LogDamage(), truncated=not growing.finished)
-    cache = cache_directory(log, Path(cache_root), file_digest(log))
+    cache = cache_directory(log, Path(cache_root), file_digest(log), ex_params)
     write_extracted(result, cache)
-    summary = run_detect(log, out_dir, params, cache_root=cache_root, initial=initial, force=force)
+    summary = run_detect(log, out_dir, params, cache_root=cache_root, initial=initial, force=force,
+                         extract_params=ex_params)
     return FollowResult(summary, growing.finished, live, result.summary.steps)

@@ -133,3 +133,26 @@ def test_a_stop_and_go_log_keeps_its_pairing_with_latency_zero(fast_log: Path) -
     assert given.summary.camera_latency_s == 0.0 and "is not used" in given.summary.warnings[0]
     np.testing.assert_array_equal(given.actions.column("shoulder").to_numpy(),
                                   extract(fast_log).actions.column("shoulder").to_numpy())
+
+
+def test_detect_extracts_a_log_with_extracts_options(fast_log: Path, tmp_path: Path) -> None:
+    # a ros2_control bag whose array carries no names: `detect LOG` says how, then takes them as extract does
+    bag = tmp_path / "Float64MultiArray"
+    repack_commands_as(fast_log, bag, "Float64MultiArray")
+    cache = tmp_path / "cache"
+    res = run_main(["detect", str(bag), "-o", str(tmp_path / "refused"), "--cache", str(cache), "--no-report",
+                    "--command-topic", ARRAY_COMMAND])
+    assert res.exit_code == 1 and "--joint-names" in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    res = run_main(["detect", str(bag), "-o", str(tmp_path / "run"), "--cache", str(cache), "--no-report",
+                    "--command-topic", ARRAY_COMMAND, "--joint-names", ",".join(JOINTS), "--learn-steps", "30"])
+    assert res.exit_code == 0, res.stderr
+    [made] = [d for d in cache.iterdir() if (d / "summary.json").is_file()]
+    assert pq.read_table(made / "actions.parquet").column_names[-2:] == list(JOINTS)
+    # the same log with extract's defaults is another extraction, not this one reused
+    from pipeline.io.files import file_digest
+    from pipeline.stages.detect import cache_directory
+
+    digest = file_digest(bag)
+    assert cache_directory(bag, cache, digest) != made
+    assert cache_directory(bag, cache, digest, ExtractParams(command_topic=ARRAY_COMMAND,
+                                                             joint_names=",".join(JOINTS))) == made
