@@ -309,7 +309,12 @@ def main() -> None:
                                "of each range, board on panda_link8 facing a camera 1.6 m away, 1 mm / 0.1 deg noise "
                                f"per axis, seed {args.seed}; fold = pose index mod {args.folds}",
                                f"target: {TARGET_FACTOR}x the noise floor ({floor:.2f} mm)",
-                               f"one 7-joint chain from {args.poses} poses: {one['seconds']:.2f} s (best of 3)"])
+                               f"one 7-joint chain from {args.poses} poses: {one['seconds']:.2f} s (best of 3)",
+                               f"torso: tests/data/torso_two_arms.urdf (12 joints, 7 behind each hand), "
+                               f"{args.torso_poses} random configurations inside 80 % of each range, each hand's "
+                               "marker position only, 1 mm noise per axis; 200 further configurations held out; "
+                               "the previous release's fit --theta auto refused (each hand's chain held all 12 "
+                               "joints)"])
 
 
 if __name__ == "__main__":
