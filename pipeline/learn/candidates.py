@@ -20,7 +20,8 @@ cross-validation with a complexity penalty; a GP has no parameter count to put i
 Held-out errors: every ``test_every``-th step is held out, or with ``folds`` >= 2 every step is
 held out once (k-fold) and the chosen models are then refitted on every row. With ``robust`` the
 held-out statistic is a robust estimate of the mean from the 10 %-trimmed mean (the largest tenth of
-a candidate's errors left out: a detector's rare gross error must not fail a model), the joint fits use a soft-L1 loss with the
+a candidate's errors left out, rounded: one of 5-14 samples, so that a part seen on few held-out steps
+is not failed by one of the detector's rare gross errors either), the joint fits use a soft-L1 loss with the
 noise estimate as its scale, and samples weigh by their observations' uncertainty.
 """
 from __future__ import annotations
@@ -188,7 +189,7 @@ def summarise(dt: np.ndarray, dr: np.ndarray, eq6: np.ndarray, *, robust: bool) 
         for i, row in enumerate(values):
             v = np.sort(row[np.isfinite(row)])
             if v.size:
-                keep = v.size - int(TRIM * v.size) if robust else v.size
+                keep = v.size - int(TRIM * v.size + 0.5) if robust else v.size
                 out[i] = v[:keep].mean() * scale
         return out
 
