@@ -45,12 +45,14 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_extract.py
 
 # docs: regenerate the generated pages (file contracts, CLI reference, results page from docs/results/*.json)
+# and the transcripts of README.md and docs/tutorial.md from a real run of their commands (about 6 minutes)
 .PHONY: docs
 docs: $(STAMP)
 	$(BIN)/python -c "from pipeline.io.contracts import contracts_markdown; print(contracts_markdown(), end='')" > docs/reference/contracts.md.tmp
 	mv docs/reference/contracts.md.tmp docs/reference/contracts.md
 	$(BIN)/python docs/make_cli_reference.py
 	$(BIN)/python benchmarks/make_results_page.py
+	$(BIN)/python docs/make_transcripts.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -10,7 +9,7 @@ import click
 import numpy as np
 
 from pipeline import __version__
-from pipeline.cli.common import run, warn, with_example
+from pipeline.cli.common import progress, run, warn, with_example
 from pipeline.errors import ConfigError, OutputError
 from pipeline.io.files import work_directory
 
@@ -140,7 +139,7 @@ def record_command(arm: str, fiducials: str | None, joints: str | None, scenario
         if late:
             warn(f"{len(late)} scenario event(s) from step {min(late)} on lie beyond "
                  f"--steps {steps} and will not happen", program="recorder")
-        with click.progressbar(length=steps, label=f"recording {model.name}/{scen.name}", file=sys.stderr) as bar:
+        with progress(steps, f"recording {model.name}/{scen.name}") as bar:
             if moving is not None:
                 summary = record_continuous(model, scen, settings, moving, output, force=force, progress=bar.update)
             else:
@@ -355,7 +354,7 @@ def follow_command(arm: str, fiducials: str | None, scenario: str, schema_dir: P
         arm_model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir)
         scen = load_scenario(scenario, arm_model)
         total = adapt_steps + len(traj.points) * (corrections + 1)
-        with click.progressbar(length=total, label=f"following with {arm_model.name}", file=sys.stderr) as bar:
+        with progress(total, f"following with {arm_model.name}") as bar:
             summary = follow(arm_model, scen, model, traj, fs, output, force=force, progress=bar.update)
     if state_out is not None and isinstance(model, Monitor):
         save_monitor(model, state_out)

@@ -6,13 +6,11 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from pipeline.report.build import detection_panels
 from pipeline.report.figures import axis_top
 from pipeline.stages.report import load_run
-from tests.helpers import run_main
 
 
 def _check_run(run_dir: Path, n_events: int | None = None) -> None:
@@ -65,19 +63,3 @@ def test_the_window_test_explains_its_detections_too(blocked_log: Path, tmp_path
     waits = [e["detected_step"] - e["first_invalid_step"] + 1 for e in load_run(run).events
              if e["trigger"] == "no-valid-tree" and e.get("first_invalid_step") is not None]
     assert waits and all(w == test["d_test"] for w in waits), waits
-
-
-@pytest.mark.slow
-@pytest.mark.sim
-def test_the_readme_example_explains_its_three_detections(tmp_path: Path) -> None:
-    # the README's worked example, command by command: a rendered sturm6 log, blocked joint, seed 0
-    log = tmp_path / "blocked.mcap"
-    r = run_main(["record", "--arm", "sturm6", "--scenario", "blocked-joint", "--steps", "400", "--seed", "0",
-                  "-o", str(log)], program="recorder")
-    assert r.exit_code == 0, r.output
-    assert run_main(["extract", str(log), "-o", str(tmp_path / "extracted")]).exit_code == 0
-    r = run_main(["detect", str(tmp_path / "extracted"), "-o", str(tmp_path / "run"), "--theta", "auto",
-                  "--trim", "0.2", "--test", "window"])
-    assert r.exit_code == 0, r.output
-    _check_run(tmp_path / "run", n_events=3)
-    assert np.isfinite(load_run(tmp_path / "run").timeline["end_effector_error_t"]).any()
