@@ -148,7 +148,17 @@ def select_command(model_dir: Path, end_effector: str | None, root: str, params_
                    as_json: bool) -> None:
     from pipeline.stages.select import run_select
 
-    doc = run_select(model_dir, SelectParams(root=root, end_effector=end_effector))
+    params = SelectParams(root=root, end_effector=end_effector)
+    doc = run_select(model_dir, params)
+    if params.refine and doc.refinement is None and any(getattr(e.model, "kind", None) == "kinematic" for e in doc.edges):
+        from pipeline.io.schemas import read_fit_info
+        from pipeline.stages.select import fit_extraction
+
+        info = read_fit_info(model_dir)
+        if fit_extraction(info, model_dir) is None:
+            warn(f"did not refine the tree's joint models together: the extraction fit read "
+                 f"({info.provenance.input}) is not found from here with the tables fit used; run select "
+                 "from the directory fit ran in")
     click.echo(f"body schema: {len(doc.edges)} local models, complexity layer {doc.layer}, "
                f"end-effector {doc.end_effector}", err=True)
     if doc.diagnostics is not None and doc.diagnostics.needs_more_actions:

@@ -81,13 +81,34 @@ def schema_document(tree: Tree, rows: list[dict[str, Any]], fit_info: C.FitInfo,
                        joint_ranges=fit_info.joint_ranges, diagnostics=fit_info.diagnostics)
 
 
+def fit_extraction(fit_info: C.FitInfo, model_dir: Path) -> Path | None:
+    """The extraction a fit read, to refine on: the path fit was given (relative to where it ran),
+    or that path under one of the fit directory's ancestors (select run from elsewhere), whichever
+    holds the tables of the digest fit recorded; None if none does."""
+    from pipeline.errors import BodySchemaError
+    from pipeline.io.extracted import SUMMARY, read_summary
+    from pipeline.stages.fit import extraction_digest
+
+    given = Path(fit_info.provenance.input)
+    places = [given] if given.is_absolute() else [given, *(a / given for a in Path(model_dir).resolve().parents)]
+    for place in places:
+        if not (place / SUMMARY).is_file():
+            continue
+        try:
+            if extraction_digest(read_summary(place)) == fit_info.provenance.input_sha256:
+                return place
+        except BodySchemaError:
+            continue
+    return None
+
+
 def _refine(doc: C.SchemaDoc, schema: BodySchema, fit_info: C.FitInfo, model_dir: Path) -> C.SchemaDoc:
     """Refine the schema's kinematic edges on the fit's training steps; write the refined models and
     point the document's edges at them."""
     if not any(e.kind is ModelKind.KINEMATIC for e in schema.edges):
         return doc
-    extraction = Path(fit_info.provenance.input)
-    if not extraction.is_dir():
+    extraction = fit_extraction(fit_info, model_dir)
+    if extraction is None:
         return doc
     ds, _ = read_extracted(extraction)
     if ds.position_only is not None:

@@ -234,3 +234,34 @@ def test_a_mostly_hidden_part_does_not_set_the_noise_estimate(tmp_path: Path) ->
     assert info["theta_t_m"] < 0.04 and math.degrees(info["theta_r_rad"]) < 10
     warning = [line for line in res.stderr.splitlines() if "left out of the noise estimate" in line]
     assert len(warning) == 1 and warning[0].startswith(f"pipeline: warning: {hidden['part']} seen in under 20 %")
+
+
+@pytest.mark.slow  # a recording and a fit (about 3 s)
+def test_select_refines_from_any_directory_and_says_when_it_cannot(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from tests.helpers import run_main
+
+    log = tmp_path / "babble.mcap"
+    record_log(log, arm="sturm2", steps=60, seed=2, noise_mm=2.0, noise_deg=1.0, teleport=True)
+    monkeypatch.chdir(tmp_path)
+    write_extracted(extract(log), Path("run") / "extracted")
+    run_fit(Path("run") / "extracted", Path("run") / "model", FitParams(kinds="kinematic"))  # paths as given: relative
+    here = run_select(Path("run") / "model")
+    assert here.refinement is not None
+    # select run from inside the run directory finds the extraction fit was given (run/extracted)
+    monkeypatch.chdir(tmp_path / "run")
+    res = run_main(["select", "model"])
+    assert res.exit_code == 0 and "did not refine" not in res.stderr, res.stderr
+    assert json.loads((tmp_path / "run" / "model" / "schema.json").read_text())["refinement"] == \
+        here.model_dump(mode="json")["refinement"]
+    # a copy of the fit alone, away from its extraction: it says why the joints are not refined, in one line
+    import shutil
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as away:
+        shutil.copytree(tmp_path / "run" / "model", Path(away) / "model")
+        monkeypatch.chdir(away)
+        res = run_main(["select", "model"])
+        assert res.exit_code == 0
+        [line] = [x for x in res.stderr.splitlines() if "did not refine" in x]
+        assert "run/extracted" in line and "run select from the directory fit ran in" in line
+        monkeypatch.chdir(tmp_path)
