@@ -44,6 +44,7 @@ detect:
   trim: 0.2  # leave a window's largest fifth of errors out of its mean (heavy-tailed perception)
   test: cusum  # the sequential test (window: the paper's window test)
   false_alarm_steps: 100000  # cusum: mean steps between false alarms per edge
+  switch: true  # cusum: a remembered model replaces an edge once it explains the pair better (repairs, repeats)
 
 # The paper's benchmarks, each behind its `run` flag (off by default: they take from minutes to an
 # hour). A stage that is off writes a result that says so; turn one on and `dvc repro` runs it.

@@ -7,6 +7,12 @@ Anything else escaping is our bug and keeps its traceback.
 from __future__ import annotations
 
 
+def printable(text: str) -> str:
+    """`text` with line breaks and other control characters written as escapes (a topic name from a
+    damaged log may hold them; an error stays one line)."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class BodySchemaError(Exception):
     """Base class of the project's errors: bad input, reported in one line."""
 

@@ -18,7 +18,7 @@ from typing import Any, TypeVar
 
 import click
 
-from pipeline.errors import BodySchemaError, ConfigError
+from pipeline.errors import BodySchemaError, ConfigError, printable
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -36,7 +36,7 @@ MAX_ERROR_CHARS = 2000
 def one_line(text: str, limit: int = MAX_ERROR_CHARS) -> str:
     """`text` as one line: line breaks and other control characters (a topic name from a log may hold
     them) written as escapes, cut to `limit` characters."""
-    out = "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in text[:limit + 1])
+    out = printable(text[:limit + 1])
     return out if len(out) <= limit else out[:limit] + "..."
 
 

@@ -204,13 +204,13 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
 def _extract_params(**given: Any) -> ExtractParams | None:
     """extract's settings for the logs among the inputs: its defaults where an option was not given
     (None: all defaults)."""
+    from pipeline.cli.extract import check_layout_options
     from pipeline.perception.extraction import ExtractParams
 
     given = {k: v for k, v in given.items() if v is not None}
     if not given:
         return None
-    if given.get("marker_size") is not None and given.get("layout_file") is not None:
-        raise click.UsageError("--marker-size makes every marker a part of its own; do not give --layout as well")
+    check_layout_options(given.get("layout_file"), given.get("marker_size"))
     return ExtractParams(**given)
 
 

@@ -22,6 +22,12 @@ from pipeline.perception.extraction import DEFAULT_DICTIONARY, ExtractParams
 D = defaults_from(ExtractParams)
 
 
+def check_layout_options(layout_file: str | None, marker_size: float | None) -> None:
+    """--marker-size (every marker its own part) and --layout (a layout file) exclude each other."""
+    if marker_size is not None and layout_file is not None:
+        raise click.UsageError("--marker-size makes every marker a part of its own; do not give --layout as well")
+
+
 @click.command("extract", help="Extract self-observations (part poses) and actions from a log into Parquet tables.")
 @click.argument("log", type=click.Path(path_type=Path))
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -78,8 +84,7 @@ def extract_command(log: Path, out_dir: Path | None, image_topic: str, camera_in
     from pipeline.io.logs import open_log
     from pipeline.stages.extract import run_extract, warn_damage
 
-    if marker_size is not None and layout_file is not None:
-        raise click.UsageError("--marker-size makes every marker a part of its own; do not give --layout as well")
+    check_layout_options(layout_file, marker_size)
     if marker_names_file is not None and marker_size is None:
         raise click.UsageError("--marker-names names the parts of marker mode; give --marker-size as well")
     out_dir = out_dir or Path("datasets/extracted") / log.stem

@@ -678,7 +678,9 @@ class EvidenceDoc(Part):
 
     label: str
     step: int
-    test: Literal["window", "cusum"]
+    #: "switch": a remembered model replaced the edge by the switch test (its statistics are the CUSUMs
+    #: of the log-likelihood ratio of the remembered model against the edge)
+    test: Literal["window", "cusum", "switch"]
     statistic_t: float
     statistic_r: float
     threshold_t: float
@@ -767,6 +769,9 @@ class TestDoc(Part):
     cusum_threshold: float | None = None
     noise_t_mm: float | None = None
     noise_r_deg: float | None = None
+    #: cusum: whether remembered models replace an edge by the switch test (before its own alarm), with
+    #: the same threshold
+    switch: bool | None = None
 
 
 class TreesDoc(Document):
@@ -957,6 +962,13 @@ class HeldModelDoc(Part):
     alarm_step: int | None = None
     whitened: list[tuple[float, float]] = Field(default_factory=list)
     noise_scale: tuple[float, float] = (1.0, 1.0)  # variance factors of the sequential test (translation, rotation)
+    #: the switch test against the tree edge of the model's pair: its two CUSUMs and the edge's model id
+    switch: tuple[float, float] = (0.0, 0.0)
+    switch_against: int | None = None
+    #: the sequential test's change-point estimate: per statistic the first step of its run above zero,
+    #: and the step of the change estimated at the alarm
+    cusum_since: tuple[int | None, int | None] = (None, None)
+    change_step: int | None = None
     #: the end ("a" or "b") at which a candidate re-anchors the failing model it replaces (its arrays
     #: under ``m<id>.prior.kin.``); None: it learns on its own
     anchor: Literal["a", "b"] | None = None
@@ -1004,6 +1016,8 @@ class MonitorState(Document):
     valid_since: int | None
     joint_kinds: dict[str, Literal["revolute", "prismatic"]] = Field(default_factory=dict)
     noise: tuple[float, float] | None = None
+    #: the parts seen at each of the latest steps a new candidate is seeded with (arrays ``recent.*``)
+    recent_parts: list[list[str]] = Field(default_factory=list)
 
 
 DOCUMENTS: tuple[type[Document], ...] = (ExtractSummary, FitInfo, SchemaDoc, EventsDoc, TreesDoc, DetectSummary,

@@ -51,10 +51,13 @@ class AnalyticModel:
 
 
 def _rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
+    """Rotations ``(k, 4, 4)`` by `angles` (rad) about a unit `axis` (Rodrigues' formula)."""
+    u = np.asarray(axis, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    skew = np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+    c, s = np.cos(angles)[:, None, None], np.sin(angles)[:, None, None]
     out = np.zeros((len(angles), 4, 4))
-    out[:, :3, :3] = Rotation.from_rotvec(np.outer(angles, axis)).as_matrix()
+    out[:, :3, :3] = c * np.eye(3) + s * skew + (1.0 - c) * np.outer(u, u)
     out[:, 3, 3] = 1.0
     return out
 

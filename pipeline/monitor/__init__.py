@@ -24,6 +24,17 @@ Semantics, in the order `update` applies them:
   step its CUSUM reaches ``ln(2 false_alarm_steps)``, and a replacement (new or remembered) is valid
   once its latest ``recall_window`` held-out residuals are consistent with the noise. The rule then
   fires at the alarm (no ``d_test`` wait) and the event's kind follows the edges that failed in it.
+  At the alarm the CUSUM's change point (the first step of the run that crossed) is where the new
+  regime began: a new candidate for the edge is trained at once on the recent steps since then (up to
+  ``d_test`` back), not only on the steps after it was instantiated.
+- **Switch test (cusum, ``switch``).** Every remembered model of a tree edge's pair of parts keeps a
+  CUSUM of the log-likelihood ratio of its whitened residuals against the edge's (per step
+  ``(q_edge - q_model) / 2`` plus the log ratio of their noise models, translation and rotation
+  apart). When one reaches the test's threshold ``ln(2 false_alarm_steps)`` and the model's residual
+  at this step is consistent with the noise, the model replaces the edge at once, before the edge's
+  own alarm: a repaired joint or a fault seen before is recalled from its first informative step.
+  Such a switch opens an event with trigger ``recalled`` whose evidence has test ``switch``. A
+  fault-free log has no remembered model besides the tree's own, so the switch test cannot alarm on it.
   ``test = "window"`` is the paper's window test, as below.
 - **Verdicts (window test).** Only the current tree's edges are monitored. A model is invalid when its window
   holds at least ``min_test`` errors and the mean translational error is >= ``theta_t`` or the mean
@@ -52,7 +63,8 @@ Semantics, in the order `update` applies them:
   edge without a history replacement gets new candidates for its pair of parts, one at a time:
   action subsets of the excited joints up to ``max_complexity``, ordered by Jaccard proximity to
   the failing edge, then lower complexity (then joints commanded next to the failing edge's
-  first). A candidate is trained only on samples recorded after it was instantiated; it joins the
+  first). A candidate is trained only on samples recorded after it was instantiated (with the
+  sequential test: after the change point its alarm estimated); it joins the
   tree (and the history) once it has ``min_test`` out-of-sample errors with a valid mean, or, while
   it is still training, once its latest ``recall_window`` errors have a valid mean (its window then
   keeps only those: the errors before were made from its first few samples); with a

@@ -35,7 +35,7 @@ from pipeline.monitor.params import MonitorParams
 from pipeline.monitor.repair import Repair, best_recall, candidate_queue
 from pipeline.monitor.sequential import SequentialJudge, make_judge, whitened, window_statistics
 from pipeline.monitor.windows import WindowJudge
-from pipeline.transforms import invert, pose_errors
+from pipeline.transforms import invert
 
 #: the least per-axis noise the sequential test assumes of a relative pose learned from the data (a log
 #: without noise would otherwise make every rounding error an alarm)
@@ -53,9 +53,12 @@ class InitialLearning:
 
 
 def _errors(predicted: np.ndarray, observed: np.ndarray) -> tuple[float, float]:
-    """Translation (m) and geodesic rotation (rad) error of one predicted transform."""
-    et, er = pose_errors(predicted, observed)
-    return float(et), float(er)
+    """Translation (m) and geodesic rotation (rad) error of one predicted transform (`pose_errors` for
+    one pair, in scalar arithmetic: the monitor asks it of every held model every step)."""
+    (dx, dy, dz) = (predicted[:3, 3] - observed[:3, 3]).tolist()
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (predicted[:3, :3].T @ observed[:3, :3]).tolist()
+    skew = math.sqrt((r21 - r12) ** 2 + (r02 - r20) ** 2 + (r10 - r01) ** 2)
+    return math.sqrt(dx * dx + dy * dy + dz * dz), math.atan2(0.5 * skew, (r00 + r11 + r22 - 1.0) / 2.0)
 
 
 class Monitor:
@@ -97,6 +100,8 @@ class Monitor:
         #: why the last attempt to learn the initial schema waited for more steps (None: it did not)
         self.learning_obstacle: str | None = None
         self._buffer: list[tuple[int, np.ndarray, dict[str, np.ndarray]]] = []
+        #: the latest d_test steps (step, actions, observations): what a new candidate is seeded with
+        self._recent: deque[tuple[int, np.ndarray, dict[str, np.ndarray]]] = deque(maxlen=self.params.d_test)
         #: per joint the kind of joint it is ("revolute" unless learning decided "prismatic"), and the
         #: per-axis noise (m, rad) of a relative pose, for new kinematic candidates
         self._joint_kinds: dict[str, str] = {}
@@ -132,7 +137,7 @@ class Monitor:
                                "theta_r_deg": math.degrees(self._judge.theta_r), "d_test": p.d_test}
         if isinstance(self._judge, SequentialJudge):
             var_t, var_r = self.observation_variance("", {})
-            doc.update(false_alarm_steps=p.false_alarm_steps, cusum_threshold=self._judge.design.threshold,
+            doc.update(false_alarm_steps=p.false_alarm_steps, cusum_threshold=self._judge.design.threshold, switch=p.switch,
                        noise_t_mm=math.sqrt(var_t) * 1e3, noise_r_deg=math.degrees(math.sqrt(var_r)))
         return C.TestDoc(**doc)
 
@@ -222,10 +227,13 @@ class Monitor:
                 self._train(m, step, x, a_from_b)
             elif self._refining(m, step_errors.get(m.id)):
                 self._refine(m, step, x, a_from_b)
+        self._recent.append((step, x, obs))
         for mid in self._tree:
             m = self._models[mid]
             if not m.in_history and self._judge.window_verdict(m) is True:
                 m.in_history = True
+        if isinstance(self._judge, SequentialJudge) and self.params.switch:
+            self._switch(self._judge, step, step_errors, changed)
         self._recall(step, changed)
         valid = self._tree_valid()
         if not valid:
@@ -447,8 +455,13 @@ class Monitor:
         d = judge.design
         m.cusum = (d.step(m.cusum[0], whitened(error[0], obs_t + model_t)),
                    d.step(m.cusum[1], whitened(error[1], obs_r + model_r)))
+        # the change point a CUSUM estimates: the first step of its run above zero
+        m.cusum_since = tuple(None if value <= 0.0 else step if since is None else since  # type: ignore[assignment]
+                              for value, since in zip(m.cusum, m.cusum_since))
         if m.alarm_step is None and max(m.cusum) >= d.threshold:
             m.alarm_step = step
+            m.change_step = min(since for value, since in zip(m.cusum, m.cusum_since)
+                                if value >= d.threshold and since is not None)
 
     def _tree_valid(self) -> bool:
         return all(self._judge.valid(self._models[mid]) for mid in self._tree)
@@ -491,6 +504,47 @@ class Monitor:
             self._swap(failing, best)
             self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
                                                        self._edge_ref_of(best.id), step, 0), changed)
+
+    def _switch(self, judge: SequentialJudge, step: int, step_errors: Mapping[int, tuple[float, float]],
+                changed: set[int]) -> None:
+        """The switch test: per remembered model and the tree edge of the same pair of parts, a CUSUM of
+        the log-likelihood ratio of the model's residuals against the edge's (both whitened by their noise
+        models, `pipeline.monitor.sequential`); when either reaches the test's threshold and the model's
+        residual is consistent with the noise at this step, the model replaces the edge at once (a repair
+        or a repeated fault: the edge has not failed its own test yet, and need not)."""
+        d = judge.design
+        by_pair = {frozenset((self._models[mid].a, self._models[mid].b)): mid for mid in self._tree}
+        for h in list(self._models.values()):
+            if not h.in_history or h.id in self._tree or h.training or not h.can_predict:
+                continue
+            edge_id = by_pair.get(frozenset((h.a, h.b)))
+            if edge_id is None:
+                continue
+            if h.switch_against != edge_id:
+                h.switch, h.switch_against = (0.0, 0.0), edge_id
+            edge = self._models[edge_id]
+            if h.id not in step_errors or edge_id not in step_errors or edge.alarm_step is not None:
+                continue  # an edge that alarmed is recalled for (`_recall`)
+            (qe_t, qe_r), (qh_t, qh_r) = edge.whitened[-1], h.whitened[-1]
+            llr = []
+            for qe, qh, se, sh in ((qe_t, qh_t, edge.noise_scale[0], h.noise_scale[0]),
+                                   (qe_r, qh_r, edge.noise_scale[1], h.noise_scale[1])):
+                llr.append(0.5 * (qe - qh) + 1.5 * math.log(se / sh) if math.isfinite(qe) and math.isfinite(qh)
+                           else 0.0)
+            h.switch = (max(0.0, h.switch[0] + llr[0]), max(0.0, h.switch[1] + llr[1]))
+            fits = all(not math.isfinite(q) or d.consistent([q]) for q in (qh_t, qh_r))
+            if max(h.switch) < d.threshold or not fits or not self._reconnects(edge_id, h):
+                continue
+            old = self._edge_ref_of(edge_id)
+            evidence = Evidence(old.label, step, "switch", h.switch[0], h.switch[1], d.threshold, d.threshold)
+            if self._log.open is None:
+                self._open_event(step, EventTrigger.RECALLED, [old], set(), changed, evidence=(evidence,))
+            h.window = deque(list(h.window)[-1:], maxlen=self.params.d_test)
+            h.cusum, h.alarm_step, h.switch, h.switch_against = (0.0, 0.0), None, (0.0, 0.0), None
+            self._swap(edge_id, h)
+            by_pair[frozenset((h.a, h.b))] = h.id
+            self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
+                                                       self._edge_ref_of(h.id), step, 0), changed)
 
     def _repair(self, step: int, changed: set[int]) -> None:
         """Instantiate, judge and swap in new candidates for the invalid tree edges."""
@@ -547,6 +601,18 @@ class Monitor:
                 and learned.kinds == tuple(kin.JointKind(k) for k in m.joint_kinds)
                 and bool(learned.usable[0]) and not learned.position_only[0]):
             m.prior, m.anchor = learned, "a" if m.a == CAMERA else "b"
+        self._seed(m, rep.failing)
+
+    def _seed(self, m: HeldModel, failing_id: int) -> None:
+        """Train a new candidate on the recent steps since the change point the failing edge's sequential
+        test estimated (the samples of the new regime it has already seen), once its prior is set."""
+        failing = self._models.get(failing_id)
+        since = None if failing is None else failing.change_step
+        if since is None:
+            return
+        for s, x, obs in self._recent:
+            if s >= since and m.a in obs and m.b in obs and m.training:
+                self._train(m, s, x, invert(obs[m.a]) @ obs[m.b])
 
     def _drop_repair(self, failing: int) -> None:
         rep = self._repairs.pop(failing)
@@ -613,13 +679,15 @@ class Monitor:
         raise AssertionError(f"model {mid} is not in the tree")
 
     def _open_event(self, step: int, trigger: EventTrigger, mismatching: list[EdgeRef], failing: set[int],
-                    changed: set[int]) -> None:
-        """Open an event; `failing`: every invalid tree edge now (decides camera-moved vs body-change)."""
+                    changed: set[int], *, evidence: tuple[Evidence, ...] | None = None) -> None:
+        """Open an event; `failing`: every invalid tree edge now (decides camera-moved vs body-change);
+        `evidence`: what decided it (default: the mismatching edges' own test statistics)."""
         at_camera = {mid for parent, _, mid in self._edges if parent == CAMERA}
         kind = EventKind.CAMERA_MOVED if failing and failing == at_camera else EventKind.BODY_CHANGE
+        if evidence is None:
+            evidence = tuple(self._evidence(r, step) for r in mismatching)
         self._log.open_event(Event(self._log.new_index(), kind, trigger, step, self._invalid_since,
-                                   tuple(mismatching), evidence=tuple(self._evidence(r, step) for r in mismatching)),
-                             changed)
+                                   tuple(mismatching), evidence=evidence), changed)
 
     def _evidence(self, ref: EdgeRef, step: int) -> Evidence:
         st, sr, lt, lr = window_statistics(self._judge, self._models[ref.model_id])

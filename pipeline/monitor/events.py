@@ -50,7 +50,7 @@ class Evidence:
 
     label: str
     step: int
-    test: str  # "window" or "cusum"
+    test: str  # "window", "cusum", or "switch" (a remembered model that explained the edge's pair better)
     statistic_t: float
     statistic_r: float
     threshold_t: float

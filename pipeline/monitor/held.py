@@ -57,6 +57,22 @@ class HeldModel:
     #: the factors (translation, rotation) by which the model's residual variance exceeds the noise
     #: model's, from its held-out errors when it was learned (>= 1; 1 for a model accepted on the noise)
     noise_scale: tuple[float, float] = (1.0, 1.0)
+    #: the switch test of a remembered model against the tree edge of its pair (`Monitor._switch`): the
+    #: CUSUMs (translation, rotation) of the log-likelihood ratio of this model against the edge, and the
+    #: edge's model id they are kept against (None: none yet)
+    switch: tuple[float, float] = (0.0, 0.0)
+    switch_against: int | None = None
+    #: the sequential test's change-point estimate: per statistic the first step of its current run above
+    #: zero (None: at zero), and at the alarm the step the change is estimated to have happened at
+    cusum_since: tuple[int | None, int | None] = (None, None)
+    change_step: int | None = None
+    #: the kinematic model prepared for one command at a time (`kin.SingleModel`), for the fit it was made of
+    single: kin.SingleModel | None = field(default=None, repr=False)
+
+    def _single(self, fit: kin.KinematicFit) -> kin.SingleModel:
+        if self.single is None or self.single.fit is not fit:
+            self.single = kin.SingleModel(fit)
+        return self.single
 
     @property
     def kind(self) -> ModelKind:
@@ -80,7 +96,7 @@ class HeldModel:
         if self.corrected is not None:
             return kin.predict_corrected(self.corrected, inputs)[0, 0]
         if self.kinematic is not None:
-            return kin.predict(self.kinematic, inputs)[0, 0]
+            return self._single(self.kinematic).predict(inputs[0])
         assert self.fit is not None
         return transform_from_vector(gp.predict_mean(self.fit, inputs)[0, 0])
 
@@ -95,7 +111,8 @@ class HeldModel:
         var_t = var_r = 0.0
         kinematic = self.corrected.kinematic if self.corrected is not None else self.kinematic
         if kinematic is not None:
-            var_t += float(kin.translation_variance(kinematic, inputs)[0, 0])
+            var_t += self._single(kinematic).translation_variance(inputs[0]) if self.corrected is None else \
+                float(kin.translation_variance(kinematic, inputs)[0, 0])
         g = self.corrected.correction if self.corrected is not None else (self.fit if kinematic is None else None)
         if g is not None:
             v = float(gp.predict(g, inputs)[1][0, 0])

@@ -43,6 +43,10 @@ class MonitorParams:
     test: str = "cusum"
     false_alarm_steps: float = 1e5  # cusum: mean steps between false alarms per edge (sets its threshold)
     cusum_shift: float = 2.0  # cusum: residual scale, in units of the noise, the statistic is tuned to detect
+    #: cusum: a remembered model replaces the tree edge of its pair as soon as the log-likelihood ratio of
+    #: its residuals against the edge's reaches the test's threshold (a repair or a repeated fault recalled
+    #: before the edge's own alarm); False: remembered models are recalled only for an edge that alarmed
+    switch: bool = True
     min_alarm_steps: int = 3  # cusum: steps of evidence an alarm needs at least (no single wild observation alarms)
     #: cusum: per-axis noise of one observation; None: from the data (extract's per-pose uncertainty, at
     #: least the noise estimated while learning, or theta / 3 given a schema)

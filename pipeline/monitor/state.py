@@ -69,13 +69,21 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
             anchor=m.anchor if m.prior is not None else None,  # type: ignore[arg-type]
             cusum=(float(m.cusum[0]), float(m.cusum[1])), alarm_step=m.alarm_step,
             whitened=[(float(t), float(r)) for t, r in m.whitened],
-            noise_scale=(float(m.noise_scale[0]), float(m.noise_scale[1]))))
+            noise_scale=(float(m.noise_scale[0]), float(m.noise_scale[1])),
+            switch=(float(m.switch[0]), float(m.switch[1])), switch_against=m.switch_against,
+            cusum_since=m.cusum_since, change_step=m.change_step))
     if mon._buffer:
         arrays["buffer.steps"] = np.array([s for s, _, _ in mon._buffer], dtype=np.int64)
         arrays["buffer.actions"] = np.array([x for _, x, _ in mon._buffer])
     for k, (_, _, o) in enumerate(mon._buffer):
         if len(o) > 1:
             arrays[f"buffer.poses{k}"] = np.array([o[p] for p in o])
+    if mon._recent:
+        arrays["recent.steps"] = np.array([s for s, _, _ in mon._recent], dtype=np.int64)
+        arrays["recent.actions"] = np.array([x for _, x, _ in mon._recent])
+    for k, (_, _, o) in enumerate(mon._recent):
+        if len(o) > 1:
+            arrays[f"recent.poses{k}"] = np.array([o[p] for p in o])
     doc = C.MonitorState(
         params=asdict(mon.params), thresholds=None if mon.learning else mon.thresholds, parts=list(mon.parts),
         joints=list(mon.joints), end_effector=mon.end_effector,
@@ -89,7 +97,8 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
                              candidate=r.candidate, tried=r.tried) for r in mon._repairs.values()],
         events=[C.EventDoc.model_validate(e.to_dict()) for e in mon._log.events], open_event=mon._log.open,
         invalid_run=mon._invalid_run, invalid_since=mon._invalid_since, valid_since=mon._valid_since,
-        joint_kinds=dict(mon._joint_kinds), noise=(float(mon._noise[0]), float(mon._noise[1])))  # type: ignore[arg-type]
+        joint_kinds=dict(mon._joint_kinds), noise=(float(mon._noise[0]), float(mon._noise[1])),  # type: ignore[arg-type]
+        recent_parts=[list(o) for _, _, o in mon._recent])
     return doc, arrays
 
 
@@ -118,6 +127,10 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
         poses = arrays.get(f"buffer.poses{k}", np.zeros((0, 4, 4)))
         obs = {p: (np.eye(4) if p == CAMERA else poses[i]) for i, p in enumerate(names)}
         mon._buffer.append((int(arrays["buffer.steps"][k]), arrays["buffer.actions"][k], obs))
+    for k, names in enumerate(doc.recent_parts):
+        poses = arrays.get(f"recent.poses{k}", np.zeros((0, 4, 4)))
+        obs = {p: (np.eye(4) if p == CAMERA else poses[i]) for i, p in enumerate(names)}
+        mon._recent.append((int(arrays["recent.steps"][k]), arrays["recent.actions"][k], obs))
     for md in doc.models:
         key = f"m{md.id}"
         fit = None
@@ -144,7 +157,9 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
                       joint_kinds=tuple(md.joint_kinds), noise=(float(md.noise[0]), float(md.noise[1])),
                       cusum=(float(md.cusum[0]), float(md.cusum[1])), alarm_step=md.alarm_step,
                       whitened=deque(((float(t), float(r)) for t, r in md.whitened), maxlen=params.d_test),
-                      noise_scale=(float(md.noise_scale[0]), float(md.noise_scale[1])))
+                      noise_scale=(float(md.noise_scale[0]), float(md.noise_scale[1])),
+                      switch=(float(md.switch[0]), float(md.switch[1])), switch_against=md.switch_against,
+                      cusum_since=md.cusum_since, change_step=md.change_step)
         if md.anchor is not None:
             prefix = f"{key}.prior.kin."
             m.prior = kin.from_arrays({k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)})

@@ -410,10 +410,14 @@ def detection_panels(run: Run) -> list[DetectionPanel]:
                 row = np.flatnonzero(steps == at)
                 at_t = float(_edge_series(run, label, key_t)[row[0]]) if row.size else math.nan
                 at_r = float(_edge_series(run, label, key_r)[row[0]]) if row.size else math.nan
+            if kind == "switch":  # the switch statistics are not in the timeline: the value at the switch
+                before = np.zeros_like(before)
             st = np.append(_edge_series(run, label, key_t)[before], at_t)
             sr = np.append(_edge_series(run, label, key_r)[before], at_r)
+            what = {"cusum": "CUSUM of the whitened residuals",
+                    "switch": "a remembered model explained it better (switch test: CUSUM of the log-likelihood ratio)"}
             title = (f"event {e['index']} ({e['trigger']}, step {e['detected_step']}): {label}, "
-                     + ("CUSUM of the whitened residuals" if kind == "cusum" else "window mean of the errors"))
+                     + what.get(kind, "window mean of the errors"))
             panels.append(DetectionPanel(title, kind, np.append(steps[before], at), st, sr, thr_t, thr_r, at,
                                          at_t, at_r))
     return panels

@@ -457,12 +457,13 @@ class DetectionPanel:
     """The statistic of one failing edge around one detection, as the test judged it.
 
     ``steps (n,)``; ``statistic_t`` / ``statistic_r (n,)``: the window means (m, rad) or the CUSUM
-    statistics (dimensionless) of the model that failed, NaN where it was not the edge's model;
+    statistics (dimensionless) of the model that failed, NaN where it was not the edge's model (a switch:
+    the CUSUMs of the remembered model's log-likelihood ratio against the edge, at the switch only);
     ``threshold_t`` / ``threshold_r``: the thresholds (same units); ``at``: the detection step and the
     two statistics then (what crossed)."""
 
     title: str
-    test: str  # "window" or "cusum"
+    test: str  # "window", "cusum" or "switch"
     steps: np.ndarray
     statistic_t: np.ndarray
     statistic_r: np.ndarray
@@ -478,6 +479,9 @@ class DetectionPanel:
         if self.test == "cusum":
             return (self.statistic_t, self.statistic_r, self.threshold_t, self.threshold_r, self.at_t, self.at_r,
                     "translation CUSUM", "rotation CUSUM")
+        if self.test == "switch":
+            return (self.statistic_t, self.statistic_r, self.threshold_t, self.threshold_r, self.at_t, self.at_r,
+                    "translation switch CUSUM", "rotation switch CUSUM")
         return (self.statistic_t * 1e3, np.degrees(self.statistic_r), self.threshold_t * 1e3,
                 math.degrees(self.threshold_r), self.at_t * 1e3, math.degrees(self.at_r),
                 "translation window mean (mm)", "rotation window mean (deg)")

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow as pa
 import yaml
 
-from pipeline.errors import ConfigError, LogFormatError
+from pipeline.errors import ConfigError, LogFormatError, printable
 from pipeline.io import contracts as C
 from pipeline.io.extracted import ExtractResult, check_output_directory, write_extracted
 from pipeline.io.files import file_digest, read_bytes, read_json
@@ -239,7 +239,7 @@ def extract(log: Path, params: ExtractParams | None = None,
                 d = damage_doc(reader.damage)
                 text = f"{exc} (the log is damaged: {describe_damage(log, d, reader.truncated, steps=False)})"
                 # one line even for library callers: a damaged topic name may hold a line break
-                raise LogFormatError("".join(c if c.isprintable() else repr(c)[1:-1] for c in text)) from None
+                raise LogFormatError(printable(text)) from None
             raise
 
     if not bundling:

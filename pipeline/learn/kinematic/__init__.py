@@ -145,6 +145,7 @@ from pipeline.learn.kinematic.kinds import KinematicInputError as KinematicInput
 from pipeline.learn.kinematic.kinds import RobustLoss as RobustLoss
 from pipeline.learn.kinematic.kinds import n_params as n_params
 from pipeline.learn.kinematic.kinds import rows_needed as rows_needed
+from pipeline.learn.kinematic.predict import SingleModel as SingleModel
 from pipeline.learn.kinematic.predict import (  # the package's names, and the internals other modules use
     _chain_inputs as _chain_inputs,
 )

@@ -591,15 +591,21 @@ def explains(fit: kin.KinematicFit, i: int = 0) -> bool:
     the noise it was fitted at (its robust residual sigmas, as `_explained` judges a start)."""
     if not fit.usable[i]:
         return False
-    ok_t = fit.residual_sigma_t[i] <= _EXPLAINED * fit.sigma_t
-    return bool(ok_t and (fit.position_only[i] or fit.residual_sigma_r[i] <= _EXPLAINED * fit.sigma_r))
+    return _within_noise(float(fit.residual_sigma_t[i]), float(fit.residual_sigma_r[i]), fit.sigma_t, fit.sigma_r,
+                         bool(fit.position_only[i]))
 
 
 def _explained(p: _Problem, chain: _Chain) -> bool:
     pose, _, _ = forward(chain, p.revolute, p.theta)
     _, dist, angle = _residuals(p, pose)
-    ok_t = np.median(dist) / kin._CHI3_MEDIAN <= _EXPLAINED * p.obj.sigma_t
-    return bool(ok_t and (p.translation_only or np.median(angle) / kin._CHI3_MEDIAN <= _EXPLAINED * p.obj.sigma_r))
+    return _within_noise(float(np.median(dist)) / kin._CHI3_MEDIAN, float(np.median(angle)) / kin._CHI3_MEDIAN,
+                         p.obj.sigma_t, p.obj.sigma_r, p.translation_only)
+
+
+def _within_noise(residual_t: float, residual_r: float, sigma_t: float, sigma_r: float, position_only: bool) -> bool:
+    """The judgement of `explains` and `_explained`: robust residual sigmas within `_EXPLAINED` times
+    the noise (the rotation's only where orientations were observed)."""
+    return residual_t <= _EXPLAINED * sigma_t and (position_only or residual_r <= _EXPLAINED * sigma_r)
 
 
 def fit_chain(X: Any, Z: Any, *, kinds: Sequence[kin.JointKind | str], sigma_t: float, sigma_r: float,

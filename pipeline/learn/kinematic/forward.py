@@ -109,23 +109,49 @@ def _forward(state: _State, revolute: np.ndarray, theta: np.ndarray) -> _Forward
     The chain product is multilinear in the per-joint bases, so every per-sample quantity is a
     batched matrix product of the tensor basis ``(m, n, 3^i)`` with per-model coefficients
     (``3^i x 12``) built from the joint terms: no per-sample 3x3 products."""
-    m, n, k = theta.shape
-    if k > MAX_CHAIN_JOINTS:  # 3^k coefficients would cost more than k products per sample
+    prepared = _prepare(state, revolute)
+    if prepared is None:  # 3^k coefficients would cost more than k products per sample
         return _forward_direct(state, revolute, theta)
-    basis = _basis(revolute, state.scale[:, None, :] * theta)
+    return _forward_prepared(prepared, revolute, theta)
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """The part of `_forward` that does not depend on the samples: per joint the coefficients
+    ``(m, 3^i, 12)`` of its frame in the tensor basis of the joints before it, and those of the pose
+    ``(m, 3^k, 12)`` (computed once for a model that predicts step after step)."""
+
+    frame_coefs: tuple[np.ndarray, ...]
+    pose_coef: np.ndarray
+    scale: np.ndarray  # (m, k)
+
+
+def _prepare(state: _State, revolute: np.ndarray) -> _Prepared | None:
+    """`_Prepared` of a state (None for chains longer than `MAX_CHAIN_JOINTS`)."""
+    m, k = state.scale.shape
+    if k > MAX_CHAIN_JOINTS:
+        return None
     terms = _joint_terms(state, revolute)
     prefix = np.broadcast_to(np.eye(4), (m, 1, 4, 4))
+    coefs = []
+    for i in range(k):
+        frame = _homogeneous(state.frame_rot[:, i], state.frame_origin[:, i])
+        coefs.append((prefix @ frame[:, None])[:, :, :3, :].reshape(m, -1, 12))
+        prefix = (prefix[:, :, None] @ terms[:, i, None]).reshape(m, -1, 4, 4)
+    home = _homogeneous(state.home_rot, state.home_trans)
+    return _Prepared(tuple(coefs), (prefix @ home[:, None])[:, :, :3, :].reshape(m, -1, 12), state.scale)
+
+
+def _forward_prepared(prepared: _Prepared, revolute: np.ndarray, theta: np.ndarray) -> _Forward:
+    """`_forward` from its prepared coefficients: the per-sample tensor bases and one product each."""
+    m, n, k = theta.shape
+    basis = _basis(revolute, prepared.scale[:, None, :] * theta)
     beta = np.ones((m, n, 1))
     frames = []
     for i in range(k):
-        frame = _homogeneous(state.frame_rot[:, i], state.frame_origin[:, i])
-        coef = (prefix @ frame[:, None])[:, :, :3, :].reshape(m, -1, 12)
-        frames.append((beta @ coef).reshape(m, n, 3, 4))
-        prefix = (prefix[:, :, None] @ terms[:, i, None]).reshape(m, -1, 4, 4)
+        frames.append((beta @ prepared.frame_coefs[i]).reshape(m, n, 3, 4))
         beta = (beta[..., :, None] * basis[:, :, i, None, :]).reshape(m, n, -1)
-    home = _homogeneous(state.home_rot, state.home_trans)
-    coef = (prefix @ home[:, None])[:, :, :3, :].reshape(m, -1, 12)
-    return _Forward((beta @ coef).reshape(m, n, 3, 4), frames, basis)
+    return _Forward((beta @ prepared.pose_coef).reshape(m, n, 3, 4), frames, basis)
 
 
 def _forward_direct(state: _State, revolute: np.ndarray, theta: np.ndarray) -> _Forward:

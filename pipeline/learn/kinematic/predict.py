@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.learn.gp import single_blas_thread
-from pipeline.learn.kinematic.forward import _forward, _jacobian
+from pipeline.learn.kinematic.forward import _forward, _forward_direct, _forward_prepared, _jacobian, _prepare
 from pipeline.learn.kinematic.kinds import HOME_SLOTS, JointKind, KinematicInputError
 from pipeline.learn.kinematic.results import KinematicFit, KinematicHeldOutErrors, _model_indices, select
 from pipeline.learn.kinematic.so3 import _homogeneous
@@ -75,6 +75,58 @@ def translation_variance(fit: KinematicFit, X_new: Any, *, models: int | Sequenc
     if include_noise:
         var = var + np.nan_to_num(fit.residual_sigma_t[idx])[:, None] ** 2
     return np.maximum(var, 0.0)
+
+
+class SingleModel:
+    """Model ``index`` of a fit at one command at a time, as `predict` and `translation_variance` give
+    it, with the part that does not depend on the command computed once (for a monitor that asks a
+    model every step: a fraction of the cost of the general calls, the same numbers)."""
+
+    def __init__(self, fit: KinematicFit, index: int = 0) -> None:
+        self.fit = fit
+        idx = _model_indices(fit, index)
+        self._state = _state_of(fit).take(idx)
+        k = fit.n_actions
+        order = fit.order[idx]
+        self._order = order[0]
+        self._reference = fit.reference[idx][0]
+        self._revolute = np.array([kd is JointKind.REVOLUTE for kd in fit.kinds], dtype=bool)[order] if k else \
+            np.zeros((1, 0), dtype=bool)
+        self._prepared = _prepare(self._state, self._revolute)
+        self._covariance = fit.covariance[idx]
+        self._position_only = bool(fit.position_only[idx][0])
+        self._k = k
+        self._last: tuple[bytes, Any, np.ndarray] | None = None  # the last command's forward pass
+
+    def _forward(self, x: np.ndarray):  # type: ignore[no-untyped-def]
+        command = np.asarray(x, dtype=np.float64).reshape(self._k)
+        key = command.tobytes()
+        if self._last is not None and self._last[0] == key:
+            return self._last[1], self._last[2]
+        if not np.all(np.isfinite(command)):
+            raise KinematicInputError("X_new has non-finite entries")
+        theta = (command[self._order] - self._reference[self._order]).reshape(1, 1, self._k)
+        fwd = _forward_direct(self._state, self._revolute, theta) if self._prepared is None else \
+            _forward_prepared(self._prepared, self._revolute, theta)
+        self._last = (key, fwd, theta)
+        return fwd, theta
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        """``a_from_b (4, 4)`` at the model's commands ``x (k,)``."""
+        pose = self._forward(x)[0].pose[0, 0]
+        out = np.zeros((4, 4))
+        out[:3, :] = pose
+        out[3, 3] = 1.0
+        if self._position_only:
+            out[:3, :3] = np.eye(3)
+        return out
+
+    def translation_variance(self, x: np.ndarray) -> float:
+        """`translation_variance` at the model's commands ``x (k,)``."""
+        fwd, theta = self._forward(x)
+        jac_t = _jacobian(fwd, self._revolute, theta)[..., 0:3, :]
+        var = np.einsum("mqip,mpr,mqir->mq", jac_t, self._covariance, jac_t) / 3.0
+        return max(float(var[0, 0]), 0.0)
 
 
 def heldout_errors(fit: KinematicFit, X_test: Any, Z_test: Any, *, mask: Any = None,

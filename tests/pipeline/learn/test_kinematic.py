@@ -514,3 +514,27 @@ def test_two_parallel_axes_are_fitted_as_parallel() -> None:
     assert np.median(np.linalg.norm(pred[:, :3, 3] - exact[:, :3, 3], axis=1)) < 0.006
     axes = fit.joint_frames[0, :, :3, 2]
     assert abs(axes[0] @ axes[1]) > 0.999
+
+
+@pytest.mark.parametrize(("kinds", "swap", "translation_only"), [
+    ((), False, False), (("revolute",), False, False), (("prismatic", "revolute"), True, False),
+    (("revolute", "revolute", "revolute"), False, True)])
+def test_a_single_model_predicts_one_command_exactly_as_the_batch_call(kinds: tuple[str, ...], swap: bool,
+                                                                      translation_only: bool) -> None:
+    """`SingleModel` (the monitor's per-step path) gives the same numbers, bit for bit, as `predict`
+    and `translation_variance`, and asks for the same input."""
+    rng = np.random.default_rng(7)
+    chain = random_chain(rng, kinds, scales=[1.0 if kd == "revolute" else 0.2 for kd in kinds])
+    q = rng.uniform(-1.2, 1.2, (60, len(kinds)))
+    x = q[:, ::-1] if swap else q
+    fit = K.fit_kinematic(x, add_noise(chain(q), rng, SIGMA_T, SIGMA_R)[None],
+                          kinds=tuple(kinds[::-1]) if swap else kinds, sigma_t=SIGMA_T, sigma_r=SIGMA_R,
+                          translation_only=translation_only)
+    single = K.SingleModel(fit)
+    for command in rng.uniform(-2.0, 2.0, (6, len(kinds))):
+        for _ in range(2):  # the second call is the remembered forward pass
+            assert np.array_equal(single.predict(command), K.predict(fit, command[None])[0, 0])
+            assert single.translation_variance(command) == K.translation_variance(fit, command[None])[0, 0]
+    if kinds:
+        with pytest.raises(KinematicInputError, match="non-finite"):
+            single.predict(np.full(len(kinds), np.nan))

@@ -32,3 +32,20 @@ def test_a_joint_model_learned_sample_by_sample_leaves_a_wrong_early_basin() -> 
             m.refit()
     assert m.kind is ModelKind.KINEMATIC
     assert np.median(errors[-6:]) < 0.015, errors  # the camera sees the tool to a few mm
+
+
+def test_the_monitors_scalar_pose_error_is_the_batch_one() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.monitor.core import _errors
+    from pipeline.transforms import pose_errors
+
+    rng = np.random.default_rng(3)
+    for angle in (0.0, 1e-7, 0.3, np.pi - 1e-6, np.pi):
+        a, b = np.eye(4), np.eye(4)
+        a[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        b[:3, :3] = a[:3, :3] @ Rotation.from_rotvec(angle * np.array([0.6, 0.0, 0.8])).as_matrix()
+        a[:3, 3], b[:3, 3] = rng.normal(size=3), rng.normal(size=3)
+        et, er = pose_errors(a, b)
+        assert np.allclose(_errors(a, b), (et, er), rtol=1e-12, atol=1e-12)
+        assert abs(_errors(a, b)[1] - angle) < 1e-6

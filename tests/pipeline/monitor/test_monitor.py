@@ -135,14 +135,19 @@ def test_repair_switches_back_to_the_remembered_model(blocked: Log,
     assert [r.source for r in recall.replacements] == [ReplacementSource.HISTORY]
     assert recall.replacements[0].edge.model_id == original.model_id
     assert recall.mismatching[0].model_id == learned.model_id
-    # quickly: the remembered model needs a few samples, not a new training set
-    assert recall.recovered_step is not None and recall.recovered_step - 200 <= PARAMS.d_test
+    # at once: the switch test finds the remembered model better than the edge before the edge alarms,
+    # so the tree never turns invalid
+    assert [v.test for v in recall.evidence] == ["switch"] and recall.first_invalid_step is None
+    assert max(recall.evidence[0].statistic_t, recall.evidence[0].statistic_r) >= recall.evidence[0].threshold_t
+    assert recall.recovered_step is not None and recall.recovered_step - 200 <= 3
     by_step = {s.step: s for s in statuses}
     assert by_step[recall.recovered_step].tree_id == 0  # the very tree it started with
     assert all(s.tree_id == 0 for s in statuses if s.step >= recall.recovered_step)
     info = monitor.model_info(learned.model_id)
     assert info["in_history"] and not info["in_tree"] and not info["training"]
-    assert info["interval"][0] > monitor.events[0].detected_step  # trained only after it was instantiated
+    # trained on the new regime only: from the change point the alarm estimated (not before the fault)
+    fault_step = _fault_steps(blocked.truth)[0][0]
+    assert fault_step <= info["interval"][0] <= monitor.events[0].detected_step
     assert monitor.n_models == len(statuses[-1].edges) + 1  # the tree plus the remembered blocked model
 
 
@@ -190,7 +195,7 @@ def test_save_and_load_give_the_same_subsequent_events(blocked: Log, tmp_path: P
     assert [e.trigger for e in monitor.events][:2] == [EventTrigger.NO_VALID_TREE, EventTrigger.RECALLED]
     # save while a candidate is in training (its samples must survive), and once more later
     cut = next(k for k, s in enumerate(statuses) if s.n_training)
-    for k in (cut, cut + 40):
+    for k in (cut, cut + 40, 200):  # the last one while a remembered model's switch test adds up
         first = Monitor(load_schema(models), params=PARAMS)
         _replay(first, blocked.steps[:k + 1])
         save_monitor(first, tmp_path / f"state{k}")
