@@ -149,11 +149,13 @@ def fmt(values: list[float]) -> str:
             + (f" ({missing} not recovered)" if missing else ""))
 
 
-#: the previous release's results page (`--seeds 2 --babble-seeds 1`, the window test with speculative
-#: replacements, learned from scratch): delay, after failure, after repair, same failure (the repair and
-#: the repeat counted 0 when the remembered model took over within the step the tree turned invalid)
-PREVIOUS = {("synthetic", "blocked-joint"): ("19.00 +- 0.00", "19.00 +- 0.00", "0.00 +- 0.00", "0.00 +- 0.00"),
-            ("synthetic", "deformed-limb"): ("19.00 +- 0.00", "19.00 +- 0.00", "0.00 +- 0.00", "0.00 +- 0.00"),
+#: the previous release's results page: fast mode, the full protocol (20 seeds, 5 fault-free logs) with
+#: detect's defaults then (the sequential test, without the switch test and the change-point start);
+#: camera mode, `--seeds 2 --babble-seeds 1`, the window test with speculative replacements (the repair
+#: and the repeat counted 0 when the remembered model took over within the step the tree turned invalid):
+#: delay, after failure, after repair, same failure
+PREVIOUS = {("synthetic", "blocked-joint"): ("5.15 +- 2.24", "13.60 +- 2.22", "4.75 +- 1.51", "4.75 +- 1.30"),
+            ("synthetic", "deformed-limb"): ("3.15 +- 1.15", "14.20 +- 2.44", "3.15 +- 1.24", "4.20 +- 1.36"),
             ("camera", "blocked-joint"): ("21.00 +- 3.00", "21.50 +- 2.50", "0.00 +- 0.00", "0.00 +- 0.00"),
             ("camera", "deformed-limb"): ("19.00 +- 1.00", "25.00 +- 5.00", "0.00 +- 0.00", "0.00 +- 0.00")}
 
@@ -227,7 +229,8 @@ def main() -> None:
         prev = PREVIOUS[(args.mode, scenario)]
         print(f"{scenario:14s} {'previous release':22s} {'-':>10s} {prev[0]:>14s} {prev[1]:>16s} {prev[2]:>16s} "
               f"{prev[3]:>16s} {'-':>17s}")
-        table.append([scenario, "previous release (window test, scratch, spec.; 2 seeds)", "-", *prev, "-"])
+        what = ("sequential test, 20 seeds" if args.mode == "synthetic" else "window test, scratch, spec.; 2 seeds")
+        table.append([scenario, f"previous release ({what})", "-", *prev, "-"])
     false: dict[str, int] = {}
     for job, res in zip(jobs, results):
         if job.scenario == "babble":
