@@ -25,7 +25,7 @@ record:
 extract:
   settle_ms: 0.0
 
-# `pipeline fit` (pipeline.fit.FitParams): learn from the healthy first block of every log
+# `pipeline fit` (pipeline.params.FitParams): learn from the healthy first block of every log
 fit:
   learn_steps: 100
   theta: auto  # rendered frames: thresholds 3 sigma of the noise estimated from the data

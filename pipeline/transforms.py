@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pipeline.params import CAMERA_FRAME as CAMERA_FRAME
+
 if TYPE_CHECKING:
     from scipy.spatial.transform import Rotation
 
@@ -22,9 +24,8 @@ CV_FROM_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 #: a pose farther than this from the camera is not a body part's (and overflows the models' arithmetic)
 MAX_POSE_DISTANCE_M = 1e3
 
-CAMERA_FRAME = "camera_optical"
-"""The camera's optical frame (OpenCV convention): the root of every body schema, a virtual body part
-whose pose is the identity at every step."""
+# CAMERA_FRAME (from pipeline.params): the camera's optical frame (OpenCV convention), the root of every
+# body schema, a virtual body part whose pose is the identity at every step
 
 
 def _rotation() -> type[Rotation]:

@@ -20,8 +20,7 @@ from pipeline.cli.common import (
     warn,
 )
 from pipeline.cli.fit import check_theta, theta_keys, theta_options
-from pipeline.monitor import MonitorParams
-from pipeline.monitor.params import MAX_FALSE_ALARM_STEPS, MIN_FALSE_ALARM_STEPS
+from pipeline.monitor.params import MAX_FALSE_ALARM_STEPS, MIN_FALSE_ALARM_STEPS, MonitorParams
 
 if TYPE_CHECKING:
     from pipeline.io import contracts as C

@@ -17,8 +17,7 @@ from pipeline.cli.common import (
     renamed_option,
     warn,
 )
-from pipeline.learn.candidates import RARE_PART_FRACTION, FitParams
-from pipeline.stages.select import SelectParams
+from pipeline.params import RARE_PART_FRACTION, FitParams, SelectParams
 
 D = defaults_from(FitParams)
 

@@ -99,19 +99,40 @@ Modules: `params` (MonitorParams), `held` (the held local models), `windows` (wi
 """
 from __future__ import annotations
 
-from pipeline.monitor.core import InitialLearning, Monitor, dataset_steps
-from pipeline.monitor.events import (
-    EdgeRef,
-    EdgeStatus,
-    Event,
-    EventKind,
-    EventTrigger,
-    Replacement,
-    ReplacementSource,
-    StepResult,
-    StepStatus,
-)
+from typing import TYPE_CHECKING, Any
+
 from pipeline.monitor.params import MonitorParams
+
+if TYPE_CHECKING:
+    from pipeline.monitor.core import InitialLearning, Monitor, dataset_steps
+    from pipeline.monitor.events import (
+        EdgeRef,
+        EdgeStatus,
+        Event,
+        EventKind,
+        EventTrigger,
+        Replacement,
+        ReplacementSource,
+        StepResult,
+        StepStatus,
+    )
+
+#: name -> the module it is imported from on first use (`import pipeline.monitor.params` for a command's
+#: --help does not load the monitor and what it needs)
+_LAZY = {**{name: "pipeline.monitor.core" for name in ("InitialLearning", "Monitor", "dataset_steps")},
+         **{name: "pipeline.monitor.events" for name in ("EdgeRef", "EdgeStatus", "Event", "EventKind", "EventTrigger",
+                                                          "Replacement", "ReplacementSource", "StepResult",
+                                                          "StepStatus")}}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(module), name)
+
 
 __all__ = ["EdgeRef", "EdgeStatus", "Event", "EventKind", "EventTrigger", "InitialLearning", "Monitor",
            "MonitorParams", "Replacement", "ReplacementSource", "StepResult", "StepStatus", "dataset_steps"]

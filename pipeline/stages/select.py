@@ -3,13 +3,11 @@ then every kinematic edge refined jointly against the observations (`pipeline.le
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipeline.checks import check_fields
 from pipeline.errors import InputFileError
 from pipeline.io import contracts as C
 from pipeline.io.extracted import read_extracted
@@ -27,22 +25,9 @@ from pipeline.learn import kinematic as kin
 from pipeline.learn.dataset import first_steps, split_steps
 from pipeline.learn.schema import BodySchema, LearnedModels, ModelKind, describe_tree, refine_schema
 from pipeline.learn.structure import Tree, candidates_from_rows, select_tree
-from pipeline.transforms import CAMERA_FRAME
+from pipeline.params import SelectParams  # noqa: F401 (re-exported: the parameters of select)
 
 REFINED_PREFIX = f"{REFINED_DIR}/edge_"
-
-
-@dataclass(frozen=True)
-class SelectParams:
-    """Block `select`: the tree's root, the end-effector (None: the part with the most actions) and
-    whether to refine the tree's kinematic edges against every observation."""
-
-    root: str = CAMERA_FRAME
-    end_effector: str | None = None
-    refine: bool = True
-
-    def __post_init__(self) -> None:
-        check_fields(self, "select parameter")
 
 
 def joint_docs(fit: LearnedModels, index: int, actions: tuple[str, ...]) -> list[C.JointDoc] | None:

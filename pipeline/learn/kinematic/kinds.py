@@ -6,12 +6,12 @@ import math
 from collections.abc import Sequence
 
 from pipeline.errors import BodySchemaError
+from pipeline.params import MAX_CHAIN_JOINTS as MAX_CHAIN_JOINTS
 
-MAX_CHAIN_JOINTS = 4
-"""The longest chain fitted. Starts: one and two joints from their geometry (`fit_kinematic`), three and
-four from a harmonic regression (`_init_long_chain`; random chains of 3 and 4 revolute joints are
-recovered to the noise in 4 to 5 iterations). Longer chains cost ``(1 + k)^2 9^k`` values per model
-in the moment normal equations (200 MB at six joints): calibrate those from a URDF instead."""
+# MAX_CHAIN_JOINTS: the longest chain fitted. Starts: one and two joints from their geometry (`fit_kinematic`), three and
+# four from a harmonic regression (`_init_long_chain`; random chains of 3 and 4 revolute joints are
+# recovered to the noise in 4 to 5 iterations). Longer chains cost ``(1 + k)^2 9^k`` values per model
+# in the moment normal equations (200 MB at six joints): calibrate those from a URDF instead.
 HOME_SLOTS = 6
 """Tangent slots of the home transform: body-frame translation (3, m), then rotation (3, rad)."""
 JOINT_SLOTS = 5

@@ -1,0 +1,89 @@
+"""The parameters of the stages a command runs, in a module that imports nothing heavy: a command's
+``--help`` and its option checks need only these (`FitParams` for fit, `SelectParams` for select;
+detect's are `pipeline.monitor.params.MonitorParams`, light as well). The stages re-export them."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pipeline.checks import check_fields
+from pipeline.errors import ConfigError
+
+#: the camera's optical frame: the root of every body schema (`pipeline.transforms` re-exports it)
+CAMERA_FRAME = "camera_optical"
+#: the longest chain a kinematic local model of a subset is (`pipeline.learn.kinematic`); longer
+#: chains of a part's joints are `pipeline.learn.kinematic.chain`'s
+MAX_CHAIN_JOINTS = 4
+
+KIND_CHOICES = ("auto", "gp", "kinematic")
+
+#: `--theta auto` below these (0.1 mm, 0.01 deg) means observations without noise (the models' own
+#: interpolation error is all that is left): no threshold can be estimated from them
+MIN_AUTO_THETA_T = 1e-4
+MIN_AUTO_THETA_R = math.radians(0.01)
+#: a part seen in fewer than this fraction of the steps the median part is seen in is left out of
+#: the noise estimate of `--theta auto`
+RARE_PART_FRACTION = 0.2
+
+
+@dataclass(frozen=True)
+class FitParams:
+    max_complexity: int = 2
+    theta_t: float = 0.150  # metres
+    theta_r_deg: float = 45.0
+    theta_auto: bool = False  # estimate the thresholds as 3 sigma from the data
+    test_every: int = 5  # every k-th step is held out
+    learn_steps: int | None = None  # learn from the first N steps only (e.g. the healthy block of a log)
+    min_samples: int = 4  # training samples a candidate needs to be valid
+    excite_threshold: float = 1e-6  # a joint whose command spans less (rad) was never excited
+    kinds: str = "auto"  # "gp": the paper's Gaussian processes only; "kinematic": joint models only; "auto": both
+    folds: int = 0  # >= 2: select on k-fold held-out errors, then refit the chosen models on every row
+    robust: bool = True  # trimmed held-out errors, robust joint fits weighted by the observations' uncertainty
+    prefer_simpler: float = 0.1  # a simpler kind wins unless a more complex one is better by this fraction
+    #: > 1: a candidate is not valid when one with one more action for the same pair is valid and this
+    #: many times better in held-out score (a simpler model must not pass for a joint it misses); 0: off
+    dominance: float = 1.5
+    #: a pair that more than max_complexity actions move (the motion test) also gets a serial chain
+    #: of exactly those actions (`pipeline.learn.kinematic.chain`), up to this many joints; 0: off
+    max_chain: int = 12
+
+    def __post_init__(self) -> None:
+        check_fields(self, "fit parameter")
+        if self.max_complexity < 0:
+            raise ConfigError(f"max_complexity must be >= 0, got {self.max_complexity}")
+        if not (math.isfinite(self.theta_t) and self.theta_t > 0 and math.isfinite(self.theta_r_deg)
+                and self.theta_r_deg > 0):
+            raise ConfigError("thresholds theta_t and theta_r_deg must be finite and positive")
+        if self.test_every < 2:
+            raise ConfigError(f"test_every must be >= 2, got {self.test_every}")
+        if self.kinds not in KIND_CHOICES:
+            raise ConfigError(f"kinds must be one of {', '.join(KIND_CHOICES)}, got {self.kinds!r}")
+        if self.folds == 1 or self.folds < 0:
+            raise ConfigError(f"folds must be 0 (hold out every test_every-th step) or at least 2, got {self.folds}")
+        if self.max_complexity > MAX_CHAIN_JOINTS and self.kinds == "kinematic":
+            raise ConfigError(f"kinematic models are chains of at most {MAX_CHAIN_JOINTS} joints; use "
+                              f"--max-complexity {MAX_CHAIN_JOINTS} or less, or --kinds auto (Gaussian processes "
+                              "for the larger action subsets)")
+        if not 0 <= self.prefer_simpler < 10:
+            raise ConfigError(f"prefer_simpler must be a fraction >= 0, got {self.prefer_simpler}")
+        if self.dominance and self.dominance <= 1:
+            raise ConfigError(f"dominance must be 0 (off) or above 1, got {self.dominance}")
+        if self.max_chain < 0:
+            raise ConfigError(f"max_chain must be >= 0 (0: no long chains), got {self.max_chain}")
+
+    @property
+    def theta_r(self) -> float:
+        return math.radians(self.theta_r_deg)
+
+
+@dataclass(frozen=True)
+class SelectParams:
+    """Block `select`: the tree's root, the end-effector (None: the part with the most actions) and
+    whether to refine the tree's kinematic edges against every observation."""
+
+    root: str = CAMERA_FRAME
+    end_effector: str | None = None
+    refine: bool = True
+
+    def __post_init__(self) -> None:
+        check_fields(self, "select parameter")
