@@ -1,6 +1,6 @@
 """The parameters of the stages a command runs, in a module that imports nothing heavy: a command's
 ``--help`` and its option checks need only these (`FitParams` for fit, `SelectParams` for select;
-detect's are `pipeline.monitor.params.MonitorParams`, light as well). The stages re-export them."""
+detect's are `pipeline.monitor.params.MonitorParams`, light as well). extract's `ExtractParams` too. The stages re-export them."""
 from __future__ import annotations
 
 import math
@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 from pipeline.checks import check_fields
 from pipeline.errors import ConfigError
+from pipeline.io.topics import TOPIC_CAMERA_INFO, TOPIC_COMMAND, TOPIC_IMAGE, TOPIC_OBSERVED
 
 #: the camera's optical frame: the root of every body schema (`pipeline.transforms` re-exports it)
 CAMERA_FRAME = "camera_optical"
@@ -87,3 +88,77 @@ class SelectParams:
 
     def __post_init__(self) -> None:
         check_fields(self, "select parameter")
+
+
+#: marker mode's dictionary when none is given (the recorder's)
+DEFAULT_DICTIONARY = "DICT_4X4_50"
+
+
+def parse_joint_names(text: str | None) -> tuple[str, ...] | None:
+    """``--joint-names a,b,c`` as a tuple; None for none given."""
+    if text is None:
+        return None
+    names = tuple(n.strip() for n in text.split(","))
+    return names
+
+
+@dataclass(frozen=True)
+class ExtractParams:
+    image_topic: str = TOPIC_IMAGE
+    camera_info_topic: str = TOPIC_CAMERA_INFO
+    command_topic: str = TOPIC_COMMAND
+    observed_topic: str = TOPIC_OBSERVED
+    settle_ms: float = 0.0
+    layout_file: str | None = None  # a fiducials.json for logs that carry none
+    dictionary: str | None = None  # override the layout's ArUco dictionary (marker mode: DEFAULT_DICTIONARY)
+    #: m: every marker id seen is a part of its own, posed in the marker's frame (no layout needed)
+    marker_size: float | None = None
+    marker_names_file: str | None = None  # marker mode: a YAML of ``id: name`` (or ``id: {name, size}``)
+    #: a part found in the log rather than named by a layout (a marker id, a tag id) that is seen in
+    #: fewer than this fraction of the steps is left out (and reported): a face seen now and then, or
+    #: a misread id, adds a part with too few samples to judge its models by
+    min_visibility: float = 0.2
+    #: markers found in the log (marker mode, tag detections) that move rigidly together are one
+    #: part, their bundle learned from the log (`pipeline.perception.bundles`); False: one marker, one part
+    bundles: bool = True
+    #: comma-separated joint names of a Float64MultiArray command topic, in the controller's order
+    #: (default: the log's /robot_description)
+    joint_names: str | None = None
+    #: ms from a frame's exposure to its stamp (a driver stamping on arrival); None: estimated from the
+    #: log where its commands stream (`pipeline.perception.timing`), 0 where they are held
+    camera_latency_ms: float | None = None
+    #: ms the camera exposes a frame, if known: a pose's uncertainty grows by the part's motion across
+    #: the exposure (``sigma_t_m``), and a pose blurred by more than `max_blur_mm` is dropped
+    exposure_ms: float | None = None
+    max_blur_mm: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.exposure_ms is not None and not (isinstance(self.exposure_ms, (int, float))
+                                                 and math.isfinite(self.exposure_ms) and 0 <= self.exposure_ms <= 1000):
+            raise ConfigError(f"--exposure-ms must be a number of milliseconds in [0, 1000], got {self.exposure_ms!r}")
+        if not (isinstance(self.max_blur_mm, (int, float)) and math.isfinite(self.max_blur_mm)
+                and self.max_blur_mm > 0):
+            raise ConfigError(f"--max-blur-mm must be a positive number of millimetres, got {self.max_blur_mm!r}")
+        if self.camera_latency_ms is not None and not (isinstance(self.camera_latency_ms, (int, float))
+                                                       and math.isfinite(self.camera_latency_ms)
+                                                       and 0 <= self.camera_latency_ms <= 1000):
+            raise ConfigError(f"--camera-latency-ms must be a number of milliseconds in [0, 1000], got "
+                              f"{self.camera_latency_ms!r}")
+        if self.joint_names is not None:
+            names = parse_joint_names(self.joint_names) or ()
+            if not names or any(not n for n in names) or len(set(names)) != len(names):
+                raise ConfigError(f"--joint-names must be distinct, comma-separated joint names, got "
+                                  f"{self.joint_names!r}")
+        if not (isinstance(self.settle_ms, (int, float)) and math.isfinite(self.settle_ms) and self.settle_ms >= 0):
+            raise ConfigError(f"--settle-ms must be a finite, non-negative number of milliseconds, got "
+                              f"{self.settle_ms!r}")
+        if self.marker_size is not None and not (isinstance(self.marker_size, (int, float))
+                                                 and math.isfinite(self.marker_size) and self.marker_size > 0):
+            raise ConfigError(f"--marker-size must be a positive number of metres, got {self.marker_size!r}")
+        if not (isinstance(self.min_visibility, (int, float)) and 0 <= self.min_visibility <= 1):
+            raise ConfigError(f"--min-visibility must be a fraction of the steps in [0, 1], got {self.min_visibility!r}")
+        if self.marker_names_file is not None and self.marker_size is None:
+            raise ConfigError("--marker-names names the parts of marker mode; give --marker-size as well")
+        if self.marker_size is not None and self.layout_file is not None:
+            raise ConfigError("--marker-size makes every marker a part of its own; do not give --layout as well")
+        check_fields(self, "extract parameter")

@@ -17,7 +17,7 @@ from pipeline.cli.common import (
     strict_option,
     warn,
 )
-from pipeline.perception.extraction import DEFAULT_DICTIONARY, ExtractParams
+from pipeline.params import DEFAULT_DICTIONARY, ExtractParams
 
 D = defaults_from(ExtractParams)
 

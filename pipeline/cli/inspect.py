@@ -7,7 +7,7 @@ from typing import Any
 import click
 
 from pipeline.cli.common import emit_json, json_option, strict_option
-from pipeline.io import contracts as C
+from pipeline.io.topics import TOPIC_COMMAND
 
 
 @click.command("inspect", help="Summarise a log: topics, message counts, recording metadata (--strict: read every "
@@ -52,7 +52,7 @@ def inspect_command(log: Path, strict: bool, as_json: bool) -> None:
     if not topics:
         click.echo(f"{log}: no complete messages" + (" (truncated before its first complete chunk)"
                                                     if reader.truncated else ""))
-    commands = topics.get(C.TOPIC_COMMAND, ("", 0))[1]
+    commands = topics.get(TOPIC_COMMAND, ("", 0))[1]
     if rec and str(rec.get("steps", "")).isdigit() and 0 < commands < int(rec["steps"]):
         click.echo(f"  (only {commands} of the {rec['steps']} steps recorded are in the file: it ends early)")
     if reader.truncated:

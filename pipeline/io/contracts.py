@@ -24,25 +24,25 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from pipeline import __version__
 from pipeline.errors import LogFormatError
+from pipeline.io.topics import TOPIC_CAMERA_INFO as TOPIC_CAMERA_INFO
+from pipeline.io.topics import TOPIC_COMMAND as TOPIC_COMMAND
+from pipeline.io.topics import TOPIC_EVENTS as TOPIC_EVENTS
+from pipeline.io.topics import TOPIC_GROUND_TRUTH as TOPIC_GROUND_TRUTH
 
 # --- the log ---------------------------------------------------------------------------------------
 # MCAP files (or ROS bags) with ROS 2 messages of standard types; the recorder writes them, extract
 # reads them. A real robot's log needs only the command topic and either images with camera info
 # or part poses (see docs/reference/logs.md).
-
-TOPIC_IMAGE = "/camera/image/compressed"
-TOPIC_CAMERA_INFO = "/camera/camera_info"
-TOPIC_COMMAND = "/arm/joint_command"
-TOPIC_JOINT_STATE = "/arm/joint_state"
-TOPIC_GROUND_TRUTH = "/fiducials/ground_truth"
-TOPIC_OBSERVED = "/fiducials/observed"
-TOPIC_EVENTS = "/scenario/events"
-TOPIC_WAYPOINTS = "/control/waypoints"  # following logs: one JSON record per commanded step (recorder follow)
-TOPIC_TARGET = "/control/target"  # following logs: the waypoint as a PoseStamped, for viewers
-# for viewers (Foxglove's 3D panel): the arm's link frames from its URDF and the measured joint states
-TOPIC_TF = "/tf"
-TOPIC_TF_STATIC = "/tf_static"
-TOPIC_ROBOT_DESCRIPTION = "/robot_description"
+from pipeline.io.topics import (  # the log's topics, declared where a command's defaults can read them cheaply
+    TOPIC_IMAGE as TOPIC_IMAGE,
+)
+from pipeline.io.topics import TOPIC_JOINT_STATE as TOPIC_JOINT_STATE
+from pipeline.io.topics import TOPIC_OBSERVED as TOPIC_OBSERVED
+from pipeline.io.topics import TOPIC_ROBOT_DESCRIPTION as TOPIC_ROBOT_DESCRIPTION
+from pipeline.io.topics import TOPIC_TARGET as TOPIC_TARGET
+from pipeline.io.topics import TOPIC_TF as TOPIC_TF
+from pipeline.io.topics import TOPIC_TF_STATIC as TOPIC_TF_STATIC
+from pipeline.io.topics import TOPIC_WAYPOINTS as TOPIC_WAYPOINTS
 
 TYPE_COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 TYPE_IMAGE = "sensor_msgs/msg/Image"

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.params import parse_joint_names as parse_joint_names
+
 #: the last names of the command message types understood
 JOINT_STATE = "JointState"
 FLOAT_ARRAY = "Float64MultiArray"
@@ -127,14 +129,6 @@ def urdf_command_joints(urdf: str) -> list[str]:
         return controlled
     return [j.get("name", "") for j in root.findall("joint")
             if j.get("type") not in ("fixed", "floating", "planar") and j.find("mimic") is None]
-
-
-def parse_joint_names(text: str | None) -> tuple[str, ...] | None:
-    """``--joint-names a,b,c`` as a tuple; None for none given."""
-    if text is None:
-        return None
-    names = tuple(n.strip() for n in text.split(","))
-    return names
 
 
 def measured_looking(topic: str) -> list[str]:

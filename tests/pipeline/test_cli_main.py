@@ -81,11 +81,6 @@ def test_every_recorder_commands_help_ends_with_an_example_of_its_own_options() 
     assert runner.invoke(recorder_cli, ["--help"]).output.rstrip().endswith(EXAMPLES["record"])
 
 
-#: commands whose --help still loads the data libraries: their option defaults come from extract's
-#: parameters, which need the log contract's topic names (pydantic) and the Arrow schemas
-HEAVY_HELP = {"extract", "import-measurements", "inspect"}
-
-
 def test_a_commands_help_loads_no_data_library() -> None:
     """A command's --help (and its option checks) starts without numpy, scipy, pandas, Arrow,
     pydantic or OpenCV: those cost most of a command's start-up."""
@@ -94,7 +89,6 @@ def test_a_commands_help_loads_no_data_library() -> None:
             "for name in names:\n"
             "    r = CliRunner().invoke(cli, [name, '--help']); assert r.exit_code == 0\n"
             "    print(name, sorted(m for m in heavy if m in sys.modules))")
-    names = sorted(set(COMMANDS) - HEAVY_HELP)
-    for name in names:  # one process each: a module one command imports must not hide another's
+    for name in sorted(COMMANDS):  # one process each: a module one command imports must not hide another's
         out = subprocess.run([sys.executable, "-c", code, name], capture_output=True, text=True, check=True).stdout
         assert out.strip() == f"{name} []", out
