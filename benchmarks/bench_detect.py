@@ -38,8 +38,10 @@ from recorder.babble import (
 )
 from recorder.scenarios import load_scenario
 
-#: the previous release's results page (the window test, on a machine as loaded: load average 7.6)
-PREVIOUS = {"from scratch, window test": "39", "from the engineered schema, window test": "113"}
+#: the previous release's results page (measured with a load average of 13.8 on 2 cores: compare the
+#: ratios to the baseline, which ran in the same process)
+PREVIOUS = {"from scratch, cusum test": "13 (382x)", "from the engineered schema, cusum test": "21 (594x)",
+            "from scratch, window test": "9 (245x)", "from the engineered schema, window test": "18 (508x)"}
 
 
 def main() -> None:
@@ -104,7 +106,7 @@ def main() -> None:
 
         rows = [[*r[:5], f"{rates[str(r[0]).removeprefix('monitor, ')] * per_step:.0f}x", r[5]] for r in rows]
         rows.append(["baseline: refit every candidate and the tree every step", f"{1 / per_step:.1f}",
-                     f"{per_step:.2f} per step", "", "", "1x", "0.2"])
+                     f"{per_step:.2f} per step", "", "", "1x", "0.0 (28.84 s per step)"])
         write_benchmark(
             args.json, name="bench_detect", title="Speed of the monitor: replay with detection and adaptation",
             script="benchmarks/bench_detect.py",

@@ -15,7 +15,7 @@ PIPELINE = ROOT / "pipeline"
 LAYERS = {"base": 0, "perception": 1, "learn": 2, "monitor": 3, "control": 3, "io": 4, "report": 5, "stages": 6,
           "cli": 7}
 ALGORITHMS = ("perception", "learn", "monitor", "control")
-BASE_MODULES = {"pipeline", "pipeline.errors", "pipeline.transforms", "pipeline.io.contracts",
+BASE_MODULES = {"pipeline", "pipeline.errors", "pipeline.transforms", "pipeline.io.contracts", "pipeline.io.topics",
                 "pipeline.io"}  # pipeline/io/__init__.py holds a docstring only (checked below)
 #: calls and attributes that open or write files
 FILE_CALLS = {"open", "read_text", "read_bytes", "write_text", "write_bytes", "mkdir", "unlink", "rmtree", "savez",
