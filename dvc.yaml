@@ -17,6 +17,7 @@ stages:
       - pipeline/__init__.py
       - pipeline/checks.py
       - pipeline/errors.py
+      - pipeline/params.py
       - pipeline/transforms.py
       - pipeline/io/__init__.py
       - pipeline/io/cdr.py
@@ -24,6 +25,7 @@ stages:
       - pipeline/io/files.py
       - pipeline/io/logs.py
       - pipeline/io/mcap_records.py
+      - pipeline/io/topics.py
       - pipeline/cli/__init__.py
       - pipeline/cli/common.py
     params:
@@ -41,6 +43,7 @@ stages:
         - pipeline/__init__.py
         - pipeline/checks.py
         - pipeline/errors.py
+        - pipeline/params.py
         - pipeline/transforms.py
         - pipeline/io
         - pipeline/perception
@@ -66,6 +69,7 @@ stages:
         - pipeline/__init__.py
         - pipeline/checks.py
         - pipeline/errors.py
+        - pipeline/params.py
         - pipeline/transforms.py
         - pipeline/io
         - pipeline/learn
@@ -95,6 +99,7 @@ stages:
         - pipeline/__init__.py
         - pipeline/checks.py
         - pipeline/errors.py
+        - pipeline/params.py
         - pipeline/transforms.py
         - pipeline/io
         - pipeline/learn

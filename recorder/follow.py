@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from pipeline.control.following import frame_from_part
-from pipeline.control.ik import IKParams, solve_ik
+from pipeline.control.ik import IKParams, IKResult, solve_ik
 from pipeline.errors import BodySchemaError, ConfigError, InputFileError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
@@ -248,6 +248,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
         # the aim (and the command that reached it) with the smallest observed miss so far
         best_aim, best_start, best_miss = aim, start, np.inf
         best_vec, gain = np.zeros(3), 1.0  # the best attempt's miss, and the share of it the next re-aim adds
+        best_result: IKResult | None = None  # the best attempt's IK answer
         for attempt in range(settings.corrections + 1):
             schema = current()
             fresh = schema.valid
@@ -257,6 +258,9 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
                 schema = last_valid
                 stale += 1
             result = solve_ik(schema, aim, part=traj.part, frame=traj.frame, start=start, params=settings.ik)
+            if attempt == settings.corrections and not result.converged and best_result is not None:
+                result, aim = best_result, best_aim  # the last attempt does not gamble on an aim out of reach:
+                # IK's least-squares answer can be on another branch; the command whose miss was seen smallest
             command = result.actions
             obs, truth = take_step(command)
             t_ns = sim.t_ns
@@ -277,6 +281,7 @@ def _follow(sim: Simulation, arm: ArmModel, scenario: Scenario, model: BodySchem
                 miss = target - seen_pose[:3, 3]
                 if float(np.linalg.norm(miss)) < best_miss:  # re-aim by the miss seen
                     best_aim, best_start, best_miss, best_vec, gain = aim, command, float(np.linalg.norm(miss)), miss, 1.0
+                    best_result = result
                     aim, start = aim + miss, command
                 else:  # the last re-aim made it worse (out of reach, or IK took another branch): go back
                     gain /= 2  # from the best attempt, by half the step
