@@ -715,6 +715,8 @@ class MatchedEvent(Part):
     localised: list[str] = Field(default_factory=list)
     recovered_step: int | None = None
     recovery_time: int | None = None
+    # the detection opened before this step whose replacement at detected_step acted on it (none of its own)
+    carried_by: int | None = None
 
 
 class GroundTruthEval(Part):

@@ -498,12 +498,7 @@ class Monitor:
             old = self._edge_ref_of(failing)
             if self._log.open is None:
                 self._open_event(step, EventTrigger.RECALLED, [old], set(invalid), changed)
-            # judged from now on by the errors of the regime it was recalled for
-            best.window = deque(list(best.window)[-self.params.recall_window:], maxlen=self.params.d_test)
-            best.cusum, best.alarm_step = (0.0, 0.0), None
-            self._swap(failing, best)
-            self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
-                                                       self._edge_ref_of(best.id), step, 0), changed)
+            self._take_over(failing, old, best, step, changed, keep=self.params.recall_window)
 
     def _switch(self, judge: SequentialJudge, step: int, step_errors: Mapping[int, tuple[float, float]],
                 changed: set[int]) -> None:
@@ -539,12 +534,18 @@ class Monitor:
             evidence = Evidence(old.label, step, "switch", h.switch[0], h.switch[1], d.threshold, d.threshold)
             if self._log.open is None:
                 self._open_event(step, EventTrigger.RECALLED, [old], set(), changed, evidence=(evidence,))
-            h.window = deque(list(h.window)[-1:], maxlen=self.params.d_test)
-            h.cusum, h.alarm_step, h.switch, h.switch_against = (0.0, 0.0), None, (0.0, 0.0), None
-            self._swap(edge_id, h)
+            self._take_over(edge_id, old, h, step, changed, keep=1)
             by_pair[frozenset((h.a, h.b))] = h.id
-            self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
-                                                       self._edge_ref_of(h.id), step, 0), changed)
+
+    def _take_over(self, edge_id: int, old: EdgeRef, model: HeldModel, step: int, changed: set[int], *,
+                   keep: int) -> None:
+        """Remembered `model` replaces tree edge `edge_id` (`old`), judged from now on by its last `keep`
+        errors: those of the regime it was recalled for."""
+        model.window = deque(list(model.window)[-keep:], maxlen=self.params.d_test)
+        model.cusum, model.alarm_step, model.switch, model.switch_against = (0.0, 0.0), None, (0.0, 0.0), None
+        self._swap(edge_id, model)
+        self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
+                                                   self._edge_ref_of(model.id), step, 0), changed)
 
     def _repair(self, step: int, changed: set[int]) -> None:
         """Instantiate, judge and swap in new candidates for the invalid tree edges."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict
 
 import numpy as np
@@ -72,18 +72,8 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
             noise_scale=(float(m.noise_scale[0]), float(m.noise_scale[1])),
             switch=(float(m.switch[0]), float(m.switch[1])), switch_against=m.switch_against,
             cusum_since=m.cusum_since, change_step=m.change_step))
-    if mon._buffer:
-        arrays["buffer.steps"] = np.array([s for s, _, _ in mon._buffer], dtype=np.int64)
-        arrays["buffer.actions"] = np.array([x for _, x, _ in mon._buffer])
-    for k, (_, _, o) in enumerate(mon._buffer):
-        if len(o) > 1:
-            arrays[f"buffer.poses{k}"] = np.array([o[p] for p in o])
-    if mon._recent:
-        arrays["recent.steps"] = np.array([s for s, _, _ in mon._recent], dtype=np.int64)
-        arrays["recent.actions"] = np.array([x for _, x, _ in mon._recent])
-    for k, (_, _, o) in enumerate(mon._recent):
-        if len(o) > 1:
-            arrays[f"recent.poses{k}"] = np.array([o[p] for p in o])
+    arrays.update(_step_arrays("buffer", mon._buffer))
+    arrays.update(_step_arrays("recent", mon._recent))
     doc = C.MonitorState(
         params=asdict(mon.params), thresholds=None if mon.learning else mon.thresholds, parts=list(mon.parts),
         joints=list(mon.joints), end_effector=mon.end_effector,
@@ -100,6 +90,31 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
         joint_kinds=dict(mon._joint_kinds), noise=(float(mon._noise[0]), float(mon._noise[1])),  # type: ignore[arg-type]
         recent_parts=[list(o) for _, _, o in mon._recent])
     return doc, arrays
+
+
+def _step_arrays(name: str, steps: Iterable[tuple[int, np.ndarray, Mapping[str, np.ndarray]]]) -> dict[str, np.ndarray]:
+    """The arrays of kept steps ``(step, actions, observed poses)``: ``<name>.steps``, ``<name>.actions``
+    and per step ``<name>.poses<k>`` (the document lists each step's parts)."""
+    steps = list(steps)
+    out: dict[str, np.ndarray] = {}
+    if steps:
+        out[f"{name}.steps"] = np.array([s for s, _, _ in steps], dtype=np.int64)
+        out[f"{name}.actions"] = np.array([x for _, x, _ in steps])
+    for k, (_, _, o) in enumerate(steps):
+        if len(o) > 1:
+            out[f"{name}.poses{k}"] = np.array([o[p] for p in o])
+    return out
+
+
+def _restored_steps(name: str, parts: Sequence[Sequence[str]], arrays: Mapping[str, np.ndarray]
+                    ) -> list[tuple[int, np.ndarray, dict[str, np.ndarray]]]:
+    """`_step_arrays`' steps again, from the arrays and each step's parts (the camera's pose is the identity)."""
+    out = []
+    for k, names in enumerate(parts):
+        poses = arrays.get(f"{name}.poses{k}", np.zeros((0, 4, 4)))
+        obs = {p: (np.eye(4) if p == CAMERA else poses[i]) for i, p in enumerate(names)}
+        out.append((int(arrays[f"{name}.steps"][k]), arrays[f"{name}.actions"][k], obs))
+    return out
 
 
 def monitor_from_state(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
@@ -123,14 +138,8 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
         mon._joint_hi = np.array([-np.inf if v is None else v for v in doc.joint_hi], dtype=np.float64)
     mon._learning, mon._learn_at = doc.learning, doc.learn_at
     mon._last_step, mon._next_id = doc.last_step, doc.next_id
-    for k, names in enumerate(doc.buffer_parts):
-        poses = arrays.get(f"buffer.poses{k}", np.zeros((0, 4, 4)))
-        obs = {p: (np.eye(4) if p == CAMERA else poses[i]) for i, p in enumerate(names)}
-        mon._buffer.append((int(arrays["buffer.steps"][k]), arrays["buffer.actions"][k], obs))
-    for k, names in enumerate(doc.recent_parts):
-        poses = arrays.get(f"recent.poses{k}", np.zeros((0, 4, 4)))
-        obs = {p: (np.eye(4) if p == CAMERA else poses[i]) for i, p in enumerate(names)}
-        mon._recent.append((int(arrays["recent.steps"][k]), arrays["recent.actions"][k], obs))
+    mon._buffer.extend(_restored_steps("buffer", doc.buffer_parts, arrays))
+    mon._recent.extend(_restored_steps("recent", doc.recent_parts, arrays))
     for md in doc.models:
         key = f"m{md.id}"
         fit = None

@@ -18,7 +18,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -41,6 +41,7 @@ from pipeline.io.files import (
 from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
 from pipeline.io.state import has_state, load_monitor, save_monitor
 from pipeline.monitor import Event, Monitor, MonitorParams, StepResult, dataset_steps
+from pipeline.monitor.events import Replacement
 from pipeline.perception.extraction import ExtractParams
 from pipeline.report.verdict import describe_verdict, end_effector_spread, judge_run
 from pipeline.stages.extract import run_extract
@@ -147,6 +148,11 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
     step when a detection in the interval recovered, never less than its delay; 0 when nothing was
     detected in the interval (the tree stayed valid: nothing needed replacing); None when a detection
     did not recover.
+
+    A change can come while a detection of an earlier one (or a false alarm) is still open: the monitor
+    then acts on it inside that event (a model recalled or trained in its interval). Such a ground-truth
+    event is detected at the first replacement in its interval (``carried_by`` names the event) and
+    recovers when that event does.
     """
     rows = []
     used: set[int] = set()
@@ -155,19 +161,47 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
         stop = int(truth[k + 1]["step"]) if k + 1 < len(truth) else last_step + 1
         inside = [d for d in detections if start <= d.detected_step < stop]
         first = inside[0] if inside else None
+        detected_step, localised, carried = None, [], None
         if first is not None:
             used.update(d.index for d in inside)
-        recovered = next((d.recovered_step for d in inside if d.recovered_step is not None), None)
+            detected_step, localised = first.detected_step, [e.label for e in first.mismatching]
+            recovered = next((d.recovered_step for d in inside if d.recovered_step is not None), None)
+        else:
+            carried, rep_step = _carrying(detections, start, stop, g)
+            recovered = None
+            if carried is not None:
+                detected_step, localised = rep_step, [r.replaced for r in carried.replacements if r.step == rep_step]
+                if carried.recovered_step is not None:  # a valid tree that held, with the change acted on
+                    recovered = max(carried.recovered_step, rep_step)
+        found = detected_step is not None
         rows.append(C.MatchedEvent(
             step=start, action=g.get("action"), kind=g.get("kind"), fault=g.get("fault"),
-            repeat=bool(g.get("repeat", False)), detected=first is not None,
-            detected_step=None if first is None else first.detected_step,
-            delay=None if first is None else first.detected_step - start,
-            localised=[] if first is None else [e.label for e in first.mismatching], recovered_step=recovered,
-            recovery_time=(recovered - start) if recovered is not None else (0 if first is None else None)))
+            repeat=bool(g.get("repeat", False)), detected=found, detected_step=detected_step,
+            delay=None if detected_step is None else detected_step - start, localised=localised,
+            recovered_step=recovered,
+            recovery_time=(recovered - start) if recovered is not None else (None if found else 0),
+            carried_by=None if carried is None else carried.index))
     false = [d for d in detections if d.index not in used and (not truth or d.detected_step < int(truth[0]["step"]))]
     return C.GroundTruthEval(matched=rows, false_detections=len(false),
                              false_detection_steps=[d.detected_step for d in false])
+
+
+def _carrying(detections: list[Event], start: int, stop: int, change: Mapping[str, Any]) -> tuple[Event | None, int]:
+    """The detection opened before `start` with a replacement in ``[start, stop)`` of an edge the
+    change acts on (moved by its joint, or at its link; any edge when it names neither), and that step."""
+    joint, link = change.get("joint"), change.get("link")
+
+    def acts_on(r: Replacement) -> bool:
+        if joint is None and link is None:
+            return True
+        return (joint is not None and joint in r.edge.actions) or (link is not None and link in (r.edge.parent,
+                                                                                                 r.edge.child))
+    for d in detections:
+        if d.detected_step < start:
+            steps = [r.step for r in d.replacements if start <= r.step < stop and acts_on(r)]
+            if steps:
+                return d, min(steps)
+    return None, -1
 
 
 def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root: Path,
@@ -409,7 +443,9 @@ def describe(summary: C.DetectSummary) -> list[str]:
         for r in gt.matched:
             what = f"{r.action} {r.kind}" + (" (repeat)" if r.repeat else "")
             if r.detected:
-                out.append(f"  truth: {what} at step {r.step}: detected after {r.delay} steps, "
+                opened = [e.detected_step for e in summary.events if e.index == r.carried_by]
+                inside = f" (inside the detection at step {opened[0]})" if opened else ""
+                out.append(f"  truth: {what} at step {r.step}: detected after {r.delay} steps{inside}, "
                            f"recovery time {r.recovery_time}")
             else:
                 out.append(f"  truth: {what} at step {r.step}: no detection, recovery time {r.recovery_time}")
