@@ -582,7 +582,8 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
     chain whether it explains the pair or not. ``sigma``: the per-axis noise (m, rad) the
     chains are fitted at. One subset per pair and none for the parts that
     smaller candidates explain, so many candidate joints cost one chain per such pair, not a
-    combinatorial search. ``skip``: pairs a small candidate explains within the noise
+    combinatorial search; none for a pair of two such parts other than the observer (they are reached
+    through its pairs). ``skip``: pairs a small candidate explains within the noise
     (`_within_noise`), left without a chain."""
     if not parts or params.max_complexity >= len(excited) or not len(pairs):
         return {}
@@ -590,7 +591,10 @@ def _long_chains(ds: Dataset, pairs: np.ndarray, rows: np.ndarray, excited: Sequ
     cols = [col[j] for j in excited]
     z, mask = pair_transforms(ds, pairs, rows)
     tonly = translation_only_pairs(ds, pairs)
+    # a pair of two weak parts needs no chain of its own: each is reached through the observer's pair
+    # (or an explained part's), and on noisy data every part can be weak (28 pairs of sturm6)
     holding = [k for k, (a, b) in enumerate(pairs) if (ds.parts[a] in parts or ds.parts[b] in parts)
+               and (a == 0 or b == 0 or not (ds.parts[a] in parts and ds.parts[b] in parts))
                and not (skip is not None and skip[k])]
     if not holding:
         return {}

@@ -376,23 +376,40 @@ def _rotation_residuals(angles: np.ndarray, p: _Problem) -> np.ndarray:
     """Whitened rotation residuals ``(3 n,)`` of the chain of revolute axes given by spherical angles
     ``(2 k,)``, with the home rotation that fits them best (the chordal mean of the rotations turned
     back): a function of the axes alone."""
-    k = p.theta.shape[1]
-    a = angles.reshape(k, 2)
-    axes = np.stack([np.sin(a[:, 0]) * np.cos(a[:, 1]), np.sin(a[:, 0]) * np.sin(a[:, 1]), np.cos(a[:, 0])], axis=1)
-    n = p.theta.shape[0]
-    turned = np.tile(np.eye(3), (n, 1, 1))
+    return _rotation_residuals_batch(np.asarray(angles, dtype=np.float64)[None], p)[0]
+
+
+def _rotation_residuals_batch(angles: np.ndarray, p: _Problem) -> np.ndarray:
+    """`_rotation_residuals` of ``B`` axis sets at once: ``(B, 2 k)`` -> ``(B, 3 n)``."""
+    b = angles.shape[0]
+    n, k = p.theta.shape
+    a = angles.reshape(b, k, 2)
+    axes = np.stack([np.sin(a[..., 0]) * np.cos(a[..., 1]), np.sin(a[..., 0]) * np.sin(a[..., 1]), np.cos(a[..., 0])],
+                    axis=-1)
+    turned = np.broadcast_to(np.eye(3), (b, n, 3, 3))
     for i in range(k):
-        turned = turned @ kin._rotation_about(axes[None, i], p.theta[None, :, i])[0]
-    home = project_to_rotation(np.einsum("nji,njk,n->ik", turned, p.obs[:, :3, :3], p.weight) + 1e-300 * np.eye(3))
-    w, _ = kin._log_relative(turned @ home, p.obs[:, :3, :3])
-    return (w * np.sqrt(p.weight)[:, None]).reshape(-1) / p.obj.sigma_r
+        turned = turned @ kin._rotation_about(axes[:, i], np.broadcast_to(p.theta[:, i], (b, n)))
+    home = project_to_rotation(np.einsum("bnji,njk,n->bik", turned, p.obs[:, :3, :3], p.weight) + 1e-300 * np.eye(3))
+    w, _ = kin._log_relative(turned @ home[:, None], p.obs[None, :, :3, :3])
+    return (w * np.sqrt(p.weight)[None, :, None]).reshape(b, -1) / p.obj.sigma_r
+
+
+def _rotation_jacobian(angles: np.ndarray, p: _Problem) -> np.ndarray:
+    """Forward-difference Jacobian ``(3 n, 2 k)`` of `_rotation_residuals` (scipy's '2-point' steps),
+    every perturbed axis set in one batch: a fraction of the cost of one call per column."""
+    x = np.asarray(angles, dtype=np.float64)
+    h = np.sqrt(np.finfo(np.float64).eps) * np.where(x >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(x))
+    h = (x + h) - x  # the step actually taken
+    batch = np.vstack([x[None], x[None] + np.diag(h)])
+    f = _rotation_residuals_batch(batch, p)
+    return ((f[1:] - f[0]) / h[:, None]).T
 
 
 def _rotation_multistart(p: _Problem, given: Sequence[np.ndarray], rng: np.random.Generator,
                          starts: int = _ROTATION_STARTS) -> np.ndarray | None:
     """The best revolute axes ``(k, 3)`` of the rotations alone from the `given` axes and `starts`
-    random ones, each a short least-squares run (scipy, numerical derivatives: a rotation-only
-    chain costs microseconds per sample), the best three continued; None if none improves."""
+    random ones, each a short least-squares run (scipy, forward differences computed in one batch:
+    a rotation-only chain costs microseconds per sample), the best three continued; None if none improves."""
     from scipy.optimize import least_squares
 
     k = p.theta.shape[1]
@@ -406,12 +423,14 @@ def _rotation_multistart(p: _Problem, given: Sequence[np.ndarray], rng: np.rando
         x0s.append(spherical(rng.normal(size=(k, 3))))
     short = []
     for x0 in x0s:
-        res = least_squares(_rotation_residuals, x0, args=(p,), method="lm", max_nfev=8 * (2 * k + 1))
+        res = least_squares(_rotation_residuals, x0, jac=_rotation_jacobian, args=(p,), method="lm",
+                            max_nfev=8 * (2 * k + 1))
         short.append((float(res.cost), res.x))
     short.sort(key=lambda r: r[0])
     best_cost, best = math.inf, None
     for _, x in short[:3]:
-        res = least_squares(_rotation_residuals, x, args=(p,), method="lm", max_nfev=100 * (2 * k + 1))
+        res = least_squares(_rotation_residuals, x, jac=_rotation_jacobian, args=(p,), method="lm",
+                            max_nfev=100 * (2 * k + 1))
         if res.cost < best_cost:
             best_cost, best = float(res.cost), res.x
     if best is None:

@@ -172,3 +172,21 @@ def test_grow_chain_stops_at_max_joints() -> None:
     q, _, obs = data(60)
     grown = C.grow_chain(q, obs, start=[1], max_joints=2, rounds=3, search=False)
     assert len(grown.columns) <= 2 and 1 in grown.columns
+
+
+def test_the_batched_rotation_jacobian_is_scipys_forward_difference() -> None:
+    from scipy.optimize._numdiff import approx_derivative
+
+    from pipeline.learn.kinematic.solver import _Objective
+
+    rng = np.random.default_rng(3)
+    theta = rng.uniform(-1.5, 1.5, size=(40, 3))
+    obs = np.tile(np.eye(4), (40, 1, 1))
+    obs[:, :3, :3] = Rotation.from_rotvec(rng.normal(size=(40, 3))).as_matrix()
+    p = C._Problem(theta, np.ones(3, dtype=bool), obs, rng.uniform(0.5, 1.0, 40),
+                   _Objective(1e-3, math.radians(0.5), K.RobustLoss.LINEAR, 1.0), False, np.ones(21, dtype=bool))
+    x = rng.uniform(-2.0, 2.0, size=6)
+    batch = C._rotation_residuals_batch(np.stack([x, x + 0.1]), p)
+    assert np.allclose(batch[0], C._rotation_residuals(x, p)) and np.allclose(batch[1], C._rotation_residuals(x + 0.1, p))
+    expected = approx_derivative(lambda v: C._rotation_residuals(v, p), x, method="2-point")
+    assert np.allclose(C._rotation_jacobian(x, p), expected, rtol=1e-6, atol=1e-6 * np.abs(expected).max())
