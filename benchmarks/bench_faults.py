@@ -22,6 +22,7 @@ for a joint, which fails once the babbling moves that joint further).
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -117,7 +118,13 @@ def main() -> None:
     seeds = {"synthetic": args.seeds, "camera": args.camera_seeds if args.camera_seeds is not None else args.seeds}
     jobs = [Job(a, s, args.steps, m, joints if is_urdf_arm(a) else None) for m in modes for a in arms for s in range(seeds[m])]
     t0 = time.perf_counter()
-    results = engine.map(run_job, jobs)
+
+    def done(k: int, r: dict[str, Any]) -> None:  # a line per finished log pair: a sweep runs for hours
+        print(f"[{k + 1}/{len(jobs)}] {r['arm']} {r['mode']} seed {r['seed']}: {r.get('false_alarms')} false "
+              f"alarm(s), camera repair {r.get('camera_repair', '-')} ({time.perf_counter() - t0:.0f} s)",
+              file=sys.stderr, flush=True)
+
+    results = engine.map(run_job, jobs, on_done=done)
     rows, notes = [], []
     print(f"{', '.join(f'{seeds[m]} seeds ({m})' for m in modes)} x {args.steps} steps per arm at the paper's "
           f"noise (camera mode: rendered), from scratch, on {engine.describe()} ({time.perf_counter() - t0:.0f} s)")
