@@ -61,6 +61,13 @@ def _errors(predicted: np.ndarray, observed: np.ndarray) -> tuple[float, float]:
     return math.sqrt(dx * dx + dy * dy + dz * dz), math.atan2(0.5 * skew, (r00 + r11 + r22 - 1.0) / 2.0)
 
 
+#: nats per step the switch test's log-likelihood ratios must beat (the CUSUM's reference value): two
+#: models that predict alike (a false alarm's replacement and the model it replaced, both rigid on a
+#: static pair) make a ratio of zero mean, whose plain CUSUM reaches any threshold in time; a remembered
+#: model of a real repair or fault differs by many noise sigmas and gains tens of nats per step
+SWITCH_MARGIN = 1.0
+
+
 class Monitor:
     """Time-windowed failure detection and life-long adaptation of a body schema (`pipeline.monitor`).
 
@@ -526,7 +533,7 @@ class Monitor:
                                    (qe_r, qh_r, edge.noise_scale[1], h.noise_scale[1])):
                 llr.append(0.5 * (qe - qh) + 1.5 * math.log(se / sh) if math.isfinite(qe) and math.isfinite(qh)
                            else 0.0)
-            h.switch = (max(0.0, h.switch[0] + llr[0]), max(0.0, h.switch[1] + llr[1]))
+            h.switch = (max(0.0, h.switch[0] + llr[0] - SWITCH_MARGIN), max(0.0, h.switch[1] + llr[1] - SWITCH_MARGIN))
             fits = all(not math.isfinite(q) or d.consistent([q]) for q in (qh_t, qh_r))
             if max(h.switch) < d.threshold or not fits or not self._reconnects(edge_id, h):
                 continue

@@ -378,3 +378,18 @@ def test_estimated_thresholds_widen_by_sqrt2_for_a_pair_of_two_observed_parts() 
         assert judge.window_verdict(held(CAMERA, "tool", 0.013)) is False
         assert judge.window_verdict(held("hand", "tool", 0.015)) is False
         assert judge.recent_verdict(held("hand", "tool", 0.013)) is between_parts
+
+
+@pytest.mark.slow
+def test_models_that_predict_alike_do_not_switch_back_and_forth(tmp_path: Path) -> None:
+    # sturm4 at the paper's noise, 1,000 fault-free steps: a false alarm on the static camera -> base at
+    # step 475 leaves two rigid models of that pair that predict alike; the switch test's ratio between
+    # them has zero mean, and without its margin it switched four more times (four more detections)
+    path = tmp_path / "babble.mcap"
+    record_log(path, arm="sturm4", steps=1000, seed=1, noise_mm=25.4, noise_deg=8.66, dropout=0.1, teleport=True)
+    result = extract(path)
+    ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+    monitor = Monitor(params=MonitorParams())
+    _replay(monitor, list(dataset_steps(ds)))
+    assert not [e for e in monitor.events if e.trigger is EventTrigger.RECALLED]
+    assert len(monitor.events) <= 1
