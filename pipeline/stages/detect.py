@@ -167,10 +167,10 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
             detected_step, localised = first.detected_step, [e.label for e in first.mismatching]
             recovered = next((d.recovered_step for d in inside if d.recovered_step is not None), None)
         else:
-            carried, rep_step = _carrying(detections, start, stop, g)
+            carried, rep_step, localised = _carrying(detections, start, stop, g)
             recovered = None
             if carried is not None:
-                detected_step, localised = rep_step, [r.replaced for r in carried.replacements if r.step == rep_step]
+                detected_step = rep_step
                 if carried.recovered_step is not None:  # a valid tree that held, with the change acted on
                     recovered = max(carried.recovered_step, rep_step)
         found = detected_step is not None
@@ -186,9 +186,11 @@ def match_events(detections: list[Event], truth: list[dict[str, Any]], last_step
                              false_detection_steps=[d.detected_step for d in false])
 
 
-def _carrying(detections: list[Event], start: int, stop: int, change: Mapping[str, Any]) -> tuple[Event | None, int]:
+def _carrying(detections: list[Event], start: int, stop: int, change: Mapping[str, Any]
+              ) -> tuple[Event | None, int, list[str]]:
     """The detection opened before `start` with a replacement in ``[start, stop)`` of an edge the
-    change acts on (moved by its joint, or at its link; any edge when it names neither), and that step."""
+    change acts on (moved by its joint, or at its link; any edge when it names neither), that step,
+    and the edges it replaced then that the change acts on."""
     joint, link = change.get("joint"), change.get("link")
 
     def acts_on(r: Replacement) -> bool:
@@ -198,10 +200,11 @@ def _carrying(detections: list[Event], start: int, stop: int, change: Mapping[st
                                                                                                  r.edge.child))
     for d in detections:
         if d.detected_step < start:
-            steps = [r.step for r in d.replacements if start <= r.step < stop and acts_on(r)]
-            if steps:
-                return d, min(steps)
-    return None, -1
+            acting = [r for r in d.replacements if start <= r.step < stop and acts_on(r)]
+            if acting:
+                first = min(r.step for r in acting)
+                return d, first, [r.replaced for r in acting if r.step == first]
+    return None, -1, []
 
 
 def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root: Path,

@@ -49,3 +49,9 @@ def test_a_change_nothing_acted_on_needed_nothing() -> None:
     assert not repair.detected and repair.recovery_time == 0 and repair.carried_by is None
     only = match_events([event(0, 190, 260, [(OTHER, 250)], mismatching=OTHER)], TRUTH, 399).matched[1]
     assert not only.detected  # an unrelated edge replaced in the change's interval
+
+
+def test_a_carried_change_is_localised_to_the_edges_it_acts_on() -> None:
+    events = [event(0, 104, 111, [(EDGE, 110)]), event(1, 191, 205, [(OTHER, 201), (EDGE, 201)], mismatching=OTHER)]
+    repair = match_events(events, TRUTH, 399).matched[1]
+    assert (repair.detected_step, repair.localised) == (201, ["hand -> tool"])
