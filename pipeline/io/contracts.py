@@ -685,6 +685,9 @@ class EvidenceDoc(Part):
     statistic_r: float
     threshold_t: float
     threshold_r: float
+    #: "switch": the CUSUM of the two ratios summed (the joint likelihood ratio of translation and
+    #: rotation), against the same threshold; whichever of the three reached it fired the switch
+    statistic_joint: float | None = None
 
 
 class EventDoc(Part):
@@ -966,6 +969,7 @@ class HeldModelDoc(Part):
     noise_scale: tuple[float, float] = (1.0, 1.0)  # variance factors of the sequential test (translation, rotation)
     #: the switch test against the tree edge of the model's pair: its two CUSUMs and the edge's model id
     switch: tuple[float, float] = (0.0, 0.0)
+    switch_joint: float = 0.0  # and the CUSUM of the two ratios summed
     switch_against: int | None = None
     #: the sequential test's change-point estimate: per statistic the first step of its run above zero,
     #: and the step of the change estimated at the alarm

@@ -26,6 +26,7 @@ noise estimate as its scale, and samples weigh by their observations' uncertaint
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 import itertools
 import math
@@ -777,3 +778,53 @@ def _auto_thresholds(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], 
         "translation_rms_3d_m": sigma_t, "rotation_rms_3d_rad": sigma_r, "mean_best_error_t_m": mean_t * math.sqrt(2),
         "mean_best_error_r_rad": None if mean_r is None else mean_r * math.sqrt(2), "left_out": left_out,
         "weak_left_out": weak_left_out}
+
+
+# --- cross-validated errors of chosen models -----------------------------------------------------
+@dataclass(frozen=True)
+class ChosenModel:
+    """A chosen candidate to cross-validate: its pair (fitted as Z_a->b), actions and kind."""
+
+    part_a: str
+    part_b: str
+    actions: tuple[str, ...]
+    kind: CandidateKind
+
+
+def cross_validated_errors(ds: Dataset, params: FitParams, models: Sequence[ChosenModel], *, folds: int,
+                           sigma: tuple[float, float]) -> list[Errors | None]:
+    """Held-out errors of each of `models` by `folds`-fold cross-validation over every step of `ds`
+    (each step held out once; the statistic of `summarise`), or None where a model cannot be refitted
+    this way (a long chain, a pair seen together on too few steps).
+
+    A chosen model's held-out error is the noise of its pair plus what the model misses. One split
+    holds out a fifth of the steps: at the detector's 100 learning steps about 19 samples, whose mean
+    error is off by about 10 % (the scatter of a 3D error's norm over sqrt 19). The monitor's
+    sequential test needs the noise better than that (a variance 30 % low sets off false alarms), and
+    k-fold gives every learning step as a held-out sample. `sigma`: the joint fits' per-axis
+    relative-pose noise (m, rad)."""
+    index = {p: i for i, p in enumerate(ds.parts)}
+    fold_of = np.arange(len(ds.steps)) % folds
+    out: list[Errors | None] = []
+    for model in models:
+        subset = tuple(j for j in ds.joints if j in model.actions)
+        if len(subset) != len(model.actions) or len(subset) > kin.MAX_CHAIN_JOINTS \
+                or model.part_a not in index or model.part_b not in index:
+            out.append(None)
+            continue
+        pairs = np.array([[index[model.part_a], index[model.part_b]]], dtype=np.intp)
+        kinds = "gp" if model.kind is CandidateKind.GP else "kinematic" if model.kind is CandidateKind.KINEMATIC \
+            else "auto"
+        p = dataclasses.replace(params, kinds=kinds)
+        held = [_fit_split(ds, p, [subset], pairs, np.flatnonzero(fold_of != f), np.flatnonzero(fold_of == f),
+                           None, sigma, correct=model.kind is CandidateKind.CORRECTED)[0] for f in range(folds)]
+        per_kind = {CandidateKind.GP: [h.gp_errors for h in held], CandidateKind.KINEMATIC: [h.kin_errors for h in held],
+                    CandidateKind.CORRECTED: [h.cor_errors for h in held]}[model.kind]
+        if model.kind is not CandidateKind.GP:  # a joint fit that is not usable predicts its rigid mean
+            per_kind = [e for e, h in zip(per_kind, held) if subset in h.kinematic and bool(h.kinematic[subset].usable[0])]
+        if not per_kind or any(subset not in e for e in per_kind):
+            out.append(None)
+            continue
+        errors = summarise(*_combine([e[subset] for e in per_kind]), robust=params.robust)
+        out.append(errors if int(errors.n_samples[0]) >= 2 * folds else None)
+    return out

@@ -13,7 +13,15 @@ from pipeline.errors import BodySchemaError, NoiseEstimateError
 from pipeline.io import contracts as C
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
-from pipeline.learn.candidates import CandidateSet, FitParams, fit_candidates
+from pipeline.learn.candidates import (
+    MEAN_NORM_PER_RMS,
+    CandidateKind,
+    CandidateSet,
+    ChosenModel,
+    FitParams,
+    cross_validated_errors,
+    fit_candidates,
+)
 from pipeline.learn.dataset import CAMERA, Dataset
 from pipeline.learn.schema import AnalyticModel, BodySchema, ModelKind, SchemaEdge, candidate_fit
 from pipeline.learn.structure import NoValidTreeError, Tree, candidates_from_rows, select_tree
@@ -40,6 +48,8 @@ from pipeline.transforms import invert
 #: the least per-axis noise the sequential test assumes of a relative pose learned from the data (a log
 #: without noise would otherwise make every rounding error an alarm)
 MIN_NOISE_M = 1e-4
+#: folds of the cross-validation that estimates the noise model from the initial tree (`Monitor._tree_noise`)
+NOISE_FOLDS = 5
 MIN_NOISE_RAD = 1e-4
 
 
@@ -64,8 +74,15 @@ def _errors(predicted: np.ndarray, observed: np.ndarray) -> tuple[float, float]:
 #: nats per step the switch test's log-likelihood ratios must beat (the CUSUM's reference value): two
 #: models that predict alike (a false alarm's replacement and the model it replaced, both rigid on a
 #: static pair) make a ratio of zero mean, whose plain CUSUM reaches any threshold in time; a remembered
-#: model of a real repair or fault differs by many noise sigmas and gains tens of nats per step
-SWITCH_MARGIN = 1.0
+#: model of a real repair or fault differs by many noise sigmas and gains tens of nats per step. Two models
+#: that predict alike also make a ratio of small variance: 0.5 nat already holds them apart (the slow
+#: test's log, where no margin switched three times), and costs a repair less than 1 nat (sturm6 blocked
+#: joint, 20 seeds: repair 0.85 -> 0.75 steps with the joint CUSUM, no other change)
+SWITCH_MARGIN = 0.5
+#: whether the switch test keeps its third CUSUM, of the translation and rotation ratios summed: the
+#: joint likelihood ratio, which gains first where a remembered model explains both a little better
+#: (sturm6 blocked joint, 20 seeds: repair 1.10 -> 0.85 steps; deformed limb, 5 seeds: 1.80 -> 1.20)
+SWITCH_JOINT = True
 
 
 class Monitor:
@@ -351,14 +368,15 @@ class Monitor:
         noise_r = None if cs.sigma_estimate is None else cs.sigma_estimate["rotation_rms_3d_rad"]
         if noise_t is not None and noise_r is not None:  # one observation's 3D RMS -> a relative pose's per-axis sigma
             self._noise = (noise_t * math.sqrt(2 / 3), noise_r * math.sqrt(2 / 3))
-        for e in tree.edges:
+        edge_errors = self._tree_noise(ds, fit_params, [cs.rows[e.candidate.index] for e in tree.edges])
+        for e, errors in zip(tree.edges, edge_errors):
             row = cs.rows[e.candidate.index]
             g_fit, k_fit, c_fit = single_model(candidate_fit(cs, row), int(row["model_index"]))
             m = self._new_model(row["part_a"], row["part_b"], tuple(row["actions"]), "initial", step,
                                 fit=g_fit, kinematic=k_fit, corrected=c_fit)
             m.interval = (int(steps[0]), int(steps[-1]))
             m.prior_valid = m.in_history = True
-            m.noise_scale = self._noise_scale(m, float(row["error_t"]), float(row["error_r"]))
+            m.noise_scale = self._noise_scale(m, *errors)
             self._tree.append(m.id)
         self._learning = False
         self._buffer = []
@@ -431,6 +449,35 @@ class Monitor:
         var_t = s_t * s_t / 3 if math.isfinite(s_t) else 0.0
         var_r = s_r * s_r / 3 if math.isfinite(s_r) else 0.0
         return max(var_t, floor_t), max(var_r, floor_r)
+
+    def _tree_noise(self, ds: Dataset, fit_params: FitParams, rows: list[Mapping[str, Any]]) -> list[tuple[float, float]]:
+        """The noise of the initial tree's edges from every learning step, and the noise model from them.
+
+        The learning fit holds out one step in five: at 100 steps about 19 samples per candidate, and a
+        noise estimate off by 10-15 % (sturm4 at the paper's noise: rotation 13 % low, variance 32 %;
+        its CUSUM then fired on a fault-free static edge at step 475). Each tree edge's model is
+        cross-validated over every learning step (`NOISE_FOLDS` folds); the noise model (one
+        observation's per-axis sigma) becomes the median over the edges of their errors as one
+        observation's (a pair of two observed parts carries sqrt 2 of it, one with the camera one), and
+        each edge keeps its own errors for its `_noise_scale`. An edge that cannot be cross-validated (a
+        long chain) keeps its learning errors; without any, the learning estimate stays."""
+        models = [ChosenModel(str(r["part_a"]), str(r["part_b"]), tuple(r["actions"]), CandidateKind(r["kind"]))
+                  for r in rows]
+        cv = cross_validated_errors(ds, fit_params, models, folds=NOISE_FOLDS, sigma=self._noise)
+        out = [(float(r["error_t"]), float(r["error_r"])) if e is None else
+               (float(e.translation[0]), float(e.rotation[0])) for r, e in zip(rows, cv)]
+        per_t, per_r = [], []
+        for r, e in zip(rows, cv):
+            if e is None:
+                continue
+            pair = 1.0 if CAMERA in (r["part_a"], r["part_b"]) else math.sqrt(2)
+            per_t.append(float(e.translation[0]) / pair / MEAN_NORM_PER_RMS)
+            if math.isfinite(float(e.rotation[0])):
+                per_r.append(float(e.rotation[0]) / pair / MEAN_NORM_PER_RMS)
+        if per_t:
+            self._noise = (float(np.median(per_t)) * math.sqrt(2 / 3),
+                           float(np.median(per_r)) * math.sqrt(2 / 3) if per_r else self._noise[1])
+        return out
 
     def _noise_scale(self, m: HeldModel, error_t: float, error_r: float) -> tuple[float, float]:
         """How much a learned model's held-out errors (means, m / rad) exceed what the noise model
@@ -523,7 +570,7 @@ class Monitor:
             if edge_id is None:
                 continue
             if h.switch_against != edge_id:
-                h.switch, h.switch_against = (0.0, 0.0), edge_id
+                h.switch, h.switch_joint, h.switch_against = (0.0, 0.0), 0.0, edge_id
             edge = self._models[edge_id]
             if h.id not in step_errors or edge_id not in step_errors or edge.alarm_step is not None:
                 continue  # an edge that alarmed is recalled for (`_recall`)
@@ -534,11 +581,14 @@ class Monitor:
                 llr.append(0.5 * (qe - qh) + 1.5 * math.log(se / sh) if math.isfinite(qe) and math.isfinite(qh)
                            else 0.0)
             h.switch = (max(0.0, h.switch[0] + llr[0] - SWITCH_MARGIN), max(0.0, h.switch[1] + llr[1] - SWITCH_MARGIN))
+            if SWITCH_JOINT:
+                h.switch_joint = max(0.0, h.switch_joint + llr[0] + llr[1] - SWITCH_MARGIN)
             fits = all(not math.isfinite(q) or d.consistent([q]) for q in (qh_t, qh_r))
-            if max(h.switch) < d.threshold or not fits or not self._reconnects(edge_id, h):
+            if max(*h.switch, h.switch_joint) < d.threshold or not fits or not self._reconnects(edge_id, h):
                 continue
             old = self._edge_ref_of(edge_id)
-            evidence = Evidence(old.label, step, "switch", h.switch[0], h.switch[1], d.threshold, d.threshold)
+            evidence = Evidence(old.label, step, "switch", h.switch[0], h.switch[1], d.threshold, d.threshold,
+                                statistic_joint=h.switch_joint if SWITCH_JOINT else None)
             if self._log.open is None:
                 self._open_event(step, EventTrigger.RECALLED, [old], set(), changed, evidence=(evidence,))
             self._take_over(edge_id, old, h, step, changed, keep=1)
@@ -550,6 +600,7 @@ class Monitor:
         errors: those of the regime it was recalled for."""
         model.window = deque(list(model.window)[-keep:], maxlen=self.params.d_test)
         model.cusum, model.alarm_step, model.switch, model.switch_against = (0.0, 0.0), None, (0.0, 0.0), None
+        model.switch_joint = 0.0
         self._swap(edge_id, model)
         self._log.add_replacement(old, Replacement(old.label, ReplacementSource.HISTORY,
                                                    self._edge_ref_of(model.id), step, 0), changed)

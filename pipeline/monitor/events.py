@@ -55,6 +55,8 @@ class Evidence:
     statistic_r: float
     threshold_t: float
     threshold_r: float
+    #: the switch test's CUSUM of the two ratios summed (its threshold is the same); None for the others
+    statistic_joint: float | None = None
 
 
 @dataclass(frozen=True)
@@ -88,7 +90,8 @@ class Event:
         return cls(int(doc["index"]), EventKind(doc["kind"]), EventTrigger(doc["trigger"]), int(doc["detected_step"]),
                    doc["first_invalid_step"], tuple(edge(e) for e in doc["mismatching"]), reps, doc["recovered_step"],
                    tuple(Evidence(str(v["label"]), int(v["step"]), str(v["test"]), float(v["statistic_t"]),
-                                  float(v["statistic_r"]), float(v["threshold_t"]), float(v["threshold_r"]))
+                                  float(v["statistic_r"]), float(v["threshold_t"]), float(v["threshold_r"]),
+                                  None if v.get("statistic_joint") is None else float(v["statistic_joint"]))
                          for v in doc.get("evidence", ())))
 
 

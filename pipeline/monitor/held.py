@@ -61,6 +61,9 @@ class HeldModel:
     #: CUSUMs (translation, rotation) of the log-likelihood ratio of this model against the edge, and the
     #: edge's model id they are kept against (None: none yet)
     switch: tuple[float, float] = (0.0, 0.0)
+    #: the switch test's third CUSUM, of the two ratios summed (the joint likelihood ratio of a residual's
+    #: translation and rotation: a remembered model that explains both a little better gains in it first)
+    switch_joint: float = 0.0
     switch_against: int | None = None
     #: the sequential test's change-point estimate: per statistic the first step of its current run above
     #: zero (None: at zero), and at the alarm the step the change is estimated to have happened at

@@ -70,7 +70,8 @@ def state_of(mon: Monitor) -> tuple[C.MonitorState, dict[str, np.ndarray]]:
             cusum=(float(m.cusum[0]), float(m.cusum[1])), alarm_step=m.alarm_step,
             whitened=[(float(t), float(r)) for t, r in m.whitened],
             noise_scale=(float(m.noise_scale[0]), float(m.noise_scale[1])),
-            switch=(float(m.switch[0]), float(m.switch[1])), switch_against=m.switch_against,
+            switch=(float(m.switch[0]), float(m.switch[1])), switch_joint=float(m.switch_joint),
+            switch_against=m.switch_against,
             cusum_since=m.cusum_since, change_step=m.change_step))
     arrays.update(_step_arrays("buffer", mon._buffer))
     arrays.update(_step_arrays("recent", mon._recent))
@@ -167,7 +168,8 @@ def _restore(doc: C.MonitorState, arrays: Mapping[str, np.ndarray]) -> Monitor:
                       cusum=(float(md.cusum[0]), float(md.cusum[1])), alarm_step=md.alarm_step,
                       whitened=deque(((float(t), float(r)) for t, r in md.whitened), maxlen=params.d_test),
                       noise_scale=(float(md.noise_scale[0]), float(md.noise_scale[1])),
-                      switch=(float(md.switch[0]), float(md.switch[1])), switch_against=md.switch_against,
+                      switch=(float(md.switch[0]), float(md.switch[1])), switch_joint=float(md.switch_joint),
+                      switch_against=md.switch_against,
                       cusum_since=md.cusum_since, change_step=md.change_step)
         if md.anchor is not None:
             prefix = f"{key}.prior.kin."

@@ -418,8 +418,9 @@ def detection_panels(run: Run) -> list[DetectionPanel]:
                     "switch": "a remembered model explained it better (switch test: CUSUM of the log-likelihood ratio)"}
             title = (f"event {e['index']} ({e['trigger']}, step {e['detected_step']}): {label}, "
                      + what.get(kind, "window mean of the errors"))
+            joint = (evidence.get(label) or {}).get("statistic_joint")
             panels.append(DetectionPanel(title, kind, np.append(steps[before], at), st, sr, thr_t, thr_r, at,
-                                         at_t, at_r))
+                                         at_t, at_r, math.nan if joint is None else float(joint)))
     return panels
 
 

@@ -472,6 +472,8 @@ class DetectionPanel:
     at: int
     at_t: float
     at_r: float
+    #: a switch: its third CUSUM, of the two ratios summed, at the switch (NaN: none; same threshold)
+    at_joint: float = math.nan
 
     def scaled(self) -> tuple[np.ndarray, np.ndarray, float, float, float, float, str, str]:
         """The series, thresholds and the detection's values in the units drawn (mm / deg for the window
@@ -497,13 +499,19 @@ def axis_top(values: np.ndarray, threshold: float, at: float) -> float:
 
 
 def detections_svg(name: str, panels: Sequence[DetectionPanel]) -> Safe:
-    """For each detection, the statistic that crossed (translation left, rotation right) with its
-    threshold and the detection step marked."""
-    fig = Figure(figsize=(11.0, 2.3 * max(len(panels), 1)))
-    grid = fig.subplots(max(len(panels), 1), 2, squeeze=False)
+    """For each detection, the statistic that crossed (translation left, rotation right, and for a
+    switch the CUSUM of the two ratios summed) with its threshold and the detection step marked."""
+    joint = any(math.isfinite(p.at_joint) for p in panels)
+    fig = Figure(figsize=(11.0 * (1.4 if joint else 1.0), 2.3 * max(len(panels), 1)))
+    grid = fig.subplots(max(len(panels), 1), 3 if joint else 2, squeeze=False)
     for row, panel in zip(grid, panels):
         st, sr, lt, lr, at_t, at_r, label_t, label_r = panel.scaled()
-        for ax, values, limit, at, label in ((row[0], st, lt, at_t, label_t), (row[1], sr, lr, at_r, label_r)):
+        axes = [(row[0], st, lt, at_t, label_t), (row[1], sr, lr, at_r, label_r)]
+        if joint and math.isfinite(panel.at_joint):
+            axes.append((row[2], np.zeros_like(st), lt, panel.at_joint, "summed switch CUSUM"))
+        elif joint:
+            row[2].axis("off")
+        for ax, values, limit, at, label in axes:
             ax.plot(panel.steps, values, color="#d62728", lw=1.4, label="statistic of the failing edge's model")
             ax.axhline(limit, color="#555", lw=1.0, ls="--", label=f"threshold {limit:.3g}")
             ax.axvline(panel.at, color=COLOURS["detected"], lw=1.0, ls=":")

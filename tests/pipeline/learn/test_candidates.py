@@ -38,3 +38,55 @@ def test_no_chain_for_a_pair_of_two_weak_parts(tmp_path) -> None:  # type: ignor
                           set(ds.parts[1:]))
     owners = [int(k) for o in chains.values() for k in o]
     assert owners and all(0 in pairs[k] for k in owners)
+
+
+def _revolute_dataset(n: int, sigma_t: float, sigma_r: float, seed: int = 0):  # type: ignore[no-untyped-def]
+    """camera -> link about a revolute joint (z) 0.3 m from its axis, the link seen with Gaussian noise."""
+    from pipeline.learn.dataset import Dataset
+    from pipeline.transforms import matrix_from_rotvec
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-2.0, 2.0, n)
+    base = matrix_from_rotvec([0.2, -0.1, 0.3], [0.1, 0.0, 1.0])
+    poses = np.full((2, n, 4, 4), np.nan)
+    poses[0] = np.eye(4)
+    for k in range(n):
+        link = base @ matrix_from_rotvec([0.0, 0.0, q[k]]) @ matrix_from_rotvec([0.0, 0.0, 0.0], [0.3, 0.0, 0.0])
+        noise = matrix_from_rotvec(rng.normal(0.0, sigma_r, 3), rng.normal(0.0, sigma_t, 3))
+        poses[1, k] = link @ noise
+    return Dataset(np.arange(n, dtype=np.int64), ("j",), q[:, None], ("camera_optical", "link"), poses,
+                   np.ones((2, n), dtype=bool))
+
+
+@pytest.mark.parametrize("kind", ["kinematic", "gp"])
+def test_cross_validation_measures_the_noise_from_every_step(kind: str) -> None:
+    # the monitor's noise model comes from these errors: every step held out once, the mean error of a
+    # 3D Gaussian error is 0.921 of its 3D RMS (the kinematic model is the right one; the GP nearly)
+    from pipeline.learn.candidates import (
+        MEAN_NORM_PER_RMS,
+        CandidateKind,
+        ChosenModel,
+        FitParams,
+        cross_validated_errors,
+    )
+
+    sigma_t, sigma_r = 0.02, np.radians(5.0)
+    ds = _revolute_dataset(300, sigma_t, sigma_r)
+    model = ChosenModel("camera_optical", "link", ("j",), CandidateKind(kind))
+    (errors,) = cross_validated_errors(ds, FitParams(), [model], folds=5, sigma=(sigma_t, sigma_r))
+    assert errors is not None and int(errors.n_samples[0]) == 300
+    assert errors.translation[0] / MEAN_NORM_PER_RMS == pytest.approx(np.sqrt(3) * sigma_t, rel=0.12)
+    assert errors.rotation[0] / MEAN_NORM_PER_RMS == pytest.approx(np.sqrt(3) * sigma_r, rel=0.12)
+    # a rigid model of the moving link is no measure of the noise, but it is what it is: far off
+    (rigid,) = cross_validated_errors(ds, FitParams(), [ChosenModel("camera_optical", "link", (), CandidateKind.KINEMATIC)],
+                                      folds=5, sigma=(sigma_t, sigma_r))
+    assert rigid is not None and rigid.translation[0] > 5 * errors.translation[0]
+
+
+def test_cross_validation_skips_what_it_cannot_refit() -> None:
+    from pipeline.learn.candidates import CandidateKind, ChosenModel, FitParams, cross_validated_errors
+
+    ds = _revolute_dataset(40, 0.01, 0.02)
+    models = [ChosenModel("camera_optical", "link", ("other",), CandidateKind.KINEMATIC),
+              ChosenModel("camera_optical", "tool", ("j",), CandidateKind.KINEMATIC)]
+    assert cross_validated_errors(ds, FitParams(), models, folds=5, sigma=(0.01, 0.02)) == [None, None]

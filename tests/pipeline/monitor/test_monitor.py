@@ -380,16 +380,34 @@ def test_estimated_thresholds_widen_by_sqrt2_for_a_pair_of_two_observed_parts() 
         assert judge.recent_verdict(held("hand", "tool", 0.013)) is between_parts
 
 
-@pytest.mark.slow
-def test_models_that_predict_alike_do_not_switch_back_and_forth(tmp_path: Path) -> None:
-    # sturm4 at the paper's noise, 1,000 fault-free steps: a false alarm on the static camera -> base at
-    # step 475 leaves two rigid models of that pair that predict alike; the switch test's ratio between
-    # them has zero mean, and without its margin it switched four more times (four more detections)
-    path = tmp_path / "babble.mcap"
+@pytest.fixture(scope="module")
+def paper_noise_babble(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """sturm4 at the paper's noise (25.4 mm / 8.66 deg per axis), 1,000 fault-free steps, seed 1."""
+    path = tmp_path_factory.mktemp("paper-noise") / "babble.mcap"
     record_log(path, arm="sturm4", steps=1000, seed=1, noise_mm=25.4, noise_deg=8.66, dropout=0.1, teleport=True)
     result = extract(path)
-    ds = dataset_from_tables(result.observations, result.actions, result.summary.parts)
+    return dataset_from_tables(result.observations, result.actions, result.summary.parts)
+
+
+@pytest.mark.slow
+def test_the_noise_model_from_every_learning_step_raises_no_false_alarm(paper_noise_babble: Any) -> None:
+    # learned from one split's 19 held-out steps the rotation noise came out 13 % low (variance 32 %):
+    # the CUSUM of the static camera -> base fired at step 475 of this fault-free log
     monitor = Monitor(params=MonitorParams())
-    _replay(monitor, list(dataset_steps(ds)))
+    _replay(monitor, list(dataset_steps(paper_noise_babble)))
+    assert monitor.events == []
+    sigma_r = math.degrees(monitor._noise[1] / math.sqrt(2))  # one observation's per-axis sigma
+    assert sigma_r == pytest.approx(8.66, rel=0.08)
+
+
+@pytest.mark.slow
+def test_models_that_predict_alike_do_not_switch_back_and_forth(paper_noise_babble: Any) -> None:
+    # a false alarm leaves two models of its pair that predict alike (the replacement and the model it
+    # replaced); the switch test's ratio between them has zero mean, and without its margin it switched
+    # back and forth (found at the paper's noise on this log; with a threshold for a false alarm per 300
+    # steps per edge: alarms at 428 and 547, and with no margin three recalls instead of the second)
+    monitor = Monitor(params=MonitorParams(false_alarm_steps=300))
+    _replay(monitor, list(dataset_steps(paper_noise_babble)))
+    assert monitor.events, "no false alarm: this test needs one to follow"
     assert not [e for e in monitor.events if e.trigger is EventTrigger.RECALLED]
-    assert len(monitor.events) <= 1
+    assert len(monitor.events) <= 2

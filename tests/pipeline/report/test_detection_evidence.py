@@ -22,8 +22,10 @@ def _check_run(run_dir: Path, n_events: int | None = None) -> None:
     for e in run.events:
         mine = [p for p in panels if p.title.startswith(f"event {e['index']} ")]
         # at the step the edge was found failing, a drawn statistic at or above its drawn threshold
-        assert any(p.at == p.steps[-1] and (p.statistic_t[-1] >= p.threshold_t or p.statistic_r[-1] >= p.threshold_r)
-                   for p in mine), (e, [(p.at_t, p.at_r, p.threshold_t, p.threshold_r) for p in mine])
+        # (a switch may have fired on its third CUSUM, of the two ratios summed, at the same threshold)
+        assert any(p.at == p.steps[-1] and (p.statistic_t[-1] >= p.threshold_t or p.statistic_r[-1] >= p.threshold_r
+                                            or (math.isfinite(p.at_joint) and p.at_joint >= p.threshold_t))
+                   for p in mine), (e, [(p.at_t, p.at_r, p.at_joint, p.threshold_t, p.threshold_r) for p in mine])
         for p in mine:  # and the axes show the threshold and the value
             for values, limit, at in ((p.statistic_t, p.threshold_t, p.at_t), (p.statistic_r, p.threshold_r, p.at_r)):
                 top = axis_top(values, limit, at)
