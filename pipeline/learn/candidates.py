@@ -357,7 +357,7 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     # serial chains for the parts that no candidate explains (`_long_chains`), fitted on the same splits
     long_chains: dict[tuple[str, ...], np.ndarray] = {}
     if params.kinds != "gp" and params.max_chain:
-        weak = _weakly_explained(ds, pairs, fit_rows, stats) | set(
+        weak = _weakly_explained(ds, pairs, fit_rows, stats, params.max_complexity) | set(
             needs_more_actions(ds, pairs, fit_rows, excited, params.max_complexity))
         explained = _explained_noise(stats, pairs, ds, params.robust, weak)
         noise = _sensor_noise(ds) or explained
@@ -391,7 +391,8 @@ def fit_candidates(ds: Dataset, params: FitParams, *, grid: gp.GPGrid | None = N
     theta_t, theta_r = params.theta_t, params.theta_r
     auto_t, auto_r_or_none, out.sigma_estimate = _auto_thresholds(stats, pairs, ds.parts, ds.seen.sum(axis=1), params.robust,
                                                                   weak=set(out.needs_more_actions) | (
-                                                                      _weakly_explained(ds, pairs, fit_rows, stats)
+                                                                      _weakly_explained(ds, pairs, fit_rows, stats,
+                                                                                        params.max_complexity)
                                                                       if params.max_chain else set()),
                                                                   refuse=params.theta_auto)
     auto_r = theta_r if auto_r_or_none is None else auto_r_or_none  # no orientation observed: nothing to judge
@@ -504,14 +505,28 @@ def _sensor_noise(ds: Dataset) -> tuple[float, float] | None:
 
 #: a pair whose positions spread over more than this (m) moves, when its observations' noise is unknown
 MOVED_SPREAD = 0.02
+#: a pair whose best error is within this factor of the noise the simple pairs show is explained
+#: (`_weakly_explained`)
+EXPLAINED_FACTOR = 2.0
 
 
 def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
-                      stats: dict[tuple[str, ...], dict[CandidateKind, Errors]]) -> set[str]:
+                      stats: dict[tuple[str, ...], dict[CandidateKind, Errors]],
+                      max_actions: int | None = None) -> set[str]:
     """Parts that no candidate explains: in every pair holding them, the best held-out translation
     error is above `WEAK_FRACTION` of the RMS spread of the pair's translations on `rows` (a model of
     the right actions predicts far inside the motion it explains; the first-order motion test,
-    `needs_more_actions`, can miss this: on 120 Panda flange poses it finds two of the seven joints)."""
+    `needs_more_actions`, can miss this: on 120 Panda flange poses it finds two of the seven joints).
+
+    Where the noise is as large as the motion (the paper's 44 mm against a limb's offset of a few
+    centimetres) every pair's spread is mostly noise and its true model's error is most of it: every
+    part of sturm6, its static base too, looked weakly explained, and a chain of all six joints was
+    fitted to every camera pair (90 s of a 100-step learning). So with `max_actions`, a pair is
+    explained, whatever its spread, when its best error (as one observation's: a pair of two observed
+    parts carries sqrt 2 of the noise) is within `EXPLAINED_FACTOR` of the smallest such error of the
+    other pairs that the motion test finds moved by at most `max_actions` actions (their best errors are
+    the noise). A data set of one pair, or where no other pair is that simple (two hands behind ten
+    joints each), has no such reference."""
     if not len(pairs):
         return set()
     z, mask = pair_transforms(ds, pairs, rows)
@@ -522,6 +537,18 @@ def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
         for e in per.values():
             best = np.fmin(best, np.where(np.isfinite(e.translation), e.translation, np.inf))
     weak_pair = np.isfinite(spread) & (best > WEAK_FRACTION * spread)
+    if weak_pair.any() and max_actions is not None and len(pairs) > 1:
+        col = {j: k for k, j in enumerate(ds.joints)}
+        span = np.ptp(ds.actions[rows], axis=0) if len(rows) else np.zeros(len(ds.joints))
+        cols = [col[j] for j, sp in zip(ds.joints, span) if sp > 0]
+        moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z, mask=mask,
+                                            translation_only=translation_only_pairs(ds, pairs))
+        simple = decided & (moves.sum(axis=0) <= max_actions) & np.isfinite(best)
+        one = best * np.where((pairs == 0).any(axis=1), 1.0, 1.0 / math.sqrt(2))
+        for k in np.flatnonzero(weak_pair):
+            others = one[simple & (np.arange(len(pairs)) != k)]
+            if others.size and one[k] <= EXPLAINED_FACTOR * float(others.min()):
+                weak_pair[k] = False
     if weak_pair.any():
         # a pair that nothing moves (a part fixed to the camera) has only noise to spread: it moves if
         # the motion test says so, or if it spreads over more than ten times its observations' noise
