@@ -545,10 +545,10 @@ def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
                                             translation_only=translation_only_pairs(ds, pairs))
         simple = decided & (moves.sum(axis=0) <= max_actions) & np.isfinite(best)
         one = best * np.where((pairs == 0).any(axis=1), 1.0, 1.0 / math.sqrt(2))
-        for k in np.flatnonzero(weak_pair):
-            others = one[simple & (np.arange(len(pairs)) != k)]
-            if others.size and one[k] <= EXPLAINED_FACTOR * float(others.min()):
-                weak_pair[k] = False
+        for w in np.flatnonzero(weak_pair).tolist():
+            others = one[simple & (np.arange(len(pairs)) != w)]
+            if others.size and one[w] <= EXPLAINED_FACTOR * float(others.min()):
+                weak_pair[w] = False
     if weak_pair.any():
         # a pair that nothing moves (a part fixed to the camera) has only noise to spread: it moves if
         # the motion test says so, or if it spreads over more than ten times its observations' noise
