@@ -150,13 +150,14 @@ def fmt(values: list[float]) -> str:
 
 
 #: the previous release's results page: fast mode, the full protocol (20 seeds, 5 fault-free logs) with
-#: detect's defaults then (the sequential test with the switch test and the change-point start; a repair
-#: recalled inside a detection still open was scored 0, "no detection");
+#: detect's defaults then (the sequential test with the switch test at a margin of 1 nat and the
+#: change-point start, its noise model from one split's held-out steps; a change acted on inside an
+#: open detection scored at that detection's replacement);
 #: camera mode, `--seeds 2 --babble-seeds 1`, the window test with speculative replacements (the repair
 #: and the repeat counted 0 when the remembered model took over within the step the tree turned invalid):
 #: delay, after failure, after repair, same failure
-PREVIOUS = {("synthetic", "blocked-joint"): ("5.15 +- 2.24", "11.30 +- 2.28", "1.00 +- 1.30", "0.60 +- 0.86"),
-            ("synthetic", "deformed-limb"): ("3.15 +- 1.15", "10.30 +- 2.26", "0.80 +- 0.87", "0.85 +- 0.65"),
+PREVIOUS = {("synthetic", "blocked-joint"): ("5.15 +- 2.24", "11.30 +- 2.28", "1.05 +- 1.40", "0.60 +- 0.86"),
+            ("synthetic", "deformed-limb"): ("3.15 +- 1.15", "10.30 +- 2.26", "0.95 +- 1.02", "1.05 +- 0.80"),
             ("camera", "blocked-joint"): ("21.00 +- 3.00", "21.50 +- 2.50", "0.00 +- 0.00", "0.00 +- 0.00"),
             ("camera", "deformed-limb"): ("19.00 +- 1.00", "25.00 +- 5.00", "0.00 +- 0.00", "0.00 +- 0.00")}
 
