@@ -71,18 +71,6 @@ def _errors(predicted: np.ndarray, observed: np.ndarray) -> tuple[float, float]:
     return math.sqrt(dx * dx + dy * dy + dz * dz), math.atan2(0.5 * skew, (r00 + r11 + r22 - 1.0) / 2.0)
 
 
-#: nats per step the switch test's log-likelihood ratios must beat (the CUSUM's reference value): two
-#: models that predict alike (a false alarm's replacement and the model it replaced, both rigid on a
-#: static pair) make a ratio of zero mean, whose plain CUSUM reaches any threshold in time; a remembered
-#: model of a real repair or fault differs by many noise sigmas and gains tens of nats per step. Two models
-#: that predict alike also make a ratio of small variance: 0.5 nat already holds them apart (the slow
-#: test's log, where no margin switched three times), and costs a repair less than 1 nat (sturm6 blocked
-#: joint, 20 seeds: repair 0.85 -> 0.75 steps with the joint CUSUM, no other change)
-SWITCH_MARGIN = 0.5
-#: whether the switch test keeps its third CUSUM, of the translation and rotation ratios summed: the
-#: joint likelihood ratio, which gains first where a remembered model explains both a little better
-#: (sturm6 blocked joint, 20 seeds: repair 1.10 -> 0.85 steps; deformed limb, 5 seeds: 1.80 -> 1.20)
-SWITCH_JOINT = True
 
 
 class Monitor:
@@ -575,20 +563,17 @@ class Monitor:
             if h.id not in step_errors or edge_id not in step_errors or edge.alarm_step is not None:
                 continue  # an edge that alarmed is recalled for (`_recall`)
             (qe_t, qe_r), (qh_t, qh_r) = edge.whitened[-1], h.whitened[-1]
-            llr = []
-            for qe, qh, se, sh in ((qe_t, qh_t, edge.noise_scale[0], h.noise_scale[0]),
-                                   (qe_r, qh_r, edge.noise_scale[1], h.noise_scale[1])):
-                llr.append(0.5 * (qe - qh) + 1.5 * math.log(se / sh) if math.isfinite(qe) and math.isfinite(qh)
-                           else 0.0)
-            h.switch = (max(0.0, h.switch[0] + llr[0] - SWITCH_MARGIN), max(0.0, h.switch[1] + llr[1] - SWITCH_MARGIN))
-            if SWITCH_JOINT:
-                h.switch_joint = max(0.0, h.switch_joint + llr[0] + llr[1] - SWITCH_MARGIN)
+            llr_t = d.switch_ratio(qe_t, qh_t, edge.noise_scale[0], h.noise_scale[0])
+            llr_r = d.switch_ratio(qe_r, qh_r, edge.noise_scale[1], h.noise_scale[1])
+            h.switch = (d.switch_step(h.switch[0], llr_t), d.switch_step(h.switch[1], llr_r))
+            if d.switch_joint:
+                h.switch_joint = d.switch_step(h.switch_joint, llr_t + llr_r)
             fits = all(not math.isfinite(q) or d.consistent([q]) for q in (qh_t, qh_r))
             if max(*h.switch, h.switch_joint) < d.threshold or not fits or not self._reconnects(edge_id, h):
                 continue
             old = self._edge_ref_of(edge_id)
             evidence = Evidence(old.label, step, "switch", h.switch[0], h.switch[1], d.threshold, d.threshold,
-                                statistic_joint=h.switch_joint if SWITCH_JOINT else None)
+                                statistic_joint=h.switch_joint if d.switch_joint else None)
             if self._log.open is None:
                 self._open_event(step, EventTrigger.RECALLED, [old], set(), changed, evidence=(evidence,))
             self._take_over(edge_id, old, h, step, changed, keep=1)

@@ -24,6 +24,10 @@ detection delay (Lorden 1971). Per held model and step where both of its parts a
 - **Acceptance.** A replacement (new or recalled) is valid once its latest ``accept_samples``
   held-out errors are consistent with the noise: the sum of their ``q`` below the chi-square
   quantile of ``3 k`` degrees of freedom at ``1 - 1 / false_alarm_steps``.
+- **Switch test** (`Monitor._switch`). A remembered model of a tree edge's pair keeps CUSUMs of the
+  log-likelihood ratio of its whitened residuals against the edge's, ``0.5 (q_edge - q_model) +
+  1.5 ln(s_edge / s_model)`` (``s`` the variance factors), less `SWITCH_MARGIN` per step: one for
+  translation, one for rotation and (`SWITCH_JOINT`) one of the two summed, at the same threshold.
 """
 from __future__ import annotations
 
@@ -37,14 +41,29 @@ from pipeline.monitor.held import HeldModel
 from pipeline.monitor.params import MonitorParams
 from pipeline.monitor.windows import WindowJudge
 
+#: nats per step the switch test's log-likelihood ratios must beat (the CUSUM's reference value): two
+#: models that predict alike (a false alarm's replacement and the model it replaced, both rigid on a
+#: static pair) make a ratio of zero mean, whose plain CUSUM reaches any threshold in time; a remembered
+#: model of a real repair or fault differs by many noise sigmas and gains tens of nats per step. Two models
+#: that predict alike also make a ratio of small variance: 0.5 nat already holds them apart (the slow
+#: test's log, where no margin switched three times), and costs a repair less than 1 nat (sturm6 blocked
+#: joint, 20 seeds: repair 0.85 -> 0.75 steps with the joint CUSUM, no other change)
+SWITCH_MARGIN = 0.5
+#: whether the switch test keeps its third CUSUM, of the translation and rotation ratios summed: the
+#: joint likelihood ratio, which gains first where a remembered model explains both a little better
+#: (sturm6 blocked joint, 20 seeds: repair 1.10 -> 0.85 steps; deformed limb, 5 seeds: 1.80 -> 1.20)
+SWITCH_JOINT = True
+
 
 @dataclass(frozen=True)
 class CusumDesign:
-    """Threshold and increments of the per-edge CUSUM (module docstring)."""
+    """Threshold and increments of the per-edge CUSUM, and of the switch test's (module docstring)."""
 
     false_alarm_steps: float  # mean steps between false alarms per edge
     shift: float  # residual scale (times the noise) the statistic is tuned to
     min_alarm_steps: int  # steps of evidence an alarm needs at least
+    switch_margin: float = SWITCH_MARGIN  # nats per step the switch test's ratios must beat
+    switch_joint: bool = SWITCH_JOINT  # the switch test's third CUSUM, of the two ratios summed
 
     @property
     def threshold(self) -> float:
@@ -63,6 +82,17 @@ class CusumDesign:
     def step(self, statistic: float, q: float) -> float:
         """The statistic after one more residual."""
         return max(0.0, statistic + self.increment(q))
+
+    def switch_ratio(self, q_edge: float, q_model: float, scale_edge: float, scale_model: float) -> float:
+        """The log-likelihood ratio of one residual under a remembered model against the tree edge of its
+        pair (whitened squared residuals ``q``, variance factors ``scale``; 0 where either is unseen)."""
+        if not (math.isfinite(q_edge) and math.isfinite(q_model)):
+            return 0.0
+        return 0.5 * (q_edge - q_model) + 1.5 * math.log(scale_edge / scale_model)
+
+    def switch_step(self, statistic: float, ratio: float) -> float:
+        """A switch CUSUM after one more ratio, less the margin."""
+        return max(0.0, statistic + ratio - self.switch_margin)
 
     def consistent(self, qs: list[float]) -> bool:
         """Whether residuals ``qs`` are consistent with the noise: the sum below the chi-square
