@@ -90,3 +90,35 @@ def test_cross_validation_skips_what_it_cannot_refit() -> None:
     models = [ChosenModel("camera_optical", "link", ("other",), CandidateKind.KINEMATIC),
               ChosenModel("camera_optical", "tool", ("j",), CandidateKind.KINEMATIC)]
     assert cross_validated_errors(ds, FitParams(), models, folds=5, sigma=(0.01, 0.02)) == [None, None]
+
+
+def _noisy_arm_dataset(n: int, sigma_t: float, sigma_r: float, seed: int = 0):  # type: ignore[no-untyped-def]
+    """camera -> base (static) -> upper (joint a about z) -> fore (joint b about y, 0.3 m out) -> hand
+    (joint c about y, 0.25 m out), three excited joints, every part seen with Gaussian noise."""
+    from pipeline.learn.dataset import Dataset
+    from pipeline.transforms import matrix_from_rotvec
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-1.5, 1.5, (n, 3))
+    base = matrix_from_rotvec([0.3, -0.2, 0.1], [0.05, -0.1, 1.2])
+    poses = np.full((5, n, 4, 4), np.nan)
+    poses[0] = np.eye(4)
+    for k in range(n):
+        upper = base @ matrix_from_rotvec([0.0, 0.0, q[k, 0]], [0.0, 0.0, 0.1])
+        fore = upper @ matrix_from_rotvec([0.0, 0.0, 0.0], [0.0, 0.0, 0.3]) @ matrix_from_rotvec([0.0, q[k, 1], 0.0])
+        hand = fore @ matrix_from_rotvec([0.0, 0.0, 0.0], [0.25, 0.0, 0.0]) @ matrix_from_rotvec([0.0, q[k, 2], 0.0])
+        for i, m in enumerate((base, upper, fore, hand), start=1):
+            poses[i, k] = m @ matrix_from_rotvec(rng.normal(0.0, sigma_r, 3), rng.normal(0.0, sigma_t, 3))
+    return Dataset(np.arange(n, dtype=np.int64), ("a", "b", "c"), q, ("camera_optical", "base", "upper", "fore", "hand"),
+                   poses, np.ones((5, n), dtype=bool))
+
+
+def test_at_the_papers_noise_a_pair_explained_within_the_noise_is_not_weak() -> None:
+    # at 44 mm noise a static base spreads over 44 mm and a short limb over little more: by the spread
+    # alone every part looked weakly explained, and chains of every joint were searched for all of them
+    from pipeline.learn.candidates import FitParams, fit_candidates
+
+    ds = _noisy_arm_dataset(100, 0.0254, np.radians(8.66))
+    cs = fit_candidates(ds, FitParams(max_complexity=1))
+    assert cs.sigma_estimate is not None and cs.sigma_estimate["weak_left_out"] == []
+    assert not [s for s in cs.kinematic if len(s) > 1], "no chain longer than the candidates' actions"
