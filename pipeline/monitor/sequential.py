@@ -46,8 +46,8 @@ from pipeline.monitor.windows import WindowJudge
 #: static pair) make a ratio of zero mean, whose plain CUSUM reaches any threshold in time; a remembered
 #: model of a real repair or fault differs by many noise sigmas and gains tens of nats per step. Two models
 #: that predict alike also make a ratio of small variance: 0.5 nat already holds them apart (the slow
-#: test's log, where no margin switched three times), and costs a repair less than 1 nat (sturm6 blocked
-#: joint, 20 seeds: repair 0.85 -> 0.75 steps with the joint CUSUM, no other change)
+#: test's log, where no margin switched three times), and lets a repair's evidence reach the threshold
+#: sooner than 1 nat did (sturm6 blocked joint, 20 seeds, with the joint CUSUM: repair 0.85 -> 0.75 steps)
 SWITCH_MARGIN = 0.5
 #: whether the switch test keeps its third CUSUM, of the translation and rotation ratios summed: the
 #: joint likelihood ratio, which gains first where a remembered model explains both a little better
