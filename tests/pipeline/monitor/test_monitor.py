@@ -316,6 +316,7 @@ def test_refining_grows_a_new_model_beyond_d_train_and_only_when_asked(blocked: 
         MonitorParams(refine_to=10)
 
 
+@pytest.mark.slow  # records and replays two logs (10-16 s each): the slowest tests of make test-quick
 @pytest.mark.parametrize(("arm_name", "seed"), [("pybullet_data:xarm/xarm6_robot.urdf", 9), ("sturm2", 11)])
 def test_a_camera_move_is_repaired_within_40_steps(arm_name: str, seed: int, tmp_path: Path) -> None:
     # at the paper's noise, learned from scratch with the default parameters (bench_faults' protocol).
