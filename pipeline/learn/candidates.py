@@ -251,6 +251,12 @@ def _noise_from(errors: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray, np.n
             max(float(np.max(best_r[1:][finite_r])) * to_axis, 1e-6) if finite_r.any() else math.radians(1.0))
 
 
+def _one_observation(pairs: np.ndarray) -> np.ndarray:
+    """``(m,)`` factors that make a pair's error one observation's: a pair of two observed parts carries
+    the noise of two observations (1 / sqrt 2), a pair with the camera (part 0, exact) that of one."""
+    return np.where((pairs == 0).any(axis=1), 1.0, 1.0 / math.sqrt(2))
+
+
 def _best_per_part(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pairs: np.ndarray,
                    n_parts: int) -> tuple[np.ndarray, np.ndarray]:
     """Per part, the smallest held-out error of any candidate of a pair holding it, as the error of one
@@ -258,7 +264,7 @@ def _best_per_part(stats: dict[tuple[str, ...], dict[CandidateKind, Errors]], pa
     sqrt 2), a pair with the camera (part 0, exact) that of one."""
     best_t = np.full(n_parts, np.inf)
     best_r = np.full(n_parts, np.inf)
-    scale = np.where((pairs == 0).any(axis=1), 1.0, 1.0 / math.sqrt(2))
+    scale = _one_observation(pairs)
     for per in stats.values():
         for errors in per.values():
             for k, (a, b) in enumerate(pairs):
@@ -544,7 +550,7 @@ def _weakly_explained(ds: Dataset, pairs: np.ndarray, rows: np.ndarray,
         moves, decided = kin.moving_actions(ds.actions[rows][:, cols], z, mask=mask,
                                             translation_only=translation_only_pairs(ds, pairs))
         simple = decided & (moves.sum(axis=0) <= max_actions) & np.isfinite(best)
-        one = best * np.where((pairs == 0).any(axis=1), 1.0, 1.0 / math.sqrt(2))
+        one = best * _one_observation(pairs)
         for w in np.flatnonzero(weak_pair).tolist():
             others = one[simple & (np.arange(len(pairs)) != w)]
             if others.size and one[w] <= EXPLAINED_FACTOR * float(others.min()):

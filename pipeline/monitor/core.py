@@ -48,9 +48,9 @@ from pipeline.transforms import invert
 #: the least per-axis noise the sequential test assumes of a relative pose learned from the data (a log
 #: without noise would otherwise make every rounding error an alarm)
 MIN_NOISE_M = 1e-4
+MIN_NOISE_RAD = 1e-4
 #: folds of the cross-validation that estimates the noise model from the initial tree (`Monitor._tree_noise`)
 NOISE_FOLDS = 5
-MIN_NOISE_RAD = 1e-4
 
 
 @dataclass(frozen=True)
@@ -69,8 +69,6 @@ def _errors(predicted: np.ndarray, observed: np.ndarray) -> tuple[float, float]:
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (predicted[:3, :3].T @ observed[:3, :3]).tolist()
     skew = math.sqrt((r21 - r12) ** 2 + (r02 - r20) ** 2 + (r10 - r01) ** 2)
     return math.sqrt(dx * dx + dy * dy + dz * dz), math.atan2(0.5 * skew, (r00 + r11 + r22 - 1.0) / 2.0)
-
-
 
 
 class Monitor:
@@ -452,16 +450,17 @@ class Monitor:
         models = [ChosenModel(str(r["part_a"]), str(r["part_b"]), tuple(r["actions"]), CandidateKind(r["kind"]))
                   for r in rows]
         cv = cross_validated_errors(ds, fit_params, models, folds=NOISE_FOLDS, sigma=self._noise)
-        out = [(float(r["error_t"]), float(r["error_r"])) if e is None else
-               (float(e.translation[0]), float(e.rotation[0])) for r, e in zip(rows, cv)]
+        out: list[tuple[float, float]] = []
         per_t, per_r = [], []
         for r, e in zip(rows, cv):
             if e is None:
+                out.append((float(r["error_t"]), float(r["error_r"])))
                 continue
+            out.append((float(e.translation[0]), float(e.rotation[0])))
             pair = 1.0 if CAMERA in (r["part_a"], r["part_b"]) else math.sqrt(2)
-            per_t.append(float(e.translation[0]) / pair / MEAN_NORM_PER_RMS)
-            if math.isfinite(float(e.rotation[0])):
-                per_r.append(float(e.rotation[0]) / pair / MEAN_NORM_PER_RMS)
+            per_t.append(out[-1][0] / pair / MEAN_NORM_PER_RMS)
+            if math.isfinite(out[-1][1]):
+                per_r.append(out[-1][1] / pair / MEAN_NORM_PER_RMS)
         if per_t:
             self._noise = (float(np.median(per_t)) * math.sqrt(2 / 3),
                            float(np.median(per_r)) * math.sqrt(2 / 3) if per_r else self._noise[1])
