@@ -35,7 +35,7 @@ import functools
 import math
 from dataclasses import dataclass
 
-from scipy.stats import chi2
+from scipy.special import gammainccinv
 
 from pipeline.monitor.held import HeldModel
 from pipeline.monitor.params import MonitorParams
@@ -104,7 +104,9 @@ class CusumDesign:
 
 @functools.lru_cache(maxsize=256)
 def _chi2_quantile(tail: float, dof: int) -> float:
-    return float(chi2.isf(tail, dof))
+    """The chi-square quantile with upper tail `tail` (scipy.stats' ``chi2.isf``, without importing
+    scipy.stats, which costs a second of every command's start-up)."""
+    return 2.0 * float(gammainccinv(dof / 2.0, tail))
 
 
 def whitened(error: float, variance: float) -> float:

@@ -4,6 +4,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.transforms import (
+    _quat_from_rotation,
     invert,
     matrix_from_pose,
     matrix_from_rotvec,
@@ -65,6 +66,8 @@ def test_one_pose_is_converted_like_scipy_bit_for_bit() -> None:
     rotations = [*Rotation.random(300, random_state=7).as_matrix(), np.eye(3), np.diag([1.0, -1.0, -1.0]),
                  np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
     for r in rotations:
+        # the fast path (plain floats) takes every rotation: it once took none, for 0.7 ms a pose
+        assert _quat_from_rotation(r.tolist()) is not None
         m = np.eye(4)
         m[:3, :3] = r
         m[:3, 3] = [0.1, -0.2, 0.3]
@@ -77,4 +80,5 @@ def test_one_pose_is_converted_like_scipy_bit_for_bit() -> None:
     skewed = np.eye(4)
     skewed[:3, :3] = rotations[0] + 1e-3
     expected = Rotation.from_matrix(skewed[:3, :3]).as_quat()
+    assert _quat_from_rotation(skewed[:3, :3].tolist()) is None
     assert np.allclose(pose_from_matrix(skewed)[1], expected if expected[3] >= 0 else -expected)
