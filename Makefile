@@ -7,6 +7,9 @@ STAMP := $(VENV)/.installed
 # the tests run on every core (pytest-xdist), a module's tests on one worker so that its fixtures are
 # made once; PYTEST_JOBS= runs them in this process
 PYTEST_JOBS ?= -n auto --dist loadfile
+# pytest keeps its rewritten test modules as bytecode; an environment that turns bytecode off makes
+# every worker rewrite and compile them all again (7 s of each worker's 15 s collection)
+PYTEST := PYTHONDONTWRITEBYTECODE= $(BIN)/pytest
 
 .PHONY: demo test test-quick fuzz setup bench clean
 
@@ -28,11 +31,11 @@ test: $(STAMP)
 	$(BIN)/mypy
 	.ci/install-browser
 	.ci/install-foxglove-check
-	$(BIN)/pytest -q $(PYTEST_JOBS)
+	$(PYTEST) -q $(PYTEST_JOBS)
 
 # not the rendering, slow, fuzz or browser tests
 test-quick: $(STAMP)
-	$(BIN)/pytest -q $(PYTEST_JOBS) -m "not sim and not slow and not fuzz and not browser"
+	$(PYTEST) -q $(PYTEST_JOBS) -m "not sim and not slow and not fuzz and not browser"
 
 # the long fuzz run (10,000 damaged logs and 2,000 damaged bags through extract, inspect --strict and detect;
 # its figures go to the results page, docs/results.md)

@@ -11,6 +11,7 @@ import fcntl
 import hashlib
 import json
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -77,6 +78,33 @@ def shared_log(tmp_path_factory: pytest.TempPathFactory) -> SharedLog:
             if not path.exists():
                 os.link(log, path)  # one file under every name asked for
         return path
+
+    return get
+
+
+SharedOutput = Callable[[str, Callable[[Path], object]], Path]
+
+
+@pytest.fixture(scope="session")
+def shared_output(tmp_path_factory: pytest.TempPathFactory) -> SharedOutput:
+    """``shared_output(key, make)``: the directory ``make(directory)`` wrote, made on first use in this
+    session and once across pytest-xdist workers (a run every report test reads, say). Read-only: copy
+    it before changing it. A `make` that failed is tried again by the next test that asks."""
+    directory = _shared_dir(tmp_path_factory) / "outputs"
+    directory.mkdir(exist_ok=True)
+
+    def get(key: str, make: Callable[[Path], object]) -> Path:
+        home = directory / key
+        home.mkdir(exist_ok=True)
+        out, done = home / "out", home / "done"
+        with open(home / "lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # another xdist worker may be making it
+            if not done.exists():
+                if out.exists():
+                    shutil.rmtree(out)
+                make(out)
+                done.touch()
+        return out
 
     return get
 

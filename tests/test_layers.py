@@ -3,6 +3,7 @@ ones, `pipeline` never imports PyBullet or `recorder`, and the algorithm layers 
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -42,11 +43,23 @@ def layer(name: str) -> tuple[int, str]:
     return LAYERS.get(sub, 0), sub
 
 
+@functools.cache
+def parsed(path: Path) -> ast.Module:
+    """A module's syntax tree, parsed once for all the checks (parsing is most of their time)."""
+    return ast.parse(path.read_text())
+
+
+@functools.cache
+def walked(path: Path) -> tuple[ast.AST, ...]:
+    """Every node of a module's syntax tree."""
+    return tuple(ast.walk(parsed(path)))
+
+
 def imports(path: Path, name: str, *, module_level_only: bool = False) -> set[str]:
     """Project modules imported by a module (relative imports resolved)."""
-    tree = ast.parse(path.read_text())
+    tree = parsed(path)
     package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
-    nodes = tree.body if module_level_only else list(ast.walk(tree))
+    nodes = tree.body if module_level_only else walked(path)
     out: set[str] = set()
     for node in nodes:
         if isinstance(node, ast.ImportFrom):
@@ -118,8 +131,7 @@ def test_no_import_cycles() -> None:
 @pytest.mark.parametrize("package", ALGORITHMS)
 def test_algorithms_never_open_files(package: str) -> None:
     for path in (PIPELINE / package).rglob("*.py"):
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
+        for node in walked(path):
             if isinstance(node, ast.Call):
                 f = node.func
                 called = f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ""

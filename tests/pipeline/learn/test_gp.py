@@ -1,11 +1,10 @@
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, WhiteKernel
-from sklearn.gaussian_process.kernels import ConstantKernel as Constant
 
 from pipeline.errors import BodySchemaError, ConfigError
 from pipeline.learn.gp import (
@@ -21,6 +20,9 @@ from pipeline.learn.gp import (
     predict_mean,
 )
 from pipeline.transforms import geodesic_angle, transform_from_vector, vector_from_transform
+
+if TYPE_CHECKING:
+    from sklearn.gaussian_process import GaussianProcessRegressor
 
 
 def chain_targets(q: np.ndarray, *, noise: float, rng: np.random.Generator) -> np.ndarray:
@@ -47,7 +49,12 @@ def chain_targets(q: np.ndarray, *, noise: float, rng: np.random.Generator) -> n
 
 
 def sklearn_model(fit: BatchFit, k: int, x: np.ndarray, y: np.ndarray) -> GaussianProcessRegressor:
-    """scikit-learn's GP with model ``k``'s hyperparameters, fitted to its centred rows."""
+    """scikit-learn's GP with model ``k``'s hyperparameters, fitted to its centred rows (scikit-learn is
+    imported here: at the module's top it was 2.7 s of every test worker's collection)."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+    from sklearn.gaussian_process.kernels import ConstantKernel as Constant
+
     c, lam, length = fit.amplitude[k], fit.noise_ratio[k], fit.length_scale[k]
     kernel = Constant(c, "fixed") * RBF(length, "fixed") + WhiteKernel(c * lam, "fixed")
     gp = GaussianProcessRegressor(kernel=kernel, alpha=0.0, optimizer=None, normalize_y=False)
@@ -106,6 +113,10 @@ def test_fixed_hyperparameters_agree_with_sklearn(data: dict[str, np.ndarray]) -
 
 
 def test_grid_log_marginal_likelihood_matches_sklearn_at_every_point(data: dict[str, np.ndarray]) -> None:
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+    from sklearn.gaussian_process.kernels import ConstantKernel as Constant
+
     x, y, mask = data["x"], data["y"], data["mask"]
     grid = GPGrid(length_scales=(0.3, 1.0, 4.0), noise_ratios=(1e-5, 1e-2, 1.0))
     fit = fit_batch(x, y, mask=mask, grid=grid)
@@ -138,7 +149,7 @@ def test_closed_form_loo_residuals_match_refits(data: dict[str, np.ndarray]) -> 
         gp = sklearn_model(fit, k, x, y[k])
         for i in rows[:10]:
             keep = np.setdiff1d(rows, [i])
-            refit = GaussianProcessRegressor(kernel=gp.kernel, alpha=0.0, optimizer=None).fit(
+            refit = type(gp)(kernel=gp.kernel, alpha=0.0, optimizer=None).fit(
                 x[keep], y[k][keep] - fit.target_mean[k])
             brute = y[k][i] - fit.target_mean[k] - refit.predict(x[i:i + 1])[0]
             np.testing.assert_allclose(loo[k, i], brute, atol=1e-9)

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import SharedOutput
 from tests.pipeline.report.runs import detect
 
 
@@ -16,6 +17,6 @@ def blocked_log(sturm4_blocked_log: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
-def blocked_run(blocked_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`blocked_log` replayed by `pipeline detect`."""
-    return detect(blocked_log, tmp_path_factory.mktemp("report") / "run")
+def blocked_run(blocked_log: Path, shared_output: SharedOutput) -> Path:
+    """`blocked_log` replayed by `pipeline detect` (once for every module that reads it)."""
+    return shared_output("report-blocked-run", lambda out: detect(blocked_log, out))

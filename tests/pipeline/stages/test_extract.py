@@ -27,7 +27,8 @@ MEASUREMENTS = Path(__file__).resolve().parents[2] / "data" / "kinematic_calibra
 @pytest.fixture(scope="module")
 def fast_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("extract") / "fast.mcap"
-    record_log(path, arm="sturm6", scenario="babble", steps=30, seed=5, noise_mm=20.0, noise_deg=5.0, dropout=0.25)
+    record_log(path, arm="sturm6", scenario="babble", steps=30, seed=5, noise_mm=20.0, noise_deg=5.0, dropout=0.25,
+               teleport=True)  # the recorder's physics path is tested in tests/recorder
     return path
 
 
