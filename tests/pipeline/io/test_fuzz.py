@@ -1,6 +1,7 @@
 """The mutation fuzzer over small logs (see `tests.pipeline.io.fuzz`): a fixed, seeded corpus of
-2,000 damaged copies of a 60-step and a 150-step fast-mode log and a 30-step rendered one, each
-extracted in a forked child with a timeout and an address-space limit."""
+600 damaged copies of a 60-step and a 150-step fast-mode log and a 30-step rendered one, each
+extracted in a forked child with a timeout and an address-space limit. (`make fuzz` runs 10,000 and
+2,000 damaged bags for the results page; at 2,000 this test was a third of `make test`'s time.)"""
 from __future__ import annotations
 
 from pathlib import Path
@@ -9,7 +10,7 @@ import pytest
 
 from tests.pipeline.io import fuzz as F
 
-MUTANTS = 2000
+MUTANTS = 600
 
 
 @pytest.fixture(scope="session")
