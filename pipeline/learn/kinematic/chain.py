@@ -39,7 +39,6 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pipeline.learn import gp
 from pipeline.learn import kinematic as kin
@@ -332,6 +331,8 @@ def _surrogate_axes(p: _Problem, *, points: int = 9) -> tuple[np.ndarray, np.nda
     n, k = p.theta.shape
     y = vector_from_transform(p.obs)[None]
     fit = gp.fit_batch(p.theta, y, mask=(p.weight > 0)[None])
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is 0.5 s of a command's start-up
+
     spread = np.maximum(p.theta.std(0), 1e-3)
     alpha = np.linspace(-1.0, 1.0, points)
 

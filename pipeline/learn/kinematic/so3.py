@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -22,6 +21,8 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 def _exp_so3(phi: np.ndarray) -> np.ndarray:
     """Rotation matrices ``(..., 3, 3)`` of rotation vectors ``(..., 3)``."""
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is 0.5 s of a command's start-up
+
     return Rotation.from_rotvec(phi.reshape(-1, 3)).as_matrix().reshape(*phi.shape[:-1], 3, 3)
 
 
