@@ -73,7 +73,8 @@ def scenarios_command(as_json: bool) -> None:
 @click.option("--motion", type=click.Choice(["drive", "teleport", "continuous"]), default="drive", show_default=True,
               help="drive: position control to each target, a frame when settled; teleport: place the joints "
                    "there, then settle (fast); continuous: a smooth trajectory through random targets that never "
-                   "stops, a frame every 1/--fps s (scenario steps count frames; --steps is not used).")
+                   "stops, a frame every 1/--fps s (scenario steps count the targets it passes, as in the other "
+                   "modes; --steps is not used).")
 @click.option("--duration-s", type=float, default=20.0, show_default=True,
               help="--motion continuous: seconds to record.")
 @click.option("--fps", type=float, default=30.0, show_default=True, help="--motion continuous: camera frame rate.")
@@ -135,7 +136,8 @@ def record_command(arm: str, fiducials: str | None, joints: str | None, scenario
         model = load_arm(arm, fiducials=fiducials, workdir=tmp_dir, joints=_joint_list(joints))
         model = _override_camera(model, width, height, camera_eye, camera_target, supersample)
         scen = load_scenario(scenario, model)
-        late = [e.step for e in scen.events if e.step >= steps]
+        # (a continuous log counts targets, not frames: record_continuous refuses an event it cannot reach)
+        late = [e.step for e in scen.events if e.step >= steps] if moving is None else []
         if late:
             warn(f"{len(late)} scenario event(s) from step {min(late)} on lie beyond "
                  f"--steps {steps} and will not happen", program="recorder")

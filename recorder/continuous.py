@@ -6,7 +6,12 @@ a frame every ``1 / fps`` s; the frame is the mean of two renders across its exp
 lens distortion (plumb_bob, written in CameraInfo) and sensor noise, and it is stamped when it
 arrives: its exposure's mid-time plus the camera's latency, as a driver stamping on arrival does.
 The ground truth of a frame is stamped like the frame and is the pose at its exposure's mid-time.
-Scenario steps count frames; a fault happens between the frames of its step and the one before.
+
+Scenario steps count the targets the arm passes, as a stop-and-go log's count the targets it stops at:
+an event of step ``k`` happens as the arm passes its ``k``-th target, between the two frames around
+that moment, and its ground truth names that frame (the frame whose exposure follows it). A
+blocked-joint scenario's blocks of 100 steps are so 100 targets of motion in either mode, not 100
+frames (3.3 s at 30 fps, too little motion to learn a body from).
 """
 from __future__ import annotations
 
@@ -224,12 +229,13 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
                 t_ns, [p for p, k in zip(parts, keep) if k], [m for m, k in zip(noisy, keep) if k]), t_ns)
         finish_step(writer, settings, step, t_ns, step_events, events_out, progress)
 
+    at_frame = events_by_frame(scenario, trajectory.times, exposures, moving)
     for i in range(n_ticks):
         t = i * tick
         while next_frame < n_frames and exposures[next_frame] <= t:
             mid = exposures[next_frame]
             step_events = []
-            for ev in scenario.at(next_frame):  # between the frame before and this one
+            for ev in at_frame.get(next_frame, []):  # the arm passed the event's target since the frame before
                 sim.place(commanded(mid - 0.5 / moving.fps))
                 e = apply_event(sim, arm, ev, blocked_angles, base_camera)
                 e["step"] = next_frame
@@ -258,6 +264,27 @@ def _record(sim: Simulation, arm: ArmModel, scenario: Scenario, settings: Record
         path=writer.path, steps=n_frames, sim_seconds=end, in_view_rate={p: float(v / n) for p, v in zip(parts, in_view)},
         observed_rate=None if render_of(settings) else {p: float(v / n) for p, v in zip(parts, observed)},
         rejected_commands=rejected, events=events_out)
+
+
+def events_by_frame(scenario: Scenario, target_times: np.ndarray, exposures: list[float],
+                    moving: ContinuousSettings) -> dict[int, list[Any]]:
+    """The scenario's events by the frame before which they happen: an event of step ``k`` as the arm
+    passes target ``k`` (at ``target_times[k]`` s), so at the first frame exposed from then on. An
+    event the recording does not reach is a `ConfigError` that says how long to record."""
+    out: dict[int, list[Any]] = {}
+    for ev in scenario.events:
+        when = float(target_times[ev.step]) if ev.step < len(target_times) else math.inf
+        frame = int(np.searchsorted(np.asarray(exposures), when, side="left"))
+        if frame >= len(exposures):
+            passed = int(np.searchsorted(target_times, exposures[-1], side="right")) - 1  # not the start
+            per_target = float(np.mean(np.diff(target_times))) if len(target_times) > 1 else 1.0
+            need = moving.start_s + (ev.step + 1) * per_target * 1.1
+            raise ConfigError(f"scenario {scenario.name!r}: its event at step {ev.step} comes as the arm passes "
+                              f"target {ev.step}, and --duration-s {moving.duration_s:g} passes {passed} targets; "
+                              f"record for at least --duration-s {math.ceil(need)} (about {per_target:.1f} s a "
+                              "target)")
+        out.setdefault(frame, []).append(ev)
+    return out
 
 
 def render_of(settings: RecordSettings) -> bool:

@@ -89,6 +89,11 @@ D = defaults_from(MonitorParams)
               help="A log's fiducials.json, for logs that carry none, as extract's --layout.")
 @click.option("--marker-size", type=FiniteFloat(positive=True), default=None,
               help="A log's marker side (m), every marker a part of its own, as extract's --marker-size.")
+@click.option("--min-motion", default="auto", show_default=True, metavar="FRACTION|auto",
+              help="Replay a frame only once the commands moved this fraction of some joint's commanded span "
+                   "since the last one replayed (0: every frame). auto: 0.05 for a log that moves continuously "
+                   "(its median frame moves less), 0 for stop-and-go babbling. The windows and the learning "
+                   "steps then count motion, not frames.")
 @click.option("--fail-on-detection", is_flag=True, help="Exit 1 when any change was detected.")
 @click.option("--report/--no-report", default=True, show_default=True,
               help="Write report.html into the output directory (`pipeline report` makes it separately).")
@@ -103,7 +108,7 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
                    learn_steps: int, speculate: bool, trim: float, cache_root: Path | None, jobs: int | None,
                    scheduler: str | None, annotations: bool, follow: bool, idle_timeout: float,
                    command_topic: str | None, joint_names: str | None, layout_file: str | None,
-                   marker_size: float | None, fail_on_detection: bool, report: bool,
+                   marker_size: float | None, min_motion: str, fail_on_detection: bool, report: bool,
                    params_file: Path | None, strict: bool, force: bool, as_json: bool) -> None:
     from pipeline.errors import ConfigError
     from pipeline.stages.detect import run_detect
@@ -134,6 +139,7 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
     except ConfigError as exc:  # a parameter out of range: a usage error
         raise click.UsageError(str(exc)) from None
 
+    motion = _min_motion(min_motion)
     if cache_root is None:
         cache_root = default_cache_root()
     extract_params = _extract_params(command_topic=command_topic, joint_names=joint_names, layout_file=layout_file,
@@ -159,7 +165,7 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
         try:
             summary = run_detect(source, target(source), params, cache_root=cache_root, initial=initial, state=state,
                                  force=force, progress=bar, annotations=annotations, strict=strict,
-                                 extract_params=extract_params)
+                                 extract_params=extract_params, min_motion=motion)
         finally:
             bar.close()
         if report:
@@ -173,7 +179,8 @@ def detect_command(ctx: click.Context, sources: tuple[Path, ...], out_dir: Path 
             sys.exit(1)
         return
     outcomes = _run_fleet(sources, target, engine, params, cache_root=cache_root, initial=initial, force=force,
-                          report=report, annotations=annotations, strict=strict, extract_params=extract_params)
+                          report=report, annotations=annotations, strict=strict, extract_params=extract_params,
+                          min_motion=motion)
     fleet_dir = out_dir if out_dir is not None else Path("reports")
     from pipeline.stages.fleet import FLEET_FILE, memory_per_worker, write_fleet
 
@@ -211,6 +218,20 @@ def _extract_params(**given: Any) -> ExtractParams | None:
         return None
     check_layout_options(given.get("layout_file"), given.get("marker_size"))
     return ExtractParams(**given)
+
+
+def _min_motion(text: str) -> float | None:
+    """--min-motion: None for auto, else a fraction in [0, 1)."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (0.0 <= value < 1.0):
+        raise click.BadParameter(f"expected auto or a fraction of a joint's span in [0, 1), got {text!r}",
+                                 param_hint="--min-motion")
+    return value
 
 
 def _follow(source: Path, out: Path, params: MonitorParams, *, cache_root: Path, initial: Path | None, force: bool,
@@ -273,12 +294,14 @@ def _print_run(summary: C.DetectSummary, out: Path, report: bool, annotations: b
 
 def _run_fleet(sources: tuple[Path, ...], target: Callable[[Path], Path], engine: Engine, params: MonitorParams, *,
                cache_root: Path, initial: Path | None, force: bool, report: bool,
-               annotations: bool, strict: bool, extract_params: ExtractParams | None = None) -> list[TaskOutcome]:
+               annotations: bool, strict: bool, extract_params: ExtractParams | None = None,
+               min_motion: float | None = None) -> list[TaskOutcome]:
     """One task per input on `engine`; a line on stderr as each finishes."""
     from pipeline.stages.fleet import DetectTask, run_detect_task
 
     tasks = [DetectTask(s, target(s), params, cache_root, initial=initial, force=force, report=report,
-                        annotations=annotations, strict=strict, extract_params=extract_params) for s in sources]
+                        annotations=annotations, strict=strict, extract_params=extract_params,
+                        min_motion=min_motion) for s in sources]
     if engine.kind == "dask":  # workers may stand in another directory: they get absolute paths
         tasks = [t.absolute() for t in tasks]
     n = len(tasks)

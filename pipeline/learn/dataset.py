@@ -136,6 +136,61 @@ def first_steps(ds: Dataset, n: int) -> Dataset:
                    None if ds.sigma is None else ds.sigma[:, :n], ds.position_only)
 
 
+#: a continuous log's frames follow one another closely; a step of it counts for the monitor once the
+#: commands moved this fraction of some joint's commanded span since the step kept before it
+#: (`moved_steps`). Stop-and-go babbling moves far more at every step (a random target: about a
+#: third of the span), and keeps every step.
+MIN_MOTION = 0.05
+
+
+def motion_per_step(ds: Dataset) -> np.ndarray:
+    """``(n - 1,)`` the largest change of a commanded joint between consecutive steps, as a fraction of
+    that joint's span in the data (joints that never move are left out; all zeros if none moves)."""
+    a = ds.actions[np.argsort(ds.steps, kind="stable")]
+    if len(a) < 2:
+        return np.zeros(0)
+    span = np.ptp(a, axis=0) if a.size else np.zeros(0)
+    moving = span > 0
+    if not moving.any():
+        return np.zeros(len(a) - 1)
+    return np.max(np.abs(np.diff(a[:, moving], axis=0)) / span[moving], axis=1)
+
+
+def auto_min_motion(ds: Dataset) -> float:
+    """`MIN_MOTION` for a log that moves continuously (its median step moves less than that), else 0."""
+    m = motion_per_step(ds)
+    return MIN_MOTION if m.size and float(np.median(m)) < MIN_MOTION else 0.0
+
+
+def moved_steps(ds: Dataset, min_motion: float) -> np.ndarray:
+    """Indices (in step order) of the steps to keep: the first, then each whose commands moved at least
+    `min_motion` of some joint's span since the last kept one (all of them for `min_motion` 0)."""
+    if not (0.0 <= min_motion < 1.0):
+        raise ConfigError(f"min_motion must be a fraction of a joint's span in [0, 1), got {min_motion}")
+    order = np.argsort(ds.steps, kind="stable")
+    if min_motion == 0 or len(order) < 2:
+        return order
+    a = ds.actions[order]
+    span = np.ptp(a, axis=0)
+    moving = span > 0
+    if not moving.any():
+        return order[:1]
+    scaled = a[:, moving] / span[moving]
+    keep = [0]
+    last = scaled[0]
+    for k in range(1, len(scaled)):
+        if np.max(np.abs(scaled[k] - last)) >= min_motion:
+            keep.append(k)
+            last = scaled[k]
+    return order[np.array(keep)]
+
+
+def take_steps(ds: Dataset, index: np.ndarray) -> Dataset:
+    """The dataset at the steps `index` (positions, as `moved_steps` gives them)."""
+    return Dataset(ds.steps[index], ds.joints, ds.actions[index], ds.parts, ds.poses[:, index], ds.seen[:, index],
+                   None if ds.sigma is None else ds.sigma[:, index], ds.position_only)
+
+
 def split_steps(n: int, test_every: int) -> np.ndarray:
     """``(n,)`` bool, True for held-out steps (every `test_every`-th)."""
     return (np.arange(n) % test_every) == test_every - 1

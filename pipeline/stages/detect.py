@@ -40,6 +40,7 @@ from pipeline.io.files import (
 )
 from pipeline.io.schemas import CANDIDATES_FILE, MODELS_DIR, load_schema, write_candidates
 from pipeline.io.state import has_state, load_monitor, save_monitor
+from pipeline.learn.dataset import auto_min_motion, moved_steps, take_steps
 from pipeline.monitor import Event, Monitor, MonitorParams, StepResult, dataset_steps
 from pipeline.monitor.events import Replacement
 from pipeline.perception.extraction import ExtractParams
@@ -211,8 +212,13 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
                initial: Path | None = None, state: Path | None = None, force: bool = False,
                on_event: Callable[[Event], None] | None = None,
                progress: Callable[[int, int, int], None] | None = None, strict: bool = False,
-               annotations: bool = False, extract_params: ExtractParams | None = None) -> C.DetectSummary:
+               annotations: bool = False, extract_params: ExtractParams | None = None,
+               min_motion: float | None = None) -> C.DetectSummary:
     """Replay `source` (an extraction or a log) into `out_dir`; returns the run's summary.
+
+    `min_motion`: a step is replayed once the commands moved this fraction of some joint's span since
+    the last step replayed (`pipeline.learn.dataset.moved_steps`); None: `MIN_MOTION` for a log that
+    moves continuously, every step of a stop-and-go one (`auto_min_motion`).
 
     `progress(steps done, steps in all, events so far)` is called after every step; `annotations`
     also writes ``annotations.mcap`` (`pipeline.io.annotations`), time-aligned with the log. With
@@ -221,6 +227,12 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     out_dir = Path(out_dir)
     src = resolve_source(Path(source), Path(cache_root), strict=strict, extract_params=extract_params)
     ds, ex_summary = read_extracted(src.extraction)
+    frames = len(ds.steps)
+    frame_times = dict(zip(np.asarray(ds.steps).tolist(), step_times(src.extraction).tolist())) if annotations else {}
+    fraction = auto_min_motion(ds) if min_motion is None else float(min_motion)
+    kept = moved_steps(ds, fraction)
+    if len(kept) < frames:  # a continuous log: its frames are samples once the arm moved enough
+        ds = take_steps(ds, kept)
     if ds.position_only is not None:
         raise InputFileError(f"{source}: {', '.join(ds.position_only_parts[:4])} "
                              f"{'is' if len(ds.position_only_parts) == 1 else 'are'} seen as positions only; detect "
@@ -237,7 +249,10 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     restored = state is not None and has_state(state)
     need = params.d_test + params.recovered_hold + (0 if initial or restored else params.learn_steps)
     if len(ds.steps) < need:
-        raise InputFileError(f"{source}: {len(ds.steps)} steps are too short for the windows; need at least {need} "
+        kept_note = (f" (of its {frames} frames, those where the commands moved {fraction:.0%} of a joint's span; "
+                     "--min-motion sets that)" if len(ds.steps) < frames else "")
+        raise InputFileError(f"{source}: {len(ds.steps)} steps{kept_note} are too short for the windows; need at "
+                             f"least {need} "
                              f"(d_test {params.d_test} + recovered_hold {params.recovered_hold}"
                              + ("" if initial or restored else f" + learn_steps {params.learn_steps}") + ")")
     if restored:
@@ -260,7 +275,7 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     staging = staged.enter_context(replaced_directory(out_dir))
     notes = None
     if annotations:
-        times = dict(zip(np.asarray(ds.steps).tolist(), step_times(src.extraction).tolist()))
+        times = frame_times
         notes = AnnotationWriter(staging / ANNOTATIONS_FILE)
     n_steps = len(ds.steps)
     t0 = time.perf_counter()
@@ -313,6 +328,8 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     test = monitor.test_doc()
     # the thresholds in force (estimated while learning with theta_auto), not the parameters' defaults
     used = {**asdict(params), "theta_t": test.theta_t_m, "theta_r_deg": test.theta_r_deg}
+    if fraction > 0:  # a continuous log: how its frames became steps
+        used.update(min_motion=fraction, frames=frames, steps_replayed=len(ds.steps))
     provenance = C.Provenance(stage="detect", input=str(src.extraction), input_sha256=digest, params=used,
                               upstream=[ex_summary.provenance])
     candidates = None
@@ -438,6 +455,10 @@ def describe(summary: C.DetectSummary) -> list[str]:
     out = [f"{source}: {summary.steps} steps replayed{speed} (start: "
            f"{summary.start}), {summary.n_events} change(s) detected, valid tree {summary.valid_tree_fraction:.0%} of "
            "the steps"]
+    used = summary.provenance.params
+    if "frames" in used:  # a continuous log decimated by motion (`run_detect`'s min_motion)
+        out.append(f"  continuous motion: {used['steps_replayed']} of its {used['frames']} frames replayed, one each "
+                   f"time the commands moved {used['min_motion']:.0%} of a joint's span (--min-motion)")
     if summary.verdict is not None and not summary.verdict.reliable:
         out.append(f"  {describe_verdict(summary.verdict)}")
     out += [f"  {describe_event(e)}" for e in summary.events]

@@ -38,6 +38,7 @@ class DetectTask:
     annotations: bool = False
     strict: bool = False
     extract_params: ExtractParams | None = None  # how a log is extracted (default: extract's defaults)
+    min_motion: float | None = None  # run_detect's (None: from the log's motion)
 
     def absolute(self) -> DetectTask:
         """The task with absolute paths (a Dask worker started in another directory reads them too)."""
@@ -81,7 +82,7 @@ def run_detect_task(task: DetectTask) -> TaskOutcome:
                                  "system every worker mounts at the same path")
         summary = run_detect(task.source, task.out_dir, task.params, cache_root=task.cache_root,
                              initial=task.initial, force=task.force, annotations=task.annotations,
-                             strict=task.strict, extract_params=task.extract_params)
+                             strict=task.strict, extract_params=task.extract_params, min_motion=task.min_motion)
         if task.report:
             from pipeline.stages.report import write_report
 

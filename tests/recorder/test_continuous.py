@@ -11,18 +11,24 @@ from pipeline.errors import ConfigError
 from pipeline.io import contracts as C
 from pipeline.io import logs as L
 from recorder.arms import load_arm
-from recorder.babble import ObserveMode, RecordSettings
-from recorder.continuous import ContinuousSettings, Trajectory, distortion_maps, record_continuous
+from recorder.babble import ObserveMode, RecordSettings, RecordSummary
+from recorder.continuous import (
+    ContinuousSettings,
+    Trajectory,
+    distortion_maps,
+    events_by_frame,
+    record_continuous,
+)
 from recorder.scenarios import load_scenario
 from recorder.sim import CameraModel
 
 
-def _record(path: Path, scenario: str = "babble", **moving: object) -> None:
+def _record(path: Path, scenario: str = "babble", **moving: object) -> RecordSummary:
     with tempfile.TemporaryDirectory() as tmp:
         arm = load_arm("sturm2", fiducials=None, workdir=Path(tmp))
-        record_continuous(arm, load_scenario(scenario, arm),
-                          RecordSettings(observe=ObserveMode.SYNTHETIC, noise_mm=1.0, noise_deg=0.5),
-                          ContinuousSettings(**moving), path)  # type: ignore[arg-type]
+        return record_continuous(arm, load_scenario(scenario, arm),
+                                 RecordSettings(observe=ObserveMode.SYNTHETIC, noise_mm=1.0, noise_deg=0.5),
+                                 ContinuousSettings(**moving), path)  # type: ignore[arg-type]
 
 
 def _messages(path: Path, topic: str) -> list[tuple[int, object]]:
@@ -49,14 +55,35 @@ def test_commands_stream_and_frames_are_stamped_after_their_exposure(tmp_path: P
 @pytest.mark.slow
 def test_a_blocked_joint_stops_while_its_commands_go_on(tmp_path: Path) -> None:
     scenario = tmp_path / "block.yaml"
-    scenario.write_text("events:\n  - {step: 20, fault: b, kind: block-joint, joint: elbow}\n")
+    scenario.write_text("events:\n  - {step: 2, fault: b, kind: block-joint, joint: elbow}\n")
     log = tmp_path / "blocked.mcap"
-    _record(log, str(scenario), duration_s=2.0)
-    after = 0.5 + 20 / 30
+    summary = _record(log, str(scenario), duration_s=9.0)
+    # step 2 counts targets: the fault comes as the arm passes its second target, not at frame 2
+    (event,) = summary.events
+    frame = int(event["step"])  # the ground truth names the frame after the moment (frames are what detect sees)
+    assert frame > 12  # two targets are at least 0.8 s of motion (24 frames at 30 fps, less the first 0.5 s)
+    after = 0.5 + frame / 30
     cmd = np.array([list(m.position) for t, m in _messages(log, C.TOPIC_COMMAND) if t > after * 1e9])  # type: ignore[attr-defined]
     state = np.array([list(m.position) for t, m in _messages(log, C.TOPIC_JOINT_STATE) if t > after * 1e9])  # type: ignore[attr-defined]
     assert np.ptp(state[:, 1]) == 0.0 and np.ptp(cmd[:, 1]) > 0.05
     np.testing.assert_array_equal(state[:, 0], cmd[:, 0])
+
+
+def test_scenario_steps_count_targets_and_an_unreached_one_says_how_long_to_record() -> None:
+    from recorder.scenarios import Action, Fault, FaultKind, Scenario, ScheduledEvent
+
+    def block(step: int, name: str) -> ScheduledEvent:
+        return ScheduledEvent(step, Action.FAULT, Fault(name, FaultKind.BLOCK_JOINT, joint="elbow"))
+
+    scenario = Scenario("s", "", (block(0, "a"), block(2, "b")))
+    targets = np.array([0.0, 1.2, 2.05, 3.0, 4.5])  # s: the arm passes target k at targets[k]
+    exposures = [0.5 + i / 10 for i in range(30)]  # 10 fps from 0.5 s
+    by_frame = events_by_frame(scenario, targets, exposures, ContinuousSettings(duration_s=3.5, fps=10))
+    # step 0 before the first frame; step 2 (2.05 s) before the frame exposed at 2.1 s
+    assert {f: [e.fault.fault_id for e in evs] for f, evs in by_frame.items()} == {0: ["a"], 16: ["b"]}
+    late = Scenario("late", "", (block(4, "c"),))
+    with pytest.raises(ConfigError, match=r"event at step 4 .* passes 3 targets; record for at least --duration-s 7"):
+        events_by_frame(late, targets, exposures, ContinuousSettings(duration_s=3.5, fps=10))
 
 
 def test_the_trajectory_passes_its_targets_smoothly() -> None:
