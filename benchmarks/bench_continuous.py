@@ -239,8 +239,11 @@ def main() -> None:
         notes.append("rendered logs: sturm6 at 640x480 (--width 640 --height 480), TinyRenderer; blur = the mean of two "
                      "renders across the exposure")
     if args.json:
-        write_benchmark(args.json, name="continuous", title="Continuous motion and a late camera: latency estimated "
-                        "from the data, prediction and detection", script="benchmarks/bench_continuous.py",
+        name, title = (("continuous_detect", "Continuous motion: a blocked joint while the arm never stops, against "
+                        "stop-and-go") if args.only_detect else
+                       ("continuous", "Continuous motion and a late camera: latency estimated from the data, "
+                        "prediction and detection"))
+        write_benchmark(args.json, name=name, title=title, script="benchmarks/bench_continuous.py",
                         columns=["case", "measured", "error / ratio", "target"], rows=rows, notes=notes,
                         figures=figures, argv=_without_log(sys.argv[1:]))
 
@@ -349,12 +352,15 @@ def part_4(args: argparse.Namespace, tmp: Path, rows: list[list[Any]], figures: 
     print(f"  continuous   {per_target:.1f} frames a target of motion (the scenario's events are 100 targets apart)")
     for k, name in enumerate(("fault", "repair", "repeat")):
         m, st = result["continuous"]["events"][k], result["stop-and-go"]["events"][k]
-        ratio = None if m["delay"] is None or st["delay"] is None else m["delay"] / max(st["delay"], 1)
+        # a stop-and-go step is one target of motion; a continuous log's delay in targets is its frames'
         targets = None if m["delay_frames"] is None else m["delay_frames"] / per_target
-        rows.append([f"blocked joint, {name}: continuous vs stop-and-go", f"delay {m['delay']} vs {st['delay']}, "
-                     f"recovery {m['recovery']} vs {st['recovery']} replayed steps (continuous: delay {m['delay_frames']} "
-                     f"frames = {'-' if targets is None else f'{targets:.2f}'} targets of motion)",
-                     "-" if ratio is None else f"{ratio:.2f}x", "<= 1.5x"])
+        ratio = None if targets is None or st["delay"] is None else targets / max(st["delay"], 1)
+        recovered = None if m["recovery_frames"] is None else m["recovery_frames"] / per_target
+        rows.append([f"blocked joint, {name}: continuous vs stop-and-go",
+                     f"delay {'-' if targets is None else f'{targets:.2f}'} vs {st['delay']} targets of motion, "
+                     f"recovery {'-' if recovered is None else f'{recovered:.2f}'} vs {st['recovery']} (continuous: "
+                     f"{m['delay_frames']} / {m['recovery_frames']} frames, {m['delay']} / {m['recovery']} replayed "
+                     "steps)", "-" if ratio is None else f"{ratio:.2f}x", "<= 1.5x"])
         figures[f"blocked.{name}.delay_ratio"] = ratio
         figures[f"blocked.{name}.continuous_delay_targets"] = None if targets is None else round(targets, 3)
     notes.append(f"blocked joint: pipeline detect --theta auto --test {args.test}; fast mode (ground truth + "
@@ -362,8 +368,9 @@ def part_4(args: argparse.Namespace, tmp: Path, rows: list[list[Any]], figures: 
                  f"{args.detect_fps:g} fps ({result['continuous']['frames']} frames, recorded in {wall_m:.0f} s), its "
                  f"frames stamped 40 ms late and replayed one each time the commands moved 5 % of a joint's span "
                  f"({result['continuous']['replayed']} replayed); the stop-and-go log 400 steps (recorded in "
-                 f"{wall_s:.0f} s); delays and recoveries in the monitor's replayed steps (the ratio of delays: "
-                 "continuous / stop-and-go, at least 1 step)")
+                 f"{wall_s:.0f} s); delays and recoveries in targets of motion: a stop-and-go step is one, a "
+                 f"continuous log passes one every {per_target:.1f} frames here (its events are 100 targets apart); "
+                 "the ratio of delays is continuous / stop-and-go, the latter at least 1")
 
 
 def _without_log(argv: list[str]) -> list[str]:
