@@ -132,8 +132,7 @@ def first_steps(ds: Dataset, n: int) -> Dataset:
     """The dataset restricted to its first `n` steps."""
     if n < 1:
         raise ConfigError(f"learn_steps (the first steps to learn from) must be at least 1, got {n}")
-    return Dataset(ds.steps[:n], ds.joints, ds.actions[:n], ds.parts, ds.poses[:, :n], ds.seen[:, :n],
-                   None if ds.sigma is None else ds.sigma[:, :n], ds.position_only)
+    return take_steps(ds, slice(0, n))
 
 
 #: a continuous log's frames follow one another closely; a step of it counts for the monitor once the
@@ -143,17 +142,25 @@ def first_steps(ds: Dataset, n: int) -> Dataset:
 MIN_MOTION = 0.05
 
 
+def _commands_in_spans(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """The steps' order, and their commands ``(n, j)`` in that order as fractions of each joint's span
+    in the data (only the joints that move: ``j`` may be 0)."""
+    order = np.argsort(ds.steps, kind="stable")
+    a = ds.actions[order]
+    span = np.ptp(a, axis=0) if len(a) else np.zeros(a.shape[1])
+    moving = span > 0
+    return order, a[:, moving] / span[moving]
+
+
 def motion_per_step(ds: Dataset) -> np.ndarray:
     """``(n - 1,)`` the largest change of a commanded joint between consecutive steps, as a fraction of
     that joint's span in the data (joints that never move are left out; all zeros if none moves)."""
-    a = ds.actions[np.argsort(ds.steps, kind="stable")]
-    if len(a) < 2:
+    _, scaled = _commands_in_spans(ds)
+    if len(scaled) < 2:
         return np.zeros(0)
-    span = np.ptp(a, axis=0) if a.size else np.zeros(0)
-    moving = span > 0
-    if not moving.any():
-        return np.zeros(len(a) - 1)
-    return np.max(np.abs(np.diff(a[:, moving], axis=0)) / span[moving], axis=1)
+    if scaled.shape[1] == 0:
+        return np.zeros(len(scaled) - 1)
+    return np.max(np.abs(np.diff(scaled, axis=0)), axis=1)
 
 
 def auto_min_motion(ds: Dataset) -> float:
@@ -167,15 +174,11 @@ def moved_steps(ds: Dataset, min_motion: float) -> np.ndarray:
     `min_motion` of some joint's span since the last kept one (all of them for `min_motion` 0)."""
     if not (0.0 <= min_motion < 1.0):
         raise ConfigError(f"min_motion must be a fraction of a joint's span in [0, 1), got {min_motion}")
-    order = np.argsort(ds.steps, kind="stable")
+    order, scaled = _commands_in_spans(ds)
     if min_motion == 0 or len(order) < 2:
         return order
-    a = ds.actions[order]
-    span = np.ptp(a, axis=0)
-    moving = span > 0
-    if not moving.any():
+    if scaled.shape[1] == 0:
         return order[:1]
-    scaled = a[:, moving] / span[moving]
     keep = [0]
     last = scaled[0]
     for k in range(1, len(scaled)):
@@ -185,8 +188,8 @@ def moved_steps(ds: Dataset, min_motion: float) -> np.ndarray:
     return order[np.array(keep)]
 
 
-def take_steps(ds: Dataset, index: np.ndarray) -> Dataset:
-    """The dataset at the steps `index` (positions, as `moved_steps` gives them)."""
+def take_steps(ds: Dataset, index: np.ndarray | slice) -> Dataset:
+    """The dataset at the steps `index` (positions, as `moved_steps` gives them, or a slice)."""
     return Dataset(ds.steps[index], ds.joints, ds.actions[index], ds.parts, ds.poses[:, index], ds.seen[:, index],
                    None if ds.sigma is None else ds.sigma[:, index], ds.position_only)
 

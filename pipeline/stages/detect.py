@@ -275,7 +275,6 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
     staging = staged.enter_context(replaced_directory(out_dir))
     notes = None
     if annotations:
-        times = frame_times
         notes = AnnotationWriter(staging / ANNOTATIONS_FILE)
     n_steps = len(ds.steps)
     t0 = time.perf_counter()
@@ -288,7 +287,7 @@ def run_detect(source: Path, out_dir: Path, params: MonitorParams, *, cache_root
                 for e in result.events:
                     on_event(shifted(e, -offset))
             if notes is not None:
-                _annotate(notes, monitor, int(times[step]), step, actions, result, offset)
+                _annotate(notes, monitor, int(frame_times[step]), step, actions, result, offset)
             if s.tree_id is not None and s.tree_id not in trees:
                 trees[s.tree_id] = _tree_doc(monitor, s.tree_id, s.step, offset)
             for name, value in (("step", s.step - offset), ("learning", s.learning), ("tree_valid", s.tree_valid),
